@@ -1,0 +1,78 @@
+//! calcmesh readers and writers.
+//!
+//! Every reader returns an [`IoError`] that names the file and, where it applies, the
+//! line, element or field at fault; no reader panics on bad input. Every writer writes a
+//! temporary file beside the target and renames it into place ([`atomic`]), so a failed
+//! run never leaves a half-written file.
+
+pub mod atomic;
+
+use std::path::{Path, PathBuf};
+
+/// An I/O error, naming the file and what in it is wrong.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum IoError {
+    /// The operating system refused (missing file, a directory, permissions).
+    #[error("{path}: {source}")]
+    Os {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The file's content is malformed.
+    #[error("{path}{}: {message}", .line.map(|l| format!(", line {l}")).unwrap_or_default())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line, for text formats.
+        line: Option<usize>,
+        /// What is wrong, naming the element, node or field.
+        message: String,
+    },
+    /// The file is valid but uses something calcmesh does not support.
+    #[error("{path}: unsupported: {message}")]
+    Unsupported {
+        /// The file.
+        path: PathBuf,
+        /// What is unsupported and what to do instead.
+        message: String,
+    },
+    /// The file extension names no format calcmesh knows.
+    #[error("{path}: unknown file format (expected one of: {expected})")]
+    UnknownFormat {
+        /// The file.
+        path: PathBuf,
+        /// The accepted extensions.
+        expected: &'static str,
+    },
+    /// The data read is structurally invalid (see [`calcmesh_mesh::MeshError`]).
+    #[error("{path}: {source}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// The invariant that failed.
+        source: calcmesh_mesh::MeshError,
+    },
+}
+
+impl IoError {
+    /// A parse error at an optional line.
+    pub fn parse(path: &Path, line: Option<usize>, message: impl Into<String>) -> IoError {
+        IoError::Parse { path: path.to_path_buf(), line, message: message.into() }
+    }
+    /// An OS error for `path`.
+    pub fn os(path: &Path, source: std::io::Error) -> IoError {
+        IoError::Os { path: path.to_path_buf(), source }
+    }
+    /// An unsupported-feature error.
+    pub fn unsupported(path: &Path, message: impl Into<String>) -> IoError {
+        IoError::Unsupported { path: path.to_path_buf(), message: message.into() }
+    }
+}
+
+/// Lower-cased file name, for extension checks that handle `.nii.gz`.
+pub fn file_name_lower(path: &Path) -> String {
+    path.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default()
+}

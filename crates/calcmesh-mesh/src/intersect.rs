@@ -1,0 +1,2 @@
+//! Robust triangle–triangle intersection and surface self-intersection tests.
+//! (Being written; see issue 2.)

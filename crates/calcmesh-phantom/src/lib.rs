@@ -1,0 +1,1 @@
+//! Synthetic aortic-root phantoms (being written; see the phantom issue).

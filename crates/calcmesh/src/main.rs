@@ -1,0 +1,60 @@
+//! `calcmesh`: the command-line tool. Thin glue over the library crates: it parses
+//! arguments, calls the library, prints and maps errors to exit codes. No geometry here.
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+mod logging;
+
+/// Calcified heart meshes from cardiac CTA (the C-MAC method).
+#[derive(Parser, Debug)]
+#[command(name = "calcmesh", version, about, long_about = None, after_help = EXAMPLES)]
+struct Cli {
+    /// More log output (-v: debug, -vv: trace).
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    /// Only errors.
+    #[arg(short, long, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+const EXAMPLES: &str = "Examples:
+  calcmesh demo                              # built-in phantom through the whole pipeline
+  calcmesh inspect heart.inp                 # counts, sets, surface checks, quality
+  calcmesh convert heart.inp heart.vtu       # any mesh format to any";
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run the built-in phantom through every stage that exists; outputs in a folder.
+    Demo {
+        /// Output folder.
+        #[arg(long, default_value = "calcmesh-demo")]
+        out: PathBuf,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    logging::init(cli.verbose, cli.quiet);
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Demo { out } => {
+            std::fs::create_dir_all(&out)?;
+            println!("calcmesh demo: the pipeline stages are not built yet; nothing was run.");
+            println!("outputs would be in {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
