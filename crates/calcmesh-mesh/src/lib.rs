@@ -24,6 +24,7 @@ pub mod quality;
 pub mod surface;
 pub mod topology;
 pub mod volume;
+pub mod voxelize;
 
 pub use affine::Affine;
 pub use mesh::{CellKind, NamedSet, VolumeMesh};
