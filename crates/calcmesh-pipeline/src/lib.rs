@@ -10,3 +10,5 @@
 //! | `tetrahedralize` | TetGen + stitching | not yet |
 //! | `assemble` | — | not yet |
 //! | `metrics` | Tables 1–2 | not yet |
+
+pub mod morphology;
