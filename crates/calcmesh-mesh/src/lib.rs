@@ -21,6 +21,7 @@ pub mod affine;
 pub mod intersect;
 pub mod mesh;
 pub mod quality;
+pub mod spatial;
 pub mod surface;
 pub mod topology;
 pub mod volume;
@@ -147,4 +148,24 @@ pub enum MeshError {
     /// The affine of a volume is singular or not finite.
     #[error("the voxel-to-world affine is not usable: {0}")]
     BadAffine(String),
+    /// An edge is carried by more than two triangles where a 2-manifold is required
+    /// (for instance by [`topology::orient_consistently`]). Split the surface at that edge
+    /// or orient its components one at a time.
+    #[error("edge {edge:?} (vertex indices) is shared by {} triangles {triangles:?}; an edge-manifold surface is required here", triangles.len())]
+    NonManifoldEdge {
+        /// The edge's two vertex indices, smaller first.
+        edge: [u32; 2],
+        /// The triangles that carry it.
+        triangles: Vec<u32>,
+    },
+    /// A connected surface cannot be given one orientation (a Möbius strip, or two sheets
+    /// glued with a twist): orienting outward from one triangle contradicts itself across
+    /// this edge.
+    #[error("the surface is not orientable: triangles {triangles:?} cannot agree across edge {edge:?} (vertex indices)")]
+    NonOrientable {
+        /// The edge's two vertex indices, smaller first.
+        edge: [u32; 2],
+        /// The two triangles that disagree.
+        triangles: [u32; 2],
+    },
 }

@@ -1,0 +1,214 @@
+//! Shared builders for the integration tests: structured hex grids, icospheres, tori,
+//! random triangle soups.
+#![allow(dead_code)]
+
+use calcmesh_mesh::{CellKind, TriSurface, VolumeMesh};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::HashMap;
+
+/// An `nx × ny × nz` block of unit-spaced (× `h`) hex8 cells, positively oriented;
+/// node (i, j, k) has index i + (nx+1)(j + (ny+1)k).
+pub fn hex_grid(nx: usize, ny: usize, nz: usize, h: f64) -> VolumeMesh {
+    let mut m = VolumeMesh::new();
+    let part = m.part_index("block");
+    let nid = |i: usize, j: usize, k: usize| (i + (nx + 1) * (j + (ny + 1) * k)) as u32;
+    for k in 0..=nz {
+        for j in 0..=ny {
+            for i in 0..=nx {
+                m.push_node(nid(i, j, k) as u64 + 1, [i as f64 * h, j as f64 * h, k as f64 * h]);
+            }
+        }
+    }
+    let mut id = 1;
+    for k in 0..nz {
+        for j in 0..ny {
+            for i in 0..nx {
+                let c = [
+                    nid(i, j, k),
+                    nid(i + 1, j, k),
+                    nid(i + 1, j + 1, k),
+                    nid(i, j + 1, k),
+                    nid(i, j, k + 1),
+                    nid(i + 1, j, k + 1),
+                    nid(i + 1, j + 1, k + 1),
+                    nid(i, j + 1, k + 1),
+                ];
+                m.push_cell(CellKind::Hex8, id, &c, part);
+                id += 1;
+            }
+        }
+    }
+    m
+}
+
+/// Adds a unit hex with its lower corner at `o`, reusing existing nodes at the same
+/// position (so cells touching at a face, edge or vertex share nodes).
+pub fn add_hex(m: &mut VolumeMesh, o: [f64; 3]) {
+    let part = m.part_index("block");
+    let mut idx = |p: [f64; 3]| -> u32 {
+        if let Some(i) = m.nodes.iter().position(|q| *q == p) {
+            return i as u32;
+        }
+        let id = m.max_node_id() + 1;
+        m.push_node(id, p)
+    };
+    let corners = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]];
+    let c: Vec<u32> =
+        corners.iter().map(|d| idx([o[0] + d[0] as f64, o[1] + d[1] as f64, o[2] + d[2] as f64])).collect();
+    let id = m.max_cell_id() + 1;
+    m.push_cell(CellKind::Hex8, id, &c, part);
+}
+
+/// Unit-radius icosphere: an icosahedron subdivided `level` times, outward.
+pub fn icosphere(level: u32) -> TriSurface {
+    let t = (1.0 + 5f64.sqrt()) / 2.0;
+    let mut v: Vec<[f64; 3]> = vec![
+        [-1.0, t, 0.0],
+        [1.0, t, 0.0],
+        [-1.0, -t, 0.0],
+        [1.0, -t, 0.0],
+        [0.0, -1.0, t],
+        [0.0, 1.0, t],
+        [0.0, -1.0, -t],
+        [0.0, 1.0, -t],
+        [t, 0.0, -1.0],
+        [t, 0.0, 1.0],
+        [-t, 0.0, -1.0],
+        [-t, 0.0, 1.0],
+    ];
+    let mut f: Vec<[u32; 3]> = vec![
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
+    ];
+    let unit = |p: [f64; 3]| {
+        let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+        p.map(|x| x / l)
+    };
+    for p in v.iter_mut() {
+        *p = unit(*p);
+    }
+    for _ in 0..level {
+        let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
+        let mut nf = Vec::with_capacity(f.len() * 4);
+        for tri in &f {
+            let mut m = [0u32; 3];
+            for k in 0..3 {
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                let key = (a.min(b), a.max(b));
+                m[k] = *mid.entry(key).or_insert_with(|| {
+                    let (pa, pb) = (v[a as usize], v[b as usize]);
+                    v.push(unit([(pa[0] + pb[0]) / 2.0, (pa[1] + pb[1]) / 2.0, (pa[2] + pb[2]) / 2.0]));
+                    (v.len() - 1) as u32
+                });
+            }
+            nf.push([tri[0], m[0], m[2]]);
+            nf.push([tri[1], m[1], m[0]]);
+            nf.push([tri[2], m[2], m[1]]);
+            nf.push([m[0], m[1], m[2]]);
+        }
+        f = nf;
+    }
+    TriSurface::new(v, f)
+}
+
+/// A torus around the z axis (major radius `r_major`, minor `r_minor`), `nu × nv` quads
+/// split in two, outward.
+pub fn torus(r_major: f64, r_minor: f64, nu: usize, nv: usize) -> TriSurface {
+    let mut v = Vec::new();
+    for i in 0..nu {
+        let u = 2.0 * std::f64::consts::PI * i as f64 / nu as f64;
+        for j in 0..nv {
+            let w = 2.0 * std::f64::consts::PI * j as f64 / nv as f64;
+            let rr = r_major + r_minor * w.cos();
+            v.push([rr * u.cos(), rr * u.sin(), r_minor * w.sin()]);
+        }
+    }
+    let id = |i: usize, j: usize| ((i % nu) * nv + (j % nv)) as u32;
+    let mut f = Vec::new();
+    for i in 0..nu {
+        for j in 0..nv {
+            let (a, b, c, d) = (id(i, j), id(i + 1, j), id(i + 1, j + 1), id(i, j + 1));
+            f.push([a, b, c]);
+            f.push([a, c, d]);
+        }
+    }
+    TriSurface::new(v, f)
+}
+
+/// `n` random triangles: corners snapped to a 1/`grid` lattice inside `[0, 1]³` (which
+/// makes exact coplanarity, shared lines and touching common), size up to `size`; about
+/// a third of the triangles reuse a vertex of an earlier one and a few reuse an edge.
+pub fn random_soup(seed: u64, n: usize, size: f64, grid: f64) -> TriSurface {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let snap = |x: f64| (x * grid).round() / grid;
+    let mut v: Vec<[f64; 3]> = Vec::new();
+    let mut f: Vec<[u32; 3]> = Vec::new();
+    for _ in 0..n {
+        let flat = rng.gen_bool(0.2);
+        let z0 = snap(rng.gen_range(0.0..1.0));
+        let base: [f64; 3] = [rng.gen_range(0.0..1.0), rng.gen_range(0.0..1.0), z0];
+        let corner = |rng: &mut ChaCha8Rng| {
+            let mut p = [0.0; 3];
+            for k in 0..3 {
+                p[k] = snap((base[k] + rng.gen_range(-size..size)).clamp(0.0, 1.0));
+            }
+            if flat {
+                p[2] = z0;
+            }
+            p
+        };
+        let mut tri = [0u32; 3];
+        let reuse = if !f.is_empty() { rng.gen_range(0..10) } else { 9 };
+        let start = match reuse {
+            0..=2 => {
+                // share one vertex of an earlier triangle
+                let t = f[rng.gen_range(0..f.len())];
+                tri[0] = t[rng.gen_range(0..3)];
+                1
+            }
+            3 => {
+                // share an edge of an earlier triangle (reversed)
+                let t = f[rng.gen_range(0..f.len())];
+                let k = rng.gen_range(0..3);
+                tri[0] = t[(k + 1) % 3];
+                tri[1] = t[k];
+                2
+            }
+            _ => 0,
+        };
+        for slot in tri.iter_mut().skip(start) {
+            v.push(corner(&mut rng));
+            *slot = (v.len() - 1) as u32;
+        }
+        if tri[0] != tri[1] && tri[1] != tri[2] && tri[0] != tri[2] {
+            f.push(tri);
+        }
+    }
+    TriSurface::new(v, f)
+}
+
+/// The triangles of `s` translated by `d`, appended as a separate component.
+pub fn append_translated(s: &mut TriSurface, other: &TriSurface, d: [f64; 3]) {
+    let off = s.vertices.len() as u32;
+    s.vertices.extend(other.vertices.iter().map(|p| [p[0] + d[0], p[1] + d[1], p[2] + d[2]]));
+    s.triangles.extend(other.triangles.iter().map(|t| t.map(|v| v + off)));
+}
