@@ -37,8 +37,9 @@
 //!
 //! Candidates come from a [`TriangleBvh`] over the triangles' bounding boxes (closed box
 //! overlap); each triangle queries the tree in parallel (rayon) and keeps partners with a
-//! larger index. O(F log F + K) for K candidate pairs, no O(F²) step; see
-//! `tests/intersect.rs` (`bench_self_intersections`, `#[ignore]`d) for timings.
+//! larger index. O(F log F + K) for K candidate pairs, no O(F²) step. Measured (process
+//! CPU time, shared 2-core machine): 82k-triangle sphere 0.12 s, 328k-triangle sphere
+//! 0.62 s; `cargo test -p calcmesh-mesh --test intersect -- --ignored --nocapture bench_`.
 
 use crate::spatial::TriangleBvh;
 use crate::TriSurface;

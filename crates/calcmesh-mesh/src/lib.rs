@@ -5,7 +5,8 @@
 //!   shell tri3/quad4) that keeps the node and element ids and the named sets of the
 //!   file it came from.
 //! * [`TriSurface`] — a triangle surface, with topology, orientation, self-intersection
-//!   and quality queries in [`topology`], [`intersect`] and [`quality`].
+//!   and quality queries in [`topology`], [`intersect`] and [`quality`], and closest-point
+//!   and inside queries in [`spatial`].
 //!
 //! No module of this crate does file I/O; readers and writers live in `calcmesh-io`.
 //!

@@ -28,9 +28,10 @@
 //! [`boundary_surface`], [`EdgeMap::new`], [`check_surface`], [`connected_components`]
 //! and [`orient_consistently`] are O(n) in the number of faces plus a sort of the few
 //! entries that share a vertex (buckets keyed by the smallest vertex index, no hash map).
-//! Measured on 2 cores: a 100³ hex block (1M cells, 6M faces) gives its 60k-triangle
-//! boundary in well under a second; see the `#[ignore]`d `bench_*` tests in
-//! `tests/topology.rs` for the command that prints the numbers.
+//! Measured on the shared 2-core machine (process CPU time, wall time was ~4× that
+//! under load): the 120k-triangle boundary of a 100³ hex block (1M cells, 6M faces)
+//! 0.36 s; `check_surface` of a 327k-triangle sphere 0.11 s. The command that prints
+//! them: `cargo test -p calcmesh-mesh --test topology -- --ignored --nocapture bench_`.
 
 use crate::mesh::split_quad;
 use crate::quality::{cross, dot, norm, sub};
@@ -490,7 +491,7 @@ fn fmt_edges(f: &mut fmt::Formatter<'_>, what: &str, total: usize, list: &[EdgeI
     if total == 0 {
         return Ok(());
     }
-    write!(f, "\n  {what} ({} of {total} shown):", list.len())?;
+    write!(f, "\n  {what} ({} of {total} shown, as vertex-vertex (triangles), 0-based):", list.len())?;
     for e in list {
         write!(f, " {}-{} (triangles {:?})", e.vertices[0], e.vertices[1], e.triangles)?;
     }
@@ -664,47 +665,51 @@ fn vertex_fans(s: &TriSurface) -> (Vec<u32>, usize) {
     let unused = (0..nv).filter(|&v| start[v] == start[v + 1]).count();
     // the fan at v is connected iff its link graph (one edge w1-w2 per triangle
     // (v, w1, w2)) is connected; a small union-find over the link vertices
-    let bad: Vec<u32> = (0..nv)
+    fn root(p: &mut [u32], mut x: u32) -> u32 {
+        while p[x as usize] != x {
+            p[x as usize] = p[p[x as usize] as usize];
+            x = p[x as usize];
+        }
+        x
+    }
+    type Buffers = (Vec<u32>, Vec<(u32, u32)>, Vec<u32>);
+    let non_manifold = |(verts, links, parent): &mut Buffers, v: usize| -> bool {
+        let tris = &list[start[v] as usize..start[v + 1] as usize];
+        if tris.len() <= 1 {
+            return false;
+        }
+        verts.clear();
+        links.clear();
+        for &t in tris {
+            let tri = s.triangles[t as usize];
+            let k = tri.iter().position(|&x| x as usize == v).unwrap();
+            let (w1, w2) = (tri[(k + 1) % 3], tri[(k + 2) % 3]);
+            verts.push(w1);
+            verts.push(w2);
+            links.push((w1, w2));
+        }
+        verts.sort_unstable();
+        verts.dedup();
+        parent.clear();
+        parent.extend(0..verts.len() as u32);
+        let mut comps = verts.len();
+        for &(w1, w2) in links.iter() {
+            let i1 = verts.binary_search(&w1).unwrap() as u32;
+            let i2 = verts.binary_search(&w2).unwrap() as u32;
+            let (a, b) = (root(parent, i1), root(parent, i2));
+            if a != b {
+                parent[a as usize] = b;
+                comps -= 1;
+            }
+        }
+        comps > 1
+    };
+    let flags: Vec<bool> = (0..nv)
         .into_par_iter()
         .with_min_len(1 << 12)
-        .filter(|&v| {
-            let tris = &list[start[v] as usize..start[v + 1] as usize];
-            if tris.len() <= 1 {
-                return false;
-            }
-            let mut verts: Vec<u32> = Vec::with_capacity(2 * tris.len());
-            let mut links: Vec<(u32, u32)> = Vec::with_capacity(tris.len());
-            for &t in tris {
-                let tri = s.triangles[t as usize];
-                let k = tri.iter().position(|&x| x as usize == v).unwrap();
-                let (w1, w2) = (tri[(k + 1) % 3], tri[(k + 2) % 3]);
-                verts.push(w1);
-                verts.push(w2);
-                links.push((w1, w2));
-            }
-            verts.sort_unstable();
-            verts.dedup();
-            let mut parent: Vec<u32> = (0..verts.len() as u32).collect();
-            fn root(p: &mut [u32], mut x: u32) -> u32 {
-                while p[x as usize] != x {
-                    p[x as usize] = p[p[x as usize] as usize];
-                    x = p[x as usize];
-                }
-                x
-            }
-            let idx = |w: u32| verts.binary_search(&w).unwrap() as u32;
-            let mut comps = verts.len();
-            for &(w1, w2) in &links {
-                let (a, b) = (root(&mut parent, idx(w1)), root(&mut parent, idx(w2)));
-                if a != b {
-                    parent[a as usize] = b;
-                    comps -= 1;
-                }
-            }
-            comps > 1
-        })
-        .map(|v| v as u32)
+        .map_init(|| (Vec::new(), Vec::new(), Vec::new()), non_manifold)
         .collect();
+    let bad: Vec<u32> = (0..nv as u32).filter(|&v| flags[v as usize]).collect();
     (bad, unused)
 }
 

@@ -193,7 +193,7 @@ fn self_intersections_match_brute_force_on_random_soups() {
 }
 
 #[test]
-fn a_hundred_thousand_triangle_sphere_is_checked_quickly() {
+fn an_82k_triangle_sphere_is_checked_quickly() {
     let s = icosphere(6); // 81 920 triangles
     let t = std::time::Instant::now();
     assert!(self_intersections(&s).is_empty());
@@ -207,24 +207,13 @@ fn a_hundred_thousand_triangle_sphere_is_checked_quickly() {
 fn bench_self_intersections() {
     for level in [6, 7] {
         let s = icosphere(level);
-        let t = std::time::Instant::now();
-        let pairs = self_intersections(&s);
-        println!(
-            "self_intersections, {}-triangle sphere: {:.3} s, {} pairs",
-            s.num_triangles(),
-            t.elapsed().as_secs_f64(),
-            pairs.len()
-        );
+        let label = format!("self_intersections of a {}-triangle sphere", s.num_triangles());
+        let pairs = timed(&label, || self_intersections(&s));
+        assert!(pairs.is_empty());
     }
     let mut s = icosphere(6);
     let other = s.clone();
     append_translated(&mut s, &other, [0.5, 0.0, 0.0]);
-    let t = std::time::Instant::now();
-    let pairs = self_intersections(&s);
-    println!(
-        "self_intersections, two overlapping {}-triangle spheres: {:.3} s, {} pairs",
-        other.num_triangles(),
-        t.elapsed().as_secs_f64(),
-        pairs.len()
-    );
+    let pairs = timed("self_intersections of two overlapping 81 920-triangle spheres", || self_intersections(&s));
+    println!("  {} pairs", pairs.len());
 }

@@ -206,9 +206,7 @@ fn hierarchical_winding_number_is_close_to_the_exact_sum() {
 #[ignore]
 fn bench_bvh_queries() {
     let s = icosphere(6);
-    let t = std::time::Instant::now();
-    let bvh = TriangleBvh::new(&s);
-    println!("build over {} triangles: {:.3} s", s.num_triangles(), t.elapsed().as_secs_f64());
+    let bvh = timed("TriangleBvh::new over 81 920 triangles", || TriangleBvh::new(&s));
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let pts: Vec<[f64; 3]> = (0..100_000).map(|_| [0, 1, 2].map(|_| rng.gen_range(-1.5..1.5))).collect();
     // realistic: points within 0.1 of the surface (chamfer / HD95 between nearby surfaces)
@@ -220,18 +218,17 @@ fn bench_bvh_queries() {
             p.map(|x| x / l * r)
         })
         .collect();
-    let t = std::time::Instant::now();
-    let d: f64 = near.iter().map(|&p| bvh.distance(p)).sum();
-    println!("100k closest points within 0.1 of the surface: {:.3} s (sum {d:.3})", t.elapsed().as_secs_f64());
+    timed("100k closest points within 0.1 of the surface (1 thread)", || {
+        near.iter().map(|&p| bvh.distance(p)).sum::<f64>()
+    });
     // worst case for box bounds: points deep inside a sphere are nearly equidistant
     // from every triangle
-    let t = std::time::Instant::now();
-    let d: f64 = pts.iter().take(10_000).map(|&p| bvh.distance(p)).sum();
-    println!("10k closest points uniform in [-1.5, 1.5]^3: {:.3} s (sum {d:.3})", t.elapsed().as_secs_f64());
-    let t = std::time::Instant::now();
-    let n = pts.iter().filter(|&&p| bvh.is_inside(p)).count();
-    println!("100k exact inside tests: {:.3} s ({n} inside)", t.elapsed().as_secs_f64());
-    let t = std::time::Instant::now();
-    let n = pts.iter().filter(|&&p| bvh.winding_number(p) > 0.5).count();
-    println!("100k hierarchical winding numbers: {:.3} s ({n} inside)", t.elapsed().as_secs_f64());
+    timed("10k closest points uniform in [-1.5, 1.5]^3 (1 thread)", || {
+        pts.iter().take(10_000).map(|&p| bvh.distance(p)).sum::<f64>()
+    });
+    let n = timed("100k exact inside tests (1 thread)", || pts.iter().filter(|&&p| bvh.is_inside(p)).count());
+    let w = timed("100k hierarchical winding numbers (1 thread)", || {
+        pts.iter().filter(|&&p| bvh.winding_number(p) > 0.5).count()
+    });
+    assert_eq!(n, w);
 }

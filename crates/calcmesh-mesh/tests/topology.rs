@@ -306,29 +306,15 @@ fn sphere_and_torus_checks() {
 #[ignore]
 fn bench_boundary_of_a_million_hexes() {
     let n = 100;
-    let t = std::time::Instant::now();
-    let m = hex_grid(n, n, n, 0.1);
-    println!("build 100^3 hex grid: {:.3} s", t.elapsed().as_secs_f64());
-    let t = std::time::Instant::now();
-    let s = topology::boundary_surface(&m, |_| true);
-    println!(
-        "boundary_surface of {} cells: {:.3} s, {} triangles",
-        m.num_cells(),
-        t.elapsed().as_secs_f64(),
-        s.num_triangles()
-    );
+    let m = timed("build a 100^3 hex grid", || hex_grid(n, n, n, 0.1));
+    let s = timed("boundary_surface of 1M hex8 cells", || topology::boundary_surface(&m, |_| true));
     assert_eq!(s.num_triangles(), 12 * n * n);
-    let t = std::time::Instant::now();
-    let r = check_surface(&s);
-    println!("check_surface: {:.3} s", t.elapsed().as_secs_f64());
+    let r = timed("check_surface of its 120k triangles", || check_surface(&s));
     assert!(r.is_closed_manifold());
     let big = icosphere(7);
-    let t = std::time::Instant::now();
-    let r = check_surface(&big);
-    println!("check_surface of a {}-triangle sphere: {:.3} s", big.num_triangles(), t.elapsed().as_secs_f64());
+    let r = timed("check_surface of a 327 680-triangle sphere", || check_surface(&big));
     assert!(r.is_closed_manifold());
     let mut b = big.clone();
-    let t = std::time::Instant::now();
-    topology::orient_consistently(&mut b).unwrap();
-    println!("orient_consistently: {:.3} s", t.elapsed().as_secs_f64());
+    timed("orient_consistently of the sphere", || topology::orient_consistently(&mut b).unwrap());
+    timed("split_components of the sphere", || b.split_components());
 }

@@ -212,3 +212,24 @@ pub fn append_translated(s: &mut TriSurface, other: &TriSurface, d: [f64; 3]) {
     s.vertices.extend(other.vertices.iter().map(|p| [p[0] + d[0], p[1] + d[1], p[2] + d[2]]));
     s.triangles.extend(other.triangles.iter().map(|t| t.map(|v| v + off)));
 }
+
+/// CPU time (user + system, all threads) of this process in seconds, from
+/// `/proc/self/stat` (10 ms resolution); NaN where unavailable.
+pub fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return f64::NAN };
+    // fields after the parenthesised command name; utime and stime are fields 14 and 15
+    let Some(rest) = stat.rsplit_once(')').map(|x| x.1) else { return f64::NAN };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    match (f.get(11).and_then(|x| x.parse::<f64>().ok()), f.get(12).and_then(|x| x.parse::<f64>().ok())) {
+        (Some(u), Some(s)) => (u + s) / 100.0,
+        _ => f64::NAN,
+    }
+}
+
+/// Wall and CPU seconds of `f`, printed as `label: wall X s, cpu Y s`.
+pub fn timed<T>(label: &str, f: impl FnOnce() -> T) -> T {
+    let (t, c) = (std::time::Instant::now(), cpu_seconds());
+    let out = f();
+    println!("{label}: wall {:.3} s, cpu {:.2} s", t.elapsed().as_secs_f64(), cpu_seconds() - c);
+    out
+}
