@@ -1,0 +1,665 @@
+//! Legacy VTK files (`.vtk`, `DATASET UNSTRUCTURED_GRID`): reader and writer.
+//!
+//! # What is read
+//!
+//! `ASCII` and `BINARY` (big-endian, as the format prescribes) files of any version with
+//! `POINTS`, `CELLS` in the classic form (`CELLS n size` followed by `count i0 i1 ...`
+//! per cell) and in the version-5.1 form (`CELLS nOffsets nConn` followed by `OFFSETS` and
+//! `CONNECTIVITY` arrays), `CELL_TYPES`, and `POINT_DATA` / `CELL_DATA` with `SCALARS`
+//! (with or without `LOOKUP_TABLE`), `FIELD`, `VECTORS`, `NORMALS`, `TENSORS`,
+//! `TEXTURE_COORDINATES`, `COLOR_SCALARS`, `GLOBAL_IDS`, `PEDIGREE_IDS`; `METADATA` blocks
+//! are skipped; a dataset-level `FIELD` holds field data. Array names are decoded from
+//! VTK's `%XX` escapes. `long` / `unsigned_long` are read as 64-bit (what VTK writes on
+//! Linux and macOS, and what meshio assumes).
+//!
+//! Cell kinds, the wedge permutation and the data scheme (`node_id`, `element_id`, `part`,
+//! `elset:NAME`, `nset:NAME`, `part:NAME`) are those of [`crate::vtu`]; the same rules give
+//! defaults for files without them.
+//!
+//! # What is written
+//!
+//! Version 5.1 (`OFFSETS` / `CONNECTIVITY` as `vtktypeint64`), readable by VTK ≥ 9,
+//! ParaView ≥ 5.9 and meshio. Points are `double`; in ASCII they are printed with the
+//! shortest decimal that reads back to the same `f64`, so both encodings round-trip
+//! coordinates bit for bit. Binary is big-endian. Every integer array (ids, `part`, set
+//! flags, part names) is `vtktypeint64`, the one integer type that VTK's legacy reader and
+//! meshio both read correctly; names are `%XX`-escaped. For big meshes prefer `.vtu`.
+
+use crate::vtu::{
+    build_mesh, check_point_index, kind_of_vtk_type, put_all, read_nonempty, scheme_arrays, vtk_cell_type,
+    vtk_connectivity, vtk_type_name, wanted_cell_array, wanted_field_array, wanted_point_array, DType, RawGrid,
+    SchemeArrays, SchemeData, Values,
+};
+use crate::{atomic, IoError};
+use calcmesh_mesh::VolumeMesh;
+use std::io::{self, Write};
+use std::path::Path;
+
+/// Reads a legacy `.vtk` unstructured grid (ASCII or binary).
+pub fn read_vtk(path: &Path) -> Result<VolumeMesh, IoError> {
+    let bytes = read_nonempty(path)?;
+    let grid = Reader::new(path, &bytes).read()?;
+    build_mesh(path, grid)
+}
+
+/// Writes a legacy `.vtk` unstructured grid, ASCII or big-endian binary, version 5.1.
+pub fn write_vtk(path: &Path, mesh: &VolumeMesh, binary: bool) -> Result<(), IoError> {
+    let a = scheme_arrays(path, mesh)?;
+    atomic::write_atomic(path, |w| write_body(w, mesh, &a, binary))
+}
+
+/// Formats an `f64` with the shortest decimal that parses back to the same value.
+pub(crate) fn fmt_f64(x: f64) -> String {
+    let a = x.abs();
+    if x == 0.0 || (1e-5..1e16).contains(&a) || !x.is_finite() {
+        format!("{x}")
+    } else {
+        format!("{x:e}")
+    }
+}
+
+/// VTK's escaping of array names: bytes outside `!`..`~` and `%` become `%XX`.
+fn encode_name(s: &str) -> String {
+    let mut o = String::with_capacity(s.len());
+    for &b in s.as_bytes() {
+        if b <= b' ' || b > b'~' || b == b'%' {
+            o.push_str(&format!("%{b:02X}"));
+        } else {
+            o.push(b as char);
+        }
+    }
+    o
+}
+
+fn decode_name(s: &str) -> String {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        if b[i] == b'%' && i + 2 < b.len() {
+            let hex = |c: u8| (c as char).to_digit(16);
+            if let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
+                out.push((h * 16 + l) as u8);
+                i += 3;
+                continue;
+            }
+        }
+        out.push(b[i]);
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+/// A legacy type name: a numeric type, `bit`, or a string type.
+enum LType {
+    Num(DType),
+    Bit,
+    Str,
+}
+
+fn legacy_type(s: &str) -> Option<LType> {
+    Some(LType::Num(match s.to_ascii_lowercase().as_str() {
+        "bit" => return Some(LType::Bit),
+        "string" | "utf8_string" => return Some(LType::Str),
+        "unsigned_char" | "vtktypeuint8" => DType::U8,
+        "char" | "signed_char" | "vtktypeint8" => DType::I8,
+        "unsigned_short" | "vtktypeuint16" => DType::U16,
+        "short" | "vtktypeint16" => DType::I16,
+        "unsigned_int" | "vtktypeuint32" => DType::U32,
+        "int" | "vtktypeint32" => DType::I32,
+        "unsigned_long" | "vtktypeuint64" | "unsigned_long_long" => DType::U64,
+        "long" | "vtktypeint64" | "vtkidtype" | "long_long" => DType::I64,
+        "float" | "vtktypefloat32" => DType::F32,
+        "double" | "vtktypefloat64" => DType::F64,
+        _ => return None,
+    }))
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Active {
+    None,
+    Point(usize),
+    Cell(usize),
+}
+
+struct Reader<'a> {
+    path: &'a Path,
+    b: &'a [u8],
+    pos: usize,
+    binary: bool,
+}
+
+impl<'a> Reader<'a> {
+    fn new(path: &'a Path, b: &'a [u8]) -> Self {
+        Reader { path, b, pos: 0, binary: false }
+    }
+
+    fn err(&self, at: usize, msg: impl Into<String>) -> IoError {
+        IoError::parse(self.path, Some(crate::vtu::line_of(self.b, at)), msg)
+    }
+
+    /// The next line as is (without its newline); `None` at the end of the file.
+    fn raw_line(&mut self) -> Option<(usize, String)> {
+        if self.pos >= self.b.len() {
+            return None;
+        }
+        let start = self.pos;
+        let end = self.b[start..].iter().position(|&c| c == b'\n').map_or(self.b.len(), |p| p + start);
+        self.pos = (end + 1).min(self.b.len());
+        let s = String::from_utf8_lossy(&self.b[start..end]);
+        Some((start, s.trim_end_matches('\r').to_string()))
+    }
+
+    /// The next non-blank line, trimmed.
+    fn next_line(&mut self) -> Option<(usize, String)> {
+        while self.pos < self.b.len() && self.b[self.pos].is_ascii_whitespace() {
+            self.pos += 1;
+        }
+        self.raw_line().map(|(s, l)| (s, l.trim().to_string()))
+    }
+
+    /// Consumes the next line if it starts with `keyword` (case-insensitive).
+    fn take_line_if(&mut self, keyword: &str) -> Option<(usize, String)> {
+        let save = self.pos;
+        match self.next_line() {
+            Some((s, l)) if l.split_whitespace().next().is_some_and(|k| k.eq_ignore_ascii_case(keyword)) => {
+                Some((s, l))
+            }
+            _ => {
+                self.pos = save;
+                None
+            }
+        }
+    }
+
+    fn skip_metadata(&mut self) {
+        while let Some((_, l)) = self.raw_line() {
+            if l.trim().is_empty() {
+                break;
+            }
+        }
+    }
+
+    /// Reads `count` values of `ty` (text or big-endian binary); `what` names them.
+    fn values(&mut self, count: usize, ty: &LType, what: &str, at: usize) -> Result<Values<'a>, IoError> {
+        let ty = match ty {
+            LType::Num(t) => *t,
+            LType::Bit => {
+                if self.binary {
+                    self.take_bytes(count.div_ceil(8), what, at)?;
+                } else {
+                    self.ascii(count, DType::U8, what, at)?;
+                }
+                return Ok(Values::I64(Vec::new()));
+            }
+            LType::Str => {
+                if self.binary {
+                    return Err(IoError::unsupported(self.path, format!("{what}: binary string arrays")));
+                }
+                for k in 0..count {
+                    self.next_line()
+                        .ok_or_else(|| self.err(at, format!("{what}: the file ends after {k} of {count} strings")))?;
+                }
+                return Ok(Values::I64(Vec::new()));
+            }
+        };
+        if self.binary {
+            let n = count.checked_mul(ty.size()).ok_or_else(|| self.err(at, format!("{what}: size overflows")))?;
+            let bytes = self.take_bytes(n, what, at)?;
+            Ok(Values::Bin { ty, big_endian: true, bytes: std::borrow::Cow::Borrowed(bytes) })
+        } else {
+            self.ascii(count, ty, what, at)
+        }
+    }
+
+    fn take_bytes(&mut self, n: usize, what: &str, at: usize) -> Result<&'a [u8], IoError> {
+        let end = self.pos.checked_add(n).filter(|&e| e <= self.b.len()).ok_or_else(|| {
+            self.err(at, format!("{what}: the file ends before its {n} bytes of binary data (truncated?)"))
+        })?;
+        let s = &self.b[self.pos..end];
+        self.pos = end;
+        Ok(s)
+    }
+
+    fn ascii(&mut self, count: usize, ty: DType, what: &str, at: usize) -> Result<Values<'a>, IoError> {
+        let start = self.pos;
+        let mut k = 0;
+        let mut i = self.pos;
+        let b = self.b;
+        while k < count {
+            while i < b.len() && b[i].is_ascii_whitespace() {
+                i += 1;
+            }
+            if i >= b.len() {
+                return Err(
+                    self.err(at, format!("{what}: expected {count} values, the file ends after {k} (truncated?)"))
+                );
+            }
+            while i < b.len() && !b[i].is_ascii_whitespace() {
+                i += 1;
+            }
+            k += 1;
+        }
+        self.pos = i;
+        crate::vtu::parse_ascii_values(&b[start..i], ty, Some(count)).map_err(|m| self.err(at, format!("{what}: {m}")))
+    }
+
+    fn int_values(&mut self, count: usize, ty: &LType, what: &str, at: usize) -> Result<Vec<i64>, IoError> {
+        let v = self.values(count, ty, what, at)?;
+        v.map_i64(|m| self.err(at, format!("{what}: {m}")), |_, x| Ok(x))
+    }
+
+    fn read(mut self) -> Result<RawGrid, IoError> {
+        let (_, l1) = self.raw_line().unwrap_or_default();
+        if !l1.trim_start().starts_with("# vtk DataFile Version") {
+            return Err(self.err(0, "not a legacy VTK file: the first line must be '# vtk DataFile Version x.y'"));
+        }
+        let title = self.raw_line();
+        let (at, enc) = self.raw_line().ok_or_else(|| {
+            let at = title.map_or(0, |t| t.0);
+            self.err(at, "the file ends before its ASCII/BINARY line")
+        })?;
+        self.binary = match enc.trim().to_ascii_uppercase().as_str() {
+            "ASCII" => false,
+            "BINARY" => true,
+            other => return Err(self.err(at, format!("line 3 must be ASCII or BINARY, found {other:?}"))),
+        };
+
+        let mut g = RawGrid::default();
+        let mut dataset = false;
+        let mut points_read = false;
+        let mut cells: Option<(usize, Vec<u32>, Vec<i64>)> = None; // line pos, CSR offsets, raw connectivity
+        let mut types: Option<Vec<u8>> = None;
+        let mut active = Active::None;
+        while let Some((at, line)) = self.next_line() {
+            let tok: Vec<&str> = line.split_whitespace().collect();
+            let kw = tok[0].to_ascii_uppercase();
+            let num = |i: usize, what: &str| -> Result<usize, IoError> {
+                tok.get(i)
+                    .and_then(|s| s.parse::<usize>().ok())
+                    .ok_or_else(|| self.err(at, format!("{}: expected {what} as item {} of {line:?}", tok[0], i + 1)))
+            };
+            let ltype = |i: usize| -> Result<LType, IoError> {
+                let s = tok.get(i).copied().unwrap_or("");
+                legacy_type(s).ok_or_else(|| self.err(at, format!("{}: unknown data type {s:?}", tok[0])))
+            };
+            let name = |i: usize| -> Result<String, IoError> {
+                tok.get(i)
+                    .map(|s| decode_name(s))
+                    .ok_or_else(|| self.err(at, format!("{}: expected an array name", tok[0])))
+            };
+            let n_active = || -> Result<usize, IoError> {
+                match active {
+                    Active::Point(n) | Active::Cell(n) => Ok(n),
+                    Active::None => Err(self.err(at, format!("{} before POINT_DATA or CELL_DATA", tok[0]))),
+                }
+            };
+            match kw.as_str() {
+                "DATASET" => {
+                    let t = tok.get(1).copied().unwrap_or("");
+                    if !t.eq_ignore_ascii_case("UNSTRUCTURED_GRID") {
+                        return Err(IoError::unsupported(
+                            self.path,
+                            format!("DATASET {t}: calcmesh reads only UNSTRUCTURED_GRID legacy VTK files"),
+                        ));
+                    }
+                    dataset = true;
+                }
+                "POINTS" => {
+                    let n = num(1, "the number of points")?;
+                    let ty = ltype(2)?;
+                    if n >= u32::MAX as usize {
+                        return Err(IoError::unsupported(self.path, "more than 2^32 - 1 points"));
+                    }
+                    let count = n.checked_mul(3).ok_or_else(|| self.err(at, "POINTS: count overflows"))?;
+                    let v = self.values(count, &ty, "POINTS", at)?;
+                    g.points = v.to_f64().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+                    points_read = true;
+                }
+                "CELLS" => {
+                    let a = num(1, "the number of cells")?;
+                    let m = num(2, "the size")?;
+                    if let Some((oat, oline)) = self.take_line_if("OFFSETS") {
+                        let oty = legacy_type(oline.split_whitespace().nth(1).unwrap_or("int"))
+                            .unwrap_or(LType::Num(DType::I64));
+                        let offs = self.int_values(a, &oty, "OFFSETS", oat)?;
+                        let (cat, cline) = self
+                            .take_line_if("CONNECTIVITY")
+                            .ok_or_else(|| self.err(self.pos, "OFFSETS is not followed by CONNECTIVITY"))?;
+                        let cty = legacy_type(cline.split_whitespace().nth(1).unwrap_or("int"))
+                            .unwrap_or(LType::Num(DType::I64));
+                        let conn = self.int_values(m, &cty, "CONNECTIVITY", cat)?;
+                        if offs.first().is_some_and(|&o| o != 0) || (a == 0 && m != 0) {
+                            return Err(self.err(oat, "OFFSETS must start with 0"));
+                        }
+                        let mut csr = Vec::with_capacity(a);
+                        let mut prev = 0i64;
+                        for (c, &o) in offs.iter().enumerate() {
+                            if o < prev || o > m as i64 {
+                                return Err(self.err(oat, format!("OFFSETS: entry {c} ({o}) is out of order or beyond the {m} connectivity entries")));
+                            }
+                            prev = o;
+                            csr.push(o as u32);
+                        }
+                        if a > 0 && prev != m as i64 {
+                            return Err(self.err(
+                                oat,
+                                format!("OFFSETS: the last offset is {prev}, but CONNECTIVITY has {m} entries"),
+                            ));
+                        }
+                        if csr.is_empty() {
+                            csr.push(0);
+                        }
+                        cells = Some((cat, csr, conn));
+                    } else {
+                        let v = self.int_values(m, &LType::Num(DType::I32), "CELLS", at)?;
+                        let mut csr = vec![0u32];
+                        let mut conn = Vec::with_capacity(m.saturating_sub(a));
+                        let mut k = 0usize;
+                        for c in 0..a {
+                            let cnt = *v.get(k).ok_or_else(|| {
+                                self.err(at, format!("CELLS: cell {c} is missing (the size {m} is too small)"))
+                            })?;
+                            let end =
+                                usize::try_from(cnt).ok().and_then(|n| k.checked_add(1 + n)).filter(|&e| e <= v.len());
+                            let end = end.ok_or_else(|| {
+                                self.err(at, format!("CELLS: cell {c} claims {cnt} points, beyond the size {m}"))
+                            })?;
+                            conn.extend_from_slice(&v[k + 1..end]);
+                            csr.push(conn.len() as u32);
+                            k = end;
+                        }
+                        if k != m {
+                            return Err(self.err(at, format!("CELLS: {a} cells use {k} of the {m} declared entries")));
+                        }
+                        cells = Some((at, csr, conn));
+                    }
+                }
+                "CELL_TYPES" => {
+                    let n = num(1, "the number of cells")?;
+                    let v = self.int_values(n, &LType::Num(DType::I32), "CELL_TYPES", at)?;
+                    let mut t = Vec::with_capacity(n);
+                    for (c, &x) in v.iter().enumerate() {
+                        if kind_of_vtk_type(x).is_none() {
+                            return Err(IoError::unsupported(
+                                self.path,
+                                format!(
+                                    "cell {c} has VTK type {x} ({}); calcmesh reads only tetra (10), hexahedron (12), \
+                                     wedge (13), pyramid (14), triangle (5) and quad (9) cells — remove or convert the others",
+                                    vtk_type_name(x)
+                                ),
+                            ));
+                        }
+                        t.push(x as u8);
+                    }
+                    types = Some(t);
+                }
+                "POINT_DATA" => active = Active::Point(num(1, "the number of points")?),
+                "CELL_DATA" => active = Active::Cell(num(1, "the number of cells")?),
+                "METADATA" => self.skip_metadata(),
+                "SCALARS" => {
+                    let nm = name(1)?;
+                    let ty = ltype(2)?;
+                    let ncomp = if tok.len() > 3 { num(3, "the number of components")? } else { 1 };
+                    let n = n_active()?;
+                    self.take_line_if("LOOKUP_TABLE");
+                    let count = n.checked_mul(ncomp).ok_or_else(|| self.err(at, "SCALARS: count overflows"))?;
+                    self.attribute(&mut g, active, nm, ncomp, count, &ty, at)?;
+                }
+                "VECTORS" | "NORMALS" | "TENSORS" | "TENSORS6" | "GLOBAL_IDS" | "PEDIGREE_IDS" => {
+                    let nm = name(1)?;
+                    let ty = ltype(2)?;
+                    let ncomp = match kw.as_str() {
+                        "VECTORS" | "NORMALS" => 3,
+                        "TENSORS" => 9,
+                        "TENSORS6" => 6,
+                        _ => 1,
+                    };
+                    let count = n_active()? * ncomp;
+                    self.attribute(&mut g, active, nm, ncomp, count, &ty, at)?;
+                }
+                "TEXTURE_COORDINATES" => {
+                    let dim = num(2, "the dimension")?;
+                    let ty = ltype(3)?;
+                    let count = n_active()?.checked_mul(dim).ok_or_else(|| self.err(at, "count overflows"))?;
+                    self.values(count, &ty, &kw, at)?;
+                }
+                "COLOR_SCALARS" | "LOOKUP_TABLE" => {
+                    let k = num(2, "a count")?;
+                    let count = if kw == "LOOKUP_TABLE" { k.checked_mul(4) } else { n_active()?.checked_mul(k) };
+                    let count = count.ok_or_else(|| self.err(at, "count overflows"))?;
+                    let ty = if self.binary { DType::U8 } else { DType::F32 };
+                    self.values(count, &LType::Num(ty), &kw, at)?;
+                }
+                "FIELD" => {
+                    let k = num(2, "the number of arrays")?;
+                    for _ in 0..k {
+                        let (fat, fline) = loop {
+                            let (fat, fline) = self
+                                .next_line()
+                                .ok_or_else(|| self.err(at, "FIELD: the file ends before all its arrays"))?;
+                            if fline.eq_ignore_ascii_case("METADATA") {
+                                self.skip_metadata();
+                                continue;
+                            }
+                            break (fat, fline);
+                        };
+                        let ft: Vec<&str> = fline.split_whitespace().collect();
+                        if ft.len() != 4 {
+                            return Err(self.err(
+                                fat,
+                                format!("FIELD array: expected 'name components tuples type', found {fline:?}"),
+                            ));
+                        }
+                        let (ncomp, ntup) = match (ft[1].parse::<usize>(), ft[2].parse::<usize>()) {
+                            (Ok(a), Ok(b)) => (a, b),
+                            _ => return Err(self.err(fat, format!("FIELD array: bad sizes in {fline:?}"))),
+                        };
+                        let ty = legacy_type(ft[3])
+                            .ok_or_else(|| self.err(fat, format!("FIELD array: unknown data type {:?}", ft[3])))?;
+                        let nm = decode_name(ft[0]);
+                        let count =
+                            ncomp.checked_mul(ntup).ok_or_else(|| self.err(fat, "FIELD array: size overflows"))?;
+                        match active {
+                            Active::None => {
+                                let v = self.values(count, &ty, &nm, fat)?;
+                                if wanted_field_array(&nm) {
+                                    let v = v.map_i64(|m| self.err(fat, format!("{nm}: {m}")), |_, x| Ok(x))?;
+                                    g.field_arrays.push((nm, v));
+                                }
+                            }
+                            Active::Point(n) | Active::Cell(n) => {
+                                if ntup != n && (wanted_point_array(&nm) || wanted_cell_array(&nm)) {
+                                    return Err(self.err(
+                                        fat,
+                                        format!("FIELD array {nm}: {ntup} tuples, but the data section has {n}"),
+                                    ));
+                                }
+                                self.attribute(&mut g, active, nm, ncomp, count, &ty, fat)?;
+                            }
+                        }
+                    }
+                }
+                _ => {
+                    return Err(self.err(at, format!("unknown keyword {:?} (expected a legacy VTK section such as POINTS, CELLS, CELL_TYPES, POINT_DATA, CELL_DATA)", tok[0])));
+                }
+            }
+        }
+        if !dataset {
+            return Err(self.err(self.b.len(), "no DATASET line"));
+        }
+        if !points_read {
+            return Err(self.err(self.b.len(), "no POINTS section"));
+        }
+        let (cat, csr, conn) = cells.ok_or_else(|| self.err(self.b.len(), "no CELLS section"))?;
+        let types = types.ok_or_else(|| self.err(self.b.len(), "no CELL_TYPES section"))?;
+        let nc = csr.len() - 1;
+        if types.len() != nc {
+            return Err(self.err(self.b.len(), format!("CELL_TYPES lists {} cells, CELLS lists {nc}", types.len())));
+        }
+        let np = g.points.len();
+        let line = Some(crate::vtu::line_of(self.b, cat));
+        g.connectivity = conn
+            .iter()
+            .enumerate()
+            .map(|(k, &v)| check_point_index(self.path, line, "CELLS", v, k, np, &csr, &types))
+            .collect::<Result<_, _>>()?;
+        g.offsets = csr;
+        g.types = types;
+        for (what, arrays, n) in [("POINT_DATA", &g.point_arrays, np), ("CELL_DATA", &g.cell_arrays, nc)] {
+            if let Some((name, v)) = arrays.iter().find(|(_, v)| v.len() != n) {
+                return Err(IoError::parse(
+                    self.path,
+                    None,
+                    format!("{what} array {name} has {} values, expected {n}", v.len()),
+                ));
+            }
+        }
+        Ok(g)
+    }
+
+    /// Reads one attribute array; keeps it when the scheme uses it.
+    fn attribute(
+        &mut self,
+        g: &mut RawGrid,
+        active: Active,
+        name: String,
+        ncomp: usize,
+        count: usize,
+        ty: &LType,
+        at: usize,
+    ) -> Result<(), IoError> {
+        let v = self.values(count, ty, &name, at)?;
+        let keep = match active {
+            Active::Point(_) => wanted_point_array(&name),
+            Active::Cell(_) => wanted_cell_array(&name),
+            Active::None => false,
+        };
+        if !keep {
+            return Ok(());
+        }
+        if ncomp != 1 {
+            return Err(self.err(at, format!("{name}: expected 1 component, found {ncomp}")));
+        }
+        let v = v.map_i64(|m| self.err(at, format!("{name}: {m}")), |_, x| Ok(x))?;
+        match active {
+            Active::Point(_) => g.point_arrays.push((name, v)),
+            _ => g.cell_arrays.push((name, v)),
+        }
+        Ok(())
+    }
+}
+
+/// Every integer array is written as `vtktypeint64`: it is the only integer type that both
+/// VTK's legacy reader (which rejects `vtktypeint32` / `vtktypeuint8`) and meshio (which
+/// lacks `unsigned_char` and reads binary `int` as 8 bytes) read correctly.
+fn write_ints(w: &mut dyn Write, binary: bool, d: &SchemeData) -> io::Result<()> {
+    let n = d.len();
+    let get = |i: usize| match d {
+        SchemeData::I64(v) => v[i],
+        SchemeData::I32(v) => v[i] as i64,
+        SchemeData::U8(v) => v[i] as i64,
+    };
+    if binary {
+        put_all(w, n, |i| get(i).to_be_bytes())?;
+        return w.write_all(b"\n");
+    }
+    write_text_lines(w, n, |i, s| {
+        use std::fmt::Write as _;
+        let _ = write!(s, "{}", get(i));
+    })
+}
+
+/// Writes `n` values as text, 9 to a line.
+fn write_text_lines(w: &mut dyn Write, n: usize, mut f: impl FnMut(usize, &mut String)) -> io::Result<()> {
+    let mut s = String::with_capacity(1 << 16);
+    for i in 0..n {
+        f(i, &mut s);
+        s.push(if i % 9 == 8 || i + 1 == n { '\n' } else { ' ' });
+        if s.len() > 1 << 15 {
+            w.write_all(s.as_bytes())?;
+            s.clear();
+        }
+    }
+    w.write_all(s.as_bytes())
+}
+
+fn write_field(w: &mut dyn Write, binary: bool, arrays: &[(String, SchemeData)]) -> io::Result<()> {
+    writeln!(w, "FIELD FieldData {}", arrays.len())?;
+    for (name, d) in arrays {
+        writeln!(w, "{} 1 {} vtktypeint64", encode_name(name), d.len())?;
+        write_ints(w, binary, d)?;
+    }
+    Ok(())
+}
+
+fn write_body(w: &mut dyn Write, mesh: &VolumeMesh, a: &SchemeArrays, binary: bool) -> io::Result<()> {
+    let np = mesh.num_nodes();
+    let nc = mesh.num_cells();
+    writeln!(w, "# vtk DataFile Version 5.1")?;
+    writeln!(
+        w,
+        "calcmesh {} mesh: point data node_id nset:NAME; cell data element_id part elset:NAME; field part:NAME",
+        env!("CARGO_PKG_VERSION")
+    )?;
+    writeln!(w, "{}", if binary { "BINARY" } else { "ASCII" })?;
+    writeln!(w, "DATASET UNSTRUCTURED_GRID")?;
+    if !a.field.is_empty() {
+        write_field(w, binary, &a.field)?;
+    }
+    writeln!(w, "POINTS {np} double")?;
+    if binary {
+        put_all(w, 3 * np, |i| mesh.nodes[i / 3][i % 3].to_be_bytes())?;
+        w.write_all(b"\n")?;
+    } else {
+        let mut s = String::with_capacity(1 << 16);
+        for p in &mesh.nodes {
+            s.push_str(&format!("{} {} {}\n", fmt_f64(p[0]), fmt_f64(p[1]), fmt_f64(p[2])));
+            if s.len() > 1 << 15 {
+                w.write_all(s.as_bytes())?;
+                s.clear();
+            }
+        }
+        w.write_all(s.as_bytes())?;
+    }
+    let conn = vtk_connectivity(mesh);
+    writeln!(w, "CELLS {} {}", nc + 1, conn.len())?;
+    writeln!(w, "OFFSETS vtktypeint64")?;
+    write_ints(w, binary, &SchemeData::I64(mesh.offsets.iter().map(|&o| o as i64).collect()))?;
+    writeln!(w, "CONNECTIVITY vtktypeint64")?;
+    write_ints(w, binary, &SchemeData::I64(conn.iter().map(|&o| o as i64).collect()))?;
+    writeln!(w, "CELL_TYPES {nc}")?;
+    // CELL_TYPES are always 4-byte ints
+    if binary {
+        put_all(w, nc, |c| (vtk_cell_type(mesh.kinds[c]) as i32).to_be_bytes())?;
+        w.write_all(b"\n")?;
+    } else {
+        write_text_lines(w, nc, |c, s| s.push_str(&vtk_cell_type(mesh.kinds[c]).to_string()))?;
+    }
+    writeln!(w, "CELL_DATA {nc}")?;
+    write_field(w, binary, &a.cell)?;
+    writeln!(w, "POINT_DATA {np}")?;
+    write_field(w, binary, &a.point)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_escape_and_unescape() {
+        let n = "elset:my set%1";
+        let e = encode_name(n);
+        assert_eq!(e, "elset:my%20set%251");
+        assert_eq!(decode_name(&e), n);
+        assert_eq!(decode_name("a%2"), "a%2");
+    }
+
+    #[test]
+    fn float_text_round_trips_bit_for_bit() {
+        for x in [0.1, -1.0 / 3.0, 1e-300, 6.02e23, 123456.789, -0.0, 5e-6, 1e16] {
+            let s = fmt_f64(x);
+            assert_eq!(s.parse::<f64>().unwrap().to_bits(), x.to_bits(), "{s}");
+        }
+    }
+}
