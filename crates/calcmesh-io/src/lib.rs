@@ -6,6 +6,9 @@
 //! run never leaves a half-written file.
 
 pub mod atomic;
+pub mod surface_io;
+pub mod vtk;
+pub mod vtu;
 
 use std::path::{Path, PathBuf};
 
