@@ -1,0 +1,371 @@
+//! MetaImage images (`.mha` with the data in the same file, `.mhd` with a separate data
+//! file): reader.
+//!
+//! # The format (Kitware MetaIO, as ITK reads and writes it)
+//! A text header of `Key = Value` lines, ended by the `ElementDataFile` line; with
+//! `ElementDataFile = LOCAL` the voxels follow right after that line, otherwise the value
+//! names the data file (relative to the header's folder). Keys used (case-insensitive):
+//!
+//! | key | meaning |
+//! |---|---|
+//! | `ObjectType` | must be `Image` |
+//! | `NDims` | 3 (or 4 with a last size of 1) |
+//! | `DimSize` | voxels per axis, fastest first (the order of [`Volume`](calcmesh_mesh::Volume)) |
+//! | `ElementType` | `MET_UCHAR`, `MET_CHAR`, `MET_USHORT`, `MET_SHORT`, `MET_UINT`, `MET_INT`, `MET_ULONG`, `MET_LONG` (4 bytes), `MET_ULONG_LONG`, `MET_LONG_LONG`, `MET_FLOAT`, `MET_DOUBLE` |
+//! | `ElementSpacing` | voxel size per axis (mm) |
+//! | `Offset` (`Position`, `Origin`) | world position of the centre of voxel (0,0,0) |
+//! | `TransformMatrix` (`Rotation`, `Orientation`) | the direction cosines, axis by axis: values 1–3 are the world direction of axis i, 4–6 of j, 7–9 of k (ITK writes `direction[ii][jj]`… as `GetDirection(ii)[jj]`, i.e. column `ii` of ITK's direction matrix) |
+//! | `BinaryDataByteOrderMSB` (`ElementByteOrderMSB`) | `True` for big-endian data |
+//! | `CompressedData` | `True`: the data is one zlib stream (`CompressedDataSize` bytes) |
+//! | `BinaryData` | `False`: the data is ASCII numbers |
+//! | `HeaderSize` | bytes to skip in a separate data file; −1: the data are its last bytes |
+//! | `ElementNumberOfChannels` | must be 1 |
+//! | `AnatomicalOrientation` | informative only (ITK ignores it on reading; so do we) |
+//!
+//! Voxel→world (ITK's LPS world): `p = Offset + D · diag(ElementSpacing) · index`, where
+//! the columns of `D` are the three direction vectors above. calcmesh's world is RAS+:
+//! x and y are negated. Data lists, multi-channel and array element types are refused
+//! with [`IoError::Unsupported`]; the data size must equal `DimSize` × the type's size.
+
+use crate::image::{
+    check_not_empty, data_size, inflate_exact, lps_to_ras, make_volume, orientation_code, read_file, split_text_header,
+};
+use crate::image::{DataType, Image, ImageFormat, ImageHeader};
+use crate::IoError;
+use calcmesh_mesh::Affine;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Reads a MetaImage `.mha` / `.mhd` file into RAS+.
+pub fn read_metaimage(path: &Path) -> Result<Image, IoError> {
+    metaimage_from_bytes(path, &read_file(path)?)
+}
+
+/// Decodes the bytes of a MetaImage header (+ attached data) as [`read_metaimage`] does; `path` names the file in errors
+/// (and locates a detached data file).
+pub fn metaimage_from_bytes(path: &Path, bytes: &[u8]) -> Result<Image, IoError> {
+    check_not_empty(path, bytes)?;
+    let first_end = bytes.iter().position(|&b| b == b'\n').unwrap_or(bytes.len()).min(200);
+    let first = String::from_utf8_lossy(&bytes[..first_end]);
+    // MetaIO has no magic number: the first line must be a known MetaIO key.
+    let looks_like_key = first.split_once('=').is_some_and(|(k, _)| is_known_key(k.trim()));
+    if !looks_like_key {
+        return Err(IoError::parse(
+            path,
+            Some(1),
+            format!(
+                "wrong magic: first line is {:?}, not a MetaImage \"Key = Value\" line (e.g. \"ObjectType = Image\")",
+                first.trim_end()
+            ),
+        ));
+    }
+    let is_data_line =
+        |t: &str| t.split_once('=').is_some_and(|(k, _)| k.trim().eq_ignore_ascii_case("ElementDataFile"));
+    let (lines, data_start) = split_text_header(bytes, false, is_data_line);
+    let mut fields: BTreeMap<String, (usize, String)> = BTreeMap::new();
+    for (no, text) in &lines {
+        let t = text.trim();
+        if t.is_empty() {
+            continue;
+        }
+        let Some((k, v)) = t.split_once('=') else {
+            return Err(IoError::parse(path, Some(*no), format!("{t:?} is not a \"Key = Value\" line")));
+        };
+        let key = canonical_key(k.trim());
+        if let Some((prev, _)) = fields.insert(key.clone(), (*no, v.trim().to_string())) {
+            return Err(IoError::parse(path, Some(*no), format!("{key} given twice (also on line {prev})")));
+        }
+    }
+    let get = |k: &str| fields.get(k).map(|(l, v)| (*l, v.as_str()));
+    let need = |k: &str| get(k).ok_or_else(|| IoError::parse(path, None, format!("missing required key {k}")));
+    let boolean = |k: &str| -> Result<bool, IoError> {
+        match get(k) {
+            None => Ok(false),
+            Some((_, v)) if v.eq_ignore_ascii_case("true") || v == "1" => Ok(true),
+            Some((_, v)) if v.eq_ignore_ascii_case("false") || v == "0" => Ok(false),
+            Some((l, v)) => Err(IoError::parse(path, Some(l), format!("{k}: {v:?} (expected True or False)"))),
+        }
+    };
+    let Some(data_start) = data_start else {
+        return Err(IoError::parse(
+            path,
+            Some(lines.len()),
+            "missing required key ElementDataFile (it ends the header)",
+        ));
+    };
+
+    if let Some((l, o)) = get("ObjectType") {
+        if !o.eq_ignore_ascii_case("Image") {
+            return Err(IoError::unsupported(path, format!("line {l}: ObjectType = {o}: only images are read")));
+        }
+    }
+    let (nl, nd) = need("NDims")?;
+    let ndims: usize = nd
+        .parse()
+        .ok()
+        .filter(|n| (1..=10).contains(n))
+        .ok_or_else(|| IoError::parse(path, Some(nl), format!("NDims: {nd:?} is not a number 1..10")))?;
+    let (dl, ds) = need("DimSize")?;
+    let sizes: Vec<usize> = ds
+        .split_whitespace()
+        .map(|s| s.parse::<usize>().ok().filter(|&v| v >= 1))
+        .collect::<Option<Vec<_>>>()
+        .filter(|v| v.len() == ndims)
+        .ok_or_else(|| IoError::parse(path, Some(dl), format!("DimSize: {ds:?} must be {ndims} whole numbers >= 1")))?;
+    if ndims < 3 || sizes[3..].iter().any(|&s| s != 1) {
+        return Err(IoError::unsupported(
+            path,
+            format!("line {dl}: DimSize = {ds}: calcmesh reads 3-D images (NDims = 3, or 4 with a last size of 1)"),
+        ));
+    }
+    if let Some((l, c)) = get("ElementNumberOfChannels") {
+        if c.trim() != "1" {
+            return Err(IoError::unsupported(
+                path,
+                format!("line {l}: ElementNumberOfChannels = {c}: calcmesh reads scalar images; extract one channel"),
+            ));
+        }
+    }
+    let (tl, ts) = need("ElementType")?;
+    let dt = met_type(path, tl, ts)?;
+
+    let numbers = |k: &str, count: usize, default: Vec<f64>| -> Result<Vec<f64>, IoError> {
+        let Some((l, s)) = get(k) else { return Ok(default) };
+        let v: Vec<f64> = s
+            .split_whitespace()
+            .map(|t| t.parse::<f64>().map_err(|_| IoError::parse(path, Some(l), format!("{k}: {t:?} is not a number"))))
+            .collect::<Result<_, _>>()?;
+        if v.len() != count {
+            return Err(IoError::parse(
+                path,
+                Some(l),
+                format!("{k}: {} values (expected {count} for NDims = {ndims})", v.len()),
+            ));
+        }
+        if let Some(bad) = v.iter().find(|x| !x.is_finite()) {
+            return Err(IoError::parse(path, Some(l), format!("{k}: {bad} is not finite")));
+        }
+        Ok(v)
+    };
+    let spacing = numbers("ElementSpacing", ndims, vec![1.0; ndims])?;
+    let offset = numbers("Offset", ndims, vec![0.0; ndims])?;
+    let eye: Vec<f64> = (0..ndims * ndims).map(|n| if n / ndims == n % ndims { 1.0 } else { 0.0 }).collect();
+    let matrix = numbers("TransformMatrix", ndims * ndims, eye)?;
+    // Column c of the 3×3 linear part = direction of axis c (values c·n .. c·n+2) × spacing.
+    let mut lin = [[0.0; 3]; 3];
+    for c in 0..3 {
+        for r in 0..3 {
+            lin[r][c] = matrix[c * ndims + r] * spacing[c];
+        }
+    }
+    let lps = Affine::from_parts(lin, [offset[0], offset[1], offset[2]]);
+    let affine = lps_to_ras(&lps);
+    let dims = [sizes[0], sizes[1], sizes[2]];
+
+    let big_endian = boolean("BinaryDataByteOrderMSB")?;
+    let compressed = boolean("CompressedData")?;
+    let binary = match get("BinaryData") {
+        None => true,
+        Some(_) => boolean("BinaryData")?,
+    };
+    let (fl, file) = need("ElementDataFile")?;
+    let detached;
+    let (data_path, payload): (&Path, &[u8]) = if file.eq_ignore_ascii_case("LOCAL") {
+        (path, &bytes[data_start..])
+    } else {
+        if file.starts_with("LIST") || file.contains('%') || file.split_whitespace().count() > 1 {
+            return Err(IoError::unsupported(
+                path,
+                format!("line {fl}: ElementDataFile = {file}: multi-file data is not supported; save as one .mha"),
+            ));
+        }
+        let p = path.parent().unwrap_or(Path::new(".")).join(file);
+        detached = (read_file(&p)?, p);
+        (detached.1.as_path(), &detached.0[..])
+    };
+    let (n, nbytes) = data_size(path, "DimSize", dims, dt)?;
+    let shape = format!("{} × {} × {} {}", dims[0], dims[1], dims[2], dt.name());
+    let header_size =
+        match get("HeaderSize") {
+            None => 0i64,
+            Some((l, s)) => s.parse::<i64>().ok().filter(|&v| v >= -1).ok_or_else(|| {
+                IoError::parse(path, Some(l), format!("HeaderSize: {s:?} is not a whole number >= -1"))
+            })?,
+        };
+    let values = if compressed {
+        let mut stream = payload;
+        if let Some((l, s)) = get("CompressedDataSize") {
+            let size: usize = s
+                .parse()
+                .map_err(|_| IoError::parse(path, Some(l), format!("CompressedDataSize: {s:?} is not a byte count")))?;
+            if size > stream.len() {
+                return Err(IoError::parse(
+                    data_path,
+                    None,
+                    format!("truncated: CompressedDataSize is {size} bytes, found {}", stream.len()),
+                ));
+            }
+            stream = &stream[..size];
+        }
+        let raw = inflate_exact(data_path, "voxel data", stream, nbytes, false)?;
+        dt.decode(&raw, big_endian, 1.0, 0.0)
+    } else if !binary {
+        dt.decode_ascii(data_path, &String::from_utf8_lossy(payload), n)?
+    } else {
+        let raw = if header_size == -1 {
+            if payload.len() < nbytes {
+                return Err(truncated(data_path, nbytes, payload.len(), &shape));
+            }
+            &payload[payload.len() - nbytes..]
+        } else {
+            let skip = (header_size as usize).min(payload.len());
+            let rest = &payload[skip..];
+            if rest.len() < nbytes {
+                return Err(truncated(data_path, nbytes, rest.len(), &shape));
+            }
+            if rest.len() > nbytes {
+                return Err(IoError::parse(
+                    data_path,
+                    None,
+                    format!("data size: DimSize × ElementType = {nbytes} bytes ({shape}), but the file holds {} bytes of data", rest.len()),
+                ));
+            }
+            rest
+        };
+        dt.decode(raw, big_endian, 1.0, 0.0)
+    };
+    let volume = make_volume(path, "TransformMatrix / ElementSpacing / Offset", dims, affine, values)?;
+    let mut header = ImageHeader::new(ImageFormat::MetaImage);
+    header.compressed = compressed;
+    header.datatype = dt.name().into();
+    header.affine_source = "TransformMatrix".into();
+    header.source_space = "LPS".into();
+    header.orientation = orientation_code(volume.affine());
+    header.units = "mm".into();
+    header.description = get("Comment").map(|(_, c)| c.to_string()).unwrap_or_default();
+    Ok(Image { volume, header })
+}
+
+fn truncated(path: &Path, expected: usize, found: usize, shape: &str) -> IoError {
+    IoError::parse(path, None, format!("truncated: expected {expected} bytes of voxel data ({shape}), found {found}"))
+}
+
+/// The MetaIO keys calcmesh knows (the header's first line must be one of them).
+const KEYS: [&str; 22] = [
+    "ObjectType",
+    "ObjectSubType",
+    "NDims",
+    "DimSize",
+    "ElementType",
+    "ElementSpacing",
+    "ElementSize",
+    "Offset",
+    "TransformMatrix",
+    "CenterOfRotation",
+    "AnatomicalOrientation",
+    "BinaryData",
+    "BinaryDataByteOrderMSB",
+    "CompressedData",
+    "CompressedDataSize",
+    "HeaderSize",
+    "ElementNumberOfChannels",
+    "ElementDataFile",
+    "Comment",
+    "Modality",
+    "ID",
+    "Name",
+];
+
+fn synonym(k: &str) -> Option<&'static str> {
+    match k.to_ascii_lowercase().as_str() {
+        "position" | "origin" => Some("Offset"),
+        "rotation" | "orientation" => Some("TransformMatrix"),
+        "elementbyteordermsb" => Some("BinaryDataByteOrderMSB"),
+        _ => None,
+    }
+}
+
+/// Canonical spelling of a MetaIO key, merging the synonyms.
+fn canonical_key(k: &str) -> String {
+    if let Some(s) = synonym(k) {
+        return s.to_string();
+    }
+    KEYS.iter().find(|c| c.eq_ignore_ascii_case(k)).map(|c| c.to_string()).unwrap_or_else(|| k.to_string())
+}
+
+fn is_known_key(k: &str) -> bool {
+    synonym(k).is_some() || KEYS.iter().any(|c| c.eq_ignore_ascii_case(k))
+}
+
+fn met_type(path: &Path, line: usize, t: &str) -> Result<DataType, IoError> {
+    Ok(match t.trim().to_ascii_uppercase().as_str() {
+        "MET_UCHAR" => DataType::U8,
+        "MET_CHAR" => DataType::I8,
+        "MET_USHORT" => DataType::U16,
+        "MET_SHORT" => DataType::I16,
+        "MET_UINT" | "MET_ULONG" => DataType::U32,
+        "MET_INT" | "MET_LONG" => DataType::I32,
+        "MET_ULONG_LONG" => DataType::U64,
+        "MET_LONG_LONG" => DataType::I64,
+        "MET_FLOAT" => DataType::F32,
+        "MET_DOUBLE" => DataType::F64,
+        u if u.ends_with("_ARRAY") || u.starts_with("MET_") => {
+            return Err(IoError::unsupported(
+                path,
+                format!("line {line}: ElementType = {t}: calcmesh reads scalar integer and float images"),
+            ))
+        }
+        _ => return Err(IoError::parse(path, Some(line), format!("ElementType: {t:?} is not a MetaIO type"))),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const HDR: &str = "ObjectType = Image\nNDims = 3\nBinaryData = True\nBinaryDataByteOrderMSB = False\nCompressedData = False\nTransformMatrix = 0 1 0 -1 0 0 0 0 1\nOffset = 1 2 3\nElementSpacing = 0.5 2 3\nDimSize = 2 2 2\nElementType = MET_SHORT\nElementDataFile = LOCAL\n";
+
+    fn write(dir: &Path, name: &str, header: &str, data: &[u8]) -> std::path::PathBuf {
+        let p = dir.join(name);
+        let mut b = header.as_bytes().to_vec();
+        b.extend_from_slice(data);
+        std::fs::write(&p, b).unwrap();
+        p
+    }
+
+    #[test]
+    fn transform_matrix_rows_are_axis_directions_and_lps_becomes_ras() {
+        let dir = tempfile::tempdir().unwrap();
+        let data: Vec<u8> = (0..8i16).flat_map(|v| v.to_le_bytes()).collect();
+        let img = read_metaimage(&write(dir.path(), "a.mha", HDR, &data)).unwrap();
+        // axis i runs along LPS +y (posterior) with 0.5 mm, j along LPS −x (= RAS +x... ) with 2 mm.
+        let o = img.volume.voxel_to_world([0.0; 3]);
+        assert_eq!(o, [-1.0, -2.0, 3.0]);
+        let i1 = img.volume.voxel_to_world([1.0, 0.0, 0.0]);
+        assert_eq!(i1, [-1.0, -2.5, 3.0]); // LPS (1, 2.5, 3)
+        let j1 = img.volume.voxel_to_world([0.0, 1.0, 0.0]);
+        assert_eq!(j1, [1.0, -2.0, 3.0]); // LPS (-1, 2, 3)
+        assert_eq!(img.header.orientation, "PRS");
+        assert_eq!(img.volume.get(1, 1, 1), 7.0);
+    }
+
+    #[test]
+    fn multi_channel_and_missing_data_file_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let h = HDR.replace("ElementType", "ElementNumberOfChannels = 3\nElementType");
+        assert!(matches!(read_metaimage(&write(dir.path(), "c.mha", &h, &[0; 48])), Err(IoError::Unsupported { .. })));
+        let h = HDR.replace("ElementDataFile = LOCAL\n", "");
+        let e = read_metaimage(&write(dir.path(), "d.mha", &h, &[])).unwrap_err().to_string();
+        assert!(e.contains("ElementDataFile"), "{e}");
+    }
+
+    #[test]
+    fn detached_mhd_reads_its_raw_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let data: Vec<u8> = (0..8i16).flat_map(|v| (v * 3).to_be_bytes()).collect();
+        std::fs::write(dir.path().join("d.raw"), &data).unwrap();
+        let h = HDR.replace("LOCAL", "d.raw").replace("MSB = False", "MSB = True");
+        let img = read_metaimage(&write(dir.path(), "d.mhd", &h, &[])).unwrap();
+        assert_eq!(img.volume.data, (0..8).map(|v| (v * 3) as f32).collect::<Vec<_>>());
+    }
+}
