@@ -6,13 +6,12 @@
 //! run never leaves a half-written file.
 
 pub mod atomic;
+pub mod inp;
+pub mod mesh_io;
+pub mod msh;
 pub mod surface_io;
 pub mod vtk;
 pub mod vtu;
-pub mod image;
-pub mod metaimage;
-pub mod nifti;
-pub mod nrrd;
 
 use std::path::{Path, PathBuf};
 

@@ -1,0 +1,173 @@
+//! Volume-mesh files by extension: one entry point for every mesh format.
+//!
+//! | extension | format | read | write |
+//! |---|---|---|---|
+//! | `.inp` | Abaqus / CalculiX input ([`crate::inp`]) | yes | yes |
+//! | `.msh` | Gmsh MSH 4.1, ASCII or binary ([`crate::msh`]) | yes | yes (ASCII) |
+//! | `.vtu` | VTK XML unstructured grid | yes | yes |
+//! | `.vtk` | VTK legacy unstructured grid | yes | yes (binary) |
+//!
+//! Extensions are matched case-insensitively. Anything else is an
+//! [`IoError::UnknownFormat`] listing the accepted extensions.
+
+use crate::IoError;
+use calcmesh_mesh::VolumeMesh;
+use std::path::Path;
+
+/// The mesh formats calcmesh reads and writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum MeshFormat {
+    /// Abaqus / CalculiX `.inp`.
+    Inp,
+    /// Gmsh `.msh` 4.1.
+    Msh,
+    /// VTK XML `.vtu`.
+    Vtu,
+    /// VTK legacy `.vtk`.
+    Vtk,
+}
+
+/// The accepted extensions, for error messages.
+pub const MESH_EXTENSIONS: &str = ".inp, .msh, .vtu, .vtk";
+
+impl MeshFormat {
+    /// The format named by `path`'s extension.
+    pub fn from_path(path: &Path) -> Result<MeshFormat, IoError> {
+        let ext = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+        match ext.as_str() {
+            "inp" => Ok(MeshFormat::Inp),
+            "msh" => Ok(MeshFormat::Msh),
+            "vtu" => Ok(MeshFormat::Vtu),
+            "vtk" => Ok(MeshFormat::Vtk),
+            _ => Err(IoError::UnknownFormat { path: path.to_path_buf(), expected: MESH_EXTENSIONS }),
+        }
+    }
+
+    /// The usual extension, without the dot.
+    pub fn extension(self) -> &'static str {
+        match self {
+            MeshFormat::Inp => "inp",
+            MeshFormat::Msh => "msh",
+            MeshFormat::Vtu => "vtu",
+            MeshFormat::Vtk => "vtk",
+        }
+    }
+}
+
+/// Reads a volume mesh, choosing the reader by extension.
+pub fn read_mesh(path: &Path) -> Result<VolumeMesh, IoError> {
+    match MeshFormat::from_path(path)? {
+        MeshFormat::Inp => crate::inp::read_inp(path),
+        MeshFormat::Msh => crate::msh::read_msh(path),
+        MeshFormat::Vtu => read_vtu(path),
+        MeshFormat::Vtk => read_vtk(path),
+    }
+}
+
+/// Writes a volume mesh, choosing the writer by extension (atomically).
+pub fn write_mesh(path: &Path, mesh: &VolumeMesh) -> Result<(), IoError> {
+    match MeshFormat::from_path(path)? {
+        MeshFormat::Inp => crate::inp::write_inp(path, mesh),
+        MeshFormat::Msh => crate::msh::write_msh(path, mesh),
+        MeshFormat::Vtu => write_vtu(path, mesh),
+        MeshFormat::Vtk => write_vtk(path, mesh),
+    }
+}
+
+// The VTK readers and writers are written in parallel with this module; until they land
+// the arms say so instead of failing to compile.
+fn read_vtu(path: &Path) -> Result<VolumeMesh, IoError> {
+    Err(IoError::unsupported(path, "VTU reading is not available in this build yet"))
+}
+fn write_vtu(path: &Path, _mesh: &VolumeMesh) -> Result<(), IoError> {
+    Err(IoError::unsupported(path, "VTU writing is not available in this build yet"))
+}
+fn read_vtk(path: &Path) -> Result<VolumeMesh, IoError> {
+    Err(IoError::unsupported(path, "VTK legacy reading is not available in this build yet"))
+}
+fn write_vtk(path: &Path, _mesh: &VolumeMesh) -> Result<(), IoError> {
+    Err(IoError::unsupported(path, "VTK legacy writing is not available in this build yet"))
+}
+
+/// [`VolumeMesh::validate_structure`], fast: the common case (a valid mesh) is checked
+/// in parallel with dense id tables; only when something is wrong is the data model's
+/// own check run, for its exact error. Readers call it on what they built, writers on
+/// what they are given (so a bad index is an error, not a panic).
+pub(crate) fn check_structure(path: &Path, mesh: &VolumeMesh) -> Result<(), IoError> {
+    use rayon::prelude::*;
+    let nc = mesh.num_cells();
+    let nn = mesh.num_nodes();
+    let ok = (|| {
+        if mesh.node_ids.len() != nn
+            || mesh.cell_ids.len() != nc
+            || mesh.cell_part.len() != nc
+            || mesh.offsets.len() != nc + 1
+            || *mesh.offsets.last()? as usize != mesh.connectivity.len()
+        {
+            return None;
+        }
+        let np = mesh.part_names.len() as u32;
+        let cells_ok = (0..nc).into_par_iter().all(|c| {
+            let (a, b) = (mesh.offsets[c] as usize, mesh.offsets[c + 1] as usize);
+            if b < a || b > mesh.connectivity.len() || b - a != mesh.kinds[c].num_nodes() || mesh.cell_part[c] >= np {
+                return false;
+            }
+            let cell = &mesh.connectivity[a..b];
+            cell.iter().enumerate().all(|(k, &n)| (n as usize) < nn && !cell[..k].contains(&n))
+        });
+        let nodes_ok = mesh.nodes.par_iter().all(|p| p.iter().all(|x| x.is_finite()));
+        let sets_ok = mesh.element_sets.iter().all(|s| s.members.iter().all(|&m| (m as usize) < nc))
+            && mesh.node_sets.iter().all(|s| s.members.iter().all(|&m| (m as usize) < nn))
+            && mesh.surfaces.iter().all(|s| s.faces.iter().all(|&(c, _)| (c as usize) < nc));
+        let ids_ok =
+            crate::inp::IdMap::build(&mesh.node_ids).is_ok() && crate::inp::IdMap::build(&mesh.cell_ids).is_ok();
+        (cells_ok && nodes_ok && sets_ok && ids_ok).then_some(())
+    })();
+    if ok.is_some() {
+        return Ok(());
+    }
+    mesh.validate_structure().map_err(|e| IoError::Invalid { path: path.to_path_buf(), source: e })?;
+    Ok(())
+}
+
+/// Reads a whole file, with a clear error for a directory or a missing file.
+pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, IoError> {
+    match std::fs::metadata(path) {
+        Ok(md) if md.is_dir() => {
+            return Err(IoError::os(
+                path,
+                std::io::Error::other("is a directory, not a file: give the path of a mesh file"),
+            ))
+        }
+        Ok(_) => {}
+        Err(e) => return Err(IoError::os(path, e)),
+    }
+    std::fs::read(path).map_err(|e| IoError::os(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn format_from_extension() {
+        assert_eq!(MeshFormat::from_path(Path::new("a/B.INP")).unwrap(), MeshFormat::Inp);
+        assert_eq!(MeshFormat::from_path(Path::new("x.msh")).unwrap(), MeshFormat::Msh);
+        assert_eq!(MeshFormat::from_path(Path::new("x.vtu")).unwrap(), MeshFormat::Vtu);
+        assert_eq!(MeshFormat::from_path(Path::new("x.vtk")).unwrap(), MeshFormat::Vtk);
+        let e = MeshFormat::from_path(Path::new("mesh.stl")).unwrap_err();
+        assert!(matches!(e, IoError::UnknownFormat { .. }));
+        let s = e.to_string();
+        assert!(s.contains("mesh.stl") && s.contains(".inp") && s.contains(".vtu"), "{s}");
+        assert!(MeshFormat::from_path(Path::new("noext")).is_err());
+    }
+
+    #[test]
+    fn a_directory_is_refused_by_name() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("dir.inp");
+        std::fs::create_dir(&p).unwrap();
+        let s = read_mesh(&p).unwrap_err().to_string();
+        assert!(s.contains("dir.inp") && s.contains("directory"), "{s}");
+    }
+}
