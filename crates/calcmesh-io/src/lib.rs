@@ -12,6 +12,10 @@ pub mod msh;
 pub mod surface_io;
 pub mod vtk;
 pub mod vtu;
+pub mod image;
+pub mod metaimage;
+pub mod nifti;
+pub mod nrrd;
 
 use std::path::{Path, PathBuf};
 
