@@ -12,3 +12,4 @@
 //! | `metrics` | Tables 1–2 | not yet |
 
 pub mod morphology;
+pub mod seg_metrics;

@@ -181,17 +181,21 @@ impl AdaptiveKernels {
     }
 }
 
-/// `count` unit vectors spread evenly over the hemisphere `z ≥ 0` (Fibonacci lattice).
+/// `count` unit vectors spread evenly over the hemisphere `z ≥ 0`: the three grid axes
+/// first (normals of grid-aligned surfaces get a kernel aligned with the grid, with no
+/// tilt), then a Fibonacci lattice over the rest.
 fn hemisphere_directions(count: usize) -> Vec<[f64; 3]> {
+    let axes = [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+    let mut d: Vec<[f64; 3]> = axes.iter().copied().take(count).collect();
+    let rest = count.saturating_sub(3);
     let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
-    (0..count)
-        .map(|i| {
-            let z = 1.0 - (i as f64 + 0.5) / count as f64;
-            let r = (1.0 - z * z).max(0.0).sqrt();
-            let phi = golden * i as f64;
-            [r * phi.cos(), r * phi.sin(), z]
-        })
-        .collect()
+    for i in 0..rest {
+        let z = 1.0 - (i as f64 + 0.5) / rest as f64;
+        let r = (1.0 - z * z).max(0.0).sqrt();
+        let phi = golden * i as f64;
+        d.push([r * phi.cos(), r * phi.sin(), z]);
+    }
+    d
 }
 
 #[inline]
