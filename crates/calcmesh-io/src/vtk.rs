@@ -394,8 +394,22 @@ impl<'a> Reader<'a> {
                     }
                     types = Some(t);
                 }
-                "POINT_DATA" => active = Active::Point(num(1, "the number of points")?),
-                "CELL_DATA" => active = Active::Cell(num(1, "the number of cells")?),
+                "POINT_DATA" => {
+                    let n = num(1, "the number of points")?;
+                    if points_read && n != g.points.len() {
+                        return Err(self.err(at, format!("POINT_DATA {n}: the file has {} points", g.points.len())));
+                    }
+                    active = Active::Point(n);
+                }
+                "CELL_DATA" => {
+                    let n = num(1, "the number of cells")?;
+                    if let Some(nc) = cells.as_ref().map(|c| c.1.len() - 1) {
+                        if n != nc {
+                            return Err(self.err(at, format!("CELL_DATA {n}: the file has {nc} cells")));
+                        }
+                    }
+                    active = Active::Cell(n);
+                }
                 "METADATA" => self.skip_metadata(),
                 "SCALARS" => {
                     let nm = name(1)?;
@@ -415,7 +429,7 @@ impl<'a> Reader<'a> {
                         "TENSORS6" => 6,
                         _ => 1,
                     };
-                    let count = n_active()? * ncomp;
+                    let count = n_active()?.checked_mul(ncomp).ok_or_else(|| self.err(at, "count overflows"))?;
                     self.attribute(&mut g, active, nm, ncomp, count, &ty, at)?;
                 }
                 "TEXTURE_COORDINATES" => {

@@ -1060,7 +1060,7 @@ impl<'a> Ctx<'a> {
             }
         }
         if let Some(n) = expect {
-            if values.len() != n * ncomp {
+            if values.len() as u128 != n as u128 * ncomp as u128 {
                 return Err(self.err(
                     e,
                     format!("{what}: holds {} values; expected {n} tuples × {ncomp} components", values.len()),

@@ -445,6 +445,18 @@ fn bad_input_gives_errors_that_name_the_file_and_the_fault() {
             vec!["vtkLZ4DataCompressor", "zlib"],
         ),
         ("poly.vtk", vtk_text.replacen("DATASET UNSTRUCTURED_GRID", "DATASET POLYDATA", 1), vec!["POLYDATA"]),
+        // absurd counts are errors, not overflows or giant allocations
+        (
+            "huge.vtk",
+            vtk_text.replacen("POINT_DATA 12", "POINT_DATA 9000000000000000000", 1),
+            vec!["POINT_DATA", "9000000000000000000"],
+        ),
+        (
+            "huge.vtu",
+            vtu_text.replacen("NumberOfPoints=\"12\"", "NumberOfPoints=\"9000000000000000000\"", 1),
+            vec!["2^32"],
+        ),
+        ("hugecells.vtk", vtk_text.replacen("CELLS 7 30", "CELLS 7 9000000000000000000", 1), vec!["CONNECTIVITY"]),
     ];
     for (name, text, needles) in cases {
         let p = write(name, &text);
