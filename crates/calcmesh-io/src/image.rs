@@ -484,6 +484,7 @@ mod tests {
 
     #[test]
     fn orientation_codes_of_axis_aligned_and_oblique_affines() {
+        // Each expected code is what nibabel 5.5 `aff2axcodes` returns for the same matrix.
         assert_eq!(orientation_code(&Affine::IDENTITY), "RAS");
         assert_eq!(orientation_code(&Affine::scaling([-0.5, 0.7, -2.0])), "LAI");
         let perm = Affine::from_parts([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], [0.0; 3]);

@@ -92,10 +92,19 @@ fn fixtures_cover_the_cases_they_are_meant_to() {
     assert!(has(&|e| e["format"] == "NRRD" && e["encoding"] == "gzip"), "NRRD gzip");
     assert!(has(&|e| e["format"] == "NRRD" && e["encoding"] == "raw"), "NRRD raw");
     assert!(has(&|e| e["format"] == "MetaImage" && e["compressed"] == true), "MHA compressed");
-    // The qform-only fixture really differs from what a sform reader would give.
-    let img = read_image(&fixture_dir().join("nib_i16_sform_over_qform.nii.gz")).unwrap();
-    assert_eq!(img.header.affine_source, "sform");
-    assert_ne!(img.header.orientation, "");
+    // In the sform-over-qform fixture the two transforms really differ: with sform_code
+    // zeroed, the same bytes give another affine (from the qform).
+    let gz = std::fs::read(fixture_dir().join("nib_i16_sform_over_qform.nii.gz")).unwrap();
+    let mut raw = Vec::new();
+    std::io::Read::read_to_end(&mut flate2::read::GzDecoder::new(&gz[..]), &mut raw).unwrap();
+    let with_sform = read_image_bytes(Path::new("s.nii"), &raw).unwrap();
+    raw[254..256].copy_from_slice(&0i16.to_le_bytes());
+    let qform_only = read_image_bytes(Path::new("q.nii"), &raw).unwrap();
+    assert_eq!(
+        (with_sform.header.affine_source.as_str(), qform_only.header.affine_source.as_str()),
+        ("sform", "qform")
+    );
+    assert!(max_diff(with_sform.volume.affine(), qform_only.volume.affine()) > 1.0);
 }
 
 #[test]
