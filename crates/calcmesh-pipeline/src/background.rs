@@ -1,0 +1,1036 @@
+//! The DMTet background mesh (paper: GenerateBackgroundMesh, Algorithm 3).
+//!
+//! ```text
+//! S_aorta  ← ExtractAortaSurf(M_heart)    boundary faces of the wall + leaflet cells
+//! S_offset ← OffsetSurf(M_heart)          closed manifold around everything within d
+//! M_prelim ← TetGenAndHollow(S_aorta, S_offset)   -pY…: boundary kept, heart interior removed
+//! M_bg     ← CreateFakeElems(M_prelim)    one fake node joined to every boundary triangle
+//! ```
+//!
+//! # Heart surface
+//! [`topology::boundary_surface`] of the cells whose [`Role`] is wall or leaflet (quads
+//! split by the one `split_quad` rule). It must be closed and consistently oriented
+//! (edges carried by 4 or 6 triangles, where a leaflet meets the wall along a line of
+//! shared nodes, are accepted: TetGen takes such a PLC) and free of self-intersections;
+//! otherwise [`BackgroundError::BadHeartSurface`] names the offending elements and faces.
+//!
+//! # Offset surface
+//! The level set `{ D = L }` of the distance `D` to the heart surface, sampled exactly
+//! (closest point on the triangles, [`TriangleBvh`]) at the nodes of a coarse grid of
+//! spacing `g` and contoured by marching tetrahedra on the grid's Kuhn subdivision
+//! ([`crate::dmtet::grid_isosurface`]), then Taubin-smoothed with every vertex's total
+//! displacement clamped to `s = g/2`. With the offset distance `d`:
+//!
+//! * `D` is 1-Lipschitz, so the piecewise-linear interpolant differs from `D` by at most
+//!   `√3·g` inside a grid cell. Choosing `L = d + √3·g + s + g/10` makes every point within
+//!   `d` of the heart strictly inside the surface, and every point of the surface at least
+//!   `L − √3·g − s > d` away from the heart: it never touches it.
+//! * Marching tetrahedra on a tetrahedral grid gives a closed, oriented 2-manifold (no
+//!   ambiguous cases); the surface may have inner components (cavities of the lumen farther
+//!   than `L` from any tissue), which bound the domain as well.
+//!
+//! The default `g = d/4` gives a few thousand triangles for the default phantom.
+//!
+//! # Tetrahedralisation and hollowing
+//! TetGen (`-pYq…`, `Y`: no Steiner point on either surface, so every heart triangle is a
+//! background face) meshes the union of both surfaces, with one hole point inside each
+//! heart component (a cell centroid) and each cavity. Quality and size come from two
+//! sources tied to the y_ca2 (3×) grid spacing `h`: TetGen's radius–edge bound `q`, and,
+//! where the caller passes the segmentation, a body-centred-cubic lattice of extra points
+//! of spacing `refine_spacing·h` around every calcified voxel (points closer to the heart
+//! than `refine_clearance` spacings, inside tissue or outside the offset are dropped).
+//! The lattice gives well-shaped tetrahedra exactly where DMTet needs resolution and puts
+//! interior nodes into leaflet–wall gaps and commissures wider than about one lattice
+//! spacing; narrower gaps are handled by the boundary rule of [`crate::dmtet`]. The far
+//! field stays coarse, which keeps the mesh small (TetGen's own grading).
+//!
+//! Hollowing does not trust the hole points alone: the tetrahedra are grouped into regions
+//! separated by PLC faces (flood fill over TetGen's neighbours) and a region is kept when
+//! one of its tetrahedron centroids is inside the offset surface and outside the heart
+//! (exact crossing-number tests).
+//!
+//! # Fake elements
+//! One fake node `F` (placed at the heart's centroid; it is never used geometrically) and
+//! one fake tetrahedron `[a, b, c, F]` per boundary triangle `(a, b, c)` of the hollowed
+//! mesh, oriented so that `(a, b, c)` points out of the domain; `F` is "beyond" every
+//! boundary face, so the domain plus the fake cone is a closed 3-pseudomanifold.
+//!
+//! # Node order and roles
+//! `nodes[i]` for `i < heart_surface.num_vertices()` is heart-surface vertex `i`, with
+//! bit-identical coordinates (`heart_node[i] = heart_surface.vertex_node[i]`); then the
+//! offset-surface vertices; then the interior (TetGen Steiner and lattice) nodes; the fake
+//! node last.
+
+use crate::parts::{CellRoles, Role};
+use crate::report::StageReport;
+use calcmesh_mesh::quality::{cross, dot, norm, sub};
+use calcmesh_mesh::spatial::TriangleBvh;
+use calcmesh_mesh::surface::NO_NODE;
+use calcmesh_mesh::{intersect, topology, Affine, TriSurface, Volume, VolumeMesh};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::{Duration, Instant};
+
+/// Marker of heart-surface triangles in the TetGen PLC.
+pub const HEART_MARKER: i32 = 1;
+/// Marker of offset-surface triangles in the TetGen PLC.
+pub const OFFSET_MARKER: i32 = 2;
+/// Sentinel for "no triangle" in [`BackgroundMesh::boundary_heart_triangle`].
+pub const NO_TRIANGLE: u32 = u32::MAX;
+
+/// What a background node is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum NodeRole {
+    /// A vertex of the heart surface (a heart mesh node, see [`BackgroundMesh::heart_node`]).
+    HeartBoundary,
+    /// A vertex of the offset surface.
+    OffsetBoundary,
+    /// A node strictly inside the domain.
+    Interior,
+    /// The fake node of the fake tetrahedra.
+    Fake,
+}
+
+/// Parameters of [`background`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct BackgroundParams {
+    /// Offset distance `d` in image voxel spacings (paper: 10).
+    pub offset_voxels: f64,
+    /// Grid spacing `g` of the offset distance field as a fraction of `d`. Default 0.25.
+    pub offset_grid_fraction: f64,
+    /// Taubin smoothing iterations of the offset surface (each a λ and a μ step). Default 10.
+    pub offset_smoothing_iterations: usize,
+    /// TetGen radius–edge ratio bound (`q`). TetGen's default is 2.0; smaller is better
+    /// shaped but larger. Default 1.6.
+    pub quality_ratio: f64,
+    /// TetGen minimum dihedral angle bound in degrees (`q ratio/angle`); 0 leaves TetGen's
+    /// default. Default 0.
+    pub min_dihedral_deg: f64,
+    /// Spacing of the refinement lattice around the calcification, in y_ca2 (3×) grid
+    /// spacings. Default 2.0 (for a 1.25 mm image: 0.83 mm).
+    pub refine_spacing: f64,
+    /// Lattice points are placed within this many lattice spacings of a calcified voxel.
+    /// Default 1.5.
+    pub refine_margin: f64,
+    /// Lattice points closer to the heart surface than this many lattice spacings are
+    /// dropped (they would make slivers against the heart triangles). Default 0.35.
+    pub refine_clearance: f64,
+    /// Optional bound on every tetrahedron's volume, mm³ (TetGen `a`). Default none.
+    pub max_volume_mm3: Option<f64>,
+    /// Refuse heart surfaces with self-intersections (an O(F log F) check). Default true.
+    pub check_self_intersections: bool,
+    /// Time limit of the TetGen call, seconds. Default 120.
+    pub tetgen_timeout_s: f64,
+}
+
+impl Default for BackgroundParams {
+    fn default() -> Self {
+        BackgroundParams {
+            offset_voxels: 10.0,
+            offset_grid_fraction: 0.25,
+            offset_smoothing_iterations: 10,
+            quality_ratio: 1.6,
+            min_dihedral_deg: 0.0,
+            refine_spacing: 2.0,
+            refine_margin: 1.5,
+            refine_clearance: 0.35,
+            max_volume_mm3: None,
+            check_self_intersections: true,
+            tetgen_timeout_s: 120.0,
+        }
+    }
+}
+
+/// Errors of [`background`] and [`BackgroundMesh::from_tets`].
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum BackgroundError {
+    /// The wall + leaflet surface cannot bound a TetGen domain.
+    #[error("the aortic wall + leaflet surface is {problem}: {details}. Fix the heart mesh (the elements named) or its element sets")]
+    BadHeartSurface {
+        /// `"open"`, `"inconsistently oriented"`, `"self-intersecting"`, `"empty"`, `"inside out"`.
+        problem: &'static str,
+        /// The offending faces as `element <id> face <k>`, and edges as node ids.
+        details: String,
+        /// Element ids of the offending faces (first few).
+        elements: Vec<u64>,
+    },
+    /// The offset surface could not be made clean (a bug or extreme input).
+    #[error("offset surface: {0}")]
+    Offset(String),
+    /// TetGen failed.
+    #[error("TetGen failed on the background PLC ({switches}): {source}")]
+    Tetgen {
+        /// The switches used.
+        switches: String,
+        /// TetGen's error.
+        #[source]
+        source: calcmesh_tetgen::TetgenError,
+    },
+    /// The tetrahedra do not form the expected domain.
+    #[error("background mesh is inconsistent: {0}")]
+    Inconsistent(String),
+    /// Parameters out of range.
+    #[error("invalid background parameter: {0}")]
+    BadParams(String),
+}
+
+/// The hollowed, faked background mesh (see the [module docs](self)).
+///
+/// Shapes: `nodes`, `roles`, `heart_node` #N (the fake node last); `tets`
+/// #T = `num_domain_tets` domain tetrahedra (positive volume) followed by one fake
+/// tetrahedron `[a, b, c, fake_node]` per `boundary_faces[k] = [a, b, c]`.
+#[derive(Clone, Debug, Default)]
+pub struct BackgroundMesh {
+    /// Node positions, mm.
+    pub nodes: Vec<[f64; 3]>,
+    /// Role per node.
+    pub roles: Vec<NodeRole>,
+    /// Heart mesh node index per node, or [`NO_NODE`] (offset, interior and fake nodes).
+    pub heart_node: Vec<u32>,
+    /// Domain tetrahedra, then fake tetrahedra.
+    pub tets: Vec<[u32; 4]>,
+    /// Number of domain tetrahedra (the first entries of `tets`).
+    pub num_domain_tets: usize,
+    /// Index of the fake node.
+    pub fake_node: u32,
+    /// Boundary triangles of the domain, right-hand normal pointing out of the domain;
+    /// fake tetrahedron `k` is `tets[num_domain_tets + k]`, built on face `k`.
+    pub boundary_faces: Vec<[u32; 3]>,
+    /// Per boundary face: the heart-surface triangle it is (reversed), or [`NO_TRIANGLE`]
+    /// for offset faces.
+    pub boundary_heart_triangle: Vec<u32>,
+    /// The heart surface (wall + leaflets), outward from the tissue; its vertex `i` is
+    /// background node `i`; `vertex_node`, `face_source` filled.
+    pub heart_surface: TriSurface,
+    /// The offset surface, outward from the domain; its vertex `i` is background node
+    /// `heart_surface.num_vertices() + i`.
+    pub offset_surface: TriSurface,
+    /// Timings, counts and warnings.
+    pub report: StageReport,
+}
+
+impl BackgroundMesh {
+    /// Number of nodes including the fake node.
+    pub fn num_nodes(&self) -> usize {
+        self.nodes.len()
+    }
+
+    /// The domain tetrahedra (no fake ones).
+    pub fn domain_tets(&self) -> &[[u32; 4]] {
+        &self.tets[..self.num_domain_tets]
+    }
+
+    /// True for a fake tetrahedron index.
+    pub fn is_fake_tet(&self, t: usize) -> bool {
+        t >= self.num_domain_tets
+    }
+
+    /// Builds the fake elements and checks a hollowed domain mesh.
+    ///
+    /// `nodes` (without the fake node), `roles` and `heart_node` are parallel; heart
+    /// surface vertex `i` must be node `i` and offset vertex `j` node
+    /// `heart_surface.num_vertices() + j`. `domain_tets` are oriented positively here
+    /// (exact `orient3d`); a flat tetrahedron is an error. Checks: every boundary face of
+    /// the tetrahedra has only boundary nodes; every boundary face made of heart nodes is
+    /// a heart triangle and every heart triangle is exactly one boundary face.
+    pub fn from_tets(
+        mut nodes: Vec<[f64; 3]>,
+        mut roles: Vec<NodeRole>,
+        mut heart_node: Vec<u32>,
+        mut domain_tets: Vec<[u32; 4]>,
+        heart_surface: TriSurface,
+        offset_surface: TriSurface,
+    ) -> Result<BackgroundMesh, BackgroundError> {
+        let n = nodes.len();
+        if roles.len() != n || heart_node.len() != n {
+            return Err(BackgroundError::Inconsistent("nodes, roles and heart_node differ in length".into()));
+        }
+        let nh = heart_surface.num_vertices();
+        if nh > n || nh + offset_surface.num_vertices() > n {
+            return Err(BackgroundError::Inconsistent("fewer nodes than surface vertices".into()));
+        }
+        for t in domain_tets.iter_mut() {
+            if t.iter().any(|&v| v as usize >= n) {
+                return Err(BackgroundError::Inconsistent(format!("tetrahedron {t:?} refers to a missing node")));
+            }
+            let o = orient(nodes[t[0] as usize], nodes[t[1] as usize], nodes[t[2] as usize], nodes[t[3] as usize]);
+            if o == 0.0 {
+                return Err(BackgroundError::Inconsistent(format!("tetrahedron {t:?} is flat")));
+            }
+            if o < 0.0 {
+                t.swap(1, 2);
+            }
+        }
+        // faces appearing once are the boundary; outward orientation from TET_FACES
+        let mut faces: Vec<([u32; 3], u32)> = Vec::with_capacity(domain_tets.len() * 4);
+        for (ti, t) in domain_tets.iter().enumerate() {
+            for (f, lf) in TET_FACES.iter().enumerate() {
+                let mut k = [t[lf[0]], t[lf[1]], t[lf[2]]];
+                k.sort_unstable();
+                faces.push((k, (ti * 4 + f) as u32));
+            }
+        }
+        faces.par_sort_unstable();
+        let mut boundary_faces: Vec<[u32; 3]> = Vec::new();
+        let mut i = 0;
+        while i < faces.len() {
+            let mut j = i + 1;
+            while j < faces.len() && faces[j].0 == faces[i].0 {
+                j += 1;
+            }
+            match j - i {
+                1 => {
+                    let code = faces[i].1 as usize;
+                    let (t, f) = (code / 4, code % 4);
+                    let lf = TET_FACES[f];
+                    let tet = domain_tets[t];
+                    boundary_faces.push([tet[lf[0]], tet[lf[1]], tet[lf[2]]]);
+                }
+                2 => {}
+                m => {
+                    return Err(BackgroundError::Inconsistent(format!(
+                        "face {:?} is shared by {m} tetrahedra",
+                        faces[i].0
+                    )))
+                }
+            }
+            i = j;
+        }
+        drop(faces);
+        // match boundary faces to heart triangles
+        let mut heart_keys: Vec<([u32; 3], u32)> = heart_surface
+            .triangles
+            .iter()
+            .enumerate()
+            .map(|(t, tri)| {
+                let mut k = *tri;
+                k.sort_unstable();
+                (k, t as u32)
+            })
+            .collect();
+        heart_keys.sort_unstable();
+        let mut heart_used = vec![0u32; heart_surface.num_triangles()];
+        let mut boundary_heart_triangle = Vec::with_capacity(boundary_faces.len());
+        for f in &boundary_faces {
+            if f.iter().any(|&v| matches!(roles[v as usize], NodeRole::Interior | NodeRole::Fake)) {
+                return Err(BackgroundError::Inconsistent(format!(
+                    "boundary face {f:?} has an interior node: the domain has a hole that is not the heart or the outside"
+                )));
+            }
+            let mut k = *f;
+            k.sort_unstable();
+            if f.iter().all(|&v| roles[v as usize] == NodeRole::HeartBoundary) {
+                match heart_keys.binary_search_by(|e| e.0.cmp(&k)) {
+                    Ok(p) => {
+                        let t = heart_keys[p].1;
+                        heart_used[t as usize] += 1;
+                        boundary_heart_triangle.push(t);
+                    }
+                    Err(_) => {
+                        return Err(BackgroundError::Inconsistent(format!(
+                            "boundary face {f:?} joins three heart nodes but is not a heart triangle"
+                        )))
+                    }
+                }
+            } else {
+                boundary_heart_triangle.push(NO_TRIANGLE);
+            }
+        }
+        if let Some(t) = heart_used.iter().position(|&c| c != 1) {
+            return Err(BackgroundError::Inconsistent(format!(
+                "heart triangle {t} {:?} borders the domain {} times (expected once)",
+                heart_surface.triangles[t], heart_used[t]
+            )));
+        }
+        // the fake node and the fake tetrahedra
+        let fake_node = n as u32;
+        let centroid = if nh > 0 {
+            let mut c = [0.0; 3];
+            for p in &heart_surface.vertices {
+                for a in 0..3 {
+                    c[a] += p[a] / nh as f64;
+                }
+            }
+            c
+        } else {
+            [0.0; 3]
+        };
+        nodes.push(centroid);
+        roles.push(NodeRole::Fake);
+        heart_node.push(NO_NODE);
+        let num_domain_tets = domain_tets.len();
+        let mut tets = domain_tets;
+        tets.extend(boundary_faces.iter().map(|f| [f[0], f[1], f[2], fake_node]));
+        let mut report = StageReport::new("background");
+        report.count("domain_tets", num_domain_tets);
+        report.count("fake_tets", boundary_faces.len());
+        report.count("nodes", nodes.len());
+        Ok(BackgroundMesh {
+            nodes,
+            roles,
+            heart_node,
+            tets,
+            num_domain_tets,
+            fake_node,
+            boundary_faces,
+            boundary_heart_triangle,
+            heart_surface,
+            offset_surface,
+            report,
+        })
+    }
+}
+
+/// Outward faces of a positively oriented tetrahedron, face `i` opposite vertex... in the
+/// order of `calcmesh_mesh::CellKind::Tet4.faces()`: `[0,2,1]` (opposite 3), `[0,1,3]`
+/// (opposite 2), `[1,2,3]` (opposite 0), `[0,3,2]` (opposite 1).
+pub const TET_FACES: [[usize; 3]; 4] = [[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]];
+
+/// Exact orientation of a tetrahedron: positive when `d` is on the side of `(a, b, c)`
+/// that its right-hand normal points to (the sign of `quality::tet_volume`).
+pub fn orient(a: [f64; 3], b: [f64; 3], c: [f64; 3], d: [f64; 3]) -> f64 {
+    let p = |x: [f64; 3]| robust::Coord3D { x: x[0], y: x[1], z: x[2] };
+    // robust::orient3d is positive when d is below the plane of a, b, c seen
+    // counter-clockwise from above, i.e. the opposite of our convention
+    -robust::orient3d(p(a), p(b), p(c), p(d))
+}
+
+/// The wall + leaflet surface of `heart`, checked (see the [module docs](self)).
+pub fn heart_surface(
+    heart: &VolumeMesh,
+    roles: &CellRoles,
+    check_self_intersections: bool,
+) -> Result<TriSurface, BackgroundError> {
+    let s = topology::boundary_surface(heart, |c| roles.roles.get(c).is_some_and(|r| r.is_valve_tissue()));
+    let face_name = |t: u32| -> (u64, String) {
+        match &s.face_source {
+            Some(fs) => {
+                let (c, f) = fs[t as usize];
+                let id = heart.cell_ids[c as usize];
+                (id, format!("element {id} face {}", f + 1))
+            }
+            None => (0, format!("triangle {t}")),
+        }
+    };
+    let node_id = |v: u32| -> u64 {
+        match &s.vertex_node {
+            Some(vn) => heart.node_ids[vn[v as usize] as usize],
+            None => v as u64,
+        }
+    };
+    if s.num_triangles() == 0 {
+        return Err(BackgroundError::BadHeartSurface {
+            problem: "empty",
+            details: "no wall or leaflet solid cell has a boundary face".into(),
+            elements: vec![],
+        });
+    }
+    let rep = topology::check_surface(&s);
+    let describe = |edges: &[topology::EdgeIssue]| -> (String, Vec<u64>) {
+        let mut parts = Vec::new();
+        let mut ids = Vec::new();
+        for e in edges.iter().take(8) {
+            let names: Vec<String> = e
+                .triangles
+                .iter()
+                .map(|&t| {
+                    let (id, n) = face_name(t);
+                    ids.push(id);
+                    n
+                })
+                .collect();
+            parts.push(format!(
+                "edge between nodes {} and {} ({})",
+                node_id(e.vertices[0]),
+                node_id(e.vertices[1]),
+                names.join(", ")
+            ));
+        }
+        ids.sort_unstable();
+        ids.dedup();
+        (parts.join("; "), ids)
+    };
+    if !rep.closed {
+        let (d, ids) = describe(&rep.open_edges);
+        return Err(BackgroundError::BadHeartSurface {
+            problem: "open",
+            details: format!("{} open edge(s): {d}", rep.num_open_edges),
+            elements: ids,
+        });
+    }
+    if !rep.oriented {
+        let (d, ids) = describe(&rep.misoriented_edges);
+        return Err(BackgroundError::BadHeartSurface {
+            problem: "inconsistently oriented",
+            details: format!(
+                "{} edge(s) used twice in one direction (inverted elements?): {d}",
+                rep.num_misoriented_edges
+            ),
+            elements: ids,
+        });
+    }
+    if rep.enclosed_volume <= 0.0 {
+        return Err(BackgroundError::BadHeartSurface {
+            problem: "inside out",
+            details: format!("the enclosed volume is {:.3} mm³ (the elements are inverted)", rep.enclosed_volume),
+            elements: vec![],
+        });
+    }
+    if check_self_intersections {
+        let pairs = intersect::self_intersections(&s);
+        if !pairs.is_empty() {
+            let mut ids = Vec::new();
+            let d: Vec<String> = pairs
+                .iter()
+                .take(8)
+                .map(|p| {
+                    let (ia, a) = face_name(p[0]);
+                    let (ib, b) = face_name(p[1]);
+                    ids.push(ia);
+                    ids.push(ib);
+                    format!("{a} × {b}")
+                })
+                .collect();
+            ids.sort_unstable();
+            ids.dedup();
+            return Err(BackgroundError::BadHeartSurface {
+                problem: "self-intersecting",
+                details: format!("{} intersecting triangle pair(s): {}", pairs.len(), d.join("; ")),
+                elements: ids,
+            });
+        }
+    }
+    Ok(s)
+}
+
+/// The offset surface and what was measured while making it.
+#[derive(Clone, Debug)]
+pub struct OffsetSurface {
+    /// Closed oriented manifold, outward from the domain (outer component outward, cavity
+    /// components pointing into their cavity).
+    pub surface: TriSurface,
+    /// One point strictly inside each cavity (inner component) of the level set.
+    pub cavity_points: Vec<[f64; 3]>,
+    /// The iso-level `L` used, mm.
+    pub level: f64,
+    /// Smallest distance of an offset vertex to the heart surface, mm.
+    pub min_distance: f64,
+}
+
+/// Builds the offset surface around `heart` (see the [module docs](self)): every point
+/// within `offset` mm of the heart surface is strictly inside it, and it never comes
+/// closer than `offset` to the heart.
+pub fn offset_surface(
+    heart: &TriSurface,
+    bvh: &TriangleBvh,
+    offset: f64,
+    grid: f64,
+    smoothing_iterations: usize,
+) -> Result<OffsetSurface, BackgroundError> {
+    if !(offset > 0.0 && grid > 0.0 && offset.is_finite() && grid.is_finite()) {
+        return Err(BackgroundError::BadParams(format!("offset {offset} mm and grid {grid} mm must be positive")));
+    }
+    let Some((lo, hi)) = calcmesh_mesh::mesh::bounding_box(&heart.vertices) else {
+        return Err(BackgroundError::Offset("empty heart surface".into()));
+    };
+    let smooth_clamp = 0.5 * grid;
+    let level = offset + 3f64.sqrt() * grid + smooth_clamp + 0.1 * grid;
+    let margin = level + 2.0 * grid;
+    let origin = [lo[0] - margin, lo[1] - margin, lo[2] - margin];
+    let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a] + 2.0 * margin) / grid).ceil() as usize + 1);
+    let affine = Affine::from_parts([[grid, 0.0, 0.0], [0.0, grid, 0.0], [0.0, 0.0, grid]], origin);
+    // inside = L - D > 0; the grid border is outside by construction (D > L there)
+    let n = dims[0] * dims[1] * dims[2];
+    let values: Vec<f32> = (0..n)
+        .into_par_iter()
+        .map(|idx| {
+            let i = idx % dims[0];
+            let j = (idx / dims[0]) % dims[1];
+            let k = idx / (dims[0] * dims[1]);
+            let p = affine.apply([i as f64, j as f64, k as f64]);
+            let d = bvh.closest_point_within(p, level + 2.0 * grid).map_or(level + 2.0 * grid, |c| c.0);
+            let v = level - d;
+            // keep values off the level so that no crossing sits exactly on a grid node
+            let v = if v == 0.0 { -1e-6 } else { v };
+            v as f32
+        })
+        .collect();
+    let field = Volume::from_data(dims, affine, values).map_err(|e| BackgroundError::Offset(e.to_string()))?;
+    let mut surface = crate::dmtet::grid_isosurface(&field, 0.0);
+    if surface.num_triangles() == 0 {
+        return Err(BackgroundError::Offset("the distance field has no level set".into()));
+    }
+    taubin_smooth(&mut surface, smoothing_iterations, smooth_clamp);
+    let rep = topology::check_surface(&surface);
+    if !rep.is_closed_manifold() {
+        return Err(BackgroundError::Offset(format!("not a closed manifold: {rep}")));
+    }
+    // cavities: connected components of the outside grid nodes not reaching the border
+    let cavity_points = cavity_points(&field);
+    let min_distance = surface.vertices.par_iter().map(|&p| bvh.distance(p)).reduce(|| f64::INFINITY, f64::min);
+    if min_distance.is_nan() || min_distance <= offset {
+        return Err(BackgroundError::Offset(format!(
+            "an offset vertex is {min_distance:.4} mm from the heart, less than the offset {offset:.4} mm"
+        )));
+    }
+    Ok(OffsetSurface { surface, cavity_points, level, min_distance })
+}
+
+/// Taubin λ|μ smoothing (λ = 0.5, μ = −0.53) over the vertex neighbourhoods, each
+/// vertex's total displacement clamped to `clamp`.
+fn taubin_smooth(s: &mut TriSurface, iterations: usize, clamp: f64) {
+    if iterations == 0 {
+        return;
+    }
+    let nv = s.num_vertices();
+    let mut nbr: Vec<Vec<u32>> = vec![Vec::new(); nv];
+    for t in &s.triangles {
+        for e in 0..3 {
+            let (a, b) = (t[e] as usize, t[(e + 1) % 3]);
+            nbr[a].push(b);
+        }
+    }
+    for l in nbr.iter_mut() {
+        l.sort_unstable();
+        l.dedup();
+    }
+    let orig = s.vertices.clone();
+    for it in 0..2 * iterations {
+        let f = if it % 2 == 0 { 0.5 } else { -0.53 };
+        let cur = s.vertices.clone();
+        s.vertices = (0..nv)
+            .into_par_iter()
+            .map(|v| {
+                let l = &nbr[v];
+                if l.is_empty() {
+                    return cur[v];
+                }
+                let mut c = [0.0; 3];
+                for &w in l {
+                    for a in 0..3 {
+                        c[a] += cur[w as usize][a];
+                    }
+                }
+                let mut p = [0.0; 3];
+                for a in 0..3 {
+                    p[a] = cur[v][a] + f * (c[a] / l.len() as f64 - cur[v][a]);
+                }
+                let d = sub(p, orig[v]);
+                let dl = norm(d);
+                if dl > clamp {
+                    for a in 0..3 {
+                        p[a] = orig[v][a] + d[a] * clamp / dl;
+                    }
+                }
+                p
+            })
+            .collect();
+    }
+}
+
+/// A point in every cavity: connected components (over the Kuhn lattice's 14
+/// neighbours, the connectivity marching tetrahedra separates) of the grid nodes with
+/// value ≤ 0 that do not touch the grid border; for each, its node of lowest value.
+fn cavity_points(field: &Volume<f32>) -> Vec<[f64; 3]> {
+    let d = field.dims;
+    let n = field.len();
+    let mut comp = vec![u32::MAX; n];
+    let mut out = Vec::new();
+    let mut stack = Vec::new();
+    let mut next = 0u32;
+    for start in 0..n {
+        if field.data[start] > 0.0 || comp[start] != u32::MAX {
+            continue;
+        }
+        let mut border = false;
+        let mut best = (f32::INFINITY, start);
+        comp[start] = next;
+        stack.push(start);
+        while let Some(v) = stack.pop() {
+            let [i, j, k] = field.ijk(v);
+            if i == 0 || j == 0 || k == 0 || i + 1 == d[0] || j + 1 == d[1] || k + 1 == d[2] {
+                border = true;
+            }
+            if field.data[v] < best.0 {
+                best = (field.data[v], v);
+            }
+            for o in crate::dmtet::KUHN_NEIGHBOURS {
+                let (ni, nj, nk) = (i as i64 + o[0], j as i64 + o[1], k as i64 + o[2]);
+                if ni < 0 || nj < 0 || nk < 0 || ni >= d[0] as i64 || nj >= d[1] as i64 || nk >= d[2] as i64 {
+                    continue;
+                }
+                let w = field.index(ni as usize, nj as usize, nk as usize);
+                if field.data[w] <= 0.0 && comp[w] == u32::MAX {
+                    comp[w] = next;
+                    stack.push(w);
+                }
+            }
+        }
+        if !border {
+            let [i, j, k] = field.ijk(best.1);
+            out.push(field.voxel_to_world([i as f64, j as f64, k as f64]));
+        }
+        next += 1;
+    }
+    out
+}
+
+/// Refinement points: a body-centred-cubic lattice of spacing `spacing` (world axes,
+/// anchored at the world origin so it does not depend on the crop) within
+/// `margin` of every voxel of `mask` that is set.
+pub fn lattice_points_near(mask: &Volume<u8>, spacing: f64, margin: f64) -> Vec<[f64; 3]> {
+    let mut cells: Vec<[i64; 3]> = Vec::new();
+    let r = (margin / spacing).ceil() as i64;
+    for (idx, &m) in mask.data.iter().enumerate() {
+        if m == 0 {
+            continue;
+        }
+        let [i, j, k] = mask.ijk(idx);
+        let p = mask.voxel_to_world([i as f64, j as f64, k as f64]);
+        let c = p.map(|x| (x / spacing).floor() as i64);
+        for dz in -r..=r {
+            for dy in -r..=r {
+                for dx in -r..=r {
+                    cells.push([c[0] + dx, c[1] + dy, c[2] + dz]);
+                }
+            }
+        }
+        if cells.len() > 4_000_000 {
+            cells.sort_unstable();
+            cells.dedup();
+        }
+    }
+    cells.sort_unstable();
+    cells.dedup();
+    let mut pts = Vec::with_capacity(cells.len() * 2);
+    for c in &cells {
+        let base = c.map(|x| x as f64 * spacing);
+        pts.push(base);
+        pts.push([base[0] + 0.5 * spacing, base[1] + 0.5 * spacing, base[2] + 0.5 * spacing]);
+    }
+    pts
+}
+
+/// The background mesh for `heart` (see the [module docs](self)).
+///
+/// * `roles`: cell roles from [`crate::parts::PartMap::classify`];
+/// * `image_spacing`: the image's voxel spacing, mm (the offset is
+///   `offset_voxels · image_spacing`);
+/// * `fine_spacing`: the y_ca2 (3×) grid spacing `h`, mm;
+/// * `refine`: the calcification mask on that grid, when known: lattice points are added
+///   around it (see [`BackgroundParams::refine_spacing`]).
+pub fn background(
+    heart: &VolumeMesh,
+    roles: &CellRoles,
+    image_spacing: f64,
+    fine_spacing: f64,
+    refine: Option<&Volume<u8>>,
+    params: &BackgroundParams,
+) -> Result<BackgroundMesh, BackgroundError> {
+    let _span = tracing::info_span!("background").entered();
+    let t0 = Instant::now();
+    if !(image_spacing > 0.0 && fine_spacing > 0.0) {
+        return Err(BackgroundError::BadParams(format!(
+            "image spacing {image_spacing} and fine spacing {fine_spacing} must be positive"
+        )));
+    }
+    if !(params.offset_voxels > 0.0 && params.offset_grid_fraction > 0.0 && params.quality_ratio >= 1.0) {
+        return Err(BackgroundError::BadParams(
+            "offset_voxels and offset_grid_fraction must be positive, quality_ratio ≥ 1".into(),
+        ));
+    }
+    let mut report = StageReport::new("background");
+    let t = Instant::now();
+    let hs = heart_surface(heart, roles, params.check_self_intersections)?;
+    report.step("heart_surface", t);
+    let t = Instant::now();
+    let bvh = TriangleBvh::new(&hs);
+    let offset = params.offset_voxels * image_spacing;
+    let off =
+        offset_surface(&hs, &bvh, offset, params.offset_grid_fraction * offset, params.offset_smoothing_iterations)?;
+    report.step("offset_surface", t);
+    report.value("offset_mm", offset);
+    report.value("offset_level_mm", off.level);
+    report.value("offset_min_distance_mm", off.min_distance);
+    report.count("heart_triangles", hs.num_triangles());
+    report.count("offset_triangles", off.surface.num_triangles());
+
+    // hole points: one cell centroid per connected component of the tissue cells
+    let holes = tissue_hole_points(heart, roles, &hs);
+    let off_bvh = TriangleBvh::new(&off.surface);
+    let mut all_holes = holes.clone();
+    all_holes.extend(off.cavity_points.iter().copied().filter(|&p| off_bvh.crossing_number(p) == Some(0)));
+
+    // refinement lattice
+    let t = Instant::now();
+    let mut extra: Vec<[f64; 3]> = Vec::new();
+    if let Some(mask) = refine {
+        let s = params.refine_spacing * fine_spacing;
+        let cand = lattice_points_near(mask, s, params.refine_margin * s);
+        let clearance = params.refine_clearance * s;
+        extra = cand
+            .into_par_iter()
+            .filter(|&p| {
+                let d = bvh.closest_point_within(p, offset).map(|c| c.0);
+                match d {
+                    None => false, // farther than the offset
+                    Some(d) => d >= clearance && bvh.crossing_number(p) == Some(0),
+                }
+            })
+            .collect();
+    }
+    report.count("refine_points", extra.len());
+    report.step("refine_points", t);
+
+    // TetGen
+    let t = Instant::now();
+    let nh = hs.num_vertices();
+    let no = off.surface.num_vertices();
+    let mut plc = calcmesh_tetgen::Plc::default();
+    plc.points.extend_from_slice(&hs.vertices);
+    plc.points.extend_from_slice(&off.surface.vertices);
+    plc.triangles.extend_from_slice(&hs.triangles);
+    plc.triangles.extend(off.surface.triangles.iter().map(|t| t.map(|v| v + nh as u32)));
+    plc.triangle_markers = vec![HEART_MARKER; hs.num_triangles()];
+    plc.triangle_markers.resize(hs.num_triangles() + off.surface.num_triangles(), OFFSET_MARKER);
+    plc.holes = all_holes;
+    plc.extra_points = extra;
+    let mut switches = format!("pYnq{}", params.quality_ratio);
+    if params.min_dihedral_deg > 0.0 {
+        switches.push_str(&format!("/{}", params.min_dihedral_deg));
+    }
+    if let Some(a) = params.max_volume_mm3 {
+        switches.push_str(&format!("a{a}"));
+    }
+    let opts = calcmesh_tetgen::Options::new(switches.clone())
+        .with_timeout(Duration::from_secs_f64(params.tetgen_timeout_s.max(1.0)));
+    let out = calcmesh_tetgen::tetrahedralize(&plc, &opts)
+        .map_err(|source| BackgroundError::Tetgen { switches: switches.clone(), source })?;
+    report.step("tetgen", t);
+    report.count("tetgen_tets", out.tets.len());
+    report.count("tetgen_points", out.points.len());
+    if out.points.len() < nh + no || out.points[..nh + no] != plc.points[..] {
+        return Err(BackgroundError::Inconsistent("TetGen did not keep the input points".into()));
+    }
+
+    // hollow: regions separated by PLC faces, classified by exact inside tests
+    let t = Instant::now();
+    let keep = hollow(&out, &plc, &bvh, &off_bvh)?;
+    report.step("hollow", t);
+    let domain: Vec<[u32; 4]> = out.tets.iter().zip(&keep).filter(|(_, &k)| k).map(|(t, _)| *t).collect();
+    // compact: surface vertices keep their indices, used interior points follow
+    let mut map = vec![u32::MAX; out.points.len()];
+    for (i, m) in map.iter_mut().enumerate().take(nh + no) {
+        *m = i as u32;
+    }
+    let mut nodes: Vec<[f64; 3]> = out.points[..nh + no].to_vec();
+    for t in &domain {
+        for &v in t {
+            if map[v as usize] == u32::MAX {
+                map[v as usize] = nodes.len() as u32;
+                nodes.push(out.points[v as usize]);
+            }
+        }
+    }
+    let domain: Vec<[u32; 4]> = domain.iter().map(|t| t.map(|v| map[v as usize])).collect();
+    let mut roles_n = vec![NodeRole::HeartBoundary; nh];
+    roles_n.resize(nh + no, NodeRole::OffsetBoundary);
+    roles_n.resize(nodes.len(), NodeRole::Interior);
+    let vn = hs.vertex_node.clone().unwrap_or_else(|| (0..nh as u32).collect());
+    let mut heart_node = vn;
+    heart_node.resize(nodes.len(), NO_NODE);
+    let mut bg = BackgroundMesh::from_tets(nodes, roles_n, heart_node, domain, hs, off.surface)?;
+    let counts = std::mem::take(&mut bg.report.counts);
+    report.counts.extend(counts);
+    report.count("interior_nodes", bg.roles.iter().filter(|r| **r == NodeRole::Interior).count());
+    let q: Vec<f64> = bg
+        .domain_tets()
+        .par_iter()
+        .map(|t| calcmesh_mesh::quality::tet_scaled_jacobian(t.map(|v| bg.nodes[v as usize])))
+        .collect();
+    let st = calcmesh_mesh::quality::Stats::of(q.iter().copied());
+    report.value("min_scaled_jacobian", st.min);
+    report.value("mean_scaled_jacobian", st.mean);
+    report.finish(t0);
+    bg.report = report;
+    Ok(bg)
+}
+
+/// One hole point per connected component of the wall + leaflet cells (a centroid of a
+/// cell of the component), components found over shared nodes.
+fn tissue_hole_points(heart: &VolumeMesh, roles: &CellRoles, _hs: &TriSurface) -> Vec<[f64; 3]> {
+    let nn = heart.num_nodes();
+    let mut parent: Vec<u32> = (0..nn as u32).collect();
+    fn find(p: &mut [u32], mut x: u32) -> u32 {
+        while p[x as usize] != x {
+            p[x as usize] = p[p[x as usize] as usize];
+            x = p[x as usize];
+        }
+        x
+    }
+    let sel: Vec<usize> = (0..heart.num_cells())
+        .filter(|&c| heart.kinds[c].is_volume() && roles.roles.get(c).is_some_and(|r| r.is_valve_tissue()))
+        .collect();
+    for &c in &sel {
+        let cell = heart.cell(c);
+        if cell.iter().any(|&v| v as usize >= nn) {
+            continue;
+        }
+        let r0 = find(&mut parent, cell[0]);
+        for &v in &cell[1..] {
+            let r = find(&mut parent, v);
+            if r != r0 {
+                parent[r as usize] = r0;
+            }
+        }
+    }
+    let mut seen = std::collections::BTreeMap::new();
+    for &c in &sel {
+        let cell = heart.cell(c);
+        if cell.iter().any(|&v| v as usize >= nn) {
+            continue;
+        }
+        let r = find(&mut parent, cell[0]);
+        // the best-shaped cell of the component gives the hole point (its centroid is
+        // well inside the tissue)
+        let q = calcmesh_mesh::quality::cell_min_scaled_jacobian(heart, c);
+        let e = seen.entry(r).or_insert((f64::NEG_INFINITY, c));
+        if q > e.0 {
+            *e = (q, c);
+        }
+    }
+    seen.values()
+        .map(|&(_, c)| {
+            let cell = heart.cell(c);
+            let mut p = [0.0; 3];
+            for &v in cell {
+                for a in 0..3 {
+                    p[a] += heart.nodes[v as usize][a] / cell.len() as f64;
+                }
+            }
+            p
+        })
+        .collect()
+}
+
+/// Which TetGen tetrahedra are in the domain: regions bounded by PLC faces, each kept
+/// when a centroid is inside the offset surface and outside the heart.
+fn hollow(
+    out: &calcmesh_tetgen::TetOutput,
+    plc: &calcmesh_tetgen::Plc,
+    heart: &TriangleBvh,
+    offset: &TriangleBvh,
+) -> Result<Vec<bool>, BackgroundError> {
+    let nt = out.tets.len();
+    let Some(nb) = &out.neighbors else {
+        return Err(BackgroundError::Inconsistent("TetGen returned no neighbours".into()));
+    };
+    let mut plc_faces: Vec<[u32; 3]> = plc
+        .triangles
+        .iter()
+        .map(|t| {
+            let mut k = *t;
+            k.sort_unstable();
+            k
+        })
+        .collect();
+    plc_faces.par_sort_unstable();
+    let is_plc = |t: &[u32; 4], i: usize| {
+        let mut k = [0u32; 3];
+        let mut m = 0;
+        for (j, &v) in t.iter().enumerate() {
+            if j != i {
+                k[m] = v;
+                m += 1;
+            }
+        }
+        k.sort_unstable();
+        plc_faces.binary_search(&k).is_ok()
+    };
+    let mut region = vec![u32::MAX; nt];
+    let mut keep_region: Vec<bool> = Vec::new();
+    let mut stack = Vec::new();
+    for s in 0..nt {
+        if region[s] != u32::MAX {
+            continue;
+        }
+        let r = keep_region.len() as u32;
+        region[s] = r;
+        stack.push(s);
+        let mut members = Vec::new();
+        while let Some(t) = stack.pop() {
+            members.push(t);
+            for i in 0..4 {
+                let o = nb[t][i];
+                if o < 0 || region[o as usize] != u32::MAX {
+                    continue;
+                }
+                if is_plc(&out.tets[t], i) {
+                    continue;
+                }
+                region[o as usize] = r;
+                stack.push(o as usize);
+            }
+        }
+        // classify by the centroid of the region's best-shaped tetrahedron among the first few
+        let mut votes = [0usize; 2];
+        for &t in members.iter().take(5) {
+            let p = out.tets[t].map(|v| out.points[v as usize]);
+            let c = [0, 1, 2].map(|a| (p[0][a] + p[1][a] + p[2][a] + p[3][a]) / 4.0);
+            let inside = offset.crossing_number(c) != Some(0) && heart.crossing_number(c) == Some(0);
+            votes[inside as usize] += 1;
+        }
+        if votes[0] > 0 && votes[1] > 0 {
+            return Err(BackgroundError::Inconsistent(format!(
+                "a region of {} tetrahedra is partly inside and partly outside the domain",
+                members.len()
+            )));
+        }
+        keep_region.push(votes[1] > 0);
+    }
+    Ok(region.iter().map(|&r| keep_region[r as usize]).collect())
+}
+
+/// Signed volume helper used in tests and checks: `dot(b − a, (c − a) × (d − a)) / 6`.
+pub fn signed_volume(a: [f64; 3], b: [f64; 3], c: [f64; 3], d: [f64; 3]) -> f64 {
+    dot(sub(b, a), cross(sub(c, a), sub(d, a))) / 6.0
+}
+
+impl BackgroundMesh {
+    /// Structural self-check used by tests: positive domain tets, fake tets on boundary
+    /// faces, roles consistent with the surfaces. Returns a description of the first
+    /// problem.
+    pub fn check(&self) -> Result<(), String> {
+        for (i, t) in self.domain_tets().iter().enumerate() {
+            let p = t.map(|v| self.nodes[v as usize]);
+            if orient(p[0], p[1], p[2], p[3]) <= 0.0 {
+                return Err(format!("domain tet {i} is not positive"));
+            }
+        }
+        for (k, f) in self.boundary_faces.iter().enumerate() {
+            let t = self.tets[self.num_domain_tets + k];
+            if t != [f[0], f[1], f[2], self.fake_node] {
+                return Err(format!("fake tet {k} does not sit on boundary face {k}"));
+            }
+        }
+        for (i, r) in self.roles.iter().enumerate() {
+            let ok = match r {
+                NodeRole::HeartBoundary => i < self.heart_surface.num_vertices() && self.heart_node[i] != NO_NODE,
+                NodeRole::OffsetBoundary => self.heart_node[i] == NO_NODE,
+                NodeRole::Interior => self.heart_node[i] == NO_NODE,
+                NodeRole::Fake => i as u32 == self.fake_node,
+            };
+            if !ok {
+                return Err(format!("node {i} has an inconsistent role {r:?}"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Roles used by the surface selection (re-exported for callers that build their own).
+pub fn is_surface_role(r: Role) -> bool {
+    r.is_valve_tissue()
+}

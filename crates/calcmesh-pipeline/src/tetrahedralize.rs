@@ -1,0 +1,322 @@
+//! Calcification tetrahedra and node stitching (paper: `M_ca2 ← TetGen(S_ca2)`,
+//! Algorithm 1; DESIGN.md "tetrahedralize").
+//!
+//! # TetGen
+//! Each closed component from [`crate::dmtet`] is tetrahedralised on its own with
+//! `-pYq<ratio>` (boundary preserved: every surface triangle, in particular every contact
+//! triangle, is a tetrahedron face and no Steiner point lands on the surface). When TetGen
+//! fails with the quality bound the call is repeated without it (`-pY`); a component that
+//! still fails is reported and left out (the success flag is then false). Components run
+//! in parallel (every TetGen call has its own process).
+//!
+//! # Stitching
+//! * Each component is assigned to the leaflet with the lowest mean symmetric chamfer
+//!   distance between its surface and the leaflet's surface (the paper's grouping; used
+//!   for `CALC_*` naming and the report).
+//! * Contact: a surface vertex that DMTet tagged with a heart node *is* that node (same
+//!   coordinates bit for bit), whichever part the node belongs to. DESIGN.md's rule —
+//!   nodes within `merge_tolerance` (1e−3 mm) of a node of the assigned leaflet or of the
+//!   wall become that node — is applied on top to untagged nodes (it finds nothing on
+//!   DMTet output; the report counts what it merges). Merging by tag rather than only to
+//!   the assigned leaflet is deliberate: a calcification that bridges two leaflets must
+//!   share nodes with both, else the contact with the second leaflet would be a crack.
+//! * Components with no merged node float free of the heart; they are dropped and counted.
+
+use crate::dmtet::CalcSurface;
+use crate::metrics::{sample_count, sample_surface};
+use crate::parts::{CellRoles, Role};
+use crate::report::StageReport;
+use calcmesh_mesh::spatial::TriangleBvh;
+use calcmesh_mesh::surface::NO_NODE;
+use calcmesh_mesh::{topology, TriSurface, VolumeMesh};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::{Duration, Instant};
+
+/// Parameters of [`tetrahedralize`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TetParams {
+    /// TetGen radius–edge ratio bound (`q`). Default 1.6.
+    pub quality_ratio: f64,
+    /// Optional upper bound on tetrahedron volume, mm³ (`a`). Default none.
+    pub max_volume_mm3: Option<f64>,
+    /// DESIGN.md's stitching tolerance, mm. Default 1e−3.
+    pub merge_tolerance_mm: f64,
+    /// Time limit per TetGen call, seconds. Default 60.
+    pub timeout_s: f64,
+}
+
+impl Default for TetParams {
+    fn default() -> Self {
+        TetParams { quality_ratio: 1.6, max_volume_mm3: None, merge_tolerance_mm: 1e-3, timeout_s: 60.0 }
+    }
+}
+
+/// What happened to one component.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ComponentInfo {
+    /// Leaflet (0–2) with the lowest mean symmetric chamfer distance, `None` without leaflets.
+    pub leaflet: Option<u8>,
+    /// Mean symmetric chamfer distance to each leaflet, mm.
+    pub chamfer_mm: Vec<f64>,
+    /// Surface triangles.
+    pub surface_triangles: usize,
+    /// Tetrahedra made (0 when TetGen failed or the component was dropped).
+    pub tets: usize,
+    /// Nodes merged with heart nodes.
+    pub merged_nodes: usize,
+    /// Of those, merged by DESIGN.md's proximity rule rather than by DMTet's tag.
+    pub proximity_merges: usize,
+    /// Merged nodes that belong neither to the assigned leaflet nor to the wall.
+    pub other_part_contacts: usize,
+    /// Switches that worked.
+    pub switches: Option<String>,
+    /// TetGen's error, when both tries failed.
+    pub tetgen_error: Option<String>,
+    /// Left out: no merged node, or TetGen failed.
+    pub dropped: bool,
+}
+
+/// Calcification tetrahedra ready to be appended to the heart mesh.
+///
+/// Shapes: `nodes`, `heart_node` #N (new nodes only carry their own coordinates; a node
+/// with `heart_node[i] != NO_NODE` *is* that heart node and is not added); `tets` #T
+/// positive, with `tet_component` #T (index into `components`).
+#[derive(Clone, Debug, Default)]
+pub struct CalcMesh {
+    /// Node coordinates, mm (heart coordinates for merged nodes).
+    pub nodes: Vec<[f64; 3]>,
+    /// The heart node each node merges with, or [`NO_NODE`].
+    pub heart_node: Vec<u32>,
+    /// Positively oriented tetrahedra.
+    pub tets: Vec<[u32; 4]>,
+    /// Component per tetrahedron.
+    pub tet_component: Vec<u32>,
+    /// One entry per DMTet component, dropped ones included.
+    pub components: Vec<ComponentInfo>,
+    /// Timings, counts, warnings.
+    pub report: StageReport,
+}
+
+impl CalcMesh {
+    /// Kept components (not dropped).
+    pub fn kept(&self) -> impl Iterator<Item = (usize, &ComponentInfo)> {
+        self.components.iter().enumerate().filter(|(_, c)| !c.dropped)
+    }
+
+    /// Number of distinct heart nodes used.
+    pub fn merged_nodes(&self) -> usize {
+        let mut v: Vec<u32> = self.heart_node.iter().copied().filter(|&n| n != NO_NODE).collect();
+        v.sort_unstable();
+        v.dedup();
+        v.len()
+    }
+
+    /// True when some component could not be tetrahedralised.
+    pub fn any_tetgen_failure(&self) -> bool {
+        self.components.iter().any(|c| c.tetgen_error.is_some())
+    }
+}
+
+/// Errors of [`tetrahedralize`].
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum TetError {
+    /// Parameters out of range.
+    #[error("invalid tetrahedralize parameter: {0}")]
+    BadParams(String),
+}
+
+/// Per-leaflet data for the chamfer assignment and the proximity merge.
+struct PartIndex {
+    leaflet_surfaces: Vec<(TriangleBvh, Vec<[f64; 3]>)>,
+    /// Heart surface nodes per leaflet and of the wall (node indices), and a k-d tree each.
+    trees: Vec<(Vec<u32>, Option<ImmutableKdTree<f64, 3>>)>,
+}
+
+fn part_index(heart: &VolumeMesh, roles: &CellRoles) -> PartIndex {
+    let mut leaflet_surfaces = Vec::new();
+    let mut trees = Vec::new();
+    for r in [Role::Leaflet(0), Role::Leaflet(1), Role::Leaflet(2), Role::Wall] {
+        let s = topology::boundary_surface(heart, |c| roles.roles.get(c) == Some(&r));
+        let nodes: Vec<u32> = s.vertex_node.clone().unwrap_or_default();
+        let pts: Vec<[f64; 3]> = nodes.iter().map(|&n| heart.nodes[n as usize]).collect();
+        let tree = if pts.is_empty() { None } else { ImmutableKdTree::new_from_slice(&pts).ok() };
+        trees.push((nodes, tree));
+        if r != Role::Wall && s.num_triangles() > 0 {
+            let area = topology::area(&s);
+            let samples = sample_surface(&s, sample_count(area, 20.0, 500, 20_000));
+            leaflet_surfaces.push((TriangleBvh::new(&s), samples));
+        } else if r != Role::Wall {
+            leaflet_surfaces.push((TriangleBvh::default(), Vec::new()));
+        }
+    }
+    PartIndex { leaflet_surfaces, trees }
+}
+
+/// Mean symmetric chamfer distance between `s` (with its BVH and samples) and a leaflet.
+fn chamfer(s_bvh: &TriangleBvh, s_samples: &[[f64; 3]], l_bvh: &TriangleBvh, l_samples: &[[f64; 3]]) -> f64 {
+    if s_samples.is_empty() || l_samples.is_empty() {
+        return f64::INFINITY;
+    }
+    let a: f64 = s_samples.iter().map(|&p| l_bvh.distance(p)).sum::<f64>() / s_samples.len() as f64;
+    let b: f64 = l_samples.iter().map(|&p| s_bvh.distance(p)).sum::<f64>() / l_samples.len() as f64;
+    0.5 * (a + b)
+}
+
+fn run_tetgen(s: &TriSurface, params: &TetParams) -> Result<(calcmesh_tetgen::TetOutput, String), String> {
+    let plc = calcmesh_tetgen::Plc { points: s.vertices.clone(), triangles: s.triangles.clone(), ..Default::default() };
+    let mut first = format!("pYq{}", params.quality_ratio);
+    if let Some(a) = params.max_volume_mm3 {
+        first.push_str(&format!("a{a}"));
+    }
+    let timeout = Duration::from_secs_f64(params.timeout_s.max(1.0));
+    let mut last_err = String::new();
+    for sw in [first, "pY".to_string()] {
+        match calcmesh_tetgen::tetrahedralize(&plc, &calcmesh_tetgen::Options::new(sw.clone()).with_timeout(timeout)) {
+            Ok(out) => {
+                if out.points.len() < s.num_vertices() || out.points[..s.num_vertices()] != s.vertices[..] {
+                    last_err = format!("TetGen ({sw}) did not keep the surface vertices");
+                    continue;
+                }
+                return Ok((out, sw));
+            }
+            Err(e) => last_err = format!("{sw}: {e}"),
+        }
+    }
+    Err(last_err)
+}
+
+/// Tetrahedralises every component and stitches it to the heart (see the
+/// [module docs](self)).
+pub fn tetrahedralize(
+    comps: &[CalcSurface],
+    heart: &VolumeMesh,
+    roles: &CellRoles,
+    params: &TetParams,
+) -> Result<CalcMesh, TetError> {
+    let _span = tracing::info_span!("tetrahedralize").entered();
+    let t0 = Instant::now();
+    if !(params.quality_ratio >= 1.0 && params.merge_tolerance_mm >= 0.0) {
+        return Err(TetError::BadParams("quality_ratio must be ≥ 1 and merge_tolerance_mm ≥ 0".into()));
+    }
+    let mut report = StageReport::new("tetrahedralize");
+    let t = Instant::now();
+    let parts = part_index(heart, roles);
+    report.step("part_index", t);
+    let t = Instant::now();
+    let results: Vec<(ComponentInfo, Option<calcmesh_tetgen::TetOutput>)> = comps
+        .par_iter()
+        .map(|c| {
+            let mut info = ComponentInfo { surface_triangles: c.surface.num_triangles(), ..Default::default() };
+            // leaflet assignment
+            let bvh = TriangleBvh::new(&c.surface);
+            let area = topology::area(&c.surface);
+            let samples = sample_surface(&c.surface, sample_count(area, 50.0, 200, 20_000));
+            info.chamfer_mm = parts.leaflet_surfaces.iter().map(|(lb, ls)| chamfer(&bvh, &samples, lb, ls)).collect();
+            info.leaflet = info
+                .chamfer_mm
+                .iter()
+                .enumerate()
+                .filter(|(_, d)| d.is_finite())
+                .min_by(|a, b| a.1.total_cmp(b.1))
+                .map(|(i, _)| i as u8);
+            match run_tetgen(&c.surface, params) {
+                Ok((out, sw)) => {
+                    info.switches = Some(sw);
+                    (info, Some(out))
+                }
+                Err(e) => {
+                    info.tetgen_error = Some(e);
+                    info.dropped = true;
+                    (info, None)
+                }
+            }
+        })
+        .collect();
+    report.step("tetgen", t);
+    let t = Instant::now();
+    let mut mesh = CalcMesh::default();
+    for (ci, ((mut info, out), c)) in results.into_iter().zip(comps).enumerate() {
+        let Some(out) = out else {
+            report.warn(
+                "tetgen_failed",
+                format!(
+                    "component {ci} ({} triangles) could not be tetrahedralised and is left out: {}",
+                    info.surface_triangles,
+                    info.tetgen_error.as_deref().unwrap_or("")
+                ),
+            );
+            mesh.components.push(info);
+            continue;
+        };
+        let vn = c.surface.vertex_node.clone().unwrap_or_else(|| vec![NO_NODE; c.surface.num_vertices()]);
+        let mut hn: Vec<u32> = (0..out.points.len()).map(|i| if i < vn.len() { vn[i] } else { NO_NODE }).collect();
+        // DESIGN.md's proximity rule on the untagged nodes
+        let own: Vec<usize> = match info.leaflet {
+            Some(l) => vec![l as usize, 3],
+            None => vec![3],
+        };
+        let tol2 = params.merge_tolerance_mm * params.merge_tolerance_mm;
+        for (i, h) in hn.iter_mut().enumerate() {
+            if *h != NO_NODE {
+                continue;
+            }
+            for &pi in &own {
+                let (nodes, Some(tree)) = &parts.trees[pi] else { continue };
+                let nn = tree.query(&out.points[i]).nearest_one::<SquaredEuclidean<f64>>().execute();
+                if nn.distance <= tol2 {
+                    *h = nodes[nn.item as usize];
+                    info.proximity_merges += 1;
+                    break;
+                }
+            }
+        }
+        let merged: Vec<u32> = hn.iter().copied().filter(|&h| h != NO_NODE).collect();
+        info.merged_nodes = merged.len();
+        info.other_part_contacts =
+            merged.iter().filter(|&&h| !own.iter().any(|&pi| parts.trees[pi].0.binary_search(&h).is_ok())).count();
+        if merged.is_empty() {
+            info.dropped = true;
+            mesh.components.push(info);
+            continue;
+        }
+        let base = mesh.nodes.len() as u32;
+        for (i, p) in out.points.iter().enumerate() {
+            let h = hn[i];
+            mesh.nodes.push(if h != NO_NODE { heart.nodes[h as usize] } else { *p });
+            mesh.heart_node.push(h);
+        }
+        let comp_id = mesh.components.len() as u32;
+        for t in &out.tets {
+            mesh.tets.push(t.map(|v| v + base));
+            mesh.tet_component.push(comp_id);
+        }
+        info.tets = out.tets.len();
+        mesh.components.push(info);
+    }
+    report.step("stitch", t);
+    let dropped_free = mesh.components.iter().filter(|c| c.dropped && c.tetgen_error.is_none()).count();
+    if dropped_free > 0 {
+        report.warn(
+            "dropped_free_components",
+            format!("{dropped_free} component(s) touch no heart node and were dropped"),
+        );
+    }
+    let prox: usize = mesh.components.iter().map(|c| c.proximity_merges).sum();
+    if prox > 0 {
+        report.warn("proximity_merges", format!("{prox} untagged node(s) merged by the 1e-3 mm rule"));
+    }
+    report.count("components", comps.len());
+    report.count("components_kept", mesh.kept().count());
+    report.count("components_dropped_free", dropped_free);
+    report.count("components_tetgen_failed", mesh.components.iter().filter(|c| c.tetgen_error.is_some()).count());
+    report.count("tets", mesh.tets.len());
+    report.count("merged_nodes", mesh.merged_nodes());
+    report.count("proximity_merges", prox);
+    report.finish(t0);
+    mesh.report = report;
+    Ok(mesh)
+}
