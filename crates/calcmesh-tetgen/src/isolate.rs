@@ -266,6 +266,9 @@ pub(crate) fn run_in_child(timeout: Option<Duration>, job: &dyn Fn(&mut dyn Sink
         }
         if fds[0].revents != 0 {
             res_eof = read_available(res_r.as_raw_fd(), &mut frame, None);
+            if let Some(n) = ffi::frame_len(&frame) {
+                frame.reserve(n.saturating_sub(frame.len()).min(1 << 32));
+            }
         }
         if fds[1].revents != 0 {
             log_eof = read_available(log_r.as_raw_fd(), &mut log, Some(LOG_KEEP));
