@@ -255,9 +255,21 @@ fn committed_calcmesh_written_files_are_what_the_writer_writes_now() {
     assert_eq!(json, committed, "calcmesh_written.json is stale");
 }
 
-/// `cargo test -p calcmesh-io --release --test images -- --ignored --nocapture write_speed`
+/// CPU time of the calling thread (the writer and reader are single-threaded), seconds.
+fn thread_cpu_seconds() -> f64 {
+    // /proc/thread-self/schedstat: first field = nanoseconds on CPU.
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|t| t.parse::<f64>().ok()))
+        .map_or(f64::NAN, |ns| ns * 1e-9)
+}
+
+/// `cargo test -p calcmesh-io --test images -- --ignored --nocapture write_speed`
+///
+/// Prints wall and CPU time; asserts on CPU time (< 0.3 s for the gzip write), which a
+/// busy shared machine does not inflate.
 #[test]
-#[ignore = "timing; run on a quiet machine"]
+#[ignore = "timing"]
 fn write_speed_128_cubed_f32() {
     let dir = tempfile::tempdir().unwrap();
     let a = oblique([3.0, 4.0, 5.0], [0.5, 0.5, 0.5], [0.0; 3], false);
@@ -268,17 +280,20 @@ fn write_speed_128_cubed_f32() {
     });
     for name in ["speed.nii.gz", "speed.nii"] {
         let p = dir.path().join(name);
-        let t = std::time::Instant::now();
+        let (t, c) = (std::time::Instant::now(), thread_cpu_seconds());
         write_nifti(&p, &v, NiftiKind::Image).unwrap();
-        let w = t.elapsed().as_secs_f64();
-        let t = std::time::Instant::now();
+        let (w, wc) = (t.elapsed().as_secs_f64(), thread_cpu_seconds() - c);
+        let (t, c) = (std::time::Instant::now(), thread_cpu_seconds());
         let img = read_image(&p).unwrap();
-        let r = t.elapsed().as_secs_f64();
-        assert_eq!(img.volume.data.len(), v.data.len());
+        let (r, rc) = (t.elapsed().as_secs_f64(), thread_cpu_seconds() - c);
+        assert_eq!(img.volume.data, v.data);
         let size = std::fs::metadata(&p).unwrap().len();
-        println!("{name}: 128³ f32 write {w:.3} s, read {r:.3} s, {:.1} MB", size as f64 / 1e6);
-        if name.ends_with(".gz") {
-            assert!(w < 0.3, "write took {w:.3} s");
+        println!(
+            "{name}: 128³ f32 write {w:.3} s wall / {wc:.3} s CPU, read {r:.3} s wall / {rc:.3} s CPU, {:.1} MB",
+            size as f64 / 1e6
+        );
+        if name.ends_with(".gz") && wc.is_finite() {
+            assert!(wc < 0.3, "gzip write took {wc:.3} s of CPU");
         }
     }
 }
