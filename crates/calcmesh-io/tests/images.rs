@@ -196,9 +196,14 @@ fn writing_is_deterministic_and_atomic_and_refuses_other_extensions() {
     let v = Volume::from_fn([16, 16, 16], a, |i, j, k| (i * j + k) as f32);
     let (p1, p2) = (dir.path().join("a.nii.gz"), dir.path().join("b.nii.gz"));
     write_nifti(&p1, &v, NiftiKind::Image).unwrap();
-    std::thread::sleep(std::time::Duration::from_millis(1100)); // a time stamp would now differ
     write_nifti(&p2, &v, NiftiKind::Image).unwrap();
-    assert_eq!(std::fs::read(&p1).unwrap(), std::fs::read(&p2).unwrap());
+    let bytes = std::fs::read(&p1).unwrap();
+    assert_eq!(bytes, std::fs::read(&p2).unwrap());
+    // gzip header (RFC 1952): no FNAME/FCOMMENT/FEXTRA flags, MTIME = 0, so the bytes
+    // cannot depend on the file name or the clock.
+    assert_eq!(&bytes[..3], &[0x1f, 0x8b, 8]);
+    assert_eq!(bytes[3], 0, "FLG");
+    assert_eq!(&bytes[4..8], &[0, 0, 0, 0], "MTIME");
     // No temporary file is left behind.
     let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert_eq!(names.len(), 2, "{names:?}");
