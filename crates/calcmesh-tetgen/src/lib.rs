@@ -446,6 +446,18 @@ mod tests {
         assert!(message.contains("77"));
     }
 
+    #[cfg(unix)]
+    #[test]
+    fn a_dead_child_becomes_crashed_with_what_it_printed() {
+        let log = "tetgen.cxx:123: void tetgenmesh::f(): Assertion `x' failed.\n";
+        let e = crashed(isolate::End::Signaled(libc::SIGABRT), log);
+        let TetgenError::Crashed { signal, status, message } = &e else { panic!("{e:?}") };
+        assert_eq!((*signal, *status), (Some(libc::SIGABRT), None));
+        assert!(message.contains("Assertion `x' failed") && message.contains("clean the PLC"), "{message}");
+        let e = crashed(isolate::End::Exited(isolate::EXIT_WRITE_FAILED), "");
+        assert!(matches!(&e, TetgenError::Crashed { status: Some(71), message, .. } if message.contains("send")));
+    }
+
     #[test]
     fn crash_display_names_the_signal() {
         let e = TetgenError::Crashed { signal: Some(libc::SIGABRT), status: None, message: "x".into() };
