@@ -4,8 +4,8 @@
 //! |---|---|---|---|
 //! | `.inp` | Abaqus / CalculiX input ([`crate::inp`]) | yes | yes |
 //! | `.msh` | Gmsh MSH 4.1, ASCII or binary ([`crate::msh`]) | yes | yes (ASCII) |
-//! | `.vtu` | VTK XML unstructured grid | yes | yes |
-//! | `.vtk` | VTK legacy unstructured grid | yes | yes (binary) |
+//! | `.vtu` | VTK XML unstructured grid ([`crate::vtu`]) | yes | yes |
+//! | `.vtk` | VTK legacy unstructured grid ([`crate::vtk`]) | yes | yes (binary) |
 //!
 //! Extensions are matched case-insensitively. Anything else is an
 //! [`IoError::UnknownFormat`] listing the accepted extensions.
@@ -59,8 +59,8 @@ pub fn read_mesh(path: &Path) -> Result<VolumeMesh, IoError> {
     match MeshFormat::from_path(path)? {
         MeshFormat::Inp => crate::inp::read_inp(path),
         MeshFormat::Msh => crate::msh::read_msh(path),
-        MeshFormat::Vtu => read_vtu(path),
-        MeshFormat::Vtk => read_vtk(path),
+        MeshFormat::Vtu => crate::vtu::read_vtu(path),
+        MeshFormat::Vtk => crate::vtk::read_vtk(path),
     }
 }
 
@@ -69,24 +69,10 @@ pub fn write_mesh(path: &Path, mesh: &VolumeMesh) -> Result<(), IoError> {
     match MeshFormat::from_path(path)? {
         MeshFormat::Inp => crate::inp::write_inp(path, mesh),
         MeshFormat::Msh => crate::msh::write_msh(path, mesh),
-        MeshFormat::Vtu => write_vtu(path, mesh),
-        MeshFormat::Vtk => write_vtk(path, mesh),
+        MeshFormat::Vtu => crate::vtu::write_vtu(path, mesh),
+        // binary legacy: smaller and much faster for big meshes; ParaView and meshio read it
+        MeshFormat::Vtk => crate::vtk::write_vtk(path, mesh, true),
     }
-}
-
-// The VTK readers and writers are written in parallel with this module; until they land
-// the arms say so instead of failing to compile.
-fn read_vtu(path: &Path) -> Result<VolumeMesh, IoError> {
-    Err(IoError::unsupported(path, "VTU reading is not available in this build yet"))
-}
-fn write_vtu(path: &Path, _mesh: &VolumeMesh) -> Result<(), IoError> {
-    Err(IoError::unsupported(path, "VTU writing is not available in this build yet"))
-}
-fn read_vtk(path: &Path) -> Result<VolumeMesh, IoError> {
-    Err(IoError::unsupported(path, "VTK legacy reading is not available in this build yet"))
-}
-fn write_vtk(path: &Path, _mesh: &VolumeMesh) -> Result<(), IoError> {
-    Err(IoError::unsupported(path, "VTK legacy writing is not available in this build yet"))
 }
 
 /// [`VolumeMesh::validate_structure`], fast: the common case (a valid mesh) is checked

@@ -203,3 +203,29 @@ fn gmsh_native_file_survives_msh_inp_msh() {
     assert_eq!(by_id(&m1), by_id(&m));
     assert_eq!(by_id(&m2), by_id(&m));
 }
+
+#[test]
+fn inp_vtu_msh_inp_keeps_ids_and_sets() {
+    // The chain. VTU does not store face surfaces (see `calcmesh_io::vtu`), so
+    // they are left out of the comparison; everything else must be exact.
+    let m = sample();
+    let d = tempfile::tempdir().unwrap();
+    let paths = ["a.inp", "b.vtu", "c.msh", "d.inp"].map(|f| d.path().join(f));
+    write_mesh(&paths[0], &m).unwrap();
+    let mut cur = read_mesh(&paths[0]).unwrap();
+    for p in &paths[1..] {
+        write_mesh(p, &cur).unwrap();
+        cur = read_mesh(p).unwrap();
+    }
+    let (mut got, mut want) = (by_id(&cur), by_id(&m));
+    got.surfaces.clear();
+    want.surfaces.clear();
+    assert_eq!(got, want);
+    assert_eq!(parts_by_id(&cur), parts_by_id(&m));
+    // and .vtk (legacy) in the chain too
+    let e = d.path().join("e.vtk");
+    write_mesh(&e, &cur).unwrap();
+    let mut back = by_id(&read_mesh(&e).unwrap());
+    back.surfaces.clear();
+    assert_eq!(back, want);
+}
