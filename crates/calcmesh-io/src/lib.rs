@@ -6,16 +6,16 @@
 //! run never leaves a half-written file.
 
 pub mod atomic;
+pub mod image;
 pub mod inp;
 pub mod mesh_io;
+pub mod metaimage;
 pub mod msh;
+pub mod nifti;
+pub mod nrrd;
 pub mod surface_io;
 pub mod vtk;
 pub mod vtu;
-pub mod image;
-pub mod metaimage;
-pub mod nifti;
-pub mod nrrd;
 
 use std::path::{Path, PathBuf};
 
@@ -24,12 +24,12 @@ use std::path::{Path, PathBuf};
 #[non_exhaustive]
 pub enum IoError {
     /// The operating system refused (missing file, a directory, permissions).
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Os {
         /// The file.
         path: PathBuf,
-        /// The OS error.
-        source: std::io::Error,
+        /// The OS error (shown in the message, so not also reported as the cause).
+        error: std::io::Error,
     },
     /// The file's content is malformed.
     #[error("{path}{}: {message}", .line.map(|l| format!(", line {l}")).unwrap_or_default())]
@@ -74,7 +74,7 @@ impl IoError {
     }
     /// An OS error for `path`.
     pub fn os(path: &Path, source: std::io::Error) -> IoError {
-        IoError::Os { path: path.to_path_buf(), source }
+        IoError::Os { path: path.to_path_buf(), error: source }
     }
     /// An unsupported-feature error.
     pub fn unsupported(path: &Path, message: impl Into<String>) -> IoError {

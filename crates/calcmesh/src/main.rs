@@ -5,6 +5,8 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+mod convert;
+mod inspect;
 mod logging;
 
 /// Calcified heart meshes from cardiac CTA (the C-MAC method).
@@ -28,6 +30,21 @@ const EXAMPLES: &str = "Examples:
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Describe an image (dims, spacing, affine, orientation, value range), a mesh
+    /// (counts, cell kinds, sets, bounding box, boundary-surface checks, quality) or a
+    /// surface.
+    Inspect {
+        /// .nii/.nii.gz/.nrrd/.mha image, .inp/.vtu/.vtk/.msh mesh or .stl/.obj/.ply surface.
+        file: PathBuf,
+    },
+    /// Convert a mesh between .inp, .vtu, .vtk and .msh (ids and sets kept), or a mesh or
+    /// surface to .stl/.obj/.ply.
+    Convert {
+        /// Input file.
+        input: PathBuf,
+        /// Output file; the format follows its extension.
+        output: PathBuf,
+    },
     /// Run the built-in phantom through every stage that exists; outputs in a folder.
     Demo {
         /// Output folder.
@@ -50,11 +67,13 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Inspect { file } => inspect::inspect(&file)?,
+        Command::Convert { input, output } => convert::convert(&input, &output)?,
         Command::Demo { out } => {
             std::fs::create_dir_all(&out)?;
             println!("calcmesh demo: the pipeline stages are not built yet; nothing was run.");
             println!("outputs would be in {}", out.display());
-            Ok(ExitCode::SUCCESS)
         }
     }
+    Ok(ExitCode::SUCCESS)
 }
