@@ -2,8 +2,8 @@
 //!
 //! | module | paper | status |
 //! |---|---|---|
-//! | `segment` | DLCa2Seg | not yet |
-//! | `postprocess` | PostProcessCa2Seg (Alg. 2) | not yet |
+//! | [`segment`] | DLCa2Seg: luminal-attenuation-adaptive threshold (no U-Net yet) | done |
+//! | [`postprocess`] | PostProcessCa2Seg (Alg. 2) | done |
 //! | [`background`] | GenerateBackgroundMesh (Alg. 3) | done |
 //! | [`dmtet`] | DMTet (Eq. 1, 4, 5), no optimisation | done |
 //! | `remesh` | ConstrainedRemesh (Alg. 5) | not yet |
@@ -13,7 +13,7 @@
 //! | [`mesh_stage`] | segmentation + heart mesh → calcified heart mesh | done |
 //!
 //! [`parts`] says which element sets are wall, leaflets and LV; [`report`] holds the
-//! per-stage reports.
+//! per-stage reports; [`morphology`] and [`seg_metrics`] serve the segmentation stages.
 
 pub mod assemble;
 pub mod background;
@@ -22,5 +22,8 @@ pub mod mesh_stage;
 pub mod metrics;
 pub mod morphology;
 pub mod parts;
+pub mod postprocess;
 pub mod report;
+pub mod seg_metrics;
+pub mod segment;
 pub mod tetrahedralize;

@@ -169,7 +169,7 @@ pub fn surface_points(mask: &Volume<u8>) -> Vec<[f64; 3]> {
             let v = mask.ijk(n).map(|x| x as i64);
             DIRS.iter().filter_map(move |d| {
                 let q = [v[0] + d[0], v[1] + d[1], v[2] + d[2]];
-                let exposed = !mask.get_checked(q[0], q[1], q[2]).is_some_and(|x| x != 0);
+                let exposed = matches!(mask.get_checked(q[0], q[1], q[2]), None | Some(0));
                 exposed.then(|| {
                     mask.voxel_to_world([
                         v[0] as f64 + 0.5 * d[0] as f64,

@@ -1,0 +1,892 @@
+//! Segmentation post-processing: anatomical consistency of the calcification with the
+//! heart mesh (paper: PostProcessCa2Seg, Algorithm 2 and "Segmentation post-processing
+//! details"; DESIGN.md stage note "postprocess").
+//!
+//! A raw segmentation `y0` leaves 2–3-voxel gaps between the calcification and the heart
+//! mesh and has false positives away from the valve. This stage closes the gaps along the
+//! heart's surface normals, removes outliers, and returns `y_ca2` on a grid 3× finer
+//! than the image, cropped to the heart's bounding box plus a margin, ready for DMTet.
+//!
+//! # Steps (Algorithm 2)
+//!
+//! All work happens inside the *working box*: the bounding box of the valve tissue (the
+//! wall and the leaflets) grown by the background-mesh offset distance plus a small
+//! margin, on the image grid ("coarse") and on its 3× refinement ("fine"); never on the
+//! whole 3× image.
+//!
+//! 1. **GroupSegByLeaflets.** 26-connected components of `y0`; each goes to the leaflet
+//!    with the smallest mean symmetric chamfer distance `½(mean_a d(a, S_i) + mean_b d(b, C))`
+//!    between its voxel centres `a` and the leaflet's boundary surface `S_i` (exact
+//!    point–triangle distances one way, the leaflet's surface nodes `b` to the component
+//!    the other way). **Wall group:** a component whose mean distance to the wall is
+//!    smaller, by more than [`PostprocessParams::wall_group_margin_mm`], than its mean
+//!    distance to the nearest leaflet (a plaque on the sinus or ascending-aorta wall, an
+//!    annular nodule away from the cusps) forms group 0, the *wall group*. It is
+//!    processed exactly like a leaflet group, with the wall (and LV) as its heart, so
+//!    wall plaques are attached to the wall and never pulled towards a cusp. Anything
+//!    not clearly on the wall goes to a leaflet, as in the paper; no component is
+//!    dropped by grouping.
+//! 2. **FilterHeartSeg.** The group's heart `H_g` (its leaflet ∪ wall ∪ LV; the wall
+//!    group: wall ∪ LV; the other leaflets are left out so that calcification on
+//!    neighbouring cusps is never bridged) is voxelised on the coarse grid (exact inside
+//!    test, [`calcmesh_mesh::voxelize`]). The filtered heart `Ĥ = H_g ∩ δ_K(y_g)` keeps the
+//!    heart voxels reached by the calcification dilated with the adaptive kernel `K`: a
+//!    7×7×7 ellipsoid (semi-axes 3.5 and 1.5 voxel spacings — 7 voxels long and 3 wide
+//!    measured over voxel extents, clipped to the 7×7×7 box, so that it reaches 3
+//!    voxels along a normal tilted from the grid axes too) whose major axis follows the
+//!    surface normal of the heart node nearest to the stamping voxel. Normals are
+//!    quantised into 256 directions with one precomputed kernel each, and kernels are
+//!    stamped on foreground voxels only. `Ĥ` is then grown by one voxel (3×3×3 cube)
+//!    within `H_g`: the tip of the kernel reaches a single heart voxel, and a bridge
+//!    one voxel wide would not survive the closing's erosion, whose kernel is 3 voxels
+//!    wide (a refinement of the paper, which does not say how wide `Ĥ` is).
+//! 3. **AdaptiveClose.** `C = φ_B(φ_K(y_g ∪ Ĥ))`: a closing with the same adaptive kernel
+//!    (dilation stamps `K(x)` at each voxel `x`, the adjoint erosion tests `K(x)` at `x`,
+//!    so the closing is extensive), then a closing with the 7-voxel 3×3×3 ball `B`. The
+//!    group's calcification becomes `(C \ H_g) ∪ y_g⁰` (input voxels inside tissue stay,
+//!    the fine grid decides what of them is tissue); the heart voxels the closing
+//!    covered, `C ∩ H_g \ y_g⁰`, are remembered as *contact candidates* (step 5).
+//! 4. **"While not satisfied".** Steps 2–3 repeat until an iteration changes nothing,
+//!    or every component that the kernel can reach from the heart (distance to `H_g`
+//!    ≤ the semi-major axis) touches `H_g` (26-adjacent), or
+//!    [`PostprocessParams::max_iterations`] is reached. The report says which.
+//! 5. **SubtractAndFilterSeg** on the fine grid: the coarse calcification is upsampled
+//!    (each coarse voxel → its 3×3×3 fine voxels) and the fine heart voxelisation (wall,
+//!    leaflets, LV) is subtracted. A coarse heart voxel is only partly tissue at fine
+//!    resolution; the non-tissue fine voxels of the contact candidates that lie within
+//!    [`PostprocessParams::contact_fill_voxels`] of the calcification are added, which
+//!    carries the contact down to the true tissue surface instead of leaving a
+//!    sub-voxel gap. Then, in order: voxels farther than the background-mesh offset
+//!    distance from the valve tissue are removed (they lie outside the region DMTet
+//!    meshes); 26-connected islands below [`PostprocessParams::min_island_mm3`] are
+//!    removed; components none of whose voxels is within
+//!    [`PostprocessParams::max_heart_distance_mm`] of the valve tissue are removed.
+//!    Distances are exact Euclidean distance transforms of the fine tissue mask.
+//!
+//! Everything is deterministic (component numbering in raster order, sorted outputs)
+//! and parallel (rayon) inside each step.
+
+use crate::morphology::{
+    close, dilate, dilate_adaptive, edt, erode_adaptive, foreground_indices, label_components, AdaptiveKernels,
+    StructuringElement,
+};
+use crate::parts::{PartMap, PartsError, Role};
+use calcmesh_mesh::spatial::TriangleBvh;
+use calcmesh_mesh::topology::{boundary_surface, vertex_normals};
+use calcmesh_mesh::voxelize::voxelize_cells;
+use calcmesh_mesh::{Affine, TriSurface, Volume, VolumeMesh};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Parameters of [`postprocess`]. Lengths in "voxels" are multiples of the mean image
+/// voxel spacing.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PostprocessParams {
+    /// Refinement of the output grid. The paper uses 3 ("we tripled the segmentation
+    /// resolution to make sure that we can capture the thin leaflet geometries").
+    pub upsample: usize,
+    /// Background-mesh offset distance in image voxel spacings (paper: 10). Voxels
+    /// farther than this from the wall + leaflets are removed.
+    pub offset_voxels: f64,
+    /// Extra margin of the working box beyond the offset distance, voxel spacings.
+    pub margin_voxels: f64,
+    /// Half extent of the adaptive kernel's box: 3 gives the paper's 7×7×7.
+    pub kernel_half_extent: i32,
+    /// Semi-major axis of the adaptive ellipsoid (along the surface normal), voxels;
+    /// the ellipsoid is clipped to the kernel box, so 3.5 with half extent 3 reaches 3
+    /// voxels along any normal within ≈ 30° of a grid axis.
+    pub kernel_semi_major: f64,
+    /// Semi-minor axes of the adaptive ellipsoid, voxels.
+    pub kernel_semi_minor: f64,
+    /// Number of quantised normal directions (one kernel each); "a few hundred".
+    pub kernel_directions: usize,
+    /// Radius (index units) of the second, isotropic closing: 1 gives the 7-voxel
+    /// "spherical 3×3×3" element.
+    pub sphere_radius: f64,
+    /// Most FilterHeartSeg + AdaptiveClose rounds per group (0 skips the closing: only
+    /// the fine-grid subtraction and filters run).
+    pub max_iterations: usize,
+    /// A component whose mean distance to the wall is smaller than its mean distance to
+    /// the nearest leaflet by more than this (mm) joins the wall group.
+    pub wall_group_margin_mm: f64,
+    /// Reach (image voxels) of the contact fill on the fine grid (step 5 of the module
+    /// docs). The non-tissue part of a coarse heart voxel is at most ½ voxel thick
+    /// along a grid axis; the default, 0.67 (2 fine voxels at 3×), covers it with a
+    /// lateral spread of at most 2 fine voxels.
+    pub contact_fill_voxels: f64,
+    /// Islands of the fine result smaller than this volume (mm³) are removed. The
+    /// default, 2 mm³, is about one 1.25 mm image voxel.
+    pub min_island_mm3: f64,
+    /// Components with no voxel within this distance (mm) of the valve tissue are
+    /// removed.
+    pub max_heart_distance_mm: f64,
+}
+
+impl Default for PostprocessParams {
+    fn default() -> Self {
+        PostprocessParams {
+            upsample: 3,
+            offset_voxels: 10.0,
+            margin_voxels: 2.0,
+            kernel_half_extent: 3,
+            kernel_semi_major: 3.5,
+            kernel_semi_minor: 1.5,
+            kernel_directions: 256,
+            sphere_radius: 1.0,
+            max_iterations: 3,
+            wall_group_margin_mm: 3.0,
+            contact_fill_voxels: 0.67,
+            min_island_mm3: 2.0,
+            max_heart_distance_mm: 3.0,
+        }
+    }
+}
+
+/// Errors of [`postprocess`].
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum PostprocessError {
+    /// The heart mesh's element sets do not name a wall and leaflets.
+    #[error(transparent)]
+    Parts(#[from] PartsError),
+    /// A parameter is out of range.
+    #[error("invalid post-processing parameter: {0}")]
+    BadParams(String),
+    /// The segmentation has no voxels.
+    #[error("the segmentation is empty (dimensions {0:?}); give a label image with at least one voxel")]
+    EmptyGrid([usize; 3]),
+    /// The heart mesh does not overlap the segmentation's grid.
+    #[error(
+        "the heart mesh (bounding box {heart_min:?}–{heart_max:?} mm) does not overlap the segmentation grid \
+         (voxel centres span {grid_min:?}–{grid_max:?} mm); check that both are in the same world frame \
+         (RAS vs LPS) and units (mm)"
+    )]
+    HeartOutsideImage {
+        /// Heart bounding box, min corner.
+        heart_min: [f64; 3],
+        /// Heart bounding box, max corner.
+        heart_max: [f64; 3],
+        /// Grid bounding box, min corner.
+        grid_min: [f64; 3],
+        /// Grid bounding box, max corner.
+        grid_max: [f64; 3],
+    },
+}
+
+/// What [`postprocess`] did.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PostprocessReport {
+    /// Foreground voxels of `y0`.
+    pub input_voxels: usize,
+    /// Of those, outside the working box (dropped; they are beyond the offset distance).
+    pub outside_box_voxels: usize,
+    /// 26-connected components of `y0` inside the box.
+    pub input_components: usize,
+    /// Components per group: `[wall, leaflet 1, leaflet 2, leaflet 3]`.
+    pub group_components: [usize; 4],
+    /// Rounds of FilterHeartSeg + AdaptiveClose per group.
+    pub iterations: [usize; 4],
+    /// Why each group's loop stopped: `"empty"`, `"converged"`, `"attached"`, `"max_iterations"`.
+    pub stop_reasons: [String; 4],
+    /// Coarse voxels the closings added outside tissue.
+    pub closing_added_voxels: usize,
+    /// Fine voxels added by the contact fill.
+    pub contact_fill_voxels: usize,
+    /// Fine voxels removed as tissue.
+    pub tissue_voxels_removed: usize,
+    /// Fine voxels removed beyond the offset distance.
+    pub outside_offset_voxels: usize,
+    /// Islands removed for their volume, and their fine voxels.
+    pub small_islands_removed: (usize, usize),
+    /// Components removed for their distance to the heart, and their fine voxels.
+    pub far_components_removed: (usize, usize),
+    /// Foreground voxels of `y_ca2`.
+    pub output_voxels: usize,
+    /// 26-connected components of `y_ca2`.
+    pub output_components: usize,
+    /// Working box on the image grid, `[lo, hi)` voxel indices.
+    pub coarse_box: ([usize; 3], [usize; 3]),
+    /// Dimensions of `y_ca2`.
+    pub fine_dims: [usize; 3],
+    /// Wall time, seconds.
+    pub seconds: f64,
+    /// Wall time of the sub-steps, seconds.
+    pub steps: Vec<(String, f64)>,
+    /// Degraded-but-valid conditions worth a look.
+    pub warnings: Vec<String>,
+}
+
+/// The result of [`postprocess`].
+#[derive(Clone, Debug)]
+pub struct PostprocessOutput {
+    /// Calcification mask on the `upsample`× grid of the image, cropped to the working
+    /// box (its affine places it in the image's world frame).
+    pub y_ca2: Volume<u8>,
+    /// What happened.
+    pub report: PostprocessReport,
+}
+
+/// Group index of the wall group in [`PostprocessReport`] arrays.
+pub const WALL_GROUP: usize = 0;
+
+/// Runs PostProcessCa2Seg (module docs) on the segmentation `y0` (nonzero =
+/// calcification, on the image grid) against the heart mesh `heart`, whose parts are
+/// found with `parts`.
+pub fn postprocess(
+    y0: &Volume<u8>,
+    heart: &VolumeMesh,
+    parts: &PartMap,
+    params: &PostprocessParams,
+) -> Result<PostprocessOutput, PostprocessError> {
+    let t0 = Instant::now();
+    let _span = tracing::info_span!("postprocess").entered();
+    check_params(params)?;
+    if y0.is_empty() {
+        return Err(PostprocessError::EmptyGrid(y0.dims));
+    }
+    let mut report = PostprocessReport::default();
+    let roles = parts.classify(heart)?.roles;
+    let mut t = Instant::now();
+
+    // ---- heart geometry
+    let tissue = HeartGeometry::new(heart, &roles);
+    let s_mean = y0.spacing().iter().sum::<f64>() / 3.0;
+    let offset_mm = params.offset_voxels * s_mean;
+    let margin = offset_mm + params.margin_voxels * s_mean;
+    let (hmin, hmax) = tissue.valve_box;
+    let (lo, hi) = y0.index_box(hmin, hmax, margin);
+    if (0..3).any(|a| lo[a] >= hi[a]) {
+        let g1 = y0.voxel_to_world(y0.dims.map(|d| d as f64 - 1.0));
+        let g0 = y0.voxel_to_world([0.0; 3]);
+        return Err(PostprocessError::HeartOutsideImage {
+            heart_min: hmin,
+            heart_max: hmax,
+            grid_min: [0, 1, 2].map(|a| g0[a].min(g1[a])),
+            grid_max: [0, 1, 2].map(|a| g0[a].max(g1[a])),
+        });
+    }
+    report.coarse_box = (lo, hi);
+    let yc = y0.crop(lo, hi).map(|v| (v != 0) as u8);
+    report.input_voxels = y0.data.par_iter().filter(|&&v| v != 0).count();
+    let inside_count = yc.data.iter().filter(|&&v| v != 0).count();
+    report.outside_box_voxels = report.input_voxels - inside_count;
+    if report.outside_box_voxels > 0 {
+        report.warnings.push(format!(
+            "{} segmentation voxels lie outside the working box (farther than {:.1} mm from the valve's bounding box) and were dropped",
+            report.outside_box_voxels, margin
+        ));
+    }
+    let k = params.upsample;
+    let fine_dims = yc.dims.map(|d| d * k);
+    let fine_affine = yc.affine().refined(k);
+    report.fine_dims = fine_dims;
+    report.stop_reasons = std::array::from_fn(|_| "empty".to_string());
+    step(&mut report, "setup", &mut t);
+    if inside_count == 0 {
+        report.seconds = t0.elapsed().as_secs_f64();
+        return Ok(PostprocessOutput { y_ca2: Volume::filled(fine_dims, fine_affine, 0u8), report });
+    }
+
+    // ---- coarse voxelisation of each part
+    let coarse = tissue.voxelize(heart, &roles, yc.dims, *yc.affine());
+    step(&mut report, "voxelize_coarse", &mut t);
+
+    // ---- GroupSegByLeaflets
+    let comps = label_components(&yc);
+    report.input_components = comps.count();
+    let group_of = group_components(&yc, &comps, &tissue, params);
+    let mut groups: Vec<Volume<u8>> = (0..4).map(|_| Volume::filled(yc.dims, *yc.affine(), 0u8)).collect();
+    for (n, &l) in comps.labels.iter().enumerate() {
+        if l != 0 {
+            groups[group_of[l as usize - 1]].data[n] = 1;
+        }
+    }
+    for g in &group_of {
+        report.group_components[*g] += 1;
+    }
+    step(&mut report, "group", &mut t);
+
+    // ---- FilterHeartSeg + AdaptiveClose, per group, until satisfied
+    let lin = yc.affine().linear();
+    let kernels = AdaptiveKernels::new(
+        params.kernel_directions,
+        params.kernel_semi_major * s_mean,
+        params.kernel_semi_minor * s_mean,
+        lin,
+        params.kernel_half_extent,
+    );
+    let ball = StructuringElement::ball(params.sphere_radius);
+    // owner bits per coarse voxel (bit g: group g's input or closing result) and the
+    // contact candidates' bits
+    let mut owners = Volume::filled(yc.dims, *yc.affine(), 0u8);
+    let mut contact = Volume::filled(yc.dims, *yc.affine(), 0u8);
+    let mut closed: Vec<Option<Volume<u8>>> = vec![None; 4];
+    for g in 0..4 {
+        if report.group_components[g] == 0 {
+            continue;
+        }
+        let heart_g = coarse.group_heart(g);
+        let dirs = NormalField::new(&tissue, g, &kernels, &yc);
+        let out = close_group(&groups[g], &heart_g, &dirs, &kernels, &ball, params, s_mean);
+        report.iterations[g] = out.iterations;
+        report.stop_reasons[g] = out.stop.to_string();
+        for n in 0..owners.len() {
+            owners.data[n] |= out.calc.data[n] << g;
+            contact.data[n] |= out.contact.data[n] << g;
+        }
+        closed[g] = Some(out.calc);
+    }
+    // Groups never merge: a voxel the closing added to group g is dropped when it is, or
+    // is 26-adjacent to, a voxel of another group (both sides of a conflict yield, so at
+    // least one empty voxel stays between different groups).
+    let mut label = Volume::filled(yc.dims, *yc.affine(), 0u8);
+    for (g, c) in closed.iter().enumerate() {
+        let Some(c) = c else { continue };
+        let dropped: Vec<bool> = (0..c.len())
+            .into_par_iter()
+            .map(|n| c.data[n] != 0 && groups[g].data[n] == 0 && other_group_near(&owners, n, g, 1))
+            .collect();
+        for n in 0..c.len() {
+            if c.data[n] != 0 && !dropped[n] {
+                label.data[n] = g as u8 + 1;
+                if groups[g].data[n] == 0 {
+                    report.closing_added_voxels += 1;
+                }
+            }
+        }
+    }
+    for n in 0..contact.len() {
+        if label.data[n] != 0 {
+            contact.data[n] = 0;
+        }
+    }
+    step(&mut report, "close", &mut t);
+
+    // ---- SubtractAndFilterSeg on the fine grid
+    let fine_tissue = tissue.voxelize_fine(heart, &roles, fine_dims, fine_affine);
+    step(&mut report, "voxelize_fine", &mut t);
+    let mut flabel = upsample(&label, k, fine_affine);
+    let removed_tissue: usize = flabel
+        .data
+        .par_iter_mut()
+        .zip(fine_tissue.all.data.par_iter())
+        .map(|(v, &h)| {
+            let r = (*v != 0 && h != 0) as usize;
+            if h != 0 {
+                *v = 0;
+            }
+            r
+        })
+        .sum();
+    report.tissue_voxels_removed = removed_tissue;
+    let fill = contact_fill(
+        &flabel,
+        &upsample(&contact, k, fine_affine),
+        &fine_tissue.all,
+        params.contact_fill_voxels * k as f64,
+    );
+    report.contact_fill_voxels = fill.len();
+    for (n, g) in fill {
+        flabel.data[n] = g;
+    }
+    let mut y = flabel.map(|v| (v != 0) as u8);
+    step(&mut report, "subtract", &mut t);
+    let dist = edt(&fine_tissue.valve, fine_affine.spacing());
+    step(&mut report, "distance", &mut t);
+    let mut outside = 0usize;
+    for (v, &d) in y.data.iter_mut().zip(&dist) {
+        if *v != 0 && d > offset_mm {
+            *v = 0;
+            outside += 1;
+        }
+    }
+    report.outside_offset_voxels = outside;
+    let fine_voxel_mm3 = fine_affine.determinant().abs();
+    let fc = label_components(&y);
+    let mut min_dist = vec![f64::INFINITY; fc.count()];
+    for (n, &l) in fc.labels.iter().enumerate() {
+        if l != 0 {
+            let m = &mut min_dist[l as usize - 1];
+            *m = m.min(dist[n]);
+        }
+    }
+    let mut drop = vec![false; fc.count()];
+    for c in 0..fc.count() {
+        let size = fc.sizes[c] as usize;
+        if (size as f64) * fine_voxel_mm3 < params.min_island_mm3 {
+            drop[c] = true;
+            report.small_islands_removed.0 += 1;
+            report.small_islands_removed.1 += size;
+        } else if min_dist[c] > params.max_heart_distance_mm {
+            drop[c] = true;
+            report.far_components_removed.0 += 1;
+            report.far_components_removed.1 += size;
+        }
+    }
+    for (v, &l) in y.data.iter_mut().zip(&fc.labels) {
+        if l != 0 && drop[l as usize - 1] {
+            *v = 0;
+        }
+    }
+    report.output_voxels = y.data.iter().filter(|&&v| v != 0).count();
+    report.output_components = drop.iter().filter(|d| !**d).count();
+    step(&mut report, "filter", &mut t);
+    report.seconds = t0.elapsed().as_secs_f64();
+    tracing::info!(
+        input = report.input_voxels,
+        output = report.output_voxels,
+        components = report.output_components,
+        seconds = report.seconds,
+        "post-processed the segmentation"
+    );
+    Ok(PostprocessOutput { y_ca2: y, report })
+}
+
+fn step(report: &mut PostprocessReport, name: &str, t: &mut Instant) {
+    report.steps.push((name.to_string(), t.elapsed().as_secs_f64()));
+    *t = Instant::now();
+}
+
+fn check_params(p: &PostprocessParams) -> Result<(), PostprocessError> {
+    let bad = |m: String| Err(PostprocessError::BadParams(m));
+    if p.upsample == 0 || p.upsample > 8 {
+        return bad(format!("upsample = {} (use 1–8; the paper uses 3)", p.upsample));
+    }
+    if !(1..=7).contains(&p.kernel_half_extent) {
+        return bad(format!("kernel_half_extent = {} (use 1–7; 3 gives 7×7×7)", p.kernel_half_extent));
+    }
+    if p.kernel_directions == 0 || p.kernel_directions > 4096 {
+        return bad(format!("kernel_directions = {} (use 1–4096)", p.kernel_directions));
+    }
+    let pos = [
+        ("offset_voxels", p.offset_voxels),
+        ("kernel_semi_major", p.kernel_semi_major),
+        ("kernel_semi_minor", p.kernel_semi_minor),
+    ];
+    for (name, v) in pos {
+        if !(v.is_finite() && v > 0.0) {
+            return bad(format!("{name} = {v} (must be a positive number)"));
+        }
+    }
+    let nonneg = [
+        ("margin_voxels", p.margin_voxels),
+        ("sphere_radius", p.sphere_radius),
+        ("wall_group_margin_mm", p.wall_group_margin_mm),
+        ("contact_fill_voxels", p.contact_fill_voxels),
+        ("min_island_mm3", p.min_island_mm3),
+        ("max_heart_distance_mm", p.max_heart_distance_mm),
+    ];
+    for (name, v) in nonneg {
+        if !(v.is_finite() && v >= 0.0) {
+            return bad(format!("{name} = {v} (must be a non-negative number)"));
+        }
+    }
+    if p.sphere_radius > 5.0 {
+        return bad(format!("sphere_radius = {} (use at most 5)", p.sphere_radius));
+    }
+    Ok(())
+}
+
+/// Surfaces, search structures and cell selections of the heart parts.
+struct HeartGeometry {
+    /// Boundary surfaces: wall, leaflets 1–3, LV.
+    surfaces: [TriSurface; 5],
+    /// BVHs of the same.
+    bvh: Vec<TriangleBvh>,
+    /// Bounding box of the wall + leaflet nodes.
+    valve_box: ([f64; 3], [f64; 3]),
+}
+
+/// Part slot of a role: 0 wall, 1–3 leaflets, 4 LV.
+fn slot(r: Role) -> Option<usize> {
+    match r {
+        Role::Wall => Some(0),
+        Role::Leaflet(i) if i < 3 => Some(1 + i as usize),
+        Role::Lv => Some(4),
+        _ => None,
+    }
+}
+
+/// Coarse masks of each part.
+struct PartMasks {
+    parts: Vec<Volume<u8>>,
+}
+
+impl PartMasks {
+    /// The heart of group `g`: wall ∪ LV, plus leaflet `g` for `g ≥ 1`.
+    fn group_heart(&self, g: usize) -> Volume<u8> {
+        let mut h = self.parts[0].clone();
+        let mut add = |m: &Volume<u8>| {
+            for (a, &b) in h.data.iter_mut().zip(&m.data) {
+                *a |= b;
+            }
+        };
+        add(&self.parts[4]);
+        if g >= 1 {
+            add(&self.parts[g]);
+        }
+        h
+    }
+}
+
+/// Fine masks: all tissue (subtracted) and valve tissue (distances).
+struct FineTissue {
+    all: Volume<u8>,
+    valve: Volume<u8>,
+}
+
+impl HeartGeometry {
+    fn new(heart: &VolumeMesh, roles: &[Role]) -> HeartGeometry {
+        let surfaces: [TriSurface; 5] =
+            std::array::from_fn(|s| boundary_surface(heart, |c| roles.get(c).and_then(|&r| slot(r)) == Some(s)));
+        let bvh = surfaces.par_iter().map(TriangleBvh::new).collect();
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for c in 0..heart.num_cells() {
+            if !matches!(roles.get(c).and_then(|&r| slot(r)), Some(0..=3)) {
+                continue;
+            }
+            for &n in heart.cell(c) {
+                if let Some(p) = heart.nodes.get(n as usize) {
+                    for a in 0..3 {
+                        lo[a] = lo[a].min(p[a]);
+                        hi[a] = hi[a].max(p[a]);
+                    }
+                }
+            }
+        }
+        HeartGeometry { surfaces, bvh, valve_box: (lo, hi) }
+    }
+
+    fn voxelize(&self, heart: &VolumeMesh, roles: &[Role], dims: [usize; 3], affine: Affine) -> PartMasks {
+        let parts = (0..5)
+            .into_par_iter()
+            .map(|s| voxelize_cells(heart, |c| roles.get(c).and_then(|&r| slot(r)) == Some(s), dims, affine))
+            .collect();
+        PartMasks { parts }
+    }
+
+    fn voxelize_fine(&self, heart: &VolumeMesh, roles: &[Role], dims: [usize; 3], affine: Affine) -> FineTissue {
+        let (valve, lv) = rayon::join(
+            || voxelize_cells(heart, |c| matches!(roles.get(c).and_then(|&r| slot(r)), Some(0..=3)), dims, affine),
+            || voxelize_cells(heart, |c| roles.get(c).and_then(|&r| slot(r)) == Some(4), dims, affine),
+        );
+        let mut all = valve.clone();
+        all.data.par_iter_mut().zip(lv.data.par_iter()).for_each(|(a, &b)| *a |= b);
+        FineTissue { all, valve }
+    }
+}
+
+/// GroupSegByLeaflets: the group (0 wall, 1–3 leaflets) of each component.
+fn group_components(
+    yc: &Volume<u8>,
+    comps: &crate::morphology::Components,
+    tissue: &HeartGeometry,
+    params: &PostprocessParams,
+) -> Vec<usize> {
+    let mut members: Vec<Vec<[f64; 3]>> = vec![Vec::new(); comps.count()];
+    for (n, &l) in comps.labels.iter().enumerate() {
+        if l != 0 {
+            let v = yc.ijk(n).map(|x| x as f64);
+            members[l as usize - 1].push(yc.voxel_to_world(v));
+        }
+    }
+    members
+        .par_iter()
+        .map(|pts| {
+            let mean_to = |b: &TriangleBvh| -> f64 {
+                if b.num_triangles() == 0 {
+                    return f64::INFINITY;
+                }
+                pts.iter().map(|&p| b.distance(p)).sum::<f64>() / pts.len() as f64
+            };
+            let one_sided: [f64; 3] = std::array::from_fn(|i| mean_to(&tissue.bvh[1 + i]));
+            let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(pts).expect("finite voxel centres");
+            let chamfer: [f64; 3] = std::array::from_fn(|i| {
+                let verts = used_vertices(&tissue.surfaces[1 + i]);
+                if verts.is_empty() {
+                    return f64::INFINITY;
+                }
+                let back = verts
+                    .iter()
+                    .map(|q| tree.query(q).nearest_one::<SquaredEuclidean<f64>>().execute().distance.sqrt())
+                    .sum::<f64>()
+                    / verts.len() as f64;
+                0.5 * (one_sided[i] + back)
+            });
+            let nearest_leaflet = one_sided.iter().copied().fold(f64::INFINITY, f64::min);
+            let wall = mean_to(&tissue.bvh[0]);
+            if nearest_leaflet - wall > params.wall_group_margin_mm {
+                return WALL_GROUP;
+            }
+            let mut best = 0;
+            for i in 1..3 {
+                if chamfer[i] < chamfer[best] {
+                    best = i;
+                }
+            }
+            1 + best
+        })
+        .collect()
+}
+
+/// Vertices referenced by a surface's triangles (the part's surface nodes).
+fn used_vertices(s: &TriSurface) -> Vec<[f64; 3]> {
+    let mut used = vec![false; s.vertices.len()];
+    for t in &s.triangles {
+        for &v in t {
+            if let Some(u) = used.get_mut(v as usize) {
+                *u = true;
+            }
+        }
+    }
+    s.vertices.iter().zip(&used).filter(|(_, &u)| u).map(|(p, _)| *p).collect()
+}
+
+/// Kernel direction per coarse voxel from the normal of the nearest heart node of a
+/// group's heart (computed lazily, only where a kernel is stamped or tested).
+struct NormalField<'a> {
+    tree: Option<ImmutableKdTree<f64, 3>>,
+    dirs_of_point: Vec<u16>,
+    grid: &'a Volume<u8>,
+}
+
+impl<'a> NormalField<'a> {
+    fn new(tissue: &HeartGeometry, g: usize, kernels: &AdaptiveKernels, grid: &'a Volume<u8>) -> NormalField<'a> {
+        let mut slots = vec![0usize, 4];
+        if g >= 1 {
+            slots.push(g);
+        }
+        let mut pts = Vec::new();
+        let mut dirs = Vec::new();
+        for s in slots {
+            let surf = &tissue.surfaces[s];
+            let normals = vertex_normals(surf);
+            let mut used = vec![false; surf.vertices.len()];
+            for t in &surf.triangles {
+                for &v in t {
+                    if let Some(u) = used.get_mut(v as usize) {
+                        *u = true;
+                    }
+                }
+            }
+            for (v, p) in surf.vertices.iter().enumerate() {
+                if used[v] {
+                    pts.push(*p);
+                    dirs.push(kernels.quantise(normals[v]));
+                }
+            }
+        }
+        let tree = (!pts.is_empty()).then(|| ImmutableKdTree::new_from_slice(&pts).expect("finite heart nodes"));
+        NormalField { tree, dirs_of_point: dirs, grid }
+    }
+
+    /// Fills `dir[n]` for the given voxels where still unset (`u16::MAX`).
+    fn ensure(&self, dir: &mut [u16], voxels: &[usize]) {
+        let Some(tree) = &self.tree else {
+            for &n in voxels {
+                if dir[n] == u16::MAX {
+                    dir[n] = 0;
+                }
+            }
+            return;
+        };
+        let todo: Vec<usize> = voxels.iter().copied().filter(|&n| dir[n] == u16::MAX).collect();
+        let found: Vec<u16> = todo
+            .par_iter()
+            .map(|&n| {
+                let p = self.grid.voxel_to_world(self.grid.ijk(n).map(|x| x as f64));
+                let r = tree.query(&p).nearest_one::<SquaredEuclidean<f64>>().execute();
+                self.dirs_of_point[r.item as usize]
+            })
+            .collect();
+        for (n, d) in todo.into_iter().zip(found) {
+            dir[n] = d;
+        }
+    }
+}
+
+struct GroupClosing {
+    calc: Volume<u8>,
+    contact: Volume<u8>,
+    iterations: usize,
+    stop: &'static str,
+}
+
+/// FilterHeartSeg + AdaptiveClose until satisfied, for one group.
+fn close_group(
+    input: &Volume<u8>,
+    heart_g: &Volume<u8>,
+    field: &NormalField,
+    kernels: &AdaptiveKernels,
+    ball: &StructuringElement,
+    params: &PostprocessParams,
+    s_mean: f64,
+) -> GroupClosing {
+    let mut dir = vec![u16::MAX; input.len()];
+    let cube = StructuringElement::cube(1);
+    let mut y = input.clone();
+    let mut contact = Volume::filled(input.dims, *input.affine(), 0u8);
+    let heart_dist = edt(heart_g, input.spacing());
+    let reach = params.kernel_semi_major.min(params.kernel_half_extent as f64) * s_mean;
+    let touch = input.spacing().iter().map(|s| s * s).sum::<f64>().sqrt() + 1e-9;
+    let mut stop = "max_iterations";
+    let mut iterations = 0;
+    for _ in 0..params.max_iterations {
+        iterations += 1;
+        // FilterHeartSeg
+        field.ensure(&mut dir, &foreground_indices(&y));
+        let reached = dilate_adaptive(&y, kernels, &dir, None);
+        let mut h_f = Volume::filled(y.dims, *y.affine(), 0u8);
+        for n in 0..h_f.len() {
+            h_f.data[n] = (reached.data[n] != 0 && heart_g.data[n] != 0) as u8;
+        }
+        // grown by one voxel within the heart: a bridge must be 3 voxels wide to survive
+        // the erosion, and a kernel tip reaches a single heart voxel
+        let grown = dilate(&h_f, &cube, None);
+        let mut u = y.clone();
+        for n in 0..u.len() {
+            if grown.data[n] != 0 && heart_g.data[n] != 0 {
+                u.data[n] = 1;
+            }
+        }
+        // AdaptiveClose
+        field.ensure(&mut dir, &foreground_indices(&u));
+        let d = dilate_adaptive(&u, kernels, &dir, None);
+        field.ensure(&mut dir, &foreground_indices(&d));
+        let c1 = erode_adaptive(&d, kernels, &dir, None);
+        let c2 = close(&c1, ball, None);
+        let mut next = input.clone();
+        for n in 0..next.len() {
+            if c2.data[n] != 0 {
+                if heart_g.data[n] == 0 {
+                    next.data[n] = 1;
+                } else if input.data[n] == 0 {
+                    contact.data[n] = 1;
+                }
+            }
+        }
+        let changed = next != y;
+        y = next;
+        if !changed {
+            stop = "converged";
+            break;
+        }
+        if all_reachable_attached(&y, &heart_dist, reach, touch) {
+            stop = "attached";
+            break;
+        }
+    }
+    GroupClosing { calc: y, contact, iterations, stop }
+}
+
+/// True when every component of `y` within `reach` of the heart touches it.
+fn all_reachable_attached(y: &Volume<u8>, heart_dist: &[f64], reach: f64, touch: f64) -> bool {
+    let c = label_components(y);
+    let mut min_d = vec![f64::INFINITY; c.count()];
+    for (n, &l) in c.labels.iter().enumerate() {
+        if l != 0 {
+            let m = &mut min_d[l as usize - 1];
+            *m = m.min(heart_dist[n]);
+        }
+    }
+    min_d.iter().all(|&d| d > reach || d <= touch)
+}
+
+/// Nearest-neighbour upsampling by `k`: fine voxel `f` takes coarse voxel `f / k`.
+fn upsample(coarse: &Volume<u8>, k: usize, fine_affine: Affine) -> Volume<u8> {
+    let dims = coarse.dims.map(|d| d * k);
+    Volume::from_fn(dims, fine_affine, |i, j, l| coarse.get(i / k, j / k, l / k))
+}
+
+/// True when a voxel within Chebyshev distance `r` of voxel `n` (itself included) is
+/// owned by a group other than `g` (bit masks in `owners`).
+fn other_group_near(owners: &Volume<u8>, n: usize, g: usize, r: i64) -> bool {
+    let p = owners.ijk(n).map(|x| x as i64);
+    let others = !(1u8 << g);
+    for dk in -r..=r {
+        for dj in -r..=r {
+            for di in -r..=r {
+                if let Some(o) = owners.get_checked(p[0] + di, p[1] + dj, p[2] + dk) {
+                    if o & others != 0 {
+                        return true;
+                    }
+                }
+            }
+        }
+    }
+    false
+}
+
+/// The contact fill on the fine grid: fine voxels of the contact candidates (bit g of
+/// `candidates`: a coarse heart voxel group g's closing covered) that are not tissue,
+/// not yet calcification, and within `radius` (fine index units) of group g's fine
+/// calcification (`label` = g + 1). Returns `(voxel, g + 1)`, ascending; a fill voxel
+/// 26-adjacent to another group's voxel or fill is left out, so groups stay apart.
+fn contact_fill(label: &Volume<u8>, candidates: &Volume<u8>, tissue: &Volume<u8>, radius: f64) -> Vec<(usize, u8)> {
+    let ball = StructuringElement::ball(radius);
+    let found: Vec<(usize, u8)> = foreground_indices(candidates)
+        .into_par_iter()
+        .filter_map(|n| {
+            if tissue.data[n] != 0 || label.data[n] != 0 {
+                return None;
+            }
+            let p = label.ijk(n).map(|x| x as i64);
+            let bits = candidates.data[n];
+            (0..4u8).filter(|g| bits & (1 << g) != 0).find_map(|g| {
+                let near = ball.offsets().iter().any(|o| {
+                    label.get_checked(p[0] + o[0] as i64, p[1] + o[1] as i64, p[2] + o[2] as i64) == Some(g + 1)
+                });
+                near.then_some((n, g + 1))
+            })
+        })
+        .collect();
+    // owners on the fine grid: calcification and fill, as group bits
+    let mut owners = label.map(|v| if v == 0 { 0u8 } else { 1u8 << (v - 1) });
+    for &(n, g) in &found {
+        owners.data[n] |= 1 << (g - 1);
+    }
+    found.into_par_iter().filter(|&(n, g)| !other_group_near(&owners, n, g as usize - 1, 1)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_params_are_valid_and_bad_ones_are_named() {
+        assert!(check_params(&PostprocessParams::default()).is_ok());
+        let p = PostprocessParams { min_island_mm3: f64::NAN, ..Default::default() };
+        let e = check_params(&p).unwrap_err().to_string();
+        assert!(e.contains("min_island_mm3"), "{e}");
+        let p = PostprocessParams { upsample: 0, ..Default::default() };
+        assert!(check_params(&p).is_err());
+    }
+
+    #[test]
+    fn upsampling_by_three_nests_fine_voxels_in_their_coarse_voxel() {
+        let c =
+            Volume::from_fn([4, 3, 2], Affine::scaling([1.5, 1.5, 1.5]), |i, j, k| (i == 1 && j == 2 && k == 0) as u8);
+        let f = upsample(&c, 3, c.affine().refined(3));
+        assert_eq!(f.data.iter().filter(|&&v| v != 0).count(), 27);
+        // fine voxel 3c+1 has the coarse centre
+        let w = f.voxel_to_world([4.0, 7.0, 1.0]);
+        assert_eq!(c.sample_nearest(w), Some(1));
+        assert_eq!(f.get(4, 7, 1), 1);
+        assert_eq!(f.get(6, 7, 1), 0);
+    }
+
+    #[test]
+    fn reachable_components_must_touch() {
+        let y = Volume::from_fn([10, 3, 3], Affine::IDENTITY, |i, _, _| (i == 2 || i == 8) as u8);
+        // distance field: heart at i = 0
+        let d: Vec<f64> = (0..y.len()).map(|n| y.ijk(n)[0] as f64).collect();
+        // component at i = 2 is 2 away (> touch 1.8), within reach 3: not attached
+        assert!(!all_reachable_attached(&y, &d, 3.0, 1.8));
+        // with reach 1.5 neither is reachable: satisfied
+        assert!(all_reachable_attached(&y, &d, 1.5, 1.8));
+    }
+}
