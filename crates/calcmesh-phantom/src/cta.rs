@@ -1,0 +1,924 @@
+//! The synthetic cardiac CTA, in Hounsfield units.
+//!
+//! The chest is a list of analytic solids tested in priority order (first hit wins):
+//! aortic root lumen and wall (the same parametric surfaces the mesh nodes lie on), LV
+//! cavity and myocardium, left and right atria, right ventricle, pulmonary trunk,
+//! descending aorta, coronary arteries, epicardial fat, lungs, chest wall, air. Around
+//! the valve the fine (3×) labels of the mesh and the nodules take precedence, so the
+//! leaflets and the calcification in the image are exactly the mesh's and the truth's.
+//!
+//! Partial volume: a voxel whose centre is closer to an interface than its half
+//! diagonal is the mean of 3×3×3 sub-samples (the fine grid's samples inside the ROI).
+//! Then: Gaussian blur σ (0.5–0.8 mm), a wider blur of the calcium excess (blooming),
+//! optional motion blur and streaks, correlated Gaussian noise, rounding to integer HU.
+
+use crate::nodules::Nodule;
+use crate::raster::{label, FineRoi};
+use crate::shape::{Frame, RootShape};
+use calcmesh_mesh::{Affine, Volume};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Densities of one case, HU.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Densities {
+    /// Contrast blood in the aorta and LV at the annulus.
+    pub blood: f64,
+    /// Relative change of the blood density per 100 mm along the root axis.
+    pub blood_gradient: f64,
+    /// LV blood relative to the aortic.
+    pub lv_blood_factor: f64,
+    /// Left atrial blood relative to the aortic.
+    pub la_blood_factor: f64,
+    /// Right-heart blood relative to the aortic (less opacified).
+    pub right_blood_factor: f64,
+    /// Aortic wall.
+    pub wall: f64,
+    /// Leaflets.
+    pub leaflet: f64,
+    /// Myocardium.
+    pub myocardium: f64,
+    /// Fat.
+    pub fat: f64,
+    /// Soft tissue (mediastinum, chest wall, vessel walls).
+    pub soft: f64,
+    /// Lung.
+    pub lung: f64,
+}
+
+/// Image formation settings of one case.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Imaging {
+    /// Gaussian blur σ, mm.
+    pub blur_sigma: f64,
+    /// Extra blur of the calcium (blooming), σ in mm.
+    pub bloom_sigma: f64,
+    /// Noise σ, HU.
+    pub noise_sigma: f64,
+    /// Correlation length of the noise (σ of its in-plane kernel), voxels.
+    pub noise_correlation: f64,
+    /// Streaks from dense calcium.
+    pub streaks: bool,
+    /// Motion blur of the heart.
+    pub motion: bool,
+    /// Motion blur displacement (world, mm), when `motion`.
+    pub motion_vector: [f64; 3],
+}
+
+/// An ellipsoid `((p − c)ᵀ A)ᵢ / sᵢ`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct Ellipsoid {
+    centre: [f64; 3],
+    /// Unit axes (rows).
+    axes: [[f64; 3]; 3],
+    semi: [f64; 3],
+}
+
+/// `Some(lower bound of the distance)` when `p` is farther than `cutoff` outside the
+/// sphere `(c, r)`.
+#[inline]
+fn far(p: [f64; 3], b: &([f64; 3], f64), cutoff: f64) -> Option<f64> {
+    let d = [p[0] - b.0[0], p[1] - b.0[1], p[2] - b.0[2]];
+    let l2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+    let lim = b.1 + cutoff;
+    if l2 > lim * lim {
+        Some(l2.sqrt() - b.1)
+    } else {
+        None
+    }
+}
+
+impl Ellipsoid {
+    /// Centre and radius of a sphere holding the ellipsoid grown by `grow`.
+    fn bounds(&self, grow: f64) -> ([f64; 3], f64) {
+        (self.centre, self.semi.iter().fold(0.0f64, |a, &b| a.max(b)) + grow)
+    }
+
+    fn aligned(centre: [f64; 3], semi: [f64; 3]) -> Ellipsoid {
+        Ellipsoid { centre, axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], semi }
+    }
+    /// Approximate signed distance (negative inside) of the ellipsoid grown by `grow` mm.
+    #[inline]
+    fn sdf(&self, p: [f64; 3], grow: f64) -> f64 {
+        // first-order distance (|q| − 1) / |∇|q||, q the point in unit-sphere coordinates;
+        // never more than the distance along the smallest semi-axis's scaling
+        let d = [p[0] - self.centre[0], p[1] - self.centre[1], p[2] - self.centre[2]];
+        let mut q2 = 0.0;
+        let mut g2 = 0.0;
+        let mut m = f64::INFINITY;
+        for a in 0..3 {
+            let s = self.semi[a] + grow;
+            let x = (self.axes[a][0] * d[0] + self.axes[a][1] * d[1] + self.axes[a][2] * d[2]) / s;
+            q2 += x * x;
+            g2 += (x / s) * (x / s);
+            m = m.min(s);
+        }
+        let q = q2.sqrt();
+        if q < 1e-9 {
+            return -m;
+        }
+        let g = g2.sqrt() / q;
+        let first = (q - 1.0) / g;
+        // the true distance lies between the scalings by the smallest and largest semi-axis
+        let big = self.semi.iter().fold(0.0f64, |a, &b| a.max(b + grow));
+        let (a, b) = ((q - 1.0) * m, (q - 1.0) * big);
+        first.clamp(a.min(b), a.max(b))
+    }
+}
+
+/// A capsule chain (tube through points).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct Tube {
+    points: Vec<[f64; 3]>,
+    radius: f64,
+}
+
+impl Tube {
+    /// Centre and radius of a sphere holding the tube grown by `grow`.
+    fn bounds(&self, grow: f64) -> ([f64; 3], f64) {
+        let n = self.points.len() as f64;
+        let mut c = [0.0; 3];
+        for p in &self.points {
+            for a in 0..3 {
+                c[a] += p[a] / n;
+            }
+        }
+        let r = self
+            .points
+            .iter()
+            .map(|p| dot([p[0] - c[0], p[1] - c[1], p[2] - c[2]], [p[0] - c[0], p[1] - c[1], p[2] - c[2]]).sqrt())
+            .fold(0.0, f64::max);
+        (c, r + self.radius + grow)
+    }
+
+    #[inline]
+    fn sdf(&self, p: [f64; 3], grow: f64) -> f64 {
+        let mut best = f64::INFINITY;
+        for w in self.points.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+            let ap = [p[0] - a[0], p[1] - a[1], p[2] - a[2]];
+            let l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
+            let t = if l2 > 0.0 { ((ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / l2).clamp(0.0, 1.0) } else { 0.0 };
+            let d = [ap[0] - t * ab[0], ap[1] - t * ab[1], ap[2] - t * ab[2]];
+            best = best.min(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+        }
+        best.sqrt() - self.radius - grow
+    }
+}
+
+/// The analytic chest of one case (world frame, mm).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Anatomy {
+    /// Densities.
+    pub hu: Densities,
+    frame: Frame,
+    shape: RootShape,
+    lv_base: [f64; 3],
+    lv_axis: [f64; 3],
+    lv_cavity: Ellipsoid,
+    lv_myo_grow: f64,
+    la: Ellipsoid,
+    ra: Ellipsoid,
+    rv: Ellipsoid,
+    pa: Tube,
+    desc_aorta: Tube,
+    coronaries: Vec<Tube>,
+    envelope: Ellipsoid,
+    lungs: [Ellipsoid; 2],
+    body_centre: [f64; 2],
+    body_semi: [f64; 2],
+    /// Leaflet (0-based) whose sinus gives the left and the right coronary artery.
+    pub coronary_sinus: [usize; 2],
+    /// Radius beyond which no point belongs to the root or the LV ring, mm.
+    root_bound: f64,
+    /// Bounding spheres: LV myocardium, LA, RA, RV (with walls), PA, descending aorta,
+    /// coronaries.
+    spheres: Vec<([f64; 3], f64)>,
+}
+
+fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+fn normalize(a: [f64; 3]) -> [f64; 3] {
+    let l = dot(a, a).sqrt();
+    scale(a, 1.0 / l)
+}
+
+/// What a point of the chest is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Tissue {
+    AortaBlood,
+    Wall,
+    LvBlood,
+    Myocardium,
+    LaBlood,
+    RightBlood,
+    Soft,
+    Fat,
+    Lung,
+    Air,
+}
+
+impl Anatomy {
+    /// Draws the chest around a placed root.
+    pub fn draw(rng: &mut impl Rng, shape: &RootShape, frame: &Frame) -> Anatomy {
+        let hu = Densities {
+            blood: rng.gen_range(300.0..500.0),
+            blood_gradient: rng.gen_range(-0.12..0.12),
+            lv_blood_factor: rng.gen_range(0.95..1.05),
+            la_blood_factor: rng.gen_range(0.88..1.0),
+            right_blood_factor: rng.gen_range(0.45..0.8),
+            wall: rng.gen_range(60.0..120.0),
+            leaflet: rng.gen_range(40.0..100.0),
+            myocardium: rng.gen_range(60.0..115.0),
+            fat: rng.gen_range(-110.0..-75.0),
+            soft: rng.gen_range(20.0..60.0),
+            lung: rng.gen_range(-880.0..-820.0),
+        };
+        let a = frame.origin;
+        let j = |rng: &mut dyn rand::RngCore, s: f64| rng.gen_range(-s..s);
+        let lv_base = frame.to_world([0.0, 0.0, shape.z_lv_bot()]);
+        let lv_axis = normalize([-0.55 + j(rng, 0.1), 0.45 + j(rng, 0.1), -0.7 + j(rng, 0.1)]);
+        let lc = rng.gen_range(36.0..46.0);
+        let rc = rng.gen_range(19.0..25.0);
+        let lv_centre = add(lv_base, scale(lv_axis, 0.8 * lc));
+        let u = normalize(cross(lv_axis, [0.0, 0.0, 1.0]));
+        let v = cross(lv_axis, u);
+        let lv_cavity =
+            Ellipsoid { centre: lv_centre, axes: [lv_axis, u, v], semi: [lc, rc, rc * rng.gen_range(0.9..1.0)] };
+        let off = |x: f64, y: f64, z: f64| add(a, [x, y, z]);
+        let la = Ellipsoid::aligned(off(-6.0 + j(rng, 3.0), -40.0 + j(rng, 3.0), -4.0), [27.0, 19.0, 21.0]);
+        let ra = Ellipsoid::aligned(off(40.0 + j(rng, 3.0), -8.0, -18.0 + j(rng, 3.0)), [19.0, 21.0, 25.0]);
+        let rv =
+            Ellipsoid::aligned(off(10.0 + j(rng, 4.0), 36.0 + j(rng, 3.0), -40.0 + j(rng, 4.0)), [34.0, 17.0, 26.0]);
+        let pa = Tube {
+            points: vec![off(2.0, 40.0, -22.0), off(-6.0, 38.0, 2.0), off(-16.0, 26.0, 30.0), off(-22.0, 8.0, 55.0)],
+            radius: rng.gen_range(10.0..13.0),
+        };
+        let desc_aorta = Tube {
+            points: vec![off(-24.0, -60.0, -200.0), off(-24.0, -60.0, 200.0)],
+            radius: shape.r_ann * rng.gen_range(0.85..1.0),
+        };
+        // coronaries from the sinuses facing left (LCA) and anterior-right (RCA)
+        let sinus_dir = |k: usize| {
+            let t = shape.commissure(k) + 0.5 * shape.span(k);
+            frame.dir_to_world([t.cos(), t.sin(), 0.0])
+        };
+        let left = (0..3).min_by(|&x, &y| sinus_dir(x)[0].partial_cmp(&sinus_dir(y)[0]).unwrap()).unwrap();
+        let right = (0..3)
+            .filter(|&k| k != left)
+            .max_by(|&x, &y| {
+                let s = |k: usize| sinus_dir(k)[1] + 0.5 * sinus_dir(k)[0];
+                s(x).partial_cmp(&s(y)).unwrap()
+            })
+            .unwrap();
+        let ostium = |k: usize| {
+            let t = shape.commissure(k) + 0.5 * shape.span(k);
+            let z = 0.5 * shape.z_stj;
+            let r = shape.r_inner(t, z) - 0.5;
+            frame.to_world([r * t.cos(), r * t.sin(), z])
+        };
+        let lo = ostium(left);
+        let ld = sinus_dir(left);
+        let l1 = add(lo, scale(ld, shape.wall_thickness + 10.0));
+        let lad = Tube {
+            points: vec![
+                lo,
+                l1,
+                add(l1, [-8.0, 18.0, -14.0]),
+                add(l1, [-18.0, 32.0, -40.0]),
+                add(l1, [-30.0, 40.0, -75.0]),
+            ],
+            radius: 1.8,
+        };
+        let lcx = Tube {
+            points: vec![
+                l1,
+                add(l1, [-14.0, -8.0, -8.0]),
+                add(l1, [-28.0, -14.0, -22.0]),
+                add(l1, [-40.0, -12.0, -45.0]),
+            ],
+            radius: 1.5,
+        };
+        let ro = ostium(right);
+        let rd = sinus_dir(right);
+        let r1 = add(ro, scale(rd, shape.wall_thickness + 10.0));
+        let rca = Tube {
+            points: vec![
+                ro,
+                r1,
+                add(r1, [12.0, 6.0, -14.0]),
+                add(r1, [20.0, 2.0, -38.0]),
+                add(r1, [16.0, -8.0, -65.0]),
+            ],
+            radius: 1.7,
+        };
+        let envelope = Ellipsoid::aligned(off(-4.0, 10.0, -28.0), [72.0, 64.0, 62.0]);
+        let lungs = [
+            Ellipsoid::aligned(off(-78.0, -12.0, 5.0), [46.0, 75.0, 110.0]),
+            Ellipsoid::aligned(off(80.0, -12.0, 12.0), [46.0, 75.0, 110.0]),
+        ];
+        let mut anatomy = Anatomy {
+            hu,
+            frame: *frame,
+            shape: shape.clone(),
+            lv_base,
+            lv_axis,
+            lv_cavity,
+            lv_myo_grow: rng.gen_range(9.0..12.0),
+            la,
+            ra,
+            rv,
+            pa,
+            desc_aorta,
+            coronaries: vec![lad, lcx, rca],
+            envelope,
+            lungs,
+            body_centre: [a[0], a[1] - 22.0],
+            body_semi: [155.0, 118.0],
+            coronary_sinus: [left, right],
+            spheres: Vec::new(),
+            root_bound: {
+                let r_max = (shape.r_ann * (1.0 + shape.ellipticity) + shape.sinus_bulge * 1.2)
+                    .max(shape.r_stj)
+                    .max(shape.r_asc)
+                    .max(shape.r_ann * (1.0 + shape.ellipticity) + shape.lv_flare);
+                r_max + shape.wall_thickness.max(shape.lv_thickness) + 2.0
+            },
+        };
+        anatomy.prepare();
+        anatomy
+    }
+
+    /// Fills the bounding spheres (after drawing or deserialising).
+    fn prepare(&mut self) {
+        let mut s = vec![
+            self.lv_cavity.bounds(self.lv_myo_grow),
+            self.la.bounds(2.0),
+            self.ra.bounds(2.0),
+            self.rv.bounds(3.5),
+        ];
+        s.push(self.pa.bounds(1.5));
+        s.push(self.desc_aorta.bounds(1.5));
+        for t in &self.coronaries {
+            s.push(t.bounds(0.0));
+        }
+        self.spheres = s;
+    }
+
+    fn density(&self, t: Tissue, p: [f64; 3]) -> f64 {
+        let h = &self.hu;
+        let along = dot(
+            [p[0] - self.frame.origin[0], p[1] - self.frame.origin[1], p[2] - self.frame.origin[2]],
+            self.frame.axes[2],
+        );
+        let blood = h.blood * (1.0 + h.blood_gradient * along / 100.0);
+        match t {
+            Tissue::AortaBlood => blood,
+            Tissue::LvBlood => blood * h.lv_blood_factor,
+            Tissue::LaBlood => blood * h.la_blood_factor,
+            Tissue::RightBlood => h.blood * h.right_blood_factor,
+            Tissue::Wall => h.wall,
+            Tissue::Myocardium => h.myocardium,
+            Tissue::Soft => h.soft,
+            Tissue::Fat => h.fat,
+            Tissue::Lung => h.lung,
+            Tissue::Air => -1000.0,
+        }
+    }
+
+    /// The root lumen and wall in the local frame: `Some((tissue, distance to the nearest
+    /// interface))` when `q` is in the lumen or the wall, `None` outside (with the distance
+    /// to the wall's outer surface).
+    fn root(&self, q: [f64; 3]) -> (Option<Tissue>, f64) {
+        let s = &self.shape;
+        let z = q[2];
+        let lumen_bottom = s.z_lv_bot() - 18.0;
+        if z < lumen_bottom - 30.0 {
+            return (None, f64::INFINITY);
+        }
+        let r = (q[0] * q[0] + q[1] * q[1]).sqrt();
+        if r > self.root_bound {
+            return (None, r - self.root_bound);
+        }
+        let t = q[1].atan2(q[0]);
+        if z < s.z_bot {
+            // LV ring (radial thickness) and the LVOT tube below it
+            let zz = z.max(s.z_lv_bot());
+            let ri = s.lv_r_inner(t, zz);
+            let dz_end = lumen_bottom - z;
+            if z < s.z_lv_bot() {
+                // tube into the LV cavity, no wall
+                let d = (r - ri).max(dz_end);
+                return if d < 0.0 { (Some(Tissue::AortaBlood), -d) } else { (None, d) };
+            }
+            let w = s.lv_wall(z);
+            if r < ri {
+                return (Some(Tissue::AortaBlood), (ri - r).min(z - s.z_lv_bot() + 0.1).max(0.0));
+            }
+            let d_out = r - ri - w;
+            return if d_out <= 0.0 {
+                (Some(Tissue::Myocardium), (r - ri).min(-d_out))
+            } else {
+                (None, d_out.min((s.z_lv_bot() - z).abs()))
+            };
+        }
+        let ri = s.r_inner(t, z);
+        let w = s.wall_thickness;
+        if r < ri - 2.0 {
+            return (Some(Tissue::AortaBlood), 0.6 * (ri - r));
+        }
+        if r > ri + 2.0 * w + 2.0 {
+            return (None, 0.6 * (r - ri - w));
+        }
+        let (dt, dz) = s.r_inner_grad(t, z);
+        let g = (1.0 + (dt / r.max(1.0)).powi(2) + dz * dz).sqrt();
+        let nd = (r - ri) / g;
+        let near_bottom = (z - s.z_bot).abs();
+        if nd < 0.0 {
+            (Some(Tissue::AortaBlood), -nd)
+        } else if nd <= w {
+            let tissue = if z < 0.0 { Tissue::Myocardium } else { Tissue::Wall };
+            (Some(tissue), nd.min(w - nd).min(near_bottom))
+        } else {
+            (None, nd - w)
+        }
+    }
+
+    /// Density at a world point and the distance (mm, a lower bound up to the accuracy of
+    /// the approximate SDFs) to the nearest interface of the solids tested.
+    /// Distances beyond `cutoff` are reported only as "at least `cutoff`", which lets
+    /// far solids be skipped by their bounding spheres.
+    pub fn sample(&self, p: [f64; 3], cutoff: f64) -> (f64, f64) {
+        let (t, d) = self.classify(p, cutoff);
+        (self.density(t, p), d)
+    }
+
+    fn classify(&self, p: [f64; 3], cutoff: f64) -> (Tissue, f64) {
+        let q = self.frame.to_local(p);
+        let (root, d_root) = self.root(q);
+        let mut dmin = d_root;
+        if let Some(t) = root {
+            return (t, dmin);
+        }
+        // LV: below its base plane
+        let sph = &self.spheres;
+        if let Some(d) = far(p, &sph[0], cutoff) {
+            dmin = dmin.min(d);
+        } else {
+            let h = dot([p[0] - self.lv_base[0], p[1] - self.lv_base[1], p[2] - self.lv_base[2]], self.lv_axis);
+            let base = h + 4.0;
+            let c = self.lv_cavity.sdf(p, 0.0);
+            if base > 0.0 {
+                if c < 0.0 {
+                    return (Tissue::LvBlood, dmin.min(-c).min(base));
+                }
+                let m = self.lv_cavity.sdf(p, self.lv_myo_grow);
+                if m < 0.0 {
+                    return (Tissue::Myocardium, dmin.min(c).min(-m).min(base));
+                }
+                dmin = dmin.min(m);
+            } else {
+                dmin = dmin.min(-base.max(-(c.abs())));
+            }
+        }
+        for (n, (e, blood, wall)) in
+            [(&self.la, Tissue::LaBlood, 2.0), (&self.ra, Tissue::RightBlood, 2.0), (&self.rv, Tissue::RightBlood, 3.5)]
+                .into_iter()
+                .enumerate()
+        {
+            if let Some(d) = far(p, &sph[1 + n], cutoff) {
+                dmin = dmin.min(d);
+                continue;
+            }
+            let s_in = e.sdf(p, 0.0);
+            if s_in < 0.0 {
+                return (blood, dmin.min(-s_in));
+            }
+            let s_out = e.sdf(p, wall);
+            let wt = if wall > 3.0 { Tissue::Myocardium } else { Tissue::Soft };
+            if s_out < 0.0 {
+                return (wt, dmin.min(s_in).min(-s_out));
+            }
+            dmin = dmin.min(s_out);
+        }
+        for (n, (tube, blood, wall)) in
+            [(&self.pa, Tissue::RightBlood, 1.5), (&self.desc_aorta, Tissue::AortaBlood, 1.5)].into_iter().enumerate()
+        {
+            if let Some(d) = far(p, &sph[4 + n], cutoff) {
+                dmin = dmin.min(d);
+                continue;
+            }
+            let s_in = tube.sdf(p, 0.0);
+            if s_in < 0.0 {
+                return (blood, dmin.min(-s_in));
+            }
+            let s_out = s_in - wall;
+            if s_out < 0.0 {
+                return (Tissue::Soft, dmin.min(s_in).min(-s_out));
+            }
+            dmin = dmin.min(s_out);
+        }
+        for (n, tube) in self.coronaries.iter().enumerate() {
+            if let Some(d) = far(p, &sph[6 + n], cutoff) {
+                dmin = dmin.min(d);
+                continue;
+            }
+            let s = tube.sdf(p, 0.0);
+            if s < 0.0 {
+                return (Tissue::AortaBlood, dmin.min(-s));
+            }
+            dmin = dmin.min(s);
+        }
+        let env = self.envelope.sdf(p, 0.0);
+        if env < 0.0 {
+            return (Tissue::Fat, dmin.min(-env));
+        }
+        dmin = dmin.min(env);
+        for l in &self.lungs {
+            let s = l.sdf(p, 0.0);
+            if s < 0.0 {
+                return (Tissue::Lung, dmin.min(-s));
+            }
+            dmin = dmin.min(s);
+        }
+        let bx = (p[0] - self.body_centre[0]) / self.body_semi[0];
+        let by = (p[1] - self.body_centre[1]) / self.body_semi[1];
+        let rb = (bx * bx + by * by).sqrt();
+        let d_body = (rb - 1.0) * self.body_semi[1];
+        if d_body < 0.0 {
+            let fat_band = d_body + 12.0;
+            return if fat_band > 0.0 {
+                (Tissue::Fat, dmin.min(-d_body).min(fat_band))
+            } else {
+                (Tissue::Soft, dmin.min(-fat_band))
+            };
+        }
+        (Tissue::Air, dmin.min(d_body))
+    }
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+/// Separable Gaussian blur, σ in voxels per axis, edges clamped.
+pub fn gaussian_blur(data: &mut [f32], dims: [usize; 3], sigma: [f64; 3]) {
+    for axis in 0..3 {
+        let s = sigma[axis];
+        if s <= 0.05 || dims[axis] < 2 {
+            continue;
+        }
+        let rad = (3.0 * s).ceil() as i64;
+        let kernel: Vec<f32> = {
+            let k: Vec<f64> = (-rad..=rad).map(|x| (-(x as f64).powi(2) / (2.0 * s * s)).exp()).collect();
+            let sum: f64 = k.iter().sum();
+            k.iter().map(|v| (v / sum) as f32).collect()
+        };
+        blur_axis(data, dims, axis, &kernel, rad);
+    }
+}
+
+/// One pass of a 1-D kernel along `axis`: rows convolved in place for x, whole rows
+/// (y) or planes (z) accumulated for the others, so memory is read contiguously.
+fn blur_axis(data: &mut [f32], dims: [usize; 3], axis: usize, kernel: &[f32], rad: i64) {
+    let [nx, ny, nz] = dims;
+    let plane = nx * ny;
+    let clampi = |t: i64, n: usize| t.clamp(0, n as i64 - 1) as usize;
+    match axis {
+        0 => data.par_chunks_mut(nx).for_each(|row| {
+            let src = row.to_vec();
+            for (t, out) in row.iter_mut().enumerate() {
+                let mut acc = 0.0f32;
+                for (q, w) in kernel.iter().enumerate() {
+                    acc += w * src[clampi(t as i64 + q as i64 - rad, nx)];
+                }
+                *out = acc;
+            }
+        }),
+        1 => data.par_chunks_mut(plane).for_each(|slab| {
+            let src = slab.to_vec();
+            for j in 0..ny {
+                let out = &mut slab[j * nx..(j + 1) * nx];
+                out.iter_mut().for_each(|v| *v = 0.0);
+                for (q, w) in kernel.iter().enumerate() {
+                    let jj = clampi(j as i64 + q as i64 - rad, ny);
+                    for (o, x) in out.iter_mut().zip(&src[jj * nx..(jj + 1) * nx]) {
+                        *o += w * x;
+                    }
+                }
+            }
+        }),
+        _ => {
+            let src = data.to_vec();
+            data.par_chunks_mut(plane).enumerate().for_each(|(k, out)| {
+                out.iter_mut().for_each(|v| *v = 0.0);
+                for (q, w) in kernel.iter().enumerate() {
+                    let kk = clampi(k as i64 + q as i64 - rad, nz);
+                    for (o, x) in out.iter_mut().zip(&src[kk * plane..(kk + 1) * plane]) {
+                        *o += w * x;
+                    }
+                }
+            });
+        }
+    }
+}
+
+/// Everything the image synthesis needs.
+pub(crate) struct CtaInput<'a> {
+    pub anatomy: &'a Anatomy,
+    pub imaging: &'a Imaging,
+    pub roi: &'a FineRoi,
+    pub nodules: &'a [Nodule],
+    pub frame: &'a Frame,
+    pub dims: [usize; 3],
+    pub affine: Affine,
+    pub noise_seed: u64,
+}
+
+/// Synthesises the CTA (HU, rounded to integers).
+pub(crate) fn synthesize(input: &CtaInput) -> Volume<f32> {
+    let CtaInput { anatomy, imaging, roi, nodules, frame, dims, affine, noise_seed } = *input;
+    let [nx, ny, nz] = dims;
+    let spacing = affine.spacing();
+    let half_diag = 0.5 * (spacing[0].powi(2) + spacing[1].powi(2) + spacing[2].powi(2)).sqrt();
+    let plane = nx * ny;
+    let mut base = vec![0f32; plane * nz];
+    let mut excess = vec![0f32; plane * nz];
+    let sub: [f64; 3] = [-1.0 / 3.0, 0.0, 1.0 / 3.0];
+    let roi_c = [roi.lo[0] / 3, roi.lo[1] / 3, roi.lo[2] / 3];
+    let roi_n = [roi.dims[0] / 3, roi.dims[1] / 3, roi.dims[2] / 3];
+    let t0 = std::time::Instant::now();
+    let supers = std::sync::atomic::AtomicUsize::new(0);
+    let tissue_hu = |l: u8| -> f64 {
+        match l {
+            label::AORTA => anatomy.hu.wall,
+            label::LV => anatomy.hu.myocardium,
+            _ => anatomy.hu.leaflet,
+        }
+    };
+    base.par_chunks_mut(plane).zip(excess.par_chunks_mut(plane)).enumerate().for_each(|(k, (bs, ex))| {
+        for j in 0..ny {
+            for i in 0..nx {
+                let c = affine.apply([i as f64, j as f64, k as f64]);
+                let (hu_c, d) = anatomy.sample(c, half_diag);
+                let in_roi = (0..3).all(|a| {
+                    let v = [i, j, k][a];
+                    v >= roi_c[a] && v < roi_c[a] + roi_n[a]
+                });
+                let n = i + nx * j;
+                if !in_roi {
+                    if d >= half_diag {
+                        bs[n] = hu_c as f32;
+                    } else {
+                        supers.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let mut acc = 0.0;
+                        for dz in sub {
+                            for dy in sub {
+                                for dx in sub {
+                                    acc += anatomy
+                                        .sample(affine.apply([i as f64 + dx, j as f64 + dy, k as f64 + dz]), 0.0)
+                                        .0;
+                                }
+                            }
+                        }
+                        bs[n] = (acc / 27.0) as f32;
+                    }
+                    continue;
+                }
+                let (fi, fj, fk) = (3 * (i - roi_c[0]), 3 * (j - roi_c[1]), 3 * (k - roi_c[2]));
+                let (mut acc, mut acc_ex) = (0.0, 0.0);
+                for dz in 0..3 {
+                    for dy in 0..3 {
+                        for dx in 0..3 {
+                            let l = roi.labels[roi.index(fi + dx, fj + dy, fk + dz)];
+                            let under = |w: &dyn Fn() -> [f64; 3]| {
+                                if d >= half_diag {
+                                    hu_c
+                                } else {
+                                    anatomy.sample(w(), 0.0).0
+                                }
+                            };
+                            let pos = || affine.apply([i as f64 + sub[dx], j as f64 + sub[dy], k as f64 + sub[dz]]);
+                            if l == label::NONE {
+                                acc += under(&pos);
+                            } else if l >= label::NODULE {
+                                let h = under(&pos);
+                                acc += h;
+                                acc_ex += nodules[(l - label::NODULE) as usize].hu - h;
+                            } else {
+                                acc += tissue_hu(l);
+                            }
+                        }
+                    }
+                }
+                bs[n] = (acc / 27.0) as f32;
+                ex[n] = (acc_ex / 27.0) as f32;
+            }
+        }
+    });
+    tracing::debug!(
+        seconds = t0.elapsed().as_secs_f64(),
+        supersampled = supers.into_inner(),
+        roi_voxels = roi_n[0] * roi_n[1] * roi_n[2],
+        "cta sampling"
+    );
+    let t0 = std::time::Instant::now();
+    let sig = |s: f64| [s / spacing[0], s / spacing[1], s / spacing[2]];
+    gaussian_blur(&mut base, dims, sig(imaging.blur_sigma));
+    let bloom = (imaging.blur_sigma.powi(2) + imaging.bloom_sigma.powi(2)).sqrt();
+    gaussian_blur(&mut excess, dims, sig(bloom));
+    for (b, e) in base.iter_mut().zip(&excess) {
+        *b += *e;
+    }
+    let mut img = Volume::from_data(dims, affine, base).expect("image dims and affine are consistent");
+    if imaging.motion {
+        motion_blur(&mut img, anatomy, imaging.motion_vector);
+    }
+    if imaging.streaks {
+        add_streaks(&mut img, nodules, frame, noise_seed);
+    }
+    tracing::debug!(seconds = t0.elapsed().as_secs_f64(), "cta blur, motion, streaks");
+    let t0 = std::time::Instant::now();
+    add_noise(&mut img, imaging, noise_seed);
+    tracing::debug!(seconds = t0.elapsed().as_secs_f64(), "cta noise");
+    for v in img.data.iter_mut() {
+        *v = v.round().clamp(-1024.0, 3071.0);
+    }
+    img
+}
+
+/// Blurs the heart along `m` (mm): the mean of 9 samples over `[−m/2, m/2]`, blended in
+/// over the epicardial envelope.
+fn motion_blur(img: &mut Volume<f32>, anatomy: &Anatomy, m: [f64; 3]) {
+    let src = img.clone();
+    let [nx, ny, _] = img.dims;
+    let plane = nx * ny;
+    let inv = src.affine().inverse().expect("invertible");
+    let mv = inv.apply_vector(m);
+    img.data.par_chunks_mut(plane).enumerate().for_each(|(k, out)| {
+        for j in 0..ny {
+            for i in 0..nx {
+                let p = src.voxel_to_world([i as f64, j as f64, k as f64]);
+                let w = crate::shape::smoothstep(-anatomy.envelope.sdf(p, 0.0) / 15.0);
+                if w <= 0.0 {
+                    continue;
+                }
+                let mut acc = 0.0;
+                for s in 0..9 {
+                    let t = s as f64 / 8.0 - 0.5;
+                    let v = [i as f64 + t * mv[0], j as f64 + t * mv[1], k as f64 + t * mv[2]];
+                    acc += src.sample_voxel_trilinear(v, src.get(i, j, k) as f64);
+                }
+                let n = i + nx * j;
+                out[n] = ((1.0 - w) * out[n] as f64 + w * acc / 9.0) as f32;
+            }
+        }
+    });
+}
+
+/// Bright and dark streaks through dense nodules, in the axial planes they occupy.
+fn add_streaks(img: &mut Volume<f32>, nodules: &[Nodule], frame: &Frame, seed: u64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(7);
+    let [nx, ny, nz] = img.dims;
+    let spacing = img.spacing();
+    for nod in nodules {
+        if nod.hu < 800.0 || nod.size < 1.5 {
+            continue;
+        }
+        let c = frame.to_world(nod.lobes[0].centre);
+        let v = img.world_to_voxel(c);
+        let n_lines = rng.gen_range(3..=6);
+        let phi0: f64 = rng.gen_range(0.0..std::f64::consts::PI);
+        let amp = (nod.hu - 600.0) * 0.1 * (nod.size / 4.0).min(2.0);
+        let zr = 0.5 * nod.size / spacing[2] + 1.0;
+        let width = 0.7;
+        for line in 0..n_lines {
+            let phi = phi0 + line as f64 * std::f64::consts::PI / n_lines as f64;
+            let (dx, dy) = (phi.cos(), phi.sin());
+            let sign = if line % 2 == 0 { 1.0 } else { -1.0 };
+            let a = amp * sign * rng.gen_range(0.6..1.0);
+            let k0 = (v[2] - zr).floor().max(0.0) as usize;
+            let k1 = ((v[2] + zr).ceil() as usize).min(nz.saturating_sub(1));
+            for k in k0..=k1 {
+                let wz = (-((k as f64 - v[2]) / zr).powi(2) * 2.0).exp();
+                for j in 0..ny {
+                    for i in 0..nx {
+                        let (px, py) = (i as f64 - v[0], j as f64 - v[1]);
+                        let along = px * dx + py * dy;
+                        let perp = -px * dy + py * dx;
+                        let r = along.abs() * spacing[0];
+                        if r < 0.5 * nod.size {
+                            continue;
+                        }
+                        let w = (-(perp * perp) / (2.0 * width * width)).exp() * (-r / 45.0).exp();
+                        if w > 1e-3 {
+                            let n = img.index(i, j, k);
+                            img.data[n] += (a * w * wz) as f32;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Adds Gaussian noise of σ `noise_sigma`, correlated in-plane over `noise_correlation`
+/// voxels; one RNG stream per slice, so the result does not depend on the thread count.
+fn add_noise(img: &mut Volume<f32>, imaging: &Imaging, seed: u64) {
+    let [nx, ny, _] = img.dims;
+    let plane = nx * ny;
+    let s = imaging.noise_correlation;
+    let rad = (3.0 * s).ceil() as i64;
+    let kernel: Vec<f64> = (-rad..=rad).map(|x| (-(x as f64).powi(2) / (2.0 * s * s).max(1e-9)).exp()).collect();
+    // each 1-D factor with unit L2 norm: the 2-D kernel has unit L2 norm and keeps σ
+    let l2: f64 = kernel.iter().map(|w| w * w).sum::<f64>();
+    let kernel: Vec<f64> = kernel.iter().map(|w| w / l2.sqrt()).collect();
+    let sigma = imaging.noise_sigma;
+    img.data.par_chunks_mut(plane).enumerate().for_each(|(k, out)| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(1000 + k as u64);
+        let mut white = vec![0f64; plane];
+        let mut i = 0;
+        while i < plane {
+            let u1: f64 = rng.gen_range(f64::MIN_POSITIVE..1.0);
+            let u2: f64 = rng.gen_range(0.0..1.0);
+            let r = (-2.0 * u1.ln()).sqrt();
+            white[i] = r * (2.0 * std::f64::consts::PI * u2).cos();
+            if i + 1 < plane {
+                white[i + 1] = r * (2.0 * std::f64::consts::PI * u2).sin();
+            }
+            i += 2;
+        }
+        let mut tmp = vec![0f64; plane];
+        for j in 0..ny {
+            for i in 0..nx {
+                let mut acc = 0.0;
+                for (q, w) in kernel.iter().enumerate() {
+                    let x = (i as i64 + q as i64 - rad).rem_euclid(nx as i64) as usize;
+                    acc += w * white[x + nx * j];
+                }
+                tmp[i + nx * j] = acc;
+            }
+        }
+        for j in 0..ny {
+            for i in 0..nx {
+                let mut acc = 0.0;
+                for (q, w) in kernel.iter().enumerate() {
+                    let y = (j as i64 + q as i64 - rad).rem_euclid(ny as i64) as usize;
+                    acc += w * tmp[i + nx * y];
+                }
+                out[i + nx * j] += (sigma * acc) as f32;
+            }
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blur_keeps_the_mean_and_spreads_a_spike() {
+        let dims = [9, 9, 9];
+        let mut d = vec![0f32; 729];
+        d[4 + 9 * (4 + 9 * 4)] = 27.0;
+        gaussian_blur(&mut d, dims, [1.0; 3]);
+        let sum: f32 = d.iter().sum();
+        assert!((sum - 27.0).abs() < 1e-3, "{sum}");
+        assert!(d[4 + 9 * (4 + 9 * 4)] < 2.0 && d[3 + 9 * (4 + 9 * 4)] > 0.5);
+    }
+
+    #[test]
+    fn noise_has_the_requested_sigma_and_is_deterministic() {
+        let affine = Affine::scaling([1.0; 3]);
+        let imaging = Imaging {
+            blur_sigma: 0.6,
+            bloom_sigma: 0.4,
+            noise_sigma: 25.0,
+            noise_correlation: 0.6,
+            streaks: false,
+            motion: false,
+            motion_vector: [0.0; 3],
+        };
+        let mut a = Volume::filled([64, 64, 8], affine, 0f32);
+        add_noise(&mut a, &imaging, 42);
+        let n = a.data.len() as f64;
+        let mean = a.data.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let sd = (a.data.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
+        assert!((sd - 25.0).abs() < 1.5, "σ = {sd}");
+        let mut b = Volume::filled([64, 64, 8], affine, 0f32);
+        add_noise(&mut b, &imaging, 42);
+        assert_eq!(a.data, b.data);
+    }
+}

@@ -1,0 +1,199 @@
+//! A small z-buffered triangle rasterizer with Lambert shading and depth-tested edge
+//! lines, for pictures of meshes.
+
+use crate::canvas::{Canvas, Rgb};
+
+/// An orthographic camera.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Camera {
+    /// The point at the picture's centre, mm.
+    pub target: [f64; 3],
+    /// Viewing direction (from the eye into the scene), unit.
+    pub forward: [f64; 3],
+    /// Screen-up direction, unit and perpendicular to `forward`.
+    pub up: [f64; 3],
+    /// Half the picture height in world units (mm).
+    pub half_height: f64,
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+fn normalize(a: [f64; 3]) -> [f64; 3] {
+    let l = dot(a, a).sqrt();
+    if l > 0.0 {
+        a.map(|x| x / l)
+    } else {
+        a
+    }
+}
+
+impl Camera {
+    /// A camera looking along `forward` at `target`, `up` made perpendicular, framing a
+    /// sphere of `radius` mm.
+    pub fn looking_at(target: [f64; 3], forward: [f64; 3], up: [f64; 3], radius: f64) -> Camera {
+        let f = normalize(forward);
+        let u = normalize([0, 1, 2].map(|a| up[a] - dot(up, f) * f[a]));
+        Camera { target, forward: f, up: u, half_height: radius }
+    }
+
+    /// A camera framing points (their bounding sphere, with 5 % margin).
+    pub fn framing(points: &[[f64; 3]], forward: [f64; 3], up: [f64; 3]) -> Camera {
+        let n = points.len().max(1) as f64;
+        let mut c = [0.0; 3];
+        for p in points {
+            for a in 0..3 {
+                c[a] += p[a] / n;
+            }
+        }
+        let r = points
+            .iter()
+            .map(|p| dot([p[0] - c[0], p[1] - c[1], p[2] - c[2]], [p[0] - c[0], p[1] - c[1], p[2] - c[2]]).sqrt())
+            .fold(1e-6, f64::max);
+        Camera::looking_at(c, forward, up, 1.05 * r)
+    }
+
+    /// Screen-right direction.
+    pub fn right(&self) -> [f64; 3] {
+        cross(self.forward, self.up)
+    }
+
+    /// `(x, y, depth)` of a world point in a `w × h` picture; depth grows away from the eye.
+    pub fn project(&self, p: [f64; 3], w: usize, h: usize) -> [f64; 3] {
+        let d = [p[0] - self.target[0], p[1] - self.target[1], p[2] - self.target[2]];
+        let s = h as f64 / (2.0 * self.half_height);
+        [w as f64 / 2.0 + dot(d, self.right()) * s, h as f64 / 2.0 - dot(d, self.up) * s, dot(d, self.forward)]
+    }
+}
+
+/// What to draw: coloured triangles and dark edge lines (e.g. element edges).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Scene {
+    /// Triangles, world coordinates.
+    pub triangles: Vec<[[f64; 3]; 3]>,
+    /// One colour per triangle.
+    pub colors: Vec<Rgb>,
+    /// Line segments drawn over the shading where visible.
+    pub edges: Vec<[[f64; 3]; 2]>,
+    /// Colour of the edge lines.
+    pub edge_color: Rgb,
+}
+
+/// Renders a scene: z-buffer, two-sided Lambert shading from a light near the eye,
+/// `supersample`² samples per pixel (box-filtered), edge lines depth-tested with a
+/// small bias.
+pub fn render(
+    scene: &Scene,
+    camera: &Camera,
+    width: usize,
+    height: usize,
+    background: Rgb,
+    supersample: usize,
+) -> Canvas {
+    let ss = supersample.max(1);
+    let (w, h) = (width * ss, height * ss);
+    let mut canvas = Canvas::new(w, h, background);
+    let mut depth = vec![f64::INFINITY; w * h];
+    let light = normalize([
+        -camera.forward[0] + 0.35 * camera.up[0] - 0.25 * camera.right()[0],
+        -camera.forward[1] + 0.35 * camera.up[1] - 0.25 * camera.right()[1],
+        -camera.forward[2] + 0.35 * camera.up[2] - 0.25 * camera.right()[2],
+    ]);
+    for (t, tri) in scene.triangles.iter().enumerate() {
+        let p = tri.map(|v| camera.project(v, w, h));
+        let n = normalize(cross(
+            [tri[1][0] - tri[0][0], tri[1][1] - tri[0][1], tri[1][2] - tri[0][2]],
+            [tri[2][0] - tri[0][0], tri[2][1] - tri[0][1], tri[2][2] - tri[0][2]],
+        ));
+        let lambert = dot(n, light).abs();
+        let shade = 0.22 + 0.78 * lambert;
+        let base = scene.colors.get(t).copied().unwrap_or([200, 200, 200]);
+        let col = base.map(|c| (c as f64 * shade).round().min(255.0) as u8);
+        let area = (p[1][0] - p[0][0]) * (p[2][1] - p[0][1]) - (p[2][0] - p[0][0]) * (p[1][1] - p[0][1]);
+        if area.abs() < 1e-12 {
+            continue;
+        }
+        let xmin = p.iter().map(|q| q[0]).fold(f64::INFINITY, f64::min).floor().max(0.0) as usize;
+        let xmax = (p.iter().map(|q| q[0]).fold(f64::NEG_INFINITY, f64::max).ceil() as i64).min(w as i64 - 1);
+        let ymin = p.iter().map(|q| q[1]).fold(f64::INFINITY, f64::min).floor().max(0.0) as usize;
+        let ymax = (p.iter().map(|q| q[1]).fold(f64::NEG_INFINITY, f64::max).ceil() as i64).min(h as i64 - 1);
+        if xmax < 0 || ymax < 0 {
+            continue;
+        }
+        for y in ymin..=ymax as usize {
+            for x in xmin..=xmax as usize {
+                let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+                let w0 = ((p[1][0] - px) * (p[2][1] - py) - (p[2][0] - px) * (p[1][1] - py)) / area;
+                let w1 = ((p[2][0] - px) * (p[0][1] - py) - (p[0][0] - px) * (p[2][1] - py)) / area;
+                let w2 = 1.0 - w0 - w1;
+                if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
+                    continue;
+                }
+                let z = w0 * p[0][2] + w1 * p[1][2] + w2 * p[2][2];
+                let k = y * w + x;
+                if z < depth[k] {
+                    depth[k] = z;
+                    canvas.pixels[k] = col;
+                }
+            }
+        }
+    }
+    // edges: sample along each segment, draw where not hidden
+    let bias = 0.02 * camera.half_height;
+    for e in &scene.edges {
+        let a = camera.project(e[0], w, h);
+        let b = camera.project(e[1], w, h);
+        let len = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+        let steps = (len * 1.5).ceil().max(1.0) as usize;
+        for s in 0..=steps {
+            let t = s as f64 / steps as f64;
+            let (x, y, z) = (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), a[2] + t * (b[2] - a[2]));
+            let (xi, yi) = (x.floor() as i64, y.floor() as i64);
+            if xi < 0 || yi < 0 || xi >= w as i64 || yi >= h as i64 {
+                continue;
+            }
+            let k = yi as usize * w + xi as usize;
+            if z <= depth[k] + bias {
+                let old = canvas.pixels[k];
+                canvas.pixels[k] = [0, 1, 2].map(|c| ((old[c] as u16 + 2 * scene.edge_color[c] as u16) / 3) as u8);
+            }
+        }
+    }
+    canvas.downsample(ss)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearer_triangle_hides_the_farther_one() {
+        let cam = Camera::looking_at([0.0; 3], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0], 2.0);
+        let quad = |z: f64| [[-1.0, -1.0, z], [1.0, -1.0, z], [0.0, 1.0, z]];
+        for order in [[0, 1], [1, 0]] {
+            let tris = [quad(0.0), quad(1.0)];
+            let cols = [[255, 0, 0], [0, 0, 255]];
+            let scene = Scene {
+                triangles: order.iter().map(|&i| tris[i]).collect(),
+                colors: order.iter().map(|&i| cols[i]).collect(),
+                ..Default::default()
+            };
+            let c = render(&scene, &cam, 40, 40, [0, 0, 0], 1);
+            let centre = c.pixels[20 * 40 + 20];
+            // the eye looks along −z, so the triangle at z = 1 is nearer: blue wins
+            assert!(centre[2] > 100 && centre[0] == 0, "{centre:?}");
+        }
+    }
+
+    #[test]
+    fn projection_centres_the_target() {
+        let cam = Camera::looking_at([1.0, 2.0, 3.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0], 10.0);
+        let p = cam.project([1.0, 2.0, 3.0], 100, 80);
+        assert_eq!((p[0], p[1]), (50.0, 40.0));
+        let up = cam.project([1.0, 2.0, 8.0], 100, 80);
+        assert!(up[1] < 40.0);
+    }
+}
