@@ -53,11 +53,11 @@ pub enum Preset {
     None,
     /// 1–3 small nodules, 0.5–3.5 mm.
     Mild,
-    /// 3–6 nodules, 1–5.5 mm.
+    /// 3–6 nodules, 1.5–6 mm.
     Moderate,
-    /// 6–12 nodules, 2–8 mm, many bridging leaflet and wall.
+    /// 6–12 nodules, 3–8 mm, many bridging leaflet and wall.
     Severe,
-    /// 4–7 nodules, 1–6 mm, at every kind of site: the demo case.
+    /// 4–7 nodules, 2–6.5 mm, at every kind of site: the demo case.
     #[default]
     Default,
 }
@@ -85,13 +85,13 @@ impl Preset {
                 PresetRule { count: (1, 3), size: (0.5, 3.5), weights: [3.0, 2.0, 2.0, 1.0, 1.0, 1.5, 0.5] }
             }
             Preset::Moderate => {
-                PresetRule { count: (3, 6), size: (1.0, 5.5), weights: [3.0, 2.5, 2.0, 1.5, 1.0, 1.5, 0.7] }
+                PresetRule { count: (3, 6), size: (1.5, 6.0), weights: [3.0, 2.5, 2.0, 1.5, 1.0, 1.5, 0.7] }
             }
             Preset::Severe => {
-                PresetRule { count: (6, 12), size: (2.0, 8.0), weights: [3.0, 3.5, 2.0, 2.0, 1.5, 1.5, 1.0] }
+                PresetRule { count: (6, 12), size: (3.0, 8.0), weights: [3.0, 3.5, 2.0, 2.0, 1.5, 1.5, 1.0] }
             }
             Preset::Default => {
-                PresetRule { count: (4, 7), size: (1.0, 6.0), weights: [2.0, 2.0, 1.5, 1.5, 1.0, 1.0, 0.7] }
+                PresetRule { count: (4, 7), size: (2.5, 7.0), weights: [2.0, 2.0, 1.5, 1.5, 1.0, 1.0, 0.7] }
             }
         }
     }

@@ -321,8 +321,8 @@ pub(crate) fn draw_nodule(
         let radius = semi_major * if flat { 0.6 } else { rng.gen_range(0.65..0.9) };
         LobeShape::Blob { radius, waves }
     } else {
-        let b = semi_major * rng.gen_range(0.5..0.9);
-        let c = semi_major * if flat { rng.gen_range(0.25..0.45) } else { rng.gen_range(0.35..0.75) };
+        let b = semi_major * rng.gen_range(0.6..0.95);
+        let c = semi_major * if flat { rng.gen_range(0.3..0.5) } else { rng.gen_range(0.45..0.8) };
         let rot = if flat { rotation(rng, Some(normal)) } else { rotation(rng, None) };
         LobeShape::Ellipsoid { semi: [semi_major, b, c.max(0.2)], rotation: rot }
     };
