@@ -6,8 +6,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 mod convert;
+mod demo;
 mod inspect;
 mod logging;
+mod mesh_cmd;
 
 /// Calcified heart meshes from cardiac CTA (the C-MAC method).
 #[derive(Parser, Debug)]
@@ -45,11 +47,68 @@ enum Command {
         /// Output file; the format follows its extension.
         output: PathBuf,
     },
+    /// Segmentation + heart mesh → calcified heart mesh (background mesh, DMTet, TetGen,
+    /// stitching, assembly). Writes calcified.{inp,vtu,msh}, the calcification surface,
+    /// y_ca2.nii.gz, config.toml and report.json into OUT.
+    Mesh {
+        /// Calcification segmentation (NIfTI/NRRD/MetaImage; any grid; ≥ 0.5 is calcium).
+        #[arg(long)]
+        seg: PathBuf,
+        /// Heart mesh (.inp, .vtu, .vtk, .msh) in the image's world frame (RAS, mm).
+        #[arg(long)]
+        heart: PathBuf,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Configuration file (TOML; `[mesh]` table, see `calcmesh mesh --help`).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Offset distance of the background mesh, in image voxel spacings (paper: 10).
+        #[arg(long)]
+        offset_voxels: Option<f64>,
+    },
+    /// Generate a synthetic aortic-root phantom: CTA (HU), hex/wedge heart mesh with sets
+    /// AORTA, LEAFLET1-3, LV, calcification truth on the image and 3x grids, truth surface.
+    Phantom {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of every random draw.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Calcification: none, mild, moderate, severe, default.
+        #[arg(long, default_value = "default")]
+        preset: calcmesh_phantom::Preset,
+        /// Image voxels along each axis.
+        #[arg(long, default_value_t = 128)]
+        size: usize,
+        /// Isotropic voxel spacing, mm.
+        #[arg(long, default_value_t = 1.25)]
+        spacing: f64,
+        /// Leaflet opening, 0 (closed) to 1 (partly open).
+        #[arg(long, default_value_t = 0.0)]
+        open: f64,
+        /// Streak artefacts from dense calcium.
+        #[arg(long)]
+        streaks: bool,
+        /// Motion blur.
+        #[arg(long)]
+        motion: bool,
+        /// Also write preview PNGs (slices with the truth outlined, 3-D render of the mesh).
+        #[arg(long)]
+        preview: bool,
+    },
     /// Run the built-in phantom through every stage that exists; outputs in a folder.
     Demo {
         /// Output folder.
         #[arg(long, default_value = "calcmesh-demo")]
         out: PathBuf,
+        /// Phantom preset.
+        #[arg(long, default_value = "default")]
+        preset: calcmesh_phantom::Preset,
+        /// Phantom seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
     },
 }
 
@@ -69,10 +128,42 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Inspect { file } => inspect::inspect(&file)?,
         Command::Convert { input, output } => convert::convert(&input, &output)?,
-        Command::Demo { out } => {
-            std::fs::create_dir_all(&out)?;
-            println!("calcmesh demo: the pipeline stages are not built yet; nothing was run.");
-            println!("outputs would be in {}", out.display());
+        Command::Mesh { seg, heart, out, config, offset_voxels } => {
+            let mut cfg = mesh_cmd::Config::load(config.as_deref())?;
+            if let Some(v) = offset_voxels {
+                cfg.mesh.background.offset_voxels = v;
+            }
+            let ok = mesh_cmd::run(&seg, &heart, &out, &cfg)?;
+            println!("calcified mesh and report in {}", out.display());
+            if !ok {
+                eprintln!("warning: the mesh did not pass every check; see {}", out.join("report.json").display());
+                return Ok(ExitCode::from(2));
+            }
+        }
+        Command::Phantom { out, seed, preset, size, spacing, open, streaks, motion, preview } => {
+            let params = calcmesh_phantom::PhantomParams {
+                seed,
+                preset,
+                size,
+                spacing,
+                open_fraction: open,
+                streaks,
+                motion,
+                ..Default::default()
+            };
+            let t = std::time::Instant::now();
+            let p = calcmesh_phantom::generate(&params)?;
+            let files = p.write(&out, preview)?;
+            println!("phantom written in {:.2} s:", t.elapsed().as_secs_f64());
+            for f in files {
+                println!("  {}", f.display());
+            }
+        }
+        Command::Demo { out, preset, seed } => {
+            if !demo::run(&out, preset, seed)? {
+                eprintln!("warning: the mesh did not pass every check; see {}", out.join("report.json").display());
+                return Ok(ExitCode::from(2));
+            }
         }
     }
     Ok(ExitCode::SUCCESS)
