@@ -106,3 +106,76 @@ fn convert_never_leaves_a_partial_output() {
     assert!(!out.exists());
     assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 1, "only the input remains");
 }
+
+fn small_phantom(dir: &Path, preset: &str) -> PathBuf {
+    let out = dir.join(format!("phantom-{preset}"));
+    let o = calcmesh(&["phantom", "--out", out.to_str().unwrap(), "--preset", preset, "--seed", "3", "--size", "96"]);
+    assert!(o.status.success(), "{}", text(&o));
+    out
+}
+
+#[test]
+fn phantom_command_is_deterministic() {
+    let d = tempfile::tempdir().unwrap();
+    let a = small_phantom(&d.path().join("a"), "mild");
+    let b = small_phantom(&d.path().join("b"), "mild");
+    for f in ["image.nii.gz", "heart.inp", "heart.vtu", "calcification_truth.nii.gz", "truth_surface.stl"] {
+        assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f} differs");
+    }
+}
+
+#[test]
+fn mesh_with_an_empty_segmentation_returns_the_heart_unchanged() {
+    let d = tempfile::tempdir().unwrap();
+    let p = small_phantom(d.path(), "none");
+    let out = d.path().join("out");
+    let o = calcmesh(&[
+        "mesh",
+        "--seg",
+        p.join("calcification_truth.nii.gz").to_str().unwrap(),
+        "--heart",
+        p.join("heart.inp").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let heart = calcmesh_io::mesh_io::read_mesh(&p.join("heart.inp")).unwrap();
+    let calcified = calcmesh_io::mesh_io::read_mesh(&out.join("calcified.inp")).unwrap();
+    assert_eq!(heart.nodes, calcified.nodes);
+    assert_eq!(heart.node_ids, calcified.node_ids);
+    assert_eq!(heart.cell_ids, calcified.cell_ids);
+    assert_eq!(heart.connectivity, calcified.connectivity);
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["empty_segmentation"], serde_json::Value::Bool(true), "{report}");
+}
+
+#[test]
+fn mesh_failure_names_the_stage_and_writes_no_mesh() {
+    let d = tempfile::tempdir().unwrap();
+    let p = small_phantom(d.path(), "mild");
+    // the segmentation in another frame: shifted far away from the heart
+    let seg = calcmesh_io::image::read_image(&p.join("calcification_truth.nii.gz")).unwrap().volume;
+    let mut a = *seg.affine();
+    a.0[0][3] += 5000.0;
+    let moved = calcmesh_mesh::Volume::from_data(seg.dims, a, seg.data.clone()).unwrap();
+    let seg_path = d.path().join("far.nii.gz");
+    calcmesh_io::nifti::write_nifti(&seg_path, &moved, calcmesh_io::nifti::NiftiKind::Label).unwrap();
+    let out = d.path().join("out");
+    let o = calcmesh(&[
+        "mesh",
+        "--seg",
+        seg_path.to_str().unwrap(),
+        "--heart",
+        p.join("heart.inp").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("prepare"), "{}", text(&o));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["success"], serde_json::Value::Bool(false));
+    assert_eq!(report["failed_stage"], "prepare");
+    for f in ["calcified.inp", "calcified.vtu", "calcified.msh"] {
+        assert!(!out.join(f).exists(), "{f} must not be written on failure");
+    }
+}
