@@ -1,0 +1,315 @@
+//! Evaluation of the segmentation stages over a phantom cohort (issues 6 and 7):
+//!
+//! 1. **Post-processing** (PostProcessCa2Seg) on the phantom truth degraded the way a real
+//!    segmenter errs — eroded by 1–2 voxels next to tissue, a few small false-positive
+//!    islands (in the lumen and outside the aorta), 1-voxel shifts of whole nodules —
+//!    reporting CD_heart before/after, Dice before (image grid) / after (3× grid),
+//!    false-positive islands outside the aorta before/after, and time per case.
+//! 2. **Threshold segmenter** over every preset: Dice on non-empty targets and
+//!    false-positive voxels on empty ones.
+//!
+//! ```text
+//! cargo run --release -p calcmesh-pipeline --example eval_seg -- [CASES] [FIRST_SEED]
+//! ```
+//! (defaults: 30 cases, seed 1). Prints per-case lines and Markdown tables.
+
+use calcmesh_mesh::spatial::TriangleBvh;
+use calcmesh_mesh::topology::boundary_surface;
+use calcmesh_mesh::voxelize::voxelize_cells;
+use calcmesh_mesh::Volume;
+use calcmesh_phantom::{generate, Phantom, PhantomParams, Preset};
+use calcmesh_pipeline::morphology::{edt, label_components};
+use calcmesh_pipeline::parts::{PartMap, Role};
+use calcmesh_pipeline::postprocess::{postprocess, PostprocessParams};
+use calcmesh_pipeline::seg_metrics::{cd_heart, dice};
+use calcmesh_pipeline::segment::{threshold, ThresholdParams};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::time::Instant;
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let cases: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(30);
+    let first: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(1);
+    println!("threads: {}", rayon::current_num_threads());
+    eval_postprocess(cases, first);
+    eval_threshold(cases, first + 1000);
+}
+
+/// Per-case result of the post-processing evaluation.
+struct PostCase {
+    preset: Preset,
+    cd_heart: (f64, f64),
+    dice: (f64, f64),
+    dice_fine: (f64, f64),
+    fp_outside: (usize, usize),
+    seconds: f64,
+}
+
+fn heart_tissue(p: &Phantom) -> (Vec<Role>, Volume<u8>) {
+    let roles = PartMap::default().classify(&p.heart).expect("phantom parts").roles;
+    let tissue = voxelize_cells(&p.heart, |c| roles[c] != Role::Other, p.image.dims, *p.image.affine());
+    (roles, tissue)
+}
+
+/// The truth degraded like a segmenter's output; also returns the false-positive
+/// islands placed outside the aorta (their voxels).
+fn degrade(p: &Phantom, tissue: &Volume<u8>, seed: u64) -> (Volume<u8>, Vec<Vec<usize>>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5e9_c0de);
+    let spacing = p.image.spacing();
+    let s = spacing.iter().sum::<f64>() / 3.0;
+    let d_tissue = edt(tissue, spacing);
+    let dims = p.image.dims;
+    // 1. erosion next to tissue by 1 or 2 voxels (per case)
+    let erode = if rng.gen_bool(0.5) { 1.0 } else { 2.0 };
+    let mut y = p.truth.clone();
+    for (n, v) in y.data.iter_mut().enumerate() {
+        if *v != 0 && d_tissue[n] <= erode * s + 1e-6 {
+            *v = 0;
+        }
+    }
+    // 2. 1-voxel shifts of whole components (each with probability ½, random axis/sign)
+    let comps = label_components(&y);
+    let shifts: Vec<[i64; 3]> = (0..comps.count())
+        .map(|_| {
+            if rng.gen_bool(0.5) {
+                let mut d = [0i64; 3];
+                d[rng.gen_range(0..3)] = if rng.gen_bool(0.5) { 1 } else { -1 };
+                d
+            } else {
+                [0; 3]
+            }
+        })
+        .collect();
+    let mut shifted = Volume::filled(dims, *y.affine(), 0u8);
+    for (n, &l) in comps.labels.iter().enumerate() {
+        if l == 0 {
+            continue;
+        }
+        let v = y.ijk(n).map(|x| x as i64);
+        let d = shifts[l as usize - 1];
+        let q = [v[0] + d[0], v[1] + d[1], v[2] + d[2]];
+        if (0..3).all(|a| q[a] >= 0 && q[a] < dims[a] as i64) {
+            shifted.set(q[0] as usize, q[1] as usize, q[2] as usize, 1);
+        }
+    }
+    let mut y = shifted;
+    // 3. false-positive islands of 1–3 voxels: 2–3 in the lumen near the valve (blood,
+    //    2–6 mm from tissue), 2–3 outside the aorta (fat, 4–12 mm from tissue)
+    let (hlo, hhi) = p.heart.bounding_box().unwrap();
+    let (lo, hi) = p.image.index_box(hlo, hhi, 10.0);
+    let mut outside = Vec::new();
+    for kind in 0..2 {
+        let want = rng.gen_range(2..=3);
+        let mut placed = 0;
+        for _ in 0..20000 {
+            if placed == want {
+                break;
+            }
+            let v = [0, 1, 2].map(|a| rng.gen_range(lo[a]..hi[a]));
+            let n = y.index(v[0], v[1], v[2]);
+            let hu = p.image.data[n];
+            let d = d_tissue[n];
+            let ok =
+                if kind == 0 { hu > 250.0 && (2.0..6.0).contains(&d) } else { hu < 100.0 && (4.0..12.0).contains(&d) };
+            if !ok || tissue.data[n] != 0 || p.truth.data[n] != 0 {
+                continue;
+            }
+            let size = rng.gen_range(1..=3);
+            let mut vox = vec![n];
+            for t in 1..size {
+                let mut q = v;
+                q[t % 3] = (q[t % 3] + 1).min(dims[t % 3] - 1);
+                vox.push(y.index(q[0], q[1], q[2]));
+            }
+            for &m in &vox {
+                y.data[m] = 1;
+            }
+            if kind == 1 {
+                outside.push(vox);
+            }
+            placed += 1;
+        }
+    }
+    (y, outside)
+}
+
+fn eval_postprocess(cases: usize, first: u64) {
+    let presets = [Preset::Mild, Preset::Moderate, Preset::Severe, Preset::Default];
+    let mut rows = Vec::new();
+    println!("\n## PostProcessCa2Seg on degraded truth\n");
+    for c in 0..cases {
+        let seed = first + c as u64;
+        let preset = presets[c % presets.len()];
+        let params = PhantomParams { seed, preset, ..Default::default() };
+        let p = match generate(&params) {
+            Ok(p) => p,
+            Err(e) => {
+                println!("seed {seed} {preset}: phantom failed: {e}");
+                continue;
+            }
+        };
+        let (_, tissue) = heart_tissue(&p);
+        let (y0, outside) = degrade(&p, &tissue, seed);
+        let bvh = TriangleBvh::new(&boundary_surface(&p.heart, |_| true));
+        let t = Instant::now();
+        let out = match postprocess(&y0, &p.heart, &PartMap::default(), &PostprocessParams::default()) {
+            Ok(o) => o,
+            Err(e) => {
+                println!("seed {seed} {preset}: postprocess failed: {e}");
+                continue;
+            }
+        };
+        let seconds = t.elapsed().as_secs_f64();
+        let y = &out.y_ca2;
+        let cd = (cd_heart(&y0, &bvh).unwrap_or(f64::NAN), cd_heart(y, &bvh).unwrap_or(f64::NAN));
+        let d = (dice(&y0, &p.truth).unwrap(), dice(y, &p.truth_fine).unwrap());
+        // the same comparison on the 3× grid: the degraded input and the truth, upsampled
+        let d_fine_before = dice(&y0.resample_nearest(y.dims, *y.affine()), &p.truth_fine).unwrap();
+        let d_ceiling = dice(&p.truth.resample_nearest(y.dims, *y.affine()), &p.truth_fine).unwrap();
+        // outside islands surviving: an output voxel whose centre is within 1 image voxel
+        // of an inserted outside island
+        let s = p.image.spacing()[0];
+        let fine_pts: Vec<[f64; 3]> =
+            (0..y.len()).filter(|&n| y.data[n] != 0).map(|n| y.voxel_to_world(y.ijk(n).map(|x| x as f64))).collect();
+        let survived = outside
+            .iter()
+            .filter(|isl| {
+                isl.iter().any(|&n| {
+                    let w = p.image.voxel_to_world(p.image.ijk(n).map(|x| x as f64));
+                    fine_pts.iter().any(|q| (0..3).map(|a| (w[a] - q[a]).powi(2)).sum::<f64>() <= s * s)
+                })
+            })
+            .count();
+        println!(
+            "seed {seed:3} {:8} CD_heart {:.3} -> {:.3} mm  Dice {:.3} -> {:.3} (3x grid: input {:.3}, upsampled truth {:.3})  outside FP islands {} -> {}  {:.2} s  (iterations {:?}, {:?})",
+            preset.name(),
+            cd.0,
+            cd.1,
+            d.0,
+            d.1,
+            d_fine_before,
+            d_ceiling,
+            outside.len(),
+            survived,
+            seconds,
+            out.report.iterations,
+            out.report.stop_reasons
+        );
+        rows.push(PostCase {
+            preset,
+            cd_heart: cd,
+            dice: d,
+            dice_fine: (d_fine_before, d_ceiling),
+            fp_outside: (outside.len(), survived),
+            seconds,
+        });
+    }
+    let n = rows.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&PostCase) -> f64| rows.iter().map(f).filter(|x| x.is_finite()).sum::<f64>() / n;
+    let cd0 = mean(&|r| r.cd_heart.0);
+    let cd1 = mean(&|r| r.cd_heart.1);
+    let d0 = mean(&|r| r.dice.0);
+    let d1 = mean(&|r| r.dice.1);
+    let df0 = mean(&|r| r.dice_fine.0);
+    let dfc = mean(&|r| r.dice_fine.1);
+    let fp0: usize = rows.iter().map(|r| r.fp_outside.0).sum();
+    let fp1: usize = rows.iter().map(|r| r.fp_outside.1).sum();
+    let t_mean = mean(&|r| r.seconds);
+    let t_max = rows.iter().map(|r| r.seconds).fold(0.0, f64::max);
+    let t_default: Vec<f64> = rows.iter().filter(|r| r.preset == Preset::Default).map(|r| r.seconds).collect();
+    println!("\n| cases | CD_heart before (mm) | CD_heart after (mm) | change | Dice before | Dice after | Dice loss | Dice on 3× grid: upsampled input / upsampled truth | outside FP islands before → after | time mean / max (s) | time default preset mean (s) |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!(
+        "| {} | {:.3} | {:.3} | {:+.1} % | {:.3} | {:.3} | {:.3} | {:.3} / {:.3} | {} → {} | {:.2} / {:.2} | {:.2} |",
+        rows.len(),
+        cd0,
+        cd1,
+        100.0 * (cd1 - cd0) / cd0,
+        d0,
+        d1,
+        d0 - d1,
+        df0,
+        dfc,
+        fp0,
+        fp1,
+        t_mean,
+        t_max,
+        t_default.iter().sum::<f64>() / t_default.len().max(1) as f64
+    );
+}
+
+fn eval_threshold(cases: usize, first: u64) {
+    println!("\n## Threshold segmenter\n");
+    let mut nonempty = Vec::new();
+    let mut empty = Vec::new();
+    let mut times = Vec::new();
+    for c in 0..cases {
+        let seed = first + c as u64;
+        let preset = Preset::ALL[c % Preset::ALL.len()];
+        let params = PhantomParams { seed, preset, ..Default::default() };
+        let p = match generate(&params) {
+            Ok(p) => p,
+            Err(e) => {
+                println!("seed {seed} {preset}: phantom failed: {e}");
+                continue;
+            }
+        };
+        let t = Instant::now();
+        let out = match threshold(&p.image, &p.heart, &PartMap::default(), &ThresholdParams::default()) {
+            Ok(o) => o,
+            Err(e) => {
+                println!("seed {seed} {preset}: threshold failed: {e}");
+                continue;
+            }
+        };
+        times.push(t.elapsed().as_secs_f64());
+        let truth_voxels = p.truth.data.iter().filter(|&&v| v != 0).count();
+        let r = &out.report;
+        if truth_voxels == 0 {
+            println!(
+                "seed {seed:4} {:8} empty target: {} false-positive voxels (LA {:.0} HU, SD {:.0}, T {:.0})",
+                preset.name(),
+                r.voxels,
+                r.lumen_mean_hu,
+                r.lumen_sd_hu,
+                r.threshold_hu
+            );
+            empty.push(r.voxels);
+        } else {
+            let d = dice(&out.y0, &p.truth).unwrap();
+            println!(
+                "seed {seed:4} {:8} Dice {:.3} ({} vs {} truth voxels; LA {:.0} HU, SD {:.0}, T {:.0}, kept {}, far {}, small {})",
+                preset.name(),
+                d,
+                r.voxels,
+                truth_voxels,
+                r.lumen_mean_hu,
+                r.lumen_sd_hu,
+                r.threshold_hu,
+                r.components_kept,
+                r.components_removed_far,
+                r.components_removed_small
+            );
+            nonempty.push(d);
+        }
+    }
+    let mean_d = nonempty.iter().sum::<f64>() / nonempty.len().max(1) as f64;
+    let min_d = nonempty.iter().copied().fold(f64::INFINITY, f64::min);
+    let mean_fp = empty.iter().sum::<usize>() as f64 / empty.len().max(1) as f64;
+    let max_fp = empty.iter().copied().max().unwrap_or(0);
+    println!(
+        "\n| cases (non-empty / empty) | Dice mean | Dice min | FP voxels on empty, mean | FP max | time mean (s) |"
+    );
+    println!("|---|---|---|---|---|---|");
+    println!(
+        "| {} / {} | {:.3} | {:.3} | {:.1} | {} | {:.2} |",
+        nonempty.len(),
+        empty.len(),
+        mean_d,
+        min_d,
+        mean_fp,
+        max_fp,
+        times.iter().sum::<f64>() / times.len().max(1) as f64
+    );
+}
