@@ -101,11 +101,13 @@ pub struct BackgroundParams {
     pub offset_grid_fraction: f64,
     /// Taubin smoothing iterations of the offset surface (each a λ and a μ step). Default 10.
     pub offset_smoothing_iterations: usize,
-    /// TetGen radius–edge ratio bound (`q`). TetGen's default is 2.0; smaller is better
-    /// shaped but larger. Default 1.6.
-    pub quality_ratio: f64,
-    /// TetGen minimum dihedral angle bound in degrees (`q ratio/angle`); 0 leaves TetGen's
-    /// default. Default 0.
+    /// TetGen radius–edge ratio bound (`q`), or none. With `Y`, TetGen's quality
+    /// refinement is slow (it may not split boundary faces) and the refinement lattice
+    /// already shapes the tetrahedra where calcification is; see the README for the
+    /// measured trade-off. Default none.
+    pub quality_ratio: Option<f64>,
+    /// TetGen minimum dihedral angle bound in degrees (`q ratio/angle`, only with
+    /// `quality_ratio`); 0 leaves TetGen's default. Default 0.
     pub min_dihedral_deg: f64,
     /// Spacing of the refinement lattice around the calcification, in y_ca2 (3×) grid
     /// spacings. Default 2.0 (for a 1.25 mm image: 0.83 mm).
@@ -130,7 +132,7 @@ impl Default for BackgroundParams {
             offset_voxels: 10.0,
             offset_grid_fraction: 0.25,
             offset_smoothing_iterations: 10,
-            quality_ratio: 1.6,
+            quality_ratio: None,
             min_dihedral_deg: 0.0,
             refine_spacing: 2.0,
             refine_margin: 1.5,
@@ -704,11 +706,25 @@ pub fn lattice_points_near(mask: &Volume<u8>, spacing: f64, margin: f64) -> Vec<
     }
     cells.sort_unstable();
     cells.dedup();
+    // a deterministic jitter of 1e-3 spacings breaks the lattice's exact coplanarities
+    let jitter = |c: [i64; 3], k: u64| -> [f64; 3] {
+        let mut h = (c[0] as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ (c[1] as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+            ^ (c[2] as u64).wrapping_mul(0x1656_67B1_9E37_79F9)
+            ^ k;
+        [0, 1, 2].map(|_| {
+            h ^= h >> 33;
+            h = h.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
+            h ^= h >> 29;
+            ((h >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 1e-3 * spacing
+        })
+    };
     let mut pts = Vec::with_capacity(cells.len() * 2);
     for c in &cells {
         let base = c.map(|x| x as f64 * spacing);
-        pts.push(base);
-        pts.push([base[0] + 0.5 * spacing, base[1] + 0.5 * spacing, base[2] + 0.5 * spacing]);
+        let (j0, j1) = (jitter(*c, 1), jitter(*c, 2));
+        pts.push([base[0] + j0[0], base[1] + j0[1], base[2] + j0[2]]);
+        pts.push([base[0] + 0.5 * spacing + j1[0], base[1] + 0.5 * spacing + j1[1], base[2] + 0.5 * spacing + j1[2]]);
     }
     pts
 }
@@ -736,7 +752,10 @@ pub fn background(
             "image spacing {image_spacing} and fine spacing {fine_spacing} must be positive"
         )));
     }
-    if !(params.offset_voxels > 0.0 && params.offset_grid_fraction > 0.0 && params.quality_ratio >= 1.0) {
+    if !(params.offset_voxels > 0.0
+        && params.offset_grid_fraction > 0.0
+        && params.quality_ratio.is_none_or(|q| q >= 1.0))
+    {
         return Err(BackgroundError::BadParams(
             "offset_voxels and offset_grid_fraction must be positive, quality_ratio ≥ 1".into(),
         ));
@@ -796,22 +815,40 @@ pub fn background(
     plc.triangle_markers = vec![HEART_MARKER; hs.num_triangles()];
     plc.triangle_markers.resize(hs.num_triangles() + off.surface.num_triangles(), OFFSET_MARKER);
     plc.holes = all_holes;
-    plc.extra_points = extra;
-    let mut switches = format!("pYnq{}", params.quality_ratio);
-    if params.min_dihedral_deg > 0.0 {
-        switches.push_str(&format!("/{}", params.min_dihedral_deg));
+    let mut switches = "pYn".to_string();
+    if let Some(q) = params.quality_ratio {
+        switches.push_str(&format!("q{q}"));
+        if params.min_dihedral_deg > 0.0 {
+            switches.push_str(&format!("/{}", params.min_dihedral_deg));
+        }
     }
     if let Some(a) = params.max_volume_mm3 {
         switches.push_str(&format!("a{a}"));
     }
     let opts = calcmesh_tetgen::Options::new(switches.clone())
         .with_timeout(Duration::from_secs_f64(params.tetgen_timeout_s.max(1.0)));
-    let out = calcmesh_tetgen::tetrahedralize(&plc, &opts)
-        .map_err(|source| BackgroundError::Tetgen { switches: switches.clone(), source })?;
+    // The refinement points go in as isolated PLC vertices (inserted by TetGen's robust
+    // Delaunay step; its `-i` insertion asserts on lattice-regular points). If TetGen
+    // still fails, the background is made without them.
+    let surface_plc = plc.clone();
+    plc.points.extend_from_slice(&extra);
+    let out = match calcmesh_tetgen::tetrahedralize(&plc, &opts) {
+        Ok(o) => o,
+        Err(e) if !extra.is_empty() => {
+            report.warn(
+                "refinement_dropped",
+                format!("TetGen failed with the {} refinement points ({e}); meshing without them", extra.len()),
+            );
+            plc = surface_plc;
+            calcmesh_tetgen::tetrahedralize(&plc, &opts)
+                .map_err(|source| BackgroundError::Tetgen { switches: switches.clone(), source })?
+        }
+        Err(source) => return Err(BackgroundError::Tetgen { switches: switches.clone(), source }),
+    };
     report.step("tetgen", t);
     report.count("tetgen_tets", out.tets.len());
     report.count("tetgen_points", out.points.len());
-    if out.points.len() < nh + no || out.points[..nh + no] != plc.points[..] {
+    if out.points.len() < plc.points.len() || out.points[..nh + no] != plc.points[..nh + no] {
         return Err(BackgroundError::Inconsistent("TetGen did not keep the input points".into()));
     }
 

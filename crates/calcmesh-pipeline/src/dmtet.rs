@@ -28,8 +28,9 @@
 //!   surface.
 //! * **The fake node** gets `SDF = −10¹²` (Eq. 4).
 //! * **Interior nodes** keep `2y − 1`, pushed away from zero to `±min_abs_sdf`, which
-//!   keeps every interpolated vertex at least `min_abs_sdf/2` of its edge away from both
-//!   nodes (no coincident vertices away from the boundary). Signs are unchanged.
+//!   keeps every interpolated vertex at least `min_abs_sdf/(1 + min_abs_sdf)` of its edge
+//!   away from both nodes (no coincident vertices away from the boundary, fewer slivers).
+//!   Signs are unchanged.
 //!
 //! Eq. 1 is evaluated exactly at the two edge cases (Eq. 5): on an edge from a node with
 //! `SDF = 0` the vertex *is* that node (its key is the node, its coordinates are the
@@ -158,10 +159,11 @@ pub struct DmtetParams {
     pub boundary_rule: BoundaryRule,
     /// Probe distance off the heart surface in y-grid spacings. Default 0.75.
     pub probe_voxels: f64,
-    /// Interior nodes' `|SDF|` is at least this. Default 0.02 (interpolated vertices at
-    /// least 1 % of their edge from either node).
+    /// Interior nodes' `|SDF|` is at least this. Default 0.5 (an interpolated vertex
+    /// between two interior nodes lies at least a third of its edge from either node;
+    /// measured on phantoms: better-shaped triangles at a Dice cost below 0.01).
     pub min_abs_sdf: f64,
-    /// Inside heart nodes' SDF is at least this. Default 0.2.
+    /// Inside heart nodes' SDF is at least this. Default 0.5.
     pub min_boundary_sdf: f64,
     /// Rounds of the non-manifold repair. Default 16.
     pub max_repair_rounds: usize,
@@ -172,8 +174,8 @@ impl Default for DmtetParams {
         DmtetParams {
             boundary_rule: BoundaryRule::Sampled,
             probe_voxels: 0.75,
-            min_abs_sdf: 0.02,
-            min_boundary_sdf: 0.2,
+            min_abs_sdf: 0.5,
+            min_boundary_sdf: 0.5,
             max_repair_rounds: 16,
         }
     }
@@ -643,6 +645,10 @@ pub struct CalcSurface {
     pub bg_node: Vec<u32>,
     /// Per triangle: it is a heart-surface triangle (a contact face).
     pub contact: Vec<bool>,
+    /// The component whose solid this surface bounds: itself for an outer surface
+    /// (positive enclosed volume), the smallest enclosing outer component for a cavity
+    /// (negative volume: calcification around a void or around a piece of tissue).
+    pub solid: u32,
 }
 
 impl CalcSurface {
@@ -690,8 +696,8 @@ impl DmtetOutput {
 pub fn dmtet<T: Scalar>(bg: &BackgroundMesh, y: &Volume<T>, params: &DmtetParams) -> Result<DmtetOutput, DmtetError> {
     let _span = tracing::info_span!("dmtet").entered();
     let t0 = Instant::now();
-    if !(params.min_abs_sdf > 0.0 && params.min_abs_sdf < 1.0 && params.min_boundary_sdf > 0.0) {
-        return Err(DmtetError::BadParams("min_abs_sdf must be in (0, 1), min_boundary_sdf > 0".into()));
+    if !(params.min_abs_sdf > 0.0 && params.min_abs_sdf <= 1.0 && params.min_boundary_sdf > 0.0) {
+        return Err(DmtetError::BadParams("min_abs_sdf must be in (0, 1], min_boundary_sdf > 0".into()));
     }
     let mut report = StageReport::new("dmtet");
     let t = Instant::now();
@@ -800,15 +806,14 @@ pub fn dmtet<T: Scalar>(bg: &BackgroundMesh, y: &Volume<T>, params: &DmtetParams
         cs.surface.triangles.push(lt);
         cs.contact.push(is_heart_triangle(tri));
     }
-    let mut neg = 0usize;
-    for c in &components {
-        if topology::enclosed_volume(&c.surface) <= 0.0 {
-            neg += 1;
-        }
+    let orphans = assign_solids(&mut components);
+    if orphans > 0 {
+        report.warn(
+            "orphan_cavity",
+            format!("{orphans} component(s) enclose a negative volume but lie in no other component"),
+        );
     }
-    if neg > 0 {
-        report.warn("non_positive_volume", format!("{neg} component(s) enclose a non-positive volume"));
-    }
+    report.count("cavities", components.iter().enumerate().filter(|(i, c)| c.solid as usize != *i).count());
     report.count("components", components.len());
     report.count("triangles", components.iter().map(|c| c.surface.num_triangles()).sum());
     report.count("vertices", components.iter().map(|c| c.surface.num_vertices()).sum());
@@ -816,6 +821,33 @@ pub fn dmtet<T: Scalar>(bg: &BackgroundMesh, y: &Volume<T>, params: &DmtetParams
     report.count("heart_vertices", components.iter().map(|c| c.num_heart_vertices()).sum());
     report.finish(t0);
     Ok(DmtetOutput { components, sdf, report })
+}
+
+/// Sets [`CalcSurface::solid`]: outer components (positive volume) are their own solid;
+/// a cavity (negative volume) belongs to the smallest outer component containing it
+/// (exact crossing-number test at the centroid of one of its triangles, which cannot lie
+/// on another component since components share at most nodes). Returns the number of
+/// cavities with no enclosing component (left as their own solid).
+pub fn assign_solids(components: &mut [CalcSurface]) -> usize {
+    let vols: Vec<f64> = components.iter().map(|c| topology::enclosed_volume(&c.surface)).collect();
+    let mut outer: Vec<usize> = (0..components.len()).filter(|&i| vols[i] > 0.0).collect();
+    outer.sort_by(|&a, &b| vols[a].total_cmp(&vols[b]).then(a.cmp(&b)));
+    let bvhs: Vec<calcmesh_mesh::spatial::TriangleBvh> =
+        outer.iter().map(|&i| calcmesh_mesh::spatial::TriangleBvh::new(&components[i].surface)).collect();
+    let mut orphans = 0;
+    for i in 0..components.len() {
+        components[i].solid = i as u32;
+        if vols[i] > 0.0 || components[i].surface.num_triangles() == 0 {
+            continue;
+        }
+        let c = components[i].surface.corners(0);
+        let p = [0, 1, 2].map(|a| (c[0][a] + c[1][a] + c[2][a]) / 3.0);
+        match outer.iter().zip(&bvhs).find(|(_, b)| b.crossing_number(p).is_some_and(|n| n != 0)) {
+            Some((&o, _)) => components[i].solid = o as u32,
+            None => orphans += 1,
+        }
+    }
+    orphans
 }
 
 /// Marching tetrahedra on a regular grid (Kuhn subdivision, [`KUHN_TETS`]): the closed
@@ -829,14 +861,30 @@ pub fn grid_isosurface<T: Scalar>(v: &Volume<T>, level: f64) -> TriSurface {
         return s;
     }
     let inside: Vec<bool> = v.data.par_iter().map(|x| x.to_f64() > level).collect();
+    // only cubes around inside nodes can be crossed
+    let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+    for (i, &b) in inside.iter().enumerate() {
+        if b {
+            let p = v.ijk(i);
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+    }
+    if lo[0] == usize::MAX {
+        return s;
+    }
+    let lo = lo.map(|x| x.saturating_sub(1));
+    let hi = [0, 1, 2].map(|a| (hi[a] + 1).min(d[a] - 2));
     let mut map: HashMap<u64, u32> = HashMap::new();
     let mirrored = v.affine().determinant() < 0.0;
     let corner = |i: usize, j: usize, k: usize, c: u8| -> usize {
         v.index(i + (c & 1) as usize, j + ((c >> 1) & 1) as usize, k + ((c >> 2) & 1) as usize)
     };
-    for k in 0..d[2] - 1 {
-        for j in 0..d[1] - 1 {
-            for i in 0..d[0] - 1 {
+    for k in lo[2]..=hi[2] {
+        for j in lo[1]..=hi[1] {
+            for i in lo[0]..=hi[0] {
                 let idx: [usize; 8] = std::array::from_fn(|c| corner(i, j, k, c as u8));
                 let n_in = idx.iter().filter(|&&x| inside[x]).count();
                 if n_in == 0 || n_in == 8 {

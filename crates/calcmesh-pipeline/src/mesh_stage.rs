@@ -43,6 +43,10 @@ pub struct MeshParams {
     pub assemble: AssembleParams,
     /// Skip the metrics against the segmentation (Dice, HD95, CD). Default false.
     pub skip_metrics: bool,
+    /// The CTA voxel spacing (mm) the offset distance is counted in. Default: 3 × the
+    /// y_ca2 spacing (the image spacing when `resample_factor` is 3; with factor 1 the
+    /// segmentation is taken to be y_ca2 already).
+    pub image_spacing_mm: Option<f64>,
 }
 
 impl Default for MeshParams {
@@ -55,6 +59,7 @@ impl Default for MeshParams {
             tetrahedralize: TetParams::default(),
             assemble: AssembleParams::default(),
             skip_metrics: false,
+            image_spacing_mm: None,
         }
     }
 }
@@ -161,7 +166,8 @@ pub struct MeshOutput {
 }
 
 /// The y_ca2 mask: `seg ≥ ½` cropped to the heart's bounding box plus `margin` mm and
-/// resampled onto the grid `factor` times finer (trilinear, thresholded at ½).
+/// resampled onto the grid `factor` times finer (trilinear interpolation of the 0/1 mask,
+/// thresholded at ½; only fine voxels next to a calcified voxel are evaluated).
 pub fn prepare_segmentation<T: Scalar>(
     seg: &Volume<T>,
     heart: &VolumeMesh,
@@ -182,13 +188,48 @@ pub fn prepare_segmentation<T: Scalar>(
     // one voxel of padding on each side so the mask's border stays empty
     let a = a.map(|x| x.saturating_sub(1));
     let b = [0, 1, 2].map(|k| (b[k] + 1).min(seg.dims[k]));
-    let crop = seg.crop(a, b).map(|v: T| if v.to_f64() >= 0.5 { 1.0f32 } else { 0.0 });
+    let crop = seg.crop(a, b).map(|v: T| (v.to_f64() >= 0.5) as u8);
     if factor == 1 {
-        return Ok(crop.map(|v| (v >= 0.5) as u8));
+        return Ok(crop);
     }
-    let (dims, aff) = crop.refined_grid(factor);
-    let fine = crop.resample_linear(dims, aff, 0.0);
-    Ok(fine.map(|v| (v >= 0.5) as u8))
+    Ok(upsample_mask(&crop, factor))
+}
+
+/// Trilinear upsampling of a 0/1 mask onto its grid refined `k` times
+/// ([`Volume::refined_grid`]), thresholded at ½ (voxels outside count as 0). Sparse: only
+/// fine voxels whose interpolation stencil contains a set voxel are evaluated.
+pub fn upsample_mask(m: &Volume<u8>, k: usize) -> Volume<u8> {
+    let (dims, aff) = m.refined_grid(k);
+    let mut out = Volume::filled(dims, aff, 0u8);
+    let kf = k as f64;
+    let off = (kf - 1.0) / 2.0;
+    for (idx, &v) in m.data.iter().enumerate() {
+        if v == 0 {
+            continue;
+        }
+        let c = m.ijk(idx);
+        // fine voxels f with coarse coordinate (f - off)/k in (c - 1, c + 1)
+        let range = |a: usize| {
+            let lo = ((kf * (c[a] as f64 - 1.0) + off).floor() + 1.0).max(0.0) as usize;
+            let hi = ((kf * (c[a] as f64 + 1.0) + off).ceil() as usize).min(dims[a]);
+            lo..hi
+        };
+        for fz in range(2) {
+            for fy in range(1) {
+                for fx in range(0) {
+                    let i = out.index(fx, fy, fz);
+                    if out.data[i] != 0 {
+                        continue;
+                    }
+                    let q = [fx, fy, fz].map(|f| (f as f64 - off) / kf);
+                    if m.sample_voxel_trilinear(q, 0.0) >= 0.5 {
+                        out.data[i] = 1;
+                    }
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Segmentation + heart mesh → calcified heart mesh (see the [module docs](self)).
@@ -209,7 +250,12 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
         prep.warn("part_conflicts", format!("{} cell(s) are in sets of two roles", roles.conflicts));
     }
     let sp = seg.spacing();
-    let image_spacing = sp[0].min(sp[1]).min(sp[2]);
+    let seg_spacing = sp[0].min(sp[1]).min(sp[2]);
+    let image_spacing = match params.image_spacing_mm {
+        Some(s) if s > 0.0 && s.is_finite() => s,
+        Some(s) => return Err(MeshStageError::BadParams(format!("image_spacing_mm {s} must be positive"))),
+        None => 3.0 * seg_spacing / params.resample_factor as f64,
+    };
     let offset = params.background.offset_voxels * image_spacing;
     let y = prepare_segmentation(seg, heart, offset + 3.0 * image_spacing, params.resample_factor)?;
     let calcified = y.data.iter().filter(|&&v| v != 0).count();
@@ -258,8 +304,10 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     let mut mstage = StageReport::new("metrics");
     let calc_surface = dm.combined();
     let mut m = MeshMetrics::default();
-    for c in &dm.components {
-        m.surface_checks.push(check_calc_surface(&c.surface, &index, 1e-9));
+    for (i, c) in dm.components.iter().enumerate() {
+        let mut chk = check_calc_surface(&c.surface, &index, 1e-9);
+        chk.cavity = c.solid as usize != i;
+        m.surface_checks.push(chk);
     }
     m.merged_nodes = calc.merged_nodes();
     m.quality = tet_quality(&calc.nodes, &calc.tets);
@@ -294,4 +342,23 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     report.warnings = report.stages.iter().flat_map(|s| s.warnings.clone()).collect();
     report.seconds = t0.elapsed().as_secs_f64();
     Ok(MeshOutput { mesh: out_mesh, calc_surface, y_ca2: Some(y), report })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use calcmesh_mesh::Affine;
+
+    #[test]
+    fn sparse_upsampling_equals_dense_trilinear_resampling() {
+        let aff = Affine::from_parts([[1.25, 0.0, 0.0], [0.0, 1.1, 0.1], [0.0, 0.0, 1.3]], [3.0, -2.0, 7.0]);
+        let m = Volume::from_fn([9, 8, 7], aff, |i, j, k| ((i * 7 + j * 3 + k * 5) % 11 < 3 && i > 0) as u8);
+        for k in [2, 3] {
+            let sparse = upsample_mask(&m, k);
+            let (dims, a) = m.refined_grid(k);
+            let dense = m.resample_linear(dims, a, 0.0).map(|v| (v >= 0.5) as u8);
+            assert_eq!(sparse.data, dense.data, "factor {k}");
+            assert_eq!(sparse.affine(), dense.affine());
+        }
+    }
 }

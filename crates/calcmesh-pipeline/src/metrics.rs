@@ -136,6 +136,9 @@ pub struct SurfaceCheck {
     pub non_heart_contact_triangles: usize,
     /// Signed enclosed volume, mm³ (positive: outward orientation).
     pub enclosed_volume: f64,
+    /// The surface is a cavity of another component (a negative volume is then right);
+    /// set by the caller.
+    pub cavity: bool,
 }
 
 impl SurfaceCheck {
@@ -147,7 +150,7 @@ impl SurfaceCheck {
             && self.moved_heart_vertices == 0
             && self.untagged_vertices_on_heart == 0
             && self.non_heart_contact_triangles == 0
-            && self.enclosed_volume > 0.0
+            && (self.enclosed_volume > 0.0 || (self.cavity && self.enclosed_volume < 0.0))
     }
 
     /// A one-line description of what failed (empty when [`SurfaceCheck::ok`]).
@@ -171,7 +174,7 @@ impl SurfaceCheck {
         if self.non_heart_contact_triangles > 0 {
             p.push(format!("{} contact triangles that are not heart faces", self.non_heart_contact_triangles));
         }
-        if self.enclosed_volume.is_nan() || self.enclosed_volume <= 0.0 {
+        if !(self.enclosed_volume > 0.0 || (self.cavity && self.enclosed_volume < 0.0)) {
             p.push(format!("enclosed volume {:.3e}", self.enclosed_volume));
         }
         p.join(", ")

@@ -9,6 +9,11 @@
 //! still fails is reported and left out (the success flag is then false). Components run
 //! in parallel (every TetGen call has its own process).
 //!
+//! A component with a negative enclosed volume is a cavity (calcification around a void or
+//! a piece of tissue, [`CalcSurface::solid`]); it is meshed in one PLC with its enclosing
+//! component, and the tetrahedra TetGen puts into the cavity are removed (regions
+//! between PLC faces, exact crossing-number test).
+//!
 //! # Stitching
 //! * Each component is assigned to the leaflet with the lowest mean symmetric chamfer
 //!   distance between its surface and the leaflet's surface (the paper's grouping; used
@@ -63,6 +68,8 @@ pub struct ComponentInfo {
     pub chamfer_mm: Vec<f64>,
     /// Surface triangles.
     pub surface_triangles: usize,
+    /// Cavity surfaces meshed with it (calcification around a void or tissue).
+    pub cavities: usize,
     /// Tetrahedra made (0 when TetGen failed or the component was dropped).
     pub tets: usize,
     /// Nodes merged with heart nodes.
@@ -94,7 +101,7 @@ pub struct CalcMesh {
     pub tets: Vec<[u32; 4]>,
     /// Component per tetrahedron.
     pub tet_component: Vec<u32>,
-    /// One entry per DMTet component, dropped ones included.
+    /// One entry per solid (a DMTet outer component with its cavities), dropped ones included.
     pub components: Vec<ComponentInfo>,
     /// Timings, counts, warnings.
     pub report: StageReport,
@@ -166,20 +173,32 @@ fn chamfer(s_bvh: &TriangleBvh, s_samples: &[[f64; 3]], l_bvh: &TriangleBvh, l_s
     0.5 * (a + b)
 }
 
-fn run_tetgen(s: &TriSurface, params: &TetParams) -> Result<(calcmesh_tetgen::TetOutput, String), String> {
+fn run_tetgen(
+    s: &TriSurface,
+    params: &TetParams,
+    cavities: bool,
+) -> Result<(calcmesh_tetgen::TetOutput, String), String> {
     let plc = calcmesh_tetgen::Plc { points: s.vertices.clone(), triangles: s.triangles.clone(), ..Default::default() };
-    let mut first = format!("pYq{}", params.quality_ratio);
+    let n = if cavities { "n" } else { "" };
+    let mut first = format!("pY{n}q{}", params.quality_ratio);
     if let Some(a) = params.max_volume_mm3 {
         first.push_str(&format!("a{a}"));
     }
     let timeout = Duration::from_secs_f64(params.timeout_s.max(1.0));
     let mut last_err = String::new();
-    for sw in [first, "pY".to_string()] {
+    for sw in [first, format!("pY{n}")] {
         match calcmesh_tetgen::tetrahedralize(&plc, &calcmesh_tetgen::Options::new(sw.clone()).with_timeout(timeout)) {
-            Ok(out) => {
+            Ok(mut out) => {
                 if out.points.len() < s.num_vertices() || out.points[..s.num_vertices()] != s.vertices[..] {
                     last_err = format!("TetGen ({sw}) did not keep the surface vertices");
                     continue;
+                }
+                if cavities {
+                    remove_cavities(&mut out, s);
+                    if out.tets.is_empty() {
+                        last_err = format!("TetGen ({sw}): no tetrahedron inside the surface");
+                        continue;
+                    }
                 }
                 return Ok((out, sw));
             }
@@ -189,8 +208,102 @@ fn run_tetgen(s: &TriSurface, params: &TetParams) -> Result<(calcmesh_tetgen::Te
     Err(last_err)
 }
 
-/// Tetrahedralises every component and stitches it to the heart (see the
-/// [module docs](self)).
+/// Keeps the tetrahedra inside `s` (winding number ≠ 0): TetGen removed the outside, but
+/// meshes cavities. Regions are separated by the surface's faces (flood fill over the
+/// neighbours) and classified by the exact crossing number of one centroid each.
+fn remove_cavities(out: &mut calcmesh_tetgen::TetOutput, s: &TriSurface) {
+    let Some(nb) = out.neighbors.take() else { return };
+    let bvh = TriangleBvh::new(s);
+    let mut faces: Vec<[u32; 3]> = s
+        .triangles
+        .iter()
+        .map(|t| {
+            let mut k = *t;
+            k.sort_unstable();
+            k
+        })
+        .collect();
+    faces.sort_unstable();
+    let nt = out.tets.len();
+    let mut region = vec![u32::MAX; nt];
+    let mut keep_region = Vec::new();
+    let mut stack = Vec::new();
+    for start in 0..nt {
+        if region[start] != u32::MAX {
+            continue;
+        }
+        let r = keep_region.len() as u32;
+        region[start] = r;
+        stack.push(start);
+        while let Some(t) = stack.pop() {
+            for i in 0..4 {
+                let o = nb[t][i];
+                if o < 0 || region[o as usize] != u32::MAX {
+                    continue;
+                }
+                let tet = out.tets[t];
+                let mut k = [0u32; 3];
+                let mut m = 0;
+                for (j, &v) in tet.iter().enumerate() {
+                    if j != i {
+                        k[m] = v;
+                        m += 1;
+                    }
+                }
+                k.sort_unstable();
+                if faces.binary_search(&k).is_ok() {
+                    continue;
+                }
+                region[o as usize] = r;
+                stack.push(o as usize);
+            }
+        }
+        let p = out.tets[start].map(|v| out.points[v as usize]);
+        let c = [0, 1, 2].map(|a| (p[0][a] + p[1][a] + p[2][a] + p[3][a]) / 4.0);
+        keep_region.push(bvh.crossing_number(c).is_some_and(|n| n != 0));
+    }
+    let keep: Vec<bool> = region.iter().map(|&r| keep_region[r as usize]).collect();
+    let mut k = 0;
+    out.tets.retain(|_| {
+        k += 1;
+        keep[k - 1]
+    });
+}
+
+/// One PLC per solid: an outer component and its cavities, vertices shared through
+/// their background node.
+fn solid_surface(comps: &[CalcSurface], members: &[usize]) -> TriSurface {
+    let mut s = TriSurface { vertex_node: Some(Vec::new()), ..Default::default() };
+    let mut by_bg: std::collections::HashMap<u32, u32> = std::collections::HashMap::new();
+    for &m in members {
+        let c = &comps[m];
+        let vn = c.surface.vertex_node.clone().unwrap_or_else(|| vec![NO_NODE; c.surface.num_vertices()]);
+        let map: Vec<u32> = (0..c.surface.num_vertices())
+            .map(|v| {
+                let bg = c.bg_node.get(v).copied().unwrap_or(NO_NODE);
+                let push = |s: &mut TriSurface| {
+                    s.vertices.push(c.surface.vertices[v]);
+                    s.vertex_node.as_mut().unwrap().push(vn[v]);
+                    (s.vertices.len() - 1) as u32
+                };
+                if bg == NO_NODE {
+                    push(&mut s)
+                } else if let Some(&i) = by_bg.get(&bg) {
+                    i
+                } else {
+                    let i = push(&mut s);
+                    by_bg.insert(bg, i);
+                    i
+                }
+            })
+            .collect();
+        s.triangles.extend(c.surface.triangles.iter().map(|t| t.map(|v| map[v as usize])));
+    }
+    s
+}
+
+/// Tetrahedralises every solid (an outer component with its cavities) and stitches it to
+/// the heart (see the [module docs](self)).
 pub fn tetrahedralize(
     comps: &[CalcSurface],
     heart: &VolumeMesh,
@@ -207,10 +320,28 @@ pub fn tetrahedralize(
     let parts = part_index(heart, roles);
     report.step("part_index", t);
     let t = Instant::now();
-    let results: Vec<(ComponentInfo, Option<calcmesh_tetgen::TetOutput>)> = comps
+    let solids: Vec<Vec<usize>> = (0..comps.len())
+        .filter(|&i| comps[i].solid as usize == i)
+        .map(|i| {
+            let mut m = vec![i];
+            m.extend((0..comps.len()).filter(|&j| j != i && comps[j].solid as usize == i));
+            m
+        })
+        .collect();
+    let surfaces: Vec<TriSurface> = solids
+        .iter()
+        .map(|m| if m.len() == 1 { comps[m[0]].surface.clone() } else { solid_surface(comps, m) })
+        .collect();
+    let results: Vec<(ComponentInfo, Option<calcmesh_tetgen::TetOutput>)> = surfaces
         .par_iter()
-        .map(|c| {
-            let mut info = ComponentInfo { surface_triangles: c.surface.num_triangles(), ..Default::default() };
+        .zip(&solids)
+        .map(|(surface, members)| {
+            let c = CalcSurface { surface: surface.clone(), ..Default::default() };
+            let mut info = ComponentInfo {
+                surface_triangles: c.surface.num_triangles(),
+                cavities: members.len() - 1,
+                ..Default::default()
+            };
             // leaflet assignment
             let bvh = TriangleBvh::new(&c.surface);
             let area = topology::area(&c.surface);
@@ -223,7 +354,7 @@ pub fn tetrahedralize(
                 .filter(|(_, d)| d.is_finite())
                 .min_by(|a, b| a.1.total_cmp(b.1))
                 .map(|(i, _)| i as u8);
-            match run_tetgen(&c.surface, params) {
+            match run_tetgen(&c.surface, params, members.len() > 1) {
                 Ok((out, sw)) => {
                     info.switches = Some(sw);
                     (info, Some(out))
@@ -239,7 +370,7 @@ pub fn tetrahedralize(
     report.step("tetgen", t);
     let t = Instant::now();
     let mut mesh = CalcMesh::default();
-    for (ci, ((mut info, out), c)) in results.into_iter().zip(comps).enumerate() {
+    for (ci, ((mut info, out), surface)) in results.into_iter().zip(&surfaces).enumerate() {
         let Some(out) = out else {
             report.warn(
                 "tetgen_failed",
@@ -252,7 +383,7 @@ pub fn tetrahedralize(
             mesh.components.push(info);
             continue;
         };
-        let vn = c.surface.vertex_node.clone().unwrap_or_else(|| vec![NO_NODE; c.surface.num_vertices()]);
+        let vn = surface.vertex_node.clone().unwrap_or_else(|| vec![NO_NODE; surface.num_vertices()]);
         let mut hn: Vec<u32> = (0..out.points.len()).map(|i| if i < vn.len() { vn[i] } else { NO_NODE }).collect();
         // DESIGN.md's proximity rule on the untagged nodes
         let own: Vec<usize> = match info.leaflet {
@@ -310,6 +441,7 @@ pub fn tetrahedralize(
         report.warn("proximity_merges", format!("{prox} untagged node(s) merged by the 1e-3 mm rule"));
     }
     report.count("components", comps.len());
+    report.count("solids", solids.len());
     report.count("components_kept", mesh.kept().count());
     report.count("components_dropped_free", dropped_free);
     report.count("components_tetgen_failed", mesh.components.iter().filter(|c| c.tetgen_error.is_some()).count());

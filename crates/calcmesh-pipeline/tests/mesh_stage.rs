@@ -1,0 +1,184 @@
+//! `mesh_stage::mesh` end to end on the lattice heart (tests/common): the heart is kept
+//! exactly, calcification is appended with fresh ids, every calcification tetrahedron is
+//! positive and outside the tissue, contact faces are heart faces, and an empty
+//! segmentation returns the heart unchanged.
+
+mod common;
+
+use calcmesh_mesh::spatial::TriangleBvh;
+use calcmesh_mesh::{topology, CellKind, Volume, VolumeMesh};
+use calcmesh_pipeline::mesh_stage::{mesh, MeshOutput, MeshParams};
+use calcmesh_pipeline::parts::PartMap;
+use common::*;
+
+fn assert_heart_untouched(heart: &VolumeMesh, out: &VolumeMesh) {
+    let nn = heart.num_nodes();
+    let nc = heart.num_cells();
+    assert_eq!(&out.nodes[..nn], &heart.nodes[..], "a heart node moved");
+    assert_eq!(&out.node_ids[..nn], &heart.node_ids[..]);
+    assert_eq!(&out.kinds[..nc], &heart.kinds[..]);
+    assert_eq!(&out.cell_ids[..nc], &heart.cell_ids[..]);
+    assert_eq!(&out.offsets[..=nc], &heart.offsets[..]);
+    assert_eq!(&out.connectivity[..heart.connectivity.len()], &heart.connectivity[..]);
+    assert_eq!(&out.cell_part[..nc], &heart.cell_part[..]);
+    for s in &heart.element_sets {
+        assert_eq!(out.element_set(&s.name), Some(s));
+    }
+    for s in &heart.node_sets {
+        assert_eq!(out.node_set(&s.name), Some(s));
+    }
+    for s in &heart.surfaces {
+        assert!(out.surfaces.contains(s));
+    }
+}
+
+fn check_output(lat: &LatticeHeart, heart: &VolumeMesh, out: &MeshOutput) {
+    out.mesh.validate().unwrap();
+    assert_heart_untouched(heart, &out.mesh);
+    let r = &out.report;
+    assert!(r.metrics.success, "{:?}", r.metrics.failure);
+    let calc = out.mesh.element_set("CALCIFICATION").unwrap();
+    assert_eq!(calc.members.len(), out.mesh.num_cells() - heart.num_cells());
+    let max_node = heart.max_node_id();
+    let max_cell = heart.max_cell_id();
+    assert!(out.mesh.node_ids[heart.num_nodes()..].iter().all(|&id| id > max_node));
+    // tissue surface for the inside test
+    let roles = PartMap::default().classify(heart).unwrap();
+    let hs = topology::boundary_surface(heart, |c| roles.roles[c].is_valve_tissue());
+    let bvh = TriangleBvh::new(&hs);
+    for &c in &calc.members {
+        let c = c as usize;
+        assert_eq!(out.mesh.kinds[c], CellKind::Tet4);
+        assert!(out.mesh.cell_ids[c] > max_cell);
+        let p: Vec<[f64; 3]> = out.mesh.cell(c).iter().map(|&v| out.mesh.nodes[v as usize]).collect();
+        let vol = calcmesh_mesh::quality::tet_volume(p[0], p[1], p[2], p[3]);
+        assert!(vol > 0.0, "calcification element {} has volume {vol}", out.mesh.cell_ids[c]);
+        let cen = [0, 1, 2].map(|a| (p[0][a] + p[1][a] + p[2][a] + p[3][a]) / 4.0);
+        assert!(!bvh.is_inside(cen), "calcification element {} inside tissue", out.mesh.cell_ids[c]);
+        let cube = [cen[0] as usize, cen[1] as usize, cen[2] as usize];
+        assert!(!lat.cubes.contains_key(&cube));
+    }
+    // per-component sets partition CALCIFICATION
+    let mut n = 0;
+    for i in 1.. {
+        match out.mesh.element_set(&format!("CALC_{i}")) {
+            Some(s) => n += s.members.len(),
+            None => break,
+        }
+    }
+    assert_eq!(n, calc.members.len());
+    // contact faces: faces of calcification cells whose nodes form a heart triangle; the
+    // contact node set is exactly the heart nodes used by calcification cells
+    let surf = out.mesh.surfaces.iter().find(|s| s.name == "CALC_CONTACT").unwrap();
+    let mut heart_tris: Vec<[u32; 3]> = hs
+        .triangles
+        .iter()
+        .map(|t| {
+            let vn = hs.vertex_node.as_ref().unwrap();
+            let mut k = t.map(|v| vn[v as usize]);
+            k.sort_unstable();
+            k
+        })
+        .collect();
+    heart_tris.sort_unstable();
+    assert!(!surf.faces.is_empty());
+    for &(c, f) in &surf.faces {
+        let cell = out.mesh.cell(c as usize);
+        let lf = CellKind::Tet4.faces()[f as usize];
+        let mut k = [cell[lf[0]], cell[lf[1]], cell[lf[2]]];
+        k.sort_unstable();
+        assert!(heart_tris.binary_search(&k).is_ok());
+    }
+    let contact = out.mesh.node_set("CALC_CONTACT_NODES").unwrap();
+    let mut used: Vec<u32> = calc
+        .members
+        .iter()
+        .flat_map(|&c| out.mesh.cell(c as usize).to_vec())
+        .filter(|&v| (v as usize) < heart.num_nodes())
+        .collect();
+    used.sort_unstable();
+    used.dedup();
+    assert_eq!(contact.members, used);
+    assert_eq!(r.metrics.merged_nodes, used.len());
+}
+
+fn image_seg(lat: &LatticeHeart, inside: impl Fn([f64; 3]) -> bool + Sync) -> Volume<u8> {
+    segmentation(lat, 2, inside)
+}
+
+#[test]
+fn mesh_appends_calcification_and_keeps_the_heart() {
+    let lat = LatticeHeart::standard();
+    let heart = lat.mesh();
+    let seg = image_seg(&lat, |p| ball([6.0, 6.0, 6.0], 2.0)(p) || ball([9.5, 10.0, 5.5], 1.2)(p));
+    let out = mesh(&seg, &heart, &MeshParams::default()).unwrap();
+    check_output(&lat, &heart, &out);
+    let r = &out.report;
+    assert!(!r.empty_segmentation);
+    assert!(r.metrics.dice.unwrap() > 0.6, "{:?}", r.metrics.dice);
+    assert!(r.metrics.hd95_mm.unwrap() < 1.0);
+    assert!(r.metrics.quality.mean_scaled_jacobian > 0.2);
+    // the report serialises
+    let json = serde_json::to_string_pretty(r).unwrap();
+    assert!(json.contains("\"background\"") && json.contains("\"dice\""));
+}
+
+#[test]
+fn empty_segmentation_returns_the_heart_unchanged() {
+    let lat = LatticeHeart::standard();
+    let heart = lat.mesh();
+    let seg = image_seg(&lat, |_| false);
+    let out = mesh(&seg, &heart, &MeshParams::default()).unwrap();
+    assert_eq!(out.mesh, heart);
+    assert!(out.report.empty_segmentation);
+    assert!(out.report.metrics.success);
+    assert!(out.report.warnings.iter().any(|w| w.code == "empty_segmentation"));
+}
+
+#[test]
+fn a_calcification_away_from_the_heart_is_dropped() {
+    let lat = LatticeHeart::standard();
+    let heart = lat.mesh();
+    // a free ball above the wall touching nothing
+    let seg = image_seg(&lat, |p| ball([8.0, 4.0, 9.5], 1.5)(p) || ball([6.0, 6.0, 6.0], 2.0)(p));
+    let out = mesh(&seg, &heart, &MeshParams::default()).unwrap();
+    check_output(&lat, &heart, &out);
+    let dropped = out.report.components.iter().filter(|c| c.dropped).count();
+    assert_eq!(dropped, 1, "{:?}", out.report.components);
+    assert!(out.report.warnings.iter().any(|w| w.code == "dropped_free_components"));
+}
+
+#[test]
+fn a_segmentation_in_another_frame_is_a_clear_error() {
+    let lat = LatticeHeart::standard();
+    let heart = lat.mesh();
+    let seg = image_seg(&lat, |_| true);
+    let far = Volume::from_data(
+        seg.dims,
+        calcmesh_mesh::Affine::from_parts([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 0.5]], [500.0, 0.0, 0.0]),
+        seg.data.clone(),
+    )
+    .unwrap();
+    let err = mesh(&far, &heart, &MeshParams::default()).unwrap_err();
+    assert!(err.to_string().contains("does not overlap"), "{err}");
+}
+
+#[test]
+fn a_calcification_shell_around_a_void_is_one_solid_without_tets_in_the_void() {
+    let lat = LatticeHeart::standard();
+    let heart = lat.mesh();
+    let c = [6.0, 4.0, 7.5];
+    let seg = segmentation(&lat, 6, move |p| dist(p, c) <= 2.6 && dist(p, c) >= 1.3);
+    let p = MeshParams { resample_factor: 1, image_spacing_mm: Some(0.5), ..Default::default() };
+    let out = mesh(&seg, &heart, &p).unwrap();
+    check_output(&lat, &heart, &out);
+    let solids: Vec<_> = out.report.components.iter().filter(|c| !c.dropped).collect();
+    assert_eq!(solids.len(), 1, "{:?}", out.report.components);
+    assert_eq!(solids[0].cavities, 1);
+    let calc = out.mesh.element_set("CALCIFICATION").unwrap();
+    for &e in &calc.members {
+        let cell = out.mesh.cell(e as usize);
+        let cen = [0, 1, 2].map(|a| cell.iter().map(|&v| out.mesh.nodes[v as usize][a]).sum::<f64>() / 4.0);
+        assert!(dist(cen, c) > 1.0, "a calcification tetrahedron in the void");
+    }
+}
