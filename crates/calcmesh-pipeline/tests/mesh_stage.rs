@@ -33,6 +33,10 @@ fn assert_heart_untouched(heart: &VolumeMesh, out: &VolumeMesh) {
 }
 
 fn check_output(lat: &LatticeHeart, heart: &VolumeMesh, out: &MeshOutput) {
+    check_output_any(Some(lat), heart, out)
+}
+
+fn check_output_any(lat: Option<&LatticeHeart>, heart: &VolumeMesh, out: &MeshOutput) {
     out.mesh.validate().unwrap();
     assert_heart_untouched(heart, &out.mesh);
     let r = &out.report;
@@ -55,8 +59,10 @@ fn check_output(lat: &LatticeHeart, heart: &VolumeMesh, out: &MeshOutput) {
         assert!(vol > 0.0, "calcification element {} has volume {vol}", out.mesh.cell_ids[c]);
         let cen = [0, 1, 2].map(|a| (p[0][a] + p[1][a] + p[2][a] + p[3][a]) / 4.0);
         assert!(!bvh.is_inside(cen), "calcification element {} inside tissue", out.mesh.cell_ids[c]);
-        let cube = [cen[0] as usize, cen[1] as usize, cen[2] as usize];
-        assert!(!lat.cubes.contains_key(&cube));
+        if let Some(lat) = lat {
+            let cube = [cen[0] as usize, cen[1] as usize, cen[2] as usize];
+            assert!(!lat.cubes.contains_key(&cube));
+        }
     }
     // per-component sets partition CALCIFICATION
     let mut n = 0;
@@ -180,5 +186,21 @@ fn a_calcification_shell_around_a_void_is_one_solid_without_tets_in_the_void() {
         let cell = out.mesh.cell(e as usize);
         let cen = [0, 1, 2].map(|a| cell.iter().map(|&v| out.mesh.nodes[v as usize][a]).sum::<f64>() / 4.0);
         assert!(dist(cen, c) > 1.0, "a calcification tetrahedron in the void");
+    }
+}
+
+/// Phantoms of every preset (one seed each; `tests/evaluate.rs` runs 20): success, the
+/// heart kept exactly, positive calcification tetrahedra outside the tissue, contact
+/// faces on heart faces, every DMTet surface passing every check.
+#[test]
+fn phantoms_of_every_preset_mesh_with_every_property() {
+    use calcmesh_phantom::{generate_model, PhantomParams, Preset};
+    for (preset, seed) in [(Preset::Mild, 1), (Preset::Moderate, 2), (Preset::Severe, 3)] {
+        let ph = generate_model(&PhantomParams { seed, preset, ..Default::default() }).unwrap();
+        let p = MeshParams { resample_factor: 1, ..Default::default() };
+        let out = mesh(&ph.truth_fine, &ph.heart, &p).unwrap();
+        assert!(out.report.metrics.surface_checks.iter().all(|c| c.ok()), "{preset:?}");
+        check_output_any(None, &ph.heart, &out);
+        assert!(out.report.metrics.dice.unwrap() > 0.5, "{preset:?}: {:?}", out.report.metrics.dice);
     }
 }
