@@ -205,8 +205,13 @@ fn eval_postprocess(cases: usize, first: u64) {
             seconds,
         });
     }
-    let n = rows.len().max(1) as f64;
-    let mean = |f: &dyn Fn(&PostCase) -> f64| rows.iter().map(f).filter(|x| x.is_finite()).sum::<f64>() / n;
+    // means over the cases where the value is defined (CD_heart is undefined for an empty mask)
+    let mean = |f: &dyn Fn(&PostCase) -> f64| {
+        let v: Vec<f64> = rows.iter().map(f).filter(|x| x.is_finite()).collect();
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    };
+    let undefined = rows.iter().filter(|r| !r.cd_heart.0.is_finite() || !r.cd_heart.1.is_finite()).count();
+    println!("\n(CD_heart undefined — empty mask — in {undefined} of {} cases; left out of its means)", rows.len());
     let cd0 = mean(&|r| r.cd_heart.0);
     let cd1 = mean(&|r| r.cd_heart.1);
     let d0 = mean(&|r| r.dice.0);
