@@ -44,14 +44,8 @@ pub enum CellKind {
 
 /// Outward faces of each kind for a positively oriented cell (local node indices).
 const TET4_FACES: &[&[usize]] = &[&[0, 2, 1], &[0, 1, 3], &[1, 2, 3], &[0, 3, 2]];
-const HEX8_FACES: &[&[usize]] = &[
-    &[0, 3, 2, 1],
-    &[4, 5, 6, 7],
-    &[0, 1, 5, 4],
-    &[1, 2, 6, 5],
-    &[2, 3, 7, 6],
-    &[3, 0, 4, 7],
-];
+const HEX8_FACES: &[&[usize]] =
+    &[&[0, 3, 2, 1], &[4, 5, 6, 7], &[0, 1, 5, 4], &[1, 2, 6, 5], &[2, 3, 7, 6], &[3, 0, 4, 7]];
 const WEDGE6_FACES: &[&[usize]] = &[&[0, 2, 1], &[3, 4, 5], &[0, 1, 4, 3], &[1, 2, 5, 4], &[2, 0, 3, 5]];
 const PYRAMID5_FACES: &[&[usize]] = &[&[0, 3, 2, 1], &[0, 1, 4], &[1, 2, 4], &[2, 3, 4], &[3, 0, 4]];
 const TRI3_FACES: &[&[usize]] = &[&[0, 1, 2]];
@@ -264,7 +258,7 @@ impl VolumeMesh {
                 continue;
             }
             let sj = crate::quality::cell_min_scaled_jacobian(self, c);
-            if !(sj > 0.0) {
+            if sj.is_nan() || sj <= 0.0 {
                 return Err(MeshError::InvertedCell { cell: c, element_id: self.cell_ids[c], scaled_jacobian: sj });
             }
         }
@@ -289,7 +283,11 @@ impl VolumeMesh {
         }
         let last = *self.offsets.last().unwrap() as usize;
         if last != self.connectivity.len() {
-            return Err(MeshError::LengthMismatch { what: "connectivity", expected: last, got: self.connectivity.len() });
+            return Err(MeshError::LengthMismatch {
+                what: "connectivity",
+                expected: last,
+                got: self.connectivity.len(),
+            });
         }
         for (i, p) in self.nodes.iter().enumerate() {
             if !p.iter().all(|x| x.is_finite()) {

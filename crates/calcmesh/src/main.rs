@@ -10,6 +10,7 @@ mod demo;
 mod inspect;
 mod logging;
 mod mesh_cmd;
+mod progress;
 
 /// Calcified heart meshes from cardiac CTA (the C-MAC method).
 #[derive(Parser, Debug)]
@@ -125,6 +126,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    let quiet = cli.quiet;
     match cli.command {
         Command::Inspect { file } => inspect::inspect(&file)?,
         Command::Convert { input, output } => convert::convert(&input, &output)?,
@@ -133,7 +135,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             if let Some(v) = offset_voxels {
                 cfg.mesh.background.offset_voxels = v;
             }
-            let ok = mesh_cmd::run(&seg, &heart, &out, &cfg)?;
+            let ok = mesh_cmd::run(&seg, &heart, &out, &cfg, quiet)?;
             println!("calcified mesh and report in {}", out.display());
             if !ok {
                 eprintln!("warning: the mesh did not pass every check; see {}", out.join("report.json").display());
@@ -152,15 +154,19 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 ..Default::default()
             };
             let t = std::time::Instant::now();
+            let stages = progress::Stages::new(&["generate", "write"], quiet);
+            stages.start("generate");
             let p = calcmesh_phantom::generate(&params)?;
+            stages.start("write");
             let files = p.write(&out, preview)?;
+            drop(stages);
             println!("phantom written in {:.2} s:", t.elapsed().as_secs_f64());
             for f in files {
                 println!("  {}", f.display());
             }
         }
         Command::Demo { out, preset, seed } => {
-            if !demo::run(&out, preset, seed)? {
+            if !demo::run(&out, preset, seed, quiet)? {
                 eprintln!("warning: the mesh did not pass every check; see {}", out.join("report.json").display());
                 return Ok(ExitCode::from(2));
             }

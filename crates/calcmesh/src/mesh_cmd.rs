@@ -65,12 +65,15 @@ impl Drop for Outputs {
 /// Runs the meshing core and writes `calcified.{inp,vtu,msh}`, `calcification_surface.ply`,
 /// `y_ca2.nii.gz`, `config.toml` (the effective configuration) and `report.json` into
 /// `out`. On failure `report.json` names the stage and the reason and no mesh is written.
-pub fn run(seg_path: &Path, heart_path: &Path, out: &Path, config: &Config) -> Result<bool> {
+pub fn run(seg_path: &Path, heart_path: &Path, out: &Path, config: &Config, quiet: bool) -> Result<bool> {
+    let stages = crate::progress::Stages::new(&["read inputs", "mesh"], quiet);
+    stages.start("read inputs");
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let seg = image::read_image(seg_path)?.volume;
     let heart = mesh_io::read_mesh(heart_path)?;
     let config_text = toml::to_string_pretty(config).context("serialising the configuration")?;
     calcmesh_io::atomic::write_atomic(&out.join("config.toml"), |w| w.write_all(config_text.as_bytes()))?;
+    stages.start("mesh");
     mesh_and_write(&seg, &heart, out, &config.mesh)
 }
 
