@@ -68,7 +68,35 @@ enum Command {
         #[arg(long)]
         offset_voxels: Option<f64>,
     },
-    /// Generate a synthetic aortic-root phantom: CTA (HU), hex/wedge heart mesh with sets
+    /// Calcification segmentation of a CTA (DLCa2Seg): y0 on the image grid.
+    Segment {
+        /// CTA image in HU (NIfTI/NRRD/MetaImage).
+        #[arg(long)]
+        image: PathBuf,
+        /// Heart mesh in the image's world frame (finds the aortic lumen).
+        #[arg(long)]
+        heart: PathBuf,
+        /// Output mask (.nii or .nii.gz).
+        #[arg(long)]
+        out: PathBuf,
+        /// `threshold` (adaptive to the luminal attenuation) or `unet` (not built yet).
+        #[arg(long, default_value = "threshold")]
+        method: String,
+    },
+    /// Segmentation post-processing (PostProcessCa2Seg, Alg. 2): y0 → y_ca2 on the 3x grid,
+    /// attached to the heart, outliers removed.
+    Postprocess {
+        /// Image-resolution calcification mask.
+        #[arg(long)]
+        seg: PathBuf,
+        /// Heart mesh in the image's world frame.
+        #[arg(long)]
+        heart: PathBuf,
+        /// Output mask on the 3x grid (.nii or .nii.gz).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Generate a synthetic aortic-root phantom: CTA (HU), hexahedral heart mesh with sets
     /// AORTA, LEAFLET1-3, LV, calcification truth on the image and 3x grids, truth surface.
     Phantom {
         /// Output folder.
@@ -141,6 +169,48 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 eprintln!("warning: the mesh did not pass every check; see {}", out.join("report.json").display());
                 return Ok(ExitCode::from(2));
             }
+        }
+        Command::Segment { image, heart, out, method } => {
+            anyhow::ensure!(
+                method == "threshold",
+                "--method {method}: only `threshold` exists so far (the U-Net segmenter is not built yet)"
+            );
+            let img = calcmesh_io::image::read_image(&image)?;
+            let heart_mesh = calcmesh_io::mesh_io::read_mesh(&heart)?;
+            let parts = calcmesh_pipeline::parts::PartMap::default();
+            let seg = calcmesh_pipeline::segment::threshold(
+                &img.volume,
+                &heart_mesh,
+                &parts,
+                &calcmesh_pipeline::segment::ThresholdParams::default(),
+            )?;
+            calcmesh_io::nifti::write_nifti(&out, &seg.y0, calcmesh_io::nifti::NiftiKind::Label)?;
+            println!(
+                "{}: {} calcified voxels (threshold {:.0} HU, lumen {:.0} ± {:.0} HU)",
+                out.display(),
+                seg.report.voxels,
+                seg.report.threshold_hu,
+                seg.report.lumen_mean_hu,
+                seg.report.lumen_sd_hu
+            );
+        }
+        Command::Postprocess { seg, heart, out } => {
+            let y0 = calcmesh_io::image::read_image(&seg)?.volume.map(|v| (v >= 0.5) as u8);
+            let heart_mesh = calcmesh_io::mesh_io::read_mesh(&heart)?;
+            let parts = calcmesh_pipeline::parts::PartMap::default();
+            let post = calcmesh_pipeline::postprocess::postprocess(
+                &y0,
+                &heart_mesh,
+                &parts,
+                &calcmesh_pipeline::postprocess::PostprocessParams::default(),
+            )?;
+            calcmesh_io::nifti::write_nifti(&out, &post.y_ca2, calcmesh_io::nifti::NiftiKind::Label)?;
+            println!(
+                "{}: {} voxels on the 3x grid ({} in)",
+                out.display(),
+                post.y_ca2.data.iter().filter(|&&v| v != 0).count(),
+                post.report.input_voxels
+            );
         }
         Command::Phantom { out, seed, preset, size, spacing, open, streaks, motion, preview } => {
             let params = calcmesh_phantom::PhantomParams {
