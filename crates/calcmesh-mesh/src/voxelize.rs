@@ -32,11 +32,9 @@
 //! Cost: one pass over the triangles to bucket them by slice, then slices in parallel
 //! (rayon), each touching only the rows its triangles cover.
 
-use crate::mesh::split_quad;
 use crate::{Affine, TriSurface, Volume, VolumeMesh};
 use rayon::prelude::*;
 use robust::{orient2d, orient3d, Coord, Coord3D};
-use std::collections::HashMap;
 
 /// Voxelises a closed triangle surface on the grid `(dims, affine)`: voxel = 1 when its
 /// centre is inside (nonzero winding number), else 0. See the module docs for the exact
@@ -65,7 +63,8 @@ pub fn voxelize_surface(s: &TriSurface, dims: [usize; 3], affine: Affine) -> Vol
 /// Voxelises the union of the selected volume cells of `mesh` on the grid `(dims,
 /// affine)`: voxel = 1 when its centre lies inside a selected cell. Shell cells (tri3,
 /// quad4) are never selected. Works from the boundary faces of the selection (faces
-/// shared by two selected cells cancel), quads split by [`split_quad`].
+/// shared by two selected cells cancel) from [`crate::topology::boundary_surface`], quads
+/// split by [`crate::mesh::split_quad`].
 ///
 /// # Panics
 /// If the affine is singular or not finite.
@@ -75,44 +74,8 @@ pub fn voxelize_cells(
     dims: [usize; 3],
     affine: Affine,
 ) -> Volume<u8> {
-    let surface = selection_boundary(mesh, select);
+    let surface = crate::topology::boundary_surface(mesh, select);
     voxelize_surface(&surface, dims, affine)
-}
-
-/// The boundary triangles of the selected volume cells: every face of a selected cell
-/// whose node set is not also a face of another selected cell, quads split by
-/// [`split_quad`]. Sorted by face for determinism. (A local helper until the shared
-/// topology module provides `boundary_surface`.)
-fn selection_boundary(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> TriSurface {
-    let mut faces: HashMap<Vec<u32>, (u32, Vec<u32>)> = HashMap::new();
-    for c in 0..mesh.num_cells() {
-        let kind = mesh.kinds[c];
-        if !kind.is_volume() || !select(c) {
-            continue;
-        }
-        let nodes = mesh.cell(c);
-        if nodes.len() != kind.num_nodes() || nodes.iter().any(|&n| n as usize >= mesh.num_nodes()) {
-            continue;
-        }
-        for f in kind.faces() {
-            let face: Vec<u32> = f.iter().map(|&l| nodes[l]).collect();
-            let mut key = face.clone();
-            key.sort_unstable();
-            faces.entry(key).and_modify(|e| e.0 += 1).or_insert((1, face));
-        }
-    }
-    let mut kept: Vec<(Vec<u32>, Vec<u32>)> =
-        faces.into_iter().filter(|(_, (n, _))| *n == 1).map(|(k, (_, f))| (k, f)).collect();
-    kept.sort_unstable();
-    let mut triangles = Vec::with_capacity(kept.len() * 2);
-    for (_, f) in kept {
-        match f.len() {
-            3 => triangles.push([f[0], f[1], f[2]]),
-            4 => triangles.extend(split_quad([f[0], f[1], f[2], f[3]])),
-            _ => unreachable!("cell faces have 3 or 4 nodes"),
-        }
-    }
-    TriSurface::new(mesh.nodes.clone(), triangles)
 }
 
 /// Core scanline: triangles already in voxel index coordinates.
