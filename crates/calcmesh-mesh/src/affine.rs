@@ -10,23 +10,12 @@ pub struct Affine(pub [[f64; 4]; 4]);
 
 impl Affine {
     /// The identity transform (1 mm voxels at the origin).
-    pub const IDENTITY: Affine = Affine([
-        [1.0, 0.0, 0.0, 0.0],
-        [0.0, 1.0, 0.0, 0.0],
-        [0.0, 0.0, 1.0, 0.0],
-        [0.0, 0.0, 0.0, 1.0],
-    ]);
+    pub const IDENTITY: Affine =
+        Affine([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]);
 
     /// Axis-aligned voxels of the given spacing with voxel (0,0,0) at the origin.
     pub fn scaling(spacing: [f64; 3]) -> Affine {
-        Affine::from_parts(
-            [
-                [spacing[0], 0.0, 0.0],
-                [0.0, spacing[1], 0.0],
-                [0.0, 0.0, spacing[2]],
-            ],
-            [0.0; 3],
-        )
+        Affine::from_parts([[spacing[0], 0.0, 0.0], [0.0, spacing[1], 0.0], [0.0, 0.0, spacing[2]]], [0.0; 3])
     }
 
     /// Builds an affine from a 3×3 linear part (row-major) and a translation.
@@ -42,11 +31,7 @@ impl Affine {
     /// The 3×3 linear part.
     pub fn linear(&self) -> [[f64; 3]; 3] {
         let m = &self.0;
-        [
-            [m[0][0], m[0][1], m[0][2]],
-            [m[1][0], m[1][1], m[1][2]],
-            [m[2][0], m[2][1], m[2][2]],
-        ]
+        [[m[0][0], m[0][1], m[0][2]], [m[1][0], m[1][1], m[1][2]], [m[2][0], m[2][1], m[2][2]]]
     }
 
     /// The translation: world position of voxel (0,0,0).
@@ -90,8 +75,7 @@ impl Affine {
     /// Determinant of the linear part (voxel volume in mm³, signed).
     pub fn determinant(&self) -> f64 {
         let a = self.linear();
-        a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
-            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+        a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
             + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
     }
 
@@ -102,9 +86,7 @@ impl Affine {
         }
         let a = self.linear();
         let det = self.determinant();
-        let scale = (0..3)
-            .map(|c| (0..3).map(|r| a[r][c] * a[r][c]).sum::<f64>().sqrt())
-            .product::<f64>();
+        let scale = (0..3).map(|c| (0..3).map(|r| a[r][c] * a[r][c]).sum::<f64>().sqrt()).product::<f64>();
         if det == 0.0 || !det.is_finite() || det.abs() <= 1e-12 * scale {
             return None;
         }
@@ -149,10 +131,8 @@ impl Affine {
     pub fn refined(&self, k: usize) -> Affine {
         let k = k as f64;
         let off = -(k - 1.0) / (2.0 * k);
-        let scale = Affine::from_parts(
-            [[1.0 / k, 0.0, 0.0], [0.0, 1.0 / k, 0.0], [0.0, 0.0, 1.0 / k]],
-            [off, off, off],
-        );
+        let scale =
+            Affine::from_parts([[1.0 / k, 0.0, 0.0], [0.0, 1.0 / k, 0.0], [0.0, 0.0, 1.0 / k]], [off, off, off]);
         self.compose(&scale)
     }
 
@@ -179,10 +159,7 @@ mod tests {
 
     #[test]
     fn inverse_round_trips_an_oblique_affine() {
-        let a = Affine::from_parts(
-            [[0.0, -1.2, 0.1], [0.9, 0.0, 0.0], [0.05, 0.0, 2.0]],
-            [10.0, -20.0, 5.0],
-        );
+        let a = Affine::from_parts([[0.0, -1.2, 0.1], [0.9, 0.0, 0.0], [0.05, 0.0, 2.0]], [10.0, -20.0, 5.0]);
         let inv = a.inverse().unwrap();
         let p = [3.0, -4.5, 7.25];
         let q = inv.apply(a.apply(p));

@@ -41,7 +41,9 @@ pub use volume::Volume;
 #[non_exhaustive]
 pub enum MeshError {
     /// A cell refers to a node index that does not exist.
-    #[error("element {element_id} (cell index {cell}) refers to node index {node}, but the mesh has only {num_nodes} nodes")]
+    #[error(
+        "element {element_id} (cell index {cell}) refers to node index {node}, but the mesh has only {num_nodes} nodes"
+    )]
     NodeOutOfRange {
         /// Cell index.
         cell: usize,
@@ -162,7 +164,9 @@ pub enum MeshError {
     /// A connected surface cannot be given one orientation (a Möbius strip, or two sheets
     /// glued with a twist): orienting outward from one triangle contradicts itself across
     /// this edge.
-    #[error("the surface is not orientable: triangles {triangles:?} cannot agree across edge {edge:?} (vertex indices)")]
+    #[error(
+        "the surface is not orientable: triangles {triangles:?} cannot agree across edge {edge:?} (vertex indices)"
+    )]
     NonOrientable {
         /// The edge's two vertex indices, smaller first.
         edge: [u32; 2],

@@ -31,16 +31,8 @@ pub fn norm(a: [f64; 3]) -> f64 {
 /// Corner → its three edge neighbours, ordered so that a positive cell has positive
 /// determinant (local indices).
 const TET_CORNERS: [[usize; 4]; 4] = [[0, 1, 2, 3], [1, 2, 0, 3], [2, 0, 1, 3], [3, 0, 2, 1]];
-const HEX_CORNERS: [[usize; 4]; 8] = [
-    [0, 1, 3, 4],
-    [1, 2, 0, 5],
-    [2, 3, 1, 6],
-    [3, 0, 2, 7],
-    [4, 7, 5, 0],
-    [5, 4, 6, 1],
-    [6, 5, 7, 2],
-    [7, 6, 4, 3],
-];
+const HEX_CORNERS: [[usize; 4]; 8] =
+    [[0, 1, 3, 4], [1, 2, 0, 5], [2, 3, 1, 6], [3, 0, 2, 7], [4, 7, 5, 0], [5, 4, 6, 1], [6, 5, 7, 2], [7, 6, 4, 3]];
 const WEDGE_CORNERS: [[usize; 4]; 6] =
     [[0, 1, 2, 3], [1, 2, 0, 4], [2, 0, 1, 5], [3, 5, 4, 0], [4, 3, 5, 1], [5, 4, 3, 2]];
 const PYRAMID_CORNERS: [[usize; 4]; 4] = [[0, 1, 3, 4], [1, 2, 0, 4], [2, 3, 1, 4], [3, 0, 2, 4]];
@@ -189,10 +181,11 @@ mod tests {
             t.swap(2, 3);
         }
         assert!((tet_scaled_jacobian(t) - 1.0).abs() < 1e-12);
-        let cube: Vec<[f64; 3]> = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]]
-            .iter()
-            .map(|v| v.map(|x| x as f64))
-            .collect();
+        let cube: Vec<[f64; 3]> =
+            [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]]
+                .iter()
+                .map(|v| v.map(|x| x as f64))
+                .collect();
         assert!((scaled_jacobian(CellKind::Hex8, &cube) - 1.0).abs() < 1e-12);
         let h = 3f64.sqrt() / 2.0;
         let wedge = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, h, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.5, h, 1.0]];

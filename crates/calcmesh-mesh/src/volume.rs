@@ -48,11 +48,7 @@ impl<T: Scalar> Volume<T> {
     }
 
     /// A volume whose voxel `(i,j,k)` is `f(i,j,k)`.
-    pub fn from_fn(
-        dims: [usize; 3],
-        affine: Affine,
-        f: impl Fn(usize, usize, usize) -> T + Sync,
-    ) -> Volume<T> {
+    pub fn from_fn(dims: [usize; 3], affine: Affine, f: impl Fn(usize, usize, usize) -> T + Sync) -> Volume<T> {
         let plane = dims[0] * dims[1];
         let mut data = vec![T::default(); plane * dims[2]];
         data.par_chunks_mut(plane.max(1)).enumerate().for_each(|(k, chunk)| {
