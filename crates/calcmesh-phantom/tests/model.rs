@@ -1,6 +1,6 @@
 //! The heart mesh, nodules and truth over many seeds and every preset (phantom issue:
-//! "Done when"). The always-on tests use a few seeds; `cargo test --release -p
-//! calcmesh-phantom -- --ignored` runs the issue's 200 seeds × every preset.
+//! "Done when"), including the issue's 200 seeds × every preset (≈ 70 s on 2 cores in the
+//! test profile, so it runs in CI).
 
 use calcmesh_mesh::quality::cell_min_scaled_jacobian;
 use calcmesh_mesh::{intersect, topology, voxelize, Volume};
@@ -153,12 +153,6 @@ fn sweep(seeds: std::ops::Range<u64>) {
 }
 
 #[test]
-fn phantoms_of_a_few_seeds_meet_the_issue_checks() {
-    sweep(0..6);
-}
-
-#[test]
-#[ignore = "the issue's 200 seeds × every preset; about a minute in release"]
 fn phantoms_of_200_seeds_meet_the_issue_checks() {
     sweep(0..200);
 }
