@@ -42,6 +42,28 @@ impl Role {
     }
 }
 
+/// Bounding box `(min, max)` of the nodes of the valve-tissue cells (wall + leaflets,
+/// [`Role::is_valve_tissue`]); `roles` has one entry per cell. With no such cell the box
+/// is empty (`min = +∞`, `max = −∞`), so every index box of it is empty too.
+pub fn valve_box(heart: &VolumeMesh, roles: &[Role]) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for c in 0..heart.num_cells() {
+        if !roles.get(c).is_some_and(|r| r.is_valve_tissue()) {
+            continue;
+        }
+        for &n in heart.cell(c) {
+            if let Some(p) = heart.nodes.get(n as usize) {
+                for a in 0..3 {
+                    lo[a] = lo[a].min(p[a]);
+                    hi[a] = hi[a].max(p[a]);
+                }
+            }
+        }
+    }
+    (lo, hi)
+}
+
 /// Name patterns per role (see the [module docs](self)).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]

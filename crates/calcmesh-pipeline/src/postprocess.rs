@@ -70,7 +70,7 @@ use crate::morphology::{
     close, dilate, dilate_adaptive, edt, erode_adaptive, foreground_indices, label_components, AdaptiveKernels,
     StructuringElement,
 };
-use crate::parts::{PartMap, PartsError, Role};
+use crate::parts::{valve_box, PartMap, PartsError, Role};
 use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::topology::{boundary_surface, vertex_normals};
 use calcmesh_mesh::voxelize::voxelize_cells;
@@ -543,22 +543,7 @@ impl HeartGeometry {
         let surfaces: [TriSurface; 5] =
             std::array::from_fn(|s| boundary_surface(heart, |c| roles.get(c).and_then(|&r| slot(r)) == Some(s)));
         let bvh = surfaces.par_iter().map(TriangleBvh::new).collect();
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for c in 0..heart.num_cells() {
-            if !matches!(roles.get(c).and_then(|&r| slot(r)), Some(0..=3)) {
-                continue;
-            }
-            for &n in heart.cell(c) {
-                if let Some(p) = heart.nodes.get(n as usize) {
-                    for a in 0..3 {
-                        lo[a] = lo[a].min(p[a]);
-                        hi[a] = hi[a].max(p[a]);
-                    }
-                }
-            }
-        }
-        HeartGeometry { surfaces, bvh, valve_box: (lo, hi) }
+        HeartGeometry { surfaces, bvh, valve_box: valve_box(heart, roles) }
     }
 
     fn voxelize(&self, heart: &VolumeMesh, roles: &[Role], dims: [usize; 3], affine: Affine) -> PartMasks {

@@ -40,7 +40,7 @@
 //! NaN voxels never count as calcium.
 
 use crate::morphology::{edt, label_components};
-use crate::parts::{PartMap, PartsError, Role};
+use crate::parts::{valve_box, PartMap, PartsError, Role};
 use calcmesh_mesh::voxelize::voxelize_cells;
 use calcmesh_mesh::{Volume, VolumeMesh};
 use rayon::prelude::*;
@@ -340,26 +340,6 @@ fn check_params(p: &ThresholdParams) -> Result<(), SegmentError> {
         )));
     }
     Ok(())
-}
-
-/// Bounding box of the wall and leaflet nodes (all nodes when there are none).
-fn valve_box(heart: &VolumeMesh, roles: &[Role]) -> ([f64; 3], [f64; 3]) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for c in 0..heart.num_cells() {
-        if !roles.get(c).is_some_and(|r| r.is_valve_tissue()) {
-            continue;
-        }
-        for &n in heart.cell(c) {
-            if let Some(p) = heart.nodes.get(n as usize) {
-                for a in 0..3 {
-                    lo[a] = lo[a].min(p[a]);
-                    hi[a] = hi[a].max(p[a]);
-                }
-            }
-        }
-    }
-    (lo, hi)
 }
 
 /// Median (the lower middle for an even count); reorders `v`.
