@@ -1,6 +1,6 @@
 //! `calcmesh convert IN OUT`: any mesh format to any, any surface format to any.
 
-use crate::inspect::{file_kind, FileKind};
+use crate::inspect::{file_kind, FileKind, MESH_AND_SURFACE_EXTENSIONS};
 use anyhow::{bail, Result};
 use calcmesh_io::{mesh_io, surface_io};
 use calcmesh_mesh::topology::boundary_surface;
@@ -44,10 +44,10 @@ pub fn convert(input: &Path, output: &Path) -> Result<()> {
             bail!("{}: a surface has no elements to write as a volume mesh (tetrahedralize it first)", input.display())
         }
         (None, _) => {
-            bail!("{}: unknown file type (meshes: .inp .vtu .vtk .msh; surfaces: .stl .obj .ply)", input.display())
+            bail!("{}: unknown file type ({MESH_AND_SURFACE_EXTENSIONS})", input.display())
         }
         (_, None) => {
-            bail!("{}: unknown file type (meshes: .inp .vtu .vtk .msh; surfaces: .stl .obj .ply)", output.display())
+            bail!("{}: unknown file type ({MESH_AND_SURFACE_EXTENSIONS})", output.display())
         }
     }
     Ok(())

@@ -19,6 +19,9 @@ pub enum FileKind {
     Surface,
 }
 
+/// The accepted extensions of mesh and surface files, for error messages.
+pub const MESH_AND_SURFACE_EXTENSIONS: &str = "meshes: .inp .vtu .vtk .msh; surfaces: .stl .obj .ply";
+
 /// Classifies `path` by its extension.
 pub fn file_kind(path: &Path) -> Option<FileKind> {
     let n = file_name_lower(path);
@@ -38,7 +41,7 @@ pub fn file_kind(path: &Path) -> Option<FileKind> {
 pub fn inspect(path: &Path) -> Result<()> {
     let kind = file_kind(path).with_context(|| {
         format!(
-            "{}: unknown file type (images: .nii .nii.gz .nrrd .mha; meshes: .inp .vtu .vtk .msh; surfaces: .stl .obj .ply)",
+            "{}: unknown file type (images: .nii .nii.gz .nrrd .mha; {MESH_AND_SURFACE_EXTENSIONS})",
             path.display()
         )
     })?;
