@@ -673,16 +673,7 @@ impl DmtetOutput {
     /// All components in one surface (a heart node shared by two components appears
     /// once per component); `vertex_node` filled.
     pub fn combined(&self) -> TriSurface {
-        let mut s = TriSurface { vertex_node: Some(Vec::new()), ..Default::default() };
-        for c in &self.components {
-            let off = s.vertices.len() as u32;
-            s.vertices.extend_from_slice(&c.surface.vertices);
-            s.triangles.extend(c.surface.triangles.iter().map(|t| t.map(|v| v + off)));
-            if let (Some(dst), Some(src)) = (s.vertex_node.as_mut(), c.surface.vertex_node.as_ref()) {
-                dst.extend_from_slice(src);
-            }
-        }
-        s
+        crate::mesh_stage::combine(&self.components)
     }
 
     /// Total number of triangles.

@@ -5,8 +5,9 @@
 //! | [`segment`] | DLCa2Seg: luminal-attenuation-adaptive threshold (no U-Net yet) | done |
 //! | [`postprocess`] | PostProcessCa2Seg (Alg. 2) | done |
 //! | [`background`] | GenerateBackgroundMesh (Alg. 3) | done |
-//! | [`dmtet`] | DMTet (Eq. 1, 4, 5), no optimisation | done |
-//! | `remesh` | ConstrainedRemesh (Alg. 5) | not yet |
+//! | [`dmtet`] | DMTet (Eq. 1, 4, 5) | done |
+//! | [`dmtet_opt`] | DMTetOpt (Alg. 4, Eq. 6) | in progress |
+//! | [`remesh`] | ConstrainedRemesh (Alg. 5) | in progress |
 //! | [`tetrahedralize`] | TetGen + stitching | done |
 //! | [`assemble`] | — | done |
 //! | [`metrics`] | Tables 1–2 | done |
@@ -18,11 +19,13 @@
 pub mod assemble;
 pub mod background;
 pub mod dmtet;
+pub mod dmtet_opt;
 pub mod mesh_stage;
 pub mod metrics;
 pub mod morphology;
 pub mod parts;
 pub mod postprocess;
+pub mod remesh;
 pub mod report;
 pub mod seg_metrics;
 pub mod segment;

@@ -1,5 +1,6 @@
-//! Segmentation + heart mesh → calcified heart mesh: background, DMTet (no
-//! optimisation), TetGen + stitching, assembly and metrics, with one report.
+//! Segmentation + heart mesh → calcified heart mesh: background, DMTet (with the
+//! optional DMTetOpt), ConstrainedRemesh (optional), TetGen + stitching, assembly and
+//! metrics, with one report.
 //!
 //! The segmentation may be on any grid: voxels with value ≥ ½ are calcification (a 0/1
 //! mask, a 0/255 mask, a label map with calcification 1, or a probability). It is cropped
@@ -14,9 +15,11 @@
 
 use crate::assemble::{assemble, AssembleError, AssembleParams, AssembleSummary};
 use crate::background::{background, BackgroundError, BackgroundParams};
-use crate::dmtet::{dmtet, grid_isosurface, DmtetError, DmtetParams};
+use crate::dmtet::{dmtet, grid_isosurface, CalcSurface, DmtetError, DmtetParams};
+use crate::dmtet_opt::{dmtet_opt, OptParams};
 use crate::metrics::{check_calc_surface, dice, surface_distances, tet_quality, HeartIndex, SurfaceCheck, TetQuality};
 use crate::parts::{PartMap, PartsError};
+use crate::remesh::{remesh_and_tetrahedralize, RemeshError, RemeshParams};
 use crate::report::{StageReport, Warning};
 use crate::tetrahedralize::{tetrahedralize, ComponentInfo, TetError, TetParams};
 use calcmesh_mesh::volume::Scalar;
@@ -37,6 +40,10 @@ pub struct MeshParams {
     pub background: BackgroundParams,
     /// DMTet.
     pub dmtet: DmtetParams,
+    /// DMTetOpt (`[mesh.opt]`).
+    pub opt: OptParams,
+    /// ConstrainedRemesh (`[mesh.remesh]`).
+    pub remesh: RemeshParams,
     /// TetGen + stitching.
     pub tetrahedralize: TetParams,
     /// Output names.
@@ -56,6 +63,8 @@ impl Default for MeshParams {
             resample_factor: 3,
             background: BackgroundParams::default(),
             dmtet: DmtetParams::default(),
+            opt: OptParams::default(),
+            remesh: RemeshParams::default(),
             tetrahedralize: TetParams::default(),
             assemble: AssembleParams::default(),
             skip_metrics: false,
@@ -83,6 +92,9 @@ pub enum MeshStageError {
     /// TetGen + stitching.
     #[error(transparent)]
     Tetrahedralize(#[from] TetError),
+    /// ConstrainedRemesh.
+    #[error(transparent)]
+    Remesh(#[from] RemeshError),
     /// Assembly.
     #[error(transparent)]
     Assemble(#[from] AssembleError),
@@ -282,9 +294,19 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     let fine = report.grid_spacing_mm.iter().cloned().fold(f64::INFINITY, f64::min);
     let bg = background(heart, &roles, image_spacing, fine, Some(&y), &params.background)?;
     report.stages.push(bg.report.clone());
-    let dm = dmtet(&bg, &y, &params.dmtet)?;
+    let dm = if params.opt.enabled {
+        dmtet_opt(&bg, &y, &params.dmtet, &params.opt)?
+    } else {
+        dmtet(&bg, &y, &params.dmtet)?
+    };
     report.stages.push(dm.report.clone());
-    let calc = tetrahedralize(&dm.components, heart, &roles, &params.tetrahedralize)?;
+    let (components, calc) = if params.remesh.enabled {
+        let r = remesh_and_tetrahedralize(&dm.components, heart, &roles, &params.tetrahedralize, &params.remesh)?;
+        report.stages.push(r.report);
+        (r.components, r.calc)
+    } else {
+        (dm.components.clone(), tetrahedralize(&dm.components, heart, &roles, &params.tetrahedralize)?)
+    };
     report.stages.push(calc.report.clone());
     report.components = calc.components.clone();
     let t = Instant::now();
@@ -302,9 +324,9 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     // metrics
     let t = Instant::now();
     let mut mstage = StageReport::new("metrics");
-    let calc_surface = dm.combined();
+    let calc_surface = combine(&components);
     let mut m = MeshMetrics::default();
-    for (i, c) in dm.components.iter().enumerate() {
+    for (i, c) in components.iter().enumerate() {
         let mut chk = check_calc_surface(&c.surface, &index, 1e-9);
         chk.cavity = c.solid as usize != i;
         m.surface_checks.push(chk);
@@ -342,6 +364,21 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     report.warnings = report.stages.iter().flat_map(|s| s.warnings.clone()).collect();
     report.seconds = t0.elapsed().as_secs_f64();
     Ok(MeshOutput { mesh: out_mesh, calc_surface, y_ca2: Some(y), report })
+}
+
+/// All components in one surface (a heart node shared by two components appears once per
+/// component); `vertex_node` filled.
+pub fn combine(components: &[CalcSurface]) -> TriSurface {
+    let mut s = TriSurface { vertex_node: Some(Vec::new()), ..Default::default() };
+    for c in components {
+        let off = s.vertices.len() as u32;
+        s.vertices.extend_from_slice(&c.surface.vertices);
+        s.triangles.extend(c.surface.triangles.iter().map(|t| t.map(|v| v + off)));
+        if let (Some(dst), Some(src)) = (s.vertex_node.as_mut(), c.surface.vertex_node.as_ref()) {
+            dst.extend_from_slice(src);
+        }
+    }
+    s
 }
 
 #[cfg(test)]

@@ -7,6 +7,8 @@ use std::process::ExitCode;
 
 mod convert;
 mod demo;
+mod eval_mesh;
+mod eval_seg;
 mod inspect;
 mod logging;
 mod mesh_cmd;
@@ -139,6 +141,12 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// The ablation of the paper's Table 2 (no opt / remesh / opt / opt → remesh) over a
+    /// cohort of cases or phantoms: success, Dice, HD95, CD, merged nodes, quality, time.
+    EvalMesh(eval_mesh::EvalMeshArgs),
+    /// The paper's Table 1 columns (Dice, HD95, CD, CD_heart, false positives) for the
+    /// segmenters, with and without post-processing, over a phantom cohort.
+    EvalSeg(eval_seg::EvalSegArgs),
 }
 
 fn main() -> ExitCode {
@@ -241,6 +249,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 return Ok(ExitCode::from(2));
             }
         }
+        Command::EvalMesh(args) => eval_mesh::run(&args, quiet)?,
+        Command::EvalSeg(args) => eval_seg::run(&args, quiet)?,
     }
     Ok(ExitCode::SUCCESS)
 }
