@@ -301,7 +301,7 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     };
     report.stages.push(dm.report.clone());
     let (components, calc) = if params.remesh.enabled {
-        let r = remesh_and_tetrahedralize(&dm.components, heart, &roles, &params.tetrahedralize, &params.remesh)?;
+        let r = remesh_and_tetrahedralize(&dm.components, fine, heart, &roles, &params.tetrahedralize, &params.remesh)?;
         report.stages.push(r.report);
         (r.components, r.calc)
     } else {

@@ -57,15 +57,16 @@ pub struct RemeshOutput {
 
 /// Remeshes the DMTet components, tetrahedralises every intermediate and keeps the best
 /// valid one (the unremeshed input is always a candidate, so remeshing never makes
-/// things worse).
+/// things worse). `spacing_mm` is the y_ca2 voxel size (the scale of every tolerance).
 pub fn remesh_and_tetrahedralize(
     components: &[CalcSurface],
+    spacing_mm: f64,
     heart: &VolumeMesh,
     roles: &CellRoles,
     tet: &TetParams,
     params: &RemeshParams,
 ) -> Result<RemeshOutput, RemeshError> {
-    let _ = params;
+    let _ = (params, spacing_mm);
     let mut report = StageReport::new("remesh");
     report.warn("remesh_not_built", "ConstrainedRemesh is not built yet; the DMTet surface is used");
     let calc = tetrahedralize(components, heart, roles, tet)?;
