@@ -125,27 +125,51 @@ impl Canvas {
     }
 
     /// Draws `text` with its top-left corner at `(x, y)`, each font pixel `scale × scale`,
-    /// with a one-pixel dark shadow so it reads on any background.
+    /// with a one-pixel dark shadow so it reads on any background (pictures of CT).
     pub fn text(&mut self, x: i64, y: i64, text: &str, scale: usize, c: Rgb) {
-        for (pass, colour, off) in [(0, colors::BLACK, 1i64), (1, c, 0)] {
-            let _ = pass;
-            let mut cx = x + off;
-            for ch in text.chars() {
-                let g = glyph(ch);
-                for (row, bits) in g.iter().enumerate() {
-                    for col in 0..GLYPH_W {
-                        if bits & (1 << (GLYPH_W - 1 - col)) != 0 {
-                            self.fill_rect(
-                                cx + (col * scale) as i64,
-                                y + off + (row * scale) as i64,
-                                scale,
-                                scale,
-                                colour,
-                            );
-                        }
+        self.glyphs(x + 1, y + 1, text, scale, colors::BLACK);
+        self.glyphs(x, y, text, scale, c);
+    }
+
+    /// Draws `text` without a shadow (charts on a light background).
+    pub fn text_plain(&mut self, x: i64, y: i64, text: &str, scale: usize, c: Rgb) {
+        self.glyphs(x, y, text, scale, c);
+    }
+
+    fn glyphs(&mut self, x: i64, y: i64, text: &str, scale: usize, colour: Rgb) {
+        let mut cx = x;
+        for ch in text.chars() {
+            let g = glyph(ch);
+            for (row, bits) in g.iter().enumerate() {
+                for col in 0..GLYPH_W {
+                    if bits & (1 << (GLYPH_W - 1 - col)) != 0 {
+                        self.fill_rect(cx + (col * scale) as i64, y + (row * scale) as i64, scale, scale, colour);
                     }
                 }
-                cx += ((GLYPH_W + 1) * scale) as i64;
+            }
+            cx += ((GLYPH_W + 1) * scale) as i64;
+        }
+    }
+
+    /// Draws the outline of the rectangle `[x, x+w) × [y, y+h)`, one pixel wide.
+    pub fn rect(&mut self, x: i64, y: i64, w: usize, h: usize, c: Rgb) {
+        if w == 0 || h == 0 {
+            return;
+        }
+        self.fill_rect(x, y, w, 1, c);
+        self.fill_rect(x, y + h as i64 - 1, w, 1, c);
+        self.fill_rect(x, y, 1, h, c);
+        self.fill_rect(x + w as i64 - 1, y, 1, h, c);
+    }
+
+    /// A filled disc of `radius` pixels centred at `(x, y)`.
+    pub fn disc(&mut self, x: f64, y: f64, radius: f64, c: Rgb) {
+        let r = radius.max(0.5);
+        for yy in (y - r).floor() as i64..=(y + r).ceil() as i64 {
+            for xx in (x - r).floor() as i64..=(x + r).ceil() as i64 {
+                if (xx as f64 - x).powi(2) + (yy as f64 - y).powi(2) <= r * r {
+                    self.set(xx, yy, c);
+                }
             }
         }
     }

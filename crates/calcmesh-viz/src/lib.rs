@@ -1,7 +1,8 @@
 //! calcmesh pictures, with no system dependency (no fonts, no GPU): an RGB [`Canvas`]
 //! with lines and text from a built-in bitmap [`font`], PNG output; CT [`slice`] views in
 //! the radiological convention with a display [`Window`], mask outlines and mesh
-//! cross-sections; and a z-buffered triangle [`render`]er for 3-D views of meshes.
+//! cross-sections; a z-buffered triangle [`render`]er for 3-D views of meshes; and
+//! [`chart`]s (histograms, bar charts, legends) for reports.
 //!
 //! ```
 //! use calcmesh_mesh::{Affine, Volume};
@@ -14,6 +15,8 @@
 //! ```
 
 pub mod canvas;
+pub mod chart;
+pub mod figures;
 pub mod font;
 pub mod render;
 pub mod slice;
@@ -21,7 +24,8 @@ pub mod slice;
 pub use canvas::{colors, Canvas, Rgb};
 pub use render::{render, Camera, Scene};
 pub use slice::{
-    draw_section, outline_mask, render_oblique, render_slice, ObliqueView, Plane, SliceView, View, Window,
+    direction_letters, draw_edge_letters, draw_scale_bar, draw_section, outline_mask, render_oblique, render_slice,
+    ObliqueView, Plane, SliceView, View, Window,
 };
 
 /// Errors of picture output.

@@ -69,7 +69,8 @@ impl Camera {
     }
 }
 
-/// What to draw: coloured triangles and dark edge lines (e.g. element edges).
+/// What to draw: coloured triangles, dark edge lines (e.g. element edges) and marked
+/// points (e.g. contact nodes).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Scene {
     /// Triangles, world coordinates.
@@ -80,6 +81,12 @@ pub struct Scene {
     pub edges: Vec<[[f64; 3]; 2]>,
     /// Colour of the edge lines.
     pub edge_color: Rgb,
+    /// Points drawn as discs over the shading where visible (depth-tested like edges).
+    pub points: Vec<[f64; 3]>,
+    /// Colour of the points.
+    pub point_color: Rgb,
+    /// Radius of the point discs in output pixels (0 draws nothing).
+    pub point_radius: f64,
 }
 
 /// Renders a scene: z-buffer, two-sided Lambert shading from a light near the eye,
@@ -162,6 +169,18 @@ pub fn render(
             }
         }
     }
+    if scene.point_radius > 0.0 {
+        for &q in &scene.points {
+            let p = camera.project(q, w, h);
+            let (xi, yi) = (p[0].floor() as i64, p[1].floor() as i64);
+            if xi < 0 || yi < 0 || xi >= w as i64 || yi >= h as i64 {
+                continue;
+            }
+            if p[2] <= depth[yi as usize * w + xi as usize] + bias {
+                canvas.disc(p[0], p[1], scene.point_radius * ss as f64, scene.point_color);
+            }
+        }
+    }
     canvas.downsample(ss)
 }
 
@@ -185,6 +204,25 @@ mod tests {
             let centre = c.pixels[20 * 40 + 20];
             // the eye looks along −z, so the triangle at z = 1 is nearer: blue wins
             assert!(centre[2] > 100 && centre[0] == 0, "{centre:?}");
+        }
+    }
+
+    #[test]
+    fn points_are_drawn_in_front_and_hidden_behind() {
+        let cam = Camera::looking_at([0.0; 3], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0], 2.0);
+        let tri = [[-2.0, -2.0, 0.0], [2.0, -2.0, 0.0], [0.0, 2.0, 0.0]];
+        for (z, visible) in [(0.5, true), (-0.5, false)] {
+            let scene = Scene {
+                triangles: vec![tri],
+                colors: vec![[0, 0, 255]],
+                points: vec![[0.0, 0.0, z]],
+                point_color: [255, 0, 0],
+                point_radius: 3.0,
+                ..Default::default()
+            };
+            let c = render(&scene, &cam, 40, 40, [0, 0, 0], 2);
+            let centre = c.pixels[20 * 40 + 20];
+            assert_eq!(centre[0] == 255, visible, "point at z = {z}: {centre:?}");
         }
     }
 

@@ -235,6 +235,88 @@ impl View for ObliqueView {
     }
 }
 
+impl ObliqueView {
+    /// An axis-aligned view in the radiological convention of [`Plane`] (axial: patient
+    /// right on the left, anterior on top; coronal: right on the left, superior on top;
+    /// sagittal: anterior on the left, superior on top), centred at `centre`, `fov_mm`
+    /// wide, `pixels` square. Unlike [`render_slice`] it can zoom onto a region.
+    pub fn axis_aligned(plane: Plane, centre: [f64; 3], fov_mm: f64, pixels: usize) -> ObliqueView {
+        let (right, down, _) = plane.screen();
+        let px = pixels.max(1);
+        ObliqueView { centre, right, down, mm_per_pixel: fov_mm / px as f64, width: px, height: px }
+    }
+
+    /// Orientation letters at the `[left, right, top, bottom]` edges (see
+    /// [`direction_letters`]).
+    pub fn edge_letters(&self) -> [String; 4] {
+        let neg = |d: [f64; 3]| d.map(|x| -x);
+        [
+            direction_letters(neg(self.right)),
+            direction_letters(self.right),
+            direction_letters(neg(self.down)),
+            direction_letters(self.down),
+        ]
+    }
+}
+
+/// The patient-direction letters of a world (RAS+) direction: `R`/`L` for ±x, `A`/`P`
+/// for ±y, `S`/`I` for ±z; every component at least 0.35 of the unit vector, largest
+/// first (`"LA"` for a direction between left and anterior), as radiology viewers label
+/// oblique planes.
+pub fn direction_letters(d: [f64; 3]) -> String {
+    let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    if l.is_nan() || l <= 0.0 {
+        return String::new();
+    }
+    let mut comps: Vec<(f64, char)> = (0..3)
+        .map(|a| {
+            let v = d[a] / l;
+            let c = match (a, v >= 0.0) {
+                (0, true) => 'R',
+                (0, false) => 'L',
+                (1, true) => 'A',
+                (1, false) => 'P',
+                (_, true) => 'S',
+                (_, false) => 'I',
+            };
+            (v.abs(), c)
+        })
+        .collect();
+    comps.sort_by(|a, b| b.0.total_cmp(&a.0));
+    comps.iter().enumerate().filter(|(i, (v, _))| *i == 0 || *v >= 0.35).map(|(_, (_, c))| *c).collect()
+}
+
+/// Writes `[left, right, top, bottom]` orientation letters at the middle of each edge.
+pub fn draw_edge_letters(canvas: &mut Canvas, letters: &[String; 4], scale: usize, color: Rgb) {
+    let (w, h) = (canvas.width as i64, canvas.height as i64);
+    let th = Canvas::text_height(scale) as i64;
+    let tw = |t: &str| Canvas::text_width(t, scale) as i64;
+    let [l, r, t, b] = letters;
+    canvas.text(4, h / 2 - th / 2, l, scale, color);
+    canvas.text(w - 4 - tw(r), h / 2 - th / 2, r, scale, color);
+    canvas.text(w / 2 - tw(t) / 2, 4, t, scale, color);
+    canvas.text(w / 2 - tw(b) / 2, h - 4 - th, b, scale, color);
+}
+
+/// A scale bar of `length_mm` at the bottom-right corner, labelled (`"10 mm"`), for a
+/// picture of `mm_per_pixel`. Returns its length in pixels.
+pub fn draw_scale_bar(canvas: &mut Canvas, mm_per_pixel: f64, length_mm: f64, color: Rgb) -> usize {
+    if mm_per_pixel.is_nan() || mm_per_pixel <= 0.0 || length_mm.is_nan() || length_mm <= 0.0 {
+        return 0;
+    }
+    let px = (length_mm / mm_per_pixel).round() as usize;
+    let (w, h) = (canvas.width as i64, canvas.height as i64);
+    let x1 = w - 10;
+    let x0 = x1 - px as i64;
+    let y = h - 12;
+    canvas.fill_rect(x0 + 1, y + 1, px, 3, crate::colors::BLACK);
+    canvas.fill_rect(x0, y, px, 3, color);
+    let label = format!("{} mm", length_mm);
+    let tw = Canvas::text_width(&label, 1) as i64;
+    canvas.text(x0 + px as i64 / 2 - tw / 2, y - 11, &label, 1, color);
+    px
+}
+
 /// A greyscale oblique reformat of `vol` (trilinear; outside the volume black).
 pub fn render_oblique<T: Scalar>(vol: &Volume<T>, view: &ObliqueView, window: Window) -> Canvas {
     let mut c = Canvas::new(view.width, view.height, [0, 0, 0]);
@@ -375,6 +457,34 @@ mod tests {
         assert_eq!(view.pixel_to_voxel(0.0, 0.0), [7.0, 5.0, 1.0]);
         let (x, y) = view.voxel_to_pixel([7.0, 5.0, 1.0]);
         assert!((x - 0.0).abs() < 1e-12 && (y - 0.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn letters_follow_ras_and_name_oblique_directions() {
+        assert_eq!(direction_letters([1.0, 0.0, 0.0]), "R");
+        assert_eq!(direction_letters([-1.0, 0.0, 0.0]), "L");
+        assert_eq!(direction_letters([0.0, -2.0, 0.0]), "P");
+        assert_eq!(direction_letters([0.0, 0.0, 0.5]), "S");
+        assert_eq!(direction_letters([-0.8, 0.6, 0.0]), "LA");
+        assert_eq!(direction_letters([0.1, 0.0, -1.0]), "I");
+        // the axis-aligned views carry the same letters as render_slice's pictures
+        let v = ObliqueView::axis_aligned(Plane::Axial, [0.0; 3], 50.0, 100);
+        assert_eq!(v.edge_letters(), ["R", "L", "A", "P"].map(String::from));
+        let v = ObliqueView::axis_aligned(Plane::Coronal, [0.0; 3], 50.0, 100);
+        assert_eq!(v.edge_letters(), ["R", "L", "S", "I"].map(String::from));
+        let v = ObliqueView::axis_aligned(Plane::Sagittal, [0.0; 3], 50.0, 100);
+        assert_eq!(v.edge_letters(), ["A", "P", "S", "I"].map(String::from));
+        assert!((v.mm_per_pixel - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn scale_bar_has_the_length_it_says() {
+        let mut c = Canvas::new(200, 100, [0, 0, 0]);
+        let px = draw_scale_bar(&mut c, 0.25, 10.0, [255, 255, 255]);
+        assert_eq!(px, 40);
+        let row = c.height - 11;
+        let lit = (0..c.width).filter(|&x| c.pixels[row * c.width + x] == [255, 255, 255]).count();
+        assert_eq!(lit, 40);
     }
 
     #[test]

@@ -12,7 +12,10 @@ mod eval_seg;
 mod inspect;
 mod logging;
 mod mesh_cmd;
+mod pictures;
 mod progress;
+mod report_html;
+mod run_cmd;
 
 /// Calcified heart meshes from cardiac CTA (the C-MAC method).
 #[derive(Parser, Debug)]
@@ -24,12 +27,16 @@ struct Cli {
     /// Only errors.
     #[arg(short, long, global = true)]
     quiet: bool,
+    /// Worker threads (default: one per core). Outputs do not depend on it.
+    #[arg(long, global = true, value_name = "N")]
+    threads: Option<usize>,
     #[command(subcommand)]
     command: Command,
 }
 
 const EXAMPLES: &str = "Examples:
   calcmesh demo                              # built-in phantom through the whole pipeline
+  calcmesh run --image cta.nii.gz --heart heart.inp --out case1   # a case, report in case1/report.html
   calcmesh inspect heart.inp                 # counts, sets, surface checks, quality
   calcmesh convert heart.inp heart.vtu       # any mesh format to any";
 
@@ -50,26 +57,22 @@ enum Command {
         /// Output file; the format follows its extension.
         output: PathBuf,
     },
-    /// Segmentation + heart mesh → calcified heart mesh (background mesh, DMTet, TetGen,
-    /// stitching, assembly). Writes calcified.{inp,vtu,msh}, the calcification surface,
-    /// y_ca2.nii.gz, config.toml and report.json into OUT.
-    Mesh {
-        /// Calcification segmentation (NIfTI/NRRD/MetaImage; any grid; ≥ 0.5 is calcium).
-        #[arg(long)]
-        seg: PathBuf,
-        /// Heart mesh (.inp, .vtu, .vtk, .msh) in the image's world frame (RAS, mm).
-        #[arg(long)]
-        heart: PathBuf,
-        /// Output folder.
-        #[arg(long)]
-        out: PathBuf,
-        /// Configuration file (TOML; `[mesh]` table, see `calcmesh mesh --help`).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Offset distance of the background mesh, in image voxel spacings (paper: 10).
-        #[arg(long)]
-        offset_voxels: Option<f64>,
-    },
+    /// CTA + heart mesh → calcified heart mesh, the whole pipeline (Algorithm 1): segment
+    /// (adaptive threshold; skipped with --seg) → post-process (PostProcessCa2Seg) →
+    /// background mesh → DMTet (+ optimisation) → remesh → TetGen + stitching → assembly.
+    /// Writes calcified.{inp,vtu,msh}, calcification_surface.ply, y0.nii.gz, y_ca2.nii.gz,
+    /// config.toml (the effective configuration), report.json and report.html into OUT.
+    /// Exit status: 0 success, 1 a stage failed (the reports name it; no mesh is
+    /// written), 2 the mesh was written but failed a check.
+    #[command(after_help = CONFIG_HELP)]
+    Run(run_cmd::RunArgs),
+    /// Segmentation + heart mesh → calcified heart mesh. An image-resolution segmentation
+    /// (y0, the default reading) is post-processed first (PostProcessCa2Seg; skip with
+    /// --no-postprocess, which resamples it 3× instead); a y_ca2 that is already on the 3×
+    /// grid (e.g. the y_ca2.nii.gz of an earlier run) is meshed as it is with --fine.
+    /// Writes the outputs of `run` except y0 when --fine.
+    #[command(after_help = CONFIG_HELP)]
+    Mesh(mesh_cmd::MeshArgs),
     /// Calcification segmentation of a CTA (DLCa2Seg): y0 on the image grid.
     Segment {
         /// CTA image in HU (NIfTI/NRRD/MetaImage).
@@ -129,7 +132,8 @@ enum Command {
         #[arg(long)]
         preview: bool,
     },
-    /// Run the built-in phantom through every stage that exists; outputs in a folder.
+    /// Generate the built-in phantom, write it to OUT/phantom, and run `calcmesh run` on it;
+    /// prints where the outputs and report.html are.
     Demo {
         /// Output folder.
         #[arg(long, default_value = "calcmesh-demo")]
@@ -140,6 +144,9 @@ enum Command {
         /// Phantom seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Overrides of the default configuration.
+        #[command(flatten)]
+        flags: mesh_cmd::StageFlags,
     },
     /// The ablation of the paper's Table 2 (no opt / remesh / opt / opt → remesh) over a
     /// cohort of cases or phantoms: success, Dice, HD95, CD, merged nodes, quality, time.
@@ -149,9 +156,42 @@ enum Command {
     EvalSeg(eval_seg::EvalSegArgs),
 }
 
+const CONFIG_HELP: &str = "Configuration (--config FILE, TOML; defaults < file < flags; unknown keys are refused):
+  [segment]      method = \"threshold\" and the threshold segmenter's fields (k_sd, min_margin_hu, ...)
+  [postprocess]  enabled = true and PostProcessCa2Seg's fields (min_island_mm3, max_iterations, ...)
+  [mesh]         the meshing core: resample_factor, [mesh.parts], [mesh.background] (offset_voxels),
+                 [mesh.dmtet], [mesh.opt] (enabled, iterations, ...), [mesh.remesh] (enabled, ...),
+                 [mesh.tetrahedralize], [mesh.assemble]
+Every run writes its effective configuration, every key with its value, to OUT/config.toml;
+`--config OUT/config.toml` reruns the same case.";
+
+/// Exit status of a run: 0 success, 2 the mesh was written but failed a check.
+fn outcome_code(outcome: &run_cmd::Outcome) -> ExitCode {
+    if outcome.success {
+        ExitCode::SUCCESS
+    } else {
+        eprintln!(
+            "warning: the mesh did not pass every check: {}; see {}",
+            outcome.report.failed_checks.join("; "),
+            outcome.html.display()
+        );
+        ExitCode::from(2)
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     logging::init(cli.verbose, cli.quiet);
+    if let Some(n) = cli.threads {
+        if n == 0 {
+            eprintln!("error: --threads must be at least 1");
+            return ExitCode::FAILURE;
+        }
+        if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(n).build_global() {
+            eprintln!("error: --threads {n}: {e}");
+            return ExitCode::FAILURE;
+        }
+    }
     match run(cli) {
         Ok(code) => code,
         Err(e) => {
@@ -166,17 +206,41 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Inspect { file } => inspect::inspect(&file)?,
         Command::Convert { input, output } => convert::convert(&input, &output)?,
-        Command::Mesh { seg, heart, out, config, offset_voxels } => {
-            let mut cfg = mesh_cmd::Config::load(config.as_deref())?;
-            if let Some(v) = offset_voxels {
-                cfg.mesh.background.offset_voxels = v;
-            }
-            let ok = mesh_cmd::run(&seg, &heart, &out, &cfg, quiet)?;
-            println!("calcified mesh and report in {}", out.display());
-            if !ok {
-                eprintln!("warning: the mesh did not pass every check; see {}", out.join("report.json").display());
-                return Ok(ExitCode::from(2));
-            }
+        Command::Run(a) => {
+            let mut config = mesh_cmd::Config::load(a.config.as_deref())?;
+            a.flags.apply(&mut config);
+            let job = run_cmd::Job {
+                command: "run",
+                image: Some(a.image),
+                heart: a.heart,
+                seg: a.seg,
+                seg_fine: a.fine,
+                out: a.out,
+                config,
+                config_file: a.config,
+                quiet,
+            };
+            let outcome = run_cmd::run(&job)?;
+            println!("report: {}", outcome.html.display());
+            return Ok(outcome_code(&outcome));
+        }
+        Command::Mesh(a) => {
+            let mut config = mesh_cmd::Config::load(a.config.as_deref())?;
+            a.flags.apply(&mut config);
+            let job = run_cmd::Job {
+                command: "mesh",
+                image: None,
+                heart: a.heart,
+                seg: Some(a.seg),
+                seg_fine: a.fine,
+                out: a.out,
+                config,
+                config_file: a.config,
+                quiet,
+            };
+            let outcome = run_cmd::run(&job)?;
+            println!("calcified mesh and report in {}", job.out.display());
+            return Ok(outcome_code(&outcome));
         }
         Command::Segment { image, heart, out, method } => {
             anyhow::ensure!(
@@ -243,11 +307,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 println!("  {}", f.display());
             }
         }
-        Command::Demo { out, preset, seed } => {
-            if !demo::run(&out, preset, seed, quiet)? {
-                eprintln!("warning: the mesh did not pass every check; see {}", out.join("report.json").display());
-                return Ok(ExitCode::from(2));
-            }
+        Command::Demo { out, preset, seed, flags } => {
+            let outcome = demo::run(&out, preset, seed, &flags, quiet)?;
+            return Ok(outcome_code(&outcome));
         }
         Command::EvalMesh(args) => eval_mesh::run(&args, quiet)?,
         Command::EvalSeg(args) => eval_seg::run(&args, quiet)?,

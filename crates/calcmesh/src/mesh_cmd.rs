@@ -1,10 +1,37 @@
-//! `calcmesh mesh --seg SEG --heart HEART --out DIR`: segmentation + heart mesh →
-//! calcified heart mesh (the meshing core: background, DMTet, TetGen, stitching, assembly).
+//! The configuration shared by `calcmesh run`, `mesh` and `demo` (one TOML file with a
+//! table per stage), the stage flags that override it, and `calcmesh mesh`'s own
+//! arguments.
+//!
+//! Precedence: built-in defaults < the `--config` file < command-line flags. The
+//! effective configuration is written next to the outputs as `config.toml`; passing it
+//! back with `--config` reruns the same case.
+//!
+//! ```toml
+//! [segment]            # how y0 is made (run/demo; not used by `mesh`)
+//! method = "threshold" # or "unet" (an opt-in cargo feature, issue 7)
+//! k_sd = 3.5           # ... every field of segment::ThresholdParams
+//!
+//! [postprocess]        # PostProcessCa2Seg (Alg. 2)
+//! enabled = true       # --postprocess / --no-postprocess
+//! min_island_mm3 = 2.0 # ... every field of postprocess::PostprocessParams
+//!
+//! [mesh]               # the meshing core: mesh_stage::MeshParams
+//! resample_factor = 3  # only used without post-processing
+//! [mesh.background]
+//! offset_voxels = 10.0 # --offset-voxels
+//! [mesh.opt]
+//! enabled = false      # --opt / --no-opt
+//! [mesh.remesh]
+//! enabled = false      # --remesh / --no-remesh
+//! ```
+//!
+//! Unknown keys anywhere in the file are refused with their full path (`mesh.backgroud`),
+//! so a typo never silently runs the defaults.
 
 use anyhow::{Context, Result};
-use calcmesh_io::{image, mesh_io, nifti, surface_io};
-use calcmesh_mesh::{volume::Scalar, Volume, VolumeMesh};
-use calcmesh_pipeline::mesh_stage::{self, MeshParams, MeshStageError};
+use calcmesh_pipeline::mesh_stage::{MeshParams, MeshStageError};
+use calcmesh_pipeline::postprocess::PostprocessParams;
+use calcmesh_pipeline::segment::ThresholdParams;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -12,114 +39,269 @@ use std::path::{Path, PathBuf};
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
+    /// `[segment]`: the segmenter (run and demo).
+    pub segment: SegmentConfig,
+    /// `[postprocess]`: PostProcessCa2Seg.
+    pub postprocess: PostprocessConfig,
     /// `[mesh]`: the meshing core.
     pub mesh: MeshParams,
 }
 
+/// Which segmenter makes y0.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SegmentMethod {
+    /// The adaptive threshold relative to the luminal attenuation (default).
+    #[default]
+    Threshold,
+    /// The 3D U-Net (issue 7; an opt-in cargo feature).
+    Unet,
+}
+
+/// `[segment]`: the method and the threshold segmenter's parameters (flattened into the
+/// same table).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SegmentConfig {
+    /// `threshold` or `unet`.
+    pub method: SegmentMethod,
+    /// Parameters of the threshold segmenter.
+    #[serde(flatten)]
+    pub threshold: ThresholdParams,
+}
+
+/// `[postprocess]`: whether it runs and its parameters (flattened into the same table).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PostprocessConfig {
+    /// Run PostProcessCa2Seg on an image-resolution segmentation. Default true.
+    pub enabled: bool,
+    /// Its parameters.
+    #[serde(flatten)]
+    pub params: PostprocessParams,
+}
+
+impl Default for PostprocessConfig {
+    fn default() -> Self {
+        PostprocessConfig { enabled: true, params: PostprocessParams::default() }
+    }
+}
+
 impl Config {
-    /// Reads a TOML configuration; a missing path gives the defaults.
+    /// Reads a TOML configuration; a missing path gives the defaults. Unknown keys at any
+    /// depth are an error naming them.
     pub fn load(path: Option<&Path>) -> Result<Config> {
         let Some(path) = path else { return Ok(Config::default()) };
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        toml::from_str(&text).with_context(|| format!("{}: not a valid calcmesh configuration", path.display()))
+        Config::parse(&text).with_context(|| format!("{}: not a valid calcmesh configuration", path.display()))
     }
+
+    /// Parses a TOML configuration (see [`Config::load`]).
+    pub fn parse(text: &str) -> Result<Config> {
+        let raw: toml::Value = toml::from_str(text)?;
+        let cfg: Config = toml::from_str(text)?;
+        let effective = toml::Value::try_from(&cfg).context("serialising the configuration")?;
+        let mut unknown = Vec::new();
+        unknown_keys(&raw, &effective, "", &mut unknown);
+        if !unknown.is_empty() {
+            anyhow::bail!(
+                "unknown key{} {}; `calcmesh run --help` lists the tables, and config.toml in any output folder \
+                 shows every key with its value",
+                if unknown.len() > 1 { "s" } else { "" },
+                unknown.join(", ")
+            );
+        }
+        Ok(cfg)
+    }
+
+    /// The effective configuration as TOML, with a header saying what it is.
+    pub fn to_toml(&self, command: &str) -> Result<String> {
+        let body = toml::to_string_pretty(self).context("serialising the configuration")?;
+        Ok(format!(
+            "# calcmesh effective configuration, written by `calcmesh {command}`\n\
+             # (built-in defaults < --config file < command-line flags).\n\
+             # Rerun the same case with `--config config.toml`. When post-processing runs, the\n\
+             # mesher takes y_ca2 on its own grid and mesh.resample_factor is not used.\n\n{body}"
+        ))
+    }
+}
+
+/// Keys of `raw` that `effective` (the parsed configuration serialised back) lacks.
+fn unknown_keys(raw: &toml::Value, effective: &toml::Value, prefix: &str, out: &mut Vec<String>) {
+    match (raw, effective) {
+        (toml::Value::Table(r), toml::Value::Table(e)) => {
+            for (k, v) in r {
+                let path = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                match e.get(k) {
+                    Some(ev) => unknown_keys(v, ev, &path, out),
+                    None => out.push(format!("`{path}`")),
+                }
+            }
+        }
+        (toml::Value::Array(r), toml::Value::Array(e)) if r.len() == e.len() => {
+            for (i, (a, b)) in r.iter().zip(e).enumerate() {
+                unknown_keys(a, b, &format!("{prefix}[{i}]"), out);
+            }
+        }
+        _ => {}
+    }
+}
+
+/// Flags of `run`, `mesh` and `demo` that override the configuration file.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct StageFlags {
+    /// Run DMTetOpt, the DMTet optimisation (sets mesh.opt.enabled).
+    #[arg(long, overrides_with = "no_opt")]
+    pub opt: bool,
+    /// Skip DMTetOpt (plain DMTet).
+    #[arg(long, overrides_with = "opt")]
+    pub no_opt: bool,
+    /// Run ConstrainedRemesh (sets mesh.remesh.enabled).
+    #[arg(long, overrides_with = "no_remesh")]
+    pub remesh: bool,
+    /// Skip ConstrainedRemesh.
+    #[arg(long, overrides_with = "remesh")]
+    pub no_remesh: bool,
+    /// Run PostProcessCa2Seg on an image-resolution segmentation (sets postprocess.enabled).
+    #[arg(long, overrides_with = "no_postprocess")]
+    pub postprocess: bool,
+    /// Skip PostProcessCa2Seg: the segmentation is only resampled 3× (mesh.resample_factor)
+    /// before meshing.
+    #[arg(long, overrides_with = "postprocess")]
+    pub no_postprocess: bool,
+    /// Offset distance of the background mesh, in image voxel spacings (paper: 10; sets
+    /// mesh.background.offset_voxels).
+    #[arg(long, value_name = "VOXELS")]
+    pub offset_voxels: Option<f64>,
+}
+
+impl StageFlags {
+    /// Applies the flags given on the command line over `cfg`.
+    pub fn apply(&self, cfg: &mut Config) {
+        let pick = |on: bool, off: bool| {
+            if on {
+                Some(true)
+            } else if off {
+                Some(false)
+            } else {
+                None
+            }
+        };
+        if let Some(v) = pick(self.opt, self.no_opt) {
+            cfg.mesh.opt.enabled = v;
+        }
+        if let Some(v) = pick(self.remesh, self.no_remesh) {
+            cfg.mesh.remesh.enabled = v;
+        }
+        if let Some(v) = pick(self.postprocess, self.no_postprocess) {
+            cfg.postprocess.enabled = v;
+        }
+        if let Some(v) = self.offset_voxels {
+            cfg.mesh.background.offset_voxels = v;
+        }
+    }
+}
+
+/// Arguments of `calcmesh mesh`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct MeshArgs {
+    /// Calcification segmentation (NIfTI/NRRD/MetaImage; ≥ 0.5 is calcium). By default it is
+    /// taken to be at image resolution (y0) and post-processed first; with --fine it is
+    /// y_ca2 already (e.g. a y_ca2.nii.gz calcmesh wrote).
+    #[arg(long)]
+    pub seg: PathBuf,
+    /// Heart mesh (.inp, .vtu, .vtk, .msh) in the image's world frame (RAS, mm).
+    #[arg(long)]
+    pub heart: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The segmentation is on the fine (3×) grid already — a y_ca2 such as the
+    /// y_ca2.nii.gz of an earlier run: no post-processing and no resampling
+    /// (mesh.resample_factor 1); offsets are counted in units of 3 fine voxels.
+    #[arg(long)]
+    pub fine: bool,
+    /// Configuration file (TOML; tables [segment], [postprocess], [mesh]).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Overrides of the configuration.
+    #[command(flatten)]
+    pub flags: StageFlags,
 }
 
 /// The stage an error of the meshing core comes from (for the report).
 pub fn failed_stage(e: &MeshStageError) -> &'static str {
     match e {
-        MeshStageError::Heart(_) | MeshStageError::Parts(_) => "input",
+        MeshStageError::Heart(_) | MeshStageError::Parts(_) => "read_inputs",
         MeshStageError::Segmentation(_) | MeshStageError::BadParams(_) => "prepare",
         MeshStageError::Background(_) => "background",
         MeshStageError::Dmtet(_) => "dmtet",
+        MeshStageError::Remesh(_) => "remesh",
         MeshStageError::Tetrahedralize(_) => "tetrahedralize",
         MeshStageError::Assemble(_) => "assemble",
         _ => "mesh",
     }
 }
 
-/// Outputs of one run, removed again if a later one fails (a failed run leaves no mesh).
-struct Outputs {
-    written: Vec<PathBuf>,
-    done: bool,
-}
+#[cfg(test)]
+mod tests {
+    use super::*;
 
-impl Outputs {
-    fn add(&mut self, p: PathBuf, r: Result<(), calcmesh_io::IoError>) -> Result<()> {
-        r?;
-        self.written.push(p);
-        Ok(())
+    #[test]
+    fn defaults_round_trip_through_toml() {
+        let c = Config::default();
+        let text = c.to_toml("run").unwrap();
+        assert_eq!(Config::parse(&text).unwrap(), c);
+        assert!(text.contains("[postprocess]") && text.contains("[mesh.opt]") && text.contains("[segment]"));
     }
-}
 
-impl Drop for Outputs {
-    fn drop(&mut self) {
-        if !self.done {
-            for p in &self.written {
-                let _ = std::fs::remove_file(p);
-            }
+    #[test]
+    fn tables_set_nested_and_flattened_fields() {
+        let c = Config::parse(
+            "[segment]\nmethod = \"threshold\"\nk_sd = 4.0\n[postprocess]\nenabled = false\nmin_island_mm3 = 5.0\n\
+             [mesh.background]\noffset_voxels = 8.0\n[mesh.opt]\nenabled = true\n",
+        )
+        .unwrap();
+        assert_eq!(c.segment.threshold.k_sd, 4.0);
+        assert!(!c.postprocess.enabled);
+        assert_eq!(c.postprocess.params.min_island_mm3, 5.0);
+        assert_eq!(c.mesh.background.offset_voxels, 8.0);
+        assert!(c.mesh.opt.enabled);
+        assert_eq!(c.mesh.dmtet, Config::default().mesh.dmtet, "untouched tables keep their defaults");
+    }
+
+    #[test]
+    fn unknown_keys_are_named_with_their_path() {
+        for (text, needle) in [
+            ("[mesh.backgroud]\noffset_voxels = 8.0\n", "`mesh.backgroud`"),
+            ("[mesh.background]\noffset_voxel = 8.0\n", "`mesh.background.offset_voxel`"),
+            ("[postprocess]\nmin_island = 1.0\n", "`postprocess.min_island`"),
+            ("[segment]\nmethod = \"threshold\"\nksd = 1.0\n", "`segment.ksd`"),
+            ("[meshing]\n", "meshing"),
+        ] {
+            let e = format!("{:#}", Config::parse(text).unwrap_err());
+            assert!(e.contains(needle), "{text:?}: {e}");
         }
+        let e = format!("{:#}", Config::parse("[segment]\nmethod = \"magic\"\n").unwrap_err());
+        assert!(e.contains("magic"), "{e}");
     }
-}
 
-/// Runs the meshing core and writes `calcified.{inp,vtu,msh}`, `calcification_surface.ply`,
-/// `y_ca2.nii.gz`, `config.toml` (the effective configuration) and `report.json` into
-/// `out`. On failure `report.json` names the stage and the reason and no mesh is written.
-pub fn run(seg_path: &Path, heart_path: &Path, out: &Path, config: &Config, quiet: bool) -> Result<bool> {
-    let stages = crate::progress::Stages::new(&["read inputs", "mesh"], quiet);
-    stages.start("read inputs");
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let seg = image::read_image(seg_path)?.volume;
-    let heart = mesh_io::read_mesh(heart_path)?;
-    let config_text = toml::to_string_pretty(config).context("serialising the configuration")?;
-    calcmesh_io::atomic::write_atomic(&out.join("config.toml"), |w| w.write_all(config_text.as_bytes()))?;
-    stages.start("mesh");
-    mesh_and_write(&seg, &heart, out, &config.mesh)
-}
-
-/// Runs the meshing core on in-memory inputs and writes its outputs into `out` (see
-/// [`run`]).
-pub fn mesh_and_write<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, out: &Path, params: &MeshParams) -> Result<bool> {
-    let result = mesh_stage::mesh(seg, heart, params);
-    let output = match result {
-        Ok(o) => o,
-        Err(e) => {
-            let stage = failed_stage(&e);
-            let report = serde_json::json!({
-                "success": false,
-                "failed_stage": stage,
-                "error": format!("{e:#}"),
-            });
-            write_json(&out.join("report.json"), &report)?;
-            return Err(anyhow::Error::new(e))
-                .with_context(|| format!("stage {stage} failed; see {}", out.join("report.json").display()));
-        }
-    };
-    let mut outputs = Outputs { written: Vec::new(), done: false };
-    for name in ["calcified.inp", "calcified.vtu", "calcified.msh"] {
-        let p = out.join(name);
-        let r = mesh_io::write_mesh(&p, &output.mesh);
-        outputs.add(p, r)?;
+    #[test]
+    fn flags_override_the_file() {
+        let mut c = Config::parse("[mesh.opt]\nenabled = true\n[postprocess]\nenabled = true\n").unwrap();
+        let f = StageFlags {
+            no_opt: true,
+            no_postprocess: true,
+            remesh: true,
+            offset_voxels: Some(7.0),
+            ..Default::default()
+        };
+        f.apply(&mut c);
+        assert!(!c.mesh.opt.enabled && !c.postprocess.enabled && c.mesh.remesh.enabled);
+        assert_eq!(c.mesh.background.offset_voxels, 7.0);
+        // no flag: the file's values stay
+        let mut d = Config::parse("[mesh.opt]\nenabled = true\n").unwrap();
+        StageFlags::default().apply(&mut d);
+        assert!(d.mesh.opt.enabled);
     }
-    let p = out.join("calcification_surface.ply");
-    let r = surface_io::write_ply(&p, &output.calc_surface);
-    outputs.add(p, r)?;
-    if let Some(y) = &output.y_ca2 {
-        let p = out.join("y_ca2.nii.gz");
-        let r = nifti::write_nifti(&p, y, nifti::NiftiKind::Label);
-        outputs.add(p, r)?;
-    }
-    let mut report = serde_json::to_value(&output.report).context("serialising the report")?;
-    if let Some(obj) = report.as_object_mut() {
-        obj.insert("success".into(), output.report.metrics.success.into());
-    }
-    write_json(&out.join("report.json"), &report)?;
-    outputs.done = true;
-    Ok(output.report.metrics.success)
-}
-
-fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
-    let text = serde_json::to_string_pretty(v)?;
-    calcmesh_io::atomic::write_atomic(path, |w| w.write_all(text.as_bytes()))?;
-    Ok(())
 }

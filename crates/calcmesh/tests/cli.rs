@@ -146,7 +146,7 @@ fn mesh_with_an_empty_segmentation_returns_the_heart_unchanged() {
     assert_eq!(heart.cell_ids, calcified.cell_ids);
     assert_eq!(heart.connectivity, calcified.connectivity);
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
-    assert_eq!(report["empty_segmentation"], serde_json::Value::Bool(true), "{report}");
+    assert_eq!(report["mesh"]["empty_segmentation"], serde_json::Value::Bool(true), "{report}");
 }
 
 #[test]
@@ -169,6 +169,7 @@ fn mesh_failure_names_the_stage_and_writes_no_mesh() {
         p.join("heart.inp").to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),
+        "--no-postprocess",
     ]);
     assert!(!o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("prepare"), "{}", text(&o));

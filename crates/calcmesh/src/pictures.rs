@@ -1,0 +1,236 @@
+//! The report's pictures (PNG bytes): what exists of a run is drawn with
+//! [`calcmesh_viz::figures`] — slices with contours, 3-D renders of the valve, element
+//! quality histograms, the stage timings.
+
+use crate::run_cmd::{Job, StageTime, State};
+use calcmesh_mesh::surface::NO_NODE;
+use calcmesh_mesh::Volume;
+use calcmesh_pipeline::parts::Role;
+use calcmesh_viz::chart::{bar_chart, Bar};
+use calcmesh_viz::figures::{
+    focus_point, mask_focus, palette, quality_figure, root_frame, slice_figure, valve_figure, MaskLayer, SectionLayer,
+    SliceFigure, Tissue, ValveFigure,
+};
+use calcmesh_viz::{Canvas, Window};
+
+/// One picture of the report.
+#[derive(Clone, Debug)]
+pub struct Picture {
+    /// Anchor id in the HTML.
+    pub id: &'static str,
+    /// Heading.
+    pub title: String,
+    /// What it shows and how to read it.
+    pub caption: String,
+    /// PNG bytes.
+    pub png: Vec<u8>,
+    /// Width, pixels.
+    pub width: usize,
+    /// Height, pixels.
+    pub height: usize,
+}
+
+fn tissue_of(r: Role) -> Tissue {
+    match r {
+        Role::Wall => Tissue::Wall,
+        Role::Leaflet(i) => Tissue::Leaflet(i),
+        Role::Lv => Tissue::Lv,
+        Role::Other => Tissue::Other,
+    }
+}
+
+fn picture(id: &'static str, title: &str, caption: String, c: &Canvas, errors: &mut Vec<String>) -> Option<Picture> {
+    match c.encode_png() {
+        Ok(png) => Some(Picture { id, title: title.into(), caption, png, width: c.width, height: c.height }),
+        Err(e) => {
+            errors.push(format!("{title}: {e}"));
+            None
+        }
+    }
+}
+
+/// Colour of a stage in the timing chart: input/output grey, segmentation amber, meshing
+/// blue, metrics and report green.
+fn stage_color(stage: &str) -> [u8; 3] {
+    match stage {
+        "read_inputs" | "write_outputs" => [150, 150, 158],
+        "segment" | "postprocess" | "postprocess_metrics" => [225, 150, 40],
+        "metrics" | "pictures" | "report" => [80, 170, 110],
+        _ => [70, 120, 200],
+    }
+}
+
+/// The stage-timing bar chart.
+pub fn timing_chart(times: &[StageTime], total: f64) -> Canvas {
+    let bars: Vec<Bar> =
+        times.iter().map(|t| Bar { label: t.stage.clone(), value: t.seconds, color: stage_color(&t.stage) }).collect();
+    bar_chart(&format!("Stage wall time ({total:.2} s before the pictures)"), &bars, "s", 760)
+}
+
+/// Renders every picture the state allows; returns them and the errors of those that
+/// could not be made.
+pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<Picture>, Vec<String>) {
+    let mut errors = Vec::new();
+    let mut out = Vec::new();
+    let (Some(heart), Some(roles), Some(heart_surface)) = (&st.heart, &st.roles, &st.heart_surface) else {
+        let c = timing_chart(times, elapsed);
+        out.extend(picture("timings", "Stage timings", "Wall time per stage.".into(), &c, &mut errors));
+        return (out, errors);
+    };
+    let tissue: Vec<Tissue> = roles.iter().map(|&r| tissue_of(r)).collect();
+    let frame = root_frame(heart, &tissue);
+    let calc = st.mesh.as_ref().map(|m| &m.calc_surface);
+    let y_ca2 = st.y_ca2.as_ref().or(st.mesh.as_ref().and_then(|m| m.y_ca2.as_ref()));
+
+    // ---- slices
+    let seg_background: Option<Volume<f32>> = if st.image.is_some() {
+        None
+    } else {
+        st.seg_input.clone().or_else(|| st.y0.as_ref().map(|v| v.map(f32::from)))
+    };
+    let (background, window, bg_label) = match (&st.image, &seg_background) {
+        (Some(img), _) => (Some(img), Window::CARDIAC, "CTA, window W 800 / L 200 HU".to_string()),
+        (None, Some(s)) => {
+            (Some(s), Window { width: 1.6, level: 0.8 }, "the input segmentation (grey = calcified)".into())
+        }
+        _ => (None, Window::CARDIAC, String::new()),
+    };
+    let heart_cols: Vec<[u8; 3]> = heart_surface
+        .face_source
+        .as_ref()
+        .map(|src| {
+            src.iter()
+                .map(|(c, _)| match roles.get(*c as usize) {
+                    Some(Role::Leaflet(_)) => palette::LEAFLET,
+                    Some(Role::Lv) => palette::LV,
+                    _ => palette::WALL,
+                })
+                .collect()
+        })
+        .unwrap_or_else(|| vec![palette::WALL]);
+    let mut masks = Vec::new();
+    if let Some(y0) = &st.y0 {
+        masks.push(MaskLayer { mask: y0, color: palette::Y0, label: "y0: segmentation (image grid)" });
+    }
+    if let Some(y) = y_ca2 {
+        let label = if st.y_ca2.is_some() { "y_ca2: post-processed (3x grid)" } else { "y_ca2: resampled mask" };
+        masks.push(MaskLayer { mask: y, color: palette::YCA2, label });
+    }
+    let focus = calc
+        .and_then(focus_point)
+        .or_else(|| y_ca2.and_then(mask_focus))
+        .or_else(|| st.y0.as_ref().and_then(mask_focus))
+        .or(frame.map(|f| f.centre));
+    let (slices, valve) = rayon::join(
+        || {
+            let (Some(bg), Some(f), Some(focus)) = (background, frame, focus) else { return None };
+            let fov = (2.0 * f.radius + 24.0).clamp(40.0, 120.0);
+            let mut legend_heart = vec![(palette::WALL, "aortic wall (mesh section)".to_string())];
+            legend_heart.push((palette::LEAFLET, "leaflets (mesh section)".to_string()));
+            if roles.contains(&Role::Lv) {
+                legend_heart.push((palette::LV, "LV (mesh section)".to_string()));
+            }
+            let fig = SliceFigure {
+                background: bg,
+                window,
+                background_label: bg_label.clone(),
+                sections_below: vec![SectionLayer {
+                    surface: heart_surface,
+                    colors: heart_cols.clone(),
+                    width: 1.0,
+                    legend: legend_heart,
+                }],
+                masks: masks.clone(),
+                sections_above: calc
+                    .map(|s| SectionLayer {
+                        surface: s,
+                        colors: vec![palette::CALC],
+                        width: 1.0,
+                        legend: vec![(palette::CALC, "calcification mesh (section)".to_string())],
+                    })
+                    .into_iter()
+                    .collect(),
+                frame: f,
+                focus,
+                fov_mm: fov,
+                panel_px: 340,
+                title: "Slices through the aortic root".into(),
+            };
+            Some(slice_figure(&fig))
+        },
+        || {
+            let (Some(f), Some(m)) = (frame, st.mesh.as_ref()) else { return None };
+            let contact = match &m.calc_surface.vertex_node {
+                Some(vn) => {
+                    let mut nodes: Vec<u32> = vn.iter().copied().filter(|&n| n != NO_NODE).collect();
+                    nodes.sort_unstable();
+                    nodes.dedup();
+                    nodes.iter().filter_map(|&n| heart.nodes.get(n as usize).copied()).collect()
+                }
+                None => Vec::new(),
+            };
+            let fig = ValveFigure {
+                heart,
+                tissue: &tissue,
+                calcification: &m.calc_surface,
+                contact_nodes: contact,
+                frame: f,
+                panel_px: 400,
+                title: "Calcified valve".into(),
+            };
+            Some(valve_figure(&fig))
+        },
+    );
+    if let Some(c) = &slices {
+        let planes = "Axial, coronal and sagittal slices and the valve's short-axis (perpendicular to the root axis, \
+                      seen from the ventricle) and long-axis (seen from the front, aorta up) reformats, all through \
+                      one point on the calcification";
+        let cap = format!(
+            "{planes}. Grey: {bg_label}. Contours: heart mesh section (green wall, blue leaflets), y0 (yellow), \
+             y_ca2 (magenta), final calcification mesh section (orange). Orientation letters R/L, A/P, S/I at the \
+             edges (radiological convention: patient right on screen left); bar = 10 mm."
+        );
+        out.extend(picture("slices", "CT slices with segmentation and mesh contours", cap, c, &mut errors));
+    }
+    if let Some(c) = &valve {
+        let cap = "Heart mesh grey (element edges dark), calcification orange, contact nodes (calcification nodes \
+                   that are heart nodes) red. Left: seen from the aorta down the root axis, wall above the leaflets \
+                   cut away. Middle: the same without the calcification, showing where it is attached. Right: seen \
+                   from the front with the front half of the wall removed."
+            .to_string();
+        out.extend(picture("valve", "3-D view of the calcified valve", cap, c, &mut errors));
+    }
+
+    // ---- element quality of the calcification tetrahedra
+    if let Some(m) = &st.mesh {
+        let mesh = &m.mesh;
+        if let Some(part) = mesh.part_names.iter().position(|p| *p == job.config.mesh.assemble.part) {
+            let tets: Vec<[u32; 4]> = (0..mesh.num_cells())
+                .filter(|&c| mesh.cell_part[c] == part as u32 && mesh.cell(c).len() == 4)
+                .map(|c| {
+                    let n = mesh.cell(c);
+                    [n[0], n[1], n[2], n[3]]
+                })
+                .collect();
+            if !tets.is_empty() {
+                let c = quality_figure(&mesh.nodes, &tets, "Quality of the calcification tetrahedra", 520);
+                let cap = format!(
+                    "{} calcification tetrahedra. Left: scaled Jacobian (1 for a regular tetrahedron; the paper's |J|). \
+                     Right: smallest and largest dihedral angle of each tetrahedron (slivers have both near 0 and \
+                     180 degrees).",
+                    tets.len()
+                );
+                out.extend(picture("quality", "Element quality", cap, &c, &mut errors));
+            }
+        }
+    }
+    let c = timing_chart(times, elapsed);
+    out.extend(picture(
+        "timings",
+        "Stage timings",
+        "Wall time per stage (the pictures and the report itself are timed in report.json).".into(),
+        &c,
+        &mut errors,
+    ));
+    (out, errors)
+}

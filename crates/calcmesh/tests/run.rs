@@ -1,0 +1,347 @@
+//! `calcmesh run` and `calcmesh mesh` end to end on a small phantom (issue 8; issue 6
+//! item 4): every output written, a self-contained report.html whose every picture is an
+//! embedded PNG that decodes, failures named by stage with no mesh left behind, flags and
+//! config files reaching the effective configuration, post-processing by default in
+//! `mesh`, outputs independent of the thread count.
+
+use base64::Engine;
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+fn calcmesh(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_calcmesh")).args(args).output().expect("run calcmesh")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// A 48³ phantom (written once per test binary, in the target's temporary folder) and
+/// one `run` on it.
+struct Fixture {
+    phantom: PathBuf,
+    run: PathBuf,
+}
+
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("calcmesh-run-fixture");
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let phantom = dir.join("phantom");
+        let o = calcmesh(&["phantom", "-q", "--out", s(&phantom), "--size", "48", "--seed", "2"]);
+        assert!(o.status.success(), "{}", text(&o));
+        let run = dir.join("run");
+        let o = calcmesh(&[
+            "run",
+            "--image",
+            s(&phantom.join("image.nii.gz")),
+            "--heart",
+            s(&phantom.join("heart.inp")),
+            "--out",
+            s(&run),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        assert!(text(&o).contains("report: "), "{}", text(&o));
+        Fixture { phantom, run }
+    })
+}
+
+fn report(dir: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap()
+}
+
+const OUTPUTS: [&str; 9] = [
+    "calcified.inp",
+    "calcified.vtu",
+    "calcified.msh",
+    "calcification_surface.ply",
+    "y0.nii.gz",
+    "y_ca2.nii.gz",
+    "config.toml",
+    "report.json",
+    "report.html",
+];
+
+#[test]
+fn run_writes_every_output_and_reports_stages_timings_and_memory() {
+    let f = fixture();
+    for name in OUTPUTS {
+        let len = std::fs::metadata(f.run.join(name)).map(|m| m.len()).unwrap_or(0);
+        assert!(len > 0, "{name} missing or empty");
+    }
+    let r = report(&f.run);
+    assert_eq!(r["success"], true, "{r}");
+    assert!(r["failed_stage"].is_null());
+    let stages: Vec<&str> = r["timings"].as_array().unwrap().iter().map(|t| t["stage"].as_str().unwrap()).collect();
+    for st in ["read_inputs", "segment", "postprocess", "background", "dmtet", "tetrahedralize", "write_outputs"] {
+        assert!(stages.contains(&st), "stage {st} not timed: {stages:?}");
+    }
+    assert!(r["total_seconds"].as_f64().unwrap() > 0.0);
+    assert!(r["peak_memory_mib"].as_f64().is_some_and(|m| m > 1.0) || r["peak_memory_mib"] == "unknown");
+    // post-processing before/after, computed without a ground truth
+    let p = &r["postprocess"];
+    assert!(p["before"]["voxels"].as_u64().unwrap() > 0 && p["after"]["voxels"].as_u64().unwrap() > 0, "{p}");
+    assert!(p["before"]["cd_heart_mm"].as_f64().is_some() && p["after"]["cd_heart_mm"].as_f64().is_some());
+    assert!(r["mesh"]["metrics"]["merged_nodes"].as_u64().unwrap() > 0);
+    assert_eq!(
+        r["outputs"].as_array().unwrap().len(),
+        OUTPUTS.len(),
+        "report.json lists the outputs: {}",
+        r["outputs"]
+    );
+    // the calcified mesh keeps the heart and adds calcification
+    let heart = calcmesh_io::mesh_io::read_mesh(&f.phantom.join("heart.inp")).unwrap();
+    let calcified = calcmesh_io::mesh_io::read_mesh(&f.run.join("calcified.inp")).unwrap();
+    assert!(calcified.num_cells() > heart.num_cells());
+    assert_eq!(&calcified.node_ids[..heart.num_nodes()], &heart.node_ids[..]);
+}
+
+/// `(src, width, height)` of every `<img>` in the page.
+fn images(html: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut rest = html;
+    while let Some(i) = rest.find("<img") {
+        rest = &rest[i..];
+        let end = rest.find('>').unwrap();
+        let tag = &rest[..end];
+        let a = tag.find("src='").expect("img has a src") + 5;
+        let b = a + tag[a..].find('\'').unwrap();
+        out.push(tag[a..b].to_string());
+        rest = &rest[end..];
+    }
+    out
+}
+
+#[test]
+fn report_html_is_self_contained_and_every_picture_decodes() {
+    let f = fixture();
+    let html = std::fs::read_to_string(f.run.join("report.html")).unwrap();
+    let srcs = images(&html);
+    assert!(srcs.len() >= 4, "slices, valve, quality and timings: {} pictures", srcs.len());
+    let b64 = base64::engine::general_purpose::STANDARD;
+    for src in &srcs {
+        let data =
+            src.strip_prefix("data:image/png;base64,").unwrap_or_else(|| panic!("not an embedded PNG: {src:.60}"));
+        let bytes = b64.decode(data).expect("valid base64");
+        let dec = png::Decoder::new(std::io::Cursor::new(bytes));
+        let mut r = dec.read_info().expect("a PNG header");
+        let mut buf = vec![0; r.output_buffer_size()];
+        let info = r.next_frame(&mut buf).expect("PNG pixels decode");
+        assert!(info.width > 100 && info.height > 100, "{}x{}", info.width, info.height);
+        assert!(buf.iter().any(|&b| b != buf[0]), "a picture with one colour only");
+    }
+    for external in ["http://", "https://", "<script", "<link", "url(", "src='/", "src=\"http"] {
+        assert!(!html.contains(external), "report.html refers to something outside it: {external}");
+    }
+    for key in [
+        "SUCCESS",
+        "merged (contact) nodes",
+        "Dice vs segmentation",
+        "Stage timings",
+        "Peak memory",
+        "CD<sub>heart</sub>",
+    ] {
+        assert!(html.contains(key), "report.html lacks {key:?}");
+    }
+}
+
+fn write_heart_without_leaflets(src: &Path, dst: &Path) {
+    let inp = std::fs::read_to_string(src).unwrap();
+    std::fs::write(dst, inp.replace("LEAFLET", "FLAP")).unwrap();
+}
+
+fn assert_failed(o: &Output, out: &Path, stage: &str, needle: &str) -> Value {
+    assert!(!o.status.success(), "expected a failure: {}", text(o));
+    assert_eq!(o.status.code(), Some(1), "{}", text(o));
+    assert!(!text(o).contains("panicked"), "{}", text(o));
+    assert!(text(o).contains(stage), "the error names the stage {stage}: {}", text(o));
+    let r = report(out);
+    assert_eq!(r["success"], false);
+    assert_eq!(r["failed_stage"], stage, "{r}");
+    let err = r["error"].as_str().unwrap();
+    assert!(err.contains(needle), "the reason names {needle:?}: {err}");
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("FAILED in stage"), "report.html shows the failure");
+    for name in ["calcified.inp", "calcified.vtu", "calcified.msh", "calcification_surface.ply"] {
+        assert!(!out.join(name).exists(), "{name} must not exist after a failed run");
+    }
+    r
+}
+
+#[test]
+fn a_heart_without_leaflet_sets_fails_in_read_inputs_and_removes_an_old_mesh() {
+    let f = fixture();
+    let d = tempfile::tempdir().unwrap();
+    let heart = d.path().join("noleaflets.inp");
+    write_heart_without_leaflets(&f.phantom.join("heart.inp"), &heart);
+    let out = d.path().join("out");
+    // a mesh from an earlier run in the same folder must not survive a failed run
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("calcified.inp"), "stale").unwrap();
+    let o = calcmesh(&["run", "--image", s(&f.phantom.join("image.nii.gz")), "--heart", s(&heart), "--out", s(&out)]);
+    assert_failed(&o, &out, "read_inputs", "leaflet");
+}
+
+#[test]
+fn an_unreadable_image_fails_in_read_inputs_naming_the_file() {
+    let f = fixture();
+    let d = tempfile::tempdir().unwrap();
+    let img = d.path().join("broken.nii.gz");
+    let good = std::fs::read(f.phantom.join("image.nii.gz")).unwrap();
+    std::fs::write(&img, &good[..good.len() / 3]).unwrap();
+    let out = d.path().join("out");
+    let o = calcmesh(&["run", "--image", s(&img), "--heart", s(&f.phantom.join("heart.inp")), "--out", s(&out)]);
+    assert_failed(&o, &out, "read_inputs", "broken.nii.gz");
+}
+
+#[test]
+fn a_segmentation_away_from_the_heart_fails_in_postprocess_or_prepare() {
+    let f = fixture();
+    let d = tempfile::tempdir().unwrap();
+    let seg = calcmesh_io::image::read_image(&f.phantom.join("calcification_truth.nii.gz")).unwrap().volume;
+    let mut a = *seg.affine();
+    a.0[0][3] += 5000.0;
+    let moved = calcmesh_mesh::Volume::from_data(seg.dims, a, seg.data.clone()).unwrap();
+    let far = d.path().join("far.nii.gz");
+    calcmesh_io::nifti::write_nifti(&far, &moved, calcmesh_io::nifti::NiftiKind::Label).unwrap();
+    let heart = f.phantom.join("heart.inp");
+    for (flags, stage) in [(&[][..], "postprocess"), (&["--no-postprocess"][..], "prepare")] {
+        let out = d.path().join(stage);
+        let mut args = vec!["mesh", "--seg", s(&far), "--heart", s(&heart), "--out", s(&out)];
+        args.extend_from_slice(flags);
+        let o = calcmesh(&args);
+        assert_failed(&o, &out, stage, "frame");
+    }
+}
+
+fn effective_config(dir: &Path) -> toml::Value {
+    toml::from_str(&std::fs::read_to_string(dir.join("config.toml")).unwrap()).unwrap()
+}
+
+#[test]
+fn flags_and_the_config_file_reach_the_effective_configuration() {
+    // The run fails at once (unreadable image), after writing config.toml: cheap.
+    let d = tempfile::tempdir().unwrap();
+    let img = d.path().join("missing.nii.gz");
+    let heart = d.path().join("missing.inp");
+    let cfg = d.path().join("calcmesh.toml");
+    std::fs::write(
+        &cfg,
+        "[postprocess]\nenabled = true\nmin_island_mm3 = 4.5\n[mesh.opt]\nenabled = true\n\
+         [mesh.background]\noffset_voxels = 8.0\n",
+    )
+    .unwrap();
+    let run = |out: &Path, extra: &[&str]| {
+        let mut args = vec!["run", "-q", "--image", s(&img), "--heart", s(&heart), "--out", s(out)];
+        args.extend_from_slice(extra);
+        let o = calcmesh(&args);
+        assert!(!o.status.success());
+        effective_config(out)
+    };
+    // defaults
+    let c = run(&d.path().join("a"), &[]);
+    assert_eq!(c["postprocess"]["enabled"].as_bool(), Some(true));
+    assert_eq!(c["mesh"]["background"]["offset_voxels"].as_float(), Some(10.0));
+    // flags alone
+    let c = run(&d.path().join("b"), &["--no-postprocess", "--opt", "--remesh", "--offset-voxels", "6"]);
+    assert_eq!(c["postprocess"]["enabled"].as_bool(), Some(false));
+    assert_eq!(c["mesh"]["opt"]["enabled"].as_bool(), Some(true));
+    assert_eq!(c["mesh"]["remesh"]["enabled"].as_bool(), Some(true));
+    assert_eq!(c["mesh"]["background"]["offset_voxels"].as_float(), Some(6.0));
+    // the file alone
+    let c = run(&d.path().join("c"), &["--config", s(&cfg)]);
+    assert_eq!(c["mesh"]["opt"]["enabled"].as_bool(), Some(true));
+    assert_eq!(c["postprocess"]["min_island_mm3"].as_float(), Some(4.5));
+    assert_eq!(c["mesh"]["background"]["offset_voxels"].as_float(), Some(8.0));
+    // file < flag
+    let c = run(&d.path().join("e"), &["--config", s(&cfg), "--no-opt", "--no-postprocess", "--offset-voxels", "7"]);
+    assert_eq!(c["mesh"]["opt"]["enabled"].as_bool(), Some(false));
+    assert_eq!(c["postprocess"]["enabled"].as_bool(), Some(false));
+    assert_eq!(c["postprocess"]["min_island_mm3"].as_float(), Some(4.5), "the file's other keys stay");
+    assert_eq!(c["mesh"]["background"]["offset_voxels"].as_float(), Some(7.0));
+    // the last of --opt/--no-opt wins
+    let c = run(&d.path().join("f"), &["--no-opt", "--opt"]);
+    assert_eq!(c["mesh"]["opt"]["enabled"].as_bool(), Some(true));
+    // the effective file reads back as a configuration
+    let c2 = run(&d.path().join("g"), &["--config", s(&d.path().join("e/config.toml"))]);
+    assert_eq!(c2, effective_config(&d.path().join("e")));
+}
+
+#[test]
+fn a_config_file_with_an_unknown_key_is_refused_by_name() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = d.path().join("typo.toml");
+    std::fs::write(&cfg, "[mesh.backgroud]\noffset_voxels = 8.0\n").unwrap();
+    let out = d.path().join("out");
+    let o = calcmesh(&["run", "--image", "x.nii", "--heart", "y.inp", "--out", s(&out), "--config", s(&cfg)]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("mesh.backgroud") && text(&o).contains("typo.toml"), "{}", text(&o));
+    assert!(!out.exists(), "nothing is written for a bad configuration");
+}
+
+#[test]
+fn mesh_postprocesses_an_image_resolution_segmentation_by_default() {
+    let f = fixture();
+    let d = tempfile::tempdir().unwrap();
+    let truth = f.phantom.join("calcification_truth.nii.gz");
+    let heart = f.phantom.join("heart.inp");
+    let image_spacing = calcmesh_io::image::read_image(&truth).unwrap().volume.spacing()[0];
+    // default: post-processed, meshed on y_ca2's own grid
+    let a = d.path().join("default");
+    let o = calcmesh(&["mesh", "-q", "--seg", s(&truth), "--heart", s(&heart), "--out", s(&a)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let r = report(&a);
+    assert!(r["postprocess"]["after"]["voxels"].as_u64().unwrap() > 0, "{}", r["postprocess"]);
+    let fine = r["mesh"]["grid_spacing_mm"][0].as_f64().unwrap();
+    assert!((fine - image_spacing / 3.0).abs() < 1e-6, "{fine}");
+    let cfg = effective_config(&a);
+    assert_eq!(cfg["postprocess"]["enabled"].as_bool(), Some(true));
+    // --no-postprocess: today's behaviour, the mask resampled 3×
+    let b = d.path().join("raw");
+    let o = calcmesh(&["mesh", "-q", "--seg", s(&truth), "--heart", s(&heart), "--out", s(&b), "--no-postprocess"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let rb = report(&b);
+    assert!(rb["postprocess"].is_null());
+    assert!((rb["mesh"]["grid_spacing_mm"][0].as_f64().unwrap() - image_spacing / 3.0).abs() < 1e-6);
+    assert_ne!(
+        r["mesh"]["calcified_voxels"], rb["mesh"]["calcified_voxels"],
+        "post-processing changes the mask that is meshed"
+    );
+    // --fine: a y_ca2 is meshed as it is (no post-processing, no resampling), and the
+    // result does not depend on the thread count
+    let y = a.join("y_ca2.nii.gz");
+    let mut inps = Vec::new();
+    for threads in ["1", "2"] {
+        let c = d.path().join(format!("fine{threads}"));
+        let o = calcmesh(&[
+            "mesh",
+            "-q",
+            "--threads",
+            threads,
+            "--fine",
+            "--seg",
+            s(&y),
+            "--heart",
+            s(&heart),
+            "--out",
+            s(&c),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        let rc = report(&c);
+        assert!(rc["postprocess"].is_null());
+        assert_eq!(rc["threads"].as_u64(), Some(threads.parse().unwrap()));
+        assert!((rc["mesh"]["grid_spacing_mm"][0].as_f64().unwrap() - fine).abs() < 1e-6);
+        assert_eq!(rc["mesh"]["calcified_voxels"], r["mesh"]["calcified_voxels"], "y_ca2 is not resampled");
+        assert!(!c.join("y0.nii.gz").exists(), "there is no y0 for a fine segmentation");
+        inps.push(std::fs::read(c.join("calcified.inp")).unwrap());
+    }
+    assert!(inps[0] == inps[1], "calcified.inp differs between --threads 1 and 2");
+}
