@@ -127,7 +127,34 @@ pub struct MeshMetrics {
     pub quality: TetQuality,
     /// Per DMTet component: the surface checks.
     pub surface_checks: Vec<SurfaceCheck>,
+    /// Calcified volume of y_ca2 outside the valve tissue (voxel centres outside the wall
+    /// + leaflet surface), mm³: the part of the input a mesh can represent.
+    pub input_volume_mm3: f64,
+    /// Volume of the calcification tetrahedra in the mesh (= the enclosed volume of the
+    /// kept calcification surfaces, cavities subtracted, as TetGen keeps the boundary), mm³.
+    pub mesh_volume_mm3: f64,
+    /// "Volume retained": `mesh_volume_mm3 / input_volume_mm3`; `None` when nothing of the
+    /// input lies outside the tissue. Below [`MIN_VOLUME_RETAINED`] the run fails.
+    pub volume_retained: Option<f64>,
+    /// Input calcification lost: 26-connected components of y_ca2 with at least
+    /// [`MIN_LOST_VOXELS`] voxels outside the tissue that touch the tissue (a voxel outside
+    /// it with a tissue voxel among its 26 neighbours) but have no voxel of the kept
+    /// calcification within one y_ca2 voxel. Any such component fails the run.
+    pub lost_components: usize,
+    /// Smaller components of that kind that were lost (reported, counted only through
+    /// [`MeshMetrics::volume_retained`]).
+    pub lost_small_components: usize,
 }
+
+/// Input components with fewer y_ca2 voxels outside the tissue than this (one 2×2×2
+/// block, the cell of the background's default refinement lattice) are below the
+/// background mesh's resolution: losing one does not fail the run by itself.
+pub const MIN_LOST_VOXELS: usize = 8;
+
+/// The smallest [`MeshMetrics::volume_retained`] of a successful run: a mesh that keeps
+/// less than half of the calcified volume outside the tissue has lost calcification
+/// (nodules vanished in DMTet or dropped at stitching), whatever its quality.
+pub const MIN_VOLUME_RETAINED: f64 = 0.5;
 
 /// Everything [`mesh`] reports (`report.json`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -333,6 +360,7 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     }
     m.merged_nodes = calc.merged_nodes();
     m.quality = tet_quality(&calc.nodes, &calc.tets);
+    let lost = input_retention(&y, &bg.heart_surface, &components, &calc, &mut m);
     if !params.skip_metrics {
         let vox = voxelize::voxelize_surface(&calc_surface, y.dims, *y.affine());
         m.dice = dice(&vox, &y);
@@ -357,6 +385,21 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     if m.quality.inverted > 0 {
         m.failure.push(format!("{} inverted tetrahedra", m.quality.inverted));
     }
+    if let Some(r) = m.volume_retained.filter(|&r| r < MIN_VOLUME_RETAINED) {
+        m.failure.push(format!(
+            "calcification lost: the mesh holds {:.1} % of the {:.2} mm³ calcified outside the tissue (at least {:.0} % required)",
+            100.0 * r,
+            m.input_volume_mm3,
+            100.0 * MIN_VOLUME_RETAINED
+        ));
+    }
+    if m.lost_components > 0 {
+        m.failure.push(format!(
+            "calcification lost: {} input component(s) of at least {MIN_LOST_VOXELS} y_ca2 voxels touching the tissue are not in the mesh ({})",
+            m.lost_components,
+            lost.join("; ")
+        ));
+    }
     m.success = m.failure.is_empty();
     mstage.finish(t);
     report.stages.push(mstage);
@@ -364,6 +407,84 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     report.warnings = report.stages.iter().flat_map(|s| s.warnings.clone()).collect();
     report.seconds = t0.elapsed().as_secs_f64();
     Ok(MeshOutput { mesh: out_mesh, calc_surface, y_ca2: Some(y), report })
+}
+
+/// Fills the input-retention metrics of `m` (see [`MeshMetrics::volume_retained`] and
+/// [`MeshMetrics::lost_components`]); returns a description of the first lost components
+/// (voxels, centre in mm). Kept surfaces are those whose solid `calc` did not drop.
+fn input_retention(
+    y: &Volume<u8>,
+    heart_surface: &TriSurface,
+    components: &[CalcSurface],
+    calc: &crate::tetrahedralize::CalcMesh,
+    m: &mut MeshMetrics,
+) -> Vec<String> {
+    let aff = *y.affine();
+    let voxel_mm3 = aff.determinant().abs();
+    let tissue = voxelize::voxelize_surface(heart_surface, y.dims, aff);
+    // solids in `calc.components` order: outer components in index order
+    let solid_rank: std::collections::HashMap<u32, usize> = (0..components.len())
+        .filter(|&i| components[i].solid as usize == i)
+        .enumerate()
+        .map(|(k, i)| (i as u32, k))
+        .collect();
+    let kept: Vec<CalcSurface> = components
+        .iter()
+        .filter(|c| solid_rank.get(&c.solid).and_then(|&k| calc.components.get(k)).is_some_and(|ci| !ci.dropped))
+        .cloned()
+        .collect();
+    let kept_vox = voxelize::voxelize_surface(&combine(&kept), y.dims, aff);
+    let outside = |i: usize| y.data[i] != 0 && tissue.data[i] == 0;
+    let input = (0..y.len()).filter(|&i| outside(i)).count();
+    m.input_volume_mm3 = input as f64 * voxel_mm3;
+    m.mesh_volume_mm3 = calc
+        .tets
+        .iter()
+        .map(|t| {
+            let p = t.map(|v| calc.nodes[v as usize]);
+            calcmesh_mesh::quality::tet_volume(p[0], p[1], p[2], p[3])
+        })
+        .fold(0.0, |a, v| a + v);
+    m.volume_retained = (input > 0).then(|| m.mesh_volume_mm3 / m.input_volume_mm3);
+    let labels = crate::morphology::label_components(y);
+    let n = labels.count();
+    let (mut touches, mut found) = (vec![false; n], vec![false; n]);
+    let (mut sum, mut cnt) = (vec![[0.0f64; 3]; n], vec![0usize; n]);
+    let d = y.dims;
+    for (i, &l) in labels.labels.iter().enumerate() {
+        if l == 0 || !outside(i) {
+            continue;
+        }
+        let c = (l - 1) as usize;
+        let p = y.ijk(i);
+        for a in 0..3 {
+            sum[c][a] += p[a] as f64;
+        }
+        cnt[c] += 1;
+        for dz in -1i64..=1 {
+            for dy in -1i64..=1 {
+                for dx in -1i64..=1 {
+                    let q = [p[0] as i64 + dx, p[1] as i64 + dy, p[2] as i64 + dz];
+                    if (0..3).any(|a| q[a] < 0 || q[a] >= d[a] as i64) {
+                        continue;
+                    }
+                    let j = y.index(q[0] as usize, q[1] as usize, q[2] as usize);
+                    touches[c] |= tissue.data[j] != 0;
+                    found[c] |= kept_vox.data[j] != 0;
+                }
+            }
+        }
+    }
+    let lost: Vec<usize> = (0..n).filter(|&c| touches[c] && !found[c] && cnt[c] >= MIN_LOST_VOXELS).collect();
+    m.lost_components = lost.len();
+    m.lost_small_components = (0..n).filter(|&c| touches[c] && !found[c] && cnt[c] < MIN_LOST_VOXELS).count();
+    lost.iter()
+        .take(5)
+        .map(|&c| {
+            let centre = y.voxel_to_world(sum[c].map(|s| s / cnt[c] as f64));
+            format!("{} voxels outside the tissue at ({:.1}, {:.1}, {:.1}) mm", cnt[c], centre[0], centre[1], centre[2])
+        })
+        .collect()
 }
 
 /// All components in one surface (a heart node shared by two components appears once per
