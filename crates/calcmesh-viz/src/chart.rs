@@ -184,6 +184,7 @@ pub fn histogram(h: &Histogram<'_>) -> Canvas {
         }
         let tw = text_w(&m.label);
         let tx = if x + 4 + tw < left + pw { x + 4 } else { x - 4 - tw };
+        c.fill_rect(tx - 2, top, (tw + 4) as usize, 11, PAPER);
         c.text_plain(tx, top + 2, &m.label, 1, m.color);
     }
     // legend, top right

@@ -15,7 +15,10 @@
 
 use crate::chart::{histogram, legend, Histogram, Marker, Series};
 use crate::render::{render, Camera, Scene};
-use crate::slice::{draw_edge_letters, draw_scale_bar, draw_section, outline_mask, render_oblique, ObliqueView};
+use crate::slice::{
+    direction_letters, draw_edge_letters, draw_scale_bar, draw_section, fill_mask, outline_mask, render_oblique,
+    ObliqueView,
+};
 use crate::{colors, Canvas, Plane, Rgb, Window};
 use calcmesh_mesh::quality::{tet_dihedral_range, tet_scaled_jacobian};
 use calcmesh_mesh::topology::boundary_surface;
@@ -54,6 +57,8 @@ pub mod palette {
     pub const HEART_WALL_3D: Rgb = [172, 172, 178];
     /// Heart in 3-D: leaflets.
     pub const HEART_LEAFLET_3D: Rgb = [214, 214, 220];
+    /// Heart in 3-D: left ventricle.
+    pub const HEART_LV_3D: Rgb = [150, 140, 160];
     /// Contact nodes in 3-D.
     pub const CONTACT: Rgb = [200, 20, 60];
     /// Orientation letters.
@@ -223,13 +228,16 @@ pub fn mask_focus(mask: &Volume<u8>) -> Option<[f64; 3]> {
     Some(mask.voxel_to_world([v[0] as f64, v[1] as f64, v[2] as f64]))
 }
 
-/// A mask outlined on the slices.
+/// A mask drawn on the slices: outlined, or tinted (a translucent fill, so that a mesh
+/// section drawn over it stays visible where the two coincide).
 #[derive(Clone, Copy, Debug)]
 pub struct MaskLayer<'a> {
     /// The mask (non-zero = inside), any grid.
     pub mask: &'a Volume<u8>,
-    /// Outline colour.
+    /// Outline or tint colour.
     pub color: Rgb,
+    /// Tint the inside (opacity 0.4) instead of outlining it.
+    pub fill: bool,
     /// Legend label.
     pub label: &'a str,
 }
@@ -315,7 +323,10 @@ pub fn slice_figure(f: &SliceFigure<'_>) -> Canvas {
         for s in &f.sections_below {
             draw_section(&mut c, view, s.surface, &s.colors, s.width);
         }
-        for m in &f.masks {
+        for m in f.masks.iter().filter(|m| m.fill) {
+            fill_mask(&mut c, view, m.mask, m.color, 0.4);
+        }
+        for m in f.masks.iter().filter(|m| !m.fill) {
             outline_mask(&mut c, view, m.mask, m.color);
         }
         for s in &f.sections_above {
@@ -328,21 +339,30 @@ pub fn slice_figure(f: &SliceFigure<'_>) -> Canvas {
     }
     // legend panel
     let px = f.panel_px;
-    let mut items: Vec<(Rgb, String)> = Vec::new();
+    let mut items: Vec<(Rgb, String, bool)> = Vec::new();
     for s in &f.sections_below {
-        items.extend(s.legend.iter().cloned());
+        items.extend(s.legend.iter().map(|(c, l)| (*c, l.clone(), false)));
     }
     for m in &f.masks {
-        items.push((m.color, m.label.to_string()));
+        items.push((m.color, m.label.to_string(), m.fill));
     }
     for s in &f.sections_above {
-        items.extend(s.legend.iter().cloned());
+        items.extend(s.legend.iter().map(|(c, l)| (*c, l.clone(), false)));
     }
     let mut lp = Canvas::new(px, px, colors::DARK);
     lp.text(10, 10, "Legend", 2, colors::WHITE);
     let mut y = 38;
-    for (c, label) in &items {
-        lp.fill_rect(12, y + 2, 22, 3, *c);
+    for (c, label, fill) in &items {
+        if *fill {
+            lp.fill_rect(12, y - 2, 22, 11, [90, 90, 90]);
+            for yy in y - 2..y + 9 {
+                for xx in 12..34 {
+                    lp.blend(xx, yy, *c, 0.4);
+                }
+            }
+        } else {
+            lp.fill_rect(12, y + 2, 22, 3, *c);
+        }
         lp.text(42, y, label, 1, colors::WHITE);
         y += 18;
     }
@@ -432,6 +452,25 @@ fn heart_scene(heart: &VolumeMesh, select: impl Fn(usize) -> bool, color: impl F
     }
 }
 
+/// A title and subtitle on a band at the top of a 3-D panel, and the patient-direction
+/// letters of the camera at the edges (the screen's right and up directions, RAS).
+fn label_render(c: &mut Canvas, cam: &Camera, title: &str, subtitle: &str, band: Rgb) {
+    c.fill_rect(0, 0, c.width, 32, band);
+    c.text_plain(8, 6, title, 1, [30, 30, 30]);
+    c.text_plain(8, 18, subtitle, 1, [90, 90, 90]);
+    let right = cam.right();
+    let (w, h) = (c.width as i64, c.height as i64);
+    let ink = [40, 40, 150];
+    let l = direction_letters(neg(right));
+    let r = direction_letters(right);
+    let t = direction_letters(cam.up);
+    let b = direction_letters(neg(cam.up));
+    c.text_plain(6, h / 2 - 7, &l, 2, ink);
+    c.text_plain(w - 6 - Canvas::text_width(&r, 2) as i64, h / 2 - 7, &r, 2, ink);
+    c.text_plain(w / 2 - Canvas::text_width(&t, 2) as i64 / 2, 36, &t, 2, ink);
+    c.text_plain(w / 2 - Canvas::text_width(&b, 2) as i64 / 2, h - 20, &b, 2, ink);
+}
+
 /// 3-D renders of the valve: from the aorta with the calcification (wall above the
 /// leaflets cut away), the same without the calcification showing its contact nodes, and
 /// a side view with the front half of the wall removed. Heart grey, calcification
@@ -452,6 +491,7 @@ pub fn valve_figure(v: &ValveFigure<'_>) -> Canvas {
     let cut = fr.leaflet_top + 1.0;
     let shade = |c: usize| match tissue(c) {
         Tissue::Leaflet(_) => palette::HEART_LEAFLET_3D,
+        Tissue::Lv => palette::HEART_LV_3D,
         _ => palette::HEART_WALL_3D,
     };
     let near_valve = |c: usize| {
@@ -468,8 +508,8 @@ pub fn valve_figure(v: &ValveFigure<'_>) -> Canvas {
     // attached to the wall in the picture (the camera frames the valve)
     let side_select = |c: usize| match tissue(c) {
         Tissue::Leaflet(_) => true,
-        Tissue::Wall => dot(sub(centroid_of(c), fr.centre), fr.anterior) < 0.0,
-        _ => false,
+        Tissue::Wall | Tissue::Lv => dot(sub(centroid_of(c), fr.centre), fr.anterior) < 0.0,
+        Tissue::Other => false,
     };
     let calc_tris = |scene: &mut Scene| {
         for t in 0..v.calcification.num_triangles() {
@@ -488,16 +528,15 @@ pub fn valve_figure(v: &ValveFigure<'_>) -> Canvas {
     calc_tris(&mut top);
     let cam_top = Camera::looking_at(fr.centre, neg(fr.axis), fr.anterior, radius);
     let mut c = render(&top, &cam_top, px, px, bg, 2);
-    c.text_plain(8, 8, "From the aorta", 1, [30, 30, 30]);
-    c.text_plain(8, 20, "wall above the leaflets cut away", 1, [90, 90, 90]);
+    label_render(&mut c, &cam_top, "From the aorta", "wall above the leaflets cut away", bg);
     panels.push(c);
     // 2. footprint: contact nodes on the heart, calcification hidden
     footprint.points = v.contact_nodes.clone();
     footprint.point_color = palette::CONTACT;
     footprint.point_radius = 1.6;
     let mut c = render(&footprint, &cam_top, px, px, bg, 2);
-    c.text_plain(8, 8, "Contact nodes (calcification hidden)", 1, [30, 30, 30]);
-    c.text_plain(8, 20, &format!("{} heart nodes shared with calcification", v.contact_nodes.len()), 1, [90, 90, 90]);
+    let sub = format!("{} heart nodes shared with calcification", v.contact_nodes.len());
+    label_render(&mut c, &cam_top, "Contact nodes (calcification hidden)", &sub, bg);
     panels.push(c);
     // 3. side view, front half of the wall removed
     let mut side = Scene { edge_color: [70, 70, 76], ..Default::default() };
@@ -505,16 +544,15 @@ pub fn valve_figure(v: &ValveFigure<'_>) -> Canvas {
     calc_tris(&mut side);
     let cam_side = Camera::looking_at(fr.centre, neg(fr.anterior), fr.axis, radius);
     let mut c = render(&side, &cam_side, px, px, bg, 2);
-    c.text_plain(8, 8, "Side view from the front", 1, [30, 30, 30]);
-    c.text_plain(8, 20, "front half of the wall removed; aorta up", 1, [90, 90, 90]);
+    label_render(&mut c, &cam_side, "Side view from the front", "front half of wall and LV removed; aorta up", bg);
     panels.push(c);
     let mut sheet = grid(&panels, 3, &v.title);
-    let items = [
-        (palette::HEART_WALL_3D, "aortic wall", false),
-        (palette::HEART_LEAFLET_3D, "leaflets", false),
-        (palette::CALC, "calcification", false),
-        (palette::CONTACT, "contact node", false),
-    ];
+    let mut items =
+        vec![(palette::HEART_WALL_3D, "aortic wall", false), (palette::HEART_LEAFLET_3D, "leaflets", false)];
+    if v.tissue.contains(&Tissue::Lv) {
+        items.push((palette::HEART_LV_3D, "LV (side view)", false));
+    }
+    items.extend([(palette::CALC, "calcification", false), (palette::CONTACT, "contact node", false)]);
     let lg = legend(&items, sheet.width, colors::DARK, colors::WHITE);
     let mut full = Canvas::new(sheet.width, sheet.height + lg.height, colors::DARK);
     full.blit(&sheet, 0, 0);
@@ -690,7 +728,7 @@ mod tests {
             window: Window::CARDIAC,
             background_label: "test".into(),
             sections_below: vec![],
-            masks: vec![MaskLayer { mask: &mask, color: palette::Y0, label: "y0" }],
+            masks: vec![MaskLayer { mask: &mask, color: palette::Y0, label: "y0", fill: false }],
             sections_above: vec![],
             frame: f,
             focus: [0.0, 0.0, 0.0],

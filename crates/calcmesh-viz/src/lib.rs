@@ -24,8 +24,8 @@ pub mod slice;
 pub use canvas::{colors, Canvas, Rgb};
 pub use render::{render, Camera, Scene};
 pub use slice::{
-    direction_letters, draw_edge_letters, draw_scale_bar, draw_section, outline_mask, render_oblique, render_slice,
-    ObliqueView, Plane, SliceView, View, Window,
+    direction_letters, draw_edge_letters, draw_scale_bar, draw_section, fill_mask, outline_mask, render_oblique,
+    render_slice, ObliqueView, Plane, SliceView, View, Window,
 };
 
 /// Errors of picture output.

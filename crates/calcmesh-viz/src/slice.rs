@@ -404,6 +404,23 @@ pub fn outline_mask<T: Scalar>(canvas: &mut Canvas, view: &impl View, mask: &Vol
     drawn
 }
 
+/// Tints the non-zero region of `mask` (sampled at each pixel's world position, nearest
+/// voxel) with `color` at opacity `alpha`. Returns the number of pixels tinted.
+pub fn fill_mask<T: Scalar>(canvas: &mut Canvas, view: &impl View, mask: &Volume<T>, color: Rgb, alpha: f64) -> usize {
+    let (w, h) = (canvas.width, canvas.height);
+    let mut n = 0;
+    for y in 0..h {
+        for x in 0..w {
+            let p = view.to_world(x as f64, y as f64);
+            if mask.sample_nearest(p).is_some_and(|v| v.to_f64() != 0.0) {
+                canvas.blend(x as i64, y as i64, color, alpha);
+                n += 1;
+            }
+        }
+    }
+    n
+}
+
 /// Draws the cross-section of `surface` with the slice plane (the segments where its
 /// triangles cross the plane), `colors[t]` per triangle or one colour for all. Returns
 /// the number of segments drawn.
@@ -495,6 +512,18 @@ mod tests {
         let (mut c, view) = render_slice(&v, Plane::Axial, 0, Window::CARDIAC, 1);
         let n = outline_mask(&mut c, &view, &v, [255, 0, 0]);
         assert_eq!(n, 12);
+    }
+
+    #[test]
+    fn fill_tints_the_inside_only() {
+        let v = Volume::from_fn([10, 10, 1], Affine::IDENTITY, |i, j, _| {
+            u8::from((3..7).contains(&i) && (3..7).contains(&j))
+        });
+        let (mut c, view) = render_slice(&v, Plane::Axial, 0, Window { width: 2.0, level: 1.0 }, 1);
+        let before = c.clone();
+        assert_eq!(fill_mask(&mut c, &view, &v, [255, 0, 255], 0.5), 16);
+        let changed = c.pixels.iter().zip(&before.pixels).filter(|(a, b)| a != b).count();
+        assert_eq!(changed, 16);
     }
 
     #[test]

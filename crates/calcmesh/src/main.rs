@@ -221,7 +221,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 quiet,
             };
             let outcome = run_cmd::run(&job)?;
-            println!("report: {}", outcome.html.display());
+            if !quiet {
+                println!("report: {}", outcome.html.display());
+            }
             return Ok(outcome_code(&outcome));
         }
         Command::Mesh(a) => {
@@ -239,7 +241,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 quiet,
             };
             let outcome = run_cmd::run(&job)?;
-            println!("calcified mesh and report in {}", job.out.display());
+            if !quiet {
+                println!("calcified mesh and report in {}", job.out.display());
+            }
             return Ok(outcome_code(&outcome));
         }
         Command::Segment { image, heart, out, method } => {
@@ -302,9 +306,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             stages.start("write");
             let files = p.write(&out, preview)?;
             drop(stages);
-            println!("phantom written in {:.2} s:", t.elapsed().as_secs_f64());
-            for f in files {
-                println!("  {}", f.display());
+            if !quiet {
+                println!("phantom written in {:.2} s:", t.elapsed().as_secs_f64());
+                for f in files {
+                    println!("  {}", f.display());
+                }
             }
         }
         Command::Demo { out, preset, seed, flags } => {

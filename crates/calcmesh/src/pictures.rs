@@ -3,8 +3,8 @@
 //! quality histograms, the stage timings.
 
 use crate::run_cmd::{Job, StageTime, State};
-use calcmesh_mesh::surface::NO_NODE;
-use calcmesh_mesh::Volume;
+use calcmesh_mesh::topology::boundary_surface;
+use calcmesh_mesh::{TriSurface, Volume};
 use calcmesh_pipeline::parts::Role;
 use calcmesh_viz::chart::{bar_chart, Bar};
 use calcmesh_viz::figures::{
@@ -12,6 +12,13 @@ use calcmesh_viz::figures::{
     SliceFigure, Tissue, ValveFigure,
 };
 use calcmesh_viz::{Canvas, Window};
+use std::time::Instant;
+
+/// Runs `f` and returns its value with its wall time.
+fn timed<T>(f: impl FnOnce() -> Option<T>) -> Option<(T, f64)> {
+    let t = Instant::now();
+    f().map(|v| (v, t.elapsed().as_secs_f64()))
+}
 
 /// One picture of the report.
 #[derive(Clone, Debug)]
@@ -28,6 +35,8 @@ pub struct Picture {
     pub width: usize,
     /// Height, pixels.
     pub height: usize,
+    /// Wall time to draw and encode it, seconds.
+    pub seconds: f64,
 }
 
 fn tissue_of(r: Role) -> Tissue {
@@ -39,9 +48,24 @@ fn tissue_of(r: Role) -> Tissue {
     }
 }
 
-fn picture(id: &'static str, title: &str, caption: String, c: &Canvas, errors: &mut Vec<String>) -> Option<Picture> {
+fn picture(
+    id: &'static str,
+    title: &str,
+    caption: String,
+    (c, drawn): &(Canvas, f64),
+    errors: &mut Vec<String>,
+) -> Option<Picture> {
+    let t = Instant::now();
     match c.encode_png() {
-        Ok(png) => Some(Picture { id, title: title.into(), caption, png, width: c.width, height: c.height }),
+        Ok(png) => Some(Picture {
+            id,
+            title: title.into(),
+            caption,
+            png,
+            width: c.width,
+            height: c.height,
+            seconds: drawn + t.elapsed().as_secs_f64(),
+        }),
         Err(e) => {
             errors.push(format!("{title}: {e}"));
             None
@@ -73,13 +97,20 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
     let mut errors = Vec::new();
     let mut out = Vec::new();
     let (Some(heart), Some(roles), Some(heart_surface)) = (&st.heart, &st.roles, &st.heart_surface) else {
-        let c = timing_chart(times, elapsed);
+        let c = timed(|| Some(timing_chart(times, elapsed))).expect("drawn");
         out.extend(picture("timings", "Stage timings", "Wall time per stage.".into(), &c, &mut errors));
         return (out, errors);
     };
     let tissue: Vec<Tissue> = roles.iter().map(|&r| tissue_of(r)).collect();
     let frame = root_frame(heart, &tissue);
-    let calc = st.mesh.as_ref().map(|m| &m.calc_surface);
+    // the final mesh's calcification: the boundary of its calcification elements (what
+    // TetGen made and assembly kept; components dropped for touching no heart node are
+    // not in it), and its nodes that are heart nodes (heart nodes come first, unchanged)
+    let calc_final: Option<TriSurface> = st.mesh.as_ref().and_then(|m| {
+        let part = m.mesh.part_names.iter().position(|p| *p == job.config.mesh.assemble.part)? as u32;
+        Some(boundary_surface(&m.mesh, |c| m.mesh.cell_part[c] == part))
+    });
+    let calc = calc_final.as_ref().filter(|s| s.num_triangles() > 0);
     let y_ca2 = st.y_ca2.as_ref().or(st.mesh.as_ref().and_then(|m| m.y_ca2.as_ref()));
 
     // ---- slices
@@ -110,11 +141,11 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
         .unwrap_or_else(|| vec![palette::WALL]);
     let mut masks = Vec::new();
     if let Some(y0) = &st.y0 {
-        masks.push(MaskLayer { mask: y0, color: palette::Y0, label: "y0: segmentation (image grid)" });
+        masks.push(MaskLayer { mask: y0, color: palette::Y0, label: "y0: segmentation (image grid)", fill: false });
     }
     if let Some(y) = y_ca2 {
         let label = if st.y_ca2.is_some() { "y_ca2: post-processed (3x grid)" } else { "y_ca2: resampled mask" };
-        masks.push(MaskLayer { mask: y, color: palette::YCA2, label });
+        masks.push(MaskLayer { mask: y, color: palette::YCA2, label, fill: true });
     }
     let focus = calc
         .and_then(focus_point)
@@ -123,62 +154,64 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
         .or(frame.map(|f| f.centre));
     let (slices, valve) = rayon::join(
         || {
-            let (Some(bg), Some(f), Some(focus)) = (background, frame, focus) else { return None };
-            let fov = (2.0 * f.radius + 24.0).clamp(40.0, 120.0);
-            let mut legend_heart = vec![(palette::WALL, "aortic wall (mesh section)".to_string())];
-            legend_heart.push((palette::LEAFLET, "leaflets (mesh section)".to_string()));
-            if roles.contains(&Role::Lv) {
-                legend_heart.push((palette::LV, "LV (mesh section)".to_string()));
-            }
-            let fig = SliceFigure {
-                background: bg,
-                window,
-                background_label: bg_label.clone(),
-                sections_below: vec![SectionLayer {
-                    surface: heart_surface,
-                    colors: heart_cols.clone(),
-                    width: 1.0,
-                    legend: legend_heart,
-                }],
-                masks: masks.clone(),
-                sections_above: calc
-                    .map(|s| SectionLayer {
-                        surface: s,
-                        colors: vec![palette::CALC],
+            timed(|| {
+                let (Some(bg), Some(f), Some(focus)) = (background, frame, focus) else { return None };
+                let fov = (2.0 * f.radius + 24.0).clamp(40.0, 120.0);
+                let mut legend_heart = vec![(palette::WALL, "aortic wall (mesh section)".to_string())];
+                legend_heart.push((palette::LEAFLET, "leaflets (mesh section)".to_string()));
+                if roles.contains(&Role::Lv) {
+                    legend_heart.push((palette::LV, "LV (mesh section)".to_string()));
+                }
+                let fig = SliceFigure {
+                    background: bg,
+                    window,
+                    background_label: bg_label.clone(),
+                    sections_below: vec![SectionLayer {
+                        surface: heart_surface,
+                        colors: heart_cols.clone(),
                         width: 1.0,
-                        legend: vec![(palette::CALC, "calcification mesh (section)".to_string())],
-                    })
-                    .into_iter()
-                    .collect(),
-                frame: f,
-                focus,
-                fov_mm: fov,
-                panel_px: 340,
-                title: "Slices through the aortic root".into(),
-            };
-            Some(slice_figure(&fig))
+                        legend: legend_heart,
+                    }],
+                    masks: masks.clone(),
+                    sections_above: calc
+                        .map(|s| SectionLayer {
+                            surface: s,
+                            colors: vec![palette::CALC],
+                            width: 1.0,
+                            legend: vec![(palette::CALC, "calcification mesh (section)".to_string())],
+                        })
+                        .into_iter()
+                        .collect(),
+                    frame: f,
+                    focus,
+                    fov_mm: fov,
+                    panel_px: 340,
+                    title: "Slices through the aortic root".into(),
+                };
+                Some(slice_figure(&fig))
+            })
         },
         || {
-            let (Some(f), Some(m)) = (frame, st.mesh.as_ref()) else { return None };
-            let contact = match &m.calc_surface.vertex_node {
-                Some(vn) => {
-                    let mut nodes: Vec<u32> = vn.iter().copied().filter(|&n| n != NO_NODE).collect();
-                    nodes.sort_unstable();
-                    nodes.dedup();
-                    nodes.iter().filter_map(|&n| heart.nodes.get(n as usize).copied()).collect()
-                }
-                None => Vec::new(),
-            };
-            let fig = ValveFigure {
-                heart,
-                tissue: &tissue,
-                calcification: &m.calc_surface,
-                contact_nodes: contact,
-                frame: f,
-                panel_px: 400,
-                title: "Calcified valve".into(),
-            };
-            Some(valve_figure(&fig))
+            timed(|| {
+                let (Some(f), Some(m), Some(calc)) = (frame, st.mesh.as_ref(), calc) else { return None };
+                let contact: Vec<[f64; 3]> = calc
+                    .vertex_node
+                    .iter()
+                    .flatten()
+                    .filter(|&&n| (n as usize) < heart.num_nodes())
+                    .map(|&n| m.mesh.nodes[n as usize])
+                    .collect();
+                let fig = ValveFigure {
+                    heart,
+                    tissue: &tissue,
+                    calcification: calc,
+                    contact_nodes: contact,
+                    frame: f,
+                    panel_px: 400,
+                    title: "Calcified valve".into(),
+                };
+                Some(valve_figure(&fig))
+            })
         },
     );
     if let Some(c) = &slices {
@@ -186,8 +219,8 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
                       seen from the ventricle) and long-axis (seen from the front, aorta up) reformats, all through \
                       one point on the calcification";
         let cap = format!(
-            "{planes}. Grey: {bg_label}. Contours: heart mesh section (green wall, blue leaflets), y0 (yellow), \
-             y_ca2 (magenta), final calcification mesh section (orange). Orientation letters R/L, A/P, S/I at the \
+            "{planes}. Grey: {bg_label}. Contours: heart mesh section (green wall, blue leaflets), y0 outline \
+             (yellow), y_ca2 (magenta tint), section of the final mesh's calcification elements (orange). Orientation letters R/L, A/P, S/I at the \
              edges (radiological convention: patient right on screen left); bar = 10 mm."
         );
         out.extend(picture("slices", "CT slices with segmentation and mesh contours", cap, c, &mut errors));
@@ -196,7 +229,7 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
         let cap = "Heart mesh grey (element edges dark), calcification orange, contact nodes (calcification nodes \
                    that are heart nodes) red. Left: seen from the aorta down the root axis, wall above the leaflets \
                    cut away. Middle: the same without the calcification, showing where it is attached. Right: seen \
-                   from the front with the front half of the wall removed."
+                   from the front with the front half of the wall (and of the LV) removed."
             .to_string();
         out.extend(picture("valve", "3-D view of the calcified valve", cap, c, &mut errors));
     }
@@ -213,7 +246,9 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
                 })
                 .collect();
             if !tets.is_empty() {
-                let c = quality_figure(&mesh.nodes, &tets, "Quality of the calcification tetrahedra", 520);
+                let c =
+                    timed(|| Some(quality_figure(&mesh.nodes, &tets, "Quality of the calcification tetrahedra", 520)))
+                        .expect("drawn");
                 let cap = format!(
                     "{} calcification tetrahedra. Left: scaled Jacobian (1 for a regular tetrahedron; the paper's |J|). \
                      Right: smallest and largest dihedral angle of each tetrahedron (slivers have both near 0 and \
@@ -224,7 +259,7 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
             }
         }
     }
-    let c = timing_chart(times, elapsed);
+    let c = timed(|| Some(timing_chart(times, elapsed))).expect("drawn");
     out.extend(picture(
         "timings",
         "Stage timings",

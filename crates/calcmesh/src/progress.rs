@@ -26,6 +26,7 @@ struct Inner {
     multi: MultiProgress,
     names: Vec<&'static str>,
     hidden: bool,
+    quiet: bool,
     running: Mutex<Option<Running>>,
 }
 
@@ -50,6 +51,7 @@ impl Stages {
             multi: MultiProgress::with_draw_target(target),
             names: names.to_vec(),
             hidden,
+            quiet,
             running: Mutex::new(None),
         });
         if let Ok(mut g) = ACTIVE.lock() {
@@ -64,8 +66,12 @@ impl Stages {
         self.inner.start(name, false);
     }
 
-    /// Prints a line above the bars (or plainly when they are hidden).
+    /// Prints a line above the bars (or plainly on stdout when they are hidden; nothing
+    /// with `-q`).
     pub fn println(&self, line: impl AsRef<str>) {
+        if self.inner.quiet {
+            return;
+        }
         if self.inner.hidden {
             println!("{}", line.as_ref());
         } else {
@@ -91,13 +97,14 @@ impl Inner {
         if let Some(r) = running.take() {
             done(&r, self.names[r.index], self.names.len());
         }
-        let bar = self.multi.add(ProgressBar::new_spinner());
-        bar.set_style(
-            ProgressStyle::with_template("{spinner:.cyan} [{prefix}] {msg} ({elapsed})")
-                .unwrap_or_else(|_| ProgressStyle::default_spinner()),
-        );
-        bar.set_prefix(format!("{}/{}", index + 1, self.names.len()));
-        bar.set_message(self.names[index]);
+        let bar = ProgressBar::new_spinner()
+            .with_style(
+                ProgressStyle::with_template("{spinner:.cyan} [{prefix}] {msg} ({elapsed})")
+                    .unwrap_or_else(|_| ProgressStyle::default_spinner()),
+            )
+            .with_prefix(format!("{}/{}", index + 1, self.names.len()))
+            .with_message(self.names[index]);
+        let bar = self.multi.add(bar);
         bar.enable_steady_tick(Duration::from_millis(120));
         *running = Some(Running { index, bar, started: Instant::now() });
     }

@@ -65,7 +65,7 @@ fn yes(b: bool) -> &'static str {
 fn kv_table(rows: &[(&str, String)]) -> String {
     let mut s = String::from("<table>");
     for (k, v) in rows {
-        let _ = write!(s, "<tr><th>{}</th><td class=n>{}</td></tr>", escape(k), v);
+        let _ = write!(s, "<tr><th>{}</th><td>{}</td></tr>", escape(k), v);
     }
     s.push_str("</table>");
     s
@@ -175,10 +175,18 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
             "<h2>Checks per calcification component</h2><table><tr><th>#</th><th>leaflet</th><th>closed, oriented</th>\
                     <th>edge-manifold</th><th>self-intersections</th><th>moved heart vertices</th>\
                     <th>contact triangles</th><th>contact not on heart faces</th><th>tets</th><th>merged nodes</th>\
-                    <th>TetGen</th><th>volume, mm³</th></tr>",
+                    <th>TetGen switches</th><th>volume, mm³</th></tr>",
         );
+        // checks are per DMTet surface (cavities included); component infos are per solid
+        // (an outer surface with its cavities), in the order of the outer surfaces
+        let mut solid = 0;
         for (i, c) in m.metrics.surface_checks.iter().enumerate() {
-            let info = m.components.get(i);
+            let info = if c.cavity {
+                None
+            } else {
+                solid += 1;
+                m.components.get(solid - 1)
+            };
             let leaflet = info.and_then(|x| x.leaflet).map_or("wall / none".into(), |l| format!("{}", l + 1));
             let tetgen = match info {
                 Some(x) if x.tetgen_error.is_some() => {
@@ -186,6 +194,7 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
                 }
                 Some(x) if x.dropped => "<span class=fail>dropped</span>".into(),
                 Some(x) => escape(x.switches.as_deref().unwrap_or("ok")),
+                None if c.cavity => "cavity, meshed with its solid".into(),
                 None => "—".into(),
             };
             let _ = write!(
@@ -328,7 +337,15 @@ mod tests {
             error: Some("offset <surface> failed".into()),
             ..Default::default()
         };
-        let p = Picture { id: "t", title: "T".into(), caption: "c".into(), png: vec![1, 2, 3], width: 1, height: 1 };
+        let p = Picture {
+            id: "t",
+            title: "T".into(),
+            caption: "c".into(),
+            png: vec![1, 2, 3],
+            width: 1,
+            height: 1,
+            seconds: 0.0,
+        };
         let page = html(&r, &[p], "a = 1");
         assert!(page.contains("FAILED in stage <code>background</code>"));
         assert!(page.contains("offset &lt;surface&gt; failed"));

@@ -200,8 +200,23 @@ pub struct RunReport {
     pub postprocess: Option<PostprocessSummary>,
     /// The meshing core.
     pub mesh: Option<MeshReport>,
+    /// The pictures of report.html.
+    pub pictures: Vec<PictureInfo>,
     /// Every stage's warnings.
     pub warnings: Vec<Warning>,
+}
+
+/// One picture of report.html.
+#[derive(Clone, Debug, Serialize)]
+pub struct PictureInfo {
+    /// Its anchor in report.html.
+    pub id: String,
+    /// Width × height, pixels.
+    pub size: [usize; 2],
+    /// PNG size, bytes.
+    pub png_bytes: usize,
+    /// Wall time to draw and encode it, seconds (slices and 3-D are drawn in parallel).
+    pub seconds: f64,
 }
 
 struct Failed {
@@ -376,6 +391,10 @@ pub fn run(job: &Job) -> Result<Outcome> {
     let pictures = crate::pictures::render(&state, job, &ctx.times, t0.elapsed().as_secs_f64());
     ctx.times.push(StageTime { stage: "pictures".into(), seconds: t.elapsed().as_secs_f64() });
     let (pictures, picture_errors) = pictures;
+    report.pictures = pictures
+        .iter()
+        .map(|p| PictureInfo { id: p.id.into(), size: [p.width, p.height], png_bytes: p.png.len(), seconds: p.seconds })
+        .collect();
     for e in picture_errors {
         report.warnings.push(Warning { stage: "report".into(), code: "picture_failed".into(), message: e });
     }
