@@ -685,6 +685,24 @@ impl DmtetOutput {
 /// DMTet without optimisation: the calcification surface of `y` (a mask or a
 /// probability on the y_ca2 grid, values in [0, 1]) on the background `bg`.
 pub fn dmtet<T: Scalar>(bg: &BackgroundMesh, y: &Volume<T>, params: &DmtetParams) -> Result<DmtetOutput, DmtetError> {
+    dmtet_keyed(bg, y, params).map(|(out, _)| out)
+}
+
+/// Where [`dmtet`]'s output comes from, per component: each vertex's [`VertexKey`] and
+/// each triangle's background tetrahedron ([`crate::dmtet_opt`] moves the edge vertices
+/// and re-splits quads).
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Provenance {
+    pub(crate) keys: Vec<Vec<VertexKey>>,
+    pub(crate) source_tet: Vec<Vec<u32>>,
+}
+
+/// [`dmtet`] with the [`Provenance`] of its output.
+pub(crate) fn dmtet_keyed<T: Scalar>(
+    bg: &BackgroundMesh,
+    y: &Volume<T>,
+    params: &DmtetParams,
+) -> Result<(DmtetOutput, Provenance), DmtetError> {
     let _span = tracing::info_span!("dmtet").entered();
     let t0 = Instant::now();
     if !(params.min_abs_sdf > 0.0 && params.min_abs_sdf <= 1.0 && params.min_boundary_sdf > 0.0) {
@@ -771,6 +789,8 @@ pub fn dmtet<T: Scalar>(bg: &BackgroundMesh, y: &Volume<T>, params: &DmtetParams
     };
     let mut components: Vec<CalcSurface> = vec![CalcSurface::default(); comps.count];
     let mut local: Vec<HashMap<u32, u32>> = vec![HashMap::new(); comps.count];
+    let mut keys: Vec<Vec<VertexKey>> = vec![Vec::new(); comps.count];
+    let mut source_tet: Vec<Vec<u32>> = vec![Vec::new(); comps.count];
     for (c, cs) in components.iter_mut().enumerate() {
         cs.surface.vertex_node = Some(Vec::new());
         let _ = c;
@@ -791,11 +811,13 @@ pub fn dmtet<T: Scalar>(bg: &BackgroundMesh, y: &Volume<T>, params: &DmtetParams
                 };
                 cs.bg_node.push(bgn);
                 cs.surface.vertex_node.as_mut().unwrap().push(hn);
+                keys[c].push(marched.keys[v as usize]);
             }
             lt[a] = id;
         }
         cs.surface.triangles.push(lt);
         cs.contact.push(is_heart_triangle(tri));
+        source_tet[c].push(marched.source_tet[ti]);
     }
     let orphans = assign_solids(&mut components);
     if orphans > 0 {
@@ -811,7 +833,7 @@ pub fn dmtet<T: Scalar>(bg: &BackgroundMesh, y: &Volume<T>, params: &DmtetParams
     report.count("contact_triangles", components.iter().map(|c| c.contact.iter().filter(|&&x| x).count()).sum());
     report.count("heart_vertices", components.iter().map(|c| c.num_heart_vertices()).sum());
     report.finish(t0);
-    Ok(DmtetOutput { components, sdf, report })
+    Ok((DmtetOutput { components, sdf, report }, Provenance { keys, source_tet }))
 }
 
 /// Sets [`CalcSurface::solid`]: outer components (positive volume) are their own solid;
