@@ -56,7 +56,9 @@ fn picture(
     errors: &mut Vec<String>,
 ) -> Option<Picture> {
     let t = Instant::now();
-    match c.encode_png() {
+    let encoded = c.encode_png();
+    tracing::debug!("picture {id}: drawn in {drawn:.3} s, encoded in {:.3} s", t.elapsed().as_secs_f64());
+    match encoded {
         Ok(png) => Some(Picture {
             id,
             title: title.into(),

@@ -556,11 +556,9 @@ pub fn postprocess_summary(
 ) -> PostprocessSummary {
     let count = |v: &Volume<u8>| v.data.iter().filter(|&&x| x != 0).count();
     let (n0, n1) = (count(y0), count(y_ca2));
+    let t = Instant::now();
     let (cd0, cd1) = rayon::join(|| seg_metrics::cd_heart(y0, heart), || seg_metrics::cd_heart(y_ca2, heart));
-    let y0_fine = Volume::from_fn(y_ca2.dims, *y_ca2.affine(), |i, j, k| {
-        let p = y_ca2.voxel_to_world([i as f64, j as f64, k as f64]);
-        y0.sample_nearest(p).unwrap_or(0)
-    });
+    tracing::debug!("CD_heart before/after in {:.3} s", t.elapsed().as_secs_f64());
     PostprocessSummary {
         before: MaskStats {
             voxels: n0,
@@ -574,11 +572,48 @@ pub fn postprocess_summary(
             components: report.output_components,
             cd_heart_mm: cd1,
         },
-        dice_with_input: seg_metrics::dice(&y0_fine, y_ca2).ok(),
+        dice_with_input: dice_on_fine_grid(y0, y_ca2),
         islands_removed: report.small_islands_removed.0,
         far_components_removed: report.far_components_removed.0,
         report,
     }
+}
+
+/// Dice of `fine` with `coarse` sampled (nearest voxel) onto `fine`'s grid, visiting only
+/// the fine voxels inside set coarse voxels; `None` when the grids are unusable.
+pub fn dice_on_fine_grid(coarse: &Volume<u8>, fine: &Volume<u8>) -> Option<f64> {
+    let inv = fine.affine().inverse()?;
+    let (mut a, mut inter) = (0usize, 0usize);
+    for (n, &v) in coarse.data.iter().enumerate() {
+        if v == 0 {
+            continue;
+        }
+        let c = coarse.ijk(n);
+        // fine-index bounding box of the coarse voxel's extent (centre ± ½ voxel)
+        let (mut lo, mut hi) = ([i64::MAX; 3], [i64::MIN; 3]);
+        for corner in 0..8 {
+            let q = [0, 1, 2].map(|a| c[a] as f64 + if corner >> a & 1 == 1 { 0.5 } else { -0.5 });
+            let f = inv.apply(coarse.voxel_to_world(q));
+            for a in 0..3 {
+                lo[a] = lo[a].min(f[a].floor() as i64);
+                hi[a] = hi[a].max(f[a].ceil() as i64);
+            }
+        }
+        let clamp = |a: usize, x: i64| x.clamp(0, fine.dims[a] as i64 - 1) as usize;
+        for k in clamp(2, lo[2])..=clamp(2, hi[2]) {
+            for j in clamp(1, lo[1])..=clamp(1, hi[1]) {
+                for i in clamp(0, lo[0])..=clamp(0, hi[0]) {
+                    let w = coarse.world_to_voxel(fine.voxel_to_world([i as f64, j as f64, k as f64]));
+                    if (0..3).all(|a| w[a].round() == c[a] as f64) {
+                        a += 1;
+                        inter += usize::from(fine.get(i, j, k) != 0);
+                    }
+                }
+            }
+        }
+    }
+    let b = fine.data.iter().filter(|&&x| x != 0).count();
+    Some(if a + b == 0 { 1.0 } else { 2.0 * inter as f64 / (a + b) as f64 })
 }
 
 fn write_masks(out: &Path, st: &State, outputs: &mut Outputs) -> Result<()> {
@@ -627,6 +662,24 @@ fn print_summary(r: &RunReport) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use calcmesh_mesh::Affine;
+
+    #[test]
+    fn sparse_fine_grid_dice_equals_dense_resampling() {
+        let coarse = Volume::from_fn([9, 8, 7], Affine::scaling([1.2, 1.2, 1.5]), |i, j, k| {
+            u8::from((i * 7 + j * 3 + k * 5) % 11 < 3 && i > 0)
+        });
+        let (dims, aff) = coarse.refined_grid(3);
+        // a fine mask overlapping part of the upsampled coarse one
+        let fine = Volume::from_fn(dims, aff, |i, j, k| u8::from((i + 2 * j + k) % 5 < 2));
+        let dense = Volume::from_fn(dims, aff, |i, j, k| {
+            coarse.sample_nearest(fine.voxel_to_world([i as f64, j as f64, k as f64])).unwrap_or(0)
+        });
+        let want = seg_metrics::dice(&dense, &fine).unwrap();
+        let got = dice_on_fine_grid(&coarse, &fine).unwrap();
+        assert!((want - got).abs() < 1e-12, "{want} {got}");
+        assert!(want > 0.0 && want < 1.0);
+    }
 
     #[test]
     fn peak_memory_is_read_on_linux() {
