@@ -21,7 +21,7 @@ mod run_cmd;
 #[derive(Parser, Debug)]
 #[command(name = "calcmesh", version, about, long_about = None, after_help = EXAMPLES)]
 struct Cli {
-    /// More log output (-v: debug, -vv: trace).
+    /// More log output (default: warnings; -v: info, -vv: debug, -vvv: trace).
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
     verbose: u8,
     /// Only errors.

@@ -100,7 +100,7 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
     let mut out = Vec::new();
     let (Some(heart), Some(roles), Some(heart_surface)) = (&st.heart, &st.roles, &st.heart_surface) else {
         let c = timed(|| Some(timing_chart(times, elapsed))).expect("drawn");
-        out.extend(picture("timings", "Stage timings", "Wall time per stage.".into(), &c, &mut errors));
+        out.extend(picture("timings", "Stage timing chart", "Wall time per stage.".into(), &c, &mut errors));
         return (out, errors);
     };
     let tissue: Vec<Tissue> = roles.iter().map(|&r| tissue_of(r)).collect();
@@ -264,7 +264,7 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
     let c = timed(|| Some(timing_chart(times, elapsed))).expect("drawn");
     out.extend(picture(
         "timings",
-        "Stage timings",
+        "Stage timing chart",
         "Wall time per stage (the pictures and the report itself are timed in report.json).".into(),
         &c,
         &mut errors,
