@@ -28,12 +28,26 @@ use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
 
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mode = args.first().cloned().unwrap_or_else(|| "all".into());
     let cases: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(30);
     let first: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(1);
+    let verbose = args.iter().any(|a| a == "-v");
+    let mut variants: Vec<(String, ThresholdParams)> = args
+        .iter()
+        .filter_map(|a| a.strip_prefix("--variant="))
+        .map(|j| (j.to_string(), serde_json::from_str(j).expect("--variant=JSON of ThresholdParams")))
+        .collect();
+    if variants.is_empty() {
+        variants.push(("default".into(), ThresholdParams::default()));
+    }
     println!("threads: {}", rayon::current_num_threads());
-    eval_postprocess(cases, first);
-    eval_threshold(cases, first + 1000);
+    if mode == "post" || mode == "all" {
+        eval_postprocess(cases, first);
+    }
+    if mode == "threshold" || mode == "all" {
+        eval_threshold(cases, first + 1000, &variants, verbose);
+    }
 }
 
 /// Per-case result of the post-processing evaluation.
@@ -244,77 +258,112 @@ fn eval_postprocess(cases: usize, first: u64) {
     );
 }
 
-fn eval_threshold(cases: usize, first: u64) {
+/// One cohort phantom kept for the threshold evaluation (the fine grids dropped).
+struct Case {
+    seed: u64,
+    preset: Preset,
+    artefacts: bool,
+    image: Volume<f32>,
+    heart: calcmesh_mesh::VolumeMesh,
+    truth: Volume<u8>,
+}
+
+fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams)], verbose: bool) {
     println!("\n## Threshold segmenter\n");
-    let mut nonempty = Vec::new();
-    let mut empty = Vec::new();
-    let mut times = Vec::new();
-    for c in 0..cases {
-        let seed = first + c as u64;
-        let preset = Preset::ALL[c % Preset::ALL.len()];
-        let params = PhantomParams { seed, preset, ..Default::default() };
-        let p = match generate(&params) {
-            Ok(p) => p,
-            Err(e) => {
-                println!("seed {seed} {preset}: phantom failed: {e}");
-                continue;
+    let mut cohort = Vec::new();
+    for artefacts in [false, true] {
+        for c in 0..cases {
+            let seed = first + c as u64;
+            let preset = Preset::ALL[c % Preset::ALL.len()];
+            let params = PhantomParams { seed, preset, streaks: artefacts, motion: artefacts, ..Default::default() };
+            match generate(&params) {
+                Ok(p) => cohort.push(Case { seed, preset, artefacts, image: p.image, heart: p.heart, truth: p.truth }),
+                Err(e) => println!("seed {seed} {preset}: phantom failed: {e}"),
             }
-        };
-        let t = Instant::now();
-        let out = match threshold(&p.image, &p.heart, &PartMap::default(), &ThresholdParams::default()) {
-            Ok(o) => o,
-            Err(e) => {
-                println!("seed {seed} {preset}: threshold failed: {e}");
-                continue;
-            }
-        };
-        times.push(t.elapsed().as_secs_f64());
-        let truth_voxels = p.truth.data.iter().filter(|&&v| v != 0).count();
-        let r = &out.report;
-        if truth_voxels == 0 {
-            println!(
-                "seed {seed:4} {:8} empty target: {} false-positive voxels (LA {:.0} HU, SD {:.0}, T {:.0})",
-                preset.name(),
-                r.voxels,
-                r.lumen_mean_hu,
-                r.lumen_sd_hu,
-                r.threshold_hu
-            );
-            empty.push(r.voxels);
-        } else {
-            let d = dice(&out.y0, &p.truth).unwrap();
-            println!(
-                "seed {seed:4} {:8} Dice {:.3} ({} vs {} truth voxels; LA {:.0} HU, SD {:.0}, T {:.0}, kept {}, far {}, small {})",
-                preset.name(),
-                d,
-                r.voxels,
-                truth_voxels,
-                r.lumen_mean_hu,
-                r.lumen_sd_hu,
-                r.threshold_hu,
-                r.components_kept,
-                r.components_removed_far,
-                r.components_removed_small
-            );
-            nonempty.push(d);
         }
     }
-    let mean_d = nonempty.iter().sum::<f64>() / nonempty.len().max(1) as f64;
-    let min_d = nonempty.iter().copied().fold(f64::INFINITY, f64::min);
-    let mean_fp = empty.iter().sum::<usize>() as f64 / empty.len().max(1) as f64;
-    let max_fp = empty.iter().copied().max().unwrap_or(0);
-    println!(
-        "\n| cases (non-empty / empty) | Dice mean | Dice min | FP voxels on empty, mean | FP max | time mean (s) |"
-    );
-    println!("|---|---|---|---|---|---|");
-    println!(
-        "| {} / {} | {:.3} | {:.3} | {:.1} | {} | {:.2} |",
-        nonempty.len(),
-        empty.len(),
-        mean_d,
-        min_d,
-        mean_fp,
-        max_fp,
-        times.iter().sum::<f64>() / times.len().max(1) as f64
-    );
+    for (name, tp) in variants {
+        println!("\n### variant {name}: {}\n", serde_json::to_string(tp).unwrap());
+        // (artefacts, preset) -> (dice values, fp values)
+        let mut acc: std::collections::BTreeMap<(bool, usize), (Vec<f64>, Vec<usize>)> = Default::default();
+        let mut times = Vec::new();
+        for case in &cohort {
+            let t = Instant::now();
+            let out = match threshold(&case.image, &case.heart, &PartMap::default(), tp) {
+                Ok(o) => o,
+                Err(e) => {
+                    println!("seed {} {}: threshold failed: {e}", case.seed, case.preset);
+                    continue;
+                }
+            };
+            times.push(t.elapsed().as_secs_f64());
+            let pi = Preset::ALL.iter().position(|&p| p == case.preset).unwrap();
+            let e = acc.entry((case.artefacts, pi)).or_default();
+            let truth_voxels = case.truth.data.iter().filter(|&&v| v != 0).count();
+            let r = &out.report;
+            let inter = out.y0.data.iter().zip(&case.truth.data).filter(|(&a, &b)| a != 0 && b != 0).count();
+            if truth_voxels == 0 {
+                e.1.push(r.voxels);
+            } else {
+                e.0.push(dice(&out.y0, &case.truth).unwrap());
+            }
+            if verbose {
+                println!(
+                    "seed {:4} {:8} art {} pred {:5} truth {:5} tp {:5} dice {:.3} (LA {:.0} SD {:.1} tissue {:.0} blur {:.2} SD_E {:.1} T {:.0}, kept {} far {} small {}) {:.2} s",
+                    case.seed,
+                    case.preset.name(),
+                    case.artefacts as u8,
+                    r.voxels,
+                    truth_voxels,
+                    inter,
+                    if truth_voxels > 0 { 2.0 * inter as f64 / (r.voxels + truth_voxels) as f64 } else { f64::NAN },
+                    r.lumen_mean_hu,
+                    r.lumen_sd_hu,
+                    r.tissue_hu,
+                    r.blur_mm,
+                    r.excess_sd_hu,
+                    r.threshold_hu,
+                    r.components_kept,
+                    r.components_removed_far,
+                    r.components_removed_small,
+                    r.seconds
+                );
+            }
+        }
+        println!("| artefacts | preset | cases | Dice mean | Dice min | FP voxels mean | FP max |");
+        println!("|---|---|---|---|---|---|---|");
+        for art in [false, true] {
+            let mut all_d = Vec::new();
+            let mut all_fp = Vec::new();
+            for (pi, p) in Preset::ALL.iter().enumerate() {
+                let Some((d, fp)) = acc.get(&(art, pi)) else { continue };
+                all_d.extend_from_slice(d);
+                all_fp.extend_from_slice(fp);
+                println!(
+                    "| {} | {} | {} | {} |",
+                    if art { "on" } else { "off" },
+                    p.name(),
+                    d.len() + fp.len(),
+                    stats(d, fp)
+                );
+            }
+            println!(
+                "| {} | **all** | {} | {} |",
+                if art { "on" } else { "off" },
+                all_d.len() + all_fp.len(),
+                stats(&all_d, &all_fp)
+            );
+        }
+        println!("time per case mean {:.2} s", times.iter().sum::<f64>() / times.len().max(1) as f64);
+    }
+}
+
+fn stats(d: &[f64], fp: &[usize]) -> String {
+    let dm = if d.is_empty() { "—".into() } else { format!("{:.3}", d.iter().sum::<f64>() / d.len() as f64) };
+    let dmin =
+        if d.is_empty() { "—".into() } else { format!("{:.3}", d.iter().copied().fold(f64::INFINITY, f64::min)) };
+    let fm =
+        if fp.is_empty() { "—".into() } else { format!("{:.1}", fp.iter().sum::<usize>() as f64 / fp.len() as f64) };
+    let fmax = fp.iter().max().map(|m| m.to_string()).unwrap_or_else(|| "—".into());
+    format!("{dm} | {dmin} | {fm} | {fmax}")
 }

@@ -11,28 +11,57 @@
 //! 650 HU, 850 HU, LA × 1.25, LA × 1.5, LA + 50 HU and LA + 100 HU and found the
 //! LA-relative cutoffs more predictive, LA + 100 HU best (AUC 0.81); Mahabadi et al. 2009
 //! and Vlastra et al. 2019 (cited by the paper) likewise threshold relative to the lumen.
+//! That rule decides *where there is calcium*; *where its boundary is* is decided by the
+//! partial-volume rule of CT densitometry: a voxel is calcium when at least half of it is,
+//! i.e. where the calcium excess over the local background reaches half of the lesion's
+//! own maximum (the full-width-at-half-maximum boundary of a blurred object).
 //!
 //! # Rule
 //!
-//! 1. **Lumen statistics.** The lumen sample is every voxel of the working box (the valve
-//!    tissue's bounding box plus [`ThresholdParams::root_margin_mm`]) that is not tissue
-//!    (exact voxelisation of the heart mesh), lies at least
-//!    [`ThresholdParams::lumen_margin_mm`] from all tissue (eroded away from partial
-//!    volume), within [`ThresholdParams::lumen_reach_mm`] of a leaflet, and is closer to
-//!    a leaflet than to the wall — so it is blood inside the root next to the cusps (the
-//!    aortic side above them and the outflow tract below), never the fat outside the wall,
-//!    which the wall separates from the leaflets. LA is the sample's median and SD its
-//!    robust standard deviation (1.4826 × median absolute deviation), so calcium or the
-//!    odd fat voxel in the sample does not move them.
-//! 2. **Detection.** Seeds are the voxels above `T = LA + max(Δ, k·SD)` with
-//!    `Δ = 100 HU` (Bettinger's LA + 100) and `k = 3.5`: on a noisy scan the margin grows
-//!    with the noise, so the blood pool alone yields almost no seed (3.5 SD is a one-sided
-//!    Gaussian tail of 2·10⁻⁴).
-//! 3. **Delineation.** Each 26-connected seed cluster grows into its neighbours above the
-//!    cluster's half maximum `LA + ½(P − LA)` (`P` its peak), but never below
-//!    `LA + max(Δ/2, 2·SD)`: the full-width-at-half-maximum boundary of a blurred nodule
-//!    against blood, instead of a boundary that moves with the nodule's density.
-//! 4. **Region and size.** Components with no voxel within
+//! Everything happens in the *working box*: the valve tissue's (wall + leaflets) bounding
+//! box plus [`ThresholdParams::root_margin_mm`].
+//!
+//! 1. **Lumen statistics.** The lumen sample is every voxel that is not tissue (exact
+//!    voxelisation of the heart mesh), lies at least [`ThresholdParams::lumen_margin_mm`]
+//!    from all tissue, within [`ThresholdParams::lumen_reach_mm`] of a leaflet, and closer
+//!    to a leaflet than to the wall: blood inside the root next to the cusps, never the fat
+//!    outside the wall. LA is the sample's median and SD its robust standard deviation
+//!    (1.4826 × median absolute deviation), so calcium in the sample does not move them.
+//! 2. **Expected image without calcium.** After a light Gaussian smoothing (σ =
+//!    [`ThresholdParams::smoothing_mm`]) the blood pool Ω is the region connected to the
+//!    lumen sample through voxels brighter than halfway between LA and the tissue; it
+//!    follows the aorta, the LV cavity and the coronary ostia and stops at the wall. The
+//!    *local* luminal attenuation `LA(x)` is a normalised Gaussian average (σ =
+//!    [`ThresholdParams::lumen_scale_mm`]) of the clean blood voxels, so the contrast
+//!    gradient along the aorta and the LV–aorta difference are followed. With `f(x)` the
+//!    fraction of voxel `x` inside heart tissue (the mesh voxelised on the 3× grid: the
+//!    tissue's partial volume), the expected image is
+//!    `B = G_σ * ((1 − f)·N(x) + f·T)`, where `N` is the non-tissue content (LA(x) on the
+//!    lumen side of the tissue, the local average of the surroundings on the other), `T`
+//!    the tissue attenuation and `σ` the image blur, both fitted by least squares to the
+//!    voxels along the tissue (σ from a few candidates, or [`ThresholdParams::blur_mm`]).
+//!    The calcium excess `E = I − B` is evaluated on the *domain*: Ω grown by one voxel,
+//!    minus the voxels next to anything the model does not explain (non-tissue voxels
+//!    outside Ω: fat, or tissue the mesh does not have); calcium of the aortic root lies
+//!    on the lumen side of the tissue.
+//! 3. **Lesions.** `E` smoothed like the image is `Ẽ`, with robust SD `SD_E` over the
+//!    domain. A watershed of `Ẽ` (flooding from its maxima in descending order over the
+//!    domain voxels with `E` above the floor of step 4) splits the candidates into
+//!    basins; where two basins meet, the lower one joins the higher unless its peak stands
+//!    more than `h = max(Δ/2, split_sd·SD_E)` above the meeting level (its *dynamics*), so
+//!    noise maxima inside a nodule merge and touching nodules of different density stay
+//!    apart. A basin is a lesion when its smoothed peak exceeds `k·SD_E`
+//!    ([`ThresholdParams::k_sd`]: noise alone does not make one) and its brightest voxel
+//!    exceeds the local background by `Δ` = [`ThresholdParams::min_margin_hu`] (100 HU)
+//!    and the local luminal attenuation by `Δ` too: Bettinger's LA + 100 HU.
+//! 4. **Delineation.** A lesion with peak excess `P` is the set of voxels of its basin
+//!    connected to the peak voxel whose excess `E` is at least `½·P`
+//!    ([`ThresholdParams::delineation_fraction`]), never below
+//!    `max(Δ/2, floor_sd·SD)` (SD of the raw excess): the half-maximum boundary against the
+//!    *local* background — blood on the lumen side, the blood–tissue mixture next to a
+//!    leaflet or the wall — which is where a voxel is half calcium (partial volume), and
+//!    no nodule is eroded where it sits on tissue.
+//! 5. **Region and size.** Components with no voxel within
 //!    [`ThresholdParams::root_distance_mm`] of the wall or a leaflet are removed (stents,
 //!    contrast in other vessels, bone, mitral calcium: everything away from the aortic
 //!    root), and so are components below [`ThresholdParams::min_component_mm3`].
@@ -45,42 +74,61 @@ use calcmesh_mesh::voxelize::voxelize_cells;
 use calcmesh_mesh::{Volume, VolumeMesh};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
 use std::time::Instant;
 
 /// Parameters of [`threshold`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct ThresholdParams {
-    /// Minimum margin above the luminal attenuation, HU (Bettinger et al. 2017: LA + 100).
+    /// Δ: minimum calcium excess over the local background, HU (Bettinger et al. 2017:
+    /// LA + 100).
     pub min_margin_hu: f64,
-    /// Noise factor: the detection margin is at least `k_sd × SD` of the lumen.
+    /// Noise factor: a lesion's smoothed peak excess exceeds `k_sd × SD` of the smoothed
+    /// excess (5: noise alone almost never does, correlated noise included).
     pub k_sd: f64,
-    /// Fraction of the way from LA to a cluster's peak at which it is delineated (½ =
-    /// half maximum).
+    /// σ of the light Gaussian smoothing before detection, mm (0 = none).
+    pub smoothing_mm: f64,
+    /// Fraction of a lesion's peak excess at which it is delineated (½ = half maximum).
     pub delineation_fraction: f64,
+    /// Image blur σ, mm, for the expected image; `None` = fitted to the tissue edges.
+    pub blur_mm: Option<f64>,
+    /// σ of the Gaussian average that gives the local luminal attenuation, mm.
+    pub lumen_scale_mm: f64,
     /// Lumen sample: minimum distance from any tissue, mm.
     pub lumen_margin_mm: f64,
     /// Lumen sample: maximum distance from a leaflet, mm.
     pub lumen_reach_mm: f64,
     /// Components with no voxel this close (mm) to the wall or a leaflet are removed.
     pub root_distance_mm: f64,
-    /// Components smaller than this (mm³) are removed (default ≈ 1.5 voxels of 1.25 mm).
+    /// Components smaller than this (mm³) are removed (default ≈ 1 voxel of 1.25 mm).
     pub min_component_mm3: f64,
     /// Margin of the working box around the valve tissue, mm.
     pub root_margin_mm: f64,
+    /// Delineation never goes below `floor_sd × SD` of the raw excess (so it does not
+    /// follow the noise).
+    pub floor_sd: f64,
+    /// Two touching basins stay separate lesions when the lower one's peak stands more
+    /// than `max(Δ/2, split_sd × SD_E)` above the level where they meet.
+    pub split_sd: f64,
 }
 
 impl Default for ThresholdParams {
     fn default() -> Self {
         ThresholdParams {
             min_margin_hu: 100.0,
-            k_sd: 3.5,
+            k_sd: 5.0,
+            smoothing_mm: 0.6,
             delineation_fraction: 0.5,
+            blur_mm: None,
+            lumen_scale_mm: 8.0,
             lumen_margin_mm: 2.0,
             lumen_reach_mm: 8.0,
             root_distance_mm: 3.0,
-            min_component_mm3: 3.0,
+            min_component_mm3: 1.5,
             root_margin_mm: 10.0,
+            floor_sd: 2.0,
+            split_sd: 3.0,
         }
     }
 }
@@ -131,9 +179,16 @@ pub struct SegmentReport {
     pub lumen_mean_hu: f64,
     /// Robust SD of the sample, HU.
     pub lumen_sd_hu: f64,
-    /// The detection threshold `T`, HU.
+    /// Fitted tissue attenuation `T`, HU.
+    pub tissue_hu: f64,
+    /// Image blur σ used for the expected image, mm.
+    pub blur_mm: f64,
+    /// Robust SD of the smoothed excess over the blood pool, HU.
+    pub excess_sd_hu: f64,
+    /// The detection threshold in the open lumen, `LA + max(Δ, k·SD_E)`, HU.
     pub threshold_hu: f64,
-    /// The lowest delineation level used, HU (`None` without seeds).
+    /// The lowest delineation level used (excess over the local background, HU; `None`
+    /// without seeds).
     pub min_delineation_hu: Option<f64>,
     /// Components kept.
     pub components_kept: usize,
@@ -155,6 +210,9 @@ pub struct SegmentOutput {
     /// What was measured.
     pub report: SegmentReport,
 }
+
+/// Candidate image blurs σ (mm) tried when [`ThresholdParams::blur_mm`] is `None`.
+const BLUR_CANDIDATES_MM: [f64; 8] = [0.3, 0.45, 0.6, 0.75, 0.9, 1.1, 1.4, 1.8];
 
 /// Segments calcification in `image` (HU) around the aortic root of `heart` by the
 /// luminal-attenuation-adaptive rule of the module docs.
@@ -187,98 +245,267 @@ pub fn threshold(
     let img = image.crop(lo, hi);
     let (dims, affine) = (img.dims, *img.affine());
     let spacing = img.spacing();
-    let masks: Vec<Volume<u8>> =
-        (0..3).into_par_iter().map(|s| voxelize_cells(heart, |c| slot(c) == Some(s), dims, affine)).collect();
+    let n_vox = img.len();
+    let (masks, fine) = rayon::join(
+        || -> Vec<Volume<u8>> {
+            (0..3).into_par_iter().map(|s| voxelize_cells(heart, |c| slot(c) == Some(s), dims, affine)).collect()
+        },
+        || voxelize_cells(heart, |c| slot(c).is_some(), dims.map(|d| 3 * d), affine.refined(3)),
+    );
     let (wall, leaflets, lv) = (&masks[0], &masks[1], &masks[2]);
-    let valve = Volume::from_fn(dims, affine, |i, j, k| {
-        let n = i + dims[0] * (j + dims[1] * k);
-        wall.data[n] | leaflets.data[n]
-    });
+    let frac = tissue_fraction(&fine, dims);
+    let valve: Vec<u8> = (0..n_vox).map(|n| wall.data[n] | leaflets.data[n]).collect();
     let tissue = Volume::from_fn(dims, affine, |i, j, k| {
         let n = i + dims[0] * (j + dims[1] * k);
-        valve.data[n] | lv.data[n]
+        valve[n] | lv.data[n]
     });
+    let valve = Volume::from_data(dims, affine, valve).expect("same grid");
     let d_tissue = edt(&tissue, spacing);
     let d_leaflet = edt(leaflets, spacing);
     let d_wall = edt(wall, spacing);
     let d_valve = edt(&valve, spacing);
 
     // 1. lumen statistics
-    let mut sample: Vec<f64> = (0..img.len())
+    let lumen: Vec<usize> = (0..n_vox)
         .into_par_iter()
         .filter(|&n| {
             tissue.data[n] == 0
                 && d_tissue[n] >= params.lumen_margin_mm
                 && d_leaflet[n] <= params.lumen_reach_mm
                 && d_leaflet[n] < d_wall[n]
+                && img.data[n].is_finite()
         })
-        .map(|n| img.data[n] as f64)
-        .filter(|v| v.is_finite())
         .collect();
     const MIN_LUMEN: usize = 50;
-    if sample.len() < MIN_LUMEN {
-        return Err(SegmentError::NoLumen { found: sample.len(), needed: MIN_LUMEN });
+    if lumen.len() < MIN_LUMEN {
+        return Err(SegmentError::NoLumen { found: lumen.len(), needed: MIN_LUMEN });
     }
+    let mut sample: Vec<f64> = lumen.iter().map(|&n| img.data[n] as f64).collect();
     let la = median(&mut sample);
     let mut dev: Vec<f64> = sample.iter().map(|v| (v - la).abs()).collect();
-    let sd = 1.4826 * median(&mut dev);
-    let t = la + params.min_margin_hu.max(params.k_sd * sd);
-    let floor = la + (0.5 * params.min_margin_hu).max(2.0 * sd);
+    let sd = (1.4826 * median(&mut dev)).max(1e-6);
+    // NaN voxels read as the luminal attenuation in every filter (and never as calcium)
+    let hu: Vec<f64> = img.data.iter().map(|&v| if v.is_finite() { v as f64 } else { la }).collect();
+    let valid: Vec<bool> = img.data.iter().map(|v| v.is_finite()).collect();
+    let mut deep: Vec<f64> = (0..n_vox).filter(|&n| frac[n] >= 1.0 && valid[n]).map(|n| hu[n]).collect();
+    let tissue0 = if deep.len() >= 10 { median(&mut deep) } else { la.min(80.0) };
+
+    // 2. blood pool, local LA, expected image
+    let sigma_s = [0, 1, 2].map(|a| params.smoothing_mm / spacing[a]);
+    let hu_s = blur(&hu, dims, sigma_s);
+    let mid = 0.5 * (la + tissue0);
+    let pool = flood(dims, &lumen, |n| hu_s[n] > mid);
+    let pool_grown = grow_once(dims, &pool);
+    // where the image is explained by blood and mesh tissue alone: the pool and the mesh
+    // tissue next to it, away from anything else (tissue the mesh does not have, fat)
+    let unexplained: Vec<bool> = (0..n_vox).map(|n| !pool[n] && frac[n] == 0.0).collect();
+    let near_unexplained = grow_once(dims, &unexplained);
+    let domain: Vec<bool> = (0..n_vox).map(|n| pool_grown[n] && !near_unexplained[n] && valid[n]).collect();
+    let clean: Vec<f64> = (0..n_vox)
+        .map(|n| {
+            let ok = pool[n]
+                && valid[n]
+                && frac[n] == 0.0
+                && d_tissue[n] >= params.lumen_margin_mm
+                && (hu[n] - la).abs() < 3.0 * sd;
+            ok as u8 as f64
+        })
+        .collect();
+    let local_la = {
+        let sig = [0, 1, 2].map(|a| params.lumen_scale_mm / spacing[a]);
+        let w: Vec<f64> = (0..n_vox).map(|n| clean[n] * hu[n]).collect();
+        let num = blur(&w, dims, sig);
+        let den = blur(&clean, dims, sig);
+        (0..n_vox).map(|n| if den[n] > 1e-3 { num[n] / den[n] } else { la }).collect::<Vec<f64>>()
+    };
+    // voxels near something bright are left out of the tissue fit
+    let bright: Vec<bool> = (0..n_vox).map(|n| hu_s[n] > local_la[n] + params.min_margin_hu).collect();
+    let near_bright = grow_n(dims, &bright, 2);
+    let band: Vec<usize> = (0..n_vox)
+        .filter(|&n| {
+            pool_grown[n]
+                && !near_bright[n]
+                && valid[n]
+                && d_tissue[n] <= 2.0 * spacing[0].max(spacing[1]).max(spacing[2])
+        })
+        .collect();
+    // what fills the non-tissue part of a voxel: blood on the lumen side of the tissue,
+    // the local average of the surroundings (fat, mostly) outside it
+    let local_out = {
+        let sig = [0, 1, 2].map(|a| 2.0 / spacing[a]);
+        let w: Vec<f64> = (0..n_vox).map(|n| (!pool_grown[n] && frac[n] == 0.0 && valid[n]) as u8 as f64).collect();
+        let wh: Vec<f64> = (0..n_vox).map(|n| w[n] * hu[n]).collect();
+        let num = blur(&wh, dims, sig);
+        let den = blur(&w, dims, sig);
+        (0..n_vox).map(|n| if den[n] > 1e-3 { num[n] / den[n] } else { tissue0 }).collect::<Vec<f64>>()
+    };
+    let share = {
+        let sig = [0, 1, 2].map(|a| 1.0_f64.max(0.5 * params.smoothing_mm / spacing[a]));
+        let sb: Vec<f64> = (0..n_vox).map(|n| if pool[n] { 1.0 - frac[n] } else { 0.0 }).collect();
+        let so: Vec<f64> = (0..n_vox).map(|n| if pool[n] { 0.0 } else { 1.0 - frac[n] }).collect();
+        let (gb, go) = (blur(&sb, dims, sig), blur(&so, dims, sig));
+        (0..n_vox)
+            .map(|n| if gb[n] + go[n] > 1e-9 { gb[n] / (gb[n] + go[n]) } else { pool[n] as u8 as f64 })
+            .collect::<Vec<f64>>()
+    };
+    let blood_part: Vec<f64> =
+        (0..n_vox).map(|n| (1.0 - frac[n]) * (share[n] * local_la[n] + (1.0 - share[n]) * local_out[n])).collect();
+    let tissue_part: Vec<f64> = frac.clone();
+    let outside = vec![0.0; n_vox];
+    let fit = |s_mm: f64| -> (f64, f64, Vec<f64>) {
+        let sig = [0, 1, 2].map(|a| s_mm / spacing[a]);
+        let gb = blur(&blood_part, dims, sig);
+        let gt = blur(&tissue_part, dims, sig);
+        let go = blur(&outside, dims, sig);
+        let (mut num, mut den) = (0.0, 0.0);
+        for &n in &band {
+            let r = hu[n] - gb[n] - go[n];
+            num += r * gt[n];
+            den += gt[n] * gt[n];
+        }
+        let t = if den > 1e-9 { num / den } else { tissue0 };
+        let b: Vec<f64> = (0..n_vox).map(|n| gb[n] + go[n] + t * gt[n]).collect();
+        let res: f64 = band.iter().map(|&n| (hu[n] - b[n]).powi(2)).sum();
+        (t, res, b)
+    };
+    let (blur_mm, t_hu, expected) = match params.blur_mm {
+        Some(s) => {
+            let (t, _, b) = fit(s);
+            (s, t, b)
+        }
+        None => {
+            let mut best: Option<(f64, f64, f64, Vec<f64>)> = None;
+            for s in BLUR_CANDIDATES_MM {
+                let (t, res, b) = fit(s);
+                if best.as_ref().is_none_or(|x| res < x.2) {
+                    best = Some((s, t, res, b));
+                }
+            }
+            let (s, t, _, b) = best.expect("candidates");
+            (s, t, b)
+        }
+    };
+    let excess: Vec<f64> = (0..n_vox).map(|n| if domain[n] { hu[n] - expected[n] } else { 0.0 }).collect();
+
+    // 3. detection
+    let excess_s = blur(&excess, dims, sigma_s);
+    // noise of the excess, measured inside the domain (away from its edge, where the
+    // smoothing mixes in the zeros outside it)
+    let outside_domain: Vec<bool> = domain.iter().map(|&d| !d).collect();
+    let near_edge = grow_once(dims, &outside_domain);
+    let inner: Vec<usize> = (0..n_vox).filter(|&n| !near_edge[n]).collect();
+    let mut pool_vals: Vec<f64> = inner.iter().map(|&n| excess_s[n]).collect();
+    let med_e = median(&mut pool_vals);
+    let mut dev_e: Vec<f64> = pool_vals.iter().map(|v| (v - med_e).abs()).collect();
+    let sd_e = 1.4826 * median(&mut dev_e);
+    let mut raw_vals: Vec<f64> = inner.iter().map(|&n| excess[n]).collect();
+    let med_r = median(&mut raw_vals);
+    let mut dev_r: Vec<f64> = raw_vals.iter().map(|v| (v - med_r).abs()).collect();
+    let sd_raw = 1.4826 * median(&mut dev_r);
+    let noise_margin = params.k_sd * sd_e;
+    let floor = (0.5 * params.min_margin_hu).max(params.floor_sd * sd_raw);
     let mut report = SegmentReport {
-        lumen_voxels: sample.len(),
+        lumen_voxels: lumen.len(),
         lumen_mean_hu: la,
         lumen_sd_hu: sd,
-        threshold_hu: t,
+        tissue_hu: t_hu,
+        blur_mm,
+        excess_sd_hu: sd_e,
+        threshold_hu: la + params.min_margin_hu.max(noise_margin),
+        min_delineation_hu: None,
         ..Default::default()
     };
 
-    // 2. detection
-    let hu = |n: usize| -> f64 {
-        let v = img.data[n] as f64;
-        if v.is_nan() {
-            f64::NEG_INFINITY
-        } else {
-            v
+    // 4. lesions: a watershed of Ẽ over the candidate voxels (domain, E ≥ floor), flooded
+    // from the maxima in descending order (ties by index); when two basins meet, the one
+    // with the lower peak joins the other unless its peak stands more than `h` above the
+    // meeting level (its dynamics), so noise maxima inside a nodule merge and touching
+    // nodules of different density stay apart
+    let h = (0.5 * params.min_margin_hu).max(params.split_sd * sd_e);
+    let mut cand: Vec<usize> =
+        (0..n_vox).filter(|&n| domain[n] && (excess[n] >= floor || excess_s[n] > noise_margin)).collect();
+    cand.sort_by(|&a, &b| excess_s[b].total_cmp(&excess_s[a]).then(a.cmp(&b)));
+    let mut basin = vec![u32::MAX; n_vox];
+    let mut parent: Vec<u32> = Vec::new();
+    let mut peak_s: Vec<f64> = Vec::new();
+    let mut peak_raw: Vec<(f64, usize)> = Vec::new();
+    fn find(parent: &mut [u32], mut a: u32) -> u32 {
+        while parent[a as usize] != a {
+            let g = parent[parent[a as usize] as usize];
+            parent[a as usize] = g;
+            a = g;
         }
-    };
-    let seeds = img.map(|v| ((v as f64) > t) as u8);
-    let sc = label_components(&seeds);
-    let mut peak = vec![f64::NEG_INFINITY; sc.count()];
-    for (n, &l) in sc.labels.iter().enumerate() {
-        if l != 0 {
-            let p = &mut peak[l as usize - 1];
-            *p = p.max(hu(n));
-        }
+        a
     }
-    // 3. delineation: grow each cluster above its own level, breadth first from the
-    // seeds in raster order; a voxel two clusters reach joins the first (deterministic)
-    let level: Vec<f64> = peak.iter().map(|&p| (la + params.delineation_fraction * (p - la)).clamp(floor, t)).collect();
-    report.min_delineation_hu = level.iter().copied().reduce(f64::min);
-    let mut grown = seeds.clone();
-    let mut owner = sc.labels.clone();
-    let mut queue: std::collections::VecDeque<usize> = (0..img.len()).filter(|&n| owner[n] != 0).collect();
-    while let Some(n) = queue.pop_front() {
-        let lvl = level[owner[n] as usize - 1];
-        let p = img.ijk(n).map(|x| x as i64);
-        for dk in -1..=1i64 {
-            for dj in -1..=1i64 {
-                for di in -1..=1i64 {
-                    let q = [p[0] + di, p[1] + dj, p[2] + dk];
-                    if (0..3).any(|a| q[a] < 0 || q[a] >= dims[a] as i64) {
-                        continue;
+    let better = |x: (f64, usize), y: (f64, usize)| if y.0 > x.0 || (y.0 == x.0 && y.1 < x.1) { y } else { x };
+    for &v in &cand {
+        let mut roots: Vec<u32> = Vec::new();
+        for m in neighbours(dims, v) {
+            if basin[m] != u32::MAX {
+                let r = find(&mut parent, basin[m]);
+                if !roots.contains(&r) {
+                    roots.push(r);
+                }
+            }
+        }
+        let main = match roots
+            .iter()
+            .copied()
+            .max_by(|&a, &b| peak_s[a as usize].total_cmp(&peak_s[b as usize]).then(b.cmp(&a)))
+        {
+            None => {
+                let b = parent.len() as u32;
+                parent.push(b);
+                peak_s.push(excess_s[v]);
+                peak_raw.push((excess[v], v));
+                b
+            }
+            Some(main) => {
+                for &r in &roots {
+                    if r != main && peak_s[r as usize] - excess_s[v] < h {
+                        parent[r as usize] = main;
+                        peak_raw[main as usize] = better(peak_raw[main as usize], peak_raw[r as usize]);
                     }
-                    let m = q[0] as usize + dims[0] * (q[1] as usize + dims[1] * q[2] as usize);
-                    if owner[m] == 0 && hu(m) >= lvl {
-                        owner[m] = owner[n];
-                        grown.data[m] = 1;
-                        queue.push_back(m);
-                    }
+                }
+                main
+            }
+        };
+        basin[v] = main;
+        peak_raw[main as usize] = better(peak_raw[main as usize], (excess[v], v));
+    }
+    let roots: Vec<u32> =
+        (0..n_vox).map(|n| if basin[n] == u32::MAX { u32::MAX } else { find(&mut parent, basin[n]) }).collect();
+    // a lesion: a basin whose smoothed peak clears the noise and whose raw peak clears Δ;
+    // delineated at half its peak, connected to the peak voxel within its basin
+    let mut owner = vec![u32::MAX; n_vox];
+    let mut queue: VecDeque<usize> = VecDeque::new();
+    for b in 0..parent.len() {
+        if parent[b] != b as u32 || peak_s[b] <= noise_margin || peak_raw[b].0 <= params.min_margin_hu {
+            continue;
+        }
+        // Bettinger's rule on the image itself: the brightest voxel above LA + Δ
+        let at = peak_raw[b].1;
+        if hu[at] <= local_la[at] + params.min_margin_hu {
+            continue;
+        }
+        let (p, at) = peak_raw[b];
+        let level = (params.delineation_fraction * p).max(floor);
+        report.min_delineation_hu = Some(report.min_delineation_hu.map_or(level, |m: f64| m.min(level)));
+        owner[at] = b as u32;
+        queue.push_back(at);
+        while let Some(n) = queue.pop_front() {
+            for m in neighbours(dims, n) {
+                if owner[m] == u32::MAX && roots[m] == b as u32 && excess[m] >= level {
+                    owner[m] = b as u32;
+                    queue.push_back(m);
                 }
             }
         }
     }
+    let grown =
+        Volume::from_data(dims, affine, owner.iter().map(|&o| (o != u32::MAX) as u8).collect()).expect("same grid");
 
-    // 4. region and size
+    // 5. region and size
     let comps = label_components(&grown);
     let voxel_mm3 = affine.determinant().abs();
     let mut near = vec![false; comps.count()];
@@ -310,7 +537,9 @@ pub fn threshold(
     tracing::info!(
         lumen_hu = la,
         lumen_sd = sd,
-        threshold = t,
+        tissue_hu = t_hu,
+        blur_mm,
+        threshold = report.threshold_hu,
         components = report.components_kept,
         voxels = report.voxels,
         "threshold segmentation"
@@ -322,15 +551,29 @@ fn check_params(p: &ThresholdParams) -> Result<(), SegmentError> {
     let vals = [
         ("min_margin_hu", p.min_margin_hu),
         ("k_sd", p.k_sd),
+        ("smoothing_mm", p.smoothing_mm),
         ("lumen_margin_mm", p.lumen_margin_mm),
         ("lumen_reach_mm", p.lumen_reach_mm),
         ("root_distance_mm", p.root_distance_mm),
         ("min_component_mm3", p.min_component_mm3),
         ("root_margin_mm", p.root_margin_mm),
+        ("floor_sd", p.floor_sd),
+        ("split_sd", p.split_sd),
     ];
     for (name, v) in vals {
         if !(v.is_finite() && v >= 0.0) {
             return Err(SegmentError::BadParams(format!("{name} = {v} (must be a non-negative number)")));
+        }
+    }
+    if !(p.lumen_scale_mm.is_finite() && p.lumen_scale_mm > 0.0) {
+        return Err(SegmentError::BadParams(format!(
+            "lumen_scale_mm = {} (must be a positive number)",
+            p.lumen_scale_mm
+        )));
+    }
+    if let Some(b) = p.blur_mm {
+        if !(b.is_finite() && (0.0..=5.0).contains(&b)) {
+            return Err(SegmentError::BadParams(format!("blur_mm = {b} (use 0–5 mm, or leave it out to fit it)")));
         }
     }
     if !(p.delineation_fraction > 0.0 && p.delineation_fraction <= 1.0) {
@@ -342,8 +585,111 @@ fn check_params(p: &ThresholdParams) -> Result<(), SegmentError> {
     Ok(())
 }
 
-/// Median (the lower middle for an even count); reorders `v`.
+/// Fraction (of 27) of each coarse voxel's 3×3×3 fine voxels that are set.
+fn tissue_fraction(fine: &Volume<u8>, dims: [usize; 3]) -> Vec<f64> {
+    let plane = dims[0] * dims[1];
+    let mut out = vec![0.0; plane * dims[2]];
+    out.par_chunks_mut(plane.max(1)).enumerate().for_each(|(k, row)| {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                let mut c = 0u32;
+                for dk in 0..3 {
+                    for dj in 0..3 {
+                        for di in 0..3 {
+                            c += (fine.get(3 * i + di, 3 * j + dj, 3 * k + dk) != 0) as u32;
+                        }
+                    }
+                }
+                row[i + dims[0] * j] = c as f64 / 27.0;
+            }
+        }
+    });
+    out
+}
+
+/// Separable Gaussian blur with σ in voxels per axis (σ ≤ 0.05 skips the axis); edges
+/// clamped (the nearest voxel repeats).
+fn blur(data: &[f64], dims: [usize; 3], sigma: [f64; 3]) -> Vec<f64> {
+    let mut cur = data.to_vec();
+    let strides = [1, dims[0], dims[0] * dims[1]];
+    for axis in 0..3 {
+        let s = sigma[axis];
+        if s <= 0.05 || dims[axis] < 2 {
+            continue;
+        }
+        let rad = (3.0 * s).ceil() as i64;
+        let kernel: Vec<f64> = {
+            let k: Vec<f64> = (-rad..=rad).map(|x| (-(x as f64).powi(2) / (2.0 * s * s)).exp()).collect();
+            let sum: f64 = k.iter().sum();
+            k.iter().map(|v| v / sum).collect()
+        };
+        let src = cur.clone();
+        let len = dims[axis] as i64;
+        let stride = strides[axis];
+        cur.par_iter_mut().enumerate().for_each(|(n, out)| {
+            let pos = ((n / stride) % dims[axis]) as i64;
+            let base = n - pos as usize * stride;
+            let mut acc = 0.0;
+            for (q, w) in kernel.iter().enumerate() {
+                let t = (pos + q as i64 - rad).clamp(0, len - 1) as usize;
+                acc += w * src[base + t * stride];
+            }
+            *out = acc;
+        });
+    }
+    cur
+}
+
+/// The 26-neighbours of voxel `n` inside the grid.
+fn neighbours(dims: [usize; 3], n: usize) -> impl Iterator<Item = usize> {
+    let p = [n % dims[0], (n / dims[0]) % dims[1], n / (dims[0] * dims[1])].map(|x| x as i64);
+    (0..27).filter(|&c| c != 13).filter_map(move |c| {
+        let q = [p[0] + c % 3 - 1, p[1] + (c / 3) % 3 - 1, p[2] + c / 9 - 1];
+        if (0..3).any(|a| q[a] < 0 || q[a] >= dims[a] as i64) {
+            return None;
+        }
+        Some(q[0] as usize + dims[0] * (q[1] as usize + dims[1] * q[2] as usize))
+    })
+}
+
+/// The 26-connected region reached from `seeds` through voxels where `pass` holds (the
+/// seeds themselves included).
+fn flood(dims: [usize; 3], seeds: &[usize], pass: impl Fn(usize) -> bool) -> Vec<bool> {
+    let mut inside = vec![false; dims[0] * dims[1] * dims[2]];
+    let mut queue: VecDeque<usize> = seeds.iter().copied().collect();
+    for &n in seeds {
+        inside[n] = true;
+    }
+    while let Some(n) = queue.pop_front() {
+        for m in neighbours(dims, n) {
+            if !inside[m] && pass(m) {
+                inside[m] = true;
+                queue.push_back(m);
+            }
+        }
+    }
+    inside
+}
+
+/// `mask` dilated by the 3×3×3 cube.
+fn grow_once(dims: [usize; 3], mask: &[bool]) -> Vec<bool> {
+    (0..mask.len()).into_par_iter().map(|n| mask[n] || neighbours(dims, n).any(|m| mask[m])).collect()
+}
+
+/// `mask` dilated `times` times by the 3×3×3 cube.
+fn grow_n(dims: [usize; 3], mask: &[bool], times: usize) -> Vec<bool> {
+    let mut m = mask.to_vec();
+    for _ in 0..times {
+        m = grow_once(dims, &m);
+    }
+    m
+}
+
+/// Median (the lower middle for an even count); reorders `v`; NaN for an empty slice.
 fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
     let mid = (v.len() - 1) / 2;
     let (_, m, _) = v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
     *m

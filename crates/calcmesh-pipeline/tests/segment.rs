@@ -45,10 +45,11 @@ fn nodules_are_found_with_high_dice() {
 fn no_calcium_with_bright_objects_away_from_the_root_gives_an_empty_mask() {
     let (dims, a) = grid();
     let heart = heart(true);
-    // a "rib" 9 mm outside the wall and a "stent strut" high in the ascending aorta
-    // beyond the mesh, both as bright as dense calcium; a contrast-filled "coronary"
-    // 6 mm outside the wall
-    let bright = vec![(cyl(R_OUT + 9.0 + 2.0, 30.0, 0.0), 2.0), ([0.0, 0.0, Z_WALL.1 + 6.0], 2.0)];
+    // a "rib" 9 mm outside the wall, a "stent strut" beyond the mesh's top and one in
+    // the middle of the lumen 10 mm from wall and leaflets, all as bright as dense
+    // calcium; a contrast-filled "coronary" 6 mm outside the wall
+    let bright =
+        vec![(cyl(R_OUT + 9.0 + 2.0, 30.0, 0.0), 2.0), ([0.0, 0.0, Z_WALL.1 + 6.0], 2.0), ([0.0, 0.0, 11.0], 1.5)];
     for noise in [10.0, 40.0] {
         let mut img = cta(dims, a, 420.0, &bright, 1500.0, noise);
         let vessel =
@@ -62,6 +63,7 @@ fn no_calcium_with_bright_objects_away_from_the_root_gives_an_empty_mask() {
         let fp = out.y0.data.iter().filter(|&&v| v != 0).count();
         assert!(fp <= 5, "noise {noise}: {fp} false-positive voxels ({:?})", out.report);
         assert_eq!(out.report.components_kept, 0, "{:?}", out.report);
+        // the strut in the lumen is found bright, and removed for being away from the root
         assert!(out.report.components_removed_far >= 1, "{:?}", out.report);
     }
 }
@@ -97,4 +99,81 @@ fn a_heart_away_from_the_image_is_a_clear_error() {
     let img = cta(dims, a, 400.0, &[], 900.0, 10.0);
     let e = threshold(&img, &heart, &PartMap::default(), &ThresholdParams::default()).unwrap_err();
     assert!(matches!(e, SegmentError::HeartOutsideImage { .. }), "{e}");
+}
+
+// ---- on synthetic CTA phantoms (calcmesh-phantom: partial volume, blur, blooming,
+// correlated noise; streaks and motion when asked), at a small size so the tests stay fast
+
+use calcmesh_phantom::{generate, Phantom, PhantomParams, Preset};
+
+fn phantom(seed: u64, preset: Preset, artefacts: bool) -> Phantom {
+    let p = PhantomParams { seed, preset, size: 72, streaks: artefacts, motion: artefacts, ..Default::default() };
+    generate(&p).expect("phantom")
+}
+
+/// Paints a bright ball (HU) into the image.
+fn paint(img: &mut Volume<f32>, centre: [f64; 3], radius: f64, hu: f32) {
+    let a = *img.affine();
+    for n in 0..img.len() {
+        let v = img.ijk(n);
+        let p = a.apply([v[0] as f64, v[1] as f64, v[2] as f64]);
+        if (0..3).map(|k| (p[k] - centre[k]).powi(2)).sum::<f64>() <= radius * radius {
+            img.data[n] = hu;
+        }
+    }
+}
+
+#[test]
+fn a_phantom_without_calcium_gives_an_empty_mask_with_and_without_artefacts() {
+    for (seed, art) in [(3, false), (4, true), (5, false)] {
+        let p = phantom(seed, Preset::None, art);
+        let out = threshold(&p.image, &p.heart, &PartMap::default(), &ThresholdParams::default()).unwrap();
+        assert_eq!(out.report.voxels, 0, "seed {seed} artefacts {art}: {:?}", out.report);
+    }
+}
+
+#[test]
+fn a_phantom_without_calcium_stays_empty_with_stent_bone_and_contrast_away_from_the_root() {
+    let mut p = phantom(6, Preset::None, false);
+    let (lo, hi) = p.heart.bounding_box().unwrap();
+    let c = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
+    let half = [0, 1, 2].map(|a| 0.5 * (hi[a] - lo[a]));
+    // "bone" 15 mm beyond the heart's box, a "stent" ring of struts 12 mm beyond its top,
+    // dense "contrast" in a vessel 10 mm beside it: all brighter than any lumen
+    paint(&mut p.image, [c[0] + half[0] + 15.0, c[1], c[2]], 4.0, 1400.0);
+    for t in 0..8 {
+        let th = t as f64 * std::f64::consts::TAU / 8.0;
+        paint(&mut p.image, [c[0] + 6.0 * th.cos(), c[1] + 6.0 * th.sin(), hi[2] + 12.0], 0.9, 2500.0);
+    }
+    for z in -10..=10 {
+        paint(&mut p.image, [c[0], c[1] - half[1] - 10.0, c[2] + z as f64], 2.0, 900.0);
+    }
+    let out = threshold(&p.image, &p.heart, &PartMap::default(), &ThresholdParams::default()).unwrap();
+    assert_eq!(out.report.voxels, 0, "{:?}", out.report);
+}
+
+#[test]
+fn phantom_nodules_are_delineated_at_half_maximum() {
+    // the half-maximum rule against the local background follows the truth's ≥ 50 %
+    // partial-volume boundary: neither the LA + 100 HU isocontour (too wide around dense
+    // calcium) nor eroded next to tissue
+    let mut dices = Vec::new();
+    let (mut pred_total, mut truth_total) = (0usize, 0usize);
+    for (seed, preset) in [(11, Preset::Default), (12, Preset::Severe), (13, Preset::Moderate)] {
+        let p = phantom(seed, preset, false);
+        let out = threshold(&p.image, &p.heart, &PartMap::default(), &ThresholdParams::default()).unwrap();
+        let truth = count(&p.truth);
+        let pred = out.report.voxels;
+        let d = dice(&out.y0, &p.truth).unwrap();
+        assert!(truth > 0);
+        pred_total += pred;
+        truth_total += truth;
+        dices.push(d);
+    }
+    // neither grossly over- nor under-segmented, and overlapping well
+    let ratio = pred_total as f64 / truth_total as f64;
+    assert!((0.7..1.4).contains(&ratio), "{pred_total} predicted vs {truth_total} truth voxels");
+    let mean = dices.iter().sum::<f64>() / dices.len() as f64;
+    println!("Dice {dices:.3?}, {pred_total} predicted vs {truth_total} truth voxels");
+    assert!(mean > 0.65, "Dice {dices:?}");
 }
