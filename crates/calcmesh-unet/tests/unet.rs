@@ -1,0 +1,329 @@
+//! Integration tests of the U-Net crate on tiny images (16³–24³) so that they stay fast.
+
+use burn::prelude::*;
+use calcmesh_mesh::{Affine, Volume};
+use calcmesh_unet::data::Case;
+use calcmesh_unet::loss::{self, LossKind, Target};
+use calcmesh_unet::safetensors::{SafeTensors, TensorF32};
+use calcmesh_unet::train::{self, TrainConfig, Trainer};
+use calcmesh_unet::weights::{self, ModelInfo};
+use calcmesh_unet::{cpu_device, infer, InferOptions, UNetConfig};
+use std::collections::BTreeMap;
+
+fn tiny_config(base: usize, crop: usize) -> UNetConfig {
+    UNetConfig { base, crop, dropout: 0.0, ..UNetConfig::default() }
+}
+
+fn random_input(dims: [usize; 3], seed: u64, device: &Device) -> Tensor<5> {
+    let n = dims[0] * dims[1] * dims[2];
+    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let v: Vec<f32> = (0..n)
+        .map(|_| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 33) as f32) / (1u64 << 31) as f32
+        })
+        .collect();
+    Tensor::<5>::from_data(TensorData::new(v, [1, 1, dims[2], dims[1], dims[0]]), device)
+}
+
+fn to_vec(t: Tensor<5>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
+}
+
+/// A synthetic "CTA": 300 HU blood, −100 HU fat slab, 900–1300 HU spheres (the label).
+fn blob_case(seed: u64, n: usize) -> Case {
+    let aff = Affine::scaling([1.25; 3]);
+    let centres: Vec<[f64; 3]> = (0..2)
+        .map(|k| {
+            let f = |a: u64| 4.0 + ((seed * 7 + a * 13 + k * 29) % (n as u64 - 8)) as f64;
+            [f(1), f(2), f(3)]
+        })
+        .collect();
+    let inside = |i: usize, j: usize, k: usize| {
+        centres.iter().any(|c| {
+            let d = (i as f64 - c[0]).powi(2) + (j as f64 - c[1]).powi(2) + (k as f64 - c[2]).powi(2);
+            d <= 4.5
+        })
+    };
+    let label = Volume::from_fn([n; 3], aff, |i, j, k| inside(i, j, k) as u8);
+    let image = Volume::from_fn([n; 3], aff, |i, j, k| {
+        let noise = (((i * 31 + j * 17 + k * 7 + seed as usize * 3) % 23) as f32 - 11.0) * 4.0;
+        let base = if j < 3 { -100.0 } else { 300.0 };
+        if inside(i, j, k) {
+            1000.0 + noise
+        } else {
+            base + noise
+        }
+    });
+    Case::new(format!("blob{seed}"), image, label, None).unwrap()
+}
+
+#[test]
+fn forward_output_has_input_shape_and_probabilities() {
+    let device = cpu_device();
+    for levels in [2, 3] {
+        let cfg = UNetConfig { levels, ..tiny_config(2, 16) };
+        let model = cfg.init(&device);
+        let x = random_input([16, 20, 24], 1, &device);
+        let y = model.forward_prob(x);
+        assert_eq!(y.dims(), [1, 1, 24, 20, 16]);
+        let v = to_vec(y);
+        assert!(v.iter().all(|p| (0.0..=1.0).contains(p) && p.is_finite()));
+    }
+}
+
+#[test]
+fn training_on_tiny_images_lowers_the_loss() {
+    let device = cpu_device();
+    let cases: Vec<Case> = (0..4).map(|s| blob_case(s, 16)).collect();
+    let cfg = TrainConfig {
+        model: tiny_config(4, 16),
+        loss: LossKind::dice_ce(),
+        lr: 1e-2,
+        epochs: 1,
+        steps_per_epoch: 1,
+        batch: 2,
+        fg_fraction: 1.0,
+        augment: calcmesh_unet::augment::AugmentConfig::none(),
+        seed: 1,
+    };
+    let mut tr = Trainer::new(cfg, &device).unwrap();
+    let crops = tr.sample_crops(&cases, 1, 0);
+    let (before, _) = tr.evaluate(&crops);
+    let mut losses = Vec::new();
+    for _ in 0..30 {
+        losses.push(tr.train_step(&crops));
+    }
+    let (after, _) = tr.evaluate(&crops);
+    assert!(after < 0.85 * before, "loss {before:.4} -> {after:.4} (steps: {losses:?})");
+    assert!(losses.windows(2).filter(|w| w[1] < w[0]).count() >= 25, "mostly falling: {losses:?}");
+}
+
+#[test]
+fn save_then_load_gives_identical_outputs() {
+    let device = cpu_device();
+    device.seed(7);
+    let cfg = tiny_config(3, 16);
+    let model = weights::canonical(cfg.init(&device), &device);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    weights::save_model(&path, &model, &ModelInfo::new(cfg.clone())).unwrap();
+    assert!(weights::sidecar_path(&path).is_file());
+    let (back, info) = weights::load_model(&path, None, &device).unwrap();
+    assert_eq!(info.config, cfg);
+    let x = random_input([16, 16, 16], 3, &device);
+    assert_eq!(to_vec(model.forward(x.clone())), to_vec(back.forward(x.clone())));
+    // without the sidecar the safetensors metadata carries the config
+    std::fs::remove_file(weights::sidecar_path(&path)).unwrap();
+    let (back2, info2) = weights::load_model(&path, None, &device).unwrap();
+    assert_eq!(info2.config, cfg);
+    assert_eq!(to_vec(model.forward(x.clone())), to_vec(back2.forward(x)));
+    // the bytes are deterministic
+    let again = dir.path().join("m2.safetensors");
+    weights::save_model(&again, &back, &ModelInfo::new(cfg)).unwrap();
+    assert_eq!(std::fs::read(&path).unwrap(), std::fs::read(&again).unwrap());
+}
+
+/// Reverses the spatial axes of a 5-D kernel the way a PyTorch model trained on
+/// nibabel-order arrays stores it.
+fn to_ijk(t: &TensorF32) -> TensorF32 {
+    if t.shape.len() != 5 {
+        return t.clone();
+    }
+    let (a, b, d0, d1, d2) = (t.shape[0], t.shape[1], t.shape[2], t.shape[3], t.shape[4]);
+    let mut out = vec![0.0; t.data.len()];
+    let blk = d0 * d1 * d2;
+    for ab in 0..a * b {
+        for x in 0..d0 {
+            for y in 0..d1 {
+                for z in 0..d2 {
+                    out[ab * blk + (z * d1 + y) * d0 + x] = t.data[ab * blk + (x * d1 + y) * d2 + z];
+                }
+            }
+        }
+    }
+    TensorF32 { shape: vec![a, b, d2, d1, d0], data: out }
+}
+
+#[test]
+fn pytorch_state_dict_in_safetensors_loads() {
+    let device = cpu_device();
+    device.seed(11);
+    let cfg = tiny_config(2, 16);
+    let model = weights::canonical(cfg.init(&device), &device);
+    let dict = weights::state_dict(&model);
+    assert!(
+        dict.contains_key("enc.0.norm1.weight") && dict.contains_key("up.1.weight") && dict.contains_key("head.bias")
+    );
+    // A PyTorch export: DataParallel prefix, nibabel (i, j, k) kernels, no calcmesh metadata,
+    // InstanceNorm3d without affine parameters (the fresh init's are 1 and 0 anyway).
+    let mut torch: BTreeMap<String, TensorF32> = BTreeMap::new();
+    for (k, v) in &dict {
+        if k.contains(".norm") {
+            continue;
+        }
+        torch.insert(format!("module.{k}"), to_ijk(v));
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("torch.safetensors");
+    std::fs::write(&path, SafeTensors { tensors: torch.clone(), metadata: BTreeMap::new() }.to_bytes()).unwrap();
+    let (back, info) = weights::load_model(&path, None, &device).unwrap();
+    assert_eq!((info.config.base, info.config.levels), (2, 3));
+    assert_eq!(info.layout, weights::Layout::Ijk);
+    let x = random_input([16, 16, 16], 5, &device);
+    let (a, b) = (to_vec(model.forward(x.clone())), to_vec(back.forward(x)));
+    let worst = a.iter().zip(&b).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "max difference {worst}");
+
+    // a wrong shape is named
+    let mut bad = torch.clone();
+    bad.insert("module.head.weight".into(), TensorF32 { shape: vec![1, 3, 1, 1, 1], data: vec![0.0; 3] });
+    std::fs::write(&path, SafeTensors { tensors: bad, metadata: BTreeMap::new() }.to_bytes()).unwrap();
+    let e = weights::load_model(&path, None, &device).unwrap_err().to_string();
+    assert!(e.contains("head.weight") && e.contains("shape"), "{e}");
+    // running statistics are refused
+    let mut bad = torch;
+    bad.insert("module.enc.0.norm1.running_mean".into(), TensorF32 { shape: vec![2], data: vec![0.0; 2] });
+    std::fs::write(&path, SafeTensors { tensors: bad, metadata: BTreeMap::new() }.to_bytes()).unwrap();
+    let e = weights::load_model(&path, None, &device).unwrap_err().to_string();
+    assert!(e.contains("running"), "{e}");
+}
+
+#[test]
+fn sliding_window_equals_a_direct_pass_when_the_image_fits_one_crop() {
+    let device = cpu_device();
+    device.seed(3);
+    let cfg = tiny_config(2, 16);
+    let model = cfg.init(&device);
+    let case = blob_case(2, 16);
+    let p = infer::predict(&model, &cfg, &case.image, None, &InferOptions::default(), &device).unwrap();
+    let x: Vec<f32> = case.image.data.iter().map(|&h| calcmesh_unet::data::normalise(h, cfg.window)).collect();
+    let direct = to_vec(model.forward_prob(Tensor::<5>::from_data(TensorData::new(x, [1, 1, 16, 16, 16]), &device)));
+    let worst = p.data.iter().zip(&direct).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(worst < 1e-6, "max difference {worst}");
+
+    // a bigger image is covered by overlapping windows; a region restricts the output
+    let big = blob_case(3, 24);
+    let p =
+        infer::predict(&model, &cfg, &big.image, Some(([2, 2, 2], [22, 20, 24])), &InferOptions::default(), &device)
+            .unwrap();
+    assert!(p.data.iter().all(|v| (0.0..=1.0).contains(v)));
+    assert_eq!(p.get(0, 0, 0), 0.0, "outside the region");
+    assert!(p.get(10, 10, 10) > 0.0);
+}
+
+fn target(y: Vec<f32>, dims: [usize; 5]) -> Target {
+    let device = cpu_device();
+    let fg = vec![y.iter().sum::<f32>() as f64];
+    let voxels = y.len();
+    Target { y: Tensor::<5>::from_data(TensorData::new(y, dims), &device), fg_counts: fg, voxels, sdf: None }
+}
+
+fn logits(p: &[f64], dims: [usize; 5]) -> Tensor<5> {
+    let z: Vec<f32> = p.iter().map(|&p| (p / (1.0 - p)).ln() as f32).collect();
+    Tensor::<5>::from_data(TensorData::new(z, dims), &cpu_device())
+}
+
+#[test]
+fn gdl_and_dice_ce_match_hand_computed_values() {
+    let dims = [1, 1, 1, 2, 2];
+    let y = vec![1.0, 0.0, 0.0, 0.0];
+    let p = [0.8, 0.3, 0.1, 0.2];
+    let t = target(y.clone(), dims);
+    // GDL with ε₀ = ε₁ = 0: w1 = 1, w0 = 1/9
+    let (w0, w1) = (1.0 / 9.0, 1.0);
+    let num = w0 * (0.7 + 0.9 + 0.8) + w1 * 0.8;
+    let den = w0 * (3.0 + 2.6) + w1 * (1.0 + 1.4);
+    let want = 1.0 - 2.0 * num / den;
+    let got =
+        loss::loss(&LossKind::Gdl { eps0: 0.0, eps1: 0.0 }, logits(&p, dims), &t, 0.0).into_scalar::<f32>() as f64;
+    assert!((got - want).abs() < 1e-5, "GDL {got} vs {want}");
+    // the paper's ε: w1 = 1/101², background 3 − 100 < 1 is clamped to 1
+    let (w0, w1) = (1.0, 1.0 / (101.0f64 * 101.0));
+    let num = w0 * (0.7 + 0.9 + 0.8) + w1 * 0.8;
+    let den = w0 * (3.0 + 2.6) + w1 * (1.0 + 1.4);
+    let want = 1.0 - 2.0 * num / den;
+    let got = loss::loss(&LossKind::gdl(), logits(&p, dims), &t, 0.0).into_scalar::<f32>() as f64;
+    assert!((got - want).abs() < 1e-5, "GDL(paper ε) {got} vs {want}");
+    // DiceCE, λ = 1, ε = 1
+    let dice = 1.0 - 2.0 * 0.8 / (1.0 + 1.4 + 1.0);
+    let bce = -(0.8f64.ln() + 0.7f64.ln() + 0.9f64.ln() + 0.8f64.ln()) / 4.0;
+    let got = loss::loss(&LossKind::dice_ce(), logits(&p, dims), &t, 0.0).into_scalar::<f32>() as f64;
+    assert!((got - (dice + bce)).abs() < 1e-5, "DiceCE {got} vs {}", dice + bce);
+    // a perfect, confident prediction has GDL ≈ 0; an empty target predicted empty too
+    let sure = [0.999999, 1e-6, 1e-6, 1e-6];
+    let got = loss::loss(&LossKind::gdl(), logits(&sure, dims), &t, 0.0).into_scalar::<f32>();
+    assert!(got.abs() < 1e-4, "{got}");
+    let empty = target(vec![0.0; 4], dims);
+    let none = [1e-6; 4];
+    let got = loss::loss(&LossKind::gdl(), logits(&none, dims), &empty, 0.0).into_scalar::<f32>();
+    assert!(got.abs() < 1e-4, "{got}");
+    let fp = [0.9, 1e-6, 1e-6, 1e-6];
+    let worse = loss::loss(&LossKind::gdl(), logits(&fp, dims), &empty, 0.0).into_scalar::<f32>();
+    assert!(worse > got + 1e-3, "a false positive on an empty target costs: {worse} vs {got}");
+}
+
+#[test]
+fn boundary_term_follows_the_lambda_schedule() {
+    let dims = [1, 1, 1, 2, 2];
+    let y = vec![1.0, 0.0, 0.0, 0.0];
+    let mut t = target(y.clone(), dims);
+    let sdf = calcmesh_unet::sdf::clipped_sdf(&[1, 0, 0, 0], [2, 2, 1], 3.0);
+    t.sdf = Some(Tensor::<5>::from_data(TensorData::new(sdf.clone(), dims), &cpu_device()));
+    let p = [0.8, 0.3, 0.1, 0.2];
+    let kind = LossKind::GdlBoundary { eps0: 0.0, eps1: 0.0, lambda_max: 2.0, ramp: [0.25, 0.5] };
+    let gdl =
+        loss::loss(&LossKind::Gdl { eps0: 0.0, eps1: 0.0 }, logits(&p, dims), &t, 0.0).into_scalar::<f32>() as f64;
+    let at = |frac: f64| loss::loss(&kind, logits(&p, dims), &t, frac).into_scalar::<f32>() as f64;
+    assert!((at(0.1) - gdl).abs() < 1e-6);
+    let term: f64 = sdf.iter().zip(p).map(|(s, p)| -(*s as f64) * p).sum::<f64>() / 4.0;
+    assert!((at(0.9) - (gdl + 2.0 * term)).abs() < 1e-5, "{} vs {}", at(0.9), gdl + 2.0 * term);
+    assert!((at(0.375) - (gdl + 1.0 * term)).abs() < 1e-5);
+}
+
+#[test]
+fn fit_writes_curve_and_checkpoint_and_resumes() {
+    let device = cpu_device();
+    let cases: Vec<Case> = (0..3).map(|s| blob_case(s, 16)).collect();
+    let cfg = TrainConfig {
+        model: tiny_config(2, 16),
+        loss: LossKind::gdl(),
+        lr: 1e-3,
+        epochs: 2,
+        steps_per_epoch: 2,
+        batch: 1,
+        seed: 5,
+        ..TrainConfig::default()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("m.safetensors");
+    let mut tr = Trainer::new(cfg.clone(), &device).unwrap();
+    let mut events = 0;
+    let s = train::fit(&mut tr, &cases[..2], &cases[2..], &out, &mut |_| events += 1).unwrap();
+    assert_eq!((s.epochs, s.steps), (2, 4));
+    assert_eq!(events, 1 + 4 + 2);
+    let csv = std::fs::read_to_string(train::companion(&out, "loss.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+    assert!(csv.lines().nth(1).unwrap().starts_with("1,2,"));
+    assert!(std::fs::read(train::companion(&out, "loss.png")).unwrap().starts_with(b"\x89PNG"));
+    assert!(out.is_file() && weights::sidecar_path(&out).is_file());
+    // resume to 3 epochs: history and step counter continue
+    let mut tr2 = Trainer::resume(&out, Some(3), &device).unwrap();
+    assert_eq!((tr2.epoch, tr2.steps, tr2.history.len()), (2, 4, 2));
+    let s = train::fit(&mut tr2, &cases[..2], &cases[2..], &out, &mut |_| {}).unwrap();
+    assert_eq!((s.epochs, s.steps), (3, 6));
+    let csv = std::fs::read_to_string(train::companion(&out, "loss.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4);
+    // the resumed trainer's weights equal what was checkpointed after epoch 2, so its first
+    // epoch-3 step equals an uninterrupted run's (same seeds): compare with a fresh 3-epoch run
+    let out_b = dir.path().join("b.safetensors");
+    let mut tr3 = Trainer::new(TrainConfig { epochs: 3, ..cfg }, &device).unwrap();
+    train::fit(&mut tr3, &cases[..2], &cases[2..], &out_b, &mut |_| {}).unwrap();
+    let a = weights::state_dict(&tr2.inference_model());
+    let b = weights::state_dict(&tr3.inference_model());
+    let worst = a
+        .iter()
+        .map(|(k, t)| t.data.iter().zip(&b[k].data).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max))
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-4, "resumed and uninterrupted runs differ by {worst}");
+}

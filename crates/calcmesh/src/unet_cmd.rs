@@ -1,0 +1,211 @@
+//! `calcmesh train` and `calcmesh segment --method unet`: the 3-D U-Net of calcmesh-unet.
+//!
+//! Self-contained (uses only calcmesh-unet, calcmesh-io, clap, indicatif, anyhow) so that
+//! calcmesh-unet's `train` example can compile this very file.
+
+use anyhow::Context as _;
+use calcmesh_unet::data;
+use calcmesh_unet::loss::LossKind;
+use calcmesh_unet::train::{self, Event, TrainConfig, Trainer};
+use calcmesh_unet::{Segmenter, UNetConfig};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::path::{Path, PathBuf};
+
+/// Options of `calcmesh train`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct TrainArgs {
+    /// Training data: nnU-Net-style folder with imagesTr/<case>_0000.nii.gz and
+    /// labelsTr/<case>.nii.gz (labels on the image grid, > 0 = calcium).
+    #[arg(long, conflicts_with = "phantoms", required_unless_present_any = ["phantoms", "resume"])]
+    pub data: Option<PathBuf>,
+    /// Train on N phantoms generated on the fly instead (presets cycled; streak, motion and
+    /// open-leaflet variants on part of them).
+    #[arg(long)]
+    pub phantoms: Option<usize>,
+    /// Image size of the generated phantoms (voxels per axis, 1.25 mm spacing).
+    #[arg(long, default_value_t = 128)]
+    pub phantom_size: usize,
+    /// Total epochs (a resumed run continues up to this number).
+    #[arg(long, default_value_t = 10)]
+    pub epochs: usize,
+    /// Optimiser steps per epoch.
+    #[arg(long, default_value_t = 50)]
+    pub steps: usize,
+    /// Output model (.safetensors); OUT.json, OUT.loss.csv/png and OUT.ckpt.* go beside it.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Training crop edge in voxels (a multiple of 4; paper: 128).
+    #[arg(long, default_value_t = 64)]
+    pub crop: usize,
+    /// Filters of the first level (paper: 16).
+    #[arg(long, default_value_t = 8)]
+    pub base: usize,
+    /// Crops per step.
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+    /// Adam learning rate (paper: 1e-4).
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    /// Loss: gdl (paper's choice), dice_ce or gdl_boundary.
+    #[arg(long, default_value = "gdl")]
+    pub loss: String,
+    /// Intensity window in HU, clipped and mapped to [0, 1] (paper's best: -200,1500).
+    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [-200.0, 1500.0], allow_hyphen_values = true)]
+    pub window: Vec<f64>,
+    /// Fraction of the cases held out for validation.
+    #[arg(long, default_value_t = 0.2)]
+    pub val_fraction: f64,
+    /// Continue from OUT.ckpt.* (weights, Adam state, history); --epochs may raise the total.
+    #[arg(long)]
+    pub resume: bool,
+    /// Seed of the phantoms, the initial weights, crops and augmentation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Probability that a crop is centred on calcium.
+    #[arg(long, default_value_t = 0.67)]
+    pub fg_fraction: f64,
+    /// Start from these weights (fine-tuning; same architecture).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+}
+
+/// Runs `calcmesh train`.
+pub fn train(args: &TrainArgs, quiet: bool) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.out.extension().is_some_and(|e| e == "safetensors"),
+        "--out {}: the model is written as .safetensors (e.g. --out model.safetensors)",
+        args.out.display()
+    );
+    if let Some(dir) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let device = calcmesh_unet::cpu_device();
+    let mut trainer = if args.resume {
+        Trainer::resume(&args.out, Some(args.epochs), &device)
+            .with_context(|| format!("resuming from the checkpoint of {}", args.out.display()))?
+    } else {
+        let config = TrainConfig {
+            model: UNetConfig {
+                base: args.base,
+                crop: args.crop,
+                window: [args.window[0], args.window[1]],
+                ..UNetConfig::default()
+            },
+            loss: LossKind::from_name(&args.loss).map_err(|m| anyhow::anyhow!("--loss: {m}"))?,
+            lr: args.lr,
+            epochs: args.epochs,
+            steps_per_epoch: args.steps,
+            batch: args.batch,
+            fg_fraction: args.fg_fraction,
+            seed: args.seed,
+            ..TrainConfig::default()
+        };
+        match &args.init {
+            Some(p) => {
+                let (m, _) = calcmesh_unet::load_model(p, None, &device)?;
+                Trainer::from_model(config, &m, &device)?
+            }
+            None => Trainer::new(config, &device)?,
+        }
+    };
+    let cfg = trainer.config.clone();
+    let cases = match (&args.data, args.phantoms) {
+        (Some(dir), _) => data::load_folder(dir)?,
+        (None, Some(n)) => {
+            anyhow::ensure!(n >= 1, "--phantoms {n}: use at least 1");
+            if !quiet {
+                eprintln!("generating {n} phantoms ({}³ at 1.25 mm) …", args.phantom_size);
+            }
+            data::phantom_cases(cfg.seed, n, args.phantom_size)?
+        }
+        (None, None) => anyhow::bail!("give --data DIR or --phantoms N"),
+    };
+    let (train_cases, val_cases) = data::split(cases, args.val_fraction);
+    let hidden = quiet || !std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let bar = ProgressBar::with_draw_target(
+        Some((cfg.epochs * cfg.steps_per_epoch) as u64),
+        if hidden { ProgressDrawTarget::hidden() } else { ProgressDrawTarget::stderr() },
+    );
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} epoch {msg} [{bar:30}] {pos}/{len} steps  {elapsed} (eta {eta})")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    let mut last = String::new();
+    let mut on_event = |e: Event| match e {
+        Event::Start { from, epochs, steps } => {
+            bar.set_position(((from - 1) * steps) as u64);
+            last = format!("{from}/{epochs}");
+            bar.set_message(last.clone());
+        }
+        Event::Step { epoch, step, loss } => {
+            bar.inc(1);
+            bar.set_message(format!("{epoch}/{} step {step} loss {loss:.4} {last}", cfg.epochs));
+        }
+        Event::Epoch(s) => {
+            last = format!(
+                "(last: train {:.4}{})",
+                s.train_loss,
+                s.val_loss.map(|v| format!(", val {v:.4}, dice {:.3}", s.val_dice.unwrap_or(0.0))).unwrap_or_default()
+            );
+            if hidden && !quiet {
+                eprintln!(
+                    "epoch {}/{}: train loss {:.4}{}  ({:.1} s)",
+                    s.epoch,
+                    cfg.epochs,
+                    s.train_loss,
+                    s.val_loss
+                        .map(|v| format!(", val loss {v:.4}, val dice {:.3}", s.val_dice.unwrap_or(0.0)))
+                        .unwrap_or_default(),
+                    s.seconds
+                );
+            }
+        }
+    };
+    if !quiet {
+        eprintln!(
+            "training on {} case(s), validating on {}; {} epochs × {} steps, crop {}³, base {}, batch {}, lr {:e}",
+            train_cases.len(),
+            val_cases.len(),
+            cfg.epochs,
+            cfg.steps_per_epoch,
+            cfg.model.crop,
+            cfg.model.base,
+            cfg.batch,
+            cfg.lr
+        );
+    }
+    let summary = train::fit(&mut trainer, &train_cases, &val_cases, &args.out, &mut on_event)?;
+    bar.finish_and_clear();
+    println!(
+        "{}: {} epochs, {} steps in {:.0} s{}; loss curve {}",
+        summary.model.display(),
+        summary.epochs,
+        summary.steps,
+        summary.seconds,
+        summary.best.map(|(v, e)| format!(", best validation loss {v:.4} at epoch {e}")).unwrap_or_default(),
+        train::companion(&args.out, "loss.png").display()
+    );
+    Ok(())
+}
+
+/// Runs the U-Net on `image` inside the box of the heart mesh (plus 10 mm) and writes the
+/// mask to `out` (.nii/.nii.gz).
+pub fn segment_unet(image: &Path, heart: &Path, model: &Path, out: &Path) -> anyhow::Result<()> {
+    let img = calcmesh_io::image::read_image(image)?;
+    let heart_mesh = calcmesh_io::mesh_io::read_mesh(heart)?;
+    let seg = Segmenter::load(model)?;
+    let t0 = std::time::Instant::now();
+    let y0 = seg.segment_heart(&img.volume, &heart_mesh).with_context(|| format!("segmenting {}", image.display()))?;
+    calcmesh_io::nifti::write_nifti(out, &y0, calcmesh_io::nifti::NiftiKind::Label)?;
+    println!(
+        "{}: {} calcified voxels (U-Net {}, base {}, window {:?} HU, {:.1} s)",
+        out.display(),
+        y0.data.iter().filter(|&&v| v != 0).count(),
+        model.display(),
+        seg.info.config.base,
+        seg.info.config.window,
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
