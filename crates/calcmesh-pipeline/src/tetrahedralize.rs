@@ -3,10 +3,11 @@
 //!
 //! # TetGen
 //! Each closed component from [`crate::dmtet`] is tetrahedralised on its own with
-//! `-pYq<ratio>` (boundary preserved: every surface triangle, in particular every contact
-//! triangle, is a tetrahedron face and no Steiner point lands on the surface). When TetGen
-//! fails with the quality bound the call is repeated without it (`-pY`); a component that
-//! still fails is reported and left out (the success flag is then false). Components run
+//! `-pYq<ratio>/<angle>O<level>/7` (boundary preserved: every surface triangle, in
+//! particular every contact triangle, is a tetrahedron face and no Steiner point lands on
+//! the surface; radius–edge and dihedral bounds; TetGen's mesh optimisation). When TetGen
+//! fails the call is repeated with the looser `-pYq1.6`, then without bounds (`-pY`); a
+//! component that still fails is reported and left out (the success flag is then false). Components run
 //! in parallel (every TetGen call has its own process).
 //!
 //! A component with a negative enclosed volume is a cavity (calcification around a void or
@@ -43,8 +44,15 @@ use std::time::{Duration, Instant};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct TetParams {
-    /// TetGen radius–edge ratio bound (`q`). Default 1.6.
+    /// TetGen radius–edge ratio bound (`q`). Default 1.1 (measured on phantoms: mean
+    /// scaled Jacobian 0.40 with 1.6, 0.55 with 1.1 and the two settings below).
     pub quality_ratio: f64,
+    /// TetGen minimum dihedral angle bound, degrees (`q<ratio>/<angle>`); `None`: TetGen's
+    /// own. Default 15.
+    pub min_dihedral_deg: Option<f64>,
+    /// TetGen mesh optimisation level 0–9 (`O<level>/7`: flips, smoothing, vertex
+    /// insertion and deletion). Default 9 (TetGen's own is 2).
+    pub optimize_level: u8,
     /// Optional upper bound on tetrahedron volume, mm³ (`a`). Default none.
     pub max_volume_mm3: Option<f64>,
     /// DESIGN.md's stitching tolerance, mm. Default 1e−3.
@@ -55,7 +63,14 @@ pub struct TetParams {
 
 impl Default for TetParams {
     fn default() -> Self {
-        TetParams { quality_ratio: 1.6, max_volume_mm3: None, merge_tolerance_mm: 1e-3, timeout_s: 60.0 }
+        TetParams {
+            quality_ratio: 1.1,
+            min_dihedral_deg: Some(15.0),
+            optimize_level: 9,
+            max_volume_mm3: None,
+            merge_tolerance_mm: 1e-3,
+            timeout_s: 60.0,
+        }
     }
 }
 
@@ -173,20 +188,25 @@ fn chamfer(s_bvh: &TriangleBvh, s_samples: &[[f64; 3]], l_bvh: &TriangleBvh, l_s
     0.5 * (a + b)
 }
 
-fn run_tetgen(
-    s: &TriSurface,
-    params: &TetParams,
-    cavities: bool,
-) -> Result<(calcmesh_tetgen::TetOutput, String), String> {
+/// The TetGen outcome for one solid: the mesh with the switches that worked, or the error
+/// of the last try.
+pub(crate) type TetRun = Result<(calcmesh_tetgen::TetOutput, String), String>;
+
+/// TetGen on one solid's PLC (see the [module docs](self)); `cavities`: the PLC holds
+/// cavity surfaces, whose tetrahedra are removed.
+pub(crate) fn run_tetgen(s: &TriSurface, params: &TetParams, cavities: bool) -> TetRun {
     let plc = calcmesh_tetgen::Plc { points: s.vertices.clone(), triangles: s.triangles.clone(), ..Default::default() };
     let n = if cavities { "n" } else { "" };
+    let a = params.max_volume_mm3.map(|a| format!("a{a}")).unwrap_or_default();
+    let o = format!("O{}/7", params.optimize_level.min(9));
     let mut first = format!("pY{n}q{}", params.quality_ratio);
-    if let Some(a) = params.max_volume_mm3 {
-        first.push_str(&format!("a{a}"));
+    if let Some(d) = params.min_dihedral_deg {
+        first.push_str(&format!("/{d}"));
     }
+    let tries = [format!("{first}{a}{o}"), format!("pY{n}q{}{a}", params.quality_ratio.max(1.6)), format!("pY{n}")];
     let timeout = Duration::from_secs_f64(params.timeout_s.max(1.0));
     let mut last_err = String::new();
-    for sw in [first, format!("pY{n}")] {
+    for sw in tries {
         match calcmesh_tetgen::tetrahedralize(&plc, &calcmesh_tetgen::Options::new(sw.clone()).with_timeout(timeout)) {
             Ok(mut out) => {
                 if out.points.len() < s.num_vertices() || out.points[..s.num_vertices()] != s.vertices[..] {
@@ -270,6 +290,29 @@ fn remove_cavities(out: &mut calcmesh_tetgen::TetOutput, s: &TriSurface) {
     });
 }
 
+/// The solids of `comps`: each outer component (its own [`CalcSurface::solid`]) first,
+/// then its cavities, in component order.
+pub(crate) fn solids(comps: &[CalcSurface]) -> Vec<Vec<usize>> {
+    (0..comps.len())
+        .filter(|&i| comps[i].solid as usize == i)
+        .map(|i| {
+            let mut m = vec![i];
+            m.extend((0..comps.len()).filter(|&j| j != i && comps[j].solid as usize == i));
+            m
+        })
+        .collect()
+}
+
+/// The PLC surface of one solid: the component itself, or (with cavities)
+/// [`solid_surface`].
+pub(crate) fn solid_plc(comps: &[CalcSurface], members: &[usize]) -> TriSurface {
+    if members.len() == 1 {
+        comps[members[0]].surface.clone()
+    } else {
+        solid_surface(comps, members)
+    }
+}
+
 /// One PLC per solid: an outer component and its cavities, vertices shared through
 /// their background node.
 fn solid_surface(comps: &[CalcSurface], members: &[usize]) -> TriSurface {
@@ -310,42 +353,54 @@ pub fn tetrahedralize(
     roles: &CellRoles,
     params: &TetParams,
 ) -> Result<CalcMesh, TetError> {
+    tetrahedralize_with(comps, heart, roles, params, None)
+}
+
+/// [`tetrahedralize`] with the TetGen outcomes of the solids ([`solids`] order) already
+/// computed (by the remeshing, which tetrahedralises every candidate): only the leaflet
+/// assignment and the stitching run.
+pub(crate) fn tetrahedralize_with(
+    comps: &[CalcSurface],
+    heart: &VolumeMesh,
+    roles: &CellRoles,
+    params: &TetParams,
+    runs: Option<Vec<TetRun>>,
+) -> Result<CalcMesh, TetError> {
     let _span = tracing::info_span!("tetrahedralize").entered();
     let t0 = Instant::now();
     if !(params.quality_ratio >= 1.0 && params.merge_tolerance_mm >= 0.0) {
         return Err(TetError::BadParams("quality_ratio must be ≥ 1 and merge_tolerance_mm ≥ 0".into()));
+    }
+    if let Some(d) = params.min_dihedral_deg {
+        if !(0.0..=30.0).contains(&d) {
+            return Err(TetError::BadParams(format!("min_dihedral_deg {d} must be in 0–30")));
+        }
     }
     let mut report = StageReport::new("tetrahedralize");
     let t = Instant::now();
     let parts = part_index(heart, roles);
     report.step("part_index", t);
     let t = Instant::now();
-    let solids: Vec<Vec<usize>> = (0..comps.len())
-        .filter(|&i| comps[i].solid as usize == i)
-        .map(|i| {
-            let mut m = vec![i];
-            m.extend((0..comps.len()).filter(|&j| j != i && comps[j].solid as usize == i));
-            m
-        })
-        .collect();
-    let surfaces: Vec<TriSurface> = solids
-        .iter()
-        .map(|m| if m.len() == 1 { comps[m[0]].surface.clone() } else { solid_surface(comps, m) })
-        .collect();
+    let solids = solids(comps);
+    let surfaces: Vec<TriSurface> = solids.iter().map(|m| solid_plc(comps, m)).collect();
+    let runs: Vec<TetRun> = match runs {
+        Some(r) if r.len() == solids.len() => r,
+        _ => surfaces.par_iter().zip(&solids).map(|(s, m)| run_tetgen(s, params, m.len() > 1)).collect(),
+    };
     let results: Vec<(ComponentInfo, Option<calcmesh_tetgen::TetOutput>)> = surfaces
         .par_iter()
         .zip(&solids)
-        .map(|(surface, members)| {
-            let c = CalcSurface { surface: surface.clone(), ..Default::default() };
+        .zip(runs.into_par_iter())
+        .map(|((surface, members), run)| {
             let mut info = ComponentInfo {
-                surface_triangles: c.surface.num_triangles(),
+                surface_triangles: surface.num_triangles(),
                 cavities: members.len() - 1,
                 ..Default::default()
             };
             // leaflet assignment
-            let bvh = TriangleBvh::new(&c.surface);
-            let area = topology::area(&c.surface);
-            let samples = sample_surface(&c.surface, sample_count(area, 50.0, 200, 20_000));
+            let bvh = TriangleBvh::new(surface);
+            let area = topology::area(surface);
+            let samples = sample_surface(surface, sample_count(area, 50.0, 200, 20_000));
             info.chamfer_mm = parts.leaflet_surfaces.iter().map(|(lb, ls)| chamfer(&bvh, &samples, lb, ls)).collect();
             info.leaflet = info
                 .chamfer_mm
@@ -354,7 +409,7 @@ pub fn tetrahedralize(
                 .filter(|(_, d)| d.is_finite())
                 .min_by(|a, b| a.1.total_cmp(b.1))
                 .map(|(i, _)| i as u8);
-            match run_tetgen(&c.surface, params, members.len() > 1) {
+            match run {
                 Ok((out, sw)) => {
                     info.switches = Some(sw);
                     (info, Some(out))
