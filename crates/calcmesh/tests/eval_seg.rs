@@ -1,0 +1,91 @@
+//! `calcmesh eval-seg` (issue 7 item 6) on three tiny phantoms: the Markdown table has
+//! the paper's Table 1 columns and one row per segmenter and post-processing setting, and
+//! the CSV/JSON files hold the same cohort.
+
+use std::process::{Command, Output};
+
+fn calcmesh(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_calcmesh")).args(args).output().expect("run calcmesh")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+/// Cells of a Markdown table row.
+fn cells(line: &str) -> Vec<String> {
+    line.trim().trim_matches('|').split('|').map(|c| c.trim().to_string()).collect()
+}
+
+#[test]
+fn eval_seg_prints_table_1_columns_and_writes_csv_and_json() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("eval");
+    let o = calcmesh(&[
+        "-q",
+        "eval-seg",
+        "--phantoms",
+        "3",
+        "--size",
+        "48",
+        "--seed-base",
+        "20",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout).to_string();
+    let lines: Vec<&str> = stdout.lines().collect();
+    // first table: header, separator, one row per (segmenter, post)
+    let h = lines.iter().position(|l| l.starts_with("| Segmenter | Post |")).expect("summary table header");
+    let header = cells(lines[h]);
+    for col in ["Dice", "HD95", "CD (mm)", "CD_heart", "False pos"] {
+        assert!(header.iter().any(|c| c.contains(col)), "column {col} missing in {header:?}");
+    }
+    let rows: Vec<Vec<String>> = lines[h + 2..].iter().take_while(|l| l.starts_with('|')).map(|l| cells(l)).collect();
+    assert_eq!(rows.len(), 2, "threshold without and with post-processing:\n{stdout}");
+    for (r, post) in rows.iter().zip(["✗", "✓"]) {
+        assert_eq!(r.len(), header.len(), "{r:?}");
+        assert_eq!(r[0], "threshold");
+        assert_eq!(r[1], post);
+        // seeds 20, 21, 22 cycle none, mild, moderate: one empty target, at least one non-empty
+        let n: Vec<usize> = r[2].split('/').map(|x| x.trim().parse().unwrap()).collect();
+        assert_eq!(n.iter().sum::<usize>(), 3, "{r:?}");
+        assert_eq!(n[1], 1, "the `none` phantom is the empty target: {r:?}");
+        assert!(n[0] >= 1, "{r:?}");
+    }
+    // the artefact split has four rows
+    let h2 = lines.iter().position(|l| l.starts_with("| Segmenter | Artefacts |")).expect("artefact table");
+    let rows2 = lines[h2 + 2..].iter().take_while(|l| l.starts_with('|')).count();
+    assert_eq!(rows2, 4, "{stdout}");
+
+    let cases = std::fs::read_to_string(out.join("cases.csv")).unwrap();
+    let mut cl = cases.lines();
+    let head: Vec<&str> = cl.next().unwrap().split(',').collect();
+    for col in ["segmenter", "post", "seed", "preset", "artefacts", "target", "dice", "hd95_mm", "cd_mm", "cd_heart_mm"]
+    {
+        assert!(head.contains(&col), "cases.csv lacks {col}: {head:?}");
+    }
+    let body: Vec<Vec<&str>> = cl.map(|l| l.split(',').collect()).collect();
+    assert_eq!(body.len(), 6, "3 phantoms × (without, with post-processing)");
+    assert!(body.iter().all(|r| r.len() == head.len()));
+    // phantom 1 (odd) has the artefacts on, 0 and 2 off
+    let art = head.iter().position(|c| *c == "artefacts").unwrap();
+    let seed = head.iter().position(|c| *c == "seed").unwrap();
+    for r in &body {
+        assert_eq!(r[art] == "true", r[seed] == "21", "{r:?}");
+    }
+    let summary = std::fs::read_to_string(out.join("summary.csv")).unwrap();
+    assert_eq!(summary.lines().count(), 1 + 6, "header + (2 post settings × 3 subsets)");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(json["cases"].as_array().unwrap().len(), 6);
+    assert_eq!(json["summary"].as_array().unwrap().len(), 6);
+}
+
+#[test]
+fn eval_seg_refuses_an_empty_cohort() {
+    let o = calcmesh(&["-q", "eval-seg", "--phantoms", "0"]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("--phantoms"), "{}", text(&o));
+}
