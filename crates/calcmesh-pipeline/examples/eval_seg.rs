@@ -1,24 +1,29 @@
 //! Evaluation of the segmentation stages over a phantom cohort (issues 6 and 7):
 //!
-//! 1. **Post-processing** (PostProcessCa2Seg) on the phantom truth degraded the way a real
-//!    segmenter errs — eroded by 1–2 voxels next to tissue, a few small false-positive
-//!    islands (in the lumen and outside the aorta), 1-voxel shifts of whole nodules —
-//!    reporting CD_heart before/after, Dice before (image grid) / after (3× grid),
-//!    false-positive islands outside the aorta before/after, and time per case.
-//! 2. **Threshold segmenter** over every preset: Dice on non-empty targets and
-//!    false-positive voxels on empty ones.
+//! 1. **Post-processing** (PostProcessCa2Seg, issue 6's numbers) on the phantom truth
+//!    degraded the way a real segmenter errs (see `degrade`: eroded by 1–2 voxels next to
+//!    tissue but never below half a component, 1-voxel shifts of whole nodules, small
+//!    false-positive islands in the lumen and outside the aorta), reporting CD_heart of
+//!    input and output, the Dice of the degraded input vs the truth and of the output vs
+//!    the 3× truth, the *Dice loss* on one grid (the input upsampled to the 3× grid vs the
+//!    output, both against the 3× truth), the outside islands left, and time per case.
+//! 2. **Threshold segmenter** over every preset, artefacts off and on: Dice on non-empty
+//!    targets and false-positive voxels on empty ones, per preset (`-v`: per case;
+//!    `--variant=JSON` evaluates `ThresholdParams` variants on the same cohort).
 //!
 //! ```text
-//! cargo run --release -p calcmesh-pipeline --example eval_seg -- [CASES] [FIRST_SEED]
+//! cargo run --release -p calcmesh-pipeline --example eval_seg -- [post|threshold|all] [CASES] [FIRST_SEED] [-v] [--variant=JSON ...]
 //! ```
-//! (defaults: 30 cases, seed 1). Prints per-case lines and Markdown tables.
+//! (defaults: all, 30 cases, seed 1; the threshold cohort uses seeds FIRST_SEED + 1000 …).
+//! Prints per-case lines and Markdown tables. The paper's Table 1 over a cohort, with and
+//! without post-processing, is `calcmesh eval-seg`.
 
 use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::topology::boundary_surface;
 use calcmesh_mesh::voxelize::voxelize_cells;
 use calcmesh_mesh::Volume;
 use calcmesh_phantom::{generate, Phantom, PhantomParams, Preset};
-use calcmesh_pipeline::morphology::{edt, label_components};
+use calcmesh_pipeline::morphology::{dilate, edt, label_components, StructuringElement};
 use calcmesh_pipeline::parts::{PartMap, Role};
 use calcmesh_pipeline::postprocess::{postprocess, PostprocessParams};
 use calcmesh_pipeline::seg_metrics::{cd_heart, dice};
@@ -53,10 +58,18 @@ fn main() {
 /// Per-case result of the post-processing evaluation.
 struct PostCase {
     preset: Preset,
+    /// CD_heart of the degraded input and of the post-processed output, mm.
     cd_heart: (f64, f64),
+    /// Dice of the degraded input vs the truth (image grid) and of the output vs the 3×
+    /// truth.
     dice: (f64, f64),
+    /// Dice on the 3× grid: the degraded input upsampled, and the image-grid truth
+    /// upsampled (the ceiling of any image-resolution input), both vs the 3× truth.
     dice_fine: (f64, f64),
+    /// Outside-the-aorta false-positive islands placed, and still present after.
     fp_outside: (usize, usize),
+    /// Truth components, and components the erosion would have deleted without the cap.
+    components: (usize, usize),
     seconds: f64,
 }
 
@@ -66,50 +79,79 @@ fn heart_tissue(p: &Phantom) -> (Vec<Role>, Volume<u8>) {
     (roles, tissue)
 }
 
-/// The truth degraded like a segmenter's output; also returns the false-positive
-/// islands placed outside the aorta (their voxels).
-fn degrade(p: &Phantom, tissue: &Volume<u8>, seed: u64) -> (Volume<u8>, Vec<Vec<usize>>) {
+/// Most of a truth component the erosion may remove (the rest, at least one voxel, stays).
+const MAX_ERODED_FRACTION: f64 = 0.5;
+
+/// The degraded truth, the outside-the-aorta false-positive islands (their voxels), and
+/// how many truth components the uncapped erosion would have deleted.
+struct Degraded {
+    y0: Volume<u8>,
+    outside: Vec<Vec<usize>>,
+    components: usize,
+    would_vanish: usize,
+}
+
+/// The truth degraded like a segmenter's output:
+///
+/// 1. **Erosion next to tissue** by 1 or 2 voxels (drawn per case): the voxels of each
+///    truth component within that distance of tissue are removed, *capped per component*
+///    at [`MAX_ERODED_FRACTION`] of its voxels (those nearest to tissue go first) and never
+///    the last voxel, so small nodules shrink but do not vanish (a vanished nodule would
+///    make the Dice loss of the post-processing meaningless: no closing can bring it
+///    back).
+/// 2. **1-voxel shifts**: each truth component, with probability ½, moves by one voxel
+///    along a random axis and sign.
+/// 3. **False-positive islands** of 1–3 voxels: 2–3 in the lumen near the valve (blood,
+///    2–6 mm from tissue) and 2–3 outside the aorta (fat, 4–12 mm from any voxel that
+///    holds tissue).
+fn degrade(p: &Phantom, tissue: &Volume<u8>, seed: u64) -> Degraded {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5e9_c0de);
     let spacing = p.image.spacing();
     let s = spacing.iter().sum::<f64>() / 3.0;
     let d_tissue = edt(tissue, spacing);
+    // distances for placing the outside islands: from every voxel that holds any tissue
+    // (the centre mask grown by one voxel), so an island is never within reach of a thin
+    // wall edge that no voxel centre falls in
+    let d_any = edt(&dilate(tissue, &StructuringElement::cube(1), None), spacing);
     let dims = p.image.dims;
-    // 1. erosion next to tissue by 1 or 2 voxels (per case)
-    let erode = if rng.gen_bool(0.5) { 1.0 } else { 2.0 };
-    let mut y = p.truth.clone();
-    for (n, v) in y.data.iter_mut().enumerate() {
-        if *v != 0 && d_tissue[n] <= erode * s + 1e-6 {
-            *v = 0;
-        }
-    }
-    // 2. 1-voxel shifts of whole components (each with probability ½, random axis/sign)
-    let comps = label_components(&y);
-    let shifts: Vec<[i64; 3]> = (0..comps.count())
-        .map(|_| {
-            if rng.gen_bool(0.5) {
-                let mut d = [0i64; 3];
-                d[rng.gen_range(0..3)] = if rng.gen_bool(0.5) { 1 } else { -1 };
-                d
-            } else {
-                [0; 3]
-            }
-        })
-        .collect();
-    let mut shifted = Volume::filled(dims, *y.affine(), 0u8);
+    let comps = label_components(&p.truth);
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); comps.count()];
     for (n, &l) in comps.labels.iter().enumerate() {
-        if l == 0 {
-            continue;
-        }
-        let v = y.ijk(n).map(|x| x as i64);
-        let d = shifts[l as usize - 1];
-        let q = [v[0] + d[0], v[1] + d[1], v[2] + d[2]];
-        if (0..3).all(|a| q[a] >= 0 && q[a] < dims[a] as i64) {
-            shifted.set(q[0] as usize, q[1] as usize, q[2] as usize, 1);
+        if l != 0 {
+            members[l as usize - 1].push(n);
         }
     }
-    let mut y = shifted;
-    // 3. false-positive islands of 1–3 voxels: 2–3 in the lumen near the valve (blood,
-    //    2–6 mm from tissue), 2–3 outside the aorta (fat, 4–12 mm from tissue)
+    // 1. capped erosion next to tissue
+    let depth = if rng.gen_bool(0.5) { 1.0 } else { 2.0 };
+    let mut kept: Vec<Vec<usize>> = Vec::new();
+    let mut would_vanish = 0;
+    for m in &members {
+        let mut near: Vec<usize> = m.iter().copied().filter(|&n| d_tissue[n] <= depth * s + 1e-6).collect();
+        if near.len() == m.len() {
+            would_vanish += 1;
+        }
+        let cap = ((MAX_ERODED_FRACTION * m.len() as f64).floor() as usize).min(m.len() - 1);
+        near.sort_by(|&a, &b| d_tissue[a].total_cmp(&d_tissue[b]).then(a.cmp(&b)));
+        near.truncate(cap);
+        near.sort_unstable();
+        kept.push(m.iter().copied().filter(|n| near.binary_search(n).is_err()).collect());
+    }
+    // 2. 1-voxel shifts of whole components
+    let mut y = Volume::filled(dims, *p.truth.affine(), 0u8);
+    for k in &kept {
+        let mut d = [0i64; 3];
+        if rng.gen_bool(0.5) {
+            d[rng.gen_range(0..3)] = if rng.gen_bool(0.5) { 1 } else { -1 };
+        }
+        for &n in k {
+            let v = y.ijk(n).map(|x| x as i64);
+            let q = [v[0] + d[0], v[1] + d[1], v[2] + d[2]];
+            if (0..3).all(|a| q[a] >= 0 && q[a] < dims[a] as i64) {
+                y.set(q[0] as usize, q[1] as usize, q[2] as usize, 1);
+            }
+        }
+    }
+    // 3. false-positive islands
     let (hlo, hhi) = p.heart.bounding_box().unwrap();
     let (lo, hi) = p.image.index_box(hlo, hhi, 10.0);
     let mut outside = Vec::new();
@@ -124,9 +166,12 @@ fn degrade(p: &Phantom, tissue: &Volume<u8>, seed: u64) -> (Volume<u8>, Vec<Vec<
             let n = y.index(v[0], v[1], v[2]);
             let hu = p.image.data[n];
             let d = d_tissue[n];
-            let ok =
-                if kind == 0 { hu > 250.0 && (2.0..6.0).contains(&d) } else { hu < 100.0 && (4.0..12.0).contains(&d) };
-            if !ok || tissue.data[n] != 0 || p.truth.data[n] != 0 {
+            let ok = if kind == 0 {
+                hu > 250.0 && (2.0..6.0).contains(&d)
+            } else {
+                hu < 100.0 && (4.0..12.0).contains(&d_any[n])
+            };
+            if !ok || tissue.data[n] != 0 || p.truth.data[n] != 0 || y.data[n] != 0 {
                 continue;
             }
             let size = rng.gen_range(1..=3);
@@ -145,7 +190,7 @@ fn degrade(p: &Phantom, tissue: &Volume<u8>, seed: u64) -> (Volume<u8>, Vec<Vec<
             placed += 1;
         }
     }
-    (y, outside)
+    Degraded { y0: y, outside, components: members.len(), would_vanish }
 }
 
 fn eval_postprocess(cases: usize, first: u64) {
@@ -164,10 +209,11 @@ fn eval_postprocess(cases: usize, first: u64) {
             }
         };
         let (_, tissue) = heart_tissue(&p);
-        let (y0, outside) = degrade(&p, &tissue, seed);
+        let deg = degrade(&p, &tissue, seed);
+        let y0 = &deg.y0;
         let bvh = TriangleBvh::new(&boundary_surface(&p.heart, |_| true));
         let t = Instant::now();
-        let out = match postprocess(&y0, &p.heart, &PartMap::default(), &PostprocessParams::default()) {
+        let out = match postprocess(y0, &p.heart, &PartMap::default(), &PostprocessParams::default()) {
             Ok(o) => o,
             Err(e) => {
                 println!("seed {seed} {preset}: postprocess failed: {e}");
@@ -176,8 +222,8 @@ fn eval_postprocess(cases: usize, first: u64) {
         };
         let seconds = t.elapsed().as_secs_f64();
         let y = &out.y_ca2;
-        let cd = (cd_heart(&y0, &bvh).unwrap_or(f64::NAN), cd_heart(y, &bvh).unwrap_or(f64::NAN));
-        let d = (dice(&y0, &p.truth).unwrap(), dice(y, &p.truth_fine).unwrap());
+        let cd = (cd_heart(y0, &bvh).unwrap_or(f64::NAN), cd_heart(y, &bvh).unwrap_or(f64::NAN));
+        let d = (dice(y0, &p.truth).unwrap(), dice(y, &p.truth_fine).unwrap());
         // the same comparison on the 3× grid: the degraded input and the truth, upsampled
         let d_fine_before = dice(&y0.resample_nearest(y.dims, *y.affine()), &p.truth_fine).unwrap();
         let d_ceiling = dice(&p.truth.resample_nearest(y.dims, *y.affine()), &p.truth_fine).unwrap();
@@ -186,7 +232,8 @@ fn eval_postprocess(cases: usize, first: u64) {
         let s = p.image.spacing()[0];
         let fine_pts: Vec<[f64; 3]> =
             (0..y.len()).filter(|&n| y.data[n] != 0).map(|n| y.voxel_to_world(y.ijk(n).map(|x| x as f64))).collect();
-        let survived = outside
+        let survived = deg
+            .outside
             .iter()
             .filter(|isl| {
                 isl.iter().any(|&n| {
@@ -196,7 +243,7 @@ fn eval_postprocess(cases: usize, first: u64) {
             })
             .count();
         println!(
-            "seed {seed:3} {:8} CD_heart {:.3} -> {:.3} mm  Dice {:.3} -> {:.3} (3x grid: input {:.3}, upsampled truth {:.3})  outside FP islands {} -> {}  {:.2} s  (iterations {:?}, {:?})",
+            "seed {seed:3} {:8} CD_heart {:.3} -> {:.3} mm  Dice {:.3} (input vs truth) -> {:.3} (output vs 3x truth); 3x grid: input {:.3}, truth {:.3}  outside FP islands {} -> {}  components {} ({} capped from vanishing)  {:.2} s  (iterations {:?}, {:?})",
             preset.name(),
             cd.0,
             cd.1,
@@ -204,8 +251,10 @@ fn eval_postprocess(cases: usize, first: u64) {
             d.1,
             d_fine_before,
             d_ceiling,
-            outside.len(),
+            deg.outside.len(),
             survived,
+            deg.components,
+            deg.would_vanish,
             seconds,
             out.report.iterations,
             out.report.stop_reasons
@@ -215,46 +264,74 @@ fn eval_postprocess(cases: usize, first: u64) {
             cd_heart: cd,
             dice: d,
             dice_fine: (d_fine_before, d_ceiling),
-            fp_outside: (outside.len(), survived),
+            fp_outside: (deg.outside.len(), survived),
+            components: (deg.components, deg.would_vanish),
             seconds,
         });
     }
-    // means over the cases where the value is defined (CD_heart is undefined for an empty mask)
+    // means over the cases where the value is defined (CD_heart is undefined for an empty
+    // mask; Dice is left out where the truth on the image grid is empty: sub-voxel calcium)
     let mean = |f: &dyn Fn(&PostCase) -> f64| {
         let v: Vec<f64> = rows.iter().map(f).filter(|x| x.is_finite()).collect();
         v.iter().sum::<f64>() / v.len().max(1) as f64
     };
+    let nonempty = rows.iter().filter(|r| r.components.0 > 0).count();
+    println!(
+        "({} of {} cases have calcium filling an image voxel to 50 %; the Dice means are over those)",
+        nonempty,
+        rows.len()
+    );
     let undefined = rows.iter().filter(|r| !r.cd_heart.0.is_finite() || !r.cd_heart.1.is_finite()).count();
     println!("\n(CD_heart undefined — empty mask — in {undefined} of {} cases; left out of its means)", rows.len());
     let cd0 = mean(&|r| r.cd_heart.0);
     let cd1 = mean(&|r| r.cd_heart.1);
-    let d0 = mean(&|r| r.dice.0);
-    let d1 = mean(&|r| r.dice.1);
-    let df0 = mean(&|r| r.dice_fine.0);
-    let dfc = mean(&|r| r.dice_fine.1);
+    let d0 = mean(&|r| if r.components.0 > 0 { r.dice.0 } else { f64::NAN });
+    let d1 = mean(&|r| if r.components.0 > 0 { r.dice.1 } else { f64::NAN });
+    let df0 = mean(&|r| if r.components.0 > 0 { r.dice_fine.0 } else { f64::NAN });
+    let dfc = mean(&|r| if r.components.0 > 0 { r.dice_fine.1 } else { f64::NAN });
     let fp0: usize = rows.iter().map(|r| r.fp_outside.0).sum();
     let fp1: usize = rows.iter().map(|r| r.fp_outside.1).sum();
+    let comps: usize = rows.iter().map(|r| r.components.0).sum();
+    let capped: usize = rows.iter().map(|r| r.components.1).sum();
     let t_mean = mean(&|r| r.seconds);
     let t_max = rows.iter().map(|r| r.seconds).fold(0.0, f64::max);
     let t_default: Vec<f64> = rows.iter().filter(|r| r.preset == Preset::Default).map(|r| r.seconds).collect();
-    println!("\n| cases | CD_heart before (mm) | CD_heart after (mm) | change | Dice before | Dice after | Dice loss | Dice on 3× grid: upsampled input / upsampled truth | outside FP islands before → after | time mean / max (s) | time default preset mean (s) |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    let t_def = t_default.iter().sum::<f64>() / t_default.len().max(1) as f64;
+    let change = 100.0 * (cd1 - cd0) / cd0;
+    let loss = df0 - d1;
+    println!("\n| cases | CD_heart input → output (mm) | change | Dice input vs truth (image grid) | Dice output vs 3× truth | Dice of the input on the 3× grid (upsampled) | Dice loss (3× grid: input − output) | upsampled-truth ceiling | outside FP islands input → output | truth components (capped from vanishing) | post-processing time mean / max (s) | default preset mean (s) |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     println!(
-        "| {} | {:.3} | {:.3} | {:+.1} % | {:.3} | {:.3} | {:.3} | {:.3} / {:.3} | {} → {} | {:.2} / {:.2} | {:.2} |",
+        "| {} | {:.3} → {:.3} | {:+.1} % | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} → {} | {} ({}) | {:.2} / {:.2} | {:.2} |",
         rows.len(),
         cd0,
         cd1,
-        100.0 * (cd1 - cd0) / cd0,
+        change,
         d0,
         d1,
-        d0 - d1,
         df0,
+        loss,
         dfc,
         fp0,
         fp1,
+        comps,
+        capped,
         t_mean,
         t_max,
-        t_default.iter().sum::<f64>() / t_default.len().max(1) as f64
+        t_def
+    );
+    let verdict = |ok: bool| if ok { "met" } else { "NOT met" };
+    println!(
+        "\nIssue 6 targets: CD_heart down ≥ 40 %: {:.1} % ({}); Dice loss ≤ 0.06: {:.3} ({}); outside false positives removed: {} of {} left ({}); ≤ 1.5 s per default phantom: {:.2} s ({})",
+        -change,
+        verdict(-change >= 40.0),
+        loss,
+        verdict(loss <= 0.06),
+        fp1,
+        fp0,
+        verdict(fp1 == 0),
+        t_def,
+        verdict(t_def <= 1.5)
     );
 }
 
