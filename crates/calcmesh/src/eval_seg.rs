@@ -27,7 +27,7 @@ use calcmesh_mesh::Volume;
 use calcmesh_phantom::{generate, Phantom, PhantomParams, Preset};
 use calcmesh_pipeline::parts::PartMap;
 use calcmesh_pipeline::postprocess::{postprocess, PostprocessParams};
-use calcmesh_pipeline::seg_metrics::{evaluate, SegMetrics};
+use calcmesh_pipeline::seg_metrics::{dice, evaluate, SegMetrics};
 use calcmesh_pipeline::segment::{threshold, ThresholdParams};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -93,6 +93,10 @@ pub struct CaseRow {
     pub target: &'static str,
     /// The metrics (`dice` etc.; `None` where undefined).
     pub metrics: SegMetrics,
+    /// Dice against the 3× truth on the post-processing's 3× grid: of `y0` upsampled
+    /// (nearest) for the row without post-processing, of `y_ca2` for the row with it — the
+    /// same grid for both, so the difference is what post-processing does.
+    pub dice_fine: f64,
     /// Seconds of the segmenter (and of the post-processing, for `post`).
     pub seconds: f64,
 }
@@ -145,6 +149,8 @@ pub struct SummaryRow {
     pub subvoxel: usize,
     /// Dice over the non-empty targets.
     pub dice: MeanSd,
+    /// Dice on the 3× grid (see [`CaseRow::dice_fine`]).
+    pub dice_fine: MeanSd,
     /// HD95 (mm) over the non-empty targets with a non-empty prediction.
     pub hd95: MeanSd,
     /// CD (mm), same cases.
@@ -171,6 +177,7 @@ fn summarise(rows: &[&CaseRow], segmenter: &str, post: bool, subset: &str) -> Su
         nonempty: ne.len(),
         empty: em.len(),
         dice: MeanSd::of(&pick(&|m| Some(m.dice))),
+        dice_fine: MeanSd::of(&ne.iter().map(|r| r.dice_fine).collect::<Vec<_>>()),
         hd95: MeanSd::of(&pick(&|m| m.hd95)),
         cd: MeanSd::of(&pick(&|m| m.cd)),
         cd_heart: MeanSd::of(&pick(&|m| m.cd_heart)),
@@ -223,13 +230,18 @@ pub fn run(args: &EvalSegArgs, quiet: bool) -> Result<()> {
                 .with_context(|| format!("post-processing the {} segmentation of phantom {label}", s.name))?;
             let t_post = t.elapsed().as_secs_f64();
             let m1 = evaluate(&post.y_ca2, &p.truth_fine, Some(&bvh))?;
+            let y = &post.y_ca2;
+            let d0_fine = dice(&y0.resample_nearest(y.dims, *y.affine()), &p.truth_fine)?;
             if !quiet {
                 eprintln!(
                     "{label}: {} Dice {:.3} → {:.3} post ({} → {} voxels, truth {}), {:.2} + {:.2} s",
                     s.name, m0.dice, m1.dice, m0.pred_voxels, m1.pred_voxels, m0.truth_voxels, t_seg, t_post
                 );
             }
-            for (post, metrics, seconds) in [(false, m0, t_seg), (true, m1, t_seg + t_post)] {
+            let d1_fine = m1.dice;
+            for (post, metrics, dice_fine, seconds) in
+                [(false, m0, d0_fine, t_seg), (true, m1, d1_fine, t_seg + t_post)]
+            {
                 cases.push(CaseRow {
                     segmenter: s.name.to_string(),
                     post,
@@ -238,6 +250,7 @@ pub fn run(args: &EvalSegArgs, quiet: bool) -> Result<()> {
                     artefacts: params.streaks,
                     target,
                     metrics,
+                    dice_fine,
                     seconds,
                 });
             }
@@ -273,10 +286,10 @@ pub fn markdown(summary: &[SummaryRow], args: &EvalSegArgs, seconds: f64) -> Str
         args.size,
         seconds
     ));
-    let header = "| Segmenter | Post | Cases (non-empty / empty / sub-voxel) | Dice ↑ | HD95 (mm) ↓ | CD (mm) ↓ | CD_heart (mm) ↓ | Missed | False pos (vx) ↓ |\n|---|---|---|---|---|---|---|---|---|\n";
+    let header = "| Segmenter | Post | Cases (non-empty / empty / sub-voxel) | Dice ↑ | HD95 (mm) ↓ | CD (mm) ↓ | CD_heart (mm) ↓ | Missed | False pos (vx) ↓ | Dice on the 3× grid ↑ |\n|---|---|---|---|---|---|---|---|---|---|\n";
     let row = |r: &SummaryRow| {
         format!(
-            "| {} | {} | {} / {} / {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} / {} / {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.segmenter,
             if r.post { "✓" } else { "✗" },
             r.nonempty,
@@ -287,7 +300,8 @@ pub fn markdown(summary: &[SummaryRow], args: &EvalSegArgs, seconds: f64) -> Str
             r.cd.cell(3),
             r.cd_heart.cell(3),
             r.missed,
-            r.false_positives.cell(1)
+            r.false_positives.cell(1),
+            r.dice_fine.cell(3)
         )
     };
     s.push_str(header);
@@ -301,7 +315,7 @@ pub fn markdown(summary: &[SummaryRow], args: &EvalSegArgs, seconds: f64) -> Str
         let art = if r.subset == "artefacts on" { "on" } else { "off" };
         s.push_str(&line.replacen(&format!("| {} |", r.segmenter), &format!("| {} | {} |", r.segmenter, art), 1));
     }
-    s.push_str("\nMeans ± SD over the non-empty targets (distances over those with a non-empty prediction; Missed: non-empty targets predicted empty) and over the empty targets (false positives: predicted voxels on a phantom without calcium); sub-voxel: phantoms whose calcium fills no image voxel to 50 %, in neither mean. Post ✓: y0 → postprocess → y_ca2 against the 3× truth.\n");
+    s.push_str("\nMeans ± SD over the non-empty targets (distances over those with a non-empty prediction; Missed: non-empty targets predicted empty) and over the empty targets (false positives: predicted voxels on a phantom without calcium); sub-voxel: phantoms whose calcium fills no image voxel to 50 %, in neither mean. Post ✓: y0 → postprocess → y_ca2 against the 3× truth. Dice on the 3× grid: y0 upsampled (✗) or y_ca2 (✓) against the 3× truth, so both rows are on one grid (an image-resolution mask loses Dice to the finer truth by resolution alone).\n");
     s
 }
 
@@ -312,12 +326,12 @@ fn opt(v: Option<f64>) -> String {
 fn write_outputs(dir: &std::path::Path, cases: &[CaseRow], summary: &[SummaryRow]) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     calcmesh_io::atomic::write_atomic(&dir.join("cases.csv"), |w| {
-        writeln!(w, "segmenter,post,seed,preset,artefacts,target,pred_voxels,truth_voxels,dice,hd95_mm,cd_mm,cd_heart_mm,false_positive_voxels,seconds")?;
+        writeln!(w, "segmenter,post,seed,preset,artefacts,target,pred_voxels,truth_voxels,dice,dice_fine,hd95_mm,cd_mm,cd_heart_mm,false_positive_voxels,seconds")?;
         for r in cases {
             let m = &r.metrics;
             writeln!(
                 w,
-                "{},{},{},{},{},{},{},{},{:.4},{},{},{},{},{:.3}",
+                "{},{},{},{},{},{},{},{},{:.4},{:.4},{},{},{},{},{:.3}",
                 r.segmenter,
                 r.post,
                 r.seed,
@@ -327,6 +341,7 @@ fn write_outputs(dir: &std::path::Path, cases: &[CaseRow], summary: &[SummaryRow
                 m.pred_voxels,
                 m.truth_voxels,
                 m.dice,
+                r.dice_fine,
                 opt(m.hd95),
                 opt(m.cd),
                 opt(m.cd_heart),
@@ -337,12 +352,12 @@ fn write_outputs(dir: &std::path::Path, cases: &[CaseRow], summary: &[SummaryRow
         Ok(())
     })?;
     calcmesh_io::atomic::write_atomic(&dir.join("summary.csv"), |w| {
-        writeln!(w, "segmenter,post,subset,nonempty,empty,subvoxel,dice_mean,dice_sd,hd95_mean,hd95_sd,cd_mean,cd_sd,cd_heart_mean,cd_heart_sd,missed,false_pos_mean,false_pos_sd,seconds")?;
+        writeln!(w, "segmenter,post,subset,nonempty,empty,subvoxel,dice_mean,dice_sd,dice_fine_mean,dice_fine_sd,hd95_mean,hd95_sd,cd_mean,cd_sd,cd_heart_mean,cd_heart_sd,missed,false_pos_mean,false_pos_sd,seconds")?;
         for r in summary {
             let ms = |m: &MeanSd| if m.n == 0 { ",".to_string() } else { format!("{:.4},{:.4}", m.mean, m.sd) };
             writeln!(
                 w,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
                 r.segmenter,
                 r.post,
                 r.subset,
@@ -350,6 +365,7 @@ fn write_outputs(dir: &std::path::Path, cases: &[CaseRow], summary: &[SummaryRow
                 r.empty,
                 r.subvoxel,
                 ms(&r.dice),
+                ms(&r.dice_fine),
                 ms(&r.hd95),
                 ms(&r.cd),
                 ms(&r.cd_heart),
