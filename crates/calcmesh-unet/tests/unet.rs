@@ -327,3 +327,23 @@ fn fit_writes_curve_and_checkpoint_and_resumes() {
         .fold(0.0f32, f32::max);
     assert!(worst < 1e-4, "resumed and uninterrupted runs differ by {worst}");
 }
+
+#[test]
+fn shipped_model_finds_phantom_calcium_and_nothing_on_an_empty_phantom() {
+    use calcmesh_phantom::{generate, PhantomParams, Preset};
+    let seg = calcmesh_unet::Segmenter::load(&calcmesh_unet::shipped_model_path()).unwrap();
+    assert_eq!((seg.info.config.base, seg.info.config.levels), (8, 3));
+    for (preset, seed) in [(Preset::Severe, 300_003u64), (Preset::None, 300_000)] {
+        let p = generate(&PhantomParams { seed, preset, size: 96, ..Default::default() }).unwrap();
+        let y = seg.segment_heart(&p.image, &p.heart).unwrap();
+        let pred = y.data.iter().filter(|&&v| v != 0).count();
+        let truth = p.truth.data.iter().filter(|&&v| v != 0).count();
+        let inter = y.data.iter().zip(&p.truth.data).filter(|(&a, &b)| a != 0 && b != 0).count();
+        if truth == 0 {
+            assert!(pred <= 5, "{preset}: {pred} false-positive voxels");
+        } else {
+            let dice = 2.0 * inter as f64 / (pred + truth) as f64;
+            assert!(dice > 0.5, "{preset}: Dice {dice:.3} (pred {pred}, truth {truth})");
+        }
+    }
+}

@@ -55,7 +55,9 @@ pub struct TrainArgs {
     /// Fraction of the cases held out for validation.
     #[arg(long, default_value_t = 0.2)]
     pub val_fraction: f64,
-    /// Continue from OUT.ckpt.* (weights, Adam state, history); --epochs may raise the total.
+    /// Continue from OUT.ckpt.* (weights, Adam state, history, and the checkpoint's model,
+    /// loss, lr, steps and seed options); --epochs may raise the total; give the same --data
+    /// or --phantoms as the first run.
     #[arg(long)]
     pub resume: bool,
     /// Seed of the phantoms, the initial weights, crops and augmentation.
