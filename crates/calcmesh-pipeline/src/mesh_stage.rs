@@ -115,7 +115,7 @@ pub struct MeshMetrics {
     pub success: bool,
     /// Why not, when not.
     pub failure: Vec<String>,
-    /// Dice of the voxelised calcification surface against the y_ca2 mask.
+    /// Dice of the voxelised calcification surface (the kept solids) against the y_ca2 mask.
     pub dice: Option<f64>,
     /// HD95 between the calcification surface and the mask's isosurface, mm.
     pub hd95_mm: Option<f64>,
@@ -195,7 +195,8 @@ impl MeshReport {
 pub struct MeshOutput {
     /// The calcified heart mesh (the heart unchanged + calcification).
     pub mesh: VolumeMesh,
-    /// The calcification surface (all components; `vertex_node` = heart node index or
+    /// The calcification surface of the kept solids (components dropped at stitching or by
+    /// TetGen are not in the mesh and not here; `vertex_node` = heart node index or
     /// `NO_NODE`).
     pub calc_surface: TriSurface,
     /// The y_ca2 mask the surface was extracted from.
@@ -351,7 +352,9 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     // metrics
     let t = Instant::now();
     let mut mstage = StageReport::new("metrics");
-    let calc_surface = combine(&components);
+    // the output surface and the metrics against the segmentation are those of what the
+    // mesh holds: components dropped at stitching (no heart contact) or by TetGen are left out
+    let calc_surface = combine(&kept_components(&components, &calc));
     let mut m = MeshMetrics::default();
     for (i, c) in components.iter().enumerate() {
         let mut chk = check_calc_surface(&c.surface, &index, 1e-9);
@@ -423,17 +426,7 @@ fn input_retention(
     let voxel_mm3 = aff.determinant().abs();
     let tissue = voxelize::voxelize_surface(heart_surface, y.dims, aff);
     // solids in `calc.components` order: outer components in index order
-    let solid_rank: std::collections::HashMap<u32, usize> = (0..components.len())
-        .filter(|&i| components[i].solid as usize == i)
-        .enumerate()
-        .map(|(k, i)| (i as u32, k))
-        .collect();
-    let kept: Vec<CalcSurface> = components
-        .iter()
-        .filter(|c| solid_rank.get(&c.solid).and_then(|&k| calc.components.get(k)).is_some_and(|ci| !ci.dropped))
-        .cloned()
-        .collect();
-    let kept_vox = voxelize::voxelize_surface(&combine(&kept), y.dims, aff);
+    let kept_vox = voxelize::voxelize_surface(&combine(&kept_components(components, calc)), y.dims, aff);
     let outside = |i: usize| y.data[i] != 0 && tissue.data[i] == 0;
     let input = (0..y.len()).filter(|&i| outside(i)).count();
     m.input_volume_mm3 = input as f64 * voxel_mm3;
@@ -484,6 +477,22 @@ fn input_retention(
             let centre = y.voxel_to_world(sum[c].map(|s| s / cnt[c] as f64));
             format!("{} voxels outside the tissue at ({:.1}, {:.1}, {:.1}) mm", cnt[c], centre[0], centre[1], centre[2])
         })
+        .collect()
+}
+
+/// The surfaces of the solids `calc` kept (outer surfaces with their cavities; solids
+/// dropped at stitching or by TetGen left out), in component order.
+pub fn kept_components(components: &[CalcSurface], calc: &crate::tetrahedralize::CalcMesh) -> Vec<CalcSurface> {
+    // solids in `calc.components` order: outer components in index order
+    let solid_rank: std::collections::HashMap<u32, usize> = (0..components.len())
+        .filter(|&i| components[i].solid as usize == i)
+        .enumerate()
+        .map(|(k, i)| (i as u32, k))
+        .collect();
+    components
+        .iter()
+        .filter(|c| solid_rank.get(&c.solid).and_then(|&k| calc.components.get(k)).is_some_and(|ci| !ci.dropped))
+        .cloned()
         .collect()
 }
 

@@ -152,6 +152,17 @@ fn a_calcification_away_from_the_heart_is_dropped() {
     let dropped = out.report.components.iter().filter(|c| c.dropped).count();
     assert_eq!(dropped, 1, "{:?}", out.report.components);
     assert!(out.report.warnings.iter().any(|w| w.code == "dropped_free_components"));
+    // the output surface (and the metrics taken on it) is what the mesh holds: nothing of
+    // the dropped ball, all of the kept component
+    let near_free_ball = |p: &[f64; 3]| (0..3).map(|k| (p[k] - [8.0, 4.0, 9.5][k]).powi(2)).sum::<f64>() < 2.0 * 2.0;
+    assert!(!out.calc_surface.vertices.is_empty());
+    let bad: Vec<_> = out.calc_surface.vertices.iter().filter(|p| near_free_ball(p)).collect();
+    assert!(
+        bad.is_empty(),
+        "the dropped component is in calc_surface: {:?} {:?}",
+        &bad[..bad.len().min(5)],
+        out.report.components
+    );
 }
 
 #[test]
