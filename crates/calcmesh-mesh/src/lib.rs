@@ -22,6 +22,7 @@ pub mod affine;
 pub mod intersect;
 pub mod mesh;
 pub mod quality;
+pub mod shapes;
 pub mod spatial;
 pub mod surface;
 pub mod topology;

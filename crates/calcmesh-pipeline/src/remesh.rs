@@ -1822,69 +1822,7 @@ mod tests {
 
     /// An icosphere of radius `r` centred at `c`, `level` 1→4 subdivisions.
     pub(super) fn icosphere(level: usize, r: f64, c: [f64; 3]) -> TriSurface {
-        let t = (1.0 + 5f64.sqrt()) / 2.0;
-        let mut v: Vec<[f64; 3]> = vec![
-            [-1.0, t, 0.0],
-            [1.0, t, 0.0],
-            [-1.0, -t, 0.0],
-            [1.0, -t, 0.0],
-            [0.0, -1.0, t],
-            [0.0, 1.0, t],
-            [0.0, -1.0, -t],
-            [0.0, 1.0, -t],
-            [t, 0.0, -1.0],
-            [t, 0.0, 1.0],
-            [-t, 0.0, -1.0],
-            [-t, 0.0, 1.0],
-        ];
-        let mut f: Vec<[u32; 3]> = vec![
-            [0, 11, 5],
-            [0, 5, 1],
-            [0, 1, 7],
-            [0, 7, 10],
-            [0, 10, 11],
-            [1, 5, 9],
-            [5, 11, 4],
-            [11, 10, 2],
-            [10, 7, 6],
-            [7, 1, 8],
-            [3, 9, 4],
-            [3, 4, 2],
-            [3, 2, 6],
-            [3, 6, 8],
-            [3, 8, 9],
-            [4, 9, 5],
-            [2, 4, 11],
-            [6, 2, 10],
-            [8, 6, 7],
-            [9, 8, 1],
-        ];
-        for _ in 0..level {
-            let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
-            let mut nf = Vec::new();
-            for tri in &f {
-                let mut m = [0u32; 3];
-                for k in 0..3 {
-                    let (a, b) = (tri[k], tri[(k + 1) % 3]);
-                    let key = (a.min(b), a.max(b));
-                    m[k] = *mid.entry(key).or_insert_with(|| {
-                        let (pa, pb) = (v[a as usize], v[b as usize]);
-                        v.push([0, 1, 2].map(|i| 0.5 * (pa[i] + pb[i])));
-                        (v.len() - 1) as u32
-                    });
-                }
-                nf.extend([[tri[0], m[0], m[2]], [m[0], tri[1], m[1]], [m[2], m[1], tri[2]], [m[0], m[1], m[2]]]);
-            }
-            f = nf;
-        }
-        let v = v
-            .iter()
-            .map(|p| {
-                let l = norm(*p);
-                [0, 1, 2].map(|i| c[i] + r * p[i] / l)
-            })
-            .collect();
-        TriSurface::new(v, f)
+        calcmesh_mesh::shapes::icosphere(level, r, c)
     }
 
     fn calc(s: TriSurface) -> CalcSurface {

@@ -70,71 +70,11 @@ pub fn grid_cube(lo: f64, hi: f64, n: usize) -> Surface {
     s
 }
 
-/// An icosphere: the icosahedron subdivided `level` times, projected onto the sphere.
+/// An icosphere: the icosahedron subdivided `level` times, on the sphere
+/// ([`calcmesh_mesh::shapes::icosphere`]).
 pub fn icosphere(level: usize, radius: f64, center: [f64; 3]) -> Surface {
-    let t = (1.0 + 5f64.sqrt()) / 2.0;
-    let mut pts: Vec<[f64; 3]> = vec![
-        [-1.0, t, 0.0],
-        [1.0, t, 0.0],
-        [-1.0, -t, 0.0],
-        [1.0, -t, 0.0],
-        [0.0, -1.0, t],
-        [0.0, 1.0, t],
-        [0.0, -1.0, -t],
-        [0.0, 1.0, -t],
-        [t, 0.0, -1.0],
-        [t, 0.0, 1.0],
-        [-t, 0.0, -1.0],
-        [-t, 0.0, 1.0],
-    ];
-    let mut tris: Vec<[u32; 3]> = vec![
-        [0, 11, 5],
-        [0, 5, 1],
-        [0, 1, 7],
-        [0, 7, 10],
-        [0, 10, 11],
-        [1, 5, 9],
-        [5, 11, 4],
-        [11, 10, 2],
-        [10, 7, 6],
-        [7, 1, 8],
-        [3, 9, 4],
-        [3, 4, 2],
-        [3, 2, 6],
-        [3, 6, 8],
-        [3, 8, 9],
-        [4, 9, 5],
-        [2, 4, 11],
-        [6, 2, 10],
-        [8, 6, 7],
-        [9, 8, 1],
-    ];
-    for _ in 0..level {
-        let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
-        let mut next = Vec::with_capacity(tris.len() * 4);
-        let mut midpoint = |a: u32, b: u32, pts: &mut Vec<[f64; 3]>| {
-            *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
-                let (p, q) = (pts[a as usize], pts[b as usize]);
-                pts.push([(p[0] + q[0]) / 2.0, (p[1] + q[1]) / 2.0, (p[2] + q[2]) / 2.0]);
-                (pts.len() - 1) as u32
-            })
-        };
-        for [a, b, c] in tris {
-            let ab = midpoint(a, b, &mut pts);
-            let bc = midpoint(b, c, &mut pts);
-            let ca = midpoint(c, a, &mut pts);
-            next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
-        }
-        tris = next;
-    }
-    let points = pts
-        .iter()
-        .map(|p| {
-            let n = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-            [center[0] + radius * p[0] / n, center[1] + radius * p[1] / n, center[2] + radius * p[2] / n]
-        })
-        .collect();
-    Surface { points, triangles: tris }
+    let s = calcmesh_mesh::shapes::icosphere(level, radius, center);
+    Surface { points: s.vertices, triangles: s.triangles }
 }
 
 /// Signed volume, calcmesh's convention.
