@@ -1747,6 +1747,7 @@ pub fn remesh_and_tetrahedralize(
         }
     }
     report.step("select", t);
+    let t = Instant::now();
     // the chosen surfaces, in component order
     let mut out_components: Vec<CalcSurface> = components.to_vec();
     let mut chosen_runs: Vec<TetRun> = Vec::with_capacity(chains.len());
@@ -1761,7 +1762,10 @@ pub fn remesh_and_tetrahedralize(
     for (s, info) in solid_info.iter().enumerate() {
         chosen_runs.push(runs[s][info.round_chosen].take().unwrap_or_else(|| Err("no TetGen run".into())));
     }
+    // the stitching is the tetrahedralize stage's (its own report, timed there), not this one's
+    let t_stitch = Instant::now();
     let calc = tetrahedralize_with(&out_components, heart, roles, tet, Some(chosen_runs))?;
+    let stitch_s = t_stitch.elapsed().as_secs_f64();
     // report
     let n_solids = solid_info.len();
     report.count("solids", n_solids);
@@ -1811,8 +1815,9 @@ pub fn remesh_and_tetrahedralize(
             ),
         );
     }
-    report.step("stitch", t);
+    report.steps.push(("chosen_surfaces".into(), (t.elapsed().as_secs_f64() - stitch_s).max(0.0)));
     report.finish(t0);
+    report.seconds = (report.seconds - stitch_s).max(0.0);
     Ok(RemeshOutput { components: out_components, calc, report, solids: solid_info })
 }
 
