@@ -1,0 +1,162 @@
+//! Where the bad calcification tetrahedra are: for each phantom of a cohort, the tets with
+//! the smallest dihedral angles classified by how many of their corners are heart nodes
+//! (H), free surface vertices (S) or TetGen's interior Steiner points (I), and the free
+//! surface triangles whose three corners are all heart nodes.
+//!
+//! ```text
+//! cargo run --release -p calcmesh-pipeline --example diag_quality -- [CASES] [FIRST_SEED]
+//! ```
+//! (defaults: 6 cases from seed 1, presets mild / moderate / severe in turn, `truth_fine`
+//! as y_ca2). Environment overrides of the defaults, for ablations: `DIAG_OPT` and
+//! `DIAG_REMESH` (0/1), `DIAG_Q` (TetGen radius–edge bound), `DIAG_DIH` (TetGen minimum
+//! dihedral), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
+//! `refine_spacing` / `refine_clearance`). The last line per corner pattern gives the
+//! tetrahedra's count and mean scaled Jacobian; `SUMMARY` the cohort means.
+
+use calcmesh_mesh::quality::{tet_dihedral_range, tet_scaled_jacobian};
+use calcmesh_mesh::surface::NO_NODE;
+use calcmesh_mesh::topology;
+use calcmesh_phantom::{generate_model, PhantomParams, Preset};
+use calcmesh_pipeline::mesh_stage::{mesh, MeshParams};
+use std::collections::{BTreeMap, HashSet};
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let cases: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(6);
+    let first: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(1);
+    let presets = [Preset::Mild, Preset::Moderate, Preset::Severe];
+    let mut bad_patterns: BTreeMap<String, usize> = BTreeMap::new();
+    let mut all_patterns: BTreeMap<String, (usize, f64)> = BTreeMap::new();
+    let mut summary: Vec<[f64; 7]> = Vec::new();
+    for i in 0..cases {
+        let seed = first + i as u64;
+        let preset = presets[i % 3];
+        let ph = generate_model(&PhantomParams { seed, preset, ..Default::default() }).expect("phantom");
+        let mut params = MeshParams { resample_factor: 1, ..Default::default() };
+        let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
+        if let Some(v) = env("DIAG_OPT") {
+            params.opt.enabled = v != 0.0;
+        }
+        if let Some(v) = env("DIAG_REMESH") {
+            params.remesh.enabled = v != 0.0;
+        }
+        if let Some(v) = env("DIAG_Q") {
+            params.tetrahedralize.quality_ratio = v;
+        }
+        if let Some(v) = env("DIAG_DIH") {
+            params.tetrahedralize.min_dihedral_deg = Some(v);
+        }
+        if let Some(v) = env("DIAG_VOL") {
+            params.tetrahedralize.max_volume_mm3 = Some(v);
+        }
+        if let Some(v) = env("DIAG_RS") {
+            params.background.refine_spacing = v;
+        }
+        if let Some(v) = env("DIAG_RC") {
+            params.background.refine_clearance = v;
+        }
+        let t0 = std::time::Instant::now();
+        let out = mesh(&ph.truth_fine, &ph.heart, &params).expect("mesh");
+        let secs = t0.elapsed().as_secs_f64();
+        let mm = &out.report.metrics;
+        summary.push([
+            mm.success as u8 as f64,
+            mm.dice.unwrap_or(f64::NAN),
+            mm.hd95_mm.unwrap_or(f64::NAN),
+            mm.cd_mm.unwrap_or(f64::NAN),
+            mm.quality.mean_scaled_jacobian,
+            mm.quality.min_dihedral_deg,
+            secs,
+        ]);
+        if !mm.success {
+            println!("seed {seed}: FAILED {:?}", mm.failure);
+        }
+        let nh = ph.heart.num_nodes();
+        let free: HashSet<[u64; 3]> = out
+            .calc_surface
+            .vertices
+            .iter()
+            .zip(out.calc_surface.vertex_node.as_deref().unwrap_or(&[]))
+            .filter(|(_, &n)| n == NO_NODE)
+            .map(|(p, _)| p.map(f64::to_bits))
+            .collect();
+        let hs = topology::boundary_surface(&ph.heart, |_| true);
+        let hvn = hs.vertex_node.clone().unwrap_or_default();
+        let heart_tris: HashSet<[u32; 3]> = hs
+            .triangles
+            .iter()
+            .map(|t| {
+                let mut k = t.map(|v| hvn[v as usize]);
+                k.sort_unstable();
+                k
+            })
+            .collect();
+        let vn = out.calc_surface.vertex_node.clone().unwrap_or_default();
+        let (mut all_h, mut all_h_heart) = (0, 0);
+        for t in &out.calc_surface.triangles {
+            let k = t.map(|v| vn[v as usize]);
+            if k.iter().all(|&n| n != NO_NODE) {
+                all_h += 1;
+                let mut s = k;
+                s.sort_unstable();
+                all_h_heart += heart_tris.contains(&s) as usize;
+            }
+        }
+        let m = &out.mesh;
+        let mut worst = Vec::new();
+        for c in ph.heart.num_cells()..m.num_cells() {
+            let (s, e) = (m.offsets[c] as usize, m.offsets[c + 1] as usize);
+            let t: Vec<usize> = m.connectivity[s..e].iter().map(|&v| v as usize).collect();
+            if t.len() != 4 {
+                continue;
+            }
+            let p = [m.nodes[t[0]], m.nodes[t[1]], m.nodes[t[2]], m.nodes[t[3]]];
+            let (lo, _) = tet_dihedral_range(p);
+            let sj = tet_scaled_jacobian(p);
+            let (mut h, mut sf, mut it) = (0, 0, 0);
+            for &v in &t {
+                if v < nh {
+                    h += 1;
+                } else if free.contains(&m.nodes[v].map(f64::to_bits)) {
+                    sf += 1;
+                } else {
+                    it += 1;
+                }
+            }
+            let pat = format!("{h}H{sf}S{it}I");
+            let e = all_patterns.entry(pat.clone()).or_default();
+            e.0 += 1;
+            e.1 += sj;
+            if lo < 5.0 {
+                *bad_patterns.entry(pat.clone()).or_default() += 1;
+            }
+            worst.push((lo, sj, pat));
+        }
+        worst.sort_by(|a, b| a.0.total_cmp(&b.0));
+        println!(
+            "seed {seed} {preset:?}: tets {} |J| {:.3} min dih {:.2}; surface tris with 3 heart corners: {all_h} ({all_h_heart} are heart faces); worst: {:?}",
+            worst.len(),
+            out.report.metrics.quality.mean_scaled_jacobian,
+            out.report.metrics.quality.min_dihedral_deg,
+            worst.iter().take(6).map(|w| format!("{:.1}° {:.2} {}", w.0, w.1, w.2)).collect::<Vec<_>>()
+        );
+    }
+    let n = summary.len() as f64;
+    let mean = |k: usize| summary.iter().map(|r| r[k]).filter(|v| v.is_finite()).sum::<f64>() / n;
+    println!(
+        "SUMMARY {} cases: success {:.0} % dice {:.3} hd95 {:.3} cd {:.3} |J| {:.3} min dih mean {:.2} worst {:.2} time {:.2} s",
+        summary.len(),
+        100.0 * mean(0),
+        mean(1),
+        mean(2),
+        mean(3),
+        mean(4),
+        mean(5),
+        summary.iter().map(|r| r[5]).fold(f64::INFINITY, f64::min),
+        mean(6)
+    );
+    println!("tets with min dihedral < 5° by corner pattern: {bad_patterns:?}");
+    for (k, (n, s)) in &all_patterns {
+        println!("  {k}: {n} tets, mean |J| {:.3}", s / *n as f64);
+    }
+}
