@@ -33,8 +33,9 @@ enum Command {
         image: PathBuf,
         #[arg(long)]
         heart: PathBuf,
+        /// Model file (default: the shipped phantom model).
         #[arg(long)]
-        model: PathBuf,
+        model: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
     },
@@ -44,6 +45,6 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Train(args) => unet_cmd::train(&args, cli.quiet),
-        Command::Segment { image, heart, model, out } => unet_cmd::segment_unet(&image, &heart, &model, &out),
+        Command::Segment { image, heart, model, out } => unet_cmd::segment_unet(&image, &heart, model.as_deref(), &out),
     }
 }

@@ -2,7 +2,8 @@
 //! 0.22 with its pure-Rust CPU backend `flex` (and autodiff for training).
 //!
 //! * [`model`]: the network ([`UNet`], [`UNetConfig`]).
-//! * [`loss`]: DiceCE, GDL (ε₀ = −100, ε₁ = 100), GDL + boundary with its λ schedule.
+//! * [`loss`]: DiceCE, GDL (ε₀ = −100, ε₁ = 100), GDL + boundary and GDL + chamfer
+//!   ([`chamfer`]: marching-tetrahedra surfaces, differentiable) with their λ schedule.
 //! * [`augment`], [`data`]: crops with random translation and B-spline deformation; cases
 //!   from an nnU-Net-style folder or from phantoms.
 //! * [`train`]: Adam, validation, checkpoints and resume, loss curve CSV/PNG.
@@ -17,6 +18,7 @@
 //! a GPU build would add `cuda = ["burn/cuda"]` and pick `Device::cuda(0)`.
 
 pub mod augment;
+pub mod chamfer;
 pub mod data;
 pub mod infer;
 pub mod loss;
@@ -71,10 +73,19 @@ pub fn cpu_device() -> Device {
     Device::flex()
 }
 
-/// Path of the model shipped with the crate (trained on phantoms; demo and tests only).
+/// Path of the model shipped with the crate in its source tree (trained on phantoms; demo
+/// and tests only). Installed binaries have no source tree: use [`SHIPPED_MODEL`] /
+/// [`Segmenter::shipped`], which are embedded.
 pub fn shipped_model_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join("phantom-unet.safetensors")
 }
+
+/// The bytes of the shipped model `models/phantom-unet.safetensors`, embedded in the binary
+/// (345 KB; its [`ModelInfo`] is in the file's metadata).
+pub const SHIPPED_MODEL: &[u8] = include_bytes!("../models/phantom-unet.safetensors");
+
+/// The name [`Segmenter::shipped`] gives the embedded model in messages and reports.
+pub const SHIPPED_MODEL_NAME: &str = "phantom-unet.safetensors (built in)";
 
 /// Voxel box of `image` covering the bounding box of `heart`'s nodes plus `margin_mm`
 /// (where the U-Net is run; calcification of the aortic root lies inside it).
@@ -112,6 +123,13 @@ impl Segmenter {
     pub fn load(path: &Path) -> Result<Segmenter, UnetError> {
         let device = cpu_device();
         let (model, info) = load_model(path, None, &device)?;
+        Ok(Segmenter { model, info, options: InferOptions::default(), device })
+    }
+
+    /// The shipped phantom model ([`SHIPPED_MODEL`], embedded in the binary) on the CPU.
+    pub fn shipped() -> Result<Segmenter, UnetError> {
+        let device = cpu_device();
+        let (model, info) = weights::load_model_bytes(SHIPPED_MODEL, Path::new(SHIPPED_MODEL_NAME), &device)?;
         Ok(Segmenter { model, info, options: InferOptions::default(), device })
     }
 

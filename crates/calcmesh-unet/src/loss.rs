@@ -24,8 +24,14 @@
 //!   and λ is on that scale (default ramp to 1). λ follows [`lambda_schedule`]: 0 until a
 //!   fraction of the training, then linear to its maximum (paper: 0 until epoch 1000, linear
 //!   to the maximum at 2000, of 4000 epochs: fractions 0.25 and 0.5).
-//! * **GDL + chamfer** (DMTet-extracted surfaces) is not implemented: the paper found it
-//!   worse than GDL, and it needs a differentiable DMTet on the training graph.
+//! * **GDL + chamfer** (`gdl+chamfer`, the paper's `L_Gch`): `GDL + λ · C(A, B)`, `C` the
+//!   symmetric chamfer distance (mean squared nearest-neighbour distance both ways, in
+//!   squared voxels) between the points of the marching-tetrahedra surfaces of `ŷ = ½` and of
+//!   the target, differentiable in `ŷ` through the zero-crossing positions
+//!   ([`crate::chamfer`]; 0 for a sample where either surface is empty). λ follows
+//!   [`lambda_schedule`] up to the paper's λ = 0.1 over the same ramp as the boundary loss.
+//!   The points are found on the CPU each step, so a step costs more than GDL's (see the
+//!   crate README).
 
 use burn::prelude::*;
 use burn::tensor::activation::{log_sigmoid, sigmoid};
@@ -60,6 +66,17 @@ pub enum LossKind {
         /// Training fractions where λ starts rising from 0 and where it reaches `lambda_max`.
         ramp: [f64; 2],
     },
+    /// GDL + λ(t) · chamfer distance of the ½-surfaces ([`crate::chamfer`]).
+    GdlChamfer {
+        /// ε₀ (background).
+        eps0: f64,
+        /// ε₁ (calcification).
+        eps1: f64,
+        /// Final λ of the chamfer term (squared voxels; paper: 0.1).
+        lambda_max: f64,
+        /// Training fractions where λ starts rising from 0 and where it reaches `lambda_max`.
+        ramp: [f64; 2],
+    },
 }
 
 impl LossKind {
@@ -75,16 +92,19 @@ impl LossKind {
     pub fn gdl_boundary() -> LossKind {
         LossKind::GdlBoundary { eps0: -100.0, eps1: 100.0, lambda_max: 1.0, ramp: [0.25, 0.5] }
     }
-    /// Parses `dice_ce`, `gdl` or `gdl_boundary` (defaults as the constructors).
+    /// GDL + chamfer with the paper's ε, λ_max = 0.1 and ramp fractions 0.25 → 0.5.
+    pub fn gdl_chamfer() -> LossKind {
+        LossKind::GdlChamfer { eps0: -100.0, eps1: 100.0, lambda_max: 0.1, ramp: [0.25, 0.5] }
+    }
+    /// Parses `dice_ce`, `gdl`, `gdl_boundary` or `gdl+chamfer` (also `gdl_chamfer`, `gch`;
+    /// defaults as the constructors).
     pub fn from_name(name: &str) -> Result<LossKind, String> {
         match name.to_ascii_lowercase().replace('-', "_").as_str() {
             "dice_ce" | "dicece" => Ok(LossKind::dice_ce()),
             "gdl" => Ok(LossKind::gdl()),
-            "gdl_boundary" | "gbd" => Ok(LossKind::gdl_boundary()),
-            "gdl_chamfer" | "gch" => {
-                Err("gdl_chamfer is not implemented (see calcmesh-unet loss docs); use gdl".into())
-            }
-            other => Err(format!("unknown loss {other:?}; use dice_ce, gdl or gdl_boundary")),
+            "gdl_boundary" | "gdl+boundary" | "gbd" => Ok(LossKind::gdl_boundary()),
+            "gdl+chamfer" | "gdl_chamfer" | "gch" => Ok(LossKind::gdl_chamfer()),
+            other => Err(format!("unknown loss {other:?}; use dice_ce, gdl, gdl_boundary or gdl+chamfer")),
         }
     }
     /// Whether the loss needs the target's SDF.
@@ -93,7 +113,7 @@ impl LossKind {
     }
 }
 
-/// λ of the boundary term at training fraction `t ∈ [0, 1]`: 0 before `ramp[0]`, linear to
+/// λ of the boundary or chamfer term at training fraction `t ∈ [0, 1]`: 0 before `ramp[0]`, linear to
 /// `lambda_max` at `ramp[1]`, constant after.
 pub fn lambda_schedule(t: f64, lambda_max: f64, ramp: [f64; 2]) -> f64 {
     if t <= ramp[0] {
@@ -138,6 +158,15 @@ pub fn loss(kind: &LossKind, logits: Tensor<5>, target: &Target, t: f64) -> Tens
             }
             let sdf = target.sdf.clone().expect("boundary loss needs Target::sdf");
             g + (sdf.neg() * p).mean().mul_scalar(lam)
+        }
+        LossKind::GdlChamfer { eps0, eps1, lambda_max, ramp } => {
+            let p = sigmoid(logits);
+            let g = gdl(p.clone(), target, *eps0, *eps1);
+            let lam = lambda_schedule(t, *lambda_max, *ramp);
+            if lam == 0.0 {
+                return g;
+            }
+            g + crate::chamfer::chamfer(p, target).mul_scalar(lam)
         }
     }
 }
@@ -191,7 +220,8 @@ mod tests {
     #[test]
     fn names_parse() {
         assert_eq!(LossKind::from_name("GDL").unwrap(), LossKind::gdl());
-        assert!(LossKind::from_name("gdl_chamfer").unwrap_err().contains("not implemented"));
+        assert_eq!(LossKind::from_name("gdl+chamfer").unwrap(), LossKind::gdl_chamfer());
+        assert_eq!(LossKind::from_name("gdl_chamfer").unwrap(), LossKind::gdl_chamfer());
         assert!(LossKind::from_name("foo").is_err());
     }
 }

@@ -415,7 +415,7 @@ pub fn fit(
             (Some(l), Some(d))
         };
         let lambda = match &trainer.config.loss {
-            LossKind::GdlBoundary { lambda_max, ramp, .. } => {
+            LossKind::GdlBoundary { lambda_max, ramp, .. } | LossKind::GdlChamfer { lambda_max, ramp, .. } => {
                 loss::lambda_schedule((e - 1) as f64 / epochs as f64, *lambda_max, *ramp)
             }
             _ => 0.0,

@@ -389,9 +389,26 @@ pub fn load_model(
     config_override: Option<&Path>,
     device: &Device,
 ) -> Result<(UNet, ModelInfo), UnetError> {
-    let bad = |p: &Path, message: String| UnetError::Model { path: p.to_path_buf(), message };
     let bytes = std::fs::read(path).map_err(|e| calcmesh_io::IoError::os(path, e))?;
-    let st = SafeTensors::parse(&bytes).map_err(|m| bad(path, m))?;
+    load_model_from(&bytes, path, config_override, true, device)
+}
+
+/// Loads a model from the bytes of a `.safetensors` file held in memory (e.g. one embedded
+/// in the binary with `include_bytes!`); `name` is what errors call it. The [`ModelInfo`]
+/// comes from the file's metadata (else it is inferred from the shapes, as [`load_model`]).
+pub fn load_model_bytes(bytes: &[u8], name: &Path, device: &Device) -> Result<(UNet, ModelInfo), UnetError> {
+    load_model_from(bytes, name, None, false, device)
+}
+
+fn load_model_from(
+    bytes: &[u8],
+    path: &Path,
+    config_override: Option<&Path>,
+    use_sidecar: bool,
+    device: &Device,
+) -> Result<(UNet, ModelInfo), UnetError> {
+    let bad = |p: &Path, message: String| UnetError::Model { path: p.to_path_buf(), message };
+    let st = SafeTensors::parse(bytes).map_err(|m| bad(path, m))?;
     let read_info = |p: &Path| -> Result<ModelInfo, UnetError> {
         let text = std::fs::read_to_string(p).map_err(|e| calcmesh_io::IoError::os(p, e))?;
         serde_json::from_str::<ModelInfo>(&text).map_err(|e| {
@@ -401,7 +418,7 @@ pub fn load_model(
     let sidecar = sidecar_path(path);
     let (mut info, inferred) = if let Some(c) = config_override {
         (read_info(c)?, false)
-    } else if sidecar.is_file() {
+    } else if use_sidecar && sidecar.is_file() {
         (read_info(&sidecar)?, false)
     } else if let Some(m) = st.metadata.get(METADATA_KEY) {
         (serde_json::from_str::<ModelInfo>(m).map_err(|e| bad(path, format!("metadata {METADATA_KEY}: {e}")))?, false)

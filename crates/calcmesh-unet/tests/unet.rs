@@ -347,3 +347,206 @@ fn shipped_model_finds_phantom_calcium_and_nothing_on_an_empty_phantom() {
         }
     }
 }
+
+// ---- GDL + chamfer (issue 7, the paper's L_Gch)
+
+/// Values of a smooth "ball" `sigmoid((r − |x − c|)/s)` on a grid (x fastest).
+fn soft_ball(dims: [usize; 3], c: [f64; 3], r: f64, s: f64) -> Vec<f32> {
+    let mut v = Vec::new();
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            for x in 0..dims[0] {
+                let d = ((x as f64 - c[0]).powi(2) + (y as f64 - c[1]).powi(2) + (z as f64 - c[2]).powi(2)).sqrt();
+                v.push((1.0 / (1.0 + (-(r - d) / s).exp())) as f32);
+            }
+        }
+    }
+    v
+}
+
+fn label_of(v: &[f32]) -> Vec<f32> {
+    v.iter().map(|&p| (p >= 0.5) as u8 as f32).collect()
+}
+
+#[test]
+fn chamfer_of_a_label_against_itself_is_zero() {
+    use calcmesh_unet::chamfer::{chamfer, chamfer_value};
+    let dims = [8, 8, 8];
+    let y = label_of(&soft_ball(dims, [3.6, 4.1, 3.8], 2.3, 0.5));
+    assert!(y.iter().any(|&v| v > 0.0));
+    let t = target(y.clone(), [1, 1, 8, 8, 8]);
+    assert_eq!(chamfer_value(&y, &y, dims), Some(0.0));
+    let p = Tensor::<5>::from_data(TensorData::new(y.clone(), [1, 1, 8, 8, 8]), &cpu_device());
+    let c = chamfer(p, &t).into_scalar::<f32>();
+    assert!(c.abs() < 1e-7, "{c}");
+    // and a shifted ball is at a positive distance
+    let q = label_of(&soft_ball(dims, [4.6, 4.1, 3.8], 2.3, 0.5));
+    assert!(chamfer_value(&q, &y, dims).unwrap() > 0.1);
+}
+
+#[test]
+fn chamfer_is_zero_when_either_surface_is_empty() {
+    use calcmesh_unet::chamfer::{chamfer, chamfer_value};
+    let dims = [6, 6, 6];
+    let ball = soft_ball(dims, [2.4, 2.6, 2.3], 1.7, 0.6);
+    let empty = vec![0.0f32; 216];
+    let tensor = |v: &[f32]| Tensor::<5>::from_data(TensorData::new(v.to_vec(), [1, 1, 6, 6, 6]), &cpu_device());
+    // empty target, non-empty prediction / empty prediction, non-empty target
+    assert_eq!(chamfer(tensor(&ball), &target(empty.clone(), [1, 1, 6, 6, 6])).into_scalar::<f32>(), 0.0);
+    let low: Vec<f32> = ball.iter().map(|p| p * 0.4).collect();
+    assert_eq!(chamfer(tensor(&low), &target(label_of(&ball), [1, 1, 6, 6, 6])).into_scalar::<f32>(), 0.0);
+    assert_eq!(chamfer_value(&ball, &empty, dims), None);
+    // the loss is then GDL alone, and GDL still charges the false positives
+    let kind = LossKind::GdlChamfer { eps0: -100.0, eps1: 100.0, lambda_max: 0.1, ramp: [-1.0, 0.0] };
+    let z = |v: &[f32]| {
+        let l: Vec<f32> =
+            v.iter().map(|&p| (p.clamp(1e-6, 1.0 - 1e-6) / (1.0 - p.clamp(1e-6, 1.0 - 1e-6))).ln()).collect();
+        Tensor::<5>::from_data(TensorData::new(l, [1, 1, 6, 6, 6]), &cpu_device())
+    };
+    let t0 = target(empty, [1, 1, 6, 6, 6]);
+    let with = loss::loss(&kind, z(&ball), &t0, 1.0).into_scalar::<f32>();
+    let plain = loss::loss(&LossKind::gdl(), z(&ball), &t0, 1.0).into_scalar::<f32>();
+    assert!((with - plain).abs() < 1e-7 && plain > 1e-3, "{with} vs {plain}");
+}
+
+#[test]
+fn chamfer_gradient_matches_central_finite_differences() {
+    use calcmesh_unet::chamfer::{chamfer, chamfer_value};
+    let dims = [6, 6, 6];
+    // generic centres (no mirror symmetry of the grid values, which would make nearest
+    // neighbours tie exactly)
+    let p = soft_ball(dims, [2.37, 2.61, 2.23], 1.7, 0.6);
+    let y = label_of(&soft_ball(dims, [2.71, 2.29, 2.53], 1.3, 0.5));
+    let ad = cpu_device().autodiff();
+    let pt = Tensor::<5>::from_data(TensorData::new(p.clone(), [1, 1, 6, 6, 6]), &ad).require_grad();
+    let t_ad = Target {
+        y: Tensor::<5>::from_data(TensorData::new(y.clone(), [1, 1, 6, 6, 6]), &ad),
+        ..target(y.clone(), [1, 1, 6, 6, 6])
+    };
+    let c = chamfer(pt.clone(), &t_ad);
+    let value = c.clone().into_scalar::<f32>() as f64;
+    let c0 = chamfer_value(&p, &y, dims).unwrap();
+    assert!((value - c0).abs() < 1e-4 * c0.max(1.0), "tensor {value} vs CPU {c0}");
+    let g = to_vec(pt.grad(&c.backward()).expect("gradient of p"));
+    let (mut checked, mut nonzero, mut kinks) = (0, 0, 0);
+    // one-sided differences (f(p ± h) − f(p)) / ±h at step h; their gap is h·f'' where f is
+    // smooth and does not shrink with h at a kink (a nearest-neighbour switch right at p)
+    let one_sided = |i: usize, h: f32| {
+        let (mut up, mut down) = (p.clone(), p.clone());
+        up[i] += h;
+        down[i] -= h;
+        let (cu, cd) = (chamfer_value(&up, &y, dims).unwrap(), chamfer_value(&down, &y, dims).unwrap());
+        let central = (cu - cd) / (up[i] as f64 - down[i] as f64);
+        (central, (cu - c0) / (up[i] - p[i]) as f64 - (c0 - cd) / (p[i] - down[i]) as f64)
+    };
+    for i in 0..p.len() {
+        if (p[i] - 0.5).abs() < 1e-3 {
+            continue; // the perturbation would change which edges cross
+        }
+        let (_, gap_big) = one_sided(i, 1e-4);
+        let (fd, gap) = one_sided(i, 1e-5);
+        if gap.abs() > 1e-3 * (1.0 + fd.abs()) && gap.abs() > 0.5 * gap_big.abs() {
+            kinks += 1; // not differentiable here
+            continue;
+        }
+        let an = g[i] as f64;
+        assert!((fd - an).abs() <= 1e-3 + 1e-3 * fd.abs(), "voxel {i} (p = {}): autodiff {an} vs FD {fd}", p[i]);
+        checked += 1;
+        if fd.abs() > 1e-3 {
+            nonzero += 1;
+        }
+    }
+    assert!(kinks <= 2, "{kinks} voxels at a nearest-neighbour switch");
+    assert!(checked > 150 && nonzero >= 20, "{checked} voxels checked, {nonzero} with a gradient");
+}
+
+#[test]
+fn training_with_gdl_chamfer_lowers_the_loss() {
+    use calcmesh_unet::chamfer::chamfer_value;
+    let device = cpu_device();
+    let cases: Vec<Case> = (0..4).map(|s| blob_case(s, 16)).collect();
+    let cfg = TrainConfig {
+        model: tiny_config(4, 16),
+        loss: LossKind::dice_ce(),
+        lr: 1e-2,
+        epochs: 1,
+        steps_per_epoch: 1,
+        batch: 2,
+        fg_fraction: 1.0,
+        augment: calcmesh_unet::augment::AugmentConfig::none(),
+        seed: 1,
+    };
+    let mut tr = Trainer::new(cfg, &device).unwrap();
+    let crops = tr.sample_crops(&cases, 1, 0);
+    // as the paper's schedule (λ = 0 first): a region loss first, so that the predicted
+    // surface exists near the target; then GDL + chamfer with λ = λ_max = 0.1 (the ramp
+    // lies before t = 0)
+    for _ in 0..15 {
+        tr.train_step(&crops);
+    }
+    tr.config.lr = 3e-3;
+    tr.config.loss = LossKind::GdlChamfer { eps0: -100.0, eps1: 100.0, lambda_max: 0.1, ramp: [-1.0, 0.0] };
+    let surface_distance = |tr: &Trainer| {
+        let m = tr.inference_model();
+        let plain = device.clone();
+        let (x, _) = train::batch_tensors(&crops, 16, false, &plain);
+        let p = to_vec(m.forward_prob(x));
+        let v = 16 * 16 * 16;
+        (0..crops.len())
+            .filter_map(|s| {
+                let y: Vec<f32> = crops[s].y.iter().map(|&l| l as f32).collect();
+                chamfer_value(&p[s * v..(s + 1) * v], &y, [16; 3])
+            })
+            .sum::<f64>()
+    };
+    let (before, _) = tr.evaluate(&crops);
+    let d_before = surface_distance(&tr);
+    let mut losses = Vec::new();
+    for _ in 0..25 {
+        losses.push(tr.train_step(&crops));
+    }
+    let (after, _) = tr.evaluate(&crops);
+    let d_after = surface_distance(&tr);
+    assert!(losses.iter().all(|l| l.is_finite()), "{losses:?}");
+    // GDL moves slowly on these crops (ε₁ = 100); the chamfer term falls several-fold
+    assert!(after < before - 0.03, "loss {before:.4} -> {after:.4} (steps: {losses:?})");
+    assert!(d_after < 0.5 * d_before, "chamfer distance {d_before:.3} -> {d_after:.3}");
+}
+
+/// Cost of one training step, GDL vs GDL + chamfer (λ on), at the same crop:
+/// `cargo test -p calcmesh-unet --test unet -- --ignored --nocapture bench_chamfer`.
+#[test]
+#[ignore]
+fn bench_chamfer_step_cost() {
+    let device = cpu_device();
+    let crop: usize = std::env::var("CROP").ok().and_then(|v| v.parse().ok()).unwrap_or(32);
+    let cases: Vec<Case> = (0..2).map(|s| blob_case(s, crop)).collect();
+    for kind in
+        [LossKind::gdl(), LossKind::GdlChamfer { eps0: -100.0, eps1: 100.0, lambda_max: 0.1, ramp: [-1.0, 0.0] }]
+    {
+        let cfg = TrainConfig {
+            model: UNetConfig { base: 8, crop, dropout: 0.0, ..UNetConfig::default() },
+            loss: kind.clone(),
+            batch: 1,
+            seed: 2,
+            ..TrainConfig::default()
+        };
+        let mut tr = Trainer::new(cfg, &device).unwrap();
+        let crops = tr.sample_crops(&cases, 1, 0);
+        tr.train_step(&crops); // warm-up
+        let n = 5;
+        let t = std::time::Instant::now();
+        for _ in 0..n {
+            tr.train_step(&crops);
+        }
+        println!("{kind:?}: {:.3} s per step at crop {crop}³, base 8", t.elapsed().as_secs_f64() / n as f64);
+    }
+}
+
+#[test]
+fn the_embedded_model_is_the_shipped_file() {
+    let a = calcmesh_unet::Segmenter::shipped().unwrap();
+    let b = calcmesh_unet::Segmenter::load(&calcmesh_unet::shipped_model_path()).unwrap();
+    assert_eq!(a.info, b.info, "the file's metadata equals its sidecar JSON");
+    assert_eq!(weights::state_dict(&a.model), weights::state_dict(&b.model));
+}

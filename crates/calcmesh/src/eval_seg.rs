@@ -18,7 +18,8 @@
 //! the tables count such cases. The same split holds for both rows of a segmenter.
 //!
 //! A segmenter is one entry of [`segmenters`]: a name and a function from a phantom to a
-//! mask on its image grid.
+//! mask on its image grid: the adaptive threshold, and in a build with the `unet` feature the
+//! U-Net (`--model`, default the built-in phantom model) run inside the heart mesh's box.
 
 use anyhow::{Context, Result};
 use calcmesh_mesh::spatial::TriangleBvh;
@@ -49,26 +50,38 @@ pub struct EvalSegArgs {
     /// Output folder for cases.csv, summary.csv and summary.json.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// U-Net model (.safetensors) of the `unet` rows; default: the built-in phantom model.
+    #[cfg(feature = "unet")]
+    #[arg(long)]
+    pub model: Option<PathBuf>,
 }
+
+/// The segmentation function of a [`Segmenter`].
+pub type SegmentFn = Box<dyn Fn(&Phantom) -> Result<Volume<u8>>>;
 
 /// A segmenter under evaluation: `run` maps a phantom to a binary mask on its image grid.
 pub struct Segmenter {
     /// Name in the tables.
     pub name: &'static str,
     /// The segmentation.
-    pub run: fn(&Phantom) -> Result<Volume<u8>>,
+    pub run: SegmentFn,
 }
 
-/// The segmenters evaluated, in table order.
-pub fn segmenters() -> Vec<Segmenter> {
+/// The segmenters evaluated, in table order: `threshold`, then `unet` in a build with the
+/// `unet` feature (the model is loaded once, here; an unreadable model is an error).
+pub fn segmenters(args: &EvalSegArgs) -> Result<Vec<Segmenter>> {
+    let _ = args;
     #[allow(unused_mut)]
-    let mut list = vec![Segmenter { name: "threshold", run: threshold_segmenter }];
-    // The U-Net (crate behind the CLI's `unet` feature) joins as one more entry, e.g.
-    //     #[cfg(feature = "unet")]
-    //     list.push(Segmenter { name: "unet", run: crate::unet_cmd::segment_phantom });
-    // with `segment_phantom(&Phantom) -> anyhow::Result<Volume<u8>>` running the shipped
-    // model on `phantom.image`.
-    list
+    let mut list = vec![Segmenter { name: "threshold", run: Box::new(threshold_segmenter) }];
+    #[cfg(feature = "unet")]
+    {
+        let seg = crate::unet_cmd::load_segmenter(args.model.as_deref())?;
+        list.push(Segmenter {
+            name: "unet",
+            run: Box::new(move |p: &Phantom| seg.segment_heart(&p.image, &p.heart).context("the U-Net")),
+        });
+    }
+    Ok(list)
 }
 
 fn threshold_segmenter(p: &Phantom) -> Result<Volume<u8>> {
@@ -205,7 +218,7 @@ pub fn cohort(args: &EvalSegArgs) -> Vec<PhantomParams> {
 /// Runs the evaluation.
 pub fn run(args: &EvalSegArgs, quiet: bool) -> Result<()> {
     anyhow::ensure!(args.phantoms > 0, "--phantoms must be at least 1");
-    let segs = segmenters();
+    let segs = segmenters(args)?;
     let mut cases: Vec<CaseRow> = Vec::new();
     let t0 = Instant::now();
     for params in cohort(args) {

@@ -16,6 +16,9 @@ mod pictures;
 mod progress;
 mod report_html;
 mod run_cmd;
+#[cfg(feature = "unet")]
+mod unet_cmd;
+mod unet_gate;
 
 /// Calcified heart meshes from cardiac CTA (the C-MAC method).
 #[derive(Parser, Debug)]
@@ -84,9 +87,14 @@ enum Command {
         /// Output mask (.nii or .nii.gz).
         #[arg(long)]
         out: PathBuf,
-        /// `threshold` (adaptive to the luminal attenuation) or `unet` (not built yet).
+        /// `threshold` (adaptive to the luminal attenuation) or `unet` (the 3-D U-Net; needs a
+        /// build with `--features unet`).
         #[arg(long, default_value = "threshold")]
         method: String,
+        /// U-Net model (.safetensors; see calcmesh-unet's model format). Default: the built-in
+        /// model trained on phantoms (demo and tests only, not for patients).
+        #[arg(long)]
+        model: Option<PathBuf>,
     },
     /// Segmentation post-processing (PostProcessCa2Seg, Alg. 2): y0 → y_ca2 on the 3x grid,
     /// attached to the heart, outliers removed.
@@ -154,6 +162,17 @@ enum Command {
     /// The paper's Table 1 columns (Dice, HD95, CD, CD_heart, false positives) for the
     /// segmenters, with and without post-processing, over a phantom cohort.
     EvalSeg(eval_seg::EvalSegArgs),
+    /// Train the 3-D U-Net (DLCa2Seg) on an nnU-Net-style folder or on phantoms; writes the
+    /// model, its loss curve (CSV, PNG) and checkpoints (resume with --resume).
+    #[cfg(feature = "unet")]
+    Train(unet_cmd::TrainArgs),
+    /// Train the 3-D U-Net (not in this build: rebuild with `--features unet`).
+    #[cfg(not(feature = "unet"))]
+    Train {
+        /// The options of a build with the U-Net.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+        args: Vec<String>,
+    },
 }
 
 const CONFIG_HELP: &str = "Configuration (--config FILE, TOML; defaults < file < flags; unknown keys are refused):
@@ -246,11 +265,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             return Ok(outcome_code(&outcome));
         }
-        Command::Segment { image, heart, out, method } => {
-            anyhow::ensure!(
-                method == "threshold",
-                "--method {method}: only `threshold` exists so far (the U-Net segmenter is not built yet)"
-            );
+        Command::Segment { image, heart, out, method, model } => {
+            if method == "unet" {
+                unet_gate::segment_file(&image, &heart, model.as_deref(), &out)?;
+                return Ok(ExitCode::SUCCESS);
+            }
+            anyhow::ensure!(method == "threshold", "--method {method}: use `threshold` (default) or `unet`");
+            anyhow::ensure!(model.is_none(), "--model is for --method unet; the threshold segmenter has no model");
             let img = calcmesh_io::image::read_image(&image)?;
             let heart_mesh = calcmesh_io::mesh_io::read_mesh(&heart)?;
             let parts = calcmesh_pipeline::parts::PartMap::default();
@@ -319,6 +340,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::EvalMesh(args) => eval_mesh::run(&args, quiet)?,
         Command::EvalSeg(args) => eval_seg::run(&args, quiet)?,
+        #[cfg(feature = "unet")]
+        Command::Train(args) => unet_cmd::train(&args, quiet)?,
+        #[cfg(not(feature = "unet"))]
+        Command::Train { .. } => anyhow::bail!("train: {}", unet_gate::NOT_BUILT),
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -8,7 +8,8 @@
 //!
 //! ```toml
 //! [segment]            # how y0 is made (run/demo; not used by `mesh`)
-//! method = "threshold" # or "unet" (an opt-in cargo feature, issue 7)
+//! method = "threshold" # or "unet" (needs a build with `--features unet`)
+//! # model = "m.safetensors" # unet only: the model (default: the built-in phantom model)
 //! k_sd = 3.5           # ... every field of segment::ThresholdParams
 //!
 //! [postprocess]        # PostProcessCa2Seg (Alg. 2)
@@ -54,7 +55,7 @@ pub enum SegmentMethod {
     /// The adaptive threshold relative to the luminal attenuation (default).
     #[default]
     Threshold,
-    /// The 3D U-Net (issue 7; an opt-in cargo feature).
+    /// The 3D U-Net (cargo feature `unet` of the CLI).
     Unet,
 }
 
@@ -65,6 +66,10 @@ pub enum SegmentMethod {
 pub struct SegmentConfig {
     /// `threshold` or `unet`.
     pub method: SegmentMethod,
+    /// The U-Net model file for `method = "unet"` (relative paths: to the working
+    /// directory); `None`: the built-in phantom model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<PathBuf>,
     /// Parameters of the threshold segmenter.
     #[serde(flatten)]
     pub threshold: ThresholdParams,

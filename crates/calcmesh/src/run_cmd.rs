@@ -452,14 +452,20 @@ fn pipeline(ctx: &mut Ctx<'_>, st: &mut State, report: &mut RunReport) -> Result
     let heart = st.heart.clone().expect("read above");
 
     // ---- y0
-    if job.seg.is_none() {
+    if job.seg.is_none() && cfg.segment.method == SegmentMethod::Unet {
+        let model = cfg.segment.model.as_deref();
+        let y0 = ctx.stage("segment", || {
+            let img = st.image.as_ref().context("segmenting needs --image")?;
+            crate::unet_gate::segment_volume(img, &heart, model)
+        })?;
+        ctx.stages.println(format!(
+            "segment: U-Net {}, {} voxels",
+            crate::unet_gate::model_name(model),
+            y0.data.iter().filter(|&&v| v != 0).count()
+        ));
+        st.y0 = Some(y0);
+    } else if job.seg.is_none() {
         let seg = ctx.stage("segment", || {
-            if cfg.segment.method == SegmentMethod::Unet {
-                anyhow::bail!(
-                    "segment.method = \"unet\": the U-Net segmenter is not part of this build (issue 7, an opt-in \
-                     cargo feature); use method = \"threshold\" or give --seg"
-                );
-            }
             let img = st.image.as_ref().context("segmenting needs --image")?;
             Ok(segment::threshold(img, &heart, parts, &cfg.segment.threshold)?)
         })?;

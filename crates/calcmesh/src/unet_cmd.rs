@@ -1,6 +1,6 @@
 //! `calcmesh train` and `calcmesh segment --method unet`: the 3-D U-Net of calcmesh-unet.
 //!
-//! Self-contained (uses only calcmesh-unet, calcmesh-io, clap, indicatif, anyhow) so that
+//! Self-contained (uses only calcmesh-unet, calcmesh-io, calcmesh-mesh, clap, indicatif, anyhow) so that
 //! calcmesh-unet's `train` example can compile this very file.
 
 use anyhow::Context as _;
@@ -46,7 +46,8 @@ pub struct TrainArgs {
     /// Adam learning rate (paper: 1e-4).
     #[arg(long, default_value_t = 1e-4)]
     pub lr: f64,
-    /// Loss: gdl (paper's choice), dice_ce or gdl_boundary.
+    /// Loss: gdl (paper's choice), dice_ce, gdl_boundary or gdl+chamfer (GDL + λ·chamfer distance of
+    /// the marching-tetrahedra surfaces, λ ramped to 0.1 from 25 % to 50 % of the epochs).
     #[arg(long, default_value = "gdl")]
     pub loss: String,
     /// Intensity window in HU, clipped and mapped to [0, 1] (paper's best: -200,1500).
@@ -191,12 +192,26 @@ pub fn train(args: &TrainArgs, quiet: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Loads the U-Net at `model`, or the shipped phantom model embedded in the binary when
+/// `None` (trained on phantoms only: for the demo and tests, not for patients).
+pub fn load_segmenter(model: Option<&Path>) -> anyhow::Result<Segmenter> {
+    match model {
+        Some(p) => Segmenter::load(p).with_context(|| format!("loading the U-Net model {}", p.display())),
+        None => Ok(Segmenter::shipped().context("loading the built-in U-Net model")?),
+    }
+}
+
+/// The model's name in messages: its path, or that of the built-in model.
+pub fn model_name(model: Option<&Path>) -> String {
+    model.map(|p| p.display().to_string()).unwrap_or_else(|| calcmesh_unet::SHIPPED_MODEL_NAME.to_string())
+}
+
 /// Runs the U-Net on `image` inside the box of the heart mesh (plus 10 mm) and writes the
-/// mask to `out` (.nii/.nii.gz).
-pub fn segment_unet(image: &Path, heart: &Path, model: &Path, out: &Path) -> anyhow::Result<()> {
+/// mask to `out` (.nii/.nii.gz). `model`: `None` = the shipped phantom model.
+pub fn segment_unet(image: &Path, heart: &Path, model: Option<&Path>, out: &Path) -> anyhow::Result<()> {
+    let seg = load_segmenter(model)?;
     let img = calcmesh_io::image::read_image(image)?;
     let heart_mesh = calcmesh_io::mesh_io::read_mesh(heart)?;
-    let seg = Segmenter::load(model)?;
     let t0 = std::time::Instant::now();
     let y0 = seg.segment_heart(&img.volume, &heart_mesh).with_context(|| format!("segmenting {}", image.display()))?;
     calcmesh_io::nifti::write_nifti(out, &y0, calcmesh_io::nifti::NiftiKind::Label)?;
@@ -204,10 +219,21 @@ pub fn segment_unet(image: &Path, heart: &Path, model: &Path, out: &Path) -> any
         "{}: {} calcified voxels (U-Net {}, base {}, window {:?} HU, {:.1} s)",
         out.display(),
         y0.data.iter().filter(|&&v| v != 0).count(),
-        model.display(),
+        model_name(model),
         seg.info.config.base,
         seg.info.config.window,
         t0.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// The U-Net mask of `image` inside the heart mesh's box (what `run` uses for y0 with
+/// `[segment] method = "unet"`). `model`: `None` = the shipped phantom model.
+pub fn segment_volume(
+    image: &calcmesh_mesh::Volume<f32>,
+    heart: &calcmesh_mesh::VolumeMesh,
+    model: Option<&Path>,
+) -> anyhow::Result<calcmesh_mesh::Volume<u8>> {
+    let seg = load_segmenter(model)?;
+    seg.segment_heart(image, heart).with_context(|| format!("the U-Net {}", model_name(model)))
 }

@@ -34,6 +34,9 @@ fn eval_seg_prints_table_1_columns_and_writes_csv_and_json() {
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", text(&o));
+    // threshold, and the U-Net in a build with the `unet` feature
+    let names: &[&str] = if cfg!(feature = "unet") { &["threshold", "unet"] } else { &["threshold"] };
+    let k = names.len();
     let stdout = String::from_utf8_lossy(&o.stdout).to_string();
     let lines: Vec<&str> = stdout.lines().collect();
     // first table: header, separator, one row per (segmenter, post)
@@ -43,10 +46,11 @@ fn eval_seg_prints_table_1_columns_and_writes_csv_and_json() {
         assert!(header.iter().any(|c| c.contains(col)), "column {col} missing in {header:?}");
     }
     let rows: Vec<Vec<String>> = lines[h + 2..].iter().take_while(|l| l.starts_with('|')).map(|l| cells(l)).collect();
-    assert_eq!(rows.len(), 2, "threshold without and with post-processing:\n{stdout}");
-    for (r, post) in rows.iter().zip(["✗", "✓"]) {
+    assert_eq!(rows.len(), 2 * k, "each segmenter without and with post-processing:\n{stdout}");
+    for (i, r) in rows.iter().enumerate() {
+        let post = ["✗", "✓"][i % 2];
         assert_eq!(r.len(), header.len(), "{r:?}");
-        assert_eq!(r[0], "threshold");
+        assert_eq!(r[0], names[i / 2]);
         assert_eq!(r[1], post);
         // seeds 20, 21, 22 cycle none, mild, moderate: one empty target, at least one non-empty
         let n: Vec<usize> = r[2].split('/').map(|x| x.trim().parse().unwrap()).collect();
@@ -57,7 +61,7 @@ fn eval_seg_prints_table_1_columns_and_writes_csv_and_json() {
     // the artefact split has four rows
     let h2 = lines.iter().position(|l| l.starts_with("| Segmenter | Artefacts |")).expect("artefact table");
     let rows2 = lines[h2 + 2..].iter().take_while(|l| l.starts_with('|')).count();
-    assert_eq!(rows2, 4, "{stdout}");
+    assert_eq!(rows2, 4 * k, "{stdout}");
 
     let cases = std::fs::read_to_string(out.join("cases.csv")).unwrap();
     let mut cl = cases.lines();
@@ -67,7 +71,7 @@ fn eval_seg_prints_table_1_columns_and_writes_csv_and_json() {
         assert!(head.contains(&col), "cases.csv lacks {col}: {head:?}");
     }
     let body: Vec<Vec<&str>> = cl.map(|l| l.split(',').collect()).collect();
-    assert_eq!(body.len(), 6, "3 phantoms × (without, with post-processing)");
+    assert_eq!(body.len(), 6 * k, "3 phantoms × (without, with post-processing) per segmenter");
     assert!(body.iter().all(|r| r.len() == head.len()));
     // phantom 1 (odd) has the artefacts on, 0 and 2 off
     let art = head.iter().position(|c| *c == "artefacts").unwrap();
@@ -76,11 +80,11 @@ fn eval_seg_prints_table_1_columns_and_writes_csv_and_json() {
         assert_eq!(r[art] == "true", r[seed] == "21", "{r:?}");
     }
     let summary = std::fs::read_to_string(out.join("summary.csv")).unwrap();
-    assert_eq!(summary.lines().count(), 1 + 6, "header + (2 post settings × 3 subsets)");
+    assert_eq!(summary.lines().count(), 1 + 6 * k, "header + (2 post settings × 3 subsets) per segmenter");
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(json["cases"].as_array().unwrap().len(), 6);
-    assert_eq!(json["summary"].as_array().unwrap().len(), 6);
+    assert_eq!(json["cases"].as_array().unwrap().len(), 6 * k);
+    assert_eq!(json["summary"].as_array().unwrap().len(), 6 * k);
 }
 
 #[test]

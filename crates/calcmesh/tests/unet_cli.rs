@@ -1,0 +1,218 @@
+//! The U-Net in the CLI (issue 7): `segment --method unet` with the built-in and with a
+//! given model, `train` with resume, bad model files, `[segment] method = "unet"` in `run`;
+//! and, in a build without the `unet` feature, the rebuild hint instead of a U-Net.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn calcmesh(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_calcmesh")).args(args).output().expect("run calcmesh")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// A phantom with calcium written to `dir` (image.nii.gz, heart.inp, calcification_truth.nii.gz).
+fn write_phantom(dir: &Path, size: &str) {
+    let o = calcmesh(&["-q", "phantom", "--out", s(dir), "--preset", "severe", "--seed", "3", "--size", size]);
+    assert!(o.status.success(), "{}", text(&o));
+}
+
+#[cfg(feature = "unet")]
+fn read_mask(p: &Path) -> Vec<bool> {
+    calcmesh_io::image::read_image(p).unwrap().volume.data.iter().map(|&v| v >= 0.5).collect()
+}
+
+#[cfg(feature = "unet")]
+#[test]
+fn segment_unet_with_the_built_in_model_finds_the_phantom_calcium() {
+    let d = tempfile::tempdir().unwrap();
+    write_phantom(d.path(), "64");
+    let out = d.path().join("y0.nii.gz");
+    let o = calcmesh(&[
+        "segment",
+        "--image",
+        s(&d.path().join("image.nii.gz")),
+        "--heart",
+        s(&d.path().join("heart.inp")),
+        "--method",
+        "unet",
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("built in"), "names the model: {}", text(&o));
+    let y = read_mask(&out);
+    let truth = read_mask(&d.path().join("calcification_truth.nii.gz"));
+    assert_eq!(y.len(), truth.len(), "y0 is on the image grid");
+    let inter = y.iter().zip(&truth).filter(|(a, b)| **a && **b).count();
+    let (np, nt) = (y.iter().filter(|v| **v).count(), truth.iter().filter(|v| **v).count());
+    assert!(nt > 0 && inter > 0, "U-Net y0 ({np} voxels) misses the truth ({nt} voxels)");
+    assert!(2.0 * inter as f64 / (np + nt) as f64 > 0.3, "Dice {inter}/{np}/{nt}");
+}
+
+#[cfg(feature = "unet")]
+#[test]
+fn train_writes_model_and_curve_resumes_and_the_model_segments() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("m").join("tiny.safetensors");
+    let train = |extra: &[&str]| {
+        let mut args = vec![
+            "-q",
+            "train",
+            "--phantoms",
+            "2",
+            "--phantom-size",
+            "40",
+            "--steps",
+            "2",
+            "--crop",
+            "16",
+            "--base",
+            "2",
+            "--val-fraction",
+            "0.5",
+            "--out",
+            s(&model),
+        ];
+        args.extend_from_slice(extra);
+        calcmesh(&args)
+    };
+    let o = train(&["--epochs", "1"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(model.is_file() && model.with_extension("json").is_file());
+    let csv = d.path().join("m").join("tiny.loss.csv");
+    let png = d.path().join("m").join("tiny.loss.png");
+    assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 2, "header + epoch 1");
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+    // resume to 2 epochs: the curve continues from the checkpoint
+    let o = train(&["--epochs", "2", "--resume"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let lines: Vec<String> = std::fs::read_to_string(&csv).unwrap().lines().map(String::from).collect();
+    assert_eq!(lines.len(), 3, "{lines:?}");
+    assert!(lines[1].starts_with("1,") && lines[2].starts_with("2,"), "{lines:?}");
+    // the trained model is usable by `segment --model`
+    write_phantom(d.path(), "40");
+    let out = d.path().join("y0.nii.gz");
+    let o = calcmesh(&[
+        "-q",
+        "segment",
+        "--image",
+        s(&d.path().join("image.nii.gz")),
+        "--heart",
+        s(&d.path().join("heart.inp")),
+        "--method",
+        "unet",
+        "--model",
+        s(&model),
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(read_mask(&out).len(), 40 * 40 * 40);
+}
+
+#[cfg(feature = "unet")]
+#[test]
+fn missing_or_corrupt_model_is_an_error_naming_the_file() {
+    let d = tempfile::tempdir().unwrap();
+    write_phantom(d.path(), "32");
+    let corrupt = d.path().join("corrupt.safetensors");
+    std::fs::write(&corrupt, b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all}").unwrap();
+    let missing = d.path().join("missing.safetensors");
+    for model in [&corrupt, &missing] {
+        let o = calcmesh(&[
+            "segment",
+            "--image",
+            s(&d.path().join("image.nii.gz")),
+            "--heart",
+            s(&d.path().join("heart.inp")),
+            "--method",
+            "unet",
+            "--model",
+            s(model),
+            "--out",
+            s(&d.path().join("y0.nii.gz")),
+        ]);
+        let t = text(&o);
+        assert_eq!(o.status.code(), Some(1), "{t}");
+        assert!(t.contains(s(model)), "the error names {}: {t}", model.display());
+        assert!(!t.contains("panicked"), "{t}");
+        assert!(!d.path().join("y0.nii.gz").exists());
+    }
+}
+
+#[cfg(feature = "unet")]
+#[test]
+fn run_config_selects_the_unet() {
+    let d = tempfile::tempdir().unwrap();
+    let ph = d.path().join("ph");
+    write_phantom(&ph, "48");
+    // a config naming a model that does not exist: the segment stage fails and names it
+    let cfg = d.path().join("c.toml");
+    let bad = d.path().join("nope.safetensors");
+    std::fs::write(&cfg, format!("[segment]\nmethod = \"unet\"\nmodel = {:?}\n", s(&bad))).unwrap();
+    let o = calcmesh(&[
+        "-q",
+        "run",
+        "--image",
+        s(&ph.join("image.nii.gz")),
+        "--heart",
+        s(&ph.join("heart.inp")),
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&d.path().join("out")),
+    ]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    assert!(t.contains("segment") && t.contains("nope.safetensors"), "{t}");
+}
+
+#[cfg(not(feature = "unet"))]
+#[test]
+fn without_the_feature_unet_requests_give_the_rebuild_hint() {
+    let d = tempfile::tempdir().unwrap();
+    write_phantom(d.path(), "32");
+    let o = calcmesh(&[
+        "segment",
+        "--image",
+        s(&d.path().join("image.nii.gz")),
+        "--heart",
+        s(&d.path().join("heart.inp")),
+        "--method",
+        "unet",
+        "--out",
+        s(&d.path().join("y0.nii.gz")),
+    ]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    assert!(t.contains("--features unet") && !t.contains("panicked"), "{t}");
+    assert!(!d.path().join("y0.nii.gz").exists());
+    let o = calcmesh(&["train", "--phantoms", "2", "--out", s(&d.path().join("m.safetensors"))]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(text(&o).contains("--features unet"), "{}", text(&o));
+    // `run` with [segment] method = "unet": the segment stage fails with the same hint
+    let cfg = d.path().join("c.toml");
+    std::fs::write(&cfg, "[segment]\nmethod = \"unet\"\n").unwrap();
+    let o = calcmesh(&[
+        "-q",
+        "run",
+        "--image",
+        s(&d.path().join("image.nii.gz")),
+        "--heart",
+        s(&d.path().join("heart.inp")),
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&d.path().join("out")),
+    ]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    assert!(t.contains("segment") && t.contains("--features unet") && !t.contains("panicked"), "{t}");
+}
