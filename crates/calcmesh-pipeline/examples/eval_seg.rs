@@ -363,6 +363,8 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
         println!("\n### variant {name}: {}\n", serde_json::to_string(tp).unwrap());
         // (artefacts, preset) -> (dice values, fp values)
         let mut acc: std::collections::BTreeMap<(bool, usize), (Vec<f64>, Vec<usize>)> = Default::default();
+        // (artefacts) -> (dice, truth voxels) of every non-empty target
+        let mut sized: std::collections::BTreeMap<bool, Vec<(f64, usize)>> = Default::default();
         let mut times = Vec::new();
         for case in &cohort {
             let t = Instant::now();
@@ -382,7 +384,9 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
             if truth_voxels == 0 {
                 e.1.push(r.voxels);
             } else {
-                e.0.push(dice(&out.y0, &case.truth).unwrap());
+                let d = dice(&out.y0, &case.truth).unwrap();
+                e.0.push(d);
+                sized.entry(case.artefacts).or_default().push((d, truth_voxels));
             }
             if verbose {
                 println!(
@@ -432,8 +436,29 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
             );
         }
         println!("time per case mean {:.2} s", times.iter().sum::<f64>() / times.len().max(1) as f64);
+        // the headline is every non-empty target (image-grid truth with at least one voxel);
+        // targets of 1–2 image voxels are calcium at or below the resolution and noise
+        // floor, so the mean without them is shown beside it, labelled, never instead
+        for art in [false, true] {
+            let v = sized.get(&art).cloned().unwrap_or_default();
+            let mean = |f: &dyn Fn(usize) -> bool| {
+                let d: Vec<f64> = v.iter().filter(|x| f(x.1)).map(|x| x.0).collect();
+                (d.iter().sum::<f64>() / d.len().max(1) as f64, d.len())
+            };
+            let (all, n_all) = mean(&|_| true);
+            let (big, n_big) = mean(&|t| t >= MIN_SCORABLE_VOXELS);
+            println!(
+                "artefacts {}: Dice over all {n_all} non-empty targets {all:.3}; over the {n_big} with ≥ {MIN_SCORABLE_VOXELS} truth voxels {big:.3} (the other {} have 1–{} voxels)",
+                if art { "on " } else { "off" },
+                n_all - n_big,
+                MIN_SCORABLE_VOXELS - 1
+            );
+        }
     }
 }
+
+/// Image-grid targets smaller than this (voxels) are reported apart as well (never instead).
+const MIN_SCORABLE_VOXELS: usize = 3;
 
 fn stats(d: &[f64], fp: &[usize]) -> String {
     let dm = if d.is_empty() { "—".into() } else { format!("{:.3}", d.iter().sum::<f64>() / d.len() as f64) };

@@ -55,12 +55,19 @@
 //!    exceeds the local background by `Δ` = [`ThresholdParams::min_margin_hu`] (100 HU)
 //!    and the local luminal attenuation by `Δ` too: Bettinger's LA + 100 HU.
 //! 4. **Delineation.** A lesion with peak excess `P` is the set of voxels of its basin
-//!    connected to the peak voxel whose excess `E` is at least `½·P`
-//!    ([`ThresholdParams::delineation_fraction`]), never below
-//!    `max(Δ/2, floor_sd·SD)` (SD of the raw excess): the half-maximum boundary against the
-//!    *local* background — blood on the lumen side, the blood–tissue mixture next to a
-//!    leaflet or the wall — which is where a voxel is half calcium (partial volume), and
-//!    no nodule is eroded where it sits on tissue.
+//!    connected to a peak whose excess `E` is at least half of the *nearest* peak:
+//!    `½·min(P, P_loc(x))` ([`ThresholdParams::delineation_fraction`]), where `P_loc(x)`
+//!    is the largest excess within [`ThresholdParams::peak_reach_mm`] of `x` and must
+//!    pass the lesion tests of step 3 itself (noise, Δ, LA + Δ), never below
+//!    `max(Δ/2, floor_sd·SD)` (SD of the raw excess). This is the half-maximum boundary
+//!    against the *local* background — blood on the lumen side, the blood–tissue mixture
+//!    next to a leaflet or the wall — which is where a voxel is half calcium (partial
+//!    volume: for an edge blurred by a symmetric PSF the half-calcium point sits at half
+//!    the plateau), so no nodule is eroded where it sits on tissue; and it is taken per
+//!    nodule, so a dim nodule touching a dense one (the watershed merges them when the dim
+//!    one's own maximum is swallowed by the dense one's slope) is cut at half *its* peak
+//!    instead of vanishing under half of the dense one's. The local maxima of the basin
+//!    that clear their level seed it along with the lesion's peak.
 //! 5. **Region and size.** Components with no voxel within
 //!    [`ThresholdParams::root_distance_mm`] of the wall or a leaflet are removed (stents,
 //!    contrast in other vessels, bone, mitral calcium: everything away from the aortic
@@ -91,6 +98,12 @@ pub struct ThresholdParams {
     pub smoothing_mm: f64,
     /// Fraction of a lesion's peak excess at which it is delineated (½ = half maximum).
     pub delineation_fraction: f64,
+    /// Radius (mm) within which a voxel's delineation peak is sought: each voxel is cut at
+    /// `delineation_fraction` of the largest excess within this reach (when that maximum
+    /// passes the lesion tests itself), never above the fraction of its lesion's peak;
+    /// 0 = the lesion's peak for every voxel. About twice the calcium blur σ, so the
+    /// half-maximum boundary of a large nodule still sees its plateau.
+    pub peak_reach_mm: f64,
     /// Image blur σ, mm, for the expected image; `None` = fitted to the tissue edges.
     pub blur_mm: Option<f64>,
     /// σ of the Gaussian average that gives the local luminal attenuation, mm.
@@ -120,6 +133,7 @@ impl Default for ThresholdParams {
             k_sd: 5.0,
             smoothing_mm: 0.6,
             delineation_fraction: 0.5,
+            peak_reach_mm: 2.5,
             blur_mm: None,
             lumen_scale_mm: 8.0,
             lumen_margin_mm: 2.0,
@@ -476,9 +490,22 @@ pub fn threshold(
     let roots: Vec<u32> =
         (0..n_vox).map(|n| if basin[n] == u32::MAX { u32::MAX } else { find(&mut parent, basin[n]) }).collect();
     // a lesion: a basin whose smoothed peak clears the noise and whose raw peak clears Δ;
-    // delineated at half its peak, connected to the peak voxel within its basin
+    // delineated at half of the nearest peak (never above half its own), connected to a
+    // peak within its basin
     let mut owner = vec![u32::MAX; n_vox];
     let mut queue: VecDeque<usize> = VecDeque::new();
+    // the peak each voxel is delineated against: the largest excess within
+    // `peak_reach_mm` (the nearest maximum, so touching nodules of different density are
+    // each cut at half their own peak), where that maximum itself is a lesion's peak
+    let use_local = params.peak_reach_mm > 0.0;
+    let reach = |v: &[f64]| max_filter_ball(v, dims, spacing, params.peak_reach_mm);
+    let (loc_raw, loc_s, loc_abs) = if use_local {
+        let over_la: Vec<f64> =
+            (0..n_vox).map(|n| if domain[n] { hu[n] - local_la[n] } else { f64::NEG_INFINITY }).collect();
+        (reach(&excess), reach(&excess_s), reach(&over_la))
+    } else {
+        (Vec::new(), Vec::new(), Vec::new())
+    };
     for b in 0..parent.len() {
         if parent[b] != b as u32 || peak_s[b] <= noise_margin || peak_raw[b].0 <= params.min_margin_hu {
             continue;
@@ -491,11 +518,31 @@ pub fn threshold(
         let (p, at) = peak_raw[b];
         let level = (params.delineation_fraction * p).max(floor);
         report.min_delineation_hu = Some(report.min_delineation_hu.map_or(level, |m: f64| m.min(level)));
+        let lev = |m: usize| {
+            if !use_local {
+                level
+            } else if loc_s[m] > noise_margin && loc_raw[m] > params.min_margin_hu && loc_abs[m] > params.min_margin_hu
+            {
+                (params.delineation_fraction * loc_raw[m]).max(floor).min(level)
+            } else {
+                f64::INFINITY
+            }
+        };
         owner[at] = b as u32;
         queue.push_back(at);
+        if use_local {
+            // every local maximum of the basin that clears its own level seeds it too (a
+            // dimmer nodule merged into a brighter one's basin)
+            for &m in &cand {
+                if roots[m] == b as u32 && owner[m] == u32::MAX && excess[m] >= loc_raw[m] && excess[m] >= lev(m) {
+                    owner[m] = b as u32;
+                    queue.push_back(m);
+                }
+            }
+        }
         while let Some(n) = queue.pop_front() {
             for m in neighbours(dims, n) {
-                if owner[m] == u32::MAX && roots[m] == b as u32 && excess[m] >= level {
+                if owner[m] == u32::MAX && roots[m] == b as u32 && excess[m] >= lev(m) {
                     owner[m] = b as u32;
                     queue.push_back(m);
                 }
@@ -558,6 +605,7 @@ fn check_params(p: &ThresholdParams) -> Result<(), SegmentError> {
         ("min_component_mm3", p.min_component_mm3),
         ("root_margin_mm", p.root_margin_mm),
         ("floor_sd", p.floor_sd),
+        ("peak_reach_mm", p.peak_reach_mm),
         ("split_sd", p.split_sd),
     ];
     for (name, v) in vals {
@@ -638,6 +686,39 @@ fn blur(data: &[f64], dims: [usize; 3], sigma: [f64; 3]) -> Vec<f64> {
         });
     }
     cur
+}
+
+/// Maximum of `data` over the ball of radius `radius_mm` around each voxel (clipped to
+/// the grid).
+fn max_filter_ball(data: &[f64], dims: [usize; 3], spacing: [f64; 3], radius_mm: f64) -> Vec<f64> {
+    let reach = [0, 1, 2].map(|a| (radius_mm / spacing[a]).floor() as i64);
+    let mut offsets: Vec<[i64; 3]> = Vec::new();
+    for dz in -reach[2]..=reach[2] {
+        for dy in -reach[1]..=reach[1] {
+            for dx in -reach[0]..=reach[0] {
+                let d2 = (dx as f64 * spacing[0]).powi(2)
+                    + (dy as f64 * spacing[1]).powi(2)
+                    + (dz as f64 * spacing[2]).powi(2);
+                if d2 <= radius_mm * radius_mm + 1e-9 {
+                    offsets.push([dx, dy, dz]);
+                }
+            }
+        }
+    }
+    (0..data.len())
+        .into_par_iter()
+        .map(|n| {
+            let p = [n % dims[0], (n / dims[0]) % dims[1], n / (dims[0] * dims[1])].map(|x| x as i64);
+            let mut m = f64::NEG_INFINITY;
+            for o in &offsets {
+                let q = [p[0] + o[0], p[1] + o[1], p[2] + o[2]];
+                if (0..3).all(|a| q[a] >= 0 && q[a] < dims[a] as i64) {
+                    m = m.max(data[q[0] as usize + dims[0] * (q[1] as usize + dims[1] * q[2] as usize)]);
+                }
+            }
+            m
+        })
+        .collect()
 }
 
 /// The 26-neighbours of voxel `n` inside the grid.

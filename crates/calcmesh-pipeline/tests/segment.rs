@@ -42,6 +42,47 @@ fn nodules_are_found_with_high_dice() {
 }
 
 #[test]
+fn a_dim_nodule_touching_a_dense_one_is_cut_at_half_its_own_peak() {
+    // a 1500 HU nodule and a touching 560 HU one on leaflet 1 in 300 HU blood: the dim
+    // one's excess (260 HU) is below half the dense one's (600 HU), and the watershed
+    // merges them (the dim one's maximum lies on the dense one's slope); delineated
+    // against the nearest peak it is found, against the lesion's single peak it vanishes
+    let (dims, a) = grid();
+    let heart = heart(true);
+    let dense = (cyl(5.0, 25.0, 2.6), 1.8);
+    let dim = (cyl(5.0, 80.0, 3.6), 3.0);
+    let mut img = cta(dims, a, 300.0, &[dense], 1500.0, 10.0);
+    let dense_mask = ball(dims, a, &[dense]);
+    let dim_mask = ball(dims, a, &[dim]);
+    for n in 0..img.len() {
+        if dim_mask.data[n] != 0 && dense_mask.data[n] == 0 {
+            img.data[n] += 560.0 - 300.0;
+        }
+    }
+    let dim_only = Volume::from_fn(dims, a, |i, j, k| {
+        let n = img.index(i, j, k);
+        (dim_mask.data[n] != 0 && dense_mask.data[n] == 0) as u8
+    });
+    let recall = |y: &Volume<u8>, t: &Volume<u8>| {
+        let hit = y.data.iter().zip(&t.data).filter(|(&p, &q)| p != 0 && q != 0).count();
+        hit as f64 / count(t) as f64
+    };
+    let local = threshold(&img, &heart, &PartMap::default(), &ThresholdParams::default()).unwrap();
+    let single = ThresholdParams { peak_reach_mm: 0.0, ..Default::default() };
+    let global = threshold(&img, &heart, &PartMap::default(), &single).unwrap();
+    let (rl, rg) = (recall(&local.y0, &dim_only), recall(&global.y0, &dim_only));
+    println!("dim nodule recall: nearest peak {rl:.2}, single peak {rg:.2}; {:?}", local.report);
+    // (the part within the reach of the dense one is cut at half the dense peak)
+    assert!(rl > 0.6, "nearest-peak delineation finds {:.0} % of the dim nodule ({:?})", 100.0 * rl, local.report);
+    assert!(rg < 0.3, "single-peak delineation was expected to lose the dim nodule, found {:.0} %", 100.0 * rg);
+    // the dense one is delineated the same way by both, and nothing spills into the blood
+    assert!(recall(&local.y0, &dense_mask) > 0.9 && recall(&global.y0, &dense_mask) > 0.9);
+    let both = ball(dims, a, &[dense, dim]);
+    let d = dice(&local.y0, &both).unwrap();
+    assert!(d > 0.8, "Dice {d:.3} against both nodules ({:?})", local.report);
+}
+
+#[test]
 fn no_calcium_with_bright_objects_away_from_the_root_gives_an_empty_mask() {
     let (dims, a) = grid();
     let heart = heart(true);
