@@ -540,7 +540,51 @@ fn bench_chamfer_step_cost() {
             tr.train_step(&crops);
         }
         println!("{kind:?}: {:.3} s per step at crop {crop}³, base 8", t.elapsed().as_secs_f64() / n as f64);
+        let (x, _) = train::batch_tensors(&crops, crop, false, &device);
+        let p = to_vec(tr.inference_model().forward_prob(x));
+        let e = calcmesh_unet::chamfer::crossing_edges(&p, [crop; 3], 0.5);
+        println!("  predicted surface points of the model after these steps: {}", e.len());
     }
+    // the chamfer term alone (forward + backward) on a worst-case prediction: p = ½ ± noise
+    // everywhere, so about half of the 7·crop³ edges cross
+    let (_, target) = train::batch_tensors(
+        &[blob_case(0, crop)]
+            .iter()
+            .map(|c| {
+                let mut r = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+                calcmesh_unet::data::make_crop(
+                    c,
+                    c.fixed_centre(),
+                    crop,
+                    [-200.0, 1500.0],
+                    &calcmesh_unet::augment::AugmentConfig::none(),
+                    &mut r,
+                )
+            })
+            .collect::<Vec<_>>(),
+        crop,
+        false,
+        &device,
+    );
+    let noisy: Vec<f32> = random_input([crop; 3], 9, &device)
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap()
+        .iter()
+        .map(|v| 0.4 + 0.2 * v)
+        .collect();
+    let ad = device.clone().autodiff();
+    let t = std::time::Instant::now();
+    let pt = Tensor::<5>::from_data(TensorData::new(noisy.clone(), [1, 1, crop, crop, crop]), &ad).require_grad();
+    let tg = Target { y: Tensor::<5>::from_data(target.y.clone().into_data(), &ad), ..target.clone() };
+    let c = calcmesh_unet::chamfer::chamfer(pt.clone(), &tg);
+    let _ = pt.grad(&c.backward());
+    println!(
+        "chamfer term alone, worst case ({} predicted points): {:.3} s forward + backward at crop {crop}³",
+        calcmesh_unet::chamfer::crossing_edges(&noisy, [crop; 3], 0.5).len(),
+        t.elapsed().as_secs_f64()
+    );
 }
 
 #[test]
