@@ -9,7 +9,7 @@
 //! (defaults: 6 cases from seed 1, presets mild / moderate / severe in turn, `truth_fine`
 //! as y_ca2). Environment overrides of the defaults, for ablations: `DIAG_OPT` and
 //! `DIAG_REMESH` (0/1), `DIAG_Q` (TetGen radius–edge bound), `DIAG_DIH` (TetGen minimum
-//! dihedral), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
+//! dihedral), `DIAG_O` (TetGen optimisation level), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
 //! `refine_spacing` / `refine_clearance`). The last line per corner pattern gives the
 //! tetrahedra's count and mean scaled Jacobian; `SUMMARY` the cohort means.
 
@@ -45,6 +45,9 @@ fn main() {
         }
         if let Some(v) = env("DIAG_DIH") {
             params.tetrahedralize.min_dihedral_deg = Some(v);
+        }
+        if let Some(v) = env("DIAG_O") {
+            params.tetrahedralize.optimize_level = v as u8;
         }
         if let Some(v) = env("DIAG_VOL") {
             params.tetrahedralize.max_volume_mm3 = Some(v);

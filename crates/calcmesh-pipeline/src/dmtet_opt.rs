@@ -119,7 +119,11 @@
 //! Jacobian below 0.1 touch a heart node (thin wedges where the free surface meets the
 //! fixed contact faces), which the loss of Eq. 6 does not see, and the tetrahedra with a
 //! face on the smoothed surface come out slightly worse (mean scaled Jacobian −0.01 to
-//! −0.04). [`OptParams::enabled`] therefore stays off by default.
+//! −0.04 per solid). What it buys is fidelity: on 12 phantoms (`examples/diag_quality.rs`
+//! with `DIAG_OPT=0/1`; truth on the 3× grid, remeshing on, TetGen `O2`) Dice 0.841 →
+//! 0.880, CD 0.311 → 0.301 mm, per-case mean |J| 0.496 → 0.503, at the cost of HD95
+//! 1.127 → 1.139 mm and the per-case minimum dihedral (mean 1.83° → 1.53°), same success.
+//! It is on by default, as in the paper's C-MAC row and the issue; `--no-opt` turns it off.
 //!
 //! Deterministic: the random initialisation comes from a seeded SplitMix64 in variable
 //! order; every parallel loop computes per element and gathers per vertex/node in a fixed
@@ -151,7 +155,7 @@ const CLAMP_TOL: f64 = 1e-9;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct OptParams {
-    /// Run the optimisation (`--opt/--no-opt`).
+    /// Run the optimisation (`--opt/--no-opt`). Default true.
     pub enabled: bool,
     /// Adam iterations. Default 100.
     pub iterations: usize,
@@ -193,7 +197,7 @@ pub struct OptParams {
 impl Default for OptParams {
     fn default() -> Self {
         OptParams {
-            enabled: false,
+            enabled: true,
             iterations: 100,
             learning_rate: 0.05,
             sdf_learning_rate: 0.05,

@@ -51,7 +51,11 @@ pub struct TetParams {
     /// own. Default 15.
     pub min_dihedral_deg: Option<f64>,
     /// TetGen mesh optimisation level 0–9 (`O<level>/7`: flips, smoothing, vertex
-    /// insertion and deletion). Default 9 (TetGen's own is 2).
+    /// insertion and deletion). Default 2, TetGen's own: on 12 phantoms
+    /// (`examples/diag_quality.rs`, `DIAG_O=2/9`) level 9 gave the same mean scaled
+    /// Jacobian (0.496 / 0.496 without DMTetOpt, 0.503 / 0.502 with it), and on an
+    /// optimised severe phantom one remeshing candidate ran into the 60 s time limit with
+    /// it (5× the cohort's time per case).
     pub optimize_level: u8,
     /// Optional upper bound on tetrahedron volume, mm³ (`a`). Default none.
     pub max_volume_mm3: Option<f64>,
@@ -66,7 +70,7 @@ impl Default for TetParams {
         TetParams {
             quality_ratio: 1.1,
             min_dihedral_deg: Some(15.0),
-            optimize_level: 9,
+            optimize_level: 2,
             max_volume_mm3: None,
             merge_tolerance_mm: 1e-3,
             timeout_s: 60.0,

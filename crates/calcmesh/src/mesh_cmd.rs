@@ -21,9 +21,9 @@
 //! [mesh.background]
 //! offset_voxels = 10.0 # --offset-voxels
 //! [mesh.opt]
-//! enabled = false      # --opt / --no-opt
+//! enabled = true       # --opt / --no-opt
 //! [mesh.remesh]
-//! enabled = false      # --remesh / --no-remesh
+//! enabled = true       # --remesh / --no-remesh
 //! ```
 //!
 //! Unknown keys anywhere in the file are refused with their full path (`mesh.backgroud`),
@@ -264,14 +264,14 @@ mod tests {
     fn tables_set_nested_and_flattened_fields() {
         let c = Config::parse(
             "[segment]\nmethod = \"threshold\"\nk_sd = 4.0\n[postprocess]\nenabled = false\nmin_island_mm3 = 5.0\n\
-             [mesh.background]\noffset_voxels = 8.0\n[mesh.opt]\nenabled = true\n",
+             [mesh.background]\noffset_voxels = 8.0\n[mesh.opt]\nenabled = false\n",
         )
         .unwrap();
         assert_eq!(c.segment.threshold.k_sd, 4.0);
         assert!(!c.postprocess.enabled);
         assert_eq!(c.postprocess.params.min_island_mm3, 5.0);
         assert_eq!(c.mesh.background.offset_voxels, 8.0);
-        assert!(c.mesh.opt.enabled);
+        assert!(!c.mesh.opt.enabled, "the file turns the (default-on) optimisation off");
         assert_eq!(c.mesh.dmtet, Config::default().mesh.dmtet, "untouched tables keep their defaults");
     }
 
@@ -305,8 +305,11 @@ mod tests {
         assert!(!c.mesh.opt.enabled && !c.postprocess.enabled && c.mesh.remesh.enabled);
         assert_eq!(c.mesh.background.offset_voxels, 7.0);
         // no flag: the file's values stay
-        let mut d = Config::parse("[mesh.opt]\nenabled = true\n").unwrap();
+        let mut d = Config::parse("[mesh.opt]\nenabled = false\n").unwrap();
         StageFlags::default().apply(&mut d);
+        assert!(!d.mesh.opt.enabled);
+        // --opt turns it back on
+        StageFlags { opt: true, ..Default::default() }.apply(&mut d);
         assert!(d.mesh.opt.enabled);
     }
 }

@@ -81,9 +81,11 @@ fn run_writes_every_output_and_reports_stages_timings_and_memory() {
     assert_eq!(r["success"], true, "{r}");
     assert!(r["failed_stage"].is_null());
     let stages: Vec<&str> = r["timings"].as_array().unwrap().iter().map(|t| t["stage"].as_str().unwrap()).collect();
-    for st in ["read_inputs", "segment", "postprocess", "background", "dmtet", "tetrahedralize", "write_outputs"] {
+    for st in ["read_inputs", "segment", "postprocess", "background", "tetrahedralize", "write_outputs"] {
         assert!(stages.contains(&st), "stage {st} not timed: {stages:?}");
     }
+    // DMTet runs as the optimisation by default, plain with --no-opt
+    assert!(stages.contains(&"dmtet_opt") || stages.contains(&"dmtet"), "no DMTet stage timed: {stages:?}");
     assert!(r["total_seconds"].as_f64().unwrap() > 0.0);
     assert!(r["peak_memory_mib"].as_f64().is_some_and(|m| m > 1.0) || r["peak_memory_mib"] == "unknown");
     // post-processing before/after, computed without a ground truth
