@@ -115,7 +115,9 @@ pub struct MeshMetrics {
     pub success: bool,
     /// Why not, when not.
     pub failure: Vec<String>,
-    /// Dice of the voxelised calcification surface (the kept solids) against the y_ca2 mask.
+    /// Dice of the voxelised calcification surface (the kept solids) against the y_ca2 mask
+    /// outside the valve tissue (voxel centres inside the wall + leaflet surface removed, as
+    /// the paper's heart-subtracted y_ca2; HD95 and CD use the same target).
     pub dice: Option<f64>,
     /// HD95 between the calcification surface and the mask's isosurface, mm.
     pub hd95_mm: Option<f64>,
@@ -363,11 +365,21 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     }
     m.merged_nodes = calc.merged_nodes();
     m.quality = tet_quality(&calc.nodes, &calc.tets);
-    let lost = input_retention(&y, &bg.heart_surface, &components, &calc, &mut m);
+    let tissue = voxelize::voxelize_surface(&bg.heart_surface, y.dims, *y.affine());
+    let lost = input_retention(&y, &tissue, &components, &calc, &mut m);
     if !params.skip_metrics {
+        // against the part of y_ca2 outside the valve tissue: the paper's y_ca2 has the heart
+        // subtracted (SubtractAndFilterSeg), and calcification inside the tissue is not
+        // something a mesh that shares the heart's nodes can hold
+        let mut y_out = y.clone();
+        for (v, &t) in y_out.data.iter_mut().zip(&tissue.data) {
+            if t != 0 {
+                *v = 0;
+            }
+        }
         let vox = voxelize::voxelize_surface(&calc_surface, y.dims, *y.affine());
-        m.dice = dice(&vox, &y);
-        let target = grid_isosurface(&y, 0.5);
+        m.dice = dice(&vox, &y_out);
+        let target = grid_isosurface(&y_out, 0.5);
         m.hd95_mm = None;
         if let Some((hd, cd)) = surface_distances(&calc_surface, &target, 20_000) {
             m.hd95_mm = Some(hd);
@@ -417,14 +429,13 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
 /// (voxels, centre in mm). Kept surfaces are those whose solid `calc` did not drop.
 fn input_retention(
     y: &Volume<u8>,
-    heart_surface: &TriSurface,
+    tissue: &Volume<u8>,
     components: &[CalcSurface],
     calc: &crate::tetrahedralize::CalcMesh,
     m: &mut MeshMetrics,
 ) -> Vec<String> {
     let aff = *y.affine();
     let voxel_mm3 = aff.determinant().abs();
-    let tissue = voxelize::voxelize_surface(heart_surface, y.dims, aff);
     // solids in `calc.components` order: outer components in index order
     let kept_vox = voxelize::voxelize_surface(&combine(&kept_components(components, calc)), y.dims, aff);
     let outside = |i: usize| y.data[i] != 0 && tissue.data[i] == 0;

@@ -166,6 +166,42 @@ fn a_calcification_away_from_the_heart_is_dropped() {
 }
 
 #[test]
+fn calcification_inside_the_tissue_does_not_count_against_the_metrics() {
+    let lat = LatticeHeart::standard();
+    let heart = lat.mesh();
+    let on_wall = ball([6.0, 6.0, 6.0], 2.0);
+    // a block well inside the wall slab (z 3–5): no mesh sharing the heart's nodes holds it
+    let in_wall =
+        |p: [f64; 3]| (9.0..12.0).contains(&p[0]) && (9.0..12.0).contains(&p[1]) && (3.6..4.4).contains(&p[2]);
+    let a = mesh(&image_seg(&lat, |p| on_wall(p)), &heart, &MeshParams::default()).unwrap();
+    // (the fixture's segmentations leave the heart's cubes out; set the block's voxels here)
+    let mut seg = image_seg(&lat, |p| on_wall(p));
+    for i in 0..seg.len() {
+        let c = seg.ijk(i);
+        if in_wall(seg.voxel_to_world(c.map(|x| x as f64))) {
+            seg.data[i] = 1;
+        }
+    }
+    let b = mesh(&seg, &heart, &MeshParams::default()).unwrap();
+    check_output(&lat, &heart, &b);
+    let (da, db) = (a.report.metrics.dice.unwrap(), b.report.metrics.dice.unwrap());
+    assert!(
+        b.report.calcified_voxels > a.report.calcified_voxels + 50,
+        "the block is in the input: {} vs {}",
+        b.report.calcified_voxels,
+        a.report.calcified_voxels
+    );
+    assert!((da - db).abs() < 0.01, "Dice {da} without the block, {db} with it");
+    // against the whole input (block included) the same mesh would score far lower
+    let y = b.y_ca2.as_ref().unwrap();
+    let vox = calcmesh_mesh::voxelize::voxelize_surface(&b.calc_surface, y.dims, *y.affine());
+    let whole = calcmesh_pipeline::metrics::dice(&vox, y).unwrap();
+    assert!(whole < db - 0.1, "Dice against the whole input {whole}, outside the tissue {db}");
+    let (ha, hb) = (a.report.metrics.hd95_mm.unwrap(), b.report.metrics.hd95_mm.unwrap());
+    assert!((ha - hb).abs() < 0.1, "HD95 {ha} without the block, {hb} with it");
+}
+
+#[test]
 fn a_segmentation_in_another_frame_is_a_clear_error() {
     let lat = LatticeHeart::standard();
     let heart = lat.mesh();

@@ -921,7 +921,7 @@ pub fn markdown(e: &Evaluation) -> String {
     }
     s.push_str(&format!(
         "\n¹ no random stage: run once per case and counted for all {} trial(s).\n\
-         Dice, HD95, CD (against the input segmentation), merged nodes, |J| and volume retained: \
+         Dice, HD95, CD (against the input segmentation outside the valve tissue), merged nodes, |J| and volume retained: \
          mean ± sd over successful runs; min dihedral: worst run / mean of the per-run minima; \
          min |J|: worst run; time: meshing core only, mean over runs that finished.\n",
         e.trials
