@@ -173,9 +173,9 @@ fn calcification_inside_the_tissue_does_not_count_against_the_metrics() {
     // a block well inside the wall slab (z 3–5): no mesh sharing the heart's nodes holds it
     let in_wall =
         |p: [f64; 3]| (9.0..12.0).contains(&p[0]) && (9.0..12.0).contains(&p[1]) && (3.6..4.4).contains(&p[2]);
-    let a = mesh(&image_seg(&lat, |p| on_wall(p)), &heart, &MeshParams::default()).unwrap();
+    let a = mesh(&image_seg(&lat, &on_wall), &heart, &MeshParams::default()).unwrap();
     // (the fixture's segmentations leave the heart's cubes out; set the block's voxels here)
-    let mut seg = image_seg(&lat, |p| on_wall(p));
+    let mut seg = image_seg(&lat, &on_wall);
     for i in 0..seg.len() {
         let c = seg.ijk(i);
         if in_wall(seg.voxel_to_world(c.map(|x| x as f64))) {

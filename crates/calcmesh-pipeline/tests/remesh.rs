@@ -166,7 +166,9 @@ fn same_seed_same_bits_whatever_the_thread_count() {
     let p = RemeshParams { seed: 42, ..on() };
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| run(&c, &p));
     let four = rayon::ThreadPoolBuilder::new().num_threads(4).build().unwrap().install(|| run(&c, &p));
-    let bits = |o: &RemeshOutput| -> Vec<(Vec<[u64; 3]>, Vec<[u32; 3]>)> {
+    // per component: vertex coordinates as bits, triangles
+    type SurfaceBits = Vec<(Vec<[u64; 3]>, Vec<[u32; 3]>)>;
+    let bits = |o: &RemeshOutput| -> SurfaceBits {
         o.components
             .iter()
             .map(|s| (s.surface.vertices.iter().map(|p| p.map(f64::to_bits)).collect(), s.surface.triangles.clone()))

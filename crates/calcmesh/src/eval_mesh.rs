@@ -594,7 +594,7 @@ pub fn run(args: &EvalMeshArgs, quiet: bool) -> Result<()> {
                 // off a terminal: a line every tenth of the runs
                 let done = finished.fetch_add(1, Ordering::SeqCst) + 1;
                 let step = specs.len().div_ceil(10);
-                if bar.is_hidden() && !quiet && (done % step == 0 || done == specs.len()) {
+                if bar.is_hidden() && !quiet && (done.is_multiple_of(step) || done == specs.len()) {
                     eprintln!(
                         "eval-mesh: {done}/{} runs done ({} failed), {:.0} s",
                         specs.len(),
