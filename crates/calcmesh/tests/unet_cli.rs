@@ -17,6 +17,15 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
+/// `calcmesh segment --method unet` on the phantom in `dir`, writing `out`, with `extra`
+/// arguments (e.g. `--model FILE`).
+fn segment_unet(dir: &Path, out: &Path, extra: &[&str]) -> Output {
+    let (image, heart) = (dir.join("image.nii.gz"), dir.join("heart.inp"));
+    let mut args = vec!["segment", "--image", s(&image), "--heart", s(&heart), "--method", "unet", "--out", s(out)];
+    args.extend_from_slice(extra);
+    calcmesh(&args)
+}
+
 /// A phantom with calcium written to `dir` (image.nii.gz, heart.inp, calcification_truth.nii.gz).
 fn write_phantom(dir: &Path, size: &str) {
     let o = calcmesh(&["-q", "phantom", "--out", s(dir), "--preset", "severe", "--seed", "3", "--size", size]);
@@ -34,17 +43,7 @@ fn segment_unet_with_the_built_in_model_finds_the_phantom_calcium() {
     let d = tempfile::tempdir().unwrap();
     write_phantom(d.path(), "64");
     let out = d.path().join("y0.nii.gz");
-    let o = calcmesh(&[
-        "segment",
-        "--image",
-        s(&d.path().join("image.nii.gz")),
-        "--heart",
-        s(&d.path().join("heart.inp")),
-        "--method",
-        "unet",
-        "--out",
-        s(&out),
-    ]);
+    let o = segment_unet(d.path(), &out, &[]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("built in"), "names the model: {}", text(&o));
     let y = read_mask(&out);
@@ -99,20 +98,7 @@ fn train_writes_model_and_curve_resumes_and_the_model_segments() {
     // the trained model is usable by `segment --model`
     write_phantom(d.path(), "40");
     let out = d.path().join("y0.nii.gz");
-    let o = calcmesh(&[
-        "-q",
-        "segment",
-        "--image",
-        s(&d.path().join("image.nii.gz")),
-        "--heart",
-        s(&d.path().join("heart.inp")),
-        "--method",
-        "unet",
-        "--model",
-        s(&model),
-        "--out",
-        s(&out),
-    ]);
+    let o = segment_unet(d.path(), &out, &["-q", "--model", s(&model)]);
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(read_mask(&out).len(), 40 * 40 * 40);
 }
@@ -126,19 +112,7 @@ fn missing_or_corrupt_model_is_an_error_naming_the_file() {
     std::fs::write(&corrupt, b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all}").unwrap();
     let missing = d.path().join("missing.safetensors");
     for model in [&corrupt, &missing] {
-        let o = calcmesh(&[
-            "segment",
-            "--image",
-            s(&d.path().join("image.nii.gz")),
-            "--heart",
-            s(&d.path().join("heart.inp")),
-            "--method",
-            "unet",
-            "--model",
-            s(model),
-            "--out",
-            s(&d.path().join("y0.nii.gz")),
-        ]);
+        let o = segment_unet(d.path(), &d.path().join("y0.nii.gz"), &["--model", s(model)]);
         let t = text(&o);
         assert_eq!(o.status.code(), Some(1), "{t}");
         assert!(t.contains(s(model)), "the error names {}: {t}", model.display());
@@ -179,17 +153,7 @@ fn run_config_selects_the_unet() {
 fn without_the_feature_unet_requests_give_the_rebuild_hint() {
     let d = tempfile::tempdir().unwrap();
     write_phantom(d.path(), "32");
-    let o = calcmesh(&[
-        "segment",
-        "--image",
-        s(&d.path().join("image.nii.gz")),
-        "--heart",
-        s(&d.path().join("heart.inp")),
-        "--method",
-        "unet",
-        "--out",
-        s(&d.path().join("y0.nii.gz")),
-    ]);
+    let o = segment_unet(d.path(), &d.path().join("y0.nii.gz"), &[]);
     let t = text(&o);
     assert_eq!(o.status.code(), Some(1), "{t}");
     assert!(t.contains("--features unet") && !t.contains("panicked"), "{t}");
