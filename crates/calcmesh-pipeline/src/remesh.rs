@@ -814,6 +814,19 @@ fn merge_key(vertex_node: u32, bg_node: u32) -> Option<u64> {
     }
 }
 
+/// The index in `s` of a vertex at `p` with merge key `key` ([`merge_key`]): the vertex
+/// already added under that key, else a new one (always new without a key).
+fn merged_vertex(s: &mut TriSurface, keys: &mut HashMap<u64, u32>, key: Option<u64>, p: [f64; 3]) -> u32 {
+    let mut push = || {
+        s.vertices.push(p);
+        (s.vertices.len() - 1) as u32
+    };
+    match key {
+        Some(k) => *keys.entry(k).or_insert_with(push),
+        None => push(),
+    }
+}
+
 /// Per member of a round in progress: the previous surface (subdivided) and its clustering.
 struct Work {
     /// The previous round's surface, subdivided; its first `num_prev` vertices are the
@@ -1423,21 +1436,7 @@ fn intersection_flags(work: &[Work], tris: &mut [Tri], ctx: &SolidCtx) {
                 } else {
                     None
                 };
-                let push = |s: &mut TriSurface| {
-                    s.vertices.push(t.pos[c]);
-                    (s.vertices.len() - 1) as u32
-                };
-                match key {
-                    Some(k) => match keys.get(&k) {
-                        Some(&i) => i,
-                        None => {
-                            let i = push(&mut s);
-                            keys.insert(k, i);
-                            i
-                        }
-                    },
-                    None => push(&mut s),
-                }
+                merged_vertex(&mut s, &mut keys, key, t.pos[c])
             })
             .collect();
         for (k, tri) in t.tris.iter().enumerate() {
@@ -1640,21 +1639,8 @@ fn crossing_solids(chosen: &[&[CalcSurface]]) -> Vec<[usize; 2]> {
         for c in members.iter() {
             let map: Vec<u32> = (0..c.surface.num_vertices())
                 .map(|v| {
-                    let push = |s: &mut TriSurface| {
-                        s.vertices.push(c.surface.vertices[v]);
-                        (s.vertices.len() - 1) as u32
-                    };
-                    match merge_key(vertex_node_of(c, v), bg_node_of(c, v)) {
-                        Some(k) => match keys.get(&k) {
-                            Some(&i) => i,
-                            None => {
-                                let i = push(&mut s);
-                                keys.insert(k, i);
-                                i
-                            }
-                        },
-                        None => push(&mut s),
-                    }
+                    let key = merge_key(vertex_node_of(c, v), bg_node_of(c, v));
+                    merged_vertex(&mut s, &mut keys, key, c.surface.vertices[v])
                 })
                 .collect();
             for tri in &c.surface.triangles {
