@@ -132,6 +132,7 @@
 
 use crate::background::{orient, signed_volume, BackgroundMesh, NodeRole};
 use crate::dmtet::{dmtet_keyed, DmtetError, DmtetOutput, DmtetParams, VertexKey};
+use crate::rng::SplitMix64;
 use calcmesh_mesh::volume::Scalar;
 use calcmesh_mesh::Volume;
 use rayon::prelude::*;
@@ -1277,24 +1278,6 @@ fn quad_cycle(t1: [u32; 3], t2: [u32; 3]) -> Option<(u32, u32, u32, u32)> {
         }
     }
     None
-}
-
-/// SplitMix64 (Steele, Lea, Flood 2014): a tiny deterministic generator for the
-/// initialisation.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
 }
 
 /// DMTet with optimisation: the same structure as [`dmtet`](crate::dmtet::dmtet)'s output

@@ -100,6 +100,7 @@ use crate::dmtet::CalcSurface;
 use crate::metrics::{tet_quality, TetQuality};
 use crate::parts::CellRoles;
 use crate::report::StageReport;
+use crate::rng::SplitMix64;
 use crate::tetrahedralize::{
     run_tetgen, solid_plc, solids, tetrahedralize_with, CalcMesh, TetError, TetParams, TetRun,
 };
@@ -293,31 +294,13 @@ pub struct RemeshOutput {
 // Small helpers
 // ---------------------------------------------------------------------------------------
 
-/// SplitMix64: a small deterministic generator for the seeding (no global state).
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `0..n` (n > 0).
-    fn below(&mut self, n: usize) -> usize {
-        ((self.next() as u128 * n as u128) >> 64) as usize
-    }
-}
-
 /// Seed of one round of one member of one solid.
 fn round_seed(seed: u64, solid: usize, member: usize, round: usize) -> u64 {
-    let mut g = SplitMix(seed ^ 0x5eed_ac5d);
-    let a = g.next() ^ (solid as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    let mut g = SplitMix(a);
-    let b = g.next() ^ ((member as u64) << 32 | round as u64);
-    SplitMix(b).next()
+    let mut g = SplitMix64(seed ^ 0x5eed_ac5d);
+    let a = g.next_u64() ^ (solid as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    let mut g = SplitMix64(a);
+    let b = g.next_u64() ^ ((member as u64) << 32 | round as u64);
+    SplitMix64(b).next_u64()
 }
 
 fn tri_normal(p: [[f64; 3]; 3]) -> [f64; 3] {
@@ -496,7 +479,7 @@ pub fn cluster_vertices(s: &TriSurface, fixed: &[bool], num_seeds: usize, seed: 
     let k = if free.is_empty() { 0 } else { num_seeds.clamp(1, free.len()) };
     // seeded shuffle (Fisher–Yates), the first k are seeds
     let mut order = free.clone();
-    let mut g = SplitMix(seed);
+    let mut g = SplitMix64(seed);
     for i in (1..order.len()).rev() {
         let j = g.below(i + 1);
         order.swap(i, j);
@@ -1965,7 +1948,7 @@ mod tests {
     fn a_sphere_round_improves_triangle_shapes_and_keeps_close() {
         let s = calc(icosphere(3, 2.0, [0.0; 3]));
         // jitter the vertices tangentially so the input has poor triangles
-        let mut g = SplitMix(11);
+        let mut g = SplitMix64(11);
         let mut noisy = s.clone();
         for p in noisy.surface.vertices.iter_mut() {
             let d = [0, 1, 2].map(|_| (g.below(1000) as f64 / 1000.0 - 0.5) * 0.12);
