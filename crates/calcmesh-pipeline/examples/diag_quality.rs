@@ -9,7 +9,7 @@
 //! (defaults: 6 cases from seed 1, presets mild / moderate / severe in turn, `truth_fine`
 //! as y_ca2). Environment overrides of the defaults, for ablations: `DIAG_OPT` and
 //! `DIAG_REMESH` (0/1), `DIAG_Q` (TetGen radius–edge bound), `DIAG_DIH` (TetGen minimum
-//! dihedral), `DIAG_O` (TetGen optimisation level), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
+//! dihedral), `DIAG_O` (TetGen optimisation level), `DIAG_IMP` (rounds of `tet_improve`, 0: off), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
 //! `refine_spacing` / `refine_clearance`). The last line per corner pattern gives the
 //! tetrahedra's count and mean scaled Jacobian; `SUMMARY` the cohort means.
 
@@ -48,6 +48,9 @@ fn main() {
         }
         if let Some(v) = env("DIAG_O") {
             params.tetrahedralize.optimize_level = v as u8;
+        }
+        if let Some(v) = env("DIAG_IMP") {
+            params.tetrahedralize.improve_passes = v as usize;
         }
         if let Some(v) = env("DIAG_VOL") {
             params.tetrahedralize.max_volume_mm3 = Some(v);
@@ -136,6 +139,18 @@ fn main() {
             worst.push((lo, sj, pat));
         }
         worst.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let imp: f64 = out.report.components.iter().map(|c| c.improve.seconds).sum();
+        let imp_before: f64 = out
+            .report
+            .components
+            .iter()
+            .filter(|c| !c.dropped)
+            .map(|c| c.improve.mean_before * c.tets as f64)
+            .sum::<f64>()
+            / out.report.components.iter().filter(|c| !c.dropped).map(|c| c.tets as f64).sum::<f64>().max(1.0);
+        println!(
+            "seed {seed}: tet_improve {imp:.3} s, |J| {imp_before:.3} before it (tet-weighted), total {secs:.2} s"
+        );
         println!(
             "seed {seed} {preset:?}: tets {} |J| {:.3} min dih {:.2}; surface tris with 3 heart corners: {all_h} ({all_h_heart} are heart faces); worst: {:?}",
             worst.len(),

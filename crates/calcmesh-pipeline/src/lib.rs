@@ -9,6 +9,7 @@
 //! | [`dmtet_opt`] | DMTetOpt (Alg. 4, Eq. 6) | in progress |
 //! | [`remesh`] | ConstrainedRemesh (Alg. 5) | in progress |
 //! | [`tetrahedralize`] | TetGen + stitching | done |
+//! | [`tet_improve`] | flips and smoothing of TetGen's interior | done |
 //! | [`assemble`] | — | done |
 //! | [`metrics`] | Tables 1–2 | done |
 //! | [`mesh_stage`] | segmentation + heart mesh → calcified heart mesh | done |
@@ -30,4 +31,5 @@ pub mod report;
 mod rng;
 pub mod seg_metrics;
 pub mod segment;
+pub mod tet_improve;
 pub mod tetrahedralize;

@@ -1,0 +1,585 @@
+//! Quality improvement of one solid's TetGen mesh, after TetGen and before stitching
+//! (issue 5: mean scaled Jacobian, minimum dihedral angle).
+//!
+//! TetGen's Delaunay refinement bounds the radius–edge ratio and its own optimisation
+//! (`O2/7`) only touches tetrahedra whose dihedral angles are out of its bounds, so
+//! most of its tetrahedra are left as they were inserted: on 12 phantoms those whose four
+//! corners are Steiner points have a mean scaled Jacobian of 0.60, those with a heart
+//! node and three Steiner points 0.35 (`examples/diag_quality.rs`). The interior is
+//! free to change — the stitching, the contact and the heart mesh only see the surface —
+//! so two local operations improve it (Freitag & Ollivier-Gooch 1997; Klingner &
+//! Shewchuk 2007, "Aggressive tetrahedral mesh improvement"):
+//!
+//! * **Smoothing.** Each free vertex in turn (index order) tries a few positions: the
+//!   centroid of its edge neighbours and the mean of the *ideal apexes* of its star
+//!   (for every tetrahedron around it, the apex of the regular tetrahedron on the
+//!   opposite face), each also half and a quarter of the way from where it is. The best
+//!   position is taken when it raises the star's objective (below) and leaves every
+//!   tetrahedron of the star positive.
+//! * **Flips.** A 2–3 flip replaces two tetrahedra sharing an interior face by three
+//!   around the edge joining their apexes; a 3–2 flip does the reverse for an interior
+//!   edge with exactly three tetrahedra. A flip is taken when all new tetrahedra are
+//!   positive and the smallest scaled Jacobian of the cavity rises.
+//!
+//! The objective of a star is `min + mean` of its scaled Jacobians: the minimum keeps
+//! slivers from being made, the mean is what the mesh is judged by.
+//!
+//! # What never changes
+//! A vertex is *fixed* when it is one of the PLC's vertices (the calcification surface:
+//! heart nodes, contact faces, free surface) or lies on a boundary face of the mesh;
+//! fixed vertices keep their coordinates bit for bit. A face that is a boundary face (one
+//! tetrahedron) or a PLC triangle is never flipped away and an edge of a PLC triangle is
+//! never removed, so the boundary triangles are exactly the ones TetGen produced and the
+//! stitching sees the same surface. Operations run in a fixed order (vertex, tetrahedron
+//! and face indices) with no randomness: the result is deterministic.
+
+use calcmesh_mesh::quality::{cross, dot, norm, sub, tet_scaled_jacobian, tet_volume};
+use serde::{Deserialize, Serialize};
+use std::collections::{HashMap, HashSet};
+
+/// Flips are tried around tetrahedra whose scaled Jacobian is below this (a flip is
+/// taken only when it raises the cavity's minimum, so good tetrahedra gain nothing from
+/// being tried and trying every face costs more than the rest of the pass).
+const FLIP_BELOW: f64 = 0.4;
+
+/// A vertex move may lower the smallest scaled Jacobian of its star only while it stays
+/// at least this: the mean may buy a worse tetrahedron, never a sliver.
+const MIN_KEEP: f64 = 0.3;
+
+/// What [`improve`] did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ImproveStats {
+    /// Mean scaled Jacobian before.
+    pub mean_before: f64,
+    /// Mean scaled Jacobian after.
+    pub mean_after: f64,
+    /// Smallest scaled Jacobian before.
+    pub min_before: f64,
+    /// Smallest scaled Jacobian after.
+    pub min_after: f64,
+    /// Vertex moves taken (a vertex may move in several passes).
+    pub moves: usize,
+    /// 2–3 flips taken.
+    pub flips23: usize,
+    /// 3–2 flips taken.
+    pub flips32: usize,
+    /// Time taken, seconds.
+    pub seconds: f64,
+}
+
+fn q(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
+    tet_scaled_jacobian(t.map(|v| points[v as usize]))
+}
+
+fn tet_volume_of(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
+    let p = t.map(|v| points[v as usize]);
+    tet_volume(p[0], p[1], p[2], p[3])
+}
+
+fn sorted3(mut f: [u32; 3]) -> [u32; 3] {
+    f.sort_unstable();
+    f
+}
+
+/// The faces of a tetrahedron, each opposite corner `i`.
+fn faces(t: [u32; 4]) -> [[u32; 3]; 4] {
+    [[t[1], t[2], t[3]], [t[0], t[2], t[3]], [t[0], t[1], t[3]], [t[0], t[1], t[2]]]
+}
+
+/// The working mesh: tetrahedra with a dead flag and vertex → tetrahedra lists.
+struct Work<'a> {
+    points: &'a mut [[f64; 3]],
+    tets: Vec<[u32; 4]>,
+    alive: Vec<bool>,
+    /// Scaled Jacobian of each tetrahedron at the current positions.
+    qual: Vec<f64>,
+    /// Live and dead tetrahedra around each vertex (dead ones are skipped and pruned).
+    around: Vec<Vec<u32>>,
+    fixed: Vec<bool>,
+    /// PLC triangles (sorted corners) and PLC edges (sorted pair).
+    plc_faces: HashSet<[u32; 3]>,
+    plc_edges: HashSet<[u32; 2]>,
+}
+
+impl Work<'_> {
+    fn star(&self, v: u32) -> Vec<u32> {
+        self.around[v as usize].iter().copied().filter(|&t| self.alive[t as usize]).collect()
+    }
+
+    fn add(&mut self, t: [u32; 4]) -> u32 {
+        let id = self.tets.len() as u32;
+        self.tets.push(t);
+        self.alive.push(true);
+        self.qual.push(q(self.points, t));
+        for v in t {
+            self.around[v as usize].push(id);
+        }
+        id
+    }
+
+    fn kill(&mut self, id: u32) {
+        self.alive[id as usize] = false;
+        for v in self.tets[id as usize] {
+            self.around[v as usize].retain(|&x| x != id);
+        }
+    }
+
+    /// Live tetrahedra with face `f` (any order of its corners).
+    fn with_face(&self, f: [u32; 3]) -> Vec<u32> {
+        self.around[f[0] as usize]
+            .iter()
+            .copied()
+            .filter(|&t| {
+                self.alive[t as usize] && self.tets[t as usize].contains(&f[1]) && self.tets[t as usize].contains(&f[2])
+            })
+            .collect()
+    }
+
+    /// Objective of a star at the current positions: (min, sum) of its scaled Jacobians.
+    fn score(&self, star: &[u32]) -> (f64, f64) {
+        let (mut mn, mut sum) = (f64::INFINITY, 0.0);
+        for &t in star {
+            let s = q(self.points, self.tets[t as usize]);
+            mn = mn.min(s);
+            sum += s;
+        }
+        (mn, sum)
+    }
+
+    /// One smoothing sweep over the free vertices; returns the moves taken.
+    fn smooth(&mut self) -> usize {
+        let mut moves = 0;
+        for v in 0..self.points.len() as u32 {
+            if self.fixed[v as usize] {
+                continue;
+            }
+            let star = self.star(v);
+            if star.is_empty() {
+                continue;
+            }
+            let x = self.points[v as usize];
+            let n = star.len() as f64;
+            let mn0 = star.iter().map(|&t| self.qual[t as usize]).fold(f64::INFINITY, f64::min);
+            let sum0: f64 = star.iter().map(|&t| self.qual[t as usize]).sum();
+            let f0 = mn0 + sum0 / n;
+            // candidate targets: the centroid of the star's other corners (each counted once
+            // per tetrahedron: the Laplacian weighted by the tetrahedra an edge is in) and
+            // the mean ideal apex
+            let mut lap = [0.0; 3];
+            for &t in &star {
+                for u in self.tets[t as usize] {
+                    if u != v {
+                        let p = self.points[u as usize];
+                        for k in 0..3 {
+                            lap[k] += p[k] / (3.0 * n);
+                        }
+                    }
+                }
+            }
+            let mut ideal = [0.0; 3];
+            for &t in &star {
+                let tet = self.tets[t as usize];
+                let i = tet.iter().position(|&u| u == v).unwrap_or(0);
+                // opposite face oriented so that the tet's corner i is on its positive side
+                let f = faces(tet)[i];
+                let (a, b, c) = (self.points[f[0] as usize], self.points[f[1] as usize], self.points[f[2] as usize]);
+                let mut nrm = cross(sub(b, a), sub(c, a));
+                // towards the side of the face where the (positive) tet has its corner v
+                if dot(nrm, sub(x, a)) < 0.0 {
+                    nrm = nrm.map(|x| -x);
+                }
+                let l = norm(nrm);
+                let e = (norm(sub(b, a)) + norm(sub(c, b)) + norm(sub(a, c))) / 3.0;
+                let h = if l > 0.0 { e * (2.0f64 / 3.0).sqrt() / l } else { 0.0 };
+                for k in 0..3 {
+                    ideal[k] += ((a[k] + b[k] + c[k]) / 3.0 + nrm[k] * h) / n;
+                }
+            }
+            let mut best = (f0, x);
+            for (target, s) in [(ideal, 1.0), (ideal, 0.5), (lap, 1.0)] {
+                {
+                    let p = [0, 1, 2].map(|k| x[k] + s * (target[k] - x[k]));
+                    self.points[v as usize] = p;
+                    let (mn, sum) = self.score(&star);
+                    let f = mn + sum / n;
+                    if mn > 0.0 && mn >= mn0.min(MIN_KEEP) && f > best.0 + 1e-12 {
+                        best = (f, p);
+                    }
+                }
+            }
+            self.points[v as usize] = best.1;
+            if best.1 != x {
+                moves += 1;
+                for &t in &star {
+                    self.qual[t as usize] = q(self.points, self.tets[t as usize]);
+                }
+            }
+        }
+        moves
+    }
+
+    /// 2–3 flips over the current tetrahedra; returns the flips taken.
+    fn flips23(&mut self) -> usize {
+        let mut count = 0;
+        let mut t = 0;
+        while t < self.tets.len() {
+            if !self.alive[t] || self.qual[t] >= FLIP_BELOW {
+                t += 1;
+                continue;
+            }
+            for (i, f) in faces(self.tets[t]).into_iter().enumerate() {
+                let key = sorted3(f);
+                if self.plc_faces.contains(&key) {
+                    continue;
+                }
+                let other: Vec<u32> = self.with_face(f).into_iter().filter(|&o| o as usize != t).collect();
+                let [o] = other[..] else { continue };
+                let d = self.tets[t][i];
+                let ot = self.tets[o as usize];
+                let Some(&e) = ot.iter().find(|u| !key.contains(u)) else { continue };
+                // the three new tets around edge d–e, one per edge of f: valid when the segment
+                // d–e crosses the inside of f, i.e. when the three have one orientation
+                let old_min = self.qual[t].min(self.qual[o as usize]);
+                let mut new = [0, 1, 2].map(|j| [f[j], f[(j + 1) % 3], d, e]);
+                let vols = new.map(|n| tet_volume_of(self.points, n));
+                if vols.iter().all(|&x| x < 0.0) {
+                    new = new.map(|n| [n[0], n[1], n[3], n[2]]);
+                } else if !vols.iter().all(|&x| x > 0.0) {
+                    continue;
+                }
+                let new_min = new.iter().map(|&n| q(self.points, n)).fold(f64::INFINITY, f64::min);
+                if new_min > old_min + 1e-9 && new_min > 0.0 {
+                    self.kill(t as u32);
+                    self.kill(o);
+                    for n in new {
+                        self.add(n);
+                    }
+                    count += 1;
+                    break;
+                }
+            }
+            t += 1;
+        }
+        count
+    }
+
+    /// 3–2 flips over the interior edges with three tetrahedra; returns the flips taken.
+    fn flips32(&mut self) -> usize {
+        let mut count = 0;
+        let mut t = 0;
+        while t < self.tets.len() {
+            if !self.alive[t] || self.qual[t] >= FLIP_BELOW {
+                t += 1;
+                continue;
+            }
+            let tt = self.tets[t];
+            'edges: for (a, b) in [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)] {
+                let (d, e) = (tt[a], tt[b]);
+                if self.plc_edges.contains(&[d.min(e), d.max(e)]) {
+                    continue;
+                }
+                let ring: Vec<u32> = self.around[d as usize]
+                    .iter()
+                    .copied()
+                    .filter(|&o| self.alive[o as usize] && self.tets[o as usize].contains(&e))
+                    .collect();
+                if ring.len() != 3 {
+                    continue;
+                }
+                // the ring's other vertices; each must be in exactly two of the three tets
+                let mut others: Vec<u32> =
+                    ring.iter().flat_map(|&o| self.tets[o as usize]).filter(|&u| u != d && u != e).collect();
+                others.sort_unstable();
+                if others.len() != 6 || others[0] != others[1] || others[2] != others[3] || others[4] != others[5] {
+                    continue;
+                }
+                let (x, y, z) = (others[0], others[2], others[4]);
+                if x == y || y == z {
+                    continue;
+                }
+                for &o in &ring {
+                    let f = self.tets[o as usize];
+                    for g in faces(f) {
+                        if g.contains(&d) && g.contains(&e) && self.with_face(g).len() != 2 {
+                            continue 'edges;
+                        }
+                    }
+                }
+                let old_min = ring.iter().map(|&o| self.qual[o as usize]).fold(f64::INFINITY, f64::min);
+                // valid when d and e lie on opposite sides of x, y, z (the ring winds around d–e)
+                let (mut n1, mut n2) = ([x, y, z, d], [x, z, y, e]);
+                let (v1, v2) = (tet_volume_of(self.points, n1), tet_volume_of(self.points, n2));
+                if v1 < 0.0 && v2 < 0.0 {
+                    (n1, n2) = ([x, z, y, d], [x, y, z, e]);
+                } else if !(v1 > 0.0 && v2 > 0.0) {
+                    continue;
+                }
+                let new_min = q(self.points, n1).min(q(self.points, n2));
+                if new_min > old_min + 1e-9 && new_min > 0.0 {
+                    for &o in &ring {
+                        self.kill(o);
+                    }
+                    self.add(n1);
+                    self.add(n2);
+                    count += 1;
+                    break 'edges;
+                }
+            }
+            t += 1;
+        }
+        count
+    }
+}
+
+fn stats(points: &[[f64; 3]], tets: &[[u32; 4]]) -> (f64, f64) {
+    let (mut mn, mut sum) = (f64::INFINITY, 0.0);
+    for &t in tets {
+        let s = q(points, t);
+        mn = mn.min(s);
+        sum += s;
+    }
+    (mn, if tets.is_empty() { 0.0 } else { sum / tets.len() as f64 })
+}
+
+/// Improves the tetrahedra of one solid in place (see the [module docs](self)):
+/// `passes` rounds of flips and smoothing. `plc` holds the solid's surface triangles; the
+/// first `plc_vertices` points are its vertices. Tetrahedra must be positive; they stay
+/// positive.
+pub fn improve(
+    points: &mut [[f64; 3]],
+    tets: &mut Vec<[u32; 4]>,
+    plc: &[[u32; 3]],
+    plc_vertices: usize,
+    passes: usize,
+) -> ImproveStats {
+    let t0 = std::time::Instant::now();
+    let (min_before, mean_before) = stats(points, tets);
+    let mut st =
+        ImproveStats { mean_before, min_before, mean_after: mean_before, min_after: min_before, ..Default::default() };
+    if tets.is_empty() || passes == 0 {
+        return st;
+    }
+    let nv = points.len();
+    let mut fixed = vec![false; nv];
+    fixed[..plc_vertices.min(nv)].iter_mut().for_each(|f| *f = true);
+    let mut face_count: HashMap<[u32; 3], u32> = HashMap::new();
+    for &t in tets.iter() {
+        for f in faces(t) {
+            *face_count.entry(sorted3(f)).or_insert(0) += 1;
+        }
+    }
+    for (f, &c) in &face_count {
+        if c == 1 {
+            for v in f {
+                fixed[*v as usize] = true;
+            }
+        }
+    }
+    let mut plc_faces: HashSet<[u32; 3]> = plc.iter().map(|&f| sorted3(f)).collect();
+    plc_faces.extend(face_count.iter().filter(|(_, &c)| c == 1).map(|(f, _)| *f));
+    let plc_edges: HashSet<[u32; 2]> =
+        plc_faces.iter().flat_map(|f| [[f[0], f[1]], [f[0], f[2]], [f[1], f[2]]]).collect();
+    let mut around = vec![Vec::new(); nv];
+    for (i, t) in tets.iter().enumerate() {
+        for &v in t {
+            around[v as usize].push(i as u32);
+        }
+    }
+    let mut w = Work {
+        points,
+        tets: std::mem::take(tets),
+        alive: Vec::new(),
+        qual: Vec::new(),
+        around,
+        fixed,
+        plc_faces,
+        plc_edges,
+    };
+    w.alive = vec![true; w.tets.len()];
+    w.qual = w.tets.iter().map(|&t| q(w.points, t)).collect();
+    for _ in 0..passes {
+        let f23 = w.flips23();
+        let f32 = w.flips32();
+        let m = w.smooth();
+        st.flips23 += f23;
+        st.flips32 += f32;
+        st.moves += m;
+        if f23 + f32 + m == 0 {
+            break;
+        }
+    }
+    *tets = w.tets.iter().zip(&w.alive).filter(|(_, &a)| a).map(|(t, _)| *t).collect();
+    let (min_after, mean_after) = stats(w.points, tets);
+    st.min_after = min_after;
+    st.mean_after = mean_after;
+    st.seconds = t0.elapsed().as_secs_f64();
+    st
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use calcmesh_mesh::shapes::icosphere;
+
+    fn volume(points: &[[f64; 3]], tets: &[[u32; 4]]) -> f64 {
+        tets.iter().map(|&t| tet_volume_of(points, t)).sum()
+    }
+
+    /// Boundary faces (one tetrahedron), sorted corners, sorted.
+    fn boundary(tets: &[[u32; 4]]) -> Vec<[u32; 3]> {
+        let mut count: HashMap<[u32; 3], u32> = HashMap::new();
+        for &t in tets {
+            for f in faces(t) {
+                *count.entry(sorted3(f)).or_insert(0) += 1;
+            }
+        }
+        assert!(count.values().all(|&c| c <= 2), "a face is in more than two tetrahedra");
+        let mut b: Vec<[u32; 3]> = count.into_iter().filter(|(_, c)| *c == 1).map(|(f, _)| f).collect();
+        b.sort_unstable();
+        b
+    }
+
+    /// TetGen's quality mesh of a sphere: surface vertices first, Steiner points after.
+    fn sphere_mesh() -> (calcmesh_tetgen::TetOutput, calcmesh_mesh::TriSurface) {
+        let s = icosphere(2, 2.0, [0.3, -0.2, 0.1]);
+        let plc =
+            calcmesh_tetgen::Plc { points: s.vertices.clone(), triangles: s.triangles.clone(), ..Default::default() };
+        let out = calcmesh_tetgen::tetrahedralize(&plc, &calcmesh_tetgen::Options::new("pYq1.4a0.05")).unwrap();
+        assert!(out.points.len() > s.num_vertices() + 20, "the test needs Steiner points");
+        (out, s)
+    }
+
+    #[test]
+    fn improvement_keeps_the_surface_and_volume_and_raises_the_mean() {
+        let (out, s) = sphere_mesh();
+        let (mut points, mut tets) = (out.points.clone(), out.tets.clone());
+        let before_boundary = boundary(&tets);
+        let st = improve(&mut points, &mut tets, &s.triangles, s.num_vertices(), 2);
+        // the surface: vertices bit for bit, the same boundary triangles
+        assert_eq!(points[..s.num_vertices()], out.points[..s.num_vertices()]);
+        assert_eq!(boundary(&tets), before_boundary);
+        for (i, (a, b)) in points.iter().zip(&out.points).enumerate() {
+            if before_boundary.iter().any(|f| f.contains(&(i as u32))) {
+                assert_eq!(a, b, "boundary vertex {i} moved");
+            }
+        }
+        // a valid positive tetrahedralisation of the same solid
+        assert!(tets.iter().all(|&t| tet_volume_of(&points, t) > 0.0));
+        let (v0, v1) = (volume(&out.points, &out.tets), volume(&points, &tets));
+        assert!((v0 - v1).abs() < 1e-9 * v0, "volume {v0} became {v1}");
+        // quality
+        assert!(st.moves > 0, "{st:?}");
+        assert!(st.mean_after > st.mean_before + 0.01, "{st:?}");
+        assert!(st.min_after >= st.min_before.min(MIN_KEEP), "{st:?}");
+        let (mn, mean) = stats(&points, &tets);
+        assert_eq!((mn, mean), (st.min_after, st.mean_after));
+    }
+
+    #[test]
+    fn improvement_is_deterministic_and_zero_passes_change_nothing() {
+        let (out, s) = sphere_mesh();
+        let run = |passes| {
+            let (mut p, mut t) = (out.points.clone(), out.tets.clone());
+            improve(&mut p, &mut t, &s.triangles, s.num_vertices(), passes);
+            (p, t)
+        };
+        assert_eq!(run(2), run(2));
+        assert_eq!(run(0), (out.points.clone(), out.tets.clone()));
+    }
+
+    /// Equilateral triangle x, y, z of circumradius 1 in z = 0 and apexes d = (0, 0, a),
+    /// e = (0, 0, −b).
+    fn bipyramid(a: f64, b: f64) -> Vec<[f64; 3]> {
+        let mut p: Vec<[f64; 3]> = (0..3)
+            .map(|k| {
+                let a = k as f64 * 2.0 * std::f64::consts::PI / 3.0;
+                [a.cos(), a.sin(), 0.0]
+            })
+            .collect();
+        p.push([0.0, 0.0, a]);
+        p.push([0.0, 0.0, -b]);
+        p
+    }
+
+    fn positive(points: &[[f64; 3]], t: [u32; 4]) -> [u32; 4] {
+        if tet_volume_of(points, t) < 0.0 {
+            [t[0], t[2], t[1], t[3]]
+        } else {
+            t
+        }
+    }
+
+    fn two_tets(p: &[[f64; 3]]) -> Vec<[u32; 4]> {
+        vec![positive(p, [0, 1, 2, 3]), positive(p, [0, 1, 2, 4])]
+    }
+
+    fn three_tets(p: &[[f64; 3]]) -> Vec<[u32; 4]> {
+        vec![positive(p, [0, 1, 3, 4]), positive(p, [1, 2, 3, 4]), positive(p, [2, 0, 3, 4])]
+    }
+
+    fn min_q(p: &[[f64; 3]], t: &[[u32; 4]]) -> f64 {
+        stats(p, t).0
+    }
+
+    #[test]
+    fn three_two_flip_removes_a_long_interior_edge() {
+        // tall apexes: two near-regular tets beat three needles around d–e
+        let mut p = bipyramid(2.0, 2.0);
+        let mut t = three_tets(&p);
+        assert!(min_q(&p, &two_tets(&p)) > min_q(&p, &t) + 0.1, "set-up");
+        let v0 = volume(&p, &t);
+        let st = improve(&mut p, &mut t, &[], 5, 1);
+        assert_eq!((st.flips32, st.flips23, t.len()), (1, 0, 2), "{st:?}");
+        assert!((volume(&p, &t) - v0).abs() < 1e-12);
+        assert!(st.min_after > st.min_before);
+    }
+
+    #[test]
+    fn two_three_flip_splits_a_flat_pair() {
+        // one apex just above a wide face: three tets around d–e beat the flat one
+        let mut p = bipyramid(0.1, 1.0);
+        let mut t = two_tets(&p);
+        assert!(min_q(&p, &three_tets(&p)) > min_q(&p, &t) + 0.1, "set-up");
+        let st = improve(&mut p, &mut t, &[], 5, 1);
+        assert_eq!((st.flips23, t.len()), (1, 3), "{st:?}");
+        assert!(st.min_after > st.min_before);
+    }
+
+    #[test]
+    fn plc_faces_and_edges_are_never_flipped_away() {
+        // the same flat pair, but its shared face is a PLC triangle: it must stay
+        let mut p = bipyramid(0.1, 1.0);
+        let mut t = two_tets(&p);
+        let st = improve(&mut p, &mut t, &[[0, 1, 2]], 5, 1);
+        assert_eq!((st.flips23, t.len()), (0, 2), "{st:?}");
+        // three needles whose edge d–e is a PLC edge
+        let mut p = bipyramid(2.0, 2.0);
+        let mut t = three_tets(&p);
+        let st = improve(&mut p, &mut t, &[[3, 4, 0]], 5, 1);
+        assert_eq!((st.flips32, t.len()), (0, 3), "{st:?}");
+    }
+
+    #[test]
+    fn a_free_vertex_moves_to_a_better_place_and_fixed_ones_stay() {
+        // a cube's corners (fixed) and one free centre vertex pushed near a face: the
+        // smoothing brings it back towards the centre
+        let mut p: Vec<[f64; 3]> =
+            (0..8).map(|i| [(i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64]).collect();
+        p.push([0.5, 0.5, 0.12]);
+        let c = 8u32;
+        // the cube's 12 boundary triangles, each coned to the centre
+        let quads = [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]];
+        let mut t = Vec::new();
+        for q in quads {
+            for tri in [[q[0], q[1], q[2]], [q[0], q[2], q[3]]] {
+                t.push(positive(&p, [tri[0], tri[1], tri[2], c]));
+            }
+        }
+        assert!(t.iter().all(|&x| tet_volume_of(&p, x) > 0.0));
+        let corners = p[..8].to_vec();
+        let st = improve(&mut p, &mut t, &[], 8, 2);
+        assert_eq!(p[..8], corners[..]);
+        assert!(st.moves > 0 && p[8][2] > 0.3, "centre at {:?}, {st:?}", p[8]);
+        assert!(st.min_after > st.min_before);
+    }
+}
