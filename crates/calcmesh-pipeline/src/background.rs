@@ -49,6 +49,44 @@
 //! one of its tetrahedron centroids is inside the offset surface and outside the heart
 //! (exact crossing-number tests).
 //!
+//! # Small components
+//! DMTet sees calcification only through the SDF at the background nodes: a component
+//! with no interior node where `y > ½` (and no heart node whose probe exceeds ½) yields no
+//! surface, or a sliver shell hugging the heart that holds no voxel. The lattice above
+//! (0.83 mm for a 1.25 mm image) with its clearance (0.29 mm off the heart) misses most
+//! components below about 20 y_ca2 voxels and thin caps 0.2–0.8 mm above the tissue. On
+//! the 30-phantom cohort (`calcmesh eval-mesh --phantoms 30`) that was the only failure
+//! (severe-6: a 13-voxel cap, 0.41 mm thick, lost in every trial) and it dominated HD95
+//! and CD: the 1–15-voxel pieces of the mild phantoms were lost while a piece elsewhere
+//! was kept, so the target-to-mesh distances of the lost pieces (up to 26 mm on mild-0,
+//! whose three pieces have 4, 1 and 5 voxels outside the tissue) were the HD95.
+//! A lattice twice as fine with no clearance everywhere recovers them but multiplies the
+//! background's size (130 s per case instead of 3 s).
+//!
+//! So every 26-connected component of the mask with at most
+//! [`BackgroundParams::small_component_voxels`] voxels (default 64, a 4 × 4 × 4 block,
+//! 1.7 mm for a 1.25 mm image) gets one node at the centre of each of its voxels and, with
+//! [`BackgroundParams::small_component_shell`] (default on), of each empty voxel among
+//! their 26 neighbours; nodes inside the tissue, farther than the offset, or closer to
+//! the heart than [`BackgroundParams::small_component_clearance`] spacings (0.1 mm) are
+//! dropped, the rest jittered by 10⁻³ voxel. `y` is 1 at a calcified voxel's centre and
+//! 0 at an empty one's, so DMTet's vertices fall half-way between them, on the voxel
+//! faces. Lattice points within ¾ voxel of such a node are dropped (they would make
+//! slivers). The component's DMTet surface joins the heart through the heart nodes next to
+//! its inside nodes (Eq. 5: an edge to a zero-valued heart node ends at that node), so it
+//! is kept at stitching. Components above the threshold are resolved by the lattice; a
+//! thin cap that is part of a large component is not treated here.
+//!
+//! Measured on the 30-phantom cohort (`calcmesh eval-mesh --phantoms 30 --trials 1
+//! --jobs 1 --threads 1`, opt → remesh, the same build with `small_component_voxels = 0`
+//! vs the defaults): success 96.7 → 100 %, Dice 0.860 → 0.919, HD95 2.67 → 0.75 mm, CD
+//! 0.57 → 0.20 mm, mean |J| 0.547 → 0.577, time per case 2.51 → 2.45 s (noise: a few
+//! hundred nodes are added at most). Without the shell the tiny components came out up to
+//! 3.5 times their volume (vertices half-way to lattice nodes 0.8 mm away; Dice 0.876,
+//! HD95 0.81 mm). The price: the tetrahedra of components of a few voxels are poorly
+//! shaped (worst minimum dihedral over the cohort 0.40° → 0.19°, mean of the per-case
+//! minima 2.7° → 1.6°).
+//!
 //! # Fake elements
 //! One fake node `F` (placed at the heart's centroid; it is never used geometrically) and
 //! one fake tetrahedron `[a, b, c, F]` per boundary triangle `(a, b, c)` of the hollowed
@@ -58,8 +96,8 @@
 //! # Node order and roles
 //! `nodes[i]` for `i < heart_surface.num_vertices()` is heart-surface vertex `i`, with
 //! bit-identical coordinates (`heart_node[i] = heart_surface.vertex_node[i]`); then the
-//! offset-surface vertices; then the interior (TetGen Steiner and lattice) nodes; the fake
-//! node last.
+//! offset-surface vertices; then the interior (TetGen Steiner, lattice and small-component)
+//! nodes; the fake node last.
 
 use crate::parts::{CellRoles, Role};
 use crate::report::StageReport;
@@ -118,6 +156,16 @@ pub struct BackgroundParams {
     /// Lattice points closer to the heart surface than this many lattice spacings are
     /// dropped (they would make slivers against the heart triangles). Default 0.35.
     pub refine_clearance: f64,
+    /// Connected components (26-connected) of the calcification mask with at most this
+    /// many y_ca2 voxels get a background node at every voxel centre outside the tissue
+    /// (see "Small components" in the [module docs](self)); 0 turns this off. Default 64.
+    pub small_component_voxels: usize,
+    /// Voxel-centre nodes of small components closer to the heart surface than this many
+    /// y_ca2 spacings are dropped. Default 0.25.
+    pub small_component_clearance: f64,
+    /// Also put a node at the centre of every empty voxel next to a small component (the
+    /// same filters), so its surface runs along the voxel faces. Default true.
+    pub small_component_shell: bool,
     /// Optional bound on every tetrahedron's volume, mm³ (TetGen `a`). Default none.
     pub max_volume_mm3: Option<f64>,
     /// Refuse heart surfaces with self-intersections (an O(F log F) check). Default true.
@@ -137,6 +185,9 @@ impl Default for BackgroundParams {
             refine_spacing: 2.0,
             refine_margin: 1.5,
             refine_clearance: 0.35,
+            small_component_voxels: 64,
+            small_component_clearance: 0.25,
+            small_component_shell: true,
             max_volume_mm3: None,
             check_self_intersections: true,
             tetgen_timeout_s: 120.0,
@@ -729,6 +780,70 @@ pub fn lattice_points_near(mask: &Volume<u8>, spacing: f64, margin: f64) -> Vec<
     pts
 }
 
+/// Nodes for the small components of `mask` (see "Small components" in the
+/// [module docs](self)): the centre of every voxel of a 26-connected component of at most
+/// `max_voxels` voxels that is outside the heart surface, within `offset` of it and at
+/// least `clearance` mm away from it, jittered by 10⁻³ voxel; with the voxel indices of
+/// the points (sorted, parallel to the points).
+pub fn small_component_points(
+    mask: &Volume<u8>,
+    heart: &TriangleBvh,
+    offset: f64,
+    max_voxels: usize,
+    clearance: f64,
+    shell: bool,
+) -> (Vec<[f64; 3]>, Vec<[i64; 3]>) {
+    let labels = crate::morphology::label_components(mask);
+    let small: Vec<bool> = labels.sizes.iter().map(|&s| s as usize <= max_voxels).collect();
+    let mut cand: Vec<usize> =
+        (0..mask.len()).filter(|&i| labels.labels[i] != 0 && small[labels.labels[i] as usize - 1]).collect();
+    if shell {
+        // the empty voxels among their 26 neighbours: outside nodes half a voxel from the
+        // calcified ones put the surface on the voxel faces
+        let d = mask.dims.map(|x| x as i64);
+        let mut empty = Vec::new();
+        for &i in &cand {
+            let p = mask.ijk(i).map(|x| x as i64);
+            for dz in -1..=1 {
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        let q = [p[0] + dx, p[1] + dy, p[2] + dz];
+                        if (0..3).all(|a| q[a] >= 0 && q[a] < d[a]) {
+                            let j = mask.index(q[0] as usize, q[1] as usize, q[2] as usize);
+                            if mask.data[j] == 0 {
+                                empty.push(j);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        cand.extend(empty);
+        cand.sort_unstable();
+        cand.dedup();
+    }
+    let h = mask.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
+    let mut pts: Vec<([i64; 3], [f64; 3])> = cand
+        .into_par_iter()
+        .filter_map(|i| {
+            let [a, b, c] = mask.ijk(i);
+            let key = [a as i64, b as i64, c as i64];
+            let mut p = mask.voxel_to_world([a as f64, b as f64, c as f64]);
+            let mut s = (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5851_F42D_4C95_7F2D;
+            for x in p.iter_mut() {
+                s ^= s >> 33;
+                s = s.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
+                s ^= s >> 29;
+                *x += ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 1e-3 * h;
+            }
+            let d = heart.closest_point_within(p, offset).map(|c| c.0)?;
+            (d >= clearance && heart.crossing_number(p) == Some(0)).then_some((key, p))
+        })
+        .collect();
+    pts.sort_by_key(|x| x.0);
+    pts.into_iter().map(|(k, p)| (p, k)).unzip()
+}
+
 /// The background mesh for `heart` (see the [module docs](self)).
 ///
 /// * `roles`: cell roles from [`crate::parts::PartMap::classify`];
@@ -799,6 +914,35 @@ pub fn background(
                 }
             })
             .collect();
+        if params.small_component_voxels > 0 {
+            let (small, keys) = small_component_points(
+                mask,
+                &bvh,
+                offset,
+                params.small_component_voxels,
+                params.small_component_clearance * fine_spacing,
+                params.small_component_shell,
+            );
+            // lattice points within ¾ of a voxel of a voxel-centre node would make slivers
+            let h = fine_spacing;
+            let near = |p: [f64; 3]| {
+                let v = mask.world_to_voxel(p).map(|x| x.round() as i64);
+                (-1..=1).any(|dz| {
+                    (-1..=1).any(|dy| {
+                        (-1..=1).any(|dx| {
+                            let k = [v[0] + dx, v[1] + dy, v[2] + dz];
+                            keys.binary_search(&k).is_ok() && {
+                                let c = mask.voxel_to_world(k.map(|x| x as f64));
+                                norm(sub(p, c)) < 0.75 * h
+                            }
+                        })
+                    })
+                })
+            };
+            extra.retain(|&p| !near(p));
+            report.count("small_component_points", small.len());
+            extra.extend(small);
+        }
     }
     report.count("refine_points", extra.len());
     report.step("refine_points", t);
