@@ -9,10 +9,17 @@
 //!    output, both against the 3× truth), the outside islands left, and time per case.
 //! 2. **Threshold segmenter** over every preset, artefacts off and on: Dice on non-empty
 //!    targets and false-positive voxels on empty ones, per preset (`-v`: per case;
-//!    `--variant=JSON` evaluates `ThresholdParams` variants on the same cohort).
+//!    `--variant=JSON` evaluates `ThresholdParams` variants on the same cohort; `--diag`:
+//!    where the errors lie against the truth's partial volume — lost lesions, FN voxels
+//!    just over ½ calcium, FP voxels with some calcium or none, in heart tissue, per
+//!    truth-component size — and the Dice a pointwise rule reaches on the noise-free
+//!    calcium fraction blurred like the calcium).
+//! 3. `probe SEED`: one threshold-cohort case (artefacts off): its nodules and every
+//!    truth, predicted or ≥ ¼-calcium voxel with its HU and calcium fraction.
 //!
 //! ```text
-//! cargo run --release -p calcmesh-pipeline --example eval_seg -- [post|threshold|all] [CASES] [FIRST_SEED] [-v] [--variant=JSON ...]
+//! cargo run --release -p calcmesh-pipeline --example eval_seg -- [post|threshold|all] [CASES] [FIRST_SEED] [-v] [--diag] [--variant=JSON ...]
+//! cargo run --release -p calcmesh-pipeline --example eval_seg -- probe 0 SEED [--variant=JSON]
 //! ```
 //! (defaults: all, 30 cases, seed 1; the threshold cohort uses seeds FIRST_SEED + 1000 …).
 //! Prints per-case lines and Markdown tables. The paper's Table 1 over a cohort, with and
@@ -22,6 +29,8 @@ use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::topology::boundary_surface;
 use calcmesh_mesh::voxelize::voxelize_cells;
 use calcmesh_mesh::Volume;
+use calcmesh_phantom::cta::gaussian_blur;
+use calcmesh_phantom::raster::coarse_fraction;
 use calcmesh_phantom::{generate, Phantom, PhantomParams, Preset};
 use calcmesh_pipeline::morphology::{dilate, edt, label_components, StructuringElement};
 use calcmesh_pipeline::parts::{PartMap, Role};
@@ -38,6 +47,7 @@ fn main() {
     let cases: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(30);
     let first: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(1);
     let verbose = args.iter().any(|a| a == "-v");
+    let diag = args.iter().any(|a| a == "--diag");
     let mut variants: Vec<(String, ThresholdParams)> = args
         .iter()
         .filter_map(|a| a.strip_prefix("--variant="))
@@ -47,11 +57,15 @@ fn main() {
         variants.push(("default".into(), ThresholdParams::default()));
     }
     println!("threads: {}", rayon::current_num_threads());
+    if mode == "probe" {
+        probe(first, &variants[0].1);
+        return;
+    }
     if mode == "post" || mode == "all" {
         eval_postprocess(cases, first);
     }
     if mode == "threshold" || mode == "all" {
-        eval_threshold(cases, first + 1000, &variants, verbose);
+        eval_threshold(cases, first + 1000, &variants, verbose, diag);
     }
 }
 
@@ -343,9 +357,16 @@ struct Case {
     image: Volume<f32>,
     heart: calcmesh_mesh::VolumeMesh,
     truth: Volume<u8>,
+    /// Calcium fraction of each image voxel (of its 27 fine samples), for `--diag`.
+    frac: Volume<f32>,
+    /// Heart tissue (every part) on the image grid, for `--diag`.
+    tissue: Volume<u8>,
+    /// Dice of the noise-free calcium fraction blurred like the calcium, at ½, vs the
+    /// truth (what a pointwise half-maximum rule reaches at best).
+    oracle: f64,
 }
 
-fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams)], verbose: bool) {
+fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams)], verbose: bool, diag: bool) {
     println!("\n## Threshold segmenter\n");
     let mut cohort = Vec::new();
     for artefacts in [false, true] {
@@ -354,7 +375,33 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
             let preset = Preset::ALL[c % Preset::ALL.len()];
             let params = PhantomParams { seed, preset, streaks: artefacts, motion: artefacts, ..Default::default() };
             match generate(&params) {
-                Ok(p) => cohort.push(Case { seed, preset, artefacts, image: p.image, heart: p.heart, truth: p.truth }),
+                Ok(p) => {
+                    let frac = coarse_fraction(&p.labels_fine, p.image.dims, *p.image.affine());
+                    // the ceiling of a pointwise rule: the noise-free calcium fraction blurred
+                    // like the calcium (blur and blooming), at ½
+                    let im = &p.info.imaging;
+                    let sc = (im.blur_sigma.powi(2) + im.bloom_sigma.powi(2)).sqrt();
+                    let sp = p.image.spacing();
+                    let mut bl = frac.data.clone();
+                    gaussian_blur(&mut bl, frac.dims, [sc / sp[0], sc / sp[1], sc / sp[2]]);
+                    let half =
+                        Volume::from_data(frac.dims, *frac.affine(), bl.iter().map(|&v| (v >= 0.5) as u8).collect())
+                            .unwrap();
+                    let oracle =
+                        if p.truth.data.iter().any(|&v| v != 0) { dice(&half, &p.truth).unwrap() } else { f64::NAN };
+                    let (_, tissue) = heart_tissue(&p);
+                    cohort.push(Case {
+                        seed,
+                        preset,
+                        artefacts,
+                        image: p.image,
+                        heart: p.heart,
+                        truth: p.truth,
+                        frac,
+                        tissue,
+                        oracle,
+                    })
+                }
                 Err(e) => println!("seed {seed} {preset}: phantom failed: {e}"),
             }
         }
@@ -366,6 +413,9 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
         // (artefacts) -> (dice, truth voxels) of every non-empty target
         let mut sized: std::collections::BTreeMap<bool, Vec<(f64, usize)>> = Default::default();
         let mut times = Vec::new();
+        // (artefacts) -> error breakdown summed over the cohort
+        let mut diags: std::collections::BTreeMap<bool, Diag> = Default::default();
+        let mut oracles: std::collections::BTreeMap<bool, Vec<f64>> = Default::default();
         for case in &cohort {
             let t = Instant::now();
             let out = match threshold(&case.image, &case.heart, &PartMap::default(), tp) {
@@ -410,6 +460,29 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
                     r.seconds
                 );
             }
+            if diag {
+                if truth_voxels > 0 {
+                    oracles.entry(case.artefacts).or_default().push(case.oracle);
+                }
+                let dg = diagnose(&out.y0, case);
+                if verbose {
+                    println!("    {}", dg.line());
+                }
+                diags.entry(case.artefacts).or_default().add(&dg);
+            }
+        }
+        for (art, o) in &oracles {
+            println!(
+                "artefacts {}: blur ceiling (noise-free fraction blurred like the calcium, at ½) Dice {:.3} over {} non-empty targets; per case {:.2?}",
+                if *art { "on" } else { "off" },
+                o.iter().sum::<f64>() / o.len().max(1) as f64,
+                o.len(),
+                o
+            );
+        }
+        for (art, dg) in &diags {
+            println!("error breakdown, artefacts {}: {}", if *art { "on" } else { "off" }, dg.line());
+            dg.table();
         }
         println!("| artefacts | preset | cases | Dice mean | Dice min | FP voxels mean | FP max |");
         println!("|---|---|---|---|---|---|---|");
@@ -468,4 +541,223 @@ fn stats(d: &[f64], fp: &[usize]) -> String {
         if fp.is_empty() { "—".into() } else { format!("{:.1}", fp.iter().sum::<usize>() as f64 / fp.len() as f64) };
     let fmax = fp.iter().max().map(|m| m.to_string()).unwrap_or_else(|| "—".into());
     format!("{dm} | {dmin} | {fm} | {fmax}")
+}
+
+/// Where the threshold segmentation's errors lie (`--diag`), against the truth's partial
+/// volume (`frac`: the calcium fraction of each image voxel; truth = frac ≥ ½).
+#[derive(Default, Clone)]
+struct Diag {
+    tp: usize,
+    fn_: usize,
+    fp: usize,
+    /// FN voxels in truth components with no true positive at all (lost lesions).
+    fn_missed: usize,
+    /// Truth components, and those lost.
+    comps: usize,
+    comps_missed: usize,
+    /// FN voxels with frac in [½, ⅝) (marginal: just over the line).
+    fn_marginal: usize,
+    /// FN voxels inside heart tissue.
+    fn_tissue: usize,
+    /// FP voxels more than 2 voxels from any truth voxel (spurious).
+    fp_spurious: usize,
+    /// FP voxels with some calcium (0 < frac < ½), with frac ≥ ⅜, and without (frac = 0).
+    fp_partial: usize,
+    fp_partial_high: usize,
+    fp_zero: usize,
+    /// FP voxels inside heart tissue.
+    fp_tissue: usize,
+    /// Per truth-component size bin (1–2, 3–9, 10–49, ≥ 50 voxels): components, truth
+    /// voxels, TP, FN, FP within 2 voxels of the component, lost components.
+    bins: [[usize; 6]; 4],
+}
+
+const BIN_NAMES: [&str; 4] = ["1–2", "3–9", "10–49", "≥ 50"];
+
+fn size_bin(v: usize) -> usize {
+    match v {
+        0..=2 => 0,
+        3..=9 => 1,
+        10..=49 => 2,
+        _ => 3,
+    }
+}
+
+impl Diag {
+    fn add(&mut self, o: &Diag) {
+        self.tp += o.tp;
+        self.fn_ += o.fn_;
+        self.fp += o.fp;
+        self.fn_missed += o.fn_missed;
+        self.comps += o.comps;
+        self.comps_missed += o.comps_missed;
+        self.fn_marginal += o.fn_marginal;
+        self.fn_tissue += o.fn_tissue;
+        self.fp_spurious += o.fp_spurious;
+        self.fp_partial += o.fp_partial;
+        self.fp_partial_high += o.fp_partial_high;
+        self.fp_zero += o.fp_zero;
+        self.fp_tissue += o.fp_tissue;
+        for b in 0..4 {
+            for k in 0..6 {
+                self.bins[b][k] += o.bins[b][k];
+            }
+        }
+    }
+
+    fn line(&self) -> String {
+        format!(
+            "TP {} FN {} (lost lesions {} of {}: {} vox; marginal ½–⅝ {}; in tissue {}) FP {} (spurious {}; partial 0–½ {} of which ≥ ⅜ {}; no calcium {}; in tissue {})",
+            self.tp,
+            self.fn_,
+            self.comps_missed,
+            self.comps,
+            self.fn_missed,
+            self.fn_marginal,
+            self.fn_tissue,
+            self.fp,
+            self.fp_spurious,
+            self.fp_partial,
+            self.fp_partial_high,
+            self.fp_zero,
+            self.fp_tissue
+        )
+    }
+
+    fn table(&self) {
+        println!("| truth component voxels | components | lost | truth voxels | TP | FN | FP nearby | pooled Dice |");
+        println!("|---|---|---|---|---|---|---|---|");
+        for (b, name) in BIN_NAMES.iter().enumerate() {
+            let [c, t, tp, fn_, fp, lost] = self.bins[b];
+            let d = 2.0 * tp as f64 / (2 * tp + fn_ + fp).max(1) as f64;
+            println!("| {name} | {c} | {lost} | {t} | {tp} | {fn_} | {fp} | {d:.3} |");
+        }
+    }
+}
+
+fn diagnose(y0: &Volume<u8>, case: &Case) -> Diag {
+    let mut d = Diag::default();
+    let comps = label_components(&case.truth);
+    let nc = comps.count();
+    d.comps = nc;
+    let mut tp_c = vec![0usize; nc];
+    for n in 0..y0.len() {
+        let l = comps.labels[n];
+        if l != 0 && y0.data[n] != 0 {
+            tp_c[l as usize - 1] += 1;
+        }
+    }
+    // nearest truth component within 2 voxels (Chebyshev), by breadth-first growth
+    let dims = y0.dims;
+    let mut near = comps.labels.clone();
+    for _ in 0..2 {
+        let src = near.clone();
+        for n in 0..near.len() {
+            if src[n] != 0 {
+                continue;
+            }
+            let v = y0.ijk(n).map(|x| x as i64);
+            'nb: for dz in -1..=1i64 {
+                for dy in -1..=1i64 {
+                    for dx in -1..=1i64 {
+                        let q = [v[0] + dx, v[1] + dy, v[2] + dz];
+                        if (0..3).all(|a| q[a] >= 0 && q[a] < dims[a] as i64) {
+                            let m = y0.index(q[0] as usize, q[1] as usize, q[2] as usize);
+                            if src[m] != 0 {
+                                near[n] = src[m];
+                                break 'nb;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    for c in 0..nc {
+        let b = size_bin(comps.sizes[c] as usize);
+        d.bins[b][0] += 1;
+        d.bins[b][1] += comps.sizes[c] as usize;
+        d.bins[b][2] += tp_c[c];
+        d.bins[b][3] += comps.sizes[c] as usize - tp_c[c];
+        if tp_c[c] == 0 {
+            d.comps_missed += 1;
+            d.fn_missed += comps.sizes[c] as usize;
+            d.bins[b][5] += 1;
+        }
+    }
+    for n in 0..y0.len() {
+        let (p, t) = (y0.data[n] != 0, case.truth.data[n] != 0);
+        let f = case.frac.data[n];
+        let in_tissue = case.tissue.data[n] != 0;
+        match (p, t) {
+            (true, true) => d.tp += 1,
+            (false, true) => {
+                d.fn_ += 1;
+                if f < 0.625 {
+                    d.fn_marginal += 1;
+                }
+                if in_tissue {
+                    d.fn_tissue += 1;
+                }
+            }
+            (true, false) => {
+                d.fp += 1;
+                if near[n] == 0 {
+                    d.fp_spurious += 1;
+                } else {
+                    d.bins[size_bin(comps.sizes[near[n] as usize - 1] as usize)][4] += 1;
+                }
+                if f > 0.0 {
+                    d.fp_partial += 1;
+                    if f >= 0.375 {
+                        d.fp_partial_high += 1;
+                    }
+                } else {
+                    d.fp_zero += 1;
+                }
+                if in_tissue {
+                    d.fp_tissue += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+    d
+}
+
+/// `probe SEED`: one case (preset by the cohort's rule, artefacts off), its nodules and
+/// every truth or predicted voxel (HU, calcium fraction, tissue, predicted, truth).
+fn probe(seed: u64, tp: &ThresholdParams) {
+    let preset = Preset::ALL[(seed.saturating_sub(1001) % 5) as usize];
+    let p = generate(&PhantomParams { seed, preset, ..Default::default() }).expect("phantom");
+    let out = threshold(&p.image, &p.heart, &PartMap::default(), tp).expect("threshold");
+    println!("seed {seed} {preset}: {:?}", out.report);
+    for n in &p.info.nodules {
+        println!(
+            "  nodule {:?} size {:.2} pen {:.2} hu {:.0} fine {} vol {:.1} mm3 wall {} leaflets {:?}",
+            n.site,
+            n.size,
+            n.penetration,
+            n.hu,
+            n.stats.fine_voxels,
+            n.stats.volume_mm3,
+            n.stats.touches_wall,
+            n.stats.touches_leaflets
+        );
+    }
+    let frac = coarse_fraction(&p.labels_fine, p.image.dims, *p.image.affine());
+    let (_, tissue) = heart_tissue(&p);
+    for n in 0..p.image.len() {
+        if p.truth.data[n] != 0 || out.y0.data[n] != 0 || frac.data[n] >= 0.25 {
+            println!(
+                "  {:?} hu {:5.0} frac {:.2} tissue {} pred {} truth {}",
+                p.image.ijk(n),
+                p.image.data[n],
+                frac.data[n],
+                tissue.data[n],
+                out.y0.data[n],
+                p.truth.data[n]
+            );
+        }
+    }
 }

@@ -54,20 +54,28 @@
 //!    ([`ThresholdParams::k_sd`]: noise alone does not make one) and its brightest voxel
 //!    exceeds the local background by `Δ` = [`ThresholdParams::min_margin_hu`] (100 HU)
 //!    and the local luminal attenuation by `Δ` too: Bettinger's LA + 100 HU.
-//! 4. **Delineation.** A lesion with peak excess `P` is the set of voxels of its basin
-//!    connected to a peak whose excess `E` is at least half of the *nearest* peak:
-//!    `½·min(P, P_loc(x))` ([`ThresholdParams::delineation_fraction`]), where `P_loc(x)`
-//!    is the largest excess within [`ThresholdParams::peak_reach_mm`] of `x` and must
-//!    pass the lesion tests of step 3 itself (noise, Δ, LA + Δ), never below
-//!    `max(Δ/2, floor_sd·SD)` (SD of the raw excess). This is the half-maximum boundary
-//!    against the *local* background — blood on the lumen side, the blood–tissue mixture
-//!    next to a leaflet or the wall — which is where a voxel is half calcium (partial
-//!    volume: for an edge blurred by a symmetric PSF the half-calcium point sits at half
-//!    the plateau), so no nodule is eroded where it sits on tissue; and it is taken per
-//!    nodule, so a dim nodule touching a dense one (the watershed merges them when the dim
-//!    one's own maximum is swallowed by the dense one's slope) is cut at half *its* peak
-//!    instead of vanishing under half of the dense one's. The local maxima of the basin
-//!    that clear their level seed it along with the lesion's peak.
+//! 4. **Delineation.** A lesion of density `H` (its brightest voxel, HU) is the set of
+//!    voxels of its basin connected to a peak whose excess is at least half-way between
+//!    the density and the voxel's *own* expected background: `E(x) ≥ ½·(H − B(x))`, i.e.
+//!    `I(x) ≥ ½·(H + B(x))` ([`ThresholdParams::delineation_fraction`],
+//!    [`ThresholdParams::local_background`]). This is the partial-volume rule itself: a
+//!    voxel that is half calcium and half something else has the mean of the two, and the
+//!    something else is what `B` models at that voxel — blood on the lumen side, tissue
+//!    where the nodule is pressed into a leaflet or the wall, their mixture in between —
+//!    and for an edge blurred by a symmetric PSF the half-calcium point sits at half the
+//!    plateau. The background is taken per voxel, not at the peak: a nodule straddling a
+//!    leaflet has excess `H − T` over the tissue but only `H − LA` over the blood, and half
+//!    of the former (`½·P`, the rule before) lies above the whole blood part when
+//!    `H < 2·LA − T` (about 700 HU), while a peak in the blood sets a level too low for the
+//!    tissue side; measured on the phantom cohort, `½·P` put a third of its false-positive
+//!    voxels inside heart tissue. The density is taken at the *nearest* peak: `H_loc(x)`,
+//!    the brightest voxel within [`ThresholdParams::peak_reach_mm`] of `x`, where the
+//!    local maximum must pass the lesion tests of step 3 itself (noise, Δ, LA + Δ), and
+//!    never above the lesion's own `H`; the level never goes below `max(Δ/2, floor_sd·SD)`
+//!    (SD of the raw excess). So a dim nodule touching a dense one (the watershed merges
+//!    them when the dim one's own maximum is swallowed by the dense one's slope) is cut at
+//!    half *its* density instead of vanishing under half of the dense one's. The local
+//!    maxima of the basin that clear their level seed it along with the lesion's peak.
 //! 5. **Region and size.** Components with no voxel within
 //!    [`ThresholdParams::root_distance_mm`] of the wall or a leaflet are removed (stents,
 //!    contrast in other vessels, bone, mitral calcium: everything away from the aortic
@@ -106,6 +114,12 @@ pub struct ThresholdParams {
     pub peak_reach_mm: f64,
     /// Image blur σ, mm, for the expected image; `None` = fitted to the tissue edges.
     pub blur_mm: Option<f64>,
+    /// Delineate each voxel half-way between the lesion's density and the voxel's *own*
+    /// expected background (true: `E ≥ ½·(H − B(x))`), not at half of the excess the peak
+    /// has over the background *at the peak* (false: `E ≥ ½·P`, which erodes the lumen
+    /// side and overgrows into tissue of a nodule whose peak sits in tissue, and the other
+    /// way round).
+    pub local_background: bool,
     /// σ of the Gaussian average that gives the local luminal attenuation, mm.
     pub lumen_scale_mm: f64,
     /// Lumen sample: minimum distance from any tissue, mm.
@@ -135,6 +149,7 @@ impl Default for ThresholdParams {
             delineation_fraction: 0.5,
             peak_reach_mm: 2.5,
             blur_mm: None,
+            local_background: true,
             lumen_scale_mm: 8.0,
             lumen_margin_mm: 2.0,
             lumen_reach_mm: 8.0,
@@ -499,13 +514,23 @@ pub fn threshold(
     // each cut at half their own peak), where that maximum itself is a lesion's peak
     let use_local = params.peak_reach_mm > 0.0;
     let reach = |v: &[f64]| max_filter_ball(v, dims, spacing, params.peak_reach_mm);
-    let (loc_raw, loc_s, loc_abs) = if use_local {
-        let over_la: Vec<f64> =
-            (0..n_vox).map(|n| if domain[n] { hu[n] - local_la[n] } else { f64::NEG_INFINITY }).collect();
-        (reach(&excess), reach(&excess_s), reach(&over_la))
-    } else {
-        (Vec::new(), Vec::new(), Vec::new())
+    let in_domain = |v: &dyn Fn(usize) -> f64| -> Vec<f64> {
+        (0..n_vox).map(|n| if domain[n] { v(n) } else { f64::NEG_INFINITY }).collect()
     };
+    let (loc_raw, loc_s, loc_abs, loc_hu) = if use_local {
+        let over_la = in_domain(&|n| hu[n] - local_la[n]);
+        let abs = in_domain(&|n| hu[n]);
+        (reach(&excess), reach(&excess_s), reach(&over_la), reach(&abs))
+    } else {
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new())
+    };
+    // each lesion's density H: its brightest voxel (HU)
+    let mut density = vec![f64::NEG_INFINITY; parent.len()];
+    for &m in &cand {
+        let r = roots[m] as usize;
+        density[r] = density[r].max(hu[m]);
+    }
+    let f = params.delineation_fraction;
     for b in 0..parent.len() {
         if parent[b] != b as u32 || peak_s[b] <= noise_margin || peak_raw[b].0 <= params.min_margin_hu {
             continue;
@@ -516,14 +541,20 @@ pub fn threshold(
             continue;
         }
         let (p, at) = peak_raw[b];
-        let level = (params.delineation_fraction * p).max(floor);
+        let level = (f * p).max(floor);
         report.min_delineation_hu = Some(report.min_delineation_hu.map_or(level, |m: f64| m.min(level)));
+        // the half-maximum level of voxel m against a peak: between the peak's density and
+        // m's own expected background (`local_background`), or a fraction of the peak's
+        // excess over the background at the peak
+        let h = density[b];
+        let own = |m: usize| if params.local_background { (f * (h - expected[m])).max(floor) } else { level };
         let lev = |m: usize| {
             if !use_local {
-                level
+                own(m)
             } else if loc_s[m] > noise_margin && loc_raw[m] > params.min_margin_hu && loc_abs[m] > params.min_margin_hu
             {
-                (params.delineation_fraction * loc_raw[m]).max(floor).min(level)
+                let near = if params.local_background { loc_hu[m] - expected[m] } else { loc_raw[m] };
+                (f * near).max(floor).min(own(m))
             } else {
                 f64::INFINITY
             }
