@@ -111,7 +111,7 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
     io_rows.push(("heart mesh", format!("<code>{}</code>", escape(&r.inputs.heart))));
     let seg = match &r.inputs.segmentation {
         Some(s) => format!("<code>{}</code> ({} grid)", escape(s), escape(&r.inputs.segmentation_grid)),
-        None => "segmented here (adaptive threshold)".into(),
+        None => format!("segmented here ({})", escape(r.inputs.segmenter.as_deref().unwrap_or("adaptive threshold"))),
     };
     io_rows.push(("segmentation", seg));
     io_rows.push((
@@ -217,8 +217,15 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
     }
 
     // ---- segmentation and post-processing
-    if r.segment.is_some() || r.postprocess.is_some() {
+    if r.segment.is_some() || r.segment_unet.is_some() || r.postprocess.is_some() {
         h.push_str("<h2>Segmentation and post-processing</h2><div class=grid>");
+        if let Some(u) = &r.segment_unet {
+            h.push_str(&kv_table(&[
+                ("segmenter", format!("U-Net, {}", escape(&u.model))),
+                ("y0 voxels / components", format!("{} / {}", u.voxels, u.components)),
+                ("time, s", num(u.seconds, 1)),
+            ]));
+        }
         if let Some(s) = &r.segment {
             h.push_str(&kv_table(&[
                 ("segmenter", "adaptive threshold (luminal attenuation)".into()),

@@ -152,6 +152,19 @@ pub struct PostprocessSummary {
     pub report: PostprocessReport,
 }
 
+/// What the U-Net segmentation did.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct UnetSegmentReport {
+    /// The model (a file, or the built-in phantom model).
+    pub model: String,
+    /// Foreground voxels of y0.
+    pub voxels: usize,
+    /// Connected components of y0 (26-connectivity).
+    pub components: usize,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
 /// Where the inputs came from.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct Inputs {
@@ -163,6 +176,9 @@ pub struct Inputs {
     pub segmentation: Option<String>,
     /// `image` (y0), `fine` (y_ca2) or `none` (segmented here).
     pub segmentation_grid: String,
+    /// How y0 was made when it was segmented here: `adaptive threshold` or `U-Net (MODEL)`;
+    /// `None` with a given segmentation.
+    pub segmenter: Option<String>,
     /// Configuration file.
     pub config: Option<String>,
 }
@@ -194,8 +210,10 @@ pub struct RunReport {
     pub peak_memory_mib: serde_json::Value,
     /// The checks that failed (empty on success).
     pub failed_checks: Vec<String>,
-    /// Segmentation.
+    /// Segmentation by the threshold.
     pub segment: Option<SegmentReport>,
+    /// Segmentation by the U-Net.
+    pub segment_unet: Option<UnetSegmentReport>,
     /// Post-processing.
     pub postprocess: Option<PostprocessSummary>,
     /// The meshing core.
@@ -358,6 +376,12 @@ pub fn run(job: &Job) -> Result<Outcome> {
                 (Some(_), false) => "image".into(),
                 (Some(_), true) => "fine".into(),
             },
+            segmenter: job.seg.is_none().then(|| match job.config.segment.method {
+                SegmentMethod::Unet => {
+                    format!("U-Net ({})", crate::unet_gate::model_name(job.config.segment.model.as_deref()))
+                }
+                SegmentMethod::Threshold => "adaptive threshold".into(),
+            }),
             config: job.config_file.as_deref().map(path_string),
         },
         threads: rayon::current_num_threads(),
@@ -454,15 +478,19 @@ fn pipeline(ctx: &mut Ctx<'_>, st: &mut State, report: &mut RunReport) -> Result
     // ---- y0
     if job.seg.is_none() && cfg.segment.method == SegmentMethod::Unet {
         let model = cfg.segment.model.as_deref();
+        let t = Instant::now();
         let y0 = ctx.stage("segment", || {
             let img = st.image.as_ref().context("segmenting needs --image")?;
             crate::unet_gate::segment_volume(img, &heart, model)
         })?;
-        ctx.stages.println(format!(
-            "segment: U-Net {}, {} voxels",
-            crate::unet_gate::model_name(model),
-            y0.data.iter().filter(|&&v| v != 0).count()
-        ));
+        let unet = UnetSegmentReport {
+            model: crate::unet_gate::model_name(model),
+            voxels: y0.data.iter().filter(|&&v| v != 0).count(),
+            components: calcmesh_pipeline::morphology::label_components(&y0).count(),
+            seconds: t.elapsed().as_secs_f64(),
+        };
+        ctx.stages.println(format!("segment: U-Net {}, {} voxels", unet.model, unet.voxels));
+        report.segment_unet = Some(unet);
         st.y0 = Some(y0);
     } else if job.seg.is_none() {
         let seg = ctx.stage("segment", || {

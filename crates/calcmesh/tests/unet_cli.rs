@@ -146,6 +146,30 @@ fn run_config_selects_the_unet() {
     let t = text(&o);
     assert_eq!(o.status.code(), Some(1), "{t}");
     assert!(t.contains("segment") && t.contains("nope.safetensors"), "{t}");
+    // the built-in model: the run succeeds and its reports say the U-Net made y0
+    std::fs::write(&cfg, "[segment]\nmethod = \"unet\"\n").unwrap();
+    let out = d.path().join("out2");
+    let o = calcmesh(&[
+        "-q",
+        "run",
+        "--image",
+        s(&ph.join("image.nii.gz")),
+        "--heart",
+        s(&ph.join("heart.inp")),
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let unet = &report["segment_unet"];
+    assert!(unet["model"].as_str().is_some_and(|m| m.contains("built in")), "{report}");
+    assert!(unet["voxels"].as_u64().is_some_and(|v| v > 0) && unet["components"].as_u64().is_some_and(|c| c > 0));
+    assert!(report["segment"].is_null(), "no threshold report for a U-Net run: {report}");
+    assert!(report["inputs"]["segmenter"].as_str().is_some_and(|m| m.starts_with("U-Net")), "{report}");
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("segmented here (U-Net") && !html.contains("adaptive threshold"), "report.html");
 }
 
 #[cfg(not(feature = "unet"))]
