@@ -10,16 +10,24 @@
 //! so two local operations improve it (Freitag & Ollivier-Gooch 1997; Klingner &
 //! Shewchuk 2007, "Aggressive tetrahedral mesh improvement"):
 //!
-//! * **Smoothing.** Each free vertex in turn (index order) tries a few positions: the
-//!   centroid of its edge neighbours and the mean of the *ideal apexes* of its star
-//!   (for every tetrahedron around it, the apex of the regular tetrahedron on the
-//!   opposite face), each also half and a quarter of the way from where it is. The best
-//!   position is taken when it raises the star's objective (below) and leaves every
-//!   tetrahedron of the star positive.
-//! * **Flips.** A 2–3 flip replaces two tetrahedra sharing an interior face by three
-//!   around the edge joining their apexes; a 3–2 flip does the reverse for an interior
-//!   edge with exactly three tetrahedra. A flip is taken when all new tetrahedra are
-//!   positive and the smallest scaled Jacobian of the cavity rises.
+//! * **Smoothing.** Each free vertex in turn (index order) tries three positions: the
+//!   mean of the *ideal apexes* of its star (for every tetrahedron around it, the apex of
+//!   the regular tetrahedron on the opposite face), half-way there, and the centroid of
+//!   its star's other corners. The best is taken when it raises the star's objective
+//!   (below), leaves every tetrahedron of the star positive and does not lower the star's
+//!   smallest scaled Jacobian below `min(before, 0.3)`.
+//! * **Flips.** Around every tetrahedron with a scaled Jacobian below 0.4: a 2–3 flip
+//!   replaces two tetrahedra sharing an interior face by three around the edge joining
+//!   their apexes; a 3–2 flip does the reverse for an interior edge with exactly three
+//!   tetrahedra. A flip is taken when all new tetrahedra are positive and the smallest
+//!   scaled Jacobian of the cavity rises.
+//!
+//! Measured on 6 phantoms (`examples/diag_quality.rs`, `DIAG_IMP`): the mean scaled
+//! Jacobian per case rose from 0.496 to 0.544, and that of the tetrahedra whose corners
+//! are all Steiner points from 0.60 to 0.68; 4 or 8 rounds gave the same, and five
+//! candidate positions with flips up to 0.6 added 0.003 on 9 phantoms for 15 % more time.
+//! Tetrahedra with a corner on the heart gain little: their
+//! fixed corners decide their shape.
 //!
 //! The objective of a star is `min + mean` of its scaled Jacobians: the minimum keeps
 //! slivers from being made, the mean is what the mesh is judged by.
@@ -93,7 +101,7 @@ struct Work<'a> {
     alive: Vec<bool>,
     /// Scaled Jacobian of each tetrahedron at the current positions.
     qual: Vec<f64>,
-    /// Live and dead tetrahedra around each vertex (dead ones are skipped and pruned).
+    /// The live tetrahedra around each vertex.
     around: Vec<Vec<u32>>,
     fixed: Vec<bool>,
     /// PLC triangles (sorted corners) and PLC edges (sorted pair).
@@ -180,7 +188,6 @@ impl Work<'_> {
             for &t in &star {
                 let tet = self.tets[t as usize];
                 let i = tet.iter().position(|&u| u == v).unwrap_or(0);
-                // opposite face oriented so that the tet's corner i is on its positive side
                 let f = faces(tet)[i];
                 let (a, b, c) = (self.points[f[0] as usize], self.points[f[1] as usize], self.points[f[2] as usize]);
                 let mut nrm = cross(sub(b, a), sub(c, a));
@@ -197,14 +204,12 @@ impl Work<'_> {
             }
             let mut best = (f0, x);
             for (target, s) in [(ideal, 1.0), (ideal, 0.5), (lap, 1.0)] {
-                {
-                    let p = [0, 1, 2].map(|k| x[k] + s * (target[k] - x[k]));
-                    self.points[v as usize] = p;
-                    let (mn, sum) = self.score(&star);
-                    let f = mn + sum / n;
-                    if mn > 0.0 && mn >= mn0.min(MIN_KEEP) && f > best.0 + 1e-12 {
-                        best = (f, p);
-                    }
+                let p = [0, 1, 2].map(|k| x[k] + s * (target[k] - x[k]));
+                self.points[v as usize] = p;
+                let (mn, sum) = self.score(&star);
+                let f = mn + sum / n;
+                if mn > 0.0 && mn >= mn0.min(MIN_KEEP) && f > best.0 + 1e-12 {
+                    best = (f, p);
                 }
             }
             self.points[v as usize] = best.1;
