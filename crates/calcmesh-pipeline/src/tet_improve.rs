@@ -223,116 +223,110 @@ impl Work<'_> {
         moves
     }
 
-    /// 2–3 flips over the current tetrahedra; returns the flips taken.
-    fn flips23(&mut self) -> usize {
-        let mut count = 0;
-        let mut t = 0;
+    /// Flips `flip` tries at each live tetrahedron below [`FLIP_BELOW`] (index order,
+    /// new tetrahedra included); returns the flips taken.
+    fn flips(&mut self, flip: fn(&mut Self, usize) -> bool) -> usize {
+        let (mut count, mut t) = (0, 0);
         while t < self.tets.len() {
-            if !self.alive[t] || self.qual[t] >= FLIP_BELOW {
-                t += 1;
-                continue;
-            }
-            for (i, f) in faces(self.tets[t]).into_iter().enumerate() {
-                let key = sorted3(f);
-                if self.plc_faces.contains(&key) {
-                    continue;
-                }
-                let other: Vec<u32> = self.with_face(f).into_iter().filter(|&o| o as usize != t).collect();
-                let [o] = other[..] else { continue };
-                let d = self.tets[t][i];
-                let ot = self.tets[o as usize];
-                let Some(&e) = ot.iter().find(|u| !key.contains(u)) else { continue };
-                // the three new tets around edge d–e, one per edge of f: valid when the segment
-                // d–e crosses the inside of f, i.e. when the three have one orientation
-                let old_min = self.qual[t].min(self.qual[o as usize]);
-                let mut new = [0, 1, 2].map(|j| [f[j], f[(j + 1) % 3], d, e]);
-                let vols = new.map(|n| tet_volume_of(self.points, n));
-                if vols.iter().all(|&x| x < 0.0) {
-                    new = new.map(|n| [n[0], n[1], n[3], n[2]]);
-                } else if !vols.iter().all(|&x| x > 0.0) {
-                    continue;
-                }
-                let new_min = new.iter().map(|&n| q(self.points, n)).fold(f64::INFINITY, f64::min);
-                if new_min > old_min + 1e-9 && new_min > 0.0 {
-                    self.kill(t as u32);
-                    self.kill(o);
-                    for n in new {
-                        self.add(n);
-                    }
-                    count += 1;
-                    break;
-                }
+            if self.alive[t] && self.qual[t] < FLIP_BELOW && flip(self, t) {
+                count += 1;
             }
             t += 1;
         }
         count
     }
 
-    /// 3–2 flips over the interior edges with three tetrahedra; returns the flips taken.
-    fn flips32(&mut self) -> usize {
-        let mut count = 0;
-        let mut t = 0;
-        while t < self.tets.len() {
-            if !self.alive[t] || self.qual[t] >= FLIP_BELOW {
-                t += 1;
+    /// A 2–3 flip at one of tetrahedron `t`'s faces, if one raises the minimum.
+    fn flip23(&mut self, t: usize) -> bool {
+        for (i, f) in faces(self.tets[t]).into_iter().enumerate() {
+            let key = sorted3(f);
+            if self.plc_faces.contains(&key) {
                 continue;
             }
-            let tt = self.tets[t];
-            'edges: for (a, b) in [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)] {
-                let (d, e) = (tt[a], tt[b]);
-                if self.plc_edges.contains(&[d.min(e), d.max(e)]) {
-                    continue;
+            let other: Vec<u32> = self.with_face(f).into_iter().filter(|&o| o as usize != t).collect();
+            let [o] = other[..] else { continue };
+            let d = self.tets[t][i];
+            let ot = self.tets[o as usize];
+            let Some(&e) = ot.iter().find(|u| !key.contains(u)) else { continue };
+            // the three new tets around edge d–e, one per edge of f: valid when the segment
+            // d–e crosses the inside of f, i.e. when the three have one orientation
+            let old_min = self.qual[t].min(self.qual[o as usize]);
+            let mut new = [0, 1, 2].map(|j| [f[j], f[(j + 1) % 3], d, e]);
+            let vols = new.map(|n| tet_volume_of(self.points, n));
+            if vols.iter().all(|&x| x < 0.0) {
+                new = new.map(|n| [n[0], n[1], n[3], n[2]]);
+            } else if !vols.iter().all(|&x| x > 0.0) {
+                continue;
+            }
+            let new_min = new.iter().map(|&n| q(self.points, n)).fold(f64::INFINITY, f64::min);
+            if new_min > old_min + 1e-9 && new_min > 0.0 {
+                self.kill(t as u32);
+                self.kill(o);
+                for n in new {
+                    self.add(n);
                 }
-                let ring: Vec<u32> = self.around[d as usize]
-                    .iter()
-                    .copied()
-                    .filter(|&o| self.alive[o as usize] && self.tets[o as usize].contains(&e))
-                    .collect();
-                if ring.len() != 3 {
-                    continue;
-                }
-                // the ring's other vertices; each must be in exactly two of the three tets
-                let mut others: Vec<u32> =
-                    ring.iter().flat_map(|&o| self.tets[o as usize]).filter(|&u| u != d && u != e).collect();
-                others.sort_unstable();
-                if others.len() != 6 || others[0] != others[1] || others[2] != others[3] || others[4] != others[5] {
-                    continue;
-                }
-                let (x, y, z) = (others[0], others[2], others[4]);
-                if x == y || y == z {
-                    continue;
-                }
-                for &o in &ring {
-                    let f = self.tets[o as usize];
-                    for g in faces(f) {
-                        if g.contains(&d) && g.contains(&e) && self.with_face(g).len() != 2 {
-                            continue 'edges;
-                        }
+                return true;
+            }
+        }
+        false
+    }
+
+    /// A 3–2 flip at one of tetrahedron `t`'s interior edges with three tetrahedra, if one
+    /// raises the minimum.
+    fn flip32(&mut self, t: usize) -> bool {
+        let tt = self.tets[t];
+        'edges: for (a, b) in [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)] {
+            let (d, e) = (tt[a], tt[b]);
+            if self.plc_edges.contains(&[d.min(e), d.max(e)]) {
+                continue;
+            }
+            let ring: Vec<u32> = self.around[d as usize]
+                .iter()
+                .copied()
+                .filter(|&o| self.alive[o as usize] && self.tets[o as usize].contains(&e))
+                .collect();
+            if ring.len() != 3 {
+                continue;
+            }
+            // the ring's other vertices; each must be in exactly two of the three tets
+            let mut others: Vec<u32> =
+                ring.iter().flat_map(|&o| self.tets[o as usize]).filter(|&u| u != d && u != e).collect();
+            others.sort_unstable();
+            if others.len() != 6 || others[0] != others[1] || others[2] != others[3] || others[4] != others[5] {
+                continue;
+            }
+            let (x, y, z) = (others[0], others[2], others[4]);
+            if x == y || y == z {
+                continue;
+            }
+            for &o in &ring {
+                let f = self.tets[o as usize];
+                for g in faces(f) {
+                    if g.contains(&d) && g.contains(&e) && self.with_face(g).len() != 2 {
+                        continue 'edges;
                     }
-                }
-                let old_min = ring.iter().map(|&o| self.qual[o as usize]).fold(f64::INFINITY, f64::min);
-                // valid when d and e lie on opposite sides of x, y, z (the ring winds around d–e)
-                let (mut n1, mut n2) = ([x, y, z, d], [x, z, y, e]);
-                let (v1, v2) = (tet_volume_of(self.points, n1), tet_volume_of(self.points, n2));
-                if v1 < 0.0 && v2 < 0.0 {
-                    (n1, n2) = ([x, z, y, d], [x, y, z, e]);
-                } else if !(v1 > 0.0 && v2 > 0.0) {
-                    continue;
-                }
-                let new_min = q(self.points, n1).min(q(self.points, n2));
-                if new_min > old_min + 1e-9 && new_min > 0.0 {
-                    for &o in &ring {
-                        self.kill(o);
-                    }
-                    self.add(n1);
-                    self.add(n2);
-                    count += 1;
-                    break 'edges;
                 }
             }
-            t += 1;
+            let old_min = ring.iter().map(|&o| self.qual[o as usize]).fold(f64::INFINITY, f64::min);
+            // valid when d and e lie on opposite sides of x, y, z (the ring winds around d–e)
+            let (mut n1, mut n2) = ([x, y, z, d], [x, z, y, e]);
+            let (v1, v2) = (tet_volume_of(self.points, n1), tet_volume_of(self.points, n2));
+            if v1 < 0.0 && v2 < 0.0 {
+                (n1, n2) = ([x, z, y, d], [x, y, z, e]);
+            } else if !(v1 > 0.0 && v2 > 0.0) {
+                continue;
+            }
+            let new_min = q(self.points, n1).min(q(self.points, n2));
+            if new_min > old_min + 1e-9 && new_min > 0.0 {
+                for &o in &ring {
+                    self.kill(o);
+                }
+                self.add(n1);
+                self.add(n2);
+                return true;
+            }
         }
-        count
+        false
     }
 }
 
@@ -403,8 +397,8 @@ pub fn improve(
     w.alive = vec![true; w.tets.len()];
     w.qual = w.tets.iter().map(|&t| q(w.points, t)).collect();
     for _ in 0..passes {
-        let f23 = w.flips23();
-        let f32 = w.flips32();
+        let f23 = w.flips(Work::flip23);
+        let f32 = w.flips(Work::flip32);
         let m = w.smooth();
         st.flips23 += f23;
         st.flips32 += f32;

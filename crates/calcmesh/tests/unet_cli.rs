@@ -131,36 +131,18 @@ fn run_config_selects_the_unet() {
     let cfg = d.path().join("c.toml");
     let bad = d.path().join("nope.safetensors");
     std::fs::write(&cfg, format!("[segment]\nmethod = \"unet\"\nmodel = {:?}\n", s(&bad))).unwrap();
-    let o = calcmesh(&[
-        "-q",
-        "run",
-        "--image",
-        s(&ph.join("image.nii.gz")),
-        "--heart",
-        s(&ph.join("heart.inp")),
-        "--config",
-        s(&cfg),
-        "--out",
-        s(&d.path().join("out")),
-    ]);
+    let run = |out: &Path| {
+        let (image, heart) = (ph.join("image.nii.gz"), ph.join("heart.inp"));
+        calcmesh(&["-q", "run", "--image", s(&image), "--heart", s(&heart), "--config", s(&cfg), "--out", s(out)])
+    };
+    let o = run(&d.path().join("out"));
     let t = text(&o);
     assert_eq!(o.status.code(), Some(1), "{t}");
     assert!(t.contains("segment") && t.contains("nope.safetensors"), "{t}");
     // the built-in model: the run succeeds and its reports say the U-Net made y0
     std::fs::write(&cfg, "[segment]\nmethod = \"unet\"\n").unwrap();
     let out = d.path().join("out2");
-    let o = calcmesh(&[
-        "-q",
-        "run",
-        "--image",
-        s(&ph.join("image.nii.gz")),
-        "--heart",
-        s(&ph.join("heart.inp")),
-        "--config",
-        s(&cfg),
-        "--out",
-        s(&out),
-    ]);
+    let o = run(&out);
     assert!(o.status.success(), "{}", text(&o));
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     let unet = &report["segment_unet"];
