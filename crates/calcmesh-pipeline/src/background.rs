@@ -1098,6 +1098,58 @@ fn tissue_hole_points(heart: &VolumeMesh, roles: &CellRoles, _hs: &TriSurface) -
 
 /// Which TetGen tetrahedra are in the domain: regions bounded by PLC faces, each kept
 /// when a centroid is inside the offset surface and outside the heart.
+/// The regions of a tetrahedralisation separated by `faces` (any corner order): flood fill
+/// over the neighbours (`nb[t][i]`: across the face opposite corner `i`, −1 for none) that
+/// never crosses one of them. Each region lists its tetrahedra in the order the fill reached
+/// them, starting with its lowest-numbered one; regions are ordered by that tetrahedron.
+pub(crate) fn face_regions(tets: &[[u32; 4]], nb: &[[i32; 4]], faces: &[[u32; 3]]) -> Vec<Vec<usize>> {
+    let mut sorted: Vec<[u32; 3]> = faces
+        .iter()
+        .map(|t| {
+            let mut k = *t;
+            k.sort_unstable();
+            k
+        })
+        .collect();
+    sorted.par_sort_unstable();
+    let is_face = |t: &[u32; 4], i: usize| {
+        let mut k = [0u32; 3];
+        let mut m = 0;
+        for (j, &v) in t.iter().enumerate() {
+            if j != i {
+                k[m] = v;
+                m += 1;
+            }
+        }
+        k.sort_unstable();
+        sorted.binary_search(&k).is_ok()
+    };
+    let mut seen = vec![false; tets.len()];
+    let mut regions = Vec::new();
+    let mut stack = Vec::new();
+    for s in 0..tets.len() {
+        if seen[s] {
+            continue;
+        }
+        seen[s] = true;
+        stack.push(s);
+        let mut members = Vec::new();
+        while let Some(t) = stack.pop() {
+            members.push(t);
+            for i in 0..4 {
+                let o = nb[t][i];
+                if o < 0 || seen[o as usize] || is_face(&tets[t], i) {
+                    continue;
+                }
+                seen[o as usize] = true;
+                stack.push(o as usize);
+            }
+        }
+        regions.push(members);
+    }
+    regions
+}
+
 fn hollow(
     out: &calcmesh_tetgen::TetOutput,
     plc: &calcmesh_tetgen::Plc,
@@ -1108,52 +1160,12 @@ fn hollow(
     let Some(nb) = &out.neighbors else {
         return Err(BackgroundError::Inconsistent("TetGen returned no neighbours".into()));
     };
-    let mut plc_faces: Vec<[u32; 3]> = plc
-        .triangles
-        .iter()
-        .map(|t| {
-            let mut k = *t;
-            k.sort_unstable();
-            k
-        })
-        .collect();
-    plc_faces.par_sort_unstable();
-    let is_plc = |t: &[u32; 4], i: usize| {
-        let mut k = [0u32; 3];
-        let mut m = 0;
-        for (j, &v) in t.iter().enumerate() {
-            if j != i {
-                k[m] = v;
-                m += 1;
-            }
-        }
-        k.sort_unstable();
-        plc_faces.binary_search(&k).is_ok()
-    };
-    let mut region = vec![u32::MAX; nt];
-    let mut keep_region: Vec<bool> = Vec::new();
-    let mut stack = Vec::new();
-    for s in 0..nt {
-        if region[s] != u32::MAX {
-            continue;
-        }
-        let r = keep_region.len() as u32;
-        region[s] = r;
-        stack.push(s);
-        let mut members = Vec::new();
-        while let Some(t) = stack.pop() {
-            members.push(t);
-            for i in 0..4 {
-                let o = nb[t][i];
-                if o < 0 || region[o as usize] != u32::MAX {
-                    continue;
-                }
-                if is_plc(&out.tets[t], i) {
-                    continue;
-                }
-                region[o as usize] = r;
-                stack.push(o as usize);
-            }
+    let regions = face_regions(&out.tets, nb, &plc.triangles);
+    let mut keep_region: Vec<bool> = Vec::with_capacity(regions.len());
+    let mut region = vec![0u32; nt];
+    for (r, members) in regions.iter().enumerate() {
+        for &t in members {
+            region[t] = r as u32;
         }
         // classify by the centroid of the region's best-shaped tetrahedron among the first few
         let mut votes = [0usize; 2];

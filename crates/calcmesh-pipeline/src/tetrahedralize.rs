@@ -245,51 +245,13 @@ pub(crate) fn run_tetgen(s: &TriSurface, params: &TetParams, cavities: bool) -> 
 fn remove_cavities(out: &mut calcmesh_tetgen::TetOutput, s: &TriSurface) {
     let Some(nb) = out.neighbors.take() else { return };
     let bvh = TriangleBvh::new(s);
-    let mut faces: Vec<[u32; 3]> = s
-        .triangles
-        .iter()
-        .map(|t| {
-            let mut k = *t;
-            k.sort_unstable();
-            k
-        })
-        .collect();
-    faces.sort_unstable();
-    let nt = out.tets.len();
-    let mut region = vec![u32::MAX; nt];
+    let mut region = vec![0u32; out.tets.len()];
     let mut keep_region = Vec::new();
-    let mut stack = Vec::new();
-    for start in 0..nt {
-        if region[start] != u32::MAX {
-            continue;
+    for (r, members) in crate::background::face_regions(&out.tets, &nb, &s.triangles).iter().enumerate() {
+        for &t in members {
+            region[t] = r as u32;
         }
-        let r = keep_region.len() as u32;
-        region[start] = r;
-        stack.push(start);
-        while let Some(t) = stack.pop() {
-            for i in 0..4 {
-                let o = nb[t][i];
-                if o < 0 || region[o as usize] != u32::MAX {
-                    continue;
-                }
-                let tet = out.tets[t];
-                let mut k = [0u32; 3];
-                let mut m = 0;
-                for (j, &v) in tet.iter().enumerate() {
-                    if j != i {
-                        k[m] = v;
-                        m += 1;
-                    }
-                }
-                k.sort_unstable();
-                if faces.binary_search(&k).is_ok() {
-                    continue;
-                }
-                region[o as usize] = r;
-                stack.push(o as usize);
-            }
-        }
-        let p = out.tets[start].map(|v| out.points[v as usize]);
+        let p = out.tets[members[0]].map(|v| out.points[v as usize]);
         let c = [0, 1, 2].map(|a| (p[0][a] + p[1][a] + p[2][a] + p[3][a]) / 4.0);
         keep_region.push(bvh.crossing_number(c).is_some_and(|n| n != 0));
     }
