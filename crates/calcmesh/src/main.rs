@@ -220,25 +220,32 @@ fn main() -> ExitCode {
     }
 }
 
+/// The `run` / `mesh` job: the configuration file (or the defaults) with the stage flags
+/// applied on top.
+#[allow(clippy::too_many_arguments)]
+fn pipeline_job(
+    command: &'static str,
+    image: Option<PathBuf>,
+    heart: PathBuf,
+    seg: Option<PathBuf>,
+    seg_fine: bool,
+    out: PathBuf,
+    config_file: Option<PathBuf>,
+    flags: &mesh_cmd::StageFlags,
+    quiet: bool,
+) -> anyhow::Result<run_cmd::Job> {
+    let mut config = mesh_cmd::Config::load(config_file.as_deref())?;
+    flags.apply(&mut config);
+    Ok(run_cmd::Job { command, image, heart, seg, seg_fine, out, config, config_file, quiet })
+}
+
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let quiet = cli.quiet;
     match cli.command {
         Command::Inspect { file } => inspect::inspect(&file)?,
         Command::Convert { input, output } => convert::convert(&input, &output)?,
         Command::Run(a) => {
-            let mut config = mesh_cmd::Config::load(a.config.as_deref())?;
-            a.flags.apply(&mut config);
-            let job = run_cmd::Job {
-                command: "run",
-                image: Some(a.image),
-                heart: a.heart,
-                seg: a.seg,
-                seg_fine: a.fine,
-                out: a.out,
-                config,
-                config_file: a.config,
-                quiet,
-            };
+            let job = pipeline_job("run", Some(a.image), a.heart, a.seg, a.fine, a.out, a.config, &a.flags, quiet)?;
             let outcome = run_cmd::run(&job)?;
             if !quiet {
                 println!("report: {}", outcome.html.display());
@@ -246,19 +253,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             return Ok(outcome_code(&outcome));
         }
         Command::Mesh(a) => {
-            let mut config = mesh_cmd::Config::load(a.config.as_deref())?;
-            a.flags.apply(&mut config);
-            let job = run_cmd::Job {
-                command: "mesh",
-                image: None,
-                heart: a.heart,
-                seg: Some(a.seg),
-                seg_fine: a.fine,
-                out: a.out,
-                config,
-                config_file: a.config,
-                quiet,
-            };
+            let job = pipeline_job("mesh", None, a.heart, Some(a.seg), a.fine, a.out, a.config, &a.flags, quiet)?;
             let outcome = run_cmd::run(&job)?;
             if !quiet {
                 println!("calcified mesh and report in {}", job.out.display());
