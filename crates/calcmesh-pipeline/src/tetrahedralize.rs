@@ -64,8 +64,10 @@ pub struct TetParams {
     /// Time limit per TetGen call, seconds. Default 60.
     pub timeout_s: f64,
     /// Rounds of flips and smoothing of TetGen's interior ([`crate::tet_improve`]) on
-    /// each solid's mesh (the remeshing's chosen candidate, not every candidate); 0 turns
-    /// it off. Default 2 (on 6 phantoms the mean scaled Jacobian per case rose from 0.496 to 0.543 with 1 round, 0.547 with 2, 0.546 with 4 and 0.547 with 8).
+    /// each solid's mesh (the remeshing's chosen candidate, not every candidate: on every
+    /// candidate it cost 1.8 s per case); 0 turns it off. Default 2 (on 6 phantoms, mean
+    /// scaled Jacobian per case 0.496 without, 0.543 with 1 round, 0.547 with 2, the same
+    /// with 4 or 8).
     pub improve_passes: usize,
 }
 
