@@ -10,10 +10,8 @@
 use std::path::Path;
 use std::process::Command;
 
-fn calcmesh(args: &[&str]) {
-    let o = Command::new(env!("CARGO_BIN_EXE_calcmesh")).args(args).output().unwrap();
-    assert!(o.status.success(), "{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-}
+mod common;
+use common::calcmesh_ok;
 
 fn have_ccx() -> bool {
     Command::new("ccx").arg("-v").output().is_ok()
@@ -29,8 +27,8 @@ fn calculix_reads_and_solves_the_calcified_mesh() {
     let d = tempfile::tempdir().unwrap();
     let p = d.path().join("phantom");
     let out = d.path().join("out");
-    calcmesh(&["phantom", "--out", p.to_str().unwrap(), "--preset", "moderate", "--seed", "5", "--size", "96"]);
-    calcmesh(&[
+    calcmesh_ok(&["phantom", "--out", p.to_str().unwrap(), "--preset", "moderate", "--seed", "5", "--size", "96"]);
+    calcmesh_ok(&[
         "mesh",
         "--seg",
         p.join("calcification_truth.nii.gz").to_str().unwrap(),

@@ -2,18 +2,12 @@
 //! written by other tools and on bad input (issue 2).
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn calcmesh(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_calcmesh")).args(args).output().expect("run calcmesh")
-}
+mod common;
+use common::{calcmesh, text};
 
 fn fixture(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../calcmesh-io/tests/fixtures").join(rel)
-}
-
-fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
 }
 
 #[test]

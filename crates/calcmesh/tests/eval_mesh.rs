@@ -4,15 +4,9 @@
 //! `cargo test --release -p calcmesh --test eval_mesh -- --ignored --nocapture`.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn calcmesh(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_calcmesh")).args(args).output().expect("run calcmesh")
-}
-
-fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
+mod common;
+use common::{calcmesh, text};
 
 fn read(p: &Path) -> String {
     std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))

@@ -2,15 +2,8 @@
 //! the paper's Table 1 columns and one row per segmenter and post-processing setting, and
 //! the CSV/JSON files hold the same cohort.
 
-use std::process::{Command, Output};
-
-fn calcmesh(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_calcmesh")).args(args).output().expect("run calcmesh")
-}
-
-fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
+mod common;
+use common::{calcmesh, text};
 
 /// Cells of a Markdown table row.
 fn cells(line: &str) -> Vec<String> {

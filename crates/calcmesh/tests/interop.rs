@@ -12,10 +12,12 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use calcmesh_mesh::{CellKind, VolumeMesh};
 use serde_json::Value;
+
+mod common;
+use common::calcmesh_ok;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/interop")
@@ -26,18 +28,13 @@ fn expected() -> Value {
     serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap()
 }
 
-fn calcmesh(args: &[&str]) {
-    let o = Command::new(env!("CARGO_BIN_EXE_calcmesh")).args(args).output().unwrap();
-    assert!(o.status.success(), "{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-}
-
 /// Runs `calcmesh phantom` and `calcmesh mesh` with the arguments the script used.
 fn regenerate(dir: &Path, exp: &Value) {
     let phantom = dir.join("phantom");
     let mut args = vec!["phantom".to_string(), "-q".into(), "--out".into(), phantom.to_str().unwrap().into()];
     args.extend(exp["phantom_args"].as_array().unwrap().iter().map(|a| a.as_str().unwrap().to_string()));
-    calcmesh(&args.iter().map(String::as_str).collect::<Vec<_>>());
-    calcmesh(&[
+    calcmesh_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    calcmesh_ok(&[
         "mesh",
         "-q",
         "--seg",

@@ -3,19 +3,10 @@
 //! and, in a build without the `unet` feature, the rebuild hint instead of a U-Net.
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn calcmesh(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_calcmesh")).args(args).output().expect("run calcmesh")
-}
-
-fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+mod common;
+use common::{calcmesh, s, text};
 
 /// `calcmesh segment --method unet` on the phantom in `dir`, writing `out`, with `extra`
 /// arguments (e.g. `--model FILE`).
