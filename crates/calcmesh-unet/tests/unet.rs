@@ -72,9 +72,9 @@ fn forward_output_has_input_shape_and_probabilities() {
     }
 }
 
-#[test]
-fn training_on_tiny_images_lowers_the_loss() {
-    let device = cpu_device();
+/// A DiceCE trainer of a base-4 U-Net on four 16³ blob cases (lr 1e−2, batch 2, no
+/// augmentation) and its one fixed batch of crops: the set-up of the tiny training tests.
+fn tiny_trainer() -> (Trainer, Vec<calcmesh_unet::data::Crop>) {
     let cases: Vec<Case> = (0..4).map(|s| blob_case(s, 16)).collect();
     let cfg = TrainConfig {
         model: tiny_config(4, 16),
@@ -87,8 +87,14 @@ fn training_on_tiny_images_lowers_the_loss() {
         augment: calcmesh_unet::augment::AugmentConfig::none(),
         seed: 1,
     };
-    let mut tr = Trainer::new(cfg, &device).unwrap();
+    let tr = Trainer::new(cfg, &cpu_device()).unwrap();
     let crops = tr.sample_crops(&cases, 1, 0);
+    (tr, crops)
+}
+
+#[test]
+fn training_on_tiny_images_lowers_the_loss() {
+    let (mut tr, crops) = tiny_trainer();
     let (before, _) = tr.evaluate(&crops);
     let mut losses = Vec::new();
     for _ in 0..30 {
@@ -463,21 +469,7 @@ fn chamfer_gradient_matches_central_finite_differences() {
 #[test]
 fn training_with_gdl_chamfer_lowers_the_loss() {
     use calcmesh_unet::chamfer::chamfer_value;
-    let device = cpu_device();
-    let cases: Vec<Case> = (0..4).map(|s| blob_case(s, 16)).collect();
-    let cfg = TrainConfig {
-        model: tiny_config(4, 16),
-        loss: LossKind::dice_ce(),
-        lr: 1e-2,
-        epochs: 1,
-        steps_per_epoch: 1,
-        batch: 2,
-        fg_fraction: 1.0,
-        augment: calcmesh_unet::augment::AugmentConfig::none(),
-        seed: 1,
-    };
-    let mut tr = Trainer::new(cfg, &device).unwrap();
-    let crops = tr.sample_crops(&cases, 1, 0);
+    let (mut tr, crops) = tiny_trainer();
     // as the paper's schedule (λ = 0 first): a region loss first, so that the predicted
     // surface exists near the target; then GDL + chamfer with λ = λ_max = 0.1 (the ramp
     // lies before t = 0)
@@ -486,10 +478,10 @@ fn training_with_gdl_chamfer_lowers_the_loss() {
     }
     tr.config.lr = 3e-3;
     tr.config.loss = LossKind::GdlChamfer { eps0: -100.0, eps1: 100.0, lambda_max: 0.1, ramp: [-1.0, 0.0] };
+    let device = cpu_device();
     let surface_distance = |tr: &Trainer| {
         let m = tr.inference_model();
-        let plain = device.clone();
-        let (x, _) = train::batch_tensors(&crops, 16, false, &plain);
+        let (x, _) = train::batch_tensors(&crops, 16, false, &device);
         let p = to_vec(m.forward_prob(x));
         let v = 16 * 16 * 16;
         (0..crops.len())
