@@ -759,16 +759,11 @@ pub fn lattice_points_near(mask: &Volume<u8>, spacing: f64, margin: f64) -> Vec<
     cells.dedup();
     // a deterministic jitter of 1e-3 spacings breaks the lattice's exact coplanarities
     let jitter = |c: [i64; 3], k: u64| -> [f64; 3] {
-        let mut h = (c[0] as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        let h = (c[0] as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
             ^ (c[1] as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
             ^ (c[2] as u64).wrapping_mul(0x1656_67B1_9E37_79F9)
             ^ k;
-        [0, 1, 2].map(|_| {
-            h ^= h >> 33;
-            h = h.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
-            h ^= h >> 29;
-            ((h >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 1e-3 * spacing
-        })
+        jitter3(h, spacing)
     };
     let mut pts = Vec::with_capacity(cells.len() * 2);
     for c in &cells {
@@ -778,6 +773,18 @@ pub fn lattice_points_near(mask: &Volume<u8>, spacing: f64, margin: f64) -> Vec<
         pts.push([base[0] + 0.5 * spacing + j1[0], base[1] + 0.5 * spacing + j1[1], base[2] + 0.5 * spacing + j1[2]]);
     }
     pts
+}
+
+/// Three deterministic offsets in ±½·10⁻³·`scale` from the hash state `h` (a
+/// multiply–xorshift finaliser per coordinate): the jitter that breaks the exact
+/// coplanarities of lattice and voxel-centre nodes.
+fn jitter3(mut h: u64, scale: f64) -> [f64; 3] {
+    [0, 1, 2].map(|_| {
+        h ^= h >> 33;
+        h = h.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
+        h ^= h >> 29;
+        ((h >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 1e-3 * scale
+    })
 }
 
 /// Nodes for the small components of `mask` (see "Small components" in the
@@ -829,12 +836,9 @@ pub fn small_component_points(
             let [a, b, c] = mask.ijk(i);
             let key = [a as i64, b as i64, c as i64];
             let mut p = mask.voxel_to_world([a as f64, b as f64, c as f64]);
-            let mut s = (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5851_F42D_4C95_7F2D;
-            for x in p.iter_mut() {
-                s ^= s >> 33;
-                s = s.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
-                s ^= s >> 29;
-                *x += ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 1e-3 * h;
+            let j = jitter3((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5851_F42D_4C95_7F2D, h);
+            for (x, d) in p.iter_mut().zip(j) {
+                *x += d;
             }
             let d = heart.closest_point_within(p, offset).map(|c| c.0)?;
             (d >= clearance && heart.crossing_number(p) == Some(0)).then_some((key, p))
@@ -1096,8 +1100,6 @@ fn tissue_hole_points(heart: &VolumeMesh, roles: &CellRoles, _hs: &TriSurface) -
         .collect()
 }
 
-/// Which TetGen tetrahedra are in the domain: regions bounded by PLC faces, each kept
-/// when a centroid is inside the offset surface and outside the heart.
 /// The regions of a tetrahedralisation separated by `faces` (any corner order): flood fill
 /// over the neighbours (`nb[t][i]`: across the face opposite corner `i`, −1 for none) that
 /// never crosses one of them. Each region lists its tetrahedra in the order the fill reached
@@ -1150,6 +1152,8 @@ pub(crate) fn face_regions(tets: &[[u32; 4]], nb: &[[i32; 4]], faces: &[[u32; 3]
     regions
 }
 
+/// Which TetGen tetrahedra are in the domain: regions bounded by PLC faces, each kept
+/// when a centroid is inside the offset surface and outside the heart.
 fn hollow(
     out: &calcmesh_tetgen::TetOutput,
     plc: &calcmesh_tetgen::Plc,
