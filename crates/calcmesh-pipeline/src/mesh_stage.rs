@@ -366,7 +366,8 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     m.merged_nodes = calc.merged_nodes();
     m.quality = tet_quality(&calc.nodes, &calc.tets);
     let tissue = voxelize::voxelize_surface(&bg.heart_surface, y.dims, *y.affine());
-    let lost = input_retention(&y, &tissue, &components, &calc, &mut m);
+    let vox = voxelize::voxelize_surface(&calc_surface, y.dims, *y.affine());
+    let lost = input_retention(&y, &tissue, &vox, &calc, &mut m);
     if !params.skip_metrics {
         // against the part of y_ca2 outside the valve tissue: the paper's y_ca2 has the heart
         // subtracted (SubtractAndFilterSeg), and calcification inside the tissue is not
@@ -377,7 +378,6 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
                 *v = 0;
             }
         }
-        let vox = voxelize::voxelize_surface(&calc_surface, y.dims, *y.affine());
         m.dice = dice(&vox, &y_out);
         let target = grid_isosurface(&y_out, 0.5);
         m.hd95_mm = None;
@@ -426,18 +426,17 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
 
 /// Fills the input-retention metrics of `m` (see [`MeshMetrics::volume_retained`] and
 /// [`MeshMetrics::lost_components`]); returns a description of the first lost components
-/// (voxels, centre in mm). Kept surfaces are those whose solid `calc` did not drop.
+/// (voxels, centre in mm). `tissue`: the valve tissue voxelised on y's grid; `kept_vox`:
+/// the surfaces of the solids `calc` kept, voxelised the same way.
 fn input_retention(
     y: &Volume<u8>,
     tissue: &Volume<u8>,
-    components: &[CalcSurface],
+    kept_vox: &Volume<u8>,
     calc: &crate::tetrahedralize::CalcMesh,
     m: &mut MeshMetrics,
 ) -> Vec<String> {
     let aff = *y.affine();
     let voxel_mm3 = aff.determinant().abs();
-    // solids in `calc.components` order: outer components in index order
-    let kept_vox = voxelize::voxelize_surface(&combine(&kept_components(components, calc)), y.dims, aff);
     let outside = |i: usize| y.data[i] != 0 && tissue.data[i] == 0;
     let input = (0..y.len()).filter(|&i| outside(i)).count();
     m.input_volume_mm3 = input as f64 * voxel_mm3;
