@@ -2,14 +2,15 @@
 //!
 //! | module | paper | status |
 //! |---|---|---|
-//! | [`segment`] | DLCa2Seg: luminal-attenuation-adaptive threshold (no U-Net yet) | done |
+//! | [`segment`] | DLCa2Seg: luminal-attenuation-adaptive threshold (the U-Net is the `calcmesh-unet` crate) | done |
 //! | [`postprocess`] | PostProcessCa2Seg (Alg. 2) | done |
 //! | [`background`] | GenerateBackgroundMesh (Alg. 3) | done |
 //! | [`dmtet`] | DMTet (Eq. 1, 4, 5) | done |
-//! | [`dmtet_opt`] | DMTetOpt (Alg. 4, Eq. 6) | in progress |
-//! | [`remesh`] | ConstrainedRemesh (Alg. 5) | in progress |
+//! | [`dmtet_opt`] | DMTetOpt (Alg. 4, Eq. 6) | done |
+//! | [`remesh`] | ConstrainedRemesh (Alg. 5) | done |
 //! | [`tetrahedralize`] | TetGen + stitching | done |
 //! | [`tet_improve`] | flips and smoothing of TetGen's interior | done |
+//! | [`peel`] | boundary slivers taken off each solid | done |
 //! | [`assemble`] | — | done |
 //! | [`metrics`] | Tables 1–2 | done |
 //! | [`mesh_stage`] | segmentation + heart mesh → calcified heart mesh | done |
@@ -25,6 +26,7 @@ pub mod mesh_stage;
 pub mod metrics;
 pub mod morphology;
 pub mod parts;
+pub mod peel;
 pub mod postprocess;
 pub mod remesh;
 pub mod report;

@@ -337,6 +337,8 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     } else {
         (dm.components.clone(), tetrahedralize(&dm.components, heart, &roles, &params.tetrahedralize)?)
     };
+    // the surfaces the tetrahedra bound: peeled solids (crate::peel) have new ones
+    let components = calc.final_components(&components);
     report.stages.push(calc.report.clone());
     report.components = calc.components.clone();
     let t = Instant::now();

@@ -281,6 +281,8 @@ pub struct SolidRemesh {
 #[derive(Clone, Debug, Default)]
 pub struct RemeshOutput {
     /// The chosen surfaces (same order and `solid` structure as the input components).
+    /// Solids that [`crate::peel`] took slivers off are bounded by
+    /// [`CalcMesh::final_components`] instead.
     pub components: Vec<CalcSurface>,
     /// Their tetrahedralisation, stitched to the heart.
     pub calc: CalcMesh,

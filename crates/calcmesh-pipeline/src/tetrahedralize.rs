@@ -15,6 +15,15 @@
 //! component, and the tetrahedra TetGen puts into the cavity are removed (regions
 //! between PLC faces, exact crossing-number test).
 //!
+//! # After TetGen
+//! Each solid's tetrahedra are improved ([`crate::tet_improve`]: flips and smoothing of
+//! the interior, the surface fixed), then, for solids without cavities, boundary slivers
+//! are peeled off ([`crate::peel`]). Peeling changes the solid's surface: the new one is
+//! in [`CalcMesh::peeled_surfaces`], and [`CalcMesh::final_components`] gives the
+//! surfaces the tetrahedra bound (what the metrics measure and what is written out).
+//! Where a contact face was peeled, its heart nodes stay shared through the faces and
+//! elements they are still on; the report counts the contact faces peeled.
+//!
 //! # Stitching
 //! * Each component is assigned to the leaflet with the lowest mean symmetric chamfer
 //!   distance between its surface and the leaflet's surface (the paper's grouping; used
@@ -69,6 +78,14 @@ pub struct TetParams {
     /// scaled Jacobian per case 0.496 without, 0.543 with 1 round, 0.547 with 2, the same
     /// with 4 or 8).
     pub improve_passes: usize,
+    /// Boundary slivers whose smallest dihedral angle is below this, degrees, are peeled
+    /// off each solid without cavities ([`crate::peel`]); 0 turns it off. Default 5 (on 12
+    /// phantoms, `examples/diag_quality.rs` with `DIAG_PEEL`: the per-case minimum
+    /// dihedral angle averaged 1.42° without, 3.08° with it; 10 gave the same as 5).
+    pub peel_below_deg: f64,
+    /// The most volume peeling may take from a solid, as a fraction of it. Default 0.05
+    /// (0.02 left four of the 12 phantoms above with a worse minimum: 2.52° on average).
+    pub peel_max_volume_fraction: f64,
 }
 
 impl Default for TetParams {
@@ -81,6 +98,8 @@ impl Default for TetParams {
             merge_tolerance_mm: 1e-3,
             timeout_s: 60.0,
             improve_passes: 2,
+            peel_below_deg: 5.0,
+            peel_max_volume_fraction: 0.05,
         }
     }
 }
@@ -108,6 +127,8 @@ pub struct ComponentInfo {
     pub switches: Option<String>,
     /// What [`crate::tet_improve`] did to TetGen's tetrahedra.
     pub improve: crate::tet_improve::ImproveStats,
+    /// What [`crate::peel`] took off.
+    pub peel: crate::peel::PeelStats,
     /// TetGen's error, when both tries failed.
     pub tetgen_error: Option<String>,
     /// Left out: no merged node, or TetGen failed.
@@ -133,9 +154,23 @@ pub struct CalcMesh {
     pub components: Vec<ComponentInfo>,
     /// Timings, counts, warnings.
     pub report: StageReport,
+    /// `(component index, its surface)` for every component whose solid was peeled
+    /// ([`crate::peel`]): the boundary of its tetrahedra, which replaces the input surface
+    /// ([`CalcMesh::final_components`]).
+    pub peeled_surfaces: Vec<(usize, CalcSurface)>,
 }
 
 impl CalcMesh {
+    /// `comps` (the surfaces that were tetrahedralised) with the peeled ones replaced:
+    /// the surfaces the mesh's tetrahedra bound.
+    pub fn final_components(&self, comps: &[CalcSurface]) -> Vec<CalcSurface> {
+        let mut out = comps.to_vec();
+        for (i, c) in &self.peeled_surfaces {
+            out[*i] = c.clone();
+        }
+        out
+    }
+
     /// Kept components (not dropped).
     pub fn kept(&self) -> impl Iterator<Item = (usize, &ComponentInfo)> {
         self.components.iter().enumerate().filter(|(_, c)| !c.dropped)
@@ -362,7 +397,7 @@ pub(crate) fn tetrahedralize_with(
         Some(r) if r.len() == solids.len() => r,
         _ => surfaces.par_iter().zip(&solids).map(|(s, m)| run_tetgen(s, params, m.len() > 1)).collect(),
     };
-    let results: Vec<(ComponentInfo, Option<calcmesh_tetgen::TetOutput>)> = surfaces
+    let results: Vec<(ComponentInfo, Option<calcmesh_tetgen::TetOutput>, Option<CalcSurface>)> = surfaces
         .par_iter()
         .zip(&solids)
         .zip(runs.into_par_iter())
@@ -395,12 +430,31 @@ pub(crate) fn tetrahedralize_with(
                         surface.num_vertices(),
                         params.improve_passes,
                     );
-                    (info, Some(out))
+                    let mut peeled_surface = None;
+                    if members.len() == 1 && params.peel_below_deg > 0.0 {
+                        let p = crate::peel::peel(
+                            &out.points,
+                            &mut out.tets,
+                            &surface.triangles,
+                            params.peel_below_deg,
+                            params.peel_max_volume_fraction,
+                        );
+                        info.peel = p.stats;
+                        let contact = &comps[members[0]].contact;
+                        info.peel.contact_faces_removed =
+                            contact.iter().zip(&p.kept).filter(|(&c, &k)| c && !k).count();
+                        if p.stats.peeled > 0 {
+                            let c = crate::peel::rebuild(&comps[members[0]], &mut out.points, &mut out.tets, &p);
+                            info.surface_triangles = c.surface.num_triangles();
+                            peeled_surface = Some(c);
+                        }
+                    }
+                    (info, Some(out), peeled_surface)
                 }
                 Err(e) => {
                     info.tetgen_error = Some(e);
                     info.dropped = true;
-                    (info, None)
+                    (info, None, None)
                 }
             }
         })
@@ -408,7 +462,15 @@ pub(crate) fn tetrahedralize_with(
     report.step("tetgen", t);
     let t = Instant::now();
     let mut mesh = CalcMesh::default();
-    for (ci, ((mut info, out), surface)) in results.into_iter().zip(&surfaces).enumerate() {
+    for (ci, ((mut info, out, peeled), surface)) in results.into_iter().zip(&surfaces).enumerate() {
+        let surface = match peeled {
+            Some(c) => {
+                let s = c.surface.clone();
+                mesh.peeled_surfaces.push((solids[ci][0], c));
+                std::borrow::Cow::Owned(s)
+            }
+            None => std::borrow::Cow::Borrowed(surface),
+        };
         let Some(out) = out else {
             report.warn(
                 "tetgen_failed",
@@ -490,6 +552,10 @@ pub(crate) fn tetrahedralize_with(
     report.count("improve_moves", kept().map(|c| c.improve.moves).sum());
     report.count("improve_flips", kept().map(|c| c.improve.flips23 + c.improve.flips32).sum());
     report.value("improve_seconds", kept().map(|c| c.improve.seconds).sum());
+    report.count("peeled_tets", kept().map(|c| c.peel.peeled).sum());
+    report.count("peeled_surface_faces", kept().map(|c| c.peel.surface_faces_removed).sum());
+    report.count("peeled_contact_faces", kept().map(|c| c.peel.contact_faces_removed).sum());
+    report.value("peeled_volume_mm3", kept().map(|c| c.peel.volume_mm3).sum());
     report.finish(t0);
     mesh.report = report;
     Ok(mesh)

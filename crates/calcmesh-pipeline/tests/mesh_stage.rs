@@ -106,6 +106,34 @@ fn check_output_any(lat: Option<&LatticeHeart>, heart: &VolumeMesh, out: &MeshOu
     used.dedup();
     assert_eq!(contact.members, used);
     assert_eq!(r.metrics.merged_nodes, used.len());
+    // the calcification surface (the output, and what the metrics measure) is the boundary
+    // of the calcification elements, also where slivers were peeled off
+    let key = |f: [[f64; 3]; 3]| {
+        let mut k = f.map(|p| p.map(f64::to_bits));
+        k.sort_unstable();
+        k
+    };
+    let mut count: std::collections::HashMap<[[u64; 3]; 3], usize> = Default::default();
+    for &c in &calc.members {
+        let cell = out.mesh.cell(c as usize);
+        for lf in CellKind::Tet4.faces() {
+            *count.entry(key([lf[0], lf[1], lf[2]].map(|i| out.mesh.nodes[cell[i] as usize]))).or_default() += 1;
+        }
+    }
+    let mut boundary: Vec<[[u64; 3]; 3]> = count.into_iter().filter(|(_, n)| *n == 1).map(|(k, _)| k).collect();
+    let s = &out.calc_surface;
+    let mut surface: Vec<[[u64; 3]; 3]> = s.triangles.iter().map(|t| key(t.map(|v| s.vertices[v as usize]))).collect();
+    boundary.sort_unstable();
+    surface.sort_unstable();
+    let only_surface = surface.iter().filter(|f| boundary.binary_search(f).is_err()).count();
+    let only_boundary = boundary.iter().filter(|f| surface.binary_search(f).is_err()).count();
+    assert!(
+        only_surface == 0 && only_boundary == 0 && surface.len() == boundary.len(),
+        "calc_surface is not the boundary of the calcification elements: {only_surface} of its {} triangles are \
+         not boundary faces, {only_boundary} of the {} boundary faces are not in it",
+        surface.len(),
+        boundary.len()
+    );
 }
 
 fn image_seg(lat: &LatticeHeart, inside: impl Fn([f64; 3]) -> bool + Sync) -> Volume<u8> {
@@ -242,6 +270,7 @@ fn a_calcification_shell_around_a_void_is_one_solid_without_tets_in_the_void() {
 #[test]
 fn phantoms_of_every_preset_mesh_with_every_property() {
     use calcmesh_phantom::{generate_model, PhantomParams, Preset};
+    let mut peeled = 0;
     for (preset, seed) in [(Preset::Mild, 1), (Preset::Moderate, 2), (Preset::Severe, 3)] {
         let ph = generate_model(&PhantomParams { seed, preset, ..Default::default() }).unwrap();
         let p = MeshParams { resample_factor: 1, ..Default::default() };
@@ -249,5 +278,7 @@ fn phantoms_of_every_preset_mesh_with_every_property() {
         assert!(out.report.metrics.surface_checks.iter().all(|c| c.ok()), "{preset:?}");
         check_output_any(None, &ph.heart, &out);
         assert!(out.report.metrics.dice.unwrap() > 0.5, "{preset:?}: {:?}", out.report.metrics.dice);
+        peeled += out.report.components.iter().map(|c| c.peel.peeled).sum::<usize>();
     }
+    assert!(peeled > 0, "no sliver was peeled: the surface check above did not see a peeled solid");
 }
