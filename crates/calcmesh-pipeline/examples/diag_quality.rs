@@ -9,7 +9,7 @@
 //! (defaults: 6 cases from seed 1, presets mild / moderate / severe in turn, `truth_fine`
 //! as y_ca2). Environment overrides of the defaults, for ablations: `DIAG_OPT` and
 //! `DIAG_REMESH` (0/1), `DIAG_Q` (TetGen radius–edge bound), `DIAG_DIH` (TetGen minimum
-//! dihedral), `DIAG_O` (TetGen optimisation level), `DIAG_IMP` (rounds of `tet_improve`, 0: off), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
+//! dihedral), `DIAG_O` (TetGen optimisation level), `DIAG_IMP` (rounds of `tet_improve`, 0: off), `DIAG_PEEL` / `DIAG_PEELV` (`peel_below_deg` / `peel_max_volume_fraction`), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
 //! `refine_spacing` / `refine_clearance`). The last line per corner pattern gives the
 //! tetrahedra's count and mean scaled Jacobian; `SUMMARY` the cohort means.
 
@@ -51,6 +51,12 @@ fn main() {
         }
         if let Some(v) = env("DIAG_IMP") {
             params.tetrahedralize.improve_passes = v as usize;
+        }
+        if let Some(v) = env("DIAG_PEEL") {
+            params.tetrahedralize.peel_below_deg = v;
+        }
+        if let Some(v) = env("DIAG_PEELV") {
+            params.tetrahedralize.peel_max_volume_fraction = v;
         }
         if let Some(v) = env("DIAG_VOL") {
             params.tetrahedralize.max_volume_mm3 = Some(v);
@@ -108,7 +114,109 @@ fn main() {
                 all_h_heart += heart_tris.contains(&s) as usize;
             }
         }
+        // The surface's own bound: a tetrahedralisation that keeps the surface has a
+        // tetrahedron with a dihedral no larger than the interior angle between the two
+        // faces at any surface edge. Edge classes: CC (two contact faces), CF (rim), FF.
+        let mut edge_faces: BTreeMap<(u32, u32), Vec<usize>> = BTreeMap::new();
+        for (f, t) in out.calc_surface.triangles.iter().enumerate() {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                edge_faces.entry((a.min(b), a.max(b))).or_default().push(f);
+            }
+        }
+        let sv = &out.calc_surface.vertices;
+        let is_contact = |f: usize| out.calc_surface.triangles[f].iter().all(|&v| vn[v as usize] != NO_NODE);
+        let normal = |f: usize| {
+            let t = out.calc_surface.triangles[f].map(|v| sv[v as usize]);
+            let u = [t[1][0] - t[0][0], t[1][1] - t[0][1], t[1][2] - t[0][2]];
+            let w = [t[2][0] - t[0][0], t[2][1] - t[0][1], t[2][2] - t[0][2]];
+            let n = [u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]];
+            let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-300);
+            n.map(|x| x / l)
+        };
+        let mut node_parts: Vec<Vec<u32>> = vec![Vec::new(); nh];
+        for c in 0..ph.heart.num_cells() {
+            let (s, e) = (ph.heart.offsets[c] as usize, ph.heart.offsets[c + 1] as usize);
+            for &v in &ph.heart.connectivity[s..e] {
+                let p = ph.heart.cell_part[c];
+                if !node_parts[v as usize].contains(&p) {
+                    node_parts[v as usize].push(p);
+                }
+            }
+        }
+        let mut bound: BTreeMap<&str, (f64, usize)> = BTreeMap::new();
+        for (&(a, b), fs) in &edge_faces {
+            if fs.len() != 2 {
+                continue;
+            }
+            let (n1, n2) = (normal(fs[0]), normal(fs[1]));
+            let t2 = out.calc_surface.triangles[fs[1]];
+            let c = t2.iter().copied().find(|&v| v != a && v != b).unwrap();
+            let (pa, pc) = (sv[a as usize], sv[c as usize]);
+            let side = n1[0] * (pc[0] - pa[0]) + n1[1] * (pc[1] - pa[1]) + n1[2] * (pc[2] - pa[2]);
+            let between = (n1[0] * n2[0] + n1[1] * n2[1] + n1[2] * n2[2]).clamp(-1.0, 1.0).acos().to_degrees();
+            let interior = if side <= 0.0 { 180.0 - between } else { 180.0 + between };
+            let class = match (is_contact(fs[0]), is_contact(fs[1])) {
+                (true, true) => "CC",
+                (false, false) => "FF",
+                _ => "CF",
+            };
+            if interior < 2.0 && std::env::var("DIAG_WHERE").is_ok() {
+                let parts = |v: u32| {
+                    let n = vn[v as usize];
+                    if n == NO_NODE {
+                        return "free".to_string();
+                    }
+                    node_parts[n as usize]
+                        .iter()
+                        .map(|&p| ph.heart.part_names[p as usize].clone())
+                        .collect::<Vec<_>>()
+                        .join("+")
+                };
+                let t1 = out.calc_surface.triangles[fs[0]];
+                let c1 = t1.iter().copied().find(|&v| v != a && v != b).unwrap();
+                let gap = |x: u32, f: usize| {
+                    let n = normal(f);
+                    let q = sv[x as usize];
+                    (n[0] * (q[0] - pa[0]) + n[1] * (q[1] - pa[1]) + n[2] * (q[2] - pa[2])).abs()
+                };
+                let l = |x: u32| {
+                    let q = sv[x as usize];
+                    ((q[0] - pa[0]).powi(2) + (q[1] - pa[1]).powi(2) + (q[2] - pa[2]).powi(2)).sqrt()
+                };
+                let hf = |f: usize| {
+                    let mut k = out.calc_surface.triangles[f].map(|v| vn[v as usize]);
+                    k.sort_unstable();
+                    heart_tris.contains(&k)
+                };
+                print!("   heart faces {}/{} ", hf(fs[0]), hf(fs[1]));
+                println!(
+                    "   {class} edge {:.2}°: a {} b {} | c {} (dist {:.2}, off f2 {:.3}) | d {} (dist {:.2}, off f1 {:.3}) at {:?}",
+                    interior, parts(a), parts(b), parts(c1), l(c1), gap(c1, fs[1]), parts(c), l(c), gap(c, fs[0]),
+                    pa.map(|x| (x * 10.0).round() / 10.0)
+                );
+            }
+            let e = bound.entry(class).or_insert((f64::INFINITY, 0));
+            e.0 = e.0.min(interior);
+            e.1 += (interior < 5.0) as usize;
+        }
+        println!(
+            "seed {seed}: surface interior angle bound (min°, edges < 5°): {:?}",
+            bound.iter().map(|(k, v)| format!("{k} {:.2} {}", v.0, v.1)).collect::<Vec<_>>()
+        );
         let m = &out.mesh;
+        let mut calc_faces: std::collections::HashMap<[usize; 3], usize> = Default::default();
+        for c in ph.heart.num_cells()..m.num_cells() {
+            let (s, e) = (m.offsets[c] as usize, m.offsets[c + 1] as usize);
+            let t: Vec<usize> = m.connectivity[s..e].iter().map(|&v| v as usize).collect();
+            if t.len() == 4 {
+                for k in 0..4 {
+                    let mut f: Vec<usize> = (0..4).filter(|&j| j != k).map(|j| t[j]).collect();
+                    f.sort_unstable();
+                    *calc_faces.entry([f[0], f[1], f[2]]).or_default() += 1;
+                }
+            }
+        }
         let mut worst = Vec::new();
         for c in ph.heart.num_cells()..m.num_cells() {
             let (s, e) = (m.offsets[c] as usize, m.offsets[c + 1] as usize);
@@ -129,7 +237,14 @@ fn main() {
                     it += 1;
                 }
             }
-            let pat = format!("{h}H{sf}S{it}I");
+            let nb = (0..4)
+                .filter(|&k| {
+                    let mut f: Vec<usize> = (0..4).filter(|&j| j != k).map(|j| t[j]).collect();
+                    f.sort_unstable();
+                    calc_faces.get(&[f[0], f[1], f[2]]) == Some(&1)
+                })
+                .count();
+            let pat = format!("{h}H{sf}S{it}I/{nb}b");
             let e = all_patterns.entry(pat.clone()).or_default();
             e.0 += 1;
             e.1 += sj;
