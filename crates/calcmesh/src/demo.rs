@@ -45,15 +45,10 @@ pub fn run(out: &Path, preset: Preset, seed: u64, flags: &StageFlags, quiet: boo
     println!("  config.toml (effective configuration), report.json");
     println!("  phantom/ (the input CTA and heart mesh, the calcification truth, preview PNGs)");
     println!("report: {}", outcome.html.display());
-    let mut missing: Vec<&str> = Vec::new();
-    let codes: Vec<&str> = outcome.report.warnings.iter().map(|w| w.code.as_str()).collect();
-    if codes.contains(&"opt_not_built") {
-        missing.push("DMTet optimisation (issue 5; plain DMTet was used)");
+    if !cfg!(feature = "unet") {
+        println!(
+            "not in this build: the U-Net segmenter (cargo build --release --features unet; the demo uses the adaptive threshold)"
+        );
     }
-    if codes.contains(&"remesh_not_built") {
-        missing.push("constrained remeshing (issue 5; the DMTet surface was used)");
-    }
-    missing.push("the U-Net segmenter (issue 7, an opt-in cargo feature; the demo uses the adaptive threshold)");
-    println!("not built yet: {}", missing.join("; "));
     Ok(outcome)
 }
