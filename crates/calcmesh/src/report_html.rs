@@ -139,6 +139,15 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
             ("new nodes / new elements", format!("{} / {}", m.assembled.new_nodes, m.assembled.new_elements)),
             ("merged (contact) nodes", m.metrics.merged_nodes.to_string()),
             ("contact faces", m.assembled.contact_faces.to_string()),
+            ("slivers peeled: tetrahedra / contact faces / mm³", {
+                let kept = || m.components.iter().filter(|c| !c.dropped);
+                format!(
+                    "{} / {} / {}",
+                    kept().map(|c| c.peel.peeled).sum::<usize>(),
+                    kept().map(|c| c.peel.contact_faces_removed).sum::<usize>(),
+                    num(kept().map(|c| c.peel.volume_mm3).sum::<f64>(), 4)
+                )
+            }),
             ("calcified voxels (y_ca2 grid)", m.calcified_voxels.to_string()),
             (
                 "empty segmentation",

@@ -137,6 +137,7 @@ fn report_html_is_self_contained_and_every_picture_decodes() {
     for key in [
         "SUCCESS",
         "merged (contact) nodes",
+        "slivers peeled: tetrahedra / contact faces",
         "Dice vs segmentation",
         "Stage timings",
         "Peak memory",
