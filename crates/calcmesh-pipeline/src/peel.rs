@@ -12,13 +12,12 @@
 //! the other.
 //!
 //! The fix removes the film instead of meshing it: a tetrahedron whose smallest dihedral
-//! angle is below a bound and which has boundary faces is taken out of the solid when the
-//! result is still a closed 2-manifold (Cheng, Dey & Shewchuk, *Delaunay Mesh
-//! Generation*, on boundary slivers). The three cases:
+//! angle is below a bound and which has boundary faces is taken out of the solid (the
+//! boundary sliver is peeled off) when the result is still a closed 2-manifold. The
+//! three cases:
 //!
 //! * **two boundary faces** (the fold): the two others become boundary faces; allowed
-//!   when the edge they share is not already a boundary edge and both boundary faces'
-//!   shared edge has no other boundary face;
+//!   when the edge they share is not already a boundary edge;
 //! * **three boundary faces**: the fourth becomes a boundary face and the corner the
 //!   three share leaves the mesh; allowed when that corner is in no other tetrahedron;
 //! * **one boundary face**: the three others become boundary faces and the opposite
@@ -29,8 +28,9 @@
 //! edge the heart forces to be non-manifold is touched). The result is a subset of a
 //! valid tetrahedralisation, so it stays positive and its boundary is embedded; nothing
 //! moves. A contact face that is peeled is no longer a contact face: its heart nodes stay
-//! shared through the other faces and elements they are on, and the calcification is
-//! then separated from the heart there by the film's thickness.
+//! shared where other calcification elements still use them (a heart node no element
+//! uses any more is no longer a merged node), and the calcification is separated from
+//! the heart there by the film's thickness.
 //!
 //! Candidates are taken in order of their smallest dihedral angle (then index) and the
 //! sweep is repeated, since a peel exposes new boundary faces; the removed volume is
@@ -217,6 +217,9 @@ pub fn peel(
     max_volume_fraction: f64,
 ) -> Peeled {
     let mut out = Peeled { kept: vec![true; surface.len()], ..Default::default() };
+    if tets.is_empty() {
+        return out;
+    }
     let min_all = |ts: &[[u32; 4]], alive: Option<&[bool]>| {
         ts.iter()
             .enumerate()
@@ -226,7 +229,7 @@ pub fn peel(
     };
     out.stats.min_dihedral_before_deg = min_all(tets, None);
     out.stats.min_dihedral_after_deg = out.stats.min_dihedral_before_deg;
-    if tets.is_empty() || below_deg.is_nan() || below_deg <= 0.0 || out.stats.min_dihedral_before_deg >= below_deg {
+    if below_deg.is_nan() || below_deg <= 0.0 || out.stats.min_dihedral_before_deg >= below_deg {
         return out;
     }
     let nv = points.len();
