@@ -81,7 +81,7 @@ pub struct TetParams {
     /// Boundary slivers whose smallest dihedral angle is below this, degrees, are peeled
     /// off each solid without cavities ([`crate::peel`]); 0 turns it off. Default 5 (on 12
     /// phantoms, `examples/diag_quality.rs` with `DIAG_PEEL`: the per-case minimum
-    /// dihedral angle averaged 1.42° without, 3.08° with it; 10 gave the same as 5).
+    /// dihedral angle averaged 1.42° without, 3.08° with it; with a 2 % budget, 10 gave the same as 5).
     pub peel_below_deg: f64,
     /// The most volume peeling may take from a solid, as a fraction of it. Default 0.05
     /// (0.02 left four of the 12 phantoms above with a worse minimum: 2.52° on average).
