@@ -386,6 +386,18 @@ pub(crate) fn tetrahedralize_with(
             return Err(TetError::BadParams(format!("min_dihedral_deg {d} must be in 0–30")));
         }
     }
+    if !(0.0..=30.0).contains(&params.peel_below_deg) {
+        return Err(TetError::BadParams(format!(
+            "peel_below_deg {} must be in 0–30 (0 turns peeling off)",
+            params.peel_below_deg
+        )));
+    }
+    if !(0.0..=0.5).contains(&params.peel_max_volume_fraction) {
+        return Err(TetError::BadParams(format!(
+            "peel_max_volume_fraction {} must be in 0–0.5",
+            params.peel_max_volume_fraction
+        )));
+    }
     let mut report = StageReport::new("tetrahedralize");
     let t = Instant::now();
     let parts = part_index(heart, roles);
@@ -559,4 +571,24 @@ pub(crate) fn tetrahedralize_with(
     report.finish(t0);
     mesh.report = report;
     Ok(mesh)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_peel_parameters_are_named() {
+        let roles = CellRoles { roles: Vec::new(), matched: Vec::new(), conflicts: 0 };
+        for (p, field) in [
+            (TetParams { peel_below_deg: 45.0, ..Default::default() }, "peel_below_deg"),
+            (TetParams { peel_below_deg: f64::NAN, ..Default::default() }, "peel_below_deg"),
+            (TetParams { peel_max_volume_fraction: 0.9, ..Default::default() }, "peel_max_volume_fraction"),
+            (TetParams { peel_max_volume_fraction: -0.1, ..Default::default() }, "peel_max_volume_fraction"),
+        ] {
+            let e = tetrahedralize(&[], &VolumeMesh::default(), &roles, &p).unwrap_err();
+            assert!(e.to_string().contains(field), "{e}");
+        }
+        assert!(tetrahedralize(&[], &VolumeMesh::default(), &roles, &TetParams::default()).is_ok());
+    }
 }
