@@ -8,7 +8,7 @@
 //! degree, and no tetrahedralisation that keeps the surface can do better there: one of
 //! the tetrahedra around that edge has a dihedral angle no larger than it. On 12
 //! phantoms, 11 had such edges (`examples/diag_quality.rs` prints the bound), and every
-//! edge below 2° had a contact face on one side and a face lying within 0.05 mm of it on
+//! edge below 2° had a contact face on one side and a face lying within 0.071 mm of it on
 //! the other.
 //!
 //! The fix removes the film instead of meshing it: a tetrahedron whose smallest dihedral
