@@ -36,7 +36,8 @@
 //! sweep is repeated, since a peel exposes new boundary faces; the removed volume is
 //! capped at a fraction of the solid's. Deterministic.
 
-use calcmesh_mesh::quality::{tet_dihedral_range, tet_volume};
+use crate::tet_improve::{sorted3, tet_volume_of as volume};
+use calcmesh_mesh::quality::tet_dihedral_range;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
@@ -72,11 +73,6 @@ pub struct Peeled {
     pub stats: PeelStats,
 }
 
-fn sorted3(mut f: [u32; 3]) -> [u32; 3] {
-    f.sort_unstable();
-    f
-}
-
 fn edge(a: u32, b: u32) -> [u32; 2] {
     [a.min(b), a.max(b)]
 }
@@ -91,11 +87,6 @@ fn min_dihedral(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
     tet_dihedral_range(t.map(|v| points[v as usize])).0
 }
 
-fn volume(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
-    let p = t.map(|v| points[v as usize]);
-    tet_volume(p[0], p[1], p[2], p[3])
-}
-
 /// Where a boundary face came from.
 #[derive(Clone, Copy)]
 enum Origin {
@@ -108,8 +99,6 @@ enum Origin {
 struct Work<'a> {
     tets: &'a [[u32; 4]],
     alive: Vec<bool>,
-    /// Live tetrahedra per face (sorted corners).
-    face_tets: HashMap<[u32; 3], Vec<u32>>,
     /// Boundary faces (sorted corners) → origin.
     boundary: HashMap<[u32; 3], Origin>,
     /// Boundary faces per edge.
@@ -184,10 +173,6 @@ impl Work<'_> {
             self.vertex_tets[v as usize] -= 1;
         }
         for f in outward_faces(tet) {
-            let key = sorted3(f);
-            if let Some(list) = self.face_tets.get_mut(&key) {
-                list.retain(|&x| x as usize != t);
-            }
             match self.remove_boundary(f) {
                 Some(Origin::Surface(i)) => kept[i] = false,
                 Some(Origin::Added(_)) => {}
@@ -236,15 +221,15 @@ pub fn peel(
     let mut w = Work {
         tets,
         alive: vec![true; tets.len()],
-        face_tets: HashMap::new(),
         boundary: HashMap::new(),
         edge_faces: HashMap::new(),
         vertex_faces: vec![0; nv],
         vertex_tets: vec![0; nv],
     };
-    for (i, &t) in tets.iter().enumerate() {
+    let mut face_count: HashMap<[u32; 3], u32> = HashMap::new();
+    for &t in tets.iter() {
         for f in outward_faces(t) {
-            w.face_tets.entry(sorted3(f)).or_default().push(i as u32);
+            *face_count.entry(sorted3(f)).or_insert(0) += 1;
         }
         for v in t {
             w.vertex_tets[v as usize] += 1;
@@ -256,7 +241,7 @@ pub fn peel(
     let mut initial: Vec<([u32; 3], Origin)> = Vec::new();
     for &t in tets.iter() {
         for f in outward_faces(t) {
-            if w.face_tets[&sorted3(f)].len() == 1 {
+            if face_count[&sorted3(f)] == 1 {
                 match by_key.get(&sorted3(f)) {
                     Some(&i) => initial.push((f, Origin::Surface(i))),
                     None => {

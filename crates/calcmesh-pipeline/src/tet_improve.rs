@@ -79,12 +79,14 @@ fn q(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
     tet_scaled_jacobian(t.map(|v| points[v as usize]))
 }
 
-fn tet_volume_of(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
+/// Signed volume of tetrahedron `t` of `points`.
+pub(crate) fn tet_volume_of(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
     let p = t.map(|v| points[v as usize]);
     tet_volume(p[0], p[1], p[2], p[3])
 }
 
-fn sorted3(mut f: [u32; 3]) -> [u32; 3] {
+/// A face's corners in increasing order (its key in face maps).
+pub(crate) fn sorted3(mut f: [u32; 3]) -> [u32; 3] {
     f.sort_unstable();
     f
 }
