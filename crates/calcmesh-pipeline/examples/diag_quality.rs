@@ -13,7 +13,7 @@
 //! `refine_spacing` / `refine_clearance`). The last line per corner pattern gives the
 //! tetrahedra's count and mean scaled Jacobian; `SUMMARY` the cohort means.
 
-use calcmesh_mesh::quality::{tet_dihedral_range, tet_scaled_jacobian};
+use calcmesh_mesh::quality::{cross, dot, norm, sub, tet_dihedral_range, tet_scaled_jacobian};
 use calcmesh_mesh::surface::NO_NODE;
 use calcmesh_mesh::topology;
 use calcmesh_phantom::{generate_model, PhantomParams, Preset};
@@ -128,10 +128,8 @@ fn main() {
         let is_contact = |f: usize| out.calc_surface.triangles[f].iter().all(|&v| vn[v as usize] != NO_NODE);
         let normal = |f: usize| {
             let t = out.calc_surface.triangles[f].map(|v| sv[v as usize]);
-            let u = [t[1][0] - t[0][0], t[1][1] - t[0][1], t[1][2] - t[0][2]];
-            let w = [t[2][0] - t[0][0], t[2][1] - t[0][1], t[2][2] - t[0][2]];
-            let n = [u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]];
-            let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-300);
+            let n = cross(sub(t[1], t[0]), sub(t[2], t[0]));
+            let l = norm(n).max(1e-300);
             n.map(|x| x / l)
         };
         let mut node_parts: Vec<Vec<u32>> = vec![Vec::new(); nh];
@@ -153,8 +151,8 @@ fn main() {
             let t2 = out.calc_surface.triangles[fs[1]];
             let c = t2.iter().copied().find(|&v| v != a && v != b).unwrap();
             let (pa, pc) = (sv[a as usize], sv[c as usize]);
-            let side = n1[0] * (pc[0] - pa[0]) + n1[1] * (pc[1] - pa[1]) + n1[2] * (pc[2] - pa[2]);
-            let between = (n1[0] * n2[0] + n1[1] * n2[1] + n1[2] * n2[2]).clamp(-1.0, 1.0).acos().to_degrees();
+            let side = dot(n1, sub(pc, pa));
+            let between = dot(n1, n2).clamp(-1.0, 1.0).acos().to_degrees();
             let interior = if side <= 0.0 { 180.0 - between } else { 180.0 + between };
             let class = match (is_contact(fs[0]), is_contact(fs[1])) {
                 (true, true) => "CC",
@@ -175,15 +173,8 @@ fn main() {
                 };
                 let t1 = out.calc_surface.triangles[fs[0]];
                 let c1 = t1.iter().copied().find(|&v| v != a && v != b).unwrap();
-                let gap = |x: u32, f: usize| {
-                    let n = normal(f);
-                    let q = sv[x as usize];
-                    (n[0] * (q[0] - pa[0]) + n[1] * (q[1] - pa[1]) + n[2] * (q[2] - pa[2])).abs()
-                };
-                let l = |x: u32| {
-                    let q = sv[x as usize];
-                    ((q[0] - pa[0]).powi(2) + (q[1] - pa[1]).powi(2) + (q[2] - pa[2]).powi(2)).sqrt()
-                };
+                let gap = |x: u32, f: usize| dot(normal(f), sub(sv[x as usize], pa)).abs();
+                let l = |x: u32| norm(sub(sv[x as usize], pa));
                 let hf = |f: usize| {
                     let mut k = out.calc_surface.triangles[f].map(|v| vn[v as usize]);
                     k.sort_unstable();
