@@ -11,6 +11,9 @@
 //!   face set [`AssembleParams::contact_surface`]: the calcification-element faces that
 //!   are heart-surface faces (an Abaqus element-based `*SURFACE`, faces numbered as in
 //!   [`calcmesh_mesh::CellKind::faces`]).
+//! * Element set [`AssembleParams::sliver_set`]: the calcification tetrahedra whose
+//!   smallest dihedral angle is below [`AssembleParams::sliver_below_deg`], so that they
+//!   can be found in Abaqus, CalculiX or ParaView (written only when there is one).
 
 use crate::metrics::HeartIndex;
 use crate::tetrahedralize::CalcMesh;
@@ -31,6 +34,13 @@ pub struct AssembleParams {
     pub contact_node_set: String,
     /// Element-face surface of the contact faces. Default `CALC_CONTACT`.
     pub contact_surface: String,
+    /// Element set of the calcification tetrahedra whose smallest dihedral angle is below
+    /// [`AssembleParams::sliver_below_deg`]. Default `CALC_SLIVERS`.
+    pub sliver_set: String,
+    /// Dihedral angle, degrees, below which a calcification tetrahedron goes into
+    /// [`AssembleParams::sliver_set`] and is counted in the report; 0: no set. Default 5
+    /// (issue 5's bound on the smallest dihedral angle).
+    pub sliver_below_deg: f64,
 }
 
 impl Default for AssembleParams {
@@ -40,6 +50,8 @@ impl Default for AssembleParams {
             component_prefix: "CALC_".into(),
             contact_node_set: "CALC_CONTACT_NODES".into(),
             contact_surface: "CALC_CONTACT".into(),
+            sliver_set: "CALC_SLIVERS".into(),
+            sliver_below_deg: 5.0,
         }
     }
 }
@@ -76,6 +88,8 @@ pub struct AssembleSummary {
     pub first_node_id: u64,
     /// First new element id (0 when none).
     pub first_element_id: u64,
+    /// Elements in [`AssembleParams::sliver_set`].
+    pub sliver_elements: usize,
 }
 
 /// Appends `calc` to a copy of `heart` (see the [module docs](self)). `index` indexes the
@@ -98,6 +112,9 @@ pub fn assemble(
     };
     let n_kept = calc.kept().count();
     let mut names = vec![params.part.clone(), params.contact_node_set.clone(), params.contact_surface.clone()];
+    if params.sliver_below_deg > 0.0 {
+        names.push(params.sliver_set.clone());
+    }
     names.extend((1..=n_kept).map(|i| format!("{}{i}", params.component_prefix)));
     if let Some(n) = names.iter().find(|n| taken(n)) {
         return Err(AssembleError::NameTaken(n.clone()));
@@ -150,6 +167,9 @@ pub fn assemble(
         }
     }
     summary.new_elements = all.len();
+    let slivers: Vec<u32> =
+        crate::metrics::sliver_tets(&calc.nodes, &calc.tets, params.sliver_below_deg).iter().map(|&t| all[t]).collect();
+    summary.sliver_elements = slivers.len();
     out.element_sets.push(NamedSet { name: params.part.clone(), members: all });
     let mut k = 0;
     for (ci, members) in per_comp.into_iter().enumerate() {
@@ -166,5 +186,8 @@ pub fn assemble(
     summary.contact_faces = contact_faces.len();
     out.node_sets.push(NamedSet { name: params.contact_node_set.clone(), members: contact_nodes });
     out.surfaces.push(FaceSet { name: params.contact_surface.clone(), faces: contact_faces });
+    if !slivers.is_empty() {
+        out.element_sets.push(NamedSet { name: params.sliver_set.clone(), members: slivers });
+    }
     Ok((out, summary))
 }

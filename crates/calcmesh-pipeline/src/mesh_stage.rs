@@ -17,7 +17,9 @@ use crate::assemble::{assemble, AssembleError, AssembleParams, AssembleSummary};
 use crate::background::{background, BackgroundError, BackgroundParams};
 use crate::dmtet::{dmtet, grid_isosurface, CalcSurface, DmtetError, DmtetParams};
 use crate::dmtet_opt::{dmtet_opt, OptParams};
-use crate::metrics::{check_calc_surface, dice, surface_distances, tet_quality, HeartIndex, SurfaceCheck, TetQuality};
+use crate::metrics::{
+    check_calc_surface, dice, slivers, surface_distances, tet_quality, HeartIndex, Slivers, SurfaceCheck, TetQuality,
+};
 use crate::parts::{PartMap, PartsError};
 use crate::remesh::{remesh_and_tetrahedralize, RemeshError, RemeshParams};
 use crate::report::{StageReport, Warning};
@@ -127,6 +129,10 @@ pub struct MeshMetrics {
     pub merged_nodes: usize,
     /// Quality of the calcification tetrahedra.
     pub quality: TetQuality,
+    /// The calcification tetrahedra with a dihedral angle below
+    /// [`crate::assemble::AssembleParams::sliver_below_deg`]: how many, the element set
+    /// that holds them and the worst ones (element id, angles, centroid).
+    pub slivers: Slivers,
     /// Per DMTet component: the surface checks.
     pub surface_checks: Vec<SurfaceCheck>,
     /// Calcified volume of y_ca2 outside the valve tissue (voxel centres outside the wall
@@ -281,6 +287,12 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     if params.resample_factor == 0 || params.resample_factor > 8 {
         return Err(MeshStageError::BadParams(format!("resample_factor {} must be 1–8", params.resample_factor)));
     }
+    if !(0.0..=60.0).contains(&params.assemble.sliver_below_deg) {
+        return Err(MeshStageError::BadParams(format!(
+            "assemble.sliver_below_deg {} must be in 0–60 degrees (0: no sliver set)",
+            params.assemble.sliver_below_deg
+        )));
+    }
     let mut report = MeshReport::default();
     let mut prep = StageReport::new("prepare");
     let t = Instant::now();
@@ -349,6 +361,7 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     asm.count("new_elements", summary.new_elements);
     asm.count("contact_nodes", summary.contact_nodes);
     asm.count("contact_faces", summary.contact_faces);
+    asm.count("sliver_elements", summary.sliver_elements);
     asm.finish(t);
     report.stages.push(asm);
     report.assembled = summary;
@@ -367,6 +380,14 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     }
     m.merged_nodes = calc.merged_nodes();
     m.quality = tet_quality(&calc.nodes, &calc.tets);
+    m.slivers = slivers(
+        &calc.nodes,
+        &calc.tets,
+        &calc.heart_node,
+        report.assembled.first_element_id,
+        params.assemble.sliver_below_deg,
+        Some(params.assemble.sliver_set.clone()),
+    );
     let tissue = voxelize::voxelize_surface(&bg.heart_surface, y.dims, *y.affine());
     let vox = voxelize::voxelize_surface(&calc_surface, y.dims, *y.affine());
     let lost = input_retention(&y, &tissue, &vox, &calc, &mut m);

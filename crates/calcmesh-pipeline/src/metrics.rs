@@ -322,6 +322,90 @@ pub fn tet_quality(nodes: &[[f64; 3]], tets: &[[u32; 4]]) -> TetQuality {
     }
 }
 
+/// How many sliver tetrahedra [`slivers`] lists.
+pub const SLIVERS_LISTED: usize = 10;
+
+/// One calcification tetrahedron with a small dihedral angle, as the report lists it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SliverTet {
+    /// Its element id in the output mesh.
+    pub element_id: u64,
+    /// Smallest dihedral angle, degrees.
+    pub min_dihedral_deg: f64,
+    /// Largest dihedral angle, degrees.
+    pub max_dihedral_deg: f64,
+    /// Scaled Jacobian.
+    pub scaled_jacobian: f64,
+    /// Centroid, mm, in the heart mesh's frame.
+    pub centroid_mm: [f64; 3],
+    /// Corners that are heart nodes (0–4). With three or four, the heart's faces fix most
+    /// of its shape.
+    pub heart_corners: u8,
+}
+
+/// The calcification tetrahedra whose smallest dihedral angle is below a bound.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Slivers {
+    /// The bound, degrees (0: none counted).
+    pub below_deg: f64,
+    /// How many there are.
+    pub count: usize,
+    /// The element set that holds them in the output mesh, when one was written.
+    pub element_set: Option<String>,
+    /// The worst [`SLIVERS_LISTED`], smallest dihedral angle first (ties: element id).
+    pub worst: Vec<SliverTet>,
+}
+
+/// Indices of the tetrahedra whose smallest dihedral angle is below `below_deg`, in index
+/// order (none when `below_deg` ≤ 0).
+pub fn sliver_tets(nodes: &[[f64; 3]], tets: &[[u32; 4]], below_deg: f64) -> Vec<usize> {
+    if below_deg <= 0.0 {
+        return Vec::new();
+    }
+    (0..tets.len())
+        .into_par_iter()
+        .filter(|&i| tet_dihedral_range(tets[i].map(|v| nodes[v as usize])).0 < below_deg)
+        .collect()
+}
+
+/// The [`Slivers`] of `tets` (tetrahedron `i` is element `first_element_id + i`; a corner
+/// `v` is a heart node when `heart_node[v] != NO_NODE`).
+pub fn slivers(
+    nodes: &[[f64; 3]],
+    tets: &[[u32; 4]],
+    heart_node: &[u32],
+    first_element_id: u64,
+    below_deg: f64,
+    element_set: Option<String>,
+) -> Slivers {
+    let idx = sliver_tets(nodes, tets, below_deg);
+    let mut worst: Vec<SliverTet> = idx
+        .iter()
+        .map(|&i| {
+            let t = tets[i];
+            let p = t.map(|v| nodes[v as usize]);
+            let (lo, hi) = tet_dihedral_range(p);
+            SliverTet {
+                element_id: first_element_id + i as u64,
+                min_dihedral_deg: lo,
+                max_dihedral_deg: hi,
+                scaled_jacobian: tet_scaled_jacobian(p),
+                centroid_mm: [0, 1, 2].map(|a| (p[0][a] + p[1][a] + p[2][a] + p[3][a]) / 4.0),
+                heart_corners: t.iter().filter(|&&v| heart_node.get(v as usize).is_some_and(|&h| h != NO_NODE)).count()
+                    as u8,
+            }
+        })
+        .collect();
+    worst.sort_by(|a, b| a.min_dihedral_deg.total_cmp(&b.min_dihedral_deg).then(a.element_id.cmp(&b.element_id)));
+    worst.truncate(SLIVERS_LISTED);
+    Slivers {
+        below_deg: below_deg.max(0.0),
+        count: idx.len(),
+        element_set: element_set.filter(|_| !idx.is_empty()),
+        worst,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -106,6 +106,38 @@ fn check_output_any(lat: Option<&LatticeHeart>, heart: &VolumeMesh, out: &MeshOu
     used.dedup();
     assert_eq!(contact.members, used);
     assert_eq!(r.metrics.merged_nodes, used.len());
+    // the sliver set holds exactly the calcification tetrahedra below the bound, and the
+    // report lists the worst of them by element id, smallest dihedral first
+    let sl = &r.metrics.slivers;
+    let below: Vec<u32> = calc
+        .members
+        .iter()
+        .copied()
+        .filter(|&c| {
+            let p: Vec<[f64; 3]> = out.mesh.cell(c as usize).iter().map(|&v| out.mesh.nodes[v as usize]).collect();
+            calcmesh_mesh::quality::tet_dihedral_range([p[0], p[1], p[2], p[3]]).0 < sl.below_deg
+        })
+        .collect();
+    assert_eq!(sl.count, below.len());
+    match out.mesh.element_set("CALC_SLIVERS") {
+        Some(set) => {
+            assert_eq!(set.members, below);
+            assert_eq!(sl.element_set.as_deref(), Some("CALC_SLIVERS"));
+        }
+        None => assert!(below.is_empty() && sl.element_set.is_none(), "{} slivers but no set", below.len()),
+    }
+    assert_eq!(sl.worst.len(), below.len().min(calcmesh_pipeline::metrics::SLIVERS_LISTED));
+    for (i, w) in sl.worst.iter().enumerate() {
+        let c = out.mesh.cell_ids.iter().position(|&id| id == w.element_id).expect("listed element id exists");
+        assert!(below.contains(&(c as u32)), "listed element {} is not a sliver", w.element_id);
+        let heart_corners = out.mesh.cell(c).iter().filter(|&&v| (v as usize) < heart.num_nodes()).count();
+        assert_eq!(w.heart_corners as usize, heart_corners, "element {}", w.element_id);
+        if i == 0 {
+            assert_eq!(w.min_dihedral_deg, r.metrics.quality.min_dihedral_deg);
+        } else {
+            assert!(w.min_dihedral_deg >= sl.worst[i - 1].min_dihedral_deg);
+        }
+    }
     // the calcification surface (the output, and what the metrics measure) is the boundary
     // of the calcification elements, also where slivers were peeled off
     let key = |f: [[f64; 3]; 3]| {
@@ -270,7 +302,7 @@ fn a_calcification_shell_around_a_void_is_one_solid_without_tets_in_the_void() {
 #[test]
 fn phantoms_of_every_preset_mesh_with_every_property() {
     use calcmesh_phantom::{generate_model, PhantomParams, Preset};
-    let mut peeled = 0;
+    let (mut peeled, mut listed) = (0, 0);
     for (preset, seed) in [(Preset::Mild, 1), (Preset::Moderate, 2), (Preset::Severe, 3)] {
         let ph = generate_model(&PhantomParams { seed, preset, ..Default::default() }).unwrap();
         let p = MeshParams { resample_factor: 1, ..Default::default() };
@@ -279,6 +311,32 @@ fn phantoms_of_every_preset_mesh_with_every_property() {
         check_output_any(None, &ph.heart, &out);
         assert!(out.report.metrics.dice.unwrap() > 0.5, "{preset:?}: {:?}", out.report.metrics.dice);
         peeled += out.report.components.iter().map(|c| c.peel.peeled).sum::<usize>();
+        listed += out.report.metrics.slivers.worst.len();
     }
     assert!(peeled > 0, "no sliver was peeled: the surface check above did not see a peeled solid");
+    assert!(listed > 0, "no tetrahedron below 5°: the sliver-set check above saw only empty sets");
+}
+
+/// The sliver set never takes the name of a heart set, can be turned off, and its bound
+/// is checked.
+#[test]
+fn the_sliver_set_keeps_clear_of_heart_sets_and_can_be_turned_off() {
+    use calcmesh_pipeline::mesh_stage::MeshStageError;
+    let lat = LatticeHeart::standard();
+    let mut heart = lat.mesh();
+    heart.element_sets.push(calcmesh_mesh::NamedSet { name: "calc_slivers".into(), members: vec![0] });
+    let seg = image_seg(&lat, ball([6.0, 6.0, 6.0], 2.0));
+    let err = mesh(&seg, &heart, &MeshParams::default()).unwrap_err();
+    assert!(err.to_string().contains("CALC_SLIVERS"), "{err}");
+    let mut p = MeshParams::default();
+    p.assemble.sliver_below_deg = 0.0;
+    let out = mesh(&seg, &heart, &p).unwrap();
+    assert_eq!(out.mesh.element_set("calc_slivers").map(|s| &s.members), Some(&vec![0]), "the heart's set changed");
+    assert_eq!(out.report.metrics.slivers.count, 0);
+    assert!(out.report.metrics.slivers.element_set.is_none());
+    p.assemble.sliver_below_deg = 70.0;
+    match mesh(&seg, &heart, &p) {
+        Err(e @ MeshStageError::BadParams(_)) => assert!(e.to_string().contains("sliver_below_deg"), "{e}"),
+        other => panic!("expected BadParams, got {:?}", other.map(|o| o.report.metrics.slivers)),
+    }
 }

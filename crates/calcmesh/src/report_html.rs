@@ -162,6 +162,19 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
             ("min scaled Jacobian", num(q.min_scaled_jacobian, 3)),
             ("min / max dihedral angle, °", format!("{} / {}", num(q.min_dihedral_deg, 1), num(q.max_dihedral_deg, 1))),
             ("inverted tetrahedra", q.inverted.to_string()),
+            (
+                "tetrahedra with a dihedral angle below the sliver bound",
+                match (&m.metrics.slivers.element_set, m.metrics.slivers.below_deg > 0.0) {
+                    (_, false) => "not counted (assemble.sliver_below_deg = 0)".into(),
+                    (Some(set), true) => format!(
+                        "{} below {}° (element set <code>{}</code>)",
+                        m.metrics.slivers.count,
+                        num(m.metrics.slivers.below_deg, 1),
+                        escape(set)
+                    ),
+                    (None, true) => format!("none below {}°", num(m.metrics.slivers.below_deg, 1)),
+                },
+            ),
         ]));
         let mem = match r.peak_memory_mib.as_f64() {
             Some(v) => format!("{v:.0} MiB"),
@@ -223,6 +236,35 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
             );
         }
         h.push_str("</table>");
+        let sl = &m.metrics.slivers;
+        if !sl.worst.is_empty() {
+            let _ = write!(
+                h,
+                "<h2>Worst calcification tetrahedra</h2><p class=sub>The {} with the smallest dihedral angles of the {} \
+                 below {}°{}. With three or four heart-node corners, the heart's faces fix most of a tetrahedron's \
+                 shape: there the calcification is a thin film on the heart surface.</p><table><tr><th>element id</th>\
+                 <th>min / max dihedral, °</th><th>scaled Jacobian</th><th>heart-node corners</th><th>centroid, mm</th></tr>",
+                sl.worst.len(),
+                sl.count,
+                num(sl.below_deg, 1),
+                sl.element_set.as_deref().map_or(String::new(), |s| format!(" (all in element set <code>{}</code>)", escape(s)))
+            );
+            for w in &sl.worst {
+                let _ = write!(
+                    h,
+                    "<tr><td class=n>{}</td><td class=n>{} / {}</td><td class=n>{}</td><td class=n>{}</td><td class=n>({}, {}, {})</td></tr>",
+                    w.element_id,
+                    num(w.min_dihedral_deg, 2),
+                    num(w.max_dihedral_deg, 1),
+                    num(w.scaled_jacobian, 3),
+                    w.heart_corners,
+                    num(w.centroid_mm[0], 2),
+                    num(w.centroid_mm[1], 2),
+                    num(w.centroid_mm[2], 2)
+                );
+            }
+            h.push_str("</table>");
+        }
     }
 
     // ---- segmentation and post-processing

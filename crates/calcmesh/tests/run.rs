@@ -138,6 +138,7 @@ fn report_html_is_self_contained_and_every_picture_decodes() {
         "SUCCESS",
         "merged (contact) nodes",
         "slivers peeled: tetrahedra / contact faces",
+        "tetrahedra with a dihedral angle below the sliver bound",
         "Dice vs segmentation",
         "Stage timings",
         "Peak memory",
