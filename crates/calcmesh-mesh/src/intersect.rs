@@ -189,8 +189,9 @@ pub fn triangles_intersect(a: [[f64; 3]; 3], b: [[f64; 3]; 3]) -> bool {
     })
 }
 
-/// Triangles `i` and `j` of `s` intersect other than in the connectivity they share.
-fn pair_intersects(s: &TriSurface, i: usize, j: usize) -> bool {
+/// Triangles `i` and `j` of `s` intersect other than in the connectivity they share (the
+/// pair test of [`self_intersections`]).
+pub fn pair_intersects(s: &TriSurface, i: usize, j: usize) -> bool {
     let (ti, tj) = (s.triangles[i], s.triangles[j]);
     let (a, b) = (s.corners(i), s.corners(j));
     let distinct = |t: [u32; 3]| t[0] != t[1] && t[1] != t[2] && t[0] != t[2];

@@ -11,6 +11,7 @@
 //! | [`tetrahedralize`] | TetGen + stitching | done |
 //! | [`tet_improve`] | flips and smoothing of TetGen's interior | done |
 //! | [`peel`] | boundary slivers taken off each solid | done |
+//! | [`nudge`] | the remaining slivers' free and interior corners moved off them | done |
 //! | [`assemble`] | — | done |
 //! | [`metrics`] | Tables 1–2 | done |
 //! | [`mesh_stage`] | segmentation + heart mesh → calcified heart mesh | done |
@@ -25,6 +26,7 @@ pub mod dmtet_opt;
 pub mod mesh_stage;
 pub mod metrics;
 pub mod morphology;
+pub mod nudge;
 pub mod parts;
 pub mod peel;
 pub mod postprocess;

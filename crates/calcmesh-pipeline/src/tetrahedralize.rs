@@ -22,7 +22,12 @@
 //! in [`CalcMesh::peeled_surfaces`], and [`CalcMesh::final_components`] gives the
 //! surfaces the tetrahedra bound (what the metrics measure and what is written out).
 //! Where a contact face was peeled, its heart nodes stay shared through the faces and
-//! elements they are still on; the report counts the contact faces peeled.
+//! elements they are still on; the report counts the contact faces peeled. Last, the free
+//! and interior corners of the slivers left are nudged off them ([`crate::nudge`]: free
+//! surface vertices by at most a tenth of their edge length, never towards the heart
+//! surface far enough to reach it, every move undone when the moved surface would
+//! intersect itself); heart nodes and contact faces stay bit for bit, and a nudged solid's
+//! surface goes to [`CalcMesh::peeled_surfaces`] too.
 //!
 //! # Stitching
 //! * Each component is assigned to the leaflet with the lowest mean symmetric chamfer
@@ -86,6 +91,17 @@ pub struct TetParams {
     /// The most volume peeling may take from a solid, as a fraction of it. Default 0.05
     /// (0.02 left four of the 12 phantoms above with a worse minimum: 2.52° on average).
     pub peel_max_volume_fraction: f64,
+    /// The free-surface and interior corners of tetrahedra whose smallest dihedral angle is
+    /// still below this after peeling, degrees, are nudged off them ([`crate::nudge`]); 0
+    /// turns it off. Default 5 (on 12 phantoms, `examples/diag_quality.rs` with
+    /// `DIAG_NUDGE`: tetrahedra below 5° 147 → 60, the per-case minimum dihedral angle
+    /// averaged 3.08° → 4.13°, Dice, HD95, CD and |J| unchanged to the third decimal).
+    pub nudge_below_deg: f64,
+    /// The farthest a nudged surface vertex moves in one step (three sweeps at most), as a
+    /// fraction of the mean length of its surface edges. Default 0.1 (0.05 and 0.2 gave
+    /// 4.12° and 3.90° on the phantoms above; nudging before peeling kept films that
+    /// peeling takes and raised HD95 by 0.04 mm).
+    pub nudge_max_move_fraction: f64,
 }
 
 impl Default for TetParams {
@@ -100,6 +116,8 @@ impl Default for TetParams {
             improve_passes: 2,
             peel_below_deg: 5.0,
             peel_max_volume_fraction: 0.05,
+            nudge_below_deg: 5.0,
+            nudge_max_move_fraction: 0.1,
         }
     }
 }
@@ -127,6 +145,8 @@ pub struct ComponentInfo {
     pub switches: Option<String>,
     /// What [`crate::tet_improve`] did to TetGen's tetrahedra.
     pub improve: crate::tet_improve::ImproveStats,
+    /// What [`crate::nudge`] moved.
+    pub nudge: crate::nudge::NudgeStats,
     /// What [`crate::peel`] took off.
     pub peel: crate::peel::PeelStats,
     /// TetGen's error, when both tries failed.
@@ -234,6 +254,49 @@ fn chamfer(s_bvh: &TriangleBvh, s_samples: &[[f64; 3]], l_bvh: &TriangleBvh, l_s
     let a: f64 = s_samples.iter().map(|&p| l_bvh.distance(p)).sum::<f64>() / s_samples.len() as f64;
     let b: f64 = l_samples.iter().map(|&p| s_bvh.distance(p)).sum::<f64>() / l_samples.len() as f64;
     0.5 * (a + b)
+}
+
+/// [`crate::nudge`] on one solid whose surface `s` holds the first points: the free
+/// vertices (no heart node) may move, a move towards the heart surface (`tissue`) must stay
+/// short of it, and when the moved surface intersects itself every move is undone. Returns
+/// the statistics and whether anything moved.
+fn nudge_solid(
+    points: &mut [[f64; 3]],
+    tets: &[[u32; 4]],
+    s: &TriSurface,
+    tissue: &TriangleBvh,
+    params: &TetParams,
+) -> (crate::nudge::NudgeStats, bool) {
+    let vn = s.vertex_node.as_deref().unwrap_or(&[]);
+    let movable: Vec<bool> = (0..s.num_vertices()).map(|v| vn.get(v).is_none_or(|&h| h == NO_NODE)).collect();
+    let clear = |from: [f64; 3], to: [f64; 3]| {
+        let d0 = tissue.distance(from);
+        let step = calcmesh_mesh::quality::norm(calcmesh_mesh::quality::sub(to, from));
+        tissue.distance(to) >= d0 || step < d0 - 10.0 * params.merge_tolerance_mm
+    };
+    let nv = s.num_vertices();
+    let before: Vec<[f64; 3]> = points[..nv].to_vec();
+    let mut st = crate::nudge::nudge(
+        points,
+        tets,
+        &s.triangles,
+        &movable,
+        params.nudge_below_deg,
+        params.nudge_max_move_fraction,
+        &clear,
+    );
+    if st.moves == 0 {
+        return (st, false);
+    }
+    let moved = TriSurface { vertices: points[..nv].to_vec(), triangles: s.triangles.clone(), ..Default::default() };
+    if !calcmesh_mesh::intersect::self_intersections(&moved).is_empty() {
+        points[..nv].copy_from_slice(&before);
+        st.reverted = true;
+        st.min_dihedral_after_deg = st.min_dihedral_before_deg;
+        st.max_move_mm = 0.0;
+        return (st, false);
+    }
+    (st, true)
 }
 
 /// The TetGen outcome for one solid: the mesh with the switches that worked, or the error
@@ -386,17 +449,15 @@ pub(crate) fn tetrahedralize_with(
             return Err(TetError::BadParams(format!("min_dihedral_deg {d} must be in 0–30")));
         }
     }
-    if !(0.0..=30.0).contains(&params.peel_below_deg) {
-        return Err(TetError::BadParams(format!(
-            "peel_below_deg {} must be in 0–30 (0 turns peeling off)",
-            params.peel_below_deg
-        )));
-    }
-    if !(0.0..=0.5).contains(&params.peel_max_volume_fraction) {
-        return Err(TetError::BadParams(format!(
-            "peel_max_volume_fraction {} must be in 0–0.5",
-            params.peel_max_volume_fraction
-        )));
+    for (name, value, hi, off) in [
+        ("peel_below_deg", params.peel_below_deg, 30.0, " (0 turns peeling off)"),
+        ("peel_max_volume_fraction", params.peel_max_volume_fraction, 0.5, ""),
+        ("nudge_below_deg", params.nudge_below_deg, 30.0, " (0 turns nudging off)"),
+        ("nudge_max_move_fraction", params.nudge_max_move_fraction, 0.5, ""),
+    ] {
+        if !(0.0..=hi).contains(&value) {
+            return Err(TetError::BadParams(format!("{name} {value} must be in 0–{hi}{off}")));
+        }
     }
     let mut report = StageReport::new("tetrahedralize");
     let t = Instant::now();
@@ -408,6 +469,12 @@ pub(crate) fn tetrahedralize_with(
     let runs: Vec<TetRun> = match runs {
         Some(r) if r.len() == solids.len() => r,
         _ => surfaces.par_iter().zip(&solids).map(|(s, m)| run_tetgen(s, params, m.len() > 1)).collect(),
+    };
+    // the heart's surface, for the nudging's guard
+    let tissue = if params.nudge_below_deg > 0.0 {
+        TriangleBvh::new(&topology::boundary_surface(heart, |_| true))
+    } else {
+        TriangleBvh::default()
     };
     let results: Vec<(ComponentInfo, Option<calcmesh_tetgen::TetOutput>, Option<CalcSurface>)> = surfaces
         .par_iter()
@@ -458,6 +525,19 @@ pub(crate) fn tetrahedralize_with(
                         if p.stats.peeled > 0 {
                             let c = crate::peel::rebuild(&comps[members[0]], &mut out.points, &mut out.tets, &p);
                             info.surface_triangles = c.surface.num_triangles();
+                            peeled_surface = Some(c);
+                        }
+                    }
+                    if members.len() == 1 && params.nudge_below_deg > 0.0 {
+                        // on what peeling left: its surface vertices come first in the points
+                        let mut c = peeled_surface.take().unwrap_or_else(|| comps[members[0]].clone());
+                        let (st, moved) = nudge_solid(&mut out.points, &out.tets, &c.surface, &tissue, params);
+                        info.nudge = st;
+                        if moved {
+                            let nv = c.surface.num_vertices();
+                            c.surface.vertices.copy_from_slice(&out.points[..nv]);
+                        }
+                        if moved || info.peel.peeled > 0 {
                             peeled_surface = Some(c);
                         }
                     }
@@ -568,6 +648,9 @@ pub(crate) fn tetrahedralize_with(
     report.count("peeled_surface_faces", kept().map(|c| c.peel.surface_faces_removed).sum());
     report.count("peeled_contact_faces", kept().map(|c| c.peel.contact_faces_removed).sum());
     report.value("peeled_volume_mm3", kept().map(|c| c.peel.volume_mm3).sum());
+    report.count("nudge_moves", kept().map(|c| c.nudge.moves).sum());
+    report.value("nudge_max_move_mm", kept().map(|c| c.nudge.max_move_mm).fold(0.0, f64::max));
+    report.count("nudge_reverted_solids", kept().filter(|c| c.nudge.reverted).count());
     report.finish(t0);
     mesh.report = report;
     Ok(mesh)
@@ -578,13 +661,16 @@ mod tests {
     use super::*;
 
     #[test]
-    fn bad_peel_parameters_are_named() {
+    fn bad_peel_and_nudge_parameters_are_named() {
         let roles = CellRoles { roles: Vec::new(), matched: Vec::new(), conflicts: 0 };
         for (p, field) in [
             (TetParams { peel_below_deg: 45.0, ..Default::default() }, "peel_below_deg"),
             (TetParams { peel_below_deg: f64::NAN, ..Default::default() }, "peel_below_deg"),
             (TetParams { peel_max_volume_fraction: 0.9, ..Default::default() }, "peel_max_volume_fraction"),
             (TetParams { peel_max_volume_fraction: -0.1, ..Default::default() }, "peel_max_volume_fraction"),
+            (TetParams { nudge_below_deg: 31.0, ..Default::default() }, "nudge_below_deg"),
+            (TetParams { nudge_below_deg: f64::NAN, ..Default::default() }, "nudge_below_deg"),
+            (TetParams { nudge_max_move_fraction: 0.6, ..Default::default() }, "nudge_max_move_fraction"),
         ] {
             let e = tetrahedralize(&[], &VolumeMesh::default(), &roles, &p).unwrap_err();
             assert!(e.to_string().contains(field), "{e}");

@@ -302,7 +302,7 @@ fn a_calcification_shell_around_a_void_is_one_solid_without_tets_in_the_void() {
 #[test]
 fn phantoms_of_every_preset_mesh_with_every_property() {
     use calcmesh_phantom::{generate_model, PhantomParams, Preset};
-    let (mut peeled, mut listed) = (0, 0);
+    let (mut peeled, mut listed, mut nudged) = (0, 0, 0);
     for (preset, seed) in [(Preset::Mild, 1), (Preset::Moderate, 2), (Preset::Severe, 3)] {
         let ph = generate_model(&PhantomParams { seed, preset, ..Default::default() }).unwrap();
         let p = MeshParams { resample_factor: 1, ..Default::default() };
@@ -312,7 +312,9 @@ fn phantoms_of_every_preset_mesh_with_every_property() {
         assert!(out.report.metrics.dice.unwrap() > 0.5, "{preset:?}: {:?}", out.report.metrics.dice);
         peeled += out.report.components.iter().map(|c| c.peel.peeled).sum::<usize>();
         listed += out.report.metrics.slivers.worst.len();
+        nudged += out.report.components.iter().map(|c| c.nudge.moves).sum::<usize>();
     }
+    assert!(nudged > 0, "no vertex was nudged: the checks above did not see a nudged solid");
     assert!(peeled > 0, "no sliver was peeled: the surface check above did not see a peeled solid");
     assert!(listed > 0, "no tetrahedron below 5°: the sliver-set check above saw only empty sets");
 }

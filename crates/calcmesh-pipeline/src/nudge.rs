@@ -1,0 +1,392 @@
+//! Nudging free-surface vertices out of slivers (issue 5: minimum dihedral angle), after
+//! [`crate::tet_improve`] and before [`crate::peel`].
+//!
+//! What is left below 5° after TetGen and `tet_improve` lies on the surface: tetrahedra
+//! whose four corners are all surface vertices, most of them with heart nodes among them
+//! (`examples/diag_quality.rs`). `tet_improve` may not move a surface vertex, and peeling
+//! can only take a sliver with boundary faces whose removal keeps the surface a manifold.
+//! But a free-surface vertex (one that is not a heart node) is ours: DMTet put it on the
+//! segmentation's boundary to within a fraction of a voxel, so moving it by a few
+//! hundredths of a millimetre changes nothing the metrics can see and can turn a
+//! 0.5° sliver — a free vertex lying almost in the plane of a heart face — into a
+//! tetrahedron of several degrees.
+//!
+//! # Rule
+//! For every tetrahedron whose smallest dihedral angle is below `below_deg`, each of its
+//! free-surface corners (index order, [`PASSES`] sweeps) tries positions along three
+//! directions — the surface normal at the vertex (area-weighted), its opposite, and
+//! towards the ideal apex of the worst tetrahedron of its star (the apex of the regular
+//! tetrahedron on the opposite face) — at ¼, ½ and 1 of `max_move_fraction` × the mean
+//! length of its surface edges. Its interior corners (TetGen's Steiner points, which
+//! `tet_improve` smooths for the scaled Jacobian, not for the angle) try the ideal-apex
+//! direction alone, up to half their mean edge length: they are not on the surface. The
+//! position that gives the star the largest smallest dihedral angle is taken when that
+//! angle rises and
+//!
+//! * every tetrahedron of the star stays positive and the star's smallest scaled
+//!   Jacobian does not fall;
+//! * no surface triangle at the vertex turns by more than 60° or loses more than half its
+//!   area;
+//! * the caller's `clear(from, to)` accepts the move (the tissue guard: the mesh stage
+//!   refuses a move towards the heart surface that could reach it).
+//!
+//! Heart nodes, contact faces and every vertex that is not a free-surface vertex never
+//! move, the tetrahedra and triangles keep their corners, and the result is deterministic.
+
+use calcmesh_mesh::quality::{cross, dot, norm, sub, tet_dihedral_range, tet_scaled_jacobian};
+use calcmesh_mesh::spatial::TriangleBvh;
+use calcmesh_mesh::{intersect, TriSurface};
+use serde::{Deserialize, Serialize};
+
+/// Sweeps over the slivers' free corners.
+pub const PASSES: usize = 3;
+
+/// What [`nudge`] did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct NudgeStats {
+    /// Vertex moves taken (a vertex moved in two sweeps counts twice).
+    pub moves: usize,
+    /// The largest distance a surface vertex ended up from where it started, mm.
+    pub max_move_mm: f64,
+    /// Smallest dihedral angle before and after, degrees.
+    pub min_dihedral_before_deg: f64,
+    /// See [`NudgeStats::min_dihedral_before_deg`].
+    pub min_dihedral_after_deg: f64,
+    /// The moved surface intersected itself, so every move was undone (set by the caller).
+    pub reverted: bool,
+}
+
+fn min_dih(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
+    tet_dihedral_range(t.map(|v| points[v as usize])).0
+}
+
+fn sj(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
+    tet_scaled_jacobian(t.map(|v| points[v as usize]))
+}
+
+fn positive(points: &[[f64; 3]], t: [u32; 4]) -> bool {
+    let p = t.map(|v| points[v as usize]);
+    crate::background::orient(p[0], p[1], p[2], p[3]) > 0.0
+}
+
+fn tri_normal(points: &[[f64; 3]], f: [u32; 3]) -> [f64; 3] {
+    let p = f.map(|v| points[v as usize]);
+    cross(sub(p[1], p[0]), sub(p[2], p[0]))
+}
+
+/// Moves free-surface and interior vertices of `points` (see the [module docs](self)).
+/// `plc`: the solid's surface triangles; `movable[v]`: surface vertex `v` is a free-surface
+/// vertex (shorter than `points`: the points after it are interior). Tetrahedra must be
+/// positive; they stay positive.
+pub fn nudge(
+    points: &mut [[f64; 3]],
+    tets: &[[u32; 4]],
+    plc: &[[u32; 3]],
+    movable: &[bool],
+    below_deg: f64,
+    max_move_fraction: f64,
+    clear: &dyn Fn([f64; 3], [f64; 3]) -> bool,
+) -> NudgeStats {
+    let min_all = |points: &[[f64; 3]]| tets.iter().map(|&t| min_dih(points, t)).fold(f64::INFINITY, f64::min);
+    let before = min_all(points);
+    let mut st = NudgeStats { min_dihedral_before_deg: before, min_dihedral_after_deg: before, ..Default::default() };
+    if tets.is_empty() || below_deg <= 0.0 || max_move_fraction <= 0.0 || before >= below_deg {
+        return st;
+    }
+    let n = points.len();
+    let mut around: Vec<Vec<u32>> = vec![Vec::new(); n];
+    for (i, t) in tets.iter().enumerate() {
+        for &v in t {
+            around[v as usize].push(i as u32);
+        }
+    }
+    let mut tris_at: Vec<Vec<u32>> = vec![Vec::new(); movable.len()];
+    for (i, f) in plc.iter().enumerate() {
+        for &v in f {
+            if let Some(l) = tris_at.get_mut(v as usize) {
+                l.push(i as u32);
+            }
+        }
+    }
+    let start: Vec<[f64; 3]> = points.to_vec();
+    // the surface, for the intersection test of every move: its BVH is built once, and a
+    // query box is widened by the farthest any surface vertex has moved since
+    let ns = movable.len().min(n);
+    let mut surf = TriSurface { vertices: points[..ns].to_vec(), triangles: plc.to_vec(), ..Default::default() };
+    let bvh = TriangleBvh::new(&surf);
+    let mut drift = 0.0f64;
+    for _ in 0..PASSES {
+        let mut cand: Vec<u32> = tets
+            .iter()
+            .filter(|&&t| min_dih(points, t) < below_deg)
+            .flat_map(|t| t.iter().copied().filter(|&v| movable.get(v as usize).copied().unwrap_or(true)))
+            .collect();
+        cand.sort_unstable();
+        cand.dedup();
+        let mut moved = 0;
+        for v in cand {
+            let tris = tris_at.get(v as usize).map_or(&[][..], |l| &l[..]);
+            let mut ctx = SurfaceCtx { surf: &mut surf, bvh: &bvh, drift };
+            if try_vertex(points, tets, plc, &around[v as usize], tris, v, max_move_fraction, clear, &mut ctx) {
+                moved += 1;
+                if (v as usize) < ns {
+                    drift = drift.max(norm(sub(points[v as usize], start[v as usize])));
+                }
+            }
+        }
+        st.moves += moved;
+        if moved == 0 {
+            break;
+        }
+    }
+    st.max_move_mm = (0..movable.len().min(n)).map(|i| norm(sub(points[i], start[i]))).fold(0.0, f64::max);
+    st.min_dihedral_after_deg = min_all(points);
+    st
+}
+
+/// One vertex's best move (see the [module docs](self)); whether it moved.
+#[allow(clippy::too_many_arguments)]
+fn try_vertex(
+    points: &mut [[f64; 3]],
+    tets: &[[u32; 4]],
+    plc: &[[u32; 3]],
+    star: &[u32],
+    tris: &[u32],
+    v: u32,
+    max_move_fraction: f64,
+    clear: &dyn Fn([f64; 3], [f64; 3]) -> bool,
+    ctx: &mut SurfaceCtx<'_>,
+) -> bool {
+    let x = points[v as usize];
+    let score = |points: &[[f64; 3]]| -> (f64, f64, bool) {
+        let (mut d, mut j, mut pos) = (f64::INFINITY, f64::INFINITY, true);
+        for &t in star {
+            let t = tets[t as usize];
+            pos &= positive(points, t);
+            d = d.min(min_dih(points, t));
+            j = j.min(sj(points, t));
+        }
+        (d, j, pos)
+    };
+    let (d0, j0, _) = score(points);
+    // surface normal, edge length, triangle normals before
+    let mut nrm = [0.0; 3];
+    let (mut el, mut ne) = (0.0, 0);
+    let before: Vec<[f64; 3]> = tris.iter().map(|&f| tri_normal(points, plc[f as usize])).collect();
+    for (&f, nb) in tris.iter().zip(&before) {
+        nrm = [0, 1, 2].map(|k| nrm[k] + nb[k]);
+        for &u in &plc[f as usize] {
+            if u != v {
+                el += norm(sub(points[u as usize], x));
+                ne += 1;
+            }
+        }
+    }
+    let ln = norm(nrm);
+    let inner = tris.is_empty();
+    if inner {
+        for &t in star {
+            for &u in &tets[t as usize] {
+                if u != v {
+                    el += norm(sub(points[u as usize], x));
+                    ne += 1;
+                }
+            }
+        }
+    } else if ln == 0.0 {
+        return false;
+    }
+    if ne == 0 {
+        return false;
+    }
+    let step = if inner { 0.5 } else { max_move_fraction } * el / ne as f64;
+    let nrm = if inner { [0.0; 3] } else { nrm.map(|c| c / ln) };
+    // towards the ideal apex of the worst tetrahedron of the star
+    let worst = star.iter().copied().min_by(|&a, &b| {
+        min_dih(points, tets[a as usize]).total_cmp(&min_dih(points, tets[b as usize])).then(a.cmp(&b))
+    });
+    let mut dirs = if inner { Vec::new() } else { vec![nrm, nrm.map(|c| -c)] };
+    if let Some(w) = worst {
+        let t = tets[w as usize];
+        let f: Vec<[f64; 3]> = t.iter().filter(|&&u| u != v).map(|&u| points[u as usize]).collect();
+        let mut fn_ = cross(sub(f[1], f[0]), sub(f[2], f[0]));
+        if dot(fn_, sub(x, f[0])) < 0.0 {
+            fn_ = fn_.map(|c| -c);
+        }
+        let l = norm(fn_);
+        let e = (norm(sub(f[1], f[0])) + norm(sub(f[2], f[1])) + norm(sub(f[0], f[2]))) / 3.0;
+        if l > 0.0 {
+            let apex = [0, 1, 2].map(|k| (f[0][k] + f[1][k] + f[2][k]) / 3.0 + fn_[k] / l * e * (2.0f64 / 3.0).sqrt());
+            let d = sub(apex, x);
+            let ld = norm(d);
+            if ld > 0.0 {
+                dirs.push(d.map(|c| c / ld));
+            }
+        }
+    }
+    let mut best: Option<([f64; 3], f64)> = None;
+    for dir in &dirs {
+        for s in [0.25, 0.5, 1.0] {
+            let p = [0, 1, 2].map(|k| x[k] + s * step * dir[k]);
+            points[v as usize] = p;
+            let (d, j, pos) = score(points);
+            let ok_tris = tris.iter().zip(&before).all(|(&f, nb)| {
+                let na = tri_normal(points, plc[f as usize]);
+                let (la, lb) = (norm(na), norm(*nb));
+                la >= 0.5 * lb && dot(na, *nb) >= 0.5 * la * lb
+            });
+            if pos
+                && ok_tris
+                && j >= j0
+                && d > d0 + 1e-9
+                && best.is_none_or(|b| d > b.1)
+                && (inner || (clear(x, p) && ctx.untangled(v, tris, p)))
+            {
+                best = Some((p, d));
+            }
+        }
+    }
+    let p = best.map_or(x, |b| b.0);
+    points[v as usize] = p;
+    if !inner {
+        ctx.surf.vertices[v as usize] = p;
+    }
+    best.is_some()
+}
+
+/// The solid's surface at the current positions, its BVH at the starting ones, and the
+/// farthest a surface vertex has moved since.
+struct SurfaceCtx<'a> {
+    surf: &'a mut TriSurface,
+    bvh: &'a TriangleBvh,
+    drift: f64,
+}
+
+impl SurfaceCtx<'_> {
+    /// Whether surface vertex `v` at `p` leaves its triangles `tris` free of intersections
+    /// with the rest of the surface.
+    fn untangled(&mut self, v: u32, tris: &[u32], p: [f64; 3]) -> bool {
+        let old = self.surf.vertices[v as usize];
+        self.surf.vertices[v as usize] = p;
+        let pad = self.drift + 1e-9;
+        let mut ok = true;
+        for &t in tris {
+            let c = self.surf.corners(t as usize);
+            let lo = [0, 1, 2].map(|k| c[0][k].min(c[1][k]).min(c[2][k]) - pad);
+            let hi = [0, 1, 2].map(|k| c[0][k].max(c[1][k]).max(c[2][k]) + pad);
+            let surf = &*self.surf;
+            self.bvh.for_each_overlapping_box(lo, hi, |o| {
+                if ok && o != t && intersect::pair_intersects(surf, t as usize, o as usize) {
+                    ok = false;
+                }
+            });
+            if !ok {
+                break;
+            }
+        }
+        self.surf.vertices[v as usize] = old;
+        ok
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Points, tetrahedra, surface triangles, movable surface vertices.
+    type Solid = (Vec<[f64; 3]>, Vec<[u32; 4]>, Vec<[u32; 3]>, Vec<bool>);
+
+    /// A slab z ∈ [0, ½] over the unit square, six tetrahedra around the diagonal 0–6: the
+    /// bottom corners are fixed (heart nodes), the top four free; top corner 6 is pushed
+    /// down to `dip`, almost into the bottom plane, so the tetrahedra at it are slivers.
+    fn slab(dip: f64) -> Solid {
+        let h = 0.5;
+        let mut p = vec![
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [1.0, 1.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [0.0, 0.0, h],
+            [1.0, 0.0, h],
+            [1.0, 1.0, h],
+            [0.0, 1.0, h],
+        ];
+        p[6][2] = dip;
+        // a cube split into 6 positive tetrahedra around the diagonal 0–6
+        let mut tets = vec![[0, 1, 2, 6], [0, 2, 3, 6], [0, 3, 7, 6], [0, 7, 4, 6], [0, 4, 5, 6], [0, 5, 1, 6]];
+        for t in tets.iter_mut() {
+            let q = t.map(|v| p[v as usize]);
+            if crate::background::orient(q[0], q[1], q[2], q[3]) < 0.0 {
+                t.swap(0, 1);
+            }
+        }
+        let mut count = std::collections::BTreeMap::new();
+        for t in &tets {
+            for k in 0..4 {
+                let mut f: Vec<u32> = (0..4).filter(|&j| j != k).map(|j| t[j]).collect();
+                f.sort_unstable();
+                *count.entry([f[0], f[1], f[2]]).or_insert(0) += 1;
+            }
+        }
+        let plc: Vec<[u32; 3]> = count.into_iter().filter(|(_, c)| *c == 1).map(|(f, _)| f).collect();
+        let movable = (0..8).map(|v| v >= 4).collect();
+        (p, tets, plc, movable)
+    }
+
+    #[test]
+    fn a_free_corner_near_the_heart_plane_is_lifted_and_fixed_vertices_stay() {
+        let (mut p, tets, plc, movable) = slab(0.01);
+        let orig = p.clone();
+        let st = nudge(&mut p, &tets, &plc, &movable, 5.0, 0.3, &|_, _| true);
+        assert!(st.moves > 0, "{st:?}");
+        assert!(st.min_dihedral_after_deg > st.min_dihedral_before_deg + 1.0, "{st:?}");
+        assert!(st.max_move_mm <= 0.3 * 1.5 + 1e-12, "{st:?}");
+        assert_eq!(&p[..4], &orig[..4], "a fixed vertex moved");
+        assert!(tets.iter().all(|&t| positive(&p, t)));
+        // the guard is obeyed: a refusing guard means nothing moves
+        let mut q = orig.clone();
+        let st = nudge(&mut q, &tets, &plc, &movable, 5.0, 0.3, &|_, _| false);
+        assert_eq!((st.moves, q), (0, orig.clone()));
+        // nothing to do above the bound, and 0 turns it off
+        let mut q = orig.clone();
+        assert_eq!(nudge(&mut q, &tets, &plc, &movable, 0.0, 0.3, &|_, _| true).moves, 0);
+        assert_eq!(q, orig);
+    }
+
+    #[test]
+    fn an_interior_point_next_to_a_face_moves_and_the_surface_stays() {
+        // a regular tetrahedron split at an interior point just above its bottom face
+        let p0 = vec![
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [0.5, 3f64.sqrt() / 2.0, 0.0],
+            [0.5, 3f64.sqrt() / 6.0, (2.0f64 / 3.0).sqrt()],
+            [0.5, 3f64.sqrt() / 6.0, 0.004],
+        ];
+        let mut tets = vec![[0, 1, 2, 4], [0, 1, 4, 3], [1, 2, 4, 3], [2, 0, 4, 3]];
+        for t in tets.iter_mut() {
+            let q = t.map(|v| p0[v as usize]);
+            if crate::background::orient(q[0], q[1], q[2], q[3]) < 0.0 {
+                t.swap(0, 1);
+            }
+        }
+        let plc = vec![[0, 2, 1], [0, 1, 3], [1, 2, 3], [2, 0, 3]];
+        let mut p = p0.clone();
+        // every surface vertex is a heart node here: only the interior point may move
+        let st = nudge(&mut p, &tets, &plc, &[false; 4], 5.0, 0.1, &|_, _| false);
+        assert!(st.moves > 0 && st.min_dihedral_after_deg > st.min_dihedral_before_deg + 1.0, "{st:?}");
+        assert_eq!(&p[..4], &p0[..4], "a surface vertex moved");
+        assert_eq!(st.max_move_mm, 0.0, "max_move_mm counts surface vertices only");
+        assert!(tets.iter().all(|&t| positive(&p, t)));
+    }
+
+    #[test]
+    fn nudging_is_deterministic() {
+        let (mut a, tets, plc, movable) = slab(0.02);
+        let mut b = a.clone();
+        let sa = nudge(&mut a, &tets, &plc, &movable, 10.0, 0.2, &|_, _| true);
+        let sb = nudge(&mut b, &tets, &plc, &movable, 10.0, 0.2, &|_, _| true);
+        assert_eq!(sa, sb);
+        assert!(a.iter().zip(&b).all(|(x, y)| x.map(f64::to_bits) == y.map(f64::to_bits)));
+    }
+}
