@@ -25,8 +25,9 @@
 //!
 //! * every tetrahedron of the star stays positive and the star's smallest scaled
 //!   Jacobian does not fall;
-//! * no surface triangle at the vertex turns by more than 60° or loses more than half its
-//!   area;
+//! * no surface triangle at the vertex turns by more than 60°, loses more than half its
+//!   area or intersects another surface triangle (tested against a BVH of the starting
+//!   surface, its query boxes widened by the farthest a vertex has moved since);
 //! * the caller's `clear(from, to)` accepts the move (the tissue guard: the mesh stage
 //!   refuses a move towards the heart surface that could reach it).
 //!

@@ -98,9 +98,10 @@ pub struct TetParams {
     /// averaged 3.08° → 4.13°, Dice, HD95, CD and |J| unchanged to the third decimal).
     pub nudge_below_deg: f64,
     /// The farthest a nudged surface vertex moves in one step (three sweeps at most), as a
-    /// fraction of the mean length of its surface edges. Default 0.1 (0.05 and 0.2 gave
-    /// 4.12° and 3.90° on the phantoms above; nudging before peeling kept films that
-    /// peeling takes and raised HD95 by 0.04 mm).
+    /// fraction of the mean length of its surface edges. Default 0.1 (on the phantoms above
+    /// 0.2 gave 3.85°, and 0.05 gave 4.12° in a version that did not move interior
+    /// corners, which gave 4.13° with 0.1; nudging before peeling kept films that peeling
+    /// takes and raised HD95 by 0.04 mm).
     pub nudge_max_move_fraction: f64,
 }
 
