@@ -323,6 +323,7 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     if calcified == 0 {
         report.empty_segmentation = true;
         report.metrics.success = true;
+        report.metrics.slivers.below_deg = params.assemble.sliver_below_deg;
         let mut w = StageReport::new("mesh");
         w.warn(
             "empty_segmentation",

@@ -258,19 +258,20 @@ fn chamfer(s_bvh: &TriangleBvh, s_samples: &[[f64; 3]], l_bvh: &TriangleBvh, l_s
 }
 
 /// [`crate::nudge`] on one solid whose surface `s` holds the first points: the free
-/// vertices (no heart node) may move, a move towards the heart surface (`tissue`) must stay
-/// short of it, and when the moved surface intersects itself every move is undone. Returns
+/// vertices (no heart node) may move, a move towards the heart surface (`tissue()`, built on
+/// first use) must stay short of it, and when the moved surface intersects itself every move is undone. Returns
 /// the statistics and whether anything moved.
-fn nudge_solid(
+fn nudge_solid<'t>(
     points: &mut [[f64; 3]],
     tets: &[[u32; 4]],
     s: &TriSurface,
-    tissue: &TriangleBvh,
+    tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
     params: &TetParams,
 ) -> (crate::nudge::NudgeStats, bool) {
     let vn = s.vertex_node.as_deref().unwrap_or(&[]);
     let movable: Vec<bool> = (0..s.num_vertices()).map(|v| vn.get(v).is_none_or(|&h| h == NO_NODE)).collect();
     let clear = |from: [f64; 3], to: [f64; 3]| {
+        let tissue = tissue();
         let d0 = tissue.distance(from);
         let step = calcmesh_mesh::quality::norm(calcmesh_mesh::quality::sub(to, from));
         tissue.distance(to) >= d0 || step < d0 - 10.0 * params.merge_tolerance_mm
@@ -471,12 +472,9 @@ pub(crate) fn tetrahedralize_with(
         Some(r) if r.len() == solids.len() => r,
         _ => surfaces.par_iter().zip(&solids).map(|(s, m)| run_tetgen(s, params, m.len() > 1)).collect(),
     };
-    // the heart's surface, for the nudging's guard
-    let tissue = if params.nudge_below_deg > 0.0 {
-        TriangleBvh::new(&topology::boundary_surface(heart, |_| true))
-    } else {
-        TriangleBvh::default()
-    };
+    // the heart's surface, for the nudging's guard: built when a move is first tested
+    let tissue_cell = std::sync::OnceLock::new();
+    let tissue = || tissue_cell.get_or_init(|| TriangleBvh::new(&topology::boundary_surface(heart, |_| true)));
     let results: Vec<(ComponentInfo, Option<calcmesh_tetgen::TetOutput>, Option<CalcSurface>)> = surfaces
         .par_iter()
         .zip(&solids)

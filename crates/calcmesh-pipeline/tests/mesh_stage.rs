@@ -199,6 +199,8 @@ fn empty_segmentation_returns_the_heart_unchanged() {
     assert!(out.report.empty_segmentation);
     assert!(out.report.metrics.success);
     assert!(out.report.warnings.iter().any(|w| w.code == "empty_segmentation"));
+    // the report says the slivers were counted (none), not that counting was off
+    assert_eq!((out.report.metrics.slivers.below_deg, out.report.metrics.slivers.count), (5.0, 0));
 }
 
 #[test]
