@@ -13,11 +13,11 @@
 //!
 //! # Rule
 //! For every tetrahedron whose smallest dihedral angle is below `below_deg`, each of its
-//! free-surface corners (index order, [`PASSES`] sweeps) tries positions along three
-//! directions — the surface normal at the vertex (area-weighted), its opposite, and
-//! towards the ideal apex of the worst tetrahedron of its star (the apex of the regular
-//! tetrahedron on the opposite face) — at ¼, ½ and 1 of `max_move_fraction` × the mean
-//! length of its surface edges. Its interior corners (TetGen's Steiner points, which
+//! free-surface corners (index order, [`PASSES`] sweeps) tries positions along the surface
+//! normal at the vertex (area-weighted), its opposite, towards the ideal apex of the worst
+//! tetrahedron of its star (the apex of the regular tetrahedron on the opposite face) and
+//! towards each of its surface neighbours in the tangent plane, at ¼, ½ and 1 of
+//! `max_move_fraction` × the mean length of its surface edges. Its interior corners (TetGen's Steiner points, which
 //! `tet_improve` smooths for the scaled Jacobian, not for the angle) try the ideal-apex
 //! direction alone, up to half their mean edge length: they are not on the surface. The
 //! position that gives the star the largest smallest dihedral angle is taken when that
@@ -39,8 +39,9 @@ use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::{intersect, TriSurface};
 use serde::{Deserialize, Serialize};
 
-/// Sweeps over the slivers' free corners.
-pub const PASSES: usize = 3;
+/// Sweeps over the slivers' corners (on 12 phantoms, `examples/diag_quality.rs`: 3 gave a
+/// mean per-case minimum dihedral of 4.18°, 6 gave 4.27°, 12 gave 4.29°).
+pub const PASSES: usize = 6;
 
 /// What [`nudge`] did.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -207,6 +208,20 @@ fn try_vertex(
         min_dih(points, tets[a as usize]).total_cmp(&min_dih(points, tets[b as usize])).then(a.cmp(&b))
     });
     let mut dirs = if inner { Vec::new() } else { vec![nrm, nrm.map(|c| -c)] };
+    if !inner {
+        // along the surface: towards each surface neighbour, in the tangent plane
+        let mut nb: Vec<u32> = tris.iter().flat_map(|&f| plc[f as usize]).filter(|&u| u != v).collect();
+        nb.sort_unstable();
+        nb.dedup();
+        for u in nb {
+            let d = sub(points[u as usize], x);
+            let d = sub(d, nrm.map(|c| c * dot(d, nrm)));
+            let l = norm(d);
+            if l > 0.0 {
+                dirs.push(d.map(|c| c / l));
+            }
+        }
+    }
     if let Some(w) = worst {
         let t = tets[w as usize];
         let f: Vec<[f64; 3]> = t.iter().filter(|&&u| u != v).map(|&u| points[u as usize]).collect();

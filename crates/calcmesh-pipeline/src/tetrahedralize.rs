@@ -24,7 +24,7 @@
 //! Where a contact face was peeled, its heart nodes stay shared through the faces and
 //! elements they are still on; the report counts the contact faces peeled. Last, the free
 //! and interior corners of the slivers left are nudged off them ([`crate::nudge`]: free
-//! surface vertices by at most a tenth of their edge length, never towards the heart
+//! surface vertices by at most a tenth of their edge length per step, never towards the heart
 //! surface far enough to reach it, every move undone when the moved surface would
 //! intersect itself); heart nodes and contact faces stay bit for bit, and a nudged solid's
 //! surface goes to [`CalcMesh::peeled_surfaces`] too.
@@ -94,14 +94,14 @@ pub struct TetParams {
     /// The free-surface and interior corners of tetrahedra whose smallest dihedral angle is
     /// still below this after peeling, degrees, are nudged off them ([`crate::nudge`]); 0
     /// turns it off. Default 5 (on 12 phantoms, `examples/diag_quality.rs` with
-    /// `DIAG_NUDGE`: tetrahedra below 5° 147 → 60, the per-case minimum dihedral angle
-    /// averaged 3.08° → 4.13°, Dice, HD95, CD and |J| unchanged to the third decimal).
+    /// `DIAG_NUDGE`: tetrahedra below 5° 147 → 53, the per-case minimum dihedral angle
+    /// averaged 3.08° → 4.27°, Dice, HD95, CD and |J| unchanged to the third decimal).
     pub nudge_below_deg: f64,
     /// The farthest a nudged surface vertex moves in one step (three sweeps at most), as a
-    /// fraction of the mean length of its surface edges. Default 0.1 (on the phantoms above
-    /// 0.2 gave 3.85°, and 0.05 gave 4.12° in a version that did not move interior
-    /// corners, which gave 4.13° with 0.1; nudging before peeling kept films that peeling
-    /// takes and raised HD95 by 0.04 mm).
+    /// fraction of the mean length of its surface edges. Default 0.1 (4.27° on the phantoms
+    /// above; 0.15 gave 4.39° with the vertices drifting farther in all; in a version with
+    /// three sweeps and no tangential directions, 0.2 gave 3.85° against 4.13° with 0.1;
+    /// nudging before peeling kept films that peeling takes and raised HD95 by 0.04 mm).
     pub nudge_max_move_fraction: f64,
 }
 
