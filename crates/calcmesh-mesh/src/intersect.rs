@@ -189,11 +189,18 @@ pub fn triangles_intersect(a: [[f64; 3]; 3], b: [[f64; 3]; 3]) -> bool {
     })
 }
 
-/// Triangles `i` and `j` of `s` intersect other than in the connectivity they share (the
-/// pair test of [`self_intersections`]).
-pub fn pair_intersects(s: &TriSurface, i: usize, j: usize) -> bool {
-    let (ti, tj) = (s.triangles[i], s.triangles[j]);
-    let (a, b) = (s.corners(i), s.corners(j));
+/// Triangles `i` and `j` of `s` intersect other than in the connectivity they share.
+fn pair_intersects(s: &TriSurface, i: usize, j: usize) -> bool {
+    triangles_intersect_in(&s.vertices, &s.triangles, i, j)
+}
+
+/// Triangles `i` and `j` of the surface (`vertices`, `triangles`) intersect other than in
+/// the connectivity they share (the pair test of [`self_intersections`], on slices, for a
+/// caller whose vertices live elsewhere).
+pub fn triangles_intersect_in(vertices: &[P3], triangles: &[[u32; 3]], i: usize, j: usize) -> bool {
+    let (ti, tj) = (triangles[i], triangles[j]);
+    let corners = |t: [u32; 3]| t.map(|v| vertices[v as usize]);
+    let (a, b) = (corners(ti), corners(tj));
     let distinct = |t: [u32; 3]| t[0] != t[1] && t[1] != t[2] && t[0] != t[2];
     if !distinct(ti) || !distinct(tj) {
         return triangles_intersect(a, b);
@@ -279,7 +286,7 @@ pub fn self_intersections_with(s: &TriSurface, bvh: &TriangleBvh) -> Vec<[u32; 2
 
 /// Bounding box of three points.
 #[inline]
-pub(crate) fn triangle_box(t: &[P3; 3]) -> (P3, P3) {
+pub fn triangle_box(t: &[P3; 3]) -> (P3, P3) {
     let mut lo = t[0];
     let mut hi = t[0];
     for p in &t[1..] {

@@ -34,9 +34,9 @@
 //! Heart nodes, contact faces and every vertex that is not a free-surface vertex never
 //! move, the tetrahedra and triangles keep their corners, and the result is deterministic.
 
+use calcmesh_mesh::intersect;
 use calcmesh_mesh::quality::{cross, dot, norm, sub, tet_dihedral_range, tet_scaled_jacobian};
 use calcmesh_mesh::spatial::TriangleBvh;
-use calcmesh_mesh::{intersect, TriSurface};
 use serde::{Deserialize, Serialize};
 
 /// Sweeps over the slivers' corners (on 12 phantoms, `examples/diag_quality.rs`: 3 gave a
@@ -114,8 +114,7 @@ pub fn nudge(
     // the surface, for the intersection test of every move: its BVH is built once, and a
     // query box is widened by the farthest any surface vertex has moved since
     let ns = movable.len().min(n);
-    let mut surf = TriSurface { vertices: points[..ns].to_vec(), triangles: plc.to_vec(), ..Default::default() };
-    let bvh = TriangleBvh::new(&surf);
+    let bvh = TriangleBvh::from_slices(&points[..ns], plc);
     let mut drift = 0.0f64;
     for _ in 0..PASSES {
         let mut cand: Vec<u32> = tets
@@ -128,8 +127,8 @@ pub fn nudge(
         let mut moved = 0;
         for v in cand {
             let tris = tris_at.get(v as usize).map_or(&[][..], |l| &l[..]);
-            let mut ctx = SurfaceCtx { surf: &mut surf, bvh: &bvh, drift };
-            if try_vertex(points, tets, plc, &around[v as usize], tris, v, max_move_fraction, clear, &mut ctx) {
+            let ctx = SurfaceCtx { plc, bvh: &bvh, drift };
+            if try_vertex(points, tets, &around[v as usize], tris, v, max_move_fraction, clear, &ctx) {
                 moved += 1;
                 if (v as usize) < ns {
                     drift = drift.max(norm(sub(points[v as usize], start[v as usize])));
@@ -141,7 +140,7 @@ pub fn nudge(
             break;
         }
     }
-    st.max_move_mm = (0..movable.len().min(n)).map(|i| norm(sub(points[i], start[i]))).fold(0.0, f64::max);
+    st.max_move_mm = (0..ns).map(|i| norm(sub(points[i], start[i]))).fold(0.0, f64::max);
     st.min_dihedral_after_deg = min_all(points);
     st
 }
@@ -151,14 +150,14 @@ pub fn nudge(
 fn try_vertex(
     points: &mut [[f64; 3]],
     tets: &[[u32; 4]],
-    plc: &[[u32; 3]],
     star: &[u32],
     tris: &[u32],
     v: u32,
     max_move_fraction: f64,
     clear: &dyn Fn([f64; 3], [f64; 3]) -> bool,
-    ctx: &mut SurfaceCtx<'_>,
+    ctx: &SurfaceCtx<'_>,
 ) -> bool {
+    let plc = ctx.plc;
     let x = points[v as usize];
     let score = |points: &[[f64; 3]]| -> (f64, f64, bool) {
         let (mut d, mut j, mut pos) = (f64::INFINITY, f64::INFINITY, true);
@@ -256,43 +255,35 @@ fn try_vertex(
                 && j >= j0
                 && d > d0 + 1e-9
                 && best.is_none_or(|b| d > b.1)
-                && (inner || (clear(x, p) && ctx.untangled(v, tris, p)))
+                && (inner || (clear(x, p) && ctx.untangled(points, tris)))
             {
                 best = Some((p, d));
             }
         }
     }
-    let p = best.map_or(x, |b| b.0);
-    points[v as usize] = p;
-    if !inner {
-        ctx.surf.vertices[v as usize] = p;
-    }
+    points[v as usize] = best.map_or(x, |b| b.0);
     best.is_some()
 }
 
-/// The solid's surface at the current positions, its BVH at the starting ones, and the
-/// farthest a surface vertex has moved since.
+/// The solid's surface triangles, their BVH at the starting positions, and the farthest a
+/// surface vertex has moved since.
 struct SurfaceCtx<'a> {
-    surf: &'a mut TriSurface,
+    plc: &'a [[u32; 3]],
     bvh: &'a TriangleBvh,
     drift: f64,
 }
 
 impl SurfaceCtx<'_> {
-    /// Whether surface vertex `v` at `p` leaves its triangles `tris` free of intersections
-    /// with the rest of the surface.
-    fn untangled(&mut self, v: u32, tris: &[u32], p: [f64; 3]) -> bool {
-        let old = self.surf.vertices[v as usize];
-        self.surf.vertices[v as usize] = p;
+    /// Whether the surface triangles `tris` are free of intersections with the rest of the
+    /// surface, at the current `points`.
+    fn untangled(&self, points: &[[f64; 3]], tris: &[u32]) -> bool {
         let pad = self.drift + 1e-9;
         let mut ok = true;
         for &t in tris {
-            let c = self.surf.corners(t as usize);
-            let lo = [0, 1, 2].map(|k| c[0][k].min(c[1][k]).min(c[2][k]) - pad);
-            let hi = [0, 1, 2].map(|k| c[0][k].max(c[1][k]).max(c[2][k]) + pad);
-            let surf = &*self.surf;
+            let (lo, hi) = intersect::triangle_box(&self.plc[t as usize].map(|v| points[v as usize]));
+            let (lo, hi) = (lo.map(|c| c - pad), hi.map(|c| c + pad));
             self.bvh.for_each_overlapping_box(lo, hi, |o| {
-                if ok && o != t && intersect::pair_intersects(surf, t as usize, o as usize) {
+                if ok && o != t && intersect::triangles_intersect_in(points, self.plc, t as usize, o as usize) {
                     ok = false;
                 }
             });
@@ -300,7 +291,6 @@ impl SurfaceCtx<'_> {
                 break;
             }
         }
-        self.surf.vertices[v as usize] = old;
         ok
     }
 }
