@@ -10,8 +10,11 @@
 //! as y_ca2). Environment overrides of the defaults, for ablations: `DIAG_OPT` and
 //! `DIAG_REMESH` (0/1), `DIAG_Q` (TetGen radius–edge bound), `DIAG_DIH` (TetGen minimum
 //! dihedral), `DIAG_O` (TetGen optimisation level), `DIAG_IMP` (rounds of `tet_improve`, 0: off), `DIAG_PEEL` / `DIAG_PEELV` (`peel_below_deg` / `peel_max_volume_fraction`), `DIAG_NUDGE` / `DIAG_NUDGEF` (`nudge_below_deg` / `nudge_max_move_fraction`), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
-//! `refine_spacing` / `refine_clearance`). The last line per corner pattern gives the
-//! tetrahedra's count and mean scaled Jacobian; `SUMMARY` the cohort means.
+//! `refine_spacing` / `refine_clearance`). Per case, `by corners` gives the count and mean
+//! scaled Jacobian of the tetrahedra with a heart-node corner, with surface corners only
+//! and with an interior corner. The last line per corner pattern gives the
+//! tetrahedra's count and mean scaled Jacobian; `SUMMARY` and the two lines after it the
+//! cohort means (the per-case minimum scaled Jacobian, merged nodes, contact faces peeled).
 
 use calcmesh_mesh::quality::{cross, dot, norm, sub, tet_dihedral_range, tet_scaled_jacobian};
 use calcmesh_mesh::surface::NO_NODE;
@@ -28,6 +31,8 @@ fn main() {
     let mut bad_patterns: BTreeMap<String, usize> = BTreeMap::new();
     let mut all_patterns: BTreeMap<String, (usize, f64)> = BTreeMap::new();
     let mut summary: Vec<[f64; 7]> = Vec::new();
+    let mut min_sj: Vec<f64> = Vec::new();
+    let (mut merged, mut peeled_contact): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     for i in 0..cases {
         let seed = first + i as u64;
         let preset = presets[i % 3];
@@ -77,6 +82,9 @@ fn main() {
         let out = mesh(&ph.truth_fine, &ph.heart, &params).expect("mesh");
         let secs = t0.elapsed().as_secs_f64();
         let mm = &out.report.metrics;
+        min_sj.push(mm.quality.min_scaled_jacobian);
+        merged.push(mm.merged_nodes as f64);
+        peeled_contact.push(out.report.components.iter().map(|c| c.peel.contact_faces_removed).sum::<usize>() as f64);
         summary.push([
             mm.success as u8 as f64,
             mm.dice.unwrap_or(f64::NAN),
@@ -215,6 +223,7 @@ fn main() {
             }
         }
         let mut worst = Vec::new();
+        let mut groups = [(0usize, 0.0f64); 3];
         for c in ph.heart.num_cells()..m.num_cells() {
             let (s, e) = (m.offsets[c] as usize, m.offsets[c + 1] as usize);
             let t: Vec<usize> = m.connectivity[s..e].iter().map(|&v| v as usize).collect();
@@ -248,8 +257,23 @@ fn main() {
             if lo < 5.0 {
                 *bad_patterns.entry(pat.clone()).or_default() += 1;
             }
+            let g = if h > 0 {
+                0
+            } else if it == 0 {
+                1
+            } else {
+                2
+            };
+            groups[g].0 += 1;
+            groups[g].1 += sj;
             worst.push((lo, sj, pat));
         }
+        println!(
+            "seed {seed}: by corners (count, mean |J|): heart {:?}, surface only {:?}, with interior {:?}",
+            groups.map(|(n, s)| (n, (s / n.max(1) as f64 * 1000.0).round() / 1000.0))[0],
+            groups.map(|(n, s)| (n, (s / n.max(1) as f64 * 1000.0).round() / 1000.0))[1],
+            groups.map(|(n, s)| (n, (s / n.max(1) as f64 * 1000.0).round() / 1000.0))[2]
+        );
         worst.sort_by(|a, b| a.0.total_cmp(&b.0));
         let imp: f64 = out.report.components.iter().map(|c| c.improve.seconds).sum();
         let imp_before: f64 = out
@@ -289,6 +313,16 @@ fn main() {
         mean(5),
         summary.iter().map(|r| r[5]).fold(f64::INFINITY, f64::min),
         mean(6)
+    );
+    println!(
+        "min |J| per case: mean {:.4} worst {:.4}",
+        min_sj.iter().sum::<f64>() / n,
+        min_sj.iter().copied().fold(f64::INFINITY, f64::min)
+    );
+    println!(
+        "merged nodes mean {:.1}, contact faces peeled mean {:.1}",
+        merged.iter().sum::<f64>() / n,
+        peeled_contact.iter().sum::<f64>() / n
     );
     println!("tets with min dihedral < 5° by corner pattern: {bad_patterns:?}");
     for (k, (n, s)) in &all_patterns {

@@ -19,12 +19,12 @@
 //! towards each of its surface neighbours in the tangent plane, at ¼, ½ and 1 of
 //! `max_move_fraction` × the mean length of its surface edges. Its interior corners (TetGen's Steiner points, which
 //! `tet_improve` smooths for the scaled Jacobian, not for the angle) try the ideal-apex
-//! direction alone, up to half their mean edge length: they are not on the surface. The
-//! position that gives the star the largest smallest dihedral angle is taken when that
-//! angle rises and
+//! direction and the six axis directions, up to half their mean edge length: they are not
+//! on the surface. The position that gives the star the largest smallest dihedral angle
+//! is taken when that angle rises and
 //!
 //! * every tetrahedron of the star stays positive and the star's smallest scaled
-//!   Jacobian does not fall;
+//!   Jacobian stays at least [`J_KEEP`] of what it was;
 //! * no surface triangle at the vertex turns by more than 60°, loses more than half its
 //!   area or intersects another surface triangle (tested against a BVH of the starting
 //!   surface, its query boxes widened by the farthest a vertex has moved since);
@@ -42,6 +42,14 @@ use serde::{Deserialize, Serialize};
 /// Sweeps over the slivers' corners (on 12 phantoms, `examples/diag_quality.rs`: 3 gave a
 /// mean per-case minimum dihedral of 4.18°, 6 gave 4.27°, 12 gave 4.29°).
 pub const PASSES: usize = 6;
+
+/// A move may lower the star's smallest scaled Jacobian to this fraction of what it was,
+/// no further: both measure how flat the worst tetrahedron is, and a move that trades a
+/// little of one for more of the other is what gets most slivers out (on 12 phantoms,
+/// `examples/diag_quality.rs` with the default 10° bound: a per-case minimum dihedral of
+/// 5.87° on average with 1, 6.71° with 0.9; the per-case minimum scaled Jacobian 0.0212
+/// and 0.0188 on average, 0.0052 at worst with both).
+pub const J_KEEP: f64 = 0.9;
 
 /// What [`nudge`] did.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -206,7 +214,13 @@ fn try_vertex(
     let worst = star.iter().copied().min_by(|&a, &b| {
         min_dih(points, tets[a as usize]).total_cmp(&min_dih(points, tets[b as usize])).then(a.cmp(&b))
     });
-    let mut dirs = if inner { Vec::new() } else { vec![nrm, nrm.map(|c| -c)] };
+    let mut dirs = if inner {
+        // an interior point may go anywhere its star stays valid: the axes too
+        let ax = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        ax.iter().flat_map(|a| [*a, a.map(|c: f64| -c)]).collect()
+    } else {
+        vec![nrm, nrm.map(|c| -c)]
+    };
     if !inner {
         // along the surface: towards each surface neighbour, in the tangent plane
         let mut nb: Vec<u32> = tris.iter().flat_map(|&f| plc[f as usize]).filter(|&u| u != v).collect();
@@ -252,7 +266,7 @@ fn try_vertex(
             });
             if pos
                 && ok_tris
-                && j >= j0
+                && j >= J_KEEP * j0
                 && d > d0 + 1e-9
                 && best.is_none_or(|b| d > b.1)
                 && (inner || (clear(x, p) && ctx.untangled(points, tris)))
@@ -384,6 +398,61 @@ mod tests {
         assert_eq!(&p[..4], &p0[..4], "a surface vertex moved");
         assert_eq!(st.max_move_mm, 0.0, "max_move_mm counts surface vertices only");
         assert!(tets.iter().all(|&t| positive(&p, t)));
+    }
+
+    #[test]
+    fn a_move_keeps_the_star_positive_and_its_smallest_scaled_jacobian_within_j_keep() {
+        // an interior point inside a jittered octahedron (its star: 8 tetrahedra), moved off
+        // the centre: stars of many shapes, from a fixed LCG
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = move || {
+            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let dirs =
+            [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0]];
+        let faces: [[u32; 3]; 8] =
+            [[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]];
+        let (mut moves, mut bound) = (0, 0);
+        for case in 0..400 {
+            let mut p: Vec<[f64; 3]> =
+                dirs.iter().map(|d| d.map(|c: f64| c * (1.0 + 0.8 * rnd()) + 0.3 * rnd())).collect();
+            p.push([0.6 * rnd(), 0.6 * rnd(), 0.6 * rnd()]);
+            let v = 6u32;
+            let mut tets: Vec<[u32; 4]> = faces.iter().map(|f| [f[0], f[1], f[2], v]).collect();
+            for t in tets.iter_mut() {
+                if !positive(&p, *t) {
+                    t.swap(0, 1);
+                }
+            }
+            // a star (the point inside the link) only when all faces see it the same way
+            let same = faces.iter().zip(&tets).filter(|(f, t)| t[..3] == f[..]).count();
+            if same != 0 && same != 8 {
+                continue;
+            }
+            let star: Vec<u32> = (0..8).collect();
+            let star_min = |p: &[[f64; 3]], f: fn(&[[f64; 3]], [u32; 4]) -> f64| {
+                star.iter().map(|&t| f(p, tets[t as usize])).fold(f64::INFINITY, f64::min)
+            };
+            let (d0, j0) = (star_min(&p, min_dih), star_min(&p, sj));
+            let plc: Vec<[u32; 3]> = faces.to_vec();
+            let bvh = TriangleBvh::from_slices(&p[..6], &plc);
+            let ctx = SurfaceCtx { plc: &plc, bvh: &bvh, drift: 0.0 };
+            let before = p.clone();
+            if !try_vertex(&mut p, &tets, &star, &[], v, 0.1, &|_, _| true, &ctx) {
+                assert_eq!(p, before, "case {case}: no move, but the points changed");
+                continue;
+            }
+            moves += 1;
+            let j = star_min(&p, sj);
+            bound += (j < j0) as usize;
+            assert!(star_min(&p, min_dih) > d0, "case {case}: the star's smallest angle did not rise");
+            assert!(j >= J_KEEP * j0, "case {case}: |J| {j} < {J_KEEP} × {j0}");
+            assert!(star.iter().all(|&t| positive(&p, tets[t as usize])), "case {case}: a tetrahedron flipped");
+            assert_eq!(&p[..6], &before[..6], "case {case}: a link vertex moved");
+        }
+        // the rule is exercised: some moves trade |J| for the angle
+        assert!(moves >= 50 && bound >= 5, "{moves} moves, {bound} of them lowering |J|");
     }
 
     #[test]

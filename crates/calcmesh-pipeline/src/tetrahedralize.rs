@@ -93,13 +93,18 @@ pub struct TetParams {
     pub peel_max_volume_fraction: f64,
     /// The free-surface and interior corners of tetrahedra whose smallest dihedral angle is
     /// still below this after peeling, degrees, are nudged off them ([`crate::nudge`]); 0
-    /// turns it off. Default 5 (on 12 phantoms, `examples/diag_quality.rs` with
-    /// `DIAG_NUDGE`: tetrahedra below 5° 147 → 53, the per-case minimum dihedral angle
-    /// averaged 3.08° → 4.27°, Dice, HD95, CD and |J| unchanged to the third decimal).
+    /// turns it off. Default 10. On 12 phantoms (`examples/diag_quality.rs` with
+    /// `DIAG_NUDGE`), the per-case minimum dihedral angle averaged 3.08° without nudging,
+    /// 4.52° with 5 (the cases then stop at about 5°), 5.60° with 7, 6.71° with 10, 7.28°
+    /// with 12 and 7.71° with 15, while the mean Dice went 0.927, 0.927, 0.926, 0.925, 0.924,
+    /// 0.922 and the mean |J| 0.581, 0.581, 0.581, 0.579, 0.578, 0.577; HD95 and CD within
+    /// 0.004 mm.
     pub nudge_below_deg: f64,
-    /// The farthest a nudged surface vertex moves in one step (three sweeps at most), as a
-    /// fraction of the mean length of its surface edges. Default 0.1 (4.27° on the phantoms
-    /// above; 0.15 gave 4.39° with the vertices drifting farther in all; in a version with
+    /// The farthest a nudged surface vertex moves in one step ([`crate::nudge::PASSES`]
+    /// sweeps at most), as a fraction of the mean length of its surface edges. Default 0.1
+    /// (with a 5° bound, before [`crate::nudge::J_KEEP`] and the axis directions: 4.27° on
+    /// the phantoms above, 0.15 gave 4.39° with the vertices drifting farther in all; with
+    /// them, 4.52° and 4.58°; in a version with
     /// three sweeps and no tangential directions, 0.2 gave 3.85° against 4.13° with 0.1;
     /// nudging before peeling kept films that peeling takes and raised HD95 by 0.04 mm).
     pub nudge_max_move_fraction: f64,
@@ -117,7 +122,7 @@ impl Default for TetParams {
             improve_passes: 2,
             peel_below_deg: 5.0,
             peel_max_volume_fraction: 0.05,
-            nudge_below_deg: 5.0,
+            nudge_below_deg: 10.0,
             nudge_max_move_fraction: 0.1,
         }
     }
