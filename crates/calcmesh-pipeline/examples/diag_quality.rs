@@ -6,8 +6,8 @@
 //! ```text
 //! cargo run --release -p calcmesh-pipeline --example diag_quality -- [CASES] [FIRST_SEED]
 //! ```
-//! (defaults: 6 cases from seed 1, presets mild / moderate / severe in turn, `truth_fine`
-//! as y_ca2). Environment overrides of the defaults, for ablations: `DIAG_OPT` and
+//! (defaults: 6 cases from seed 1, presets mild / moderate / severe in turn — `DIAG_PRESET`
+//! gives one for all — `truth_fine` as y_ca2). Environment overrides of the defaults, for ablations: `DIAG_OPT` and
 //! `DIAG_REMESH` (0/1), `DIAG_Q` (TetGen radius–edge bound), `DIAG_DIH` (TetGen minimum
 //! dihedral), `DIAG_O` (TetGen optimisation level), `DIAG_IMP` (rounds of `tet_improve`, 0: off), `DIAG_PEEL` / `DIAG_PEELV` (`peel_below_deg` / `peel_max_volume_fraction`), `DIAG_NUDGE` / `DIAG_NUDGEF` (`nudge_below_deg` / `nudge_max_move_fraction`), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
 //! `refine_spacing` / `refine_clearance`). Per case, `by corners` gives the count and mean
@@ -35,7 +35,10 @@ fn main() {
     let (mut merged, mut peeled_contact): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     for i in 0..cases {
         let seed = first + i as u64;
-        let preset = presets[i % 3];
+        let preset = match std::env::var("DIAG_PRESET") {
+            Ok(p) => p.parse().expect("DIAG_PRESET: none, mild, moderate, severe or default"),
+            Err(_) => presets[i % 3],
+        };
         let ph = generate_model(&PhantomParams { seed, preset, ..Default::default() }).expect("phantom");
         let mut params = MeshParams { resample_factor: 1, ..Default::default() };
         let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
@@ -94,6 +97,9 @@ fn main() {
             mm.quality.min_dihedral_deg,
             secs,
         ]);
+        for c in out.report.components.iter().filter(|c| c.cavities > 0 && std::env::var("DIAG_CAV").is_ok()) {
+            println!("seed {seed}: solid with {} cavities, {} tets, peel {:?}", c.cavities, c.tets, c.peel);
+        }
         if !mm.success {
             println!("seed {seed}: FAILED {:?}", mm.failure);
         }

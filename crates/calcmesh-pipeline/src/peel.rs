@@ -307,7 +307,8 @@ pub fn peel(
 /// The solid after a [`peel`]: its points renumbered so that the new surface's vertices
 /// come first (in their old order), then the interior points (points no tetrahedron uses
 /// any more are dropped), `tets` renumbered in place, and the new surface of `comp` (the
-/// solid's only surface: solids with cavities are not peeled): the kept triangles in
+/// solid's whole surface: a solid with cavities comes as one surface of all its members):
+/// the kept triangles in
 /// their order, then the added faces; a kept triangle keeps its contact flag, an added
 /// face is not a contact face; heart-node tags and background nodes of old surface
 /// vertices are kept, exposed Steiner points have none. TetGen's input points (`comp`'s

@@ -17,8 +17,8 @@
 //!
 //! # After TetGen
 //! Each solid's tetrahedra are improved ([`crate::tet_improve`]: flips and smoothing of
-//! the interior, the surface fixed), then, for solids without cavities, boundary slivers
-//! are peeled off ([`crate::peel`]). Peeling changes the solid's surface: the new one is
+//! the interior, the surface fixed), then boundary slivers are peeled off
+//! ([`crate::peel`]). Peeling changes the solid's surface: the new one is
 //! in [`CalcMesh::peeled_surfaces`], and [`CalcMesh::final_components`] gives the
 //! surfaces the tetrahedra bound (what the metrics measure and what is written out).
 //! Where a contact face was peeled, its heart nodes stay shared through the faces and
@@ -27,7 +27,13 @@
 //! surface vertices by at most a tenth of their edge length per step, never towards the heart
 //! surface far enough to reach it, every move undone when the moved surface would
 //! intersect itself); heart nodes and contact faces stay bit for bit, and a nudged solid's
-//! surface goes to [`CalcMesh::peeled_surfaces`] too.
+//! surface goes to [`CalcMesh::peeled_surfaces`] too. A solid with cavities is peeled and
+//! nudged as one surface (all its members), which is then split back into its members by
+//! where each triangle came from, a face that peeling added going with the faces it is
+//! joined to; were an added face ever joined to two members, the solid is kept as it was
+//! before peeling (warning `cavity_solid_unpeeled`; it did not happen on the eval-mesh
+//! cohort). Before, these solids were neither peeled nor nudged, and they held
+//! the cohort's worst tetrahedra (0.96° and 1.71°).
 //!
 //! # Stitching
 //! * Each component is assigned to the leaflet with the lowest mean symmetric chamfer
@@ -84,7 +90,7 @@ pub struct TetParams {
     /// with 4 or 8).
     pub improve_passes: usize,
     /// Boundary slivers whose smallest dihedral angle is below this, degrees, are peeled
-    /// off each solid without cavities ([`crate::peel`]); 0 turns it off. Default 5 (on 12
+    /// off each solid ([`crate::peel`]); 0 turns it off. Default 5 (on 12
     /// phantoms, `examples/diag_quality.rs` with `DIAG_PEEL`: the per-case minimum
     /// dihedral angle averaged 1.42° without, 3.08° with it; with a 2 % budget, 10 gave the same as 5).
     pub peel_below_deg: f64,
@@ -155,6 +161,10 @@ pub struct ComponentInfo {
     pub nudge: crate::nudge::NudgeStats,
     /// What [`crate::peel`] took off.
     pub peel: crate::peel::PeelStats,
+    /// A solid with cavities whose peeled or nudged surface could not be split back into
+    /// its members (a face peeling added was joined to two of them): kept as it was before
+    /// peeling.
+    pub unsplit: bool,
     /// TetGen's error, when both tries failed.
     pub tetgen_error: Option<String>,
     /// Left out: no merged node, or TetGen failed.
@@ -393,6 +403,112 @@ pub(crate) fn solid_plc(comps: &[CalcSurface], members: &[usize]) -> TriSurface 
     }
 }
 
+/// One solid's PLC as one [`CalcSurface`] ([`solid_surface`]'s vertices and triangles,
+/// with the members' background nodes and contact flags), for peeling and nudging a solid
+/// with cavities; [`split_solid`] gives the members back.
+fn solid_calc_surface(comps: &[CalcSurface], members: &[usize]) -> CalcSurface {
+    let surface = solid_surface(comps, members);
+    let mut bg_node = vec![NO_NODE; surface.num_vertices()];
+    let mut t0 = 0;
+    for &m in members {
+        let c = &comps[m];
+        for (k, t) in c.surface.triangles.iter().enumerate() {
+            for (j, &v) in t.iter().enumerate() {
+                bg_node[surface.triangles[t0 + k][j] as usize] = c.bg_node.get(v as usize).copied().unwrap_or(NO_NODE);
+            }
+        }
+        t0 += c.surface.num_triangles();
+    }
+    let contact = members.iter().flat_map(|&m| comps[m].contact.iter().copied()).collect();
+    CalcSurface { surface, bg_node, contact, solid: comps[members[0]].solid }
+}
+
+/// The members of a solid with cavities back from its peeled or nudged surface `c`
+/// ([`solid_calc_surface`], then [`crate::peel::rebuild`]): each triangle goes to the
+/// member it came from (`kept[i]`: the `i`-th input triangle is still there, in order;
+/// `members[k]` had `counts[k]` of them), a face peeling added to the member of the faces
+/// it is joined to through edges. Each member keeps its own copy of its vertices, in the
+/// order of `c`. `None` when an added face joins no member, or two.
+fn split_solid(
+    c: &CalcSurface,
+    members: &[usize],
+    counts: &[usize],
+    kept: &[bool],
+    comps: &[CalcSurface],
+) -> Option<Vec<(usize, CalcSurface)>> {
+    const NONE: usize = usize::MAX;
+    let mut of: Vec<usize> = Vec::with_capacity(c.surface.num_triangles());
+    for (k, &n) in counts.iter().enumerate() {
+        let start: usize = counts[..k].iter().sum();
+        of.extend((start..start + n).filter(|&i| kept.get(i).copied().unwrap_or(true)).map(|_| k));
+    }
+    of.resize(c.surface.num_triangles(), NONE);
+    // added faces: flood over edges from the members' faces, in triangle order
+    let mut by_edge: std::collections::HashMap<(u32, u32), Vec<usize>> = std::collections::HashMap::new();
+    for (f, t) in c.surface.triangles.iter().enumerate() {
+        for j in 0..3 {
+            let (a, b) = (t[j], t[(j + 1) % 3]);
+            by_edge.entry((a.min(b), a.max(b))).or_default().push(f);
+        }
+    }
+    loop {
+        let mut changed = false;
+        for f in 0..of.len() {
+            let t = c.surface.triangles[f];
+            let mut seen = NONE;
+            for j in 0..3 {
+                let (a, b) = (t[j], t[(j + 1) % 3]);
+                for &g in &by_edge[&(a.min(b), a.max(b))] {
+                    if g != f && of[g] != NONE {
+                        if seen != NONE && seen != of[g] {
+                            return None;
+                        }
+                        seen = of[g];
+                    }
+                }
+            }
+            if of[f] == NONE && seen != NONE {
+                of[f] = seen;
+                changed = true;
+            } else if of[f] != NONE && seen != NONE && seen != of[f] {
+                return None;
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
+    if of.contains(&NONE) {
+        return None;
+    }
+    let vn = c.surface.vertex_node.as_deref().unwrap_or(&[]);
+    Some(
+        members
+            .iter()
+            .enumerate()
+            .map(|(k, &m)| {
+                let tris: Vec<usize> = (0..of.len()).filter(|&f| of[f] == k).collect();
+                let mut local = vec![u32::MAX; c.surface.num_vertices()];
+                let mut verts: Vec<u32> = tris.iter().flat_map(|&f| c.surface.triangles[f]).collect();
+                verts.sort_unstable();
+                verts.dedup();
+                for (i, &v) in verts.iter().enumerate() {
+                    local[v as usize] = i as u32;
+                }
+                let surface = TriSurface {
+                    vertices: verts.iter().map(|&v| c.surface.vertices[v as usize]).collect(),
+                    triangles: tris.iter().map(|&f| c.surface.triangles[f].map(|v| local[v as usize])).collect(),
+                    vertex_node: Some(verts.iter().map(|&v| vn.get(v as usize).copied().unwrap_or(NO_NODE)).collect()),
+                    face_source: None,
+                };
+                let bg_node = verts.iter().map(|&v| c.bg_node.get(v as usize).copied().unwrap_or(NO_NODE)).collect();
+                let contact = tris.iter().map(|&f| c.contact[f]).collect();
+                (m, CalcSurface { surface, bg_node, contact, solid: comps[m].solid })
+            })
+            .collect(),
+    )
+}
+
 /// One PLC per solid: an outer component and its cavities, vertices shared through
 /// their background node.
 fn solid_surface(comps: &[CalcSurface], members: &[usize]) -> TriSurface {
@@ -480,7 +596,9 @@ pub(crate) fn tetrahedralize_with(
     // the heart's surface, for the nudging's guard: built when a move is first tested
     let tissue_cell = std::sync::OnceLock::new();
     let tissue = || tissue_cell.get_or_init(|| TriangleBvh::new(&topology::boundary_surface(heart, |_| true)));
-    let results: Vec<(ComponentInfo, Option<calcmesh_tetgen::TetOutput>, Option<CalcSurface>)> = surfaces
+    type SolidResult =
+        (ComponentInfo, Option<calcmesh_tetgen::TetOutput>, Option<CalcSurface>, Vec<(usize, CalcSurface)>);
+    let results: Vec<SolidResult> = surfaces
         .par_iter()
         .zip(&solids)
         .zip(runs.into_par_iter())
@@ -513,8 +631,17 @@ pub(crate) fn tetrahedralize_with(
                         surface.num_vertices(),
                         params.improve_passes,
                     );
-                    let mut peeled_surface = None;
-                    if members.len() == 1 && params.peel_below_deg > 0.0 {
+                    // peeling and nudging work on the solid's whole surface: the component
+                    // itself, or (with cavities) all its members in one
+                    let whole = if members.len() == 1 {
+                        std::borrow::Cow::Borrowed(&comps[members[0]])
+                    } else {
+                        std::borrow::Cow::Owned(solid_calc_surface(comps, members))
+                    };
+                    let mut peeled_surface: Option<CalcSurface> = None;
+                    let mut kept: Vec<bool> = Vec::new();
+                    let mut backup = (members.len() > 1).then(|| (out.points.clone(), out.tets.clone()));
+                    if params.peel_below_deg > 0.0 {
                         let p = crate::peel::peel(
                             &out.points,
                             &mut out.tets,
@@ -523,18 +650,18 @@ pub(crate) fn tetrahedralize_with(
                             params.peel_max_volume_fraction,
                         );
                         info.peel = p.stats;
-                        let contact = &comps[members[0]].contact;
                         info.peel.contact_faces_removed =
-                            contact.iter().zip(&p.kept).filter(|(&c, &k)| c && !k).count();
+                            whole.contact.iter().zip(&p.kept).filter(|(&c, &k)| c && !k).count();
                         if p.stats.peeled > 0 {
-                            let c = crate::peel::rebuild(&comps[members[0]], &mut out.points, &mut out.tets, &p);
+                            let c = crate::peel::rebuild(&whole, &mut out.points, &mut out.tets, &p);
                             info.surface_triangles = c.surface.num_triangles();
                             peeled_surface = Some(c);
                         }
+                        kept = p.kept;
                     }
-                    if members.len() == 1 && params.nudge_below_deg > 0.0 {
+                    if params.nudge_below_deg > 0.0 {
                         // on what peeling left: its surface vertices come first in the points
-                        let mut c = peeled_surface.take().unwrap_or_else(|| comps[members[0]].clone());
+                        let mut c = peeled_surface.take().unwrap_or_else(|| whole.clone().into_owned());
                         let (st, moved) = nudge_solid(&mut out.points, &out.tets, &c.surface, &tissue, params);
                         info.nudge = st;
                         if moved {
@@ -545,12 +672,37 @@ pub(crate) fn tetrahedralize_with(
                             peeled_surface = Some(c);
                         }
                     }
-                    (info, Some(out), peeled_surface)
+                    // the components' new surfaces
+                    let finals = match &peeled_surface {
+                        None => Vec::new(),
+                        Some(c) if members.len() == 1 => vec![(members[0], c.clone())],
+                        Some(c) => {
+                            let counts: Vec<usize> =
+                                members.iter().map(|&m| comps[m].surface.num_triangles()).collect();
+                            match split_solid(c, members, &counts, &kept, comps) {
+                                Some(f) => f,
+                                None => {
+                                    // an added face joins two members: the solid as it was
+                                    // before peeling
+                                    info.peel = Default::default();
+                                    info.nudge = Default::default();
+                                    info.unsplit = true;
+                                    info.surface_triangles = surface.num_triangles();
+                                    peeled_surface = None;
+                                    if let Some((p, t)) = backup.take() {
+                                        (out.points, out.tets) = (p, t);
+                                    }
+                                    Vec::new()
+                                }
+                            }
+                        }
+                    };
+                    (info, Some(out), peeled_surface, finals)
                 }
                 Err(e) => {
                     info.tetgen_error = Some(e);
                     info.dropped = true;
-                    (info, None, None)
+                    (info, None, None, Vec::new())
                 }
             }
         })
@@ -558,15 +710,13 @@ pub(crate) fn tetrahedralize_with(
     report.step("tetgen", t);
     let t = Instant::now();
     let mut mesh = CalcMesh::default();
-    for (ci, ((mut info, out, peeled), surface)) in results.into_iter().zip(&surfaces).enumerate() {
+    for (ci, ((mut info, out, peeled, finals), surface)) in results.into_iter().zip(&surfaces).enumerate() {
+        // the surface whose vertices come first in the points: for the heart-node tags
         let surface = match peeled {
-            Some(c) => {
-                let s = c.surface.clone();
-                mesh.peeled_surfaces.push((solids[ci][0], c));
-                std::borrow::Cow::Owned(s)
-            }
+            Some(c) => std::borrow::Cow::Owned(c.surface),
             None => std::borrow::Cow::Borrowed(surface),
         };
+        mesh.peeled_surfaces.extend(finals);
         let Some(out) = out else {
             report.warn(
                 "tetgen_failed",
@@ -632,6 +782,16 @@ pub(crate) fn tetrahedralize_with(
             format!("{dropped_free} component(s) touch no heart node and were dropped"),
         );
     }
+    let unsplit = mesh.components.iter().filter(|c| c.unsplit).count();
+    if unsplit > 0 {
+        report.warn(
+            "cavity_solid_unpeeled",
+            format!(
+                "{unsplit} solid(s) with cavities kept as TetGen made them: peeling would have joined a cavity to \
+                 the outer surface"
+            ),
+        );
+    }
     let prox: usize = mesh.components.iter().map(|c| c.proximity_merges).sum();
     if prox > 0 {
         report.warn("proximity_merges", format!("{prox} untagged node(s) merged by the 1e-3 mm rule"));
@@ -663,6 +823,56 @@ pub(crate) fn tetrahedralize_with(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A tetrahedron's closed surface at `o` scaled by `r` (inward for `r < 0`), its first
+    /// face a contact face, background nodes from `bg_base + 1`.
+    fn tet_surface(o: [f64; 3], r: f64, solid: u32, bg_base: u32) -> CalcSurface {
+        let vertices =
+            vec![o, [o[0] + r.abs(), o[1], o[2]], [o[0], o[1] + r.abs(), o[2]], [o[0], o[1], o[2] + r.abs()]];
+        let mut triangles = vec![[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]];
+        if r < 0.0 {
+            triangles.iter_mut().for_each(|t| t.swap(1, 2));
+        }
+        let surface = TriSurface {
+            vertices,
+            triangles,
+            vertex_node: Some(vec![7, NO_NODE, NO_NODE, NO_NODE]),
+            face_source: None,
+        };
+        CalcSurface {
+            surface,
+            bg_node: [1, 2, 3, 4].iter().map(|b| b + bg_base).collect(),
+            contact: vec![true, false, false, false],
+            solid,
+        }
+    }
+
+    #[test]
+    fn a_solid_with_a_cavity_splits_back_into_its_members() {
+        let comps = vec![tet_surface([0.0; 3], 10.0, 0, 0), tet_surface([1.0; 3], -1.0, 0, 10)];
+        let whole = solid_calc_surface(&comps, &[0, 1]);
+        assert_eq!((whole.surface.num_vertices(), whole.surface.num_triangles()), (8, 8));
+        assert_eq!(whole.contact, [true, false, false, false, true, false, false, false]);
+        let split = split_solid(&whole, &[0, 1], &[4, 4], &[], &comps).expect("two separate members");
+        assert_eq!(split, vec![(0, comps[0].clone()), (1, comps[1].clone())]);
+        // peeling took the outer's contact face and added one joined to the outer only
+        let mut peeled = whole.clone();
+        peeled.surface.triangles.remove(0);
+        peeled.contact.remove(0);
+        let added = whole.surface.triangles[0];
+        peeled.surface.triangles.push(added);
+        peeled.contact.push(false);
+        let kept = [false, true, true, true, true, true, true, true];
+        let split = split_solid(&peeled, &[0, 1], &[4, 4], &kept, &comps).expect("the added face joins the outer");
+        assert_eq!(split[0].1.surface.num_triangles(), 4);
+        assert_eq!(split[0].1.contact, [false, false, false, false]);
+        assert_eq!(split[1], (1, comps[1].clone()));
+        // added faces joining the outer (edge 0–1) and the cavity (edge 4–5): no split
+        let mut bridged = whole.clone();
+        bridged.surface.triangles.extend([[0, 1, 4], [1, 4, 5]]);
+        bridged.contact.extend([false, false]);
+        assert!(split_solid(&bridged, &[0, 1], &[4, 4], &[], &comps).is_none());
+    }
 
     #[test]
     fn bad_peel_and_nudge_parameters_are_named() {

@@ -304,8 +304,9 @@ fn a_calcification_shell_around_a_void_is_one_solid_without_tets_in_the_void() {
 #[test]
 fn phantoms_of_every_preset_mesh_with_every_property() {
     use calcmesh_phantom::{generate_model, PhantomParams, Preset};
-    let (mut peeled, mut listed, mut nudged) = (0, 0, 0);
-    for (preset, seed) in [(Preset::Mild, 1), (Preset::Moderate, 2), (Preset::Severe, 3)] {
+    let (mut peeled, mut listed, mut nudged, mut cavity_solids_changed) = (0, 0, 0, 0);
+    // severe seed 12 has a solid with a cavity (calcification around a piece of tissue)
+    for (preset, seed) in [(Preset::Mild, 1), (Preset::Moderate, 2), (Preset::Severe, 3), (Preset::Severe, 12)] {
         let ph = generate_model(&PhantomParams { seed, preset, ..Default::default() }).unwrap();
         let p = MeshParams { resample_factor: 1, ..Default::default() };
         let out = mesh(&ph.truth_fine, &ph.heart, &p).unwrap();
@@ -315,7 +316,14 @@ fn phantoms_of_every_preset_mesh_with_every_property() {
         peeled += out.report.components.iter().map(|c| c.peel.peeled).sum::<usize>();
         listed += out.report.metrics.slivers.worst.len();
         nudged += out.report.components.iter().map(|c| c.nudge.moves).sum::<usize>();
+        cavity_solids_changed += out
+            .report
+            .components
+            .iter()
+            .filter(|c| !c.dropped && c.cavities > 0 && (c.peel.peeled > 0 || c.nudge.moves > 0))
+            .count();
     }
+    assert!(cavity_solids_changed > 0, "no solid with a cavity was peeled or nudged: the checks above did not see one");
     assert!(nudged > 0, "no vertex was nudged: the checks above did not see a nudged solid");
     assert!(peeled > 0, "no sliver was peeled: the surface check above did not see a peeled solid");
     assert!(listed > 0, "no tetrahedron below 5°: the sliver-set check above saw only empty sets");
