@@ -15,6 +15,7 @@
 //! and with an interior corner. The last line per corner pattern gives the
 //! tetrahedra's count and mean scaled Jacobian; `SUMMARY` and the two lines after it the
 //! cohort means (the per-case minimum scaled Jacobian, merged nodes, contact faces peeled).
+//! `DIAG_CAV` lists the solids with cavities and what peeling did to them.
 
 use calcmesh_mesh::quality::{cross, dot, norm, sub, tet_dihedral_range, tet_scaled_jacobian};
 use calcmesh_mesh::surface::NO_NODE;
