@@ -19,8 +19,11 @@
 //! towards each of its surface neighbours in the tangent plane, at ¼, ½ and 1 of
 //! `max_move_fraction` × the mean length of its surface edges. Its interior corners (TetGen's Steiner points, which
 //! `tet_improve` smooths for the scaled Jacobian, not for the angle) try the ideal-apex
-//! direction and the six axis directions, up to half their mean edge length: they are not
-//! on the surface. The position that gives the star the largest smallest dihedral angle
+//! direction, the six axis directions and the eight diagonals, at 0.05, 0.1, ¼, ½ and 1 of
+//! half their mean edge length: they are not on the surface (on 12 phantoms,
+//! `examples/diag_quality.rs`: the per-case minimum averaged 6.71° with the ideal apex
+//! and the axes at ¼, ½ and 1 (6.63° with the ideal apex alone), 6.83° once solids with cavities were nudged too, 7.18° with the two
+//! shorter steps, 7.28° with the diagonals, leaving one tetrahedron below 5°). The position that gives the star the largest smallest dihedral angle
 //! is taken when that angle rises and
 //!
 //! * every tetrahedron of the star stays positive and the star's smallest scaled
@@ -215,9 +218,13 @@ fn try_vertex(
         min_dih(points, tets[a as usize]).total_cmp(&min_dih(points, tets[b as usize])).then(a.cmp(&b))
     });
     let mut dirs = if inner {
-        // an interior point may go anywhere its star stays valid: the axes too
+        // an interior point may go anywhere its star stays valid: along the axes and the
+        // cube's diagonals too
         let ax = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-        ax.iter().flat_map(|a| [*a, a.map(|c: f64| -c)]).collect()
+        let mut d: Vec<[f64; 3]> = ax.iter().flat_map(|a| [*a, a.map(|c: f64| -c)]).collect();
+        let r = 1.0 / 3f64.sqrt();
+        d.extend((0..8).map(|i| [0, 1, 2].map(|k| if i >> k & 1 == 1 { r } else { -r })));
+        d
     } else {
         vec![nrm, nrm.map(|c| -c)]
     };
@@ -255,7 +262,8 @@ fn try_vertex(
     }
     let mut best: Option<([f64; 3], f64)> = None;
     for dir in &dirs {
-        for s in [0.25, 0.5, 1.0] {
+        for s in if inner { &[0.05, 0.1, 0.25, 0.5, 1.0][..] } else { &[0.25, 0.5, 1.0][..] } {
+            let s = *s;
             let p = [0, 1, 2].map(|k| x[k] + s * step * dir[k]);
             points[v as usize] = p;
             let (d, j, pos) = score(points);
