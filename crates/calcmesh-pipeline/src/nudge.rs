@@ -17,14 +17,15 @@
 //! normal at the vertex (area-weighted), its opposite, towards the ideal apex of the worst
 //! tetrahedron of its star (the apex of the regular tetrahedron on the opposite face) and
 //! towards each of its surface neighbours in the tangent plane, at ¼, ½ and 1 of
-//! `max_move_fraction` × the mean length of its surface edges. Its interior corners (TetGen's Steiner points, which
-//! `tet_improve` smooths for the scaled Jacobian, not for the angle) try the ideal-apex
-//! direction, the six axis directions and the eight diagonals, at 0.05, 0.1, ¼, ½ and 1 of
-//! half their mean edge length: they are not on the surface (on 12 phantoms,
-//! `examples/diag_quality.rs`: the per-case minimum averaged 6.71° with the ideal apex
-//! and the axes at ¼, ½ and 1 (6.63° with the ideal apex alone), 6.83° once solids with cavities were nudged too, 7.18° with the two
-//! shorter steps, 7.28° with the diagonals, leaving one tetrahedron below 5°). The position that gives the star the largest smallest dihedral angle
-//! is taken when that angle rises and
+//! `max_move_fraction` × the mean length of its surface edges. Its interior corners
+//! (TetGen's Steiner points, which `tet_improve` smooths for the scaled Jacobian, not for
+//! the angle) try the ideal-apex direction, the six axis directions and the eight cube
+//! diagonals, at 0.05, 0.1, ¼, ½ and 1 of half their mean edge length: they are not on
+//! the surface. (On 12 phantoms, `examples/diag_quality.rs`, the per-case minimum
+//! averaged 6.63° with the ideal apex alone at ¼, ½ and 1, 6.71° with the axes, 6.83° once
+//! solids with cavities were nudged too, 7.18° with the two shorter steps and 7.28° with
+//! the diagonals, which leaves one tetrahedron below 5°.) The position that gives the
+//! star the largest smallest dihedral angle is taken when that angle rises and
 //!
 //! * every tetrahedron of the star stays positive and the star's smallest scaled
 //!   Jacobian stays at least [`J_KEEP`] of what it was;
@@ -48,7 +49,7 @@ pub const PASSES: usize = 6;
 
 /// A move may lower the star's smallest scaled Jacobian to this fraction of what it was,
 /// no further: both measure how flat the worst tetrahedron is, and a move that trades a
-/// little of one for more of the other is what gets most slivers out (on 12 phantoms,
+/// little of one for more of the other gets more slivers out (on 12 phantoms,
 /// `examples/diag_quality.rs` with the default 10° bound: a per-case minimum dihedral of
 /// 5.87° on average with 1, 6.71° with 0.9; the per-case minimum scaled Jacobian 0.0212
 /// and 0.0188 on average, 0.0052 at worst with both).
