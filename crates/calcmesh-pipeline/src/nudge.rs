@@ -38,8 +38,10 @@
 //! Heart nodes, contact faces and every vertex that is not a free-surface vertex never
 //! move, the tetrahedra and triangles keep their corners, and the result is deterministic.
 
+use crate::peel::min_dihedral as min_dih;
+use crate::tet_improve::q as sj;
 use calcmesh_mesh::intersect;
-use calcmesh_mesh::quality::{cross, dot, norm, sub, tet_dihedral_range, tet_scaled_jacobian};
+use calcmesh_mesh::quality::{cross, dot, norm, sub};
 use calcmesh_mesh::spatial::TriangleBvh;
 use serde::{Deserialize, Serialize};
 
@@ -68,14 +70,6 @@ pub struct NudgeStats {
     pub min_dihedral_after_deg: f64,
     /// The moved surface intersected itself, so every move was undone (set by the caller).
     pub reverted: bool,
-}
-
-fn min_dih(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
-    tet_dihedral_range(t.map(|v| points[v as usize])).0
-}
-
-fn sj(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
-    tet_scaled_jacobian(t.map(|v| points[v as usize]))
 }
 
 fn positive(points: &[[f64; 3]], t: [u32; 4]) -> bool {

@@ -83,7 +83,8 @@ fn outward_faces(t: [u32; 4]) -> [[u32; 3]; 4] {
     [[t[1], t[2], t[3]], [t[0], t[3], t[2]], [t[0], t[1], t[3]], [t[0], t[2], t[1]]]
 }
 
-fn min_dihedral(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
+/// The smallest dihedral angle of tetrahedron `t` of `points`, degrees.
+pub(crate) fn min_dihedral(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
     tet_dihedral_range(t.map(|v| points[v as usize])).0
 }
 

@@ -75,7 +75,8 @@ pub struct ImproveStats {
     pub seconds: f64,
 }
 
-fn q(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
+/// The scaled Jacobian of tetrahedron `t` of `points`.
+pub(crate) fn q(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
     tet_scaled_jacobian(t.map(|v| points[v as usize]))
 }
 
