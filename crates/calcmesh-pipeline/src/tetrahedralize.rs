@@ -394,33 +394,13 @@ pub(crate) fn solids(comps: &[CalcSurface]) -> Vec<Vec<usize>> {
 }
 
 /// The PLC surface of one solid: the component itself, or (with cavities)
-/// [`solid_surface`].
+/// [`solid_calc_surface`]'s.
 pub(crate) fn solid_plc(comps: &[CalcSurface], members: &[usize]) -> TriSurface {
     if members.len() == 1 {
         comps[members[0]].surface.clone()
     } else {
-        solid_surface(comps, members)
+        solid_calc_surface(comps, members).surface
     }
-}
-
-/// One solid's PLC as one [`CalcSurface`] ([`solid_surface`]'s vertices and triangles,
-/// with the members' background nodes and contact flags), for peeling and nudging a solid
-/// with cavities; [`split_solid`] gives the members back.
-fn solid_calc_surface(comps: &[CalcSurface], members: &[usize]) -> CalcSurface {
-    let surface = solid_surface(comps, members);
-    let mut bg_node = vec![NO_NODE; surface.num_vertices()];
-    let mut t0 = 0;
-    for &m in members {
-        let c = &comps[m];
-        for (k, t) in c.surface.triangles.iter().enumerate() {
-            for (j, &v) in t.iter().enumerate() {
-                bg_node[surface.triangles[t0 + k][j] as usize] = c.bg_node.get(v as usize).copied().unwrap_or(NO_NODE);
-            }
-        }
-        t0 += c.surface.num_triangles();
-    }
-    let contact = members.iter().flat_map(|&m| comps[m].contact.iter().copied()).collect();
-    CalcSurface { surface, bg_node, contact, solid: comps[members[0]].solid }
 }
 
 /// The members of a solid with cavities back from its peeled or nudged surface `c`
@@ -509,10 +489,13 @@ fn split_solid(
     )
 }
 
-/// One PLC per solid: an outer component and its cavities, vertices shared through
-/// their background node.
-fn solid_surface(comps: &[CalcSurface], members: &[usize]) -> TriSurface {
+/// One solid's PLC as one [`CalcSurface`]: an outer component and its cavities, vertices
+/// shared through their background node, with the members' contact flags in member order
+/// (the PLC TetGen meshes, and what peeling and nudging work on for a solid with
+/// cavities; [`split_solid`] gives the members back).
+fn solid_calc_surface(comps: &[CalcSurface], members: &[usize]) -> CalcSurface {
     let mut s = TriSurface { vertex_node: Some(Vec::new()), ..Default::default() };
+    let mut bg_node = Vec::new();
     let mut by_bg: std::collections::HashMap<u32, u32> = std::collections::HashMap::new();
     for &m in members {
         let c = &comps[m];
@@ -520,9 +503,10 @@ fn solid_surface(comps: &[CalcSurface], members: &[usize]) -> TriSurface {
         let map: Vec<u32> = (0..c.surface.num_vertices())
             .map(|v| {
                 let bg = c.bg_node.get(v).copied().unwrap_or(NO_NODE);
-                let push = |s: &mut TriSurface| {
+                let mut push = |s: &mut TriSurface| {
                     s.vertices.push(c.surface.vertices[v]);
                     s.vertex_node.as_mut().unwrap().push(vn[v]);
+                    bg_node.push(bg);
                     (s.vertices.len() - 1) as u32
                 };
                 if bg == NO_NODE {
@@ -538,7 +522,8 @@ fn solid_surface(comps: &[CalcSurface], members: &[usize]) -> TriSurface {
             .collect();
         s.triangles.extend(c.surface.triangles.iter().map(|t| t.map(|v| map[v as usize])));
     }
-    s
+    let contact = members.iter().flat_map(|&m| comps[m].contact.iter().copied()).collect();
+    CalcSurface { surface: s, bg_node, contact, solid: comps[members[0]].solid }
 }
 
 /// Tetrahedralises every solid (an outer component with its cavities) and stitches it to
