@@ -32,6 +32,17 @@
 //! The objective of a star is `min + mean` of its scaled Jacobians: the minimum keeps
 //! slivers from being made, the mean is what the mesh is judged by.
 //!
+//! # After nudging
+//! [`flip_slivers`] runs the same two flips, with edge removal for rings of up to
+//! [`MAX_RING`] tetrahedra, around the tetrahedra whose smallest *dihedral angle* is
+//! still below a bound once peeling and nudging are done ([`crate::nudge`] can move only
+//! a sliver's free corners; a sliver whose four corners are heart nodes it cannot touch).
+//! A flip is taken when it raises the cavity's smallest dihedral angle and keeps its
+//! smallest scaled Jacobian within [`crate::nudge::J_KEEP`] of what it was. On the
+//! eval-mesh phantom mild-20 this took the worst tetrahedron, 3.03° with four heart-node
+//! corners, out by an edge removal (a ring of four); a second nudging round then took the
+//! solid's minimum to 9.7°.
+//!
 //! # What never changes
 //! A vertex is *fixed* when it is one of the PLC's vertices (the calcification surface:
 //! heart nodes, contact faces, free surface) or lies on a boundary face of the mesh;
@@ -110,9 +121,62 @@ struct Work<'a> {
     /// PLC triangles (sorted corners) and PLC edges (sorted pair).
     plc_faces: HashSet<[u32; 3]>,
     plc_edges: HashSet<[u32; 2]>,
+    /// What the flips raise: the scaled Jacobian ([`improve`]) or the smallest dihedral
+    /// angle ([`flip_slivers`]); `qual` holds it.
+    measure: fn(&[[f64; 3]], [u32; 4]) -> f64,
+    /// Flips are tried around tetrahedra whose `measure` is below this.
+    below: f64,
+    /// When set, a flip must also keep the cavity's smallest scaled Jacobian at least this
+    /// fraction of what it was.
+    j_keep: Option<f64>,
 }
 
-impl Work<'_> {
+/// How many tetrahedra each face (sorted corners) is in.
+fn face_counts(tets: &[[u32; 4]]) -> HashMap<[u32; 3], u32> {
+    let mut count: HashMap<[u32; 3], u32> = HashMap::new();
+    for &t in tets {
+        for f in faces(t) {
+            *count.entry(sorted3(f)).or_insert(0) += 1;
+        }
+    }
+    count
+}
+
+impl<'a> Work<'a> {
+    /// The working mesh of `tets`, whose faces `plc_faces` (and their edges) never change.
+    fn new(
+        points: &'a mut [[f64; 3]],
+        tets: Vec<[u32; 4]>,
+        fixed: Vec<bool>,
+        plc_faces: HashSet<[u32; 3]>,
+        measure: fn(&[[f64; 3]], [u32; 4]) -> f64,
+        below: f64,
+        j_keep: Option<f64>,
+    ) -> Work<'a> {
+        let plc_edges = plc_faces.iter().flat_map(|f| [[f[0], f[1]], [f[0], f[2]], [f[1], f[2]]]).collect();
+        let mut around = vec![Vec::new(); points.len()];
+        for (i, t) in tets.iter().enumerate() {
+            for &v in t {
+                around[v as usize].push(i as u32);
+            }
+        }
+        let alive = vec![true; tets.len()];
+        let qual = tets.iter().map(|&t| measure(points, t)).collect();
+        Work { points, tets, alive, qual, around, fixed, plc_faces, plc_edges, measure, below, j_keep }
+    }
+
+    /// The live tetrahedra, in order.
+    fn live(&self) -> Vec<[u32; 4]> {
+        self.tets.iter().zip(&self.alive).filter(|(_, &a)| a).map(|(t, _)| *t).collect()
+    }
+
+    /// Whether replacing the tetrahedra `old` by `new` keeps the scaled-Jacobian guard.
+    fn keeps_j(&self, old: &[[u32; 4]], new: &[[u32; 4]]) -> bool {
+        let Some(k) = self.j_keep else { return true };
+        let mn = |ts: &[[u32; 4]]| ts.iter().map(|&t| q(self.points, t)).fold(f64::INFINITY, f64::min);
+        mn(new) >= k * mn(old)
+    }
+
     fn star(&self, v: u32) -> Vec<u32> {
         self.around[v as usize].iter().copied().filter(|&t| self.alive[t as usize]).collect()
     }
@@ -121,7 +185,7 @@ impl Work<'_> {
         let id = self.tets.len() as u32;
         self.tets.push(t);
         self.alive.push(true);
-        self.qual.push(q(self.points, t));
+        self.qual.push((self.measure)(self.points, t));
         for v in t {
             self.around[v as usize].push(id);
         }
@@ -226,12 +290,12 @@ impl Work<'_> {
         moves
     }
 
-    /// Flips `flip` tries at each live tetrahedron below [`FLIP_BELOW`] (index order,
-    /// new tetrahedra included); returns the flips taken.
+    /// Flips `flip` tries at each live tetrahedron below `self.below` (index order, new
+    /// tetrahedra included); returns the flips taken.
     fn flips(&mut self, flip: fn(&mut Self, usize) -> bool) -> usize {
         let (mut count, mut t) = (0, 0);
         while t < self.tets.len() {
-            if self.alive[t] && self.qual[t] < FLIP_BELOW && flip(self, t) {
+            if self.alive[t] && self.qual[t] < self.below && flip(self, t) {
                 count += 1;
             }
             t += 1;
@@ -261,8 +325,8 @@ impl Work<'_> {
             } else if !vols.iter().all(|&x| x > 0.0) {
                 continue;
             }
-            let new_min = new.iter().map(|&n| q(self.points, n)).fold(f64::INFINITY, f64::min);
-            if new_min > old_min + 1e-9 && new_min > 0.0 {
+            let new_min = new.iter().map(|&n| (self.measure)(self.points, n)).fold(f64::INFINITY, f64::min);
+            if new_min > old_min + 1e-9 && new_min > 0.0 && self.keeps_j(&[self.tets[t], ot], &new) {
                 self.kill(t as u32);
                 self.kill(o);
                 for n in new {
@@ -275,63 +339,193 @@ impl Work<'_> {
     }
 
     /// A 3–2 flip at one of tetrahedron `t`'s interior edges with three tetrahedra, if one
-    /// raises the minimum.
+    /// raises the minimum: [`Work::remove_edge`] on rings of three.
     fn flip32(&mut self, t: usize) -> bool {
+        self.remove_edge_within(t, 3)
+    }
+
+    /// Edge removal at one of tetrahedron `t`'s interior edges whose ring has 3 to
+    /// [`MAX_RING`] tetrahedra: the ring is replaced by the triangulation of its polygon,
+    /// joined to both ends of the edge, that maximises the smallest `measure` (dynamic
+    /// programming over the polygon's triangulations; Shewchuk, "Two discrete optimization
+    /// algorithms for the topological improvement of tetrahedral meshes", 2002). Taken when
+    /// that minimum rises. The ring's outer faces are faces of the new tetrahedra, so no
+    /// face outside the cavity changes.
+    fn remove_edge(&mut self, t: usize) -> bool {
+        self.remove_edge_within(t, MAX_RING)
+    }
+
+    /// [`Work::remove_edge`] on rings of 3 to `max_ring` tetrahedra.
+    fn remove_edge_within(&mut self, t: usize, max_ring: usize) -> bool {
         let tt = self.tets[t];
-        'edges: for (a, b) in [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)] {
-            let (d, e) = (tt[a], tt[b]);
-            if self.plc_edges.contains(&[d.min(e), d.max(e)]) {
+        'edges: for (i, j) in [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)] {
+            let (a, b) = (tt[i], tt[j]);
+            if self.plc_edges.contains(&[a.min(b), a.max(b)]) {
                 continue;
             }
-            let ring: Vec<u32> = self.around[d as usize]
+            let ring: Vec<u32> = self.around[a as usize]
                 .iter()
                 .copied()
-                .filter(|&o| self.alive[o as usize] && self.tets[o as usize].contains(&e))
+                .filter(|&o| self.alive[o as usize] && self.tets[o as usize].contains(&b))
                 .collect();
-            if ring.len() != 3 {
+            let n = ring.len();
+            if !(3..=max_ring).contains(&n) {
                 continue;
             }
-            // the ring's other vertices; each must be in exactly two of the three tets
-            let mut others: Vec<u32> =
-                ring.iter().flat_map(|&o| self.tets[o as usize]).filter(|&u| u != d && u != e).collect();
-            others.sort_unstable();
-            if others.len() != 6 || others[0] != others[1] || others[2] != others[3] || others[4] != others[5] {
-                continue;
-            }
-            let (x, y, z) = (others[0], others[2], others[4]);
-            if x == y || y == z {
-                continue;
-            }
+            let mut pairs: Vec<[u32; 2]> = Vec::with_capacity(n);
             for &o in &ring {
-                let f = self.tets[o as usize];
-                for g in faces(f) {
-                    if g.contains(&d) && g.contains(&e) && self.with_face(g).len() != 2 {
+                let p: Vec<u32> = self.tets[o as usize].into_iter().filter(|&u| u != a && u != b).collect();
+                let [x, y] = p[..] else { continue 'edges };
+                pairs.push([x, y]);
+            }
+            // the polygon around a–b, in ring order
+            let mut poly = vec![pairs[0][0], pairs[0][1]];
+            let mut used = vec![false; n];
+            used[0] = true;
+            for step in 1..n {
+                let last = *poly.last().expect("non-empty");
+                let Some(k) = (0..n).find(|&k| !used[k] && pairs[k].contains(&last)) else { continue 'edges };
+                used[k] = true;
+                let other = if pairs[k][0] == last { pairs[k][1] } else { pairs[k][0] };
+                if step < n - 1 {
+                    if poly.contains(&other) {
                         continue 'edges;
+                    }
+                    poly.push(other);
+                } else if other != poly[0] {
+                    continue 'edges;
+                }
+            }
+            let p = &poly;
+            let vol = |x: [u32; 4]| tet_volume_of(self.points, x);
+            let sigma = vol([a, b, p[0], p[1]]).signum();
+            if (0..n).any(|k| vol([a, b, p[k], p[(k + 1) % n]]).signum() != sigma) {
+                continue;
+            }
+            // the two new tetrahedra on polygon triangle (i, k, j), i < k < j, positively
+            // oriented, or None when either is not positive
+            let pair = |i: usize, k: usize, j: usize| -> Option<[[u32; 4]; 2]> {
+                let (ta, tb) = if sigma < 0.0 {
+                    ([p[i], p[k], p[j], a], [p[i], p[j], p[k], b])
+                } else {
+                    ([p[i], p[j], p[k], a], [p[i], p[k], p[j], b])
+                };
+                (vol(ta) > 0.0 && vol(tb) > 0.0).then_some([ta, tb])
+            };
+            // best[i][j]: the best smallest measure over the triangulations of p[i..=j]
+            let mut best = vec![vec![f64::INFINITY; n]; n];
+            let mut split = vec![vec![usize::MAX; n]; n];
+            for len in 2..n {
+                for i in 0..n - len {
+                    let j = i + len;
+                    best[i][j] = f64::NEG_INFINITY;
+                    for k in i + 1..j {
+                        let Some([ta, tb]) = pair(i, k, j) else { continue };
+                        let m = best[i][k]
+                            .min(best[k][j])
+                            .min((self.measure)(self.points, ta))
+                            .min((self.measure)(self.points, tb));
+                        if m > best[i][j] {
+                            best[i][j] = m;
+                            split[i][j] = k;
+                        }
                     }
                 }
             }
             let old_min = ring.iter().map(|&o| self.qual[o as usize]).fold(f64::INFINITY, f64::min);
-            // valid when d and e lie on opposite sides of x, y, z (the ring winds around d–e)
-            let (mut n1, mut n2) = ([x, y, z, d], [x, z, y, e]);
-            let (v1, v2) = (tet_volume_of(self.points, n1), tet_volume_of(self.points, n2));
-            if v1 < 0.0 && v2 < 0.0 {
-                (n1, n2) = ([x, z, y, d], [x, y, z, e]);
-            } else if !(v1 > 0.0 && v2 > 0.0) {
+            if !(best[0][n - 1] > old_min + 1e-9 && best[0][n - 1] > 0.0) {
                 continue;
             }
-            let new_min = q(self.points, n1).min(q(self.points, n2));
-            if new_min > old_min + 1e-9 && new_min > 0.0 {
-                for &o in &ring {
-                    self.kill(o);
+            let mut new = Vec::with_capacity(2 * (n - 2));
+            let mut stack = vec![(0, n - 1)];
+            while let Some((i, j)) = stack.pop() {
+                if j < i + 2 {
+                    continue;
                 }
-                self.add(n1);
-                self.add(n2);
-                return true;
+                let k = split[i][j];
+                let Some(pr) = pair(i, k, j) else { continue 'edges };
+                new.extend(pr);
+                stack.push((i, k));
+                stack.push((k, j));
             }
+            let old_tets: Vec<[u32; 4]> = ring.iter().map(|&o| self.tets[o as usize]).collect();
+            if !self.keeps_j(&old_tets, &new) {
+                continue;
+            }
+            for &o in &ring {
+                self.kill(o);
+            }
+            for x in new {
+                self.add(x);
+            }
+            return true;
         }
         false
     }
 }
+
+/// The largest ring [`Work::remove_edge`] replaces (its dynamic programme is cubic in it).
+const MAX_RING: usize = 7;
+
+/// What [`flip_slivers`] did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SliverFlipStats {
+    /// Tetrahedra below the bound before.
+    pub below_before: usize,
+    /// Tetrahedra below the bound after.
+    pub below_after: usize,
+    /// 2–3 flips taken.
+    pub flips23: usize,
+    /// Edge removals taken (3–2 flips included).
+    pub edge_removals: usize,
+    /// Smallest dihedral angle before, degrees.
+    pub min_dihedral_before_deg: f64,
+    /// Smallest dihedral angle after, degrees.
+    pub min_dihedral_after_deg: f64,
+}
+
+/// Flips away what nudging left: around every tetrahedron whose smallest dihedral angle is
+/// below `below_deg`, 2–3 flips at its interior faces and edge removals at its interior
+/// edges ([`Work::remove_edge`]), each taken when it raises the cavity's smallest
+/// dihedral angle and keeps its smallest scaled Jacobian within [`crate::nudge::J_KEEP`]
+/// of what it was. Only interior faces and edges change: the boundary triangles (faces of
+/// one tetrahedron) and every vertex stay as they are. Deterministic (index order).
+pub fn flip_slivers(points: &mut [[f64; 3]], tets: &mut Vec<[u32; 4]>, below_deg: f64) -> SliverFlipStats {
+    let dih = crate::peel::min_dihedral;
+    let count_below = |p: &[[f64; 3]], ts: &[[u32; 4]]| ts.iter().filter(|&&t| dih(p, t) < below_deg).count();
+    let min_of = |p: &[[f64; 3]], ts: &[[u32; 4]]| ts.iter().map(|&t| dih(p, t)).fold(f64::INFINITY, f64::min);
+    let mut st = SliverFlipStats {
+        below_before: count_below(points, tets),
+        min_dihedral_before_deg: min_of(points, tets),
+        ..Default::default()
+    };
+    st.below_after = st.below_before;
+    st.min_dihedral_after_deg = st.min_dihedral_before_deg;
+    if st.below_before == 0 || below_deg <= 0.0 {
+        return st;
+    }
+    let nv = points.len();
+    let plc_faces: HashSet<[u32; 3]> = face_counts(tets).into_iter().filter(|&(_, c)| c == 1).map(|(f, _)| f).collect();
+    let keep = Some(crate::nudge::J_KEEP);
+    let mut w = Work::new(points, std::mem::take(tets), vec![true; nv], plc_faces, dih, below_deg, keep);
+    for _ in 0..SLIVER_FLIP_SWEEPS {
+        let f23 = w.flips(Work::flip23);
+        let er = w.flips(Work::remove_edge);
+        st.flips23 += f23;
+        st.edge_removals += er;
+        if f23 + er == 0 {
+            break;
+        }
+    }
+    *tets = w.live();
+    st.below_after = count_below(w.points, tets);
+    st.min_dihedral_after_deg = min_of(w.points, tets);
+    st
+}
+
+/// Sweeps of [`flip_slivers`] (each flip raises a cavity's minimum, so they end; this
+/// bounds the time).
+const SLIVER_FLIP_SWEEPS: usize = 4;
 
 fn stats(points: &[[f64; 3]], tets: &[[u32; 4]]) -> (f64, f64) {
     let (mut mn, mut sum) = (f64::INFINITY, 0.0);
@@ -364,12 +558,7 @@ pub fn improve(
     let nv = points.len();
     let mut fixed = vec![false; nv];
     fixed[..plc_vertices.min(nv)].iter_mut().for_each(|f| *f = true);
-    let mut face_count: HashMap<[u32; 3], u32> = HashMap::new();
-    for &t in tets.iter() {
-        for f in faces(t) {
-            *face_count.entry(sorted3(f)).or_insert(0) += 1;
-        }
-    }
+    let face_count = face_counts(tets);
     for (f, &c) in &face_count {
         if c == 1 {
             for v in f {
@@ -379,26 +568,7 @@ pub fn improve(
     }
     let mut plc_faces: HashSet<[u32; 3]> = plc.iter().map(|&f| sorted3(f)).collect();
     plc_faces.extend(face_count.iter().filter(|(_, &c)| c == 1).map(|(f, _)| *f));
-    let plc_edges: HashSet<[u32; 2]> =
-        plc_faces.iter().flat_map(|f| [[f[0], f[1]], [f[0], f[2]], [f[1], f[2]]]).collect();
-    let mut around = vec![Vec::new(); nv];
-    for (i, t) in tets.iter().enumerate() {
-        for &v in t {
-            around[v as usize].push(i as u32);
-        }
-    }
-    let mut w = Work {
-        points,
-        tets: std::mem::take(tets),
-        alive: Vec::new(),
-        qual: Vec::new(),
-        around,
-        fixed,
-        plc_faces,
-        plc_edges,
-    };
-    w.alive = vec![true; w.tets.len()];
-    w.qual = w.tets.iter().map(|&t| q(w.points, t)).collect();
+    let mut w = Work::new(points, std::mem::take(tets), fixed, plc_faces, q, FLIP_BELOW, None);
     for _ in 0..passes {
         let f23 = w.flips(Work::flip23);
         let f32 = w.flips(Work::flip32);
@@ -410,7 +580,7 @@ pub fn improve(
             break;
         }
     }
-    *tets = w.tets.iter().zip(&w.alive).filter(|(_, &a)| a).map(|(t, _)| *t).collect();
+    *tets = w.live();
     let (min_after, mean_after) = stats(w.points, tets);
     st.min_after = min_after;
     st.mean_after = mean_after;
@@ -429,12 +599,7 @@ mod tests {
 
     /// Boundary faces (one tetrahedron), sorted corners, sorted.
     fn boundary(tets: &[[u32; 4]]) -> Vec<[u32; 3]> {
-        let mut count: HashMap<[u32; 3], u32> = HashMap::new();
-        for &t in tets {
-            for f in faces(t) {
-                *count.entry(sorted3(f)).or_insert(0) += 1;
-            }
-        }
+        let count = face_counts(tets);
         assert!(count.values().all(|&c| c <= 2), "a face is in more than two tetrahedra");
         let mut b: Vec<[u32; 3]> = count.into_iter().filter(|(_, c)| *c == 1).map(|(f, _)| f).collect();
         b.sort_unstable();
@@ -583,5 +748,75 @@ mod tests {
         assert_eq!(p[..8], corners[..]);
         assert!(st.moves > 0 && p[8][2] > 0.3, "centre at {:?}, {st:?}", p[8]);
         assert!(st.min_after > st.min_before);
+    }
+
+    /// `n` tetrahedra around the edge a = (0, −1, 0) – b = (0, 1, 0); the ring's polygon
+    /// lies in y = 0, with p0, p1 just below the edge (so tetrahedron a b p0 p1 is a flat
+    /// sliver) and the others on an arc above it.
+    fn ring_of(n: usize) -> (Vec<[f64; 3]>, Vec<[u32; 4]>) {
+        let mut p = vec![[0.0, -1.0, 0.0], [0.0, 1.0, 0.0], [-0.5, 0.0, -0.02], [0.5, 0.0, -0.02]];
+        for j in 0..n - 2 {
+            let phi = std::f64::consts::PI * (j + 1) as f64 / (n - 1) as f64;
+            p.push([0.6 * phi.cos(), 0.0, 0.6 * phi.sin()]);
+        }
+        let tets = (0..n).map(|k| positive(&p, [0, 1, 2 + k as u32, 2 + ((k + 1) % n) as u32])).collect();
+        (p, tets)
+    }
+
+    #[test]
+    fn edge_removal_takes_a_sliver_off_an_interior_edge_and_keeps_the_boundary() {
+        let worst = |p: &[[f64; 3]], t: &[[u32; 4]]| {
+            t.iter().map(|&x| crate::peel::min_dihedral(p, x)).fold(f64::INFINITY, f64::min)
+        };
+        for n in 3..=MAX_RING {
+            let (mut p, mut tets) = ring_of(n);
+            let before = (boundary(&tets), volume(&p, &tets), p.clone());
+            let min0 = worst(&p, &tets);
+            assert!(min0 < 5.0, "ring {n} must hold a sliver: {min0}");
+            let st = flip_slivers(&mut p, &mut tets, 10.0);
+            assert!(st.edge_removals >= 1, "ring {n}: {st:?}");
+            // the edge a–b is gone, the same solid is filled by positive tetrahedra
+            assert!(tets.iter().all(|t| !(t.contains(&0) && t.contains(&1))), "ring {n}: {tets:?}");
+            assert!(tets.iter().all(|&t| tet_volume_of(&p, t) > 0.0), "ring {n}");
+            assert_eq!(boundary(&tets), before.0, "ring {n}");
+            assert!((volume(&p, &tets) - before.1).abs() < 1e-12, "ring {n}: volume changed");
+            assert_eq!(p, before.2, "ring {n}: a vertex moved");
+            let min1 = worst(&p, &tets);
+            assert!(min1 > min0 + 5.0, "ring {n}: {min0} -> {min1}");
+            assert_eq!((st.min_dihedral_before_deg, st.min_dihedral_after_deg), (min0, min1));
+        }
+    }
+
+    #[test]
+    fn flips_never_remove_a_boundary_edge_or_face() {
+        // the same ring, open: without the tetrahedron a b p2 p3, a–b is a boundary edge, and
+        // the sliver's faces p0 p1 a, p0 p1 b are boundary faces, so nothing may change
+        let (mut p, mut tets) = ring_of(4);
+        tets.remove(2);
+        let before = tets.clone();
+        let st = flip_slivers(&mut p, &mut tets, 10.0);
+        assert_eq!((st.flips23, st.edge_removals), (0, 0), "{st:?}");
+        assert_eq!(tets, before);
+    }
+
+    #[test]
+    fn sliver_flips_keep_a_tetgen_mesh_valid_and_never_lower_its_minimum() {
+        let (out, _) = sphere_mesh();
+        let (mut p, mut tets) = (out.points.clone(), out.tets.clone());
+        let before = (boundary(&tets), volume(&p, &tets));
+        // a bound above most of TetGen's tetrahedra, so that many flips are tried
+        let st = flip_slivers(&mut p, &mut tets, 30.0);
+        assert!(st.flips23 + st.edge_removals > 0, "the test should flip: {st:?}");
+        assert_eq!(p, out.points);
+        assert_eq!(boundary(&tets), before.0);
+        assert!(tets.iter().all(|&t| tet_volume_of(&p, t) > 0.0));
+        assert!((volume(&p, &tets) - before.1).abs() < 1e-9 * before.1);
+        assert!(st.min_dihedral_after_deg >= st.min_dihedral_before_deg, "{st:?}");
+        let again = {
+            let (mut p2, mut t2) = (out.points.clone(), out.tets.clone());
+            flip_slivers(&mut p2, &mut t2, 30.0);
+            t2
+        };
+        assert_eq!(again, tets, "not deterministic");
     }
 }

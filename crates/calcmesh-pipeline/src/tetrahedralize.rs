@@ -27,13 +27,17 @@
 //! surface vertices by at most a tenth of their edge length per step, never towards the heart
 //! surface far enough to reach it, every move undone when the moved surface would
 //! intersect itself); heart nodes and contact faces stay bit for bit, and a nudged solid's
-//! surface goes to [`CalcMesh::peeled_surfaces`] too. A solid with cavities is peeled and
-//! nudged as one surface (all its members), which is then split back into its members by
-//! where each triangle came from, a face that peeling added going with the faces it is
-//! joined to; were an added face ever joined to two members, the solid is kept as it was
-//! before peeling (warning `cavity_solid_unpeeled`; it did not happen on the eval-mesh
-//! cohort). Before, these solids were neither peeled nor nudged, and they held
-//! the cohort's worst tetrahedra (0.96° and 1.71°).
+//! surface goes to [`CalcMesh::peeled_surfaces`] too. Then the slivers still left get
+//! 2–3 flips and edge removals that raise their smallest dihedral angle
+//! ([`crate::tet_improve::flip_slivers`]: interior faces and edges only, so the surface and
+//! every vertex stay as they are); when a flip was taken, nudging and the flips run again
+//! (up to [`NUDGE_FLIP_ROUNDS`] rounds), since a flip leaves new corners to move. A solid
+//! with cavities is peeled and nudged as one surface (all its members), which is then
+//! split back into its members by where each triangle came from, a face that peeling added
+//! going with the faces it is joined to; were an added face ever joined to two members,
+//! the solid is kept as it was before peeling (warning `cavity_solid_unpeeled`; it did not
+//! happen on the eval-mesh cohort). Before, these solids were neither peeled nor nudged,
+//! and they held the cohort's worst tetrahedra (0.96° and 1.71°).
 //!
 //! # Stitching
 //! * Each component is assigned to the leaflet with the lowest mean symmetric chamfer
@@ -114,6 +118,10 @@ pub struct TetParams {
     /// three sweeps and no tangential directions, 0.2 gave 3.85° against 4.13° with 0.1;
     /// nudging before peeling kept films that peeling takes and raised HD95 by 0.04 mm).
     pub nudge_max_move_fraction: f64,
+    /// After nudging, the tetrahedra whose smallest dihedral angle is still below this,
+    /// degrees, get 2–3 flips and edge removals that raise it
+    /// ([`crate::tet_improve::flip_slivers`]); 0 turns it off. Default 10.
+    pub flip_below_deg: f64,
 }
 
 impl Default for TetParams {
@@ -130,6 +138,7 @@ impl Default for TetParams {
             peel_max_volume_fraction: 0.05,
             nudge_below_deg: 10.0,
             nudge_max_move_fraction: 0.1,
+            flip_below_deg: 10.0,
         }
     }
 }
@@ -161,6 +170,8 @@ pub struct ComponentInfo {
     pub nudge: crate::nudge::NudgeStats,
     /// What [`crate::peel`] took off.
     pub peel: crate::peel::PeelStats,
+    /// What [`crate::tet_improve::flip_slivers`] flipped.
+    pub flips: crate::tet_improve::SliverFlipStats,
     /// A solid with cavities whose peeled or nudged surface could not be split back into
     /// its members (a face peeling added was joined to two of them): kept as it was before
     /// peeling.
@@ -315,6 +326,12 @@ fn nudge_solid<'t>(
     }
     (st, true)
 }
+
+/// Rounds of nudging and flips ([`TetParams::flip_below_deg`]): another one runs only
+/// when the last one's flips changed something. On `examples/diag_quality.rs -- 12 1`
+/// the mean per-case minimum dihedral angle was 7.28° without the flips, 7.80° with two
+/// rounds and 7.83° with four.
+const NUDGE_FLIP_ROUNDS: usize = 4;
 
 /// The TetGen outcome for one solid: the mesh with the switches that worked, or the error
 /// of the last try.
@@ -562,6 +579,7 @@ pub(crate) fn tetrahedralize_with(
         ("peel_max_volume_fraction", params.peel_max_volume_fraction, 0.5, ""),
         ("nudge_below_deg", params.nudge_below_deg, 30.0, " (0 turns nudging off)"),
         ("nudge_max_move_fraction", params.nudge_max_move_fraction, 0.5, ""),
+        ("flip_below_deg", params.flip_below_deg, 30.0, " (0 turns the sliver flips off)"),
     ] {
         if !(0.0..=hi).contains(&value) {
             return Err(TetError::BadParams(format!("{name} {value} must be in 0–{hi}{off}")));
@@ -644,17 +662,49 @@ pub(crate) fn tetrahedralize_with(
                         }
                         kept = p.kept;
                     }
-                    if params.nudge_below_deg > 0.0 {
-                        // on what peeling left: its surface vertices come first in the points
-                        let mut c = peeled_surface.take().unwrap_or_else(|| whole.clone().into_owned());
-                        let (st, moved) = nudge_solid(&mut out.points, &out.tets, &c.surface, &tissue, params);
-                        info.nudge = st;
-                        if moved {
+                    // nudging, then flips; when the flips changed something, once more (a
+                    // flip leaves new corners to nudge)
+                    let start: Vec<[f64; 3]> = out.points.clone();
+                    for round in 0..NUDGE_FLIP_ROUNDS {
+                        if params.nudge_below_deg > 0.0 {
+                            // on what peeling left: its surface vertices come first in the points
+                            let had = peeled_surface.is_some();
+                            let mut c = peeled_surface.take().unwrap_or_else(|| whole.clone().into_owned());
+                            let (st, moved) = nudge_solid(&mut out.points, &out.tets, &c.surface, &tissue, params);
                             let nv = c.surface.num_vertices();
-                            c.surface.vertices.copy_from_slice(&out.points[..nv]);
+                            if moved {
+                                c.surface.vertices.copy_from_slice(&out.points[..nv]);
+                            }
+                            if round == 0 {
+                                info.nudge = st;
+                            } else {
+                                info.nudge.moves += st.moves;
+                                info.nudge.min_dihedral_after_deg = st.min_dihedral_after_deg;
+                                info.nudge.reverted |= st.reverted;
+                            }
+                            info.nudge.max_move_mm = (0..nv)
+                                .map(|v| {
+                                    calcmesh_mesh::quality::norm(calcmesh_mesh::quality::sub(out.points[v], start[v]))
+                                })
+                                .fold(0.0, f64::max);
+                            if moved || had || info.peel.peeled > 0 {
+                                peeled_surface = Some(c);
+                            }
                         }
-                        if moved || info.peel.peeled > 0 {
-                            peeled_surface = Some(c);
+                        if params.flip_below_deg <= 0.0 {
+                            break;
+                        }
+                        let f = crate::tet_improve::flip_slivers(&mut out.points, &mut out.tets, params.flip_below_deg);
+                        if round == 0 {
+                            info.flips = f;
+                        } else {
+                            info.flips.flips23 += f.flips23;
+                            info.flips.edge_removals += f.edge_removals;
+                            info.flips.below_after = f.below_after;
+                            info.flips.min_dihedral_after_deg = f.min_dihedral_after_deg;
+                        }
+                        if f.flips23 + f.edge_removals == 0 || params.nudge_below_deg <= 0.0 {
+                            break;
                         }
                     }
                     // the components' new surfaces
@@ -671,6 +721,7 @@ pub(crate) fn tetrahedralize_with(
                                     // before peeling
                                     info.peel = Default::default();
                                     info.nudge = Default::default();
+                                    info.flips = Default::default();
                                     info.unsplit = true;
                                     info.surface_triangles = surface.num_triangles();
                                     peeled_surface = None;
@@ -800,6 +851,7 @@ pub(crate) fn tetrahedralize_with(
     report.count("nudge_moves", kept().map(|c| c.nudge.moves).sum());
     report.value("nudge_max_move_mm", kept().map(|c| c.nudge.max_move_mm).fold(0.0, f64::max));
     report.count("nudge_reverted_solids", kept().filter(|c| c.nudge.reverted).count());
+    report.count("sliver_flips", kept().map(|c| c.flips.flips23 + c.flips.edge_removals).sum());
     report.finish(t0);
     mesh.report = report;
     Ok(mesh)
