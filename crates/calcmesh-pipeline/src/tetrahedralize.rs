@@ -122,6 +122,14 @@ pub struct TetParams {
     /// degrees, get 2–3 flips and edge removals that raise it
     /// ([`crate::tet_improve::flip_slivers`]); 0 turns it off. Default 10.
     pub flip_below_deg: f64,
+    /// Sweeps of the smoothing for the scaled Jacobian at the end ([`crate::nudge::smooth`]:
+    /// free-surface vertices slide on the surface by at most `nudge_max_move_fraction` of
+    /// their mean surface edge per step, interior points move along the axes); 0 turns it
+    /// off. Default 4: on 12 phantoms (`examples/diag_quality.rs` with `DIAG_SMOOTH`) the
+    /// mean |J| per case was 0.579 off, 0.597 with 1 sweep, 0.604 with 2, 0.608 with 4 and
+    /// 0.610 with 8; Dice 0.925 throughout, HD95 0.621 → 0.624 mm with 4, the per-case
+    /// minimum dihedral angle 7.83° → 7.97° and minimum |J| 0.0196 → 0.0257 on average.
+    pub smooth_sweeps: usize,
 }
 
 impl Default for TetParams {
@@ -139,6 +147,7 @@ impl Default for TetParams {
             nudge_below_deg: 10.0,
             nudge_max_move_fraction: 0.1,
             flip_below_deg: 10.0,
+            smooth_sweeps: 4,
         }
     }
 }
@@ -172,6 +181,8 @@ pub struct ComponentInfo {
     pub peel: crate::peel::PeelStats,
     /// What [`crate::tet_improve::flip_slivers`] flipped.
     pub flips: crate::tet_improve::SliverFlipStats,
+    /// What [`crate::nudge::smooth`] moved.
+    pub smooth: crate::nudge::SmoothStats,
     /// A solid with cavities whose peeled or nudged surface could not be split back into
     /// its members (a face peeling added was joined to two of them): kept as it was before
     /// peeling.
@@ -283,17 +294,19 @@ fn chamfer(s_bvh: &TriangleBvh, s_samples: &[[f64; 3]], l_bvh: &TriangleBvh, l_s
     0.5 * (a + b)
 }
 
-/// [`crate::nudge`] on one solid whose surface `s` holds the first points: the free
+/// A pass of [`crate::nudge`] (`pass(points, movable, clear)`, returning its statistics
+/// and its number of moves) on one solid whose surface `s` holds the first points: the free
 /// vertices (no heart node) may move, a move towards the heart surface (`tissue()`, built on
-/// first use) must stay short of it, and when the moved surface intersects itself every move is undone. Returns
-/// the statistics and whether anything moved.
-fn nudge_solid<'t>(
+/// first use) must stay short of it, and when the moved surface intersects itself every
+/// point goes back to where it was. Returns the statistics, whether anything moved and
+/// whether it was undone.
+fn surface_pass<'t, S>(
     points: &mut [[f64; 3]],
-    tets: &[[u32; 4]],
     s: &TriSurface,
     tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
     params: &TetParams,
-) -> (crate::nudge::NudgeStats, bool) {
+    pass: impl FnOnce(&mut [[f64; 3]], &[bool], &dyn Fn([f64; 3], [f64; 3]) -> bool) -> (S, usize),
+) -> (S, bool, bool) {
     let vn = s.vertex_node.as_deref().unwrap_or(&[]);
     let movable: Vec<bool> = (0..s.num_vertices()).map(|v| vn.get(v).is_none_or(|&h| h == NO_NODE)).collect();
     let clear = |from: [f64; 3], to: [f64; 3]| {
@@ -303,28 +316,77 @@ fn nudge_solid<'t>(
         tissue.distance(to) >= d0 || step < d0 - 10.0 * params.merge_tolerance_mm
     };
     let nv = s.num_vertices();
-    let before: Vec<[f64; 3]> = points[..nv].to_vec();
-    let mut st = crate::nudge::nudge(
-        points,
-        tets,
-        &s.triangles,
-        &movable,
-        params.nudge_below_deg,
-        params.nudge_max_move_fraction,
-        &clear,
-    );
-    if st.moves == 0 {
-        return (st, false);
+    let before: Vec<[f64; 3]> = points.to_vec();
+    let (st, moves) = pass(points, &movable, &clear);
+    if moves == 0 {
+        return (st, false, false);
     }
     let moved = TriSurface { vertices: points[..nv].to_vec(), triangles: s.triangles.clone(), ..Default::default() };
     if !calcmesh_mesh::intersect::self_intersections(&moved).is_empty() {
-        points[..nv].copy_from_slice(&before);
+        points.copy_from_slice(&before);
+        return (st, false, true);
+    }
+    (st, true, false)
+}
+
+/// [`crate::nudge::nudge`] on one solid ([`surface_pass`]). Returns the statistics and
+/// whether anything moved.
+fn nudge_solid<'t>(
+    points: &mut [[f64; 3]],
+    tets: &[[u32; 4]],
+    s: &TriSurface,
+    tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
+    params: &TetParams,
+) -> (crate::nudge::NudgeStats, bool) {
+    let (mut st, moved, undone) = surface_pass(points, s, tissue, params, |points, movable, clear| {
+        let st = crate::nudge::nudge(
+            points,
+            tets,
+            &s.triangles,
+            movable,
+            params.nudge_below_deg,
+            params.nudge_max_move_fraction,
+            clear,
+        );
+        (st, st.moves)
+    });
+    if undone {
         st.reverted = true;
         st.min_dihedral_after_deg = st.min_dihedral_before_deg;
         st.max_move_mm = 0.0;
-        return (st, false);
     }
-    (st, true)
+    (st, moved)
+}
+
+/// [`crate::nudge::smooth`] on one solid ([`surface_pass`]), never below the sliver bound
+/// of nudging and the flips. Returns the statistics and whether anything moved.
+fn smooth_solid<'t>(
+    points: &mut [[f64; 3]],
+    tets: &[[u32; 4]],
+    s: &TriSurface,
+    tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
+    params: &TetParams,
+) -> (crate::nudge::SmoothStats, bool) {
+    let keep_deg = params.nudge_below_deg.max(params.flip_below_deg);
+    let (mut st, moved, undone) = surface_pass(points, s, tissue, params, |points, movable, clear| {
+        let st = crate::nudge::smooth(
+            points,
+            tets,
+            &s.triangles,
+            movable,
+            params.smooth_sweeps,
+            params.nudge_max_move_fraction,
+            keep_deg,
+            clear,
+        );
+        (st, st.moves)
+    });
+    if undone {
+        st.reverted = true;
+        st.mean_sj_after = st.mean_sj_before;
+        st.max_move_mm = 0.0;
+    }
+    (st, moved)
 }
 
 /// Rounds of nudging and flips ([`TetParams::flip_below_deg`]): another one runs only
@@ -580,6 +642,7 @@ pub(crate) fn tetrahedralize_with(
         ("nudge_below_deg", params.nudge_below_deg, 30.0, " (0 turns nudging off)"),
         ("nudge_max_move_fraction", params.nudge_max_move_fraction, 0.5, ""),
         ("flip_below_deg", params.flip_below_deg, 30.0, " (0 turns the sliver flips off)"),
+        ("smooth_sweeps", params.smooth_sweeps as f64, 50.0, " (0 turns the smoothing off)"),
     ] {
         if !(0.0..=hi).contains(&value) {
             return Err(TetError::BadParams(format!("{name} {value} must be in 0–{hi}{off}")));
@@ -707,6 +770,19 @@ pub(crate) fn tetrahedralize_with(
                             break;
                         }
                     }
+                    if params.smooth_sweeps > 0 {
+                        let had = peeled_surface.is_some();
+                        let mut c = peeled_surface.take().unwrap_or_else(|| whole.clone().into_owned());
+                        let (st, moved) = smooth_solid(&mut out.points, &out.tets, &c.surface, &tissue, params);
+                        info.smooth = st;
+                        if moved {
+                            let nv = c.surface.num_vertices();
+                            c.surface.vertices.copy_from_slice(&out.points[..nv]);
+                        }
+                        if moved || had {
+                            peeled_surface = Some(c);
+                        }
+                    }
                     // the components' new surfaces
                     let finals = match &peeled_surface {
                         None => Vec::new(),
@@ -722,6 +798,7 @@ pub(crate) fn tetrahedralize_with(
                                     info.peel = Default::default();
                                     info.nudge = Default::default();
                                     info.flips = Default::default();
+                                    info.smooth = Default::default();
                                     info.unsplit = true;
                                     info.surface_triangles = surface.num_triangles();
                                     peeled_surface = None;
@@ -852,6 +929,9 @@ pub(crate) fn tetrahedralize_with(
     report.value("nudge_max_move_mm", kept().map(|c| c.nudge.max_move_mm).fold(0.0, f64::max));
     report.count("nudge_reverted_solids", kept().filter(|c| c.nudge.reverted).count());
     report.count("sliver_flips", kept().map(|c| c.flips.flips23 + c.flips.edge_removals).sum());
+    report.count("smooth_moves", kept().map(|c| c.smooth.moves).sum());
+    report.value("smooth_max_move_mm", kept().map(|c| c.smooth.max_move_mm).fold(0.0, f64::max));
+    report.count("smooth_reverted_solids", kept().filter(|c| c.smooth.reverted).count());
     report.finish(t0);
     mesh.report = report;
     Ok(mesh)
