@@ -168,12 +168,7 @@ impl<'a> Sweeps<'a> {
     fn new(points: &[[f64; 3]], tets: &[[u32; 4]], plc: &'a [[u32; 3]], surface_vertices: usize) -> Self {
         let n = points.len();
         let ns = surface_vertices.min(n);
-        let mut around: Vec<Vec<u32>> = vec![Vec::new(); n];
-        for (i, t) in tets.iter().enumerate() {
-            for &v in t {
-                around[v as usize].push(i as u32);
-            }
-        }
+        let around = crate::tet_improve::tets_at(n, tets);
         let mut tris_at: Vec<Vec<u32>> = vec![Vec::new(); surface_vertices];
         for (i, f) in plc.iter().enumerate() {
             for &v in f {

@@ -131,6 +131,17 @@ struct Work<'a> {
     j_keep: Option<f64>,
 }
 
+/// The tetrahedra (indices into `tets`) at each of the `n` points.
+pub(crate) fn tets_at(n: usize, tets: &[[u32; 4]]) -> Vec<Vec<u32>> {
+    let mut around = vec![Vec::new(); n];
+    for (i, t) in tets.iter().enumerate() {
+        for &v in t {
+            around[v as usize].push(i as u32);
+        }
+    }
+    around
+}
+
 /// How many tetrahedra each face (sorted corners) is in.
 fn face_counts(tets: &[[u32; 4]]) -> HashMap<[u32; 3], u32> {
     let mut count: HashMap<[u32; 3], u32> = HashMap::new();
@@ -154,12 +165,7 @@ impl<'a> Work<'a> {
         j_keep: Option<f64>,
     ) -> Work<'a> {
         let plc_edges = plc_faces.iter().flat_map(|f| [[f[0], f[1]], [f[0], f[2]], [f[1], f[2]]]).collect();
-        let mut around = vec![Vec::new(); points.len()];
-        for (i, t) in tets.iter().enumerate() {
-            for &v in t {
-                around[v as usize].push(i as u32);
-            }
-        }
+        let around = tets_at(points.len(), &tets);
         let alive = vec![true; tets.len()];
         let qual = tets.iter().map(|&t| measure(points, t)).collect();
         Work { points, tets, alive, qual, around, fixed, plc_faces, plc_edges, measure, below, j_keep }
@@ -492,15 +498,18 @@ pub struct SliverFlipStats {
 /// one tetrahedron) and every vertex stay as they are. Deterministic (index order).
 pub fn flip_slivers(points: &mut [[f64; 3]], tets: &mut Vec<[u32; 4]>, below_deg: f64) -> SliverFlipStats {
     let dih = crate::peel::min_dihedral;
-    let count_below = |p: &[[f64; 3]], ts: &[[u32; 4]]| ts.iter().filter(|&&t| dih(p, t) < below_deg).count();
-    let min_of = |p: &[[f64; 3]], ts: &[[u32; 4]]| ts.iter().map(|&t| dih(p, t)).fold(f64::INFINITY, f64::min);
+    // how many angles are below the bound, and the smallest
+    let tally = |angles: &mut dyn Iterator<Item = f64>| {
+        angles.fold((0, f64::INFINITY), |(n, m), a| (n + (a < below_deg) as usize, m.min(a)))
+    };
+    let (below_before, min_before) = tally(&mut tets.iter().map(|&t| dih(points, t)));
     let mut st = SliverFlipStats {
-        below_before: count_below(points, tets),
-        min_dihedral_before_deg: min_of(points, tets),
+        below_before,
+        below_after: below_before,
+        min_dihedral_before_deg: min_before,
+        min_dihedral_after_deg: min_before,
         ..Default::default()
     };
-    st.below_after = st.below_before;
-    st.min_dihedral_after_deg = st.min_dihedral_before_deg;
     if st.below_before == 0 || below_deg <= 0.0 {
         return st;
     }
@@ -517,9 +526,10 @@ pub fn flip_slivers(points: &mut [[f64; 3]], tets: &mut Vec<[u32; 4]>, below_deg
             break;
         }
     }
+    // no vertex moves, so the live tetrahedra's stored angles are their angles
+    (st.below_after, st.min_dihedral_after_deg) =
+        tally(&mut w.qual.iter().zip(&w.alive).filter(|(_, &a)| a).map(|(&q, _)| q));
     *tets = w.live();
-    st.below_after = count_below(w.points, tets);
-    st.min_dihedral_after_deg = min_of(w.points, tets);
     st
 }
 

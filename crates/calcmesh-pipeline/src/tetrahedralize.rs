@@ -294,51 +294,60 @@ fn chamfer(s_bvh: &TriangleBvh, s_samples: &[[f64; 3]], l_bvh: &TriangleBvh, l_s
     0.5 * (a + b)
 }
 
-/// A pass of [`crate::nudge`] (`pass(points, movable, clear)`, returning its statistics
-/// and its number of moves) on one solid whose surface `s` holds the first points: the free
-/// vertices (no heart node) may move, a move towards the heart surface (`tissue()`, built on
-/// first use) must stay short of it, and when the moved surface intersects itself every
-/// point goes back to where it was. Returns the statistics, whether anything moved and
-/// whether it was undone.
+/// A pass of [`crate::nudge`] (`pass(points, surface, movable, clear)`, returning its
+/// statistics and its number of moves) on one solid. It works on the solid's current
+/// surface (`current`: what peeling or an earlier pass left, else its `whole` surface),
+/// whose vertices come first in the points: the free vertices (no heart node) may move, a
+/// move towards the heart surface (`tissue()`, built on first use) must stay short of it,
+/// and when the moved surface intersects itself every point goes back to where it was.
+/// The surface, with the moved vertices, becomes `current` when anything moved or it was
+/// `current` already. Returns the statistics and whether the moves were undone.
 fn surface_pass<'t, S>(
     points: &mut [[f64; 3]],
-    s: &TriSurface,
+    current: &mut Option<CalcSurface>,
+    whole: &CalcSurface,
     tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
     params: &TetParams,
-    pass: impl FnOnce(&mut [[f64; 3]], &[bool], &dyn Fn([f64; 3], [f64; 3]) -> bool) -> (S, usize),
-) -> (S, bool, bool) {
-    let vn = s.vertex_node.as_deref().unwrap_or(&[]);
-    let movable: Vec<bool> = (0..s.num_vertices()).map(|v| vn.get(v).is_none_or(|&h| h == NO_NODE)).collect();
+    pass: impl FnOnce(&mut [[f64; 3]], &TriSurface, &[bool], &dyn Fn([f64; 3], [f64; 3]) -> bool) -> (S, usize),
+) -> (S, bool) {
+    let had = current.is_some();
+    let mut c = current.take().unwrap_or_else(|| whole.clone());
+    let vn = c.surface.vertex_node.as_deref().unwrap_or(&[]);
+    let movable: Vec<bool> = (0..c.surface.num_vertices()).map(|v| vn.get(v).is_none_or(|&h| h == NO_NODE)).collect();
     let clear = |from: [f64; 3], to: [f64; 3]| {
         let tissue = tissue();
         let d0 = tissue.distance(from);
         let step = calcmesh_mesh::quality::norm(calcmesh_mesh::quality::sub(to, from));
         tissue.distance(to) >= d0 || step < d0 - 10.0 * params.merge_tolerance_mm
     };
-    let nv = s.num_vertices();
     let before: Vec<[f64; 3]> = points.to_vec();
-    let (st, moves) = pass(points, &movable, &clear);
-    if moves == 0 {
-        return (st, false, false);
+    let (st, moves) = pass(points, &c.surface, &movable, &clear);
+    let nv = c.surface.num_vertices();
+    let mut undone = false;
+    if moves > 0 {
+        c.surface.vertices.copy_from_slice(&points[..nv]);
+        if !calcmesh_mesh::intersect::self_intersections(&c.surface).is_empty() {
+            points.copy_from_slice(&before);
+            c.surface.vertices.copy_from_slice(&before[..nv]);
+            undone = true;
+        }
     }
-    let moved = TriSurface { vertices: points[..nv].to_vec(), triangles: s.triangles.clone(), ..Default::default() };
-    if !calcmesh_mesh::intersect::self_intersections(&moved).is_empty() {
-        points.copy_from_slice(&before);
-        return (st, false, true);
+    if (moves > 0 && !undone) || had {
+        *current = Some(c);
     }
-    (st, true, false)
+    (st, undone)
 }
 
-/// [`crate::nudge::nudge`] on one solid ([`surface_pass`]). Returns the statistics and
-/// whether anything moved.
+/// [`crate::nudge::nudge`] on one solid ([`surface_pass`]).
 fn nudge_solid<'t>(
     points: &mut [[f64; 3]],
     tets: &[[u32; 4]],
-    s: &TriSurface,
+    current: &mut Option<CalcSurface>,
+    whole: &CalcSurface,
     tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
     params: &TetParams,
-) -> (crate::nudge::NudgeStats, bool) {
-    let (mut st, moved, undone) = surface_pass(points, s, tissue, params, |points, movable, clear| {
+) -> crate::nudge::NudgeStats {
+    let (mut st, undone) = surface_pass(points, current, whole, tissue, params, |points, s, movable, clear| {
         let st = crate::nudge::nudge(
             points,
             tets,
@@ -355,20 +364,21 @@ fn nudge_solid<'t>(
         st.min_dihedral_after_deg = st.min_dihedral_before_deg;
         st.max_move_mm = 0.0;
     }
-    (st, moved)
+    st
 }
 
 /// [`crate::nudge::smooth`] on one solid ([`surface_pass`]), never below the sliver bound
-/// of nudging and the flips. Returns the statistics and whether anything moved.
+/// of nudging and the flips.
 fn smooth_solid<'t>(
     points: &mut [[f64; 3]],
     tets: &[[u32; 4]],
-    s: &TriSurface,
+    current: &mut Option<CalcSurface>,
+    whole: &CalcSurface,
     tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
     params: &TetParams,
-) -> (crate::nudge::SmoothStats, bool) {
+) -> crate::nudge::SmoothStats {
     let keep_deg = params.nudge_below_deg.max(params.flip_below_deg);
-    let (mut st, moved, undone) = surface_pass(points, s, tissue, params, |points, movable, clear| {
+    let (mut st, undone) = surface_pass(points, current, whole, tissue, params, |points, s, movable, clear| {
         let st = crate::nudge::smooth(
             points,
             tets,
@@ -386,7 +396,7 @@ fn smooth_solid<'t>(
         st.mean_sj_after = st.mean_sj_before;
         st.max_move_mm = 0.0;
     }
-    (st, moved)
+    st
 }
 
 /// Rounds of nudging and flips ([`TetParams::flip_below_deg`]): another one runs only
@@ -730,14 +740,9 @@ pub(crate) fn tetrahedralize_with(
                     let start: Vec<[f64; 3]> = out.points.clone();
                     for round in 0..NUDGE_FLIP_ROUNDS {
                         if params.nudge_below_deg > 0.0 {
-                            // on what peeling left: its surface vertices come first in the points
-                            let had = peeled_surface.is_some();
-                            let mut c = peeled_surface.take().unwrap_or_else(|| whole.clone().into_owned());
-                            let (st, moved) = nudge_solid(&mut out.points, &out.tets, &c.surface, &tissue, params);
-                            let nv = c.surface.num_vertices();
-                            if moved {
-                                c.surface.vertices.copy_from_slice(&out.points[..nv]);
-                            }
+                            // on what peeling left
+                            let st =
+                                nudge_solid(&mut out.points, &out.tets, &mut peeled_surface, &whole, &tissue, params);
                             if round == 0 {
                                 info.nudge = st;
                             } else {
@@ -745,14 +750,12 @@ pub(crate) fn tetrahedralize_with(
                                 info.nudge.min_dihedral_after_deg = st.min_dihedral_after_deg;
                                 info.nudge.reverted |= st.reverted;
                             }
+                            let nv = peeled_surface.as_ref().unwrap_or(&whole).surface.num_vertices();
                             info.nudge.max_move_mm = (0..nv)
                                 .map(|v| {
                                     calcmesh_mesh::quality::norm(calcmesh_mesh::quality::sub(out.points[v], start[v]))
                                 })
                                 .fold(0.0, f64::max);
-                            if moved || had || info.peel.peeled > 0 {
-                                peeled_surface = Some(c);
-                            }
                         }
                         if params.flip_below_deg <= 0.0 {
                             break;
@@ -771,17 +774,8 @@ pub(crate) fn tetrahedralize_with(
                         }
                     }
                     if params.smooth_sweeps > 0 {
-                        let had = peeled_surface.is_some();
-                        let mut c = peeled_surface.take().unwrap_or_else(|| whole.clone().into_owned());
-                        let (st, moved) = smooth_solid(&mut out.points, &out.tets, &c.surface, &tissue, params);
-                        info.smooth = st;
-                        if moved {
-                            let nv = c.surface.num_vertices();
-                            c.surface.vertices.copy_from_slice(&out.points[..nv]);
-                        }
-                        if moved || had {
-                            peeled_surface = Some(c);
-                        }
+                        info.smooth =
+                            smooth_solid(&mut out.points, &out.tets, &mut peeled_surface, &whole, &tissue, params);
                     }
                     // the components' new surfaces
                     let finals = match &peeled_surface {
