@@ -996,6 +996,9 @@ mod tests {
             (TetParams { nudge_below_deg: 31.0, ..Default::default() }, "nudge_below_deg"),
             (TetParams { nudge_below_deg: f64::NAN, ..Default::default() }, "nudge_below_deg"),
             (TetParams { nudge_max_move_fraction: 0.6, ..Default::default() }, "nudge_max_move_fraction"),
+            (TetParams { flip_below_deg: 31.0, ..Default::default() }, "flip_below_deg"),
+            (TetParams { flip_below_deg: f64::NAN, ..Default::default() }, "flip_below_deg"),
+            (TetParams { smooth_sweeps: 51, ..Default::default() }, "smooth_sweeps"),
         ] {
             let e = tetrahedralize(&[], &VolumeMesh::default(), &roles, &p).unwrap_err();
             assert!(e.to_string().contains(field), "{e}");
