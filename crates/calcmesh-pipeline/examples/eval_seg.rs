@@ -13,7 +13,11 @@
 //!    where the errors lie against the truth's partial volume — lost lesions, FN voxels
 //!    just over ½ calcium, FP voxels with some calcium or none, in heart tissue, per
 //!    truth-component size — and the Dice a pointwise rule reaches on the noise-free
-//!    calcium fraction blurred like the calcium).
+//!    calcium fraction blurred like the calcium, and the per-lesion ceiling: that field
+//!    with each lesion cut at the fraction of its peak that the truth says is best.
+//!    `ORACLE_DUMP=1` prints each such lesion (peak, voxels at ½, truth voxels, best cut:
+//!    the data the size-adaptive cut of `segment` was calibrated on); `ORACLE_CONST=F`
+//!    cuts every lesion at F instead of its best).
 //! 3. `probe SEED`: one threshold-cohort case (artefacts off): its nodules and every
 //!    truth, predicted or ≥ ¼-calcium voxel with its HU and calcium fraction.
 //!
@@ -364,6 +368,84 @@ struct Case {
     /// Dice of the noise-free calcium fraction blurred like the calcium, at ½, vs the
     /// truth (what a pointwise half-maximum rule reaches at best).
     oracle: f64,
+    /// Dice of the same noise-free field cut per lesion at the level, relative to the
+    /// lesion's peak, that the truth says is best (the ceiling of per-lesion threshold
+    /// rules without noise).
+    oracle_lesion: f64,
+}
+
+/// The per-lesion oracle: components of `bl ≥ 0.05` (26-connected), each cut at the
+/// fraction of its peak that maximises the case's Dice against `truth` (coordinate
+/// ascent over the components, fractions 0.10–0.90 in steps of 0.025).
+fn oracle_per_lesion(bl: &[f32], truth: &Volume<u8>) -> f64 {
+    let mask = Volume::from_data(truth.dims, *truth.affine(), bl.iter().map(|&v| (v >= 0.05) as u8).collect()).unwrap();
+    let comps = label_components(&mask);
+    let k = comps.count();
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); k];
+    for (n, &l) in comps.labels.iter().enumerate() {
+        if l > 0 {
+            members[l as usize - 1].push(n);
+        }
+    }
+    let peaks: Vec<f32> = members.iter().map(|m| m.iter().map(|&n| bl[n]).fold(0.0, f32::max)).collect();
+    let truth_total = truth.data.iter().filter(|&&v| v != 0).count() as f64;
+    let fracs: Vec<f64> = (0..=32).map(|i| 0.10 + 0.025 * i as f64).collect();
+    // per component and fraction: (tp, predicted)
+    let counts: Vec<Vec<(f64, f64)>> = members
+        .iter()
+        .zip(&peaks)
+        .map(|(m, &p)| {
+            fracs
+                .iter()
+                .map(|&f| {
+                    let (mut tp, mut pr) = (0.0, 0.0);
+                    for &n in m {
+                        if bl[n] as f64 >= f * p as f64 {
+                            pr += 1.0;
+                            tp += (truth.data[n] != 0) as u8 as f64;
+                        }
+                    }
+                    (tp, pr)
+                })
+                .collect()
+        })
+        .collect();
+    let mut choice = vec![16usize; k];
+    let total = |choice: &[usize]| {
+        let (tp, pr) =
+            choice.iter().enumerate().fold((0.0, 0.0), |a, (c, &i)| (a.0 + counts[c][i].0, a.1 + counts[c][i].1));
+        2.0 * tp / (pr + truth_total).max(1.0)
+    };
+    for _ in 0..4 {
+        for c in 0..k {
+            let mut best = (total(&choice), choice[c]);
+            for i in 0..fracs.len() {
+                choice[c] = i;
+                let d = total(&choice);
+                if d > best.0 + 1e-12 {
+                    best = (d, i);
+                }
+            }
+            choice[c] = best.1;
+        }
+    }
+    if let Some(f) = std::env::var("ORACLE_CONST").ok().and_then(|v| v.parse::<f64>().ok()) {
+        choice.iter_mut().for_each(|c| *c = ((f - 0.10) / 0.025).round().clamp(0.0, 32.0) as usize);
+    }
+    if std::env::var_os("ORACLE_DUMP").is_some() {
+        for c in 0..k {
+            let tv = members[c].iter().filter(|&&n| truth.data[n] != 0).count();
+            if tv == 0 {
+                continue;
+            }
+            let half = counts[c][16].1;
+            println!(
+                "ORACLE peak {:.3} half {} truth {} best {:.3} q25 {} q75 {}",
+                peaks[c], half, tv, fracs[choice[c]], counts[c][6].1, counts[c][26].1
+            );
+        }
+    }
+    total(&choice)
 }
 
 fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams)], verbose: bool, diag: bool) {
@@ -389,6 +471,8 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
                             .unwrap();
                     let oracle =
                         if p.truth.data.iter().any(|&v| v != 0) { dice(&half, &p.truth).unwrap() } else { f64::NAN };
+                    let oracle_lesion =
+                        if p.truth.data.iter().any(|&v| v != 0) { oracle_per_lesion(&bl, &p.truth) } else { f64::NAN };
                     let (_, tissue) = heart_tissue(&p);
                     cohort.push(Case {
                         seed,
@@ -400,6 +484,7 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
                         frac,
                         tissue,
                         oracle,
+                        oracle_lesion,
                     })
                 }
                 Err(e) => println!("seed {seed} {preset}: phantom failed: {e}"),
@@ -416,6 +501,7 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
         // (artefacts) -> error breakdown summed over the cohort
         let mut diags: std::collections::BTreeMap<bool, Diag> = Default::default();
         let mut oracles: std::collections::BTreeMap<bool, Vec<f64>> = Default::default();
+        let mut oracles_lesion: std::collections::BTreeMap<bool, Vec<f64>> = Default::default();
         for case in &cohort {
             let t = Instant::now();
             let out = match threshold(&case.image, &case.heart, &PartMap::default(), tp) {
@@ -463,6 +549,7 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
             if diag {
                 if truth_voxels > 0 {
                     oracles.entry(case.artefacts).or_default().push(case.oracle);
+                    oracles_lesion.entry(case.artefacts).or_default().push(case.oracle_lesion);
                 }
                 let dg = diagnose(&out.y0, case);
                 if verbose {
@@ -471,14 +558,23 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
                 diags.entry(case.artefacts).or_default().add(&dg);
             }
         }
-        for (art, o) in &oracles {
-            println!(
-                "artefacts {}: blur ceiling (noise-free fraction blurred like the calcium, at ½) Dice {:.3} over {} non-empty targets; per case {:.2?}",
-                if *art { "on" } else { "off" },
-                o.iter().sum::<f64>() / o.len().max(1) as f64,
-                o.len(),
-                o
-            );
+        let ceilings = [
+            ("blur ceiling (noise-free fraction blurred like the calcium, at ½)", &oracles),
+            (
+                "per-lesion ceiling (the same field, each lesion cut at its best fraction of its peak, chosen with the truth)",
+                &oracles_lesion,
+            ),
+        ];
+        for (what, per_art) in ceilings {
+            for (art, o) in per_art {
+                println!(
+                    "artefacts {}: {what} Dice {:.3} over {} non-empty targets; per case {:.2?}",
+                    if *art { "on" } else { "off" },
+                    o.iter().sum::<f64>() / o.len().max(1) as f64,
+                    o.len(),
+                    o
+                );
+            }
         }
         for (art, dg) in &diags {
             println!("error breakdown, artefacts {}: {}", if *art { "on" } else { "off" }, dg.line());

@@ -76,6 +76,32 @@
 //!    them when the dim one's own maximum is swallowed by the dense one's slope) is cut at
 //!    half *its* density instead of vanishing under half of the dense one's. The local
 //!    maxima of the basin that clear their level seed it along with the lesion's peak.
+//!
+//!    **Size-adaptive cut** ([`ThresholdParams::size_adaptive`], off by default). Half the
+//!    peak is where a *flat* edge blurred by a symmetric PSF is half calcium. Blur moves
+//!    the half maximum of a convex nodule inside its boundary (the edge of a ball of
+//!    radius 2–4 σ blurred by a Gaussian of σ sits at 0.38–0.42 of its peak), and puts
+//!    that of a nodule no bigger than the blur outside it (its half-maximum contour is the
+//!    blur's own). With the option each lesion is first cut at `delineation_fraction`
+//!    (½); its volume `V` there gives its own fraction `f(V)`:
+//!    [`ThresholdParams::small_fraction`] (0.65) up to
+//!    [`ThresholdParams::small_lesion_mm3`], then falling as
+//!    `large + (small − large)·exp(−(V − V_small)/V_scale)` towards
+//!    [`ThresholdParams::large_fraction`] (0.4); and it is cut again at `f(V)`, every
+//!    other rule of this step unchanged. The law is calibrated, not derived: on the
+//!    noise-free calcium field of 60 phantoms (seeds 2001–3030, none of the evaluation
+//!    cohort's 1001–1030), the cut the truth finds best for each lesion falls from ≈ 0.63
+//!    (lesions of ≤ 10 voxels at ½) through ≈ 0.52 (11–20) to 0.41 (≥ 50), with a spread
+//!    of ±0.1 for small lesions (`examples/eval_seg.rs`, `ORACLE_DUMP`); the parameters
+//!    were then chosen on the real images of those 60. The closed-form blurred-ball model
+//!    shows the same trend but cuts lower than the best (nodules are blobs, flattened,
+//!    and pressed into tissue): on that noise-free field it scored a Dice of 0.786
+//!    against 0.801 for ½ everywhere, so the measured law is used. Measured Dice on
+//!    non-empty targets (artefacts off / on), ½ → size-adaptive: calibration cohorts
+//!    0.648 → 0.698 / 0.548 → 0.552 and 0.739 → 0.767 / 0.606 → 0.593; evaluation cohort
+//!    0.690 → 0.702 / 0.602 → 0.595. Streaks next to dense calcium enter the lower cut of
+//!    large lesions, and a small lesion whose brightest voxel is a dense core loses its
+//!    partial-volume voxels to the higher cut, so ½ stays the default.
 //! 5. **Region and size.** Components with no voxel within
 //!    [`ThresholdParams::root_distance_mm`] of the wall or a leaflet are removed (stents,
 //!    contrast in other vessels, bone, mitral calcium: everything away from the aortic
@@ -138,6 +164,21 @@ pub struct ThresholdParams {
     /// Two touching basins stay separate lesions when the lower one's peak stands more
     /// than `max(Δ/2, split_sd × SD_E)` above the level where they meet.
     pub split_sd: f64,
+    /// Cut each lesion at a fraction of its peak that depends on its size (module docs,
+    /// step 4), instead of at `delineation_fraction` for every lesion: blur moves the
+    /// half maximum of a convex nodule inside it, and that of a nodule smaller than the
+    /// blur outside it. Off by default: it helps on artefact-free images and costs a
+    /// little with streaks and motion (measured in the module docs).
+    pub size_adaptive: bool,
+    /// Size-adaptive cut of the lesions up to `small_lesion_mm3` (at the half maximum).
+    pub small_fraction: f64,
+    /// Size-adaptive cut that large lesions tend to.
+    pub large_fraction: f64,
+    /// Volume at the half maximum (mm³) up to which a lesion is cut at `small_fraction`.
+    pub small_lesion_mm3: f64,
+    /// Volume scale (mm³) over which the cut falls from `small_fraction` to
+    /// `large_fraction` above `small_lesion_mm3`.
+    pub size_scale_mm3: f64,
 }
 
 impl Default for ThresholdParams {
@@ -158,6 +199,12 @@ impl Default for ThresholdParams {
             root_margin_mm: 10.0,
             floor_sd: 2.0,
             split_sd: 3.0,
+            size_adaptive: false,
+            small_fraction: 0.65,
+            large_fraction: 0.4,
+            // 7 and 4 voxels of 1.25 mm
+            small_lesion_mm3: 13.7,
+            size_scale_mm3: 7.8,
         }
     }
 }
@@ -507,8 +554,6 @@ pub fn threshold(
     // a lesion: a basin whose smoothed peak clears the noise and whose raw peak clears Δ;
     // delineated at half of the nearest peak (never above half its own), connected to a
     // peak within its basin
-    let mut owner = vec![u32::MAX; n_vox];
-    let mut queue: VecDeque<usize> = VecDeque::new();
     // the peak each voxel is delineated against: the largest excess within
     // `peak_reach_mm` (the nearest maximum, so touching nodules of different density are
     // each cut at half their own peak), where that maximum itself is a lesion's peak
@@ -530,56 +575,81 @@ pub fn threshold(
         let r = roots[m] as usize;
         density[r] = density[r].max(hu[m]);
     }
-    let f = params.delineation_fraction;
-    for b in 0..parent.len() {
-        if parent[b] != b as u32 || peak_s[b] <= noise_margin || peak_raw[b].0 <= params.min_margin_hu {
-            continue;
-        }
-        // Bettinger's rule on the image itself: the brightest voxel above LA + Δ
-        let at = peak_raw[b].1;
-        if hu[at] <= local_la[at] + params.min_margin_hu {
-            continue;
-        }
-        let (p, at) = peak_raw[b];
-        let level = (f * p).max(floor);
-        report.min_delineation_hu = Some(report.min_delineation_hu.map_or(level, |m: f64| m.min(level)));
-        // the half-maximum level of voxel m against a peak: between the peak's density and
-        // m's own expected background (`local_background`), or a fraction of the peak's
-        // excess over the background at the peak
-        let h = density[b];
-        let own = |m: usize| if params.local_background { (f * (h - expected[m])).max(floor) } else { level };
-        let lev = |m: usize| {
-            if !use_local {
-                own(m)
-            } else if loc_s[m] > noise_margin && loc_raw[m] > params.min_margin_hu && loc_abs[m] > params.min_margin_hu
-            {
-                let near = if params.local_background { loc_hu[m] - expected[m] } else { loc_raw[m] };
-                (f * near).max(floor).min(own(m))
-            } else {
-                f64::INFINITY
+    // one delineation pass at a fraction per lesion; returns each voxel's lesion
+    let delineate = |fracs: &[f64], min_level: &mut Option<f64>| -> Vec<u32> {
+        let mut owner = vec![u32::MAX; n_vox];
+        let mut queue: VecDeque<usize> = VecDeque::new();
+        for b in 0..parent.len() {
+            if parent[b] != b as u32 || peak_s[b] <= noise_margin || peak_raw[b].0 <= params.min_margin_hu {
+                continue;
             }
-        };
-        owner[at] = b as u32;
-        queue.push_back(at);
-        if use_local {
-            // every local maximum of the basin that clears its own level seeds it too (a
-            // dimmer nodule merged into a brighter one's basin)
-            for &m in &cand {
-                if roots[m] == b as u32 && owner[m] == u32::MAX && excess[m] >= loc_raw[m] && excess[m] >= lev(m) {
-                    owner[m] = b as u32;
-                    queue.push_back(m);
+            // Bettinger's rule on the image itself: the brightest voxel above LA + Δ
+            let at = peak_raw[b].1;
+            if hu[at] <= local_la[at] + params.min_margin_hu {
+                continue;
+            }
+            let f = fracs[b];
+            let (p, at) = peak_raw[b];
+            let level = (f * p).max(floor);
+            *min_level = Some(min_level.map_or(level, |m: f64| m.min(level)));
+            // the half-maximum level of voxel m against a peak: between the peak's density and
+            // m's own expected background (`local_background`), or a fraction of the peak's
+            // excess over the background at the peak
+            let h = density[b];
+            let own = |m: usize| if params.local_background { (f * (h - expected[m])).max(floor) } else { level };
+            let lev = |m: usize| {
+                if !use_local {
+                    own(m)
+                } else if loc_s[m] > noise_margin
+                    && loc_raw[m] > params.min_margin_hu
+                    && loc_abs[m] > params.min_margin_hu
+                {
+                    let near = if params.local_background { loc_hu[m] - expected[m] } else { loc_raw[m] };
+                    (f * near).max(floor).min(own(m))
+                } else {
+                    f64::INFINITY
+                }
+            };
+            owner[at] = b as u32;
+            queue.push_back(at);
+            if use_local {
+                // every local maximum of the basin that clears its own level seeds it too (a
+                // dimmer nodule merged into a brighter one's basin)
+                for &m in &cand {
+                    if roots[m] == b as u32 && owner[m] == u32::MAX && excess[m] >= loc_raw[m] && excess[m] >= lev(m) {
+                        owner[m] = b as u32;
+                        queue.push_back(m);
+                    }
+                }
+            }
+            while let Some(n) = queue.pop_front() {
+                for m in neighbours(dims, n) {
+                    if owner[m] == u32::MAX && roots[m] == b as u32 && excess[m] >= lev(m) {
+                        owner[m] = b as u32;
+                        queue.push_back(m);
+                    }
                 }
             }
         }
-        while let Some(n) = queue.pop_front() {
-            for m in neighbours(dims, n) {
-                if owner[m] == u32::MAX && roots[m] == b as u32 && excess[m] >= lev(m) {
-                    owner[m] = b as u32;
-                    queue.push_back(m);
-                }
+        owner
+    };
+    let f0 = params.delineation_fraction;
+    let mut min_level = None;
+    let mut owner = delineate(&vec![f0; parent.len()], &mut min_level);
+    if params.size_adaptive {
+        // each lesion again, at the fraction its volume at the first cut gives
+        let mut size = vec![0usize; parent.len()];
+        for &o in &owner {
+            if o != u32::MAX {
+                size[o as usize] += 1;
             }
         }
+        let voxel_mm3 = spacing[0] * spacing[1] * spacing[2];
+        let fracs: Vec<f64> = size.iter().map(|&n| size_adaptive_fraction(params, n as f64 * voxel_mm3)).collect();
+        min_level = None;
+        owner = delineate(&fracs, &mut min_level);
     }
+    report.min_delineation_hu = min_level;
     let grown =
         Volume::from_data(dims, affine, owner.iter().map(|&o| (o != u32::MAX) as u8).collect()).expect("same grid");
 
@@ -638,6 +708,7 @@ fn check_params(p: &ThresholdParams) -> Result<(), SegmentError> {
         ("floor_sd", p.floor_sd),
         ("peak_reach_mm", p.peak_reach_mm),
         ("split_sd", p.split_sd),
+        ("small_lesion_mm3", p.small_lesion_mm3),
     ];
     for (name, v) in vals {
         if !(v.is_finite() && v >= 0.0) {
@@ -655,13 +726,30 @@ fn check_params(p: &ThresholdParams) -> Result<(), SegmentError> {
             return Err(SegmentError::BadParams(format!("blur_mm = {b} (use 0–5 mm, or leave it out to fit it)")));
         }
     }
-    if !(p.delineation_fraction > 0.0 && p.delineation_fraction <= 1.0) {
+    for (name, v) in [
+        ("delineation_fraction", p.delineation_fraction),
+        ("small_fraction", p.small_fraction),
+        ("large_fraction", p.large_fraction),
+    ] {
+        if !(v > 0.0 && v <= 1.0) {
+            return Err(SegmentError::BadParams(format!("{name} = {v} (must be in (0, 1]; 0.5 is the half maximum)")));
+        }
+    }
+    if !(p.size_scale_mm3.is_finite() && p.size_scale_mm3 > 0.0) {
         return Err(SegmentError::BadParams(format!(
-            "delineation_fraction = {} (must be in (0, 1]; 0.5 is the half maximum)",
-            p.delineation_fraction
+            "size_scale_mm3 = {} (must be a positive number)",
+            p.size_scale_mm3
         )));
     }
     Ok(())
+}
+
+/// The size-adaptive cut (module docs, step 4) of a lesion of volume `v_mm3` at the first
+/// cut: `small_fraction` up to `small_lesion_mm3`, then falling exponentially towards
+/// `large_fraction` over `size_scale_mm3`.
+pub fn size_adaptive_fraction(p: &ThresholdParams, v_mm3: f64) -> f64 {
+    let over = (v_mm3 - p.small_lesion_mm3).max(0.0);
+    p.large_fraction + (p.small_fraction - p.large_fraction) * (-over / p.size_scale_mm3).exp()
 }
 
 /// Fraction (of 27) of each coarse voxel's 3×3×3 fine voxels that are set.

@@ -218,3 +218,68 @@ fn phantom_nodules_are_delineated_at_half_maximum() {
     println!("Dice {dices:.3?}, {pred_total} predicted vs {truth_total} truth voxels");
     assert!(mean > 0.65, "Dice {dices:?}");
 }
+
+#[test]
+fn the_size_adaptive_cut_comes_closer_to_the_truth_on_severe_phantoms() {
+    // half maximum under-segments the larger lesions of these phantoms (blur moves the
+    // half maximum of a convex nodule inside it); the size-adaptive cut (opt-in) cuts them
+    // lower and must come closer to the truth's volume and overlap it better. Phantoms
+    // outside the calibration (2001–3030) and evaluation (1001–1030) cohorts.
+    let half = ThresholdParams::default();
+    assert!(!half.size_adaptive, "half maximum is the default");
+    let adaptive = ThresholdParams { size_adaptive: true, ..Default::default() };
+    let (mut tp, mut pred, mut truth) = ([0usize; 2], [0usize; 2], 0usize);
+    for (seed, preset) in [(21, Preset::Severe), (22, Preset::Default), (23, Preset::Severe), (24, Preset::Default)] {
+        let p = phantom(seed, preset, false);
+        truth += count(&p.truth);
+        for (i, params) in [&half, &adaptive].into_iter().enumerate() {
+            let out = threshold(&p.image, &p.heart, &PartMap::default(), params).unwrap();
+            pred[i] += count(&out.y0);
+            tp[i] += out.y0.data.iter().zip(&p.truth.data).filter(|(&a, &b)| a != 0 && b != 0).count();
+        }
+    }
+    let d = |i: usize| 2.0 * tp[i] as f64 / (pred[i] + truth) as f64;
+    println!(
+        "pooled Dice ½ {:.3} ({} voxels), adaptive {:.3} ({} voxels), truth {truth}",
+        d(0),
+        pred[0],
+        d(1),
+        pred[1]
+    );
+    assert!(truth > 100, "the test phantoms have {truth} truth voxels");
+    assert!(pred[0] < truth, "half maximum was expected to under-segment: {} of {truth}", pred[0]);
+    let err = |i: usize| (pred[i] as f64 - truth as f64).abs();
+    assert!(err(1) < err(0), "{} / {} predicted voxels against {truth}", pred[0], pred[1]);
+    assert!(d(1) > d(0), "size-adaptive Dice {:.3} against {:.3} at ½", d(1), d(0));
+}
+
+#[test]
+fn the_size_adaptive_fraction_falls_from_small_to_large_lesions() {
+    use calcmesh_pipeline::segment::size_adaptive_fraction;
+    let p = ThresholdParams::default();
+    assert_eq!(size_adaptive_fraction(&p, 0.0), p.small_fraction);
+    assert_eq!(size_adaptive_fraction(&p, p.small_lesion_mm3), p.small_fraction);
+    let mut last = p.small_fraction;
+    for v in 1..400 {
+        let f = size_adaptive_fraction(&p, p.small_lesion_mm3 + v as f64 * 0.5);
+        assert!(f < last && f > p.large_fraction, "f({v}) = {f}");
+        last = f;
+    }
+    assert!((size_adaptive_fraction(&p, 1e6) - p.large_fraction).abs() < 1e-12);
+}
+
+#[test]
+fn bad_size_adaptive_parameters_are_refused_by_name() {
+    let (dims, a) = grid();
+    let img = cta(dims, a, 400.0, &nodules(), 900.0, 10.0);
+    let heart = heart(true);
+    for (p, name) in [
+        (ThresholdParams { small_fraction: 0.0, ..Default::default() }, "small_fraction"),
+        (ThresholdParams { large_fraction: 1.5, ..Default::default() }, "large_fraction"),
+        (ThresholdParams { size_scale_mm3: 0.0, ..Default::default() }, "size_scale_mm3"),
+        (ThresholdParams { small_lesion_mm3: f64::NAN, ..Default::default() }, "small_lesion_mm3"),
+    ] {
+        let e = threshold(&img, &heart, &PartMap::default(), &p).unwrap_err();
+        assert!(matches!(e, SegmentError::BadParams(_)) && e.to_string().contains(name), "{name}: {e}");
+    }
+}
