@@ -58,6 +58,30 @@ pub struct MeshParams {
     pub image_spacing_mm: Option<f64>,
 }
 
+impl MeshParams {
+    /// Checks the parameters of every stage [`mesh`] will run (DMTetOpt and remeshing only
+    /// when enabled), so a bad configuration is refused before any work.
+    pub fn validate(&self) -> Result<(), MeshStageError> {
+        if self.resample_factor == 0 || self.resample_factor > 8 {
+            return Err(MeshStageError::BadParams(format!("resample_factor {} must be 1–8", self.resample_factor)));
+        }
+        if !(0.0..=60.0).contains(&self.assemble.sliver_below_deg) {
+            return Err(MeshStageError::BadParams(format!(
+                "assemble.sliver_below_deg {} must be in 0–60 degrees (0: no sliver set)",
+                self.assemble.sliver_below_deg
+            )));
+        }
+        if self.opt.enabled {
+            self.opt.validate(&self.dmtet)?;
+        }
+        if self.remesh.enabled {
+            self.remesh.validate()?;
+        }
+        self.tetrahedralize.validate()?;
+        Ok(())
+    }
+}
+
 impl Default for MeshParams {
     fn default() -> Self {
         MeshParams {
@@ -284,15 +308,7 @@ pub fn upsample_mask(m: &Volume<u8>, k: usize) -> Volume<u8> {
 pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams) -> Result<MeshOutput, MeshStageError> {
     let _span = tracing::info_span!("mesh").entered();
     let t0 = Instant::now();
-    if params.resample_factor == 0 || params.resample_factor > 8 {
-        return Err(MeshStageError::BadParams(format!("resample_factor {} must be 1–8", params.resample_factor)));
-    }
-    if !(0.0..=60.0).contains(&params.assemble.sliver_below_deg) {
-        return Err(MeshStageError::BadParams(format!(
-            "assemble.sliver_below_deg {} must be in 0–60 degrees (0: no sliver set)",
-            params.assemble.sliver_below_deg
-        )));
-    }
+    params.validate()?;
     let mut report = MeshReport::default();
     let mut prep = StageReport::new("prepare");
     let t = Instant::now();

@@ -450,6 +450,14 @@ fn step(report: &mut PostprocessReport, name: &str, t: &mut Instant) {
     *t = Instant::now();
 }
 
+impl PostprocessParams {
+    /// Checks every parameter's range (what [`postprocess`] checks first), so a caller
+    /// can refuse a bad configuration before any work.
+    pub fn validate(&self) -> Result<(), PostprocessError> {
+        check_params(self)
+    }
+}
+
 fn check_params(p: &PostprocessParams) -> Result<(), PostprocessError> {
     let bad = |m: String| Err(PostprocessError::BadParams(m));
     if p.upsample == 0 || p.upsample > 8 {

@@ -178,7 +178,8 @@ impl Default for RemeshParams {
 }
 
 impl RemeshParams {
-    fn validate(&self) -> Result<(), RemeshError> {
+    /// Checks every parameter's range.
+    pub fn validate(&self) -> Result<(), RemeshError> {
         let bad = |m: String| Err(RemeshError::BadParams(m));
         if !(self.cluster_fraction > 0.0 && self.cluster_fraction <= 1.0) {
             return bad(format!("cluster_fraction {} must be in (0, 1]", self.cluster_fraction));

@@ -695,6 +695,14 @@ pub fn threshold(
     Ok(SegmentOutput { y0, report })
 }
 
+impl ThresholdParams {
+    /// Checks every parameter's range (what [`threshold`] checks first), so a caller can
+    /// refuse a bad configuration before any work.
+    pub fn validate(&self) -> Result<(), SegmentError> {
+        check_params(self)
+    }
+}
+
 fn check_params(p: &ThresholdParams) -> Result<(), SegmentError> {
     let vals = [
         ("min_margin_hu", p.min_margin_hu),

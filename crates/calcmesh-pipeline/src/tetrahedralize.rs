@@ -132,6 +132,34 @@ pub struct TetParams {
     pub smooth_sweeps: usize,
 }
 
+impl TetParams {
+    /// Checks every parameter's range (what [`tetrahedralize`] checks first), so a caller
+    /// can refuse a bad configuration before any work.
+    pub fn validate(&self) -> Result<(), TetError> {
+        if !(self.quality_ratio >= 1.0 && self.merge_tolerance_mm >= 0.0) {
+            return Err(TetError::BadParams("quality_ratio must be ≥ 1 and merge_tolerance_mm ≥ 0".into()));
+        }
+        if let Some(d) = self.min_dihedral_deg {
+            if !(0.0..=30.0).contains(&d) {
+                return Err(TetError::BadParams(format!("min_dihedral_deg {d} must be in 0–30")));
+            }
+        }
+        for (name, value, hi, off) in [
+            ("peel_below_deg", self.peel_below_deg, 30.0, " (0 turns peeling off)"),
+            ("peel_max_volume_fraction", self.peel_max_volume_fraction, 0.5, ""),
+            ("nudge_below_deg", self.nudge_below_deg, 30.0, " (0 turns nudging off)"),
+            ("nudge_max_move_fraction", self.nudge_max_move_fraction, 0.5, ""),
+            ("flip_below_deg", self.flip_below_deg, 30.0, " (0 turns the sliver flips off)"),
+            ("smooth_sweeps", self.smooth_sweeps as f64, 50.0, " (0 turns the smoothing off)"),
+        ] {
+            if !(0.0..=hi).contains(&value) {
+                return Err(TetError::BadParams(format!("{name} {value} must be in 0–{hi}{off}")));
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Default for TetParams {
     fn default() -> Self {
         TetParams {
@@ -638,26 +666,7 @@ pub(crate) fn tetrahedralize_with(
 ) -> Result<CalcMesh, TetError> {
     let _span = tracing::info_span!("tetrahedralize").entered();
     let t0 = Instant::now();
-    if !(params.quality_ratio >= 1.0 && params.merge_tolerance_mm >= 0.0) {
-        return Err(TetError::BadParams("quality_ratio must be ≥ 1 and merge_tolerance_mm ≥ 0".into()));
-    }
-    if let Some(d) = params.min_dihedral_deg {
-        if !(0.0..=30.0).contains(&d) {
-            return Err(TetError::BadParams(format!("min_dihedral_deg {d} must be in 0–30")));
-        }
-    }
-    for (name, value, hi, off) in [
-        ("peel_below_deg", params.peel_below_deg, 30.0, " (0 turns peeling off)"),
-        ("peel_max_volume_fraction", params.peel_max_volume_fraction, 0.5, ""),
-        ("nudge_below_deg", params.nudge_below_deg, 30.0, " (0 turns nudging off)"),
-        ("nudge_max_move_fraction", params.nudge_max_move_fraction, 0.5, ""),
-        ("flip_below_deg", params.flip_below_deg, 30.0, " (0 turns the sliver flips off)"),
-        ("smooth_sweeps", params.smooth_sweeps as f64, 50.0, " (0 turns the smoothing off)"),
-    ] {
-        if !(0.0..=hi).contains(&value) {
-            return Err(TetError::BadParams(format!("{name} {value} must be in 0–{hi}{off}")));
-        }
-    }
+    params.validate()?;
     let mut report = StageReport::new("tetrahedralize");
     let t = Instant::now();
     let parts = part_index(heart, roles);

@@ -26,6 +26,7 @@ pub fn run(out: &Path, preset: Preset, seed: u64, flags: &StageFlags, quiet: boo
     }
     let mut config = Config::default();
     flags.apply(&mut config);
+    config.validate().context("the command-line flags: invalid configuration")?;
     let job = Job {
         command: "demo",
         image: Some(pdir.join(files::IMAGE)),

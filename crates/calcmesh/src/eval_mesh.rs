@@ -482,6 +482,18 @@ pub fn run(args: &EvalMeshArgs, quiet: bool) -> Result<()> {
         bail!("--timeout {} must be a positive number of seconds", args.timeout);
     }
     let base = crate::mesh_cmd::Config::load(args.config.as_deref())?.mesh;
+    {
+        // the ablation turns DMTetOpt and remeshing on in some variants: check them too
+        let mut all = base.clone();
+        all.opt.enabled = true;
+        all.remesh.enabled = true;
+        all.validate().map_err(anyhow::Error::from).context("[mesh]").with_context(|| {
+            format!(
+                "{}: invalid configuration",
+                args.config.as_deref().map_or("defaults".into(), |p| p.display().to_string())
+            )
+        })?;
+    }
     let (cases, cohort) = match (&args.cases, args.phantoms) {
         (Some(dir), None) => {
             let c = discover_cases(dir)?;

@@ -236,6 +236,8 @@ fn pipeline_job(
 ) -> anyhow::Result<run_cmd::Job> {
     let mut config = mesh_cmd::Config::load(config_file.as_deref())?;
     flags.apply(&mut config);
+    let what = config_file.as_deref().map_or("the command-line flags".to_string(), |p| p.display().to_string());
+    anyhow::Context::with_context(config.validate(), || format!("{what}: invalid configuration"))?;
     Ok(run_cmd::Job { command, image, heart, seg, seg_fine, out, config, config_file, quiet })
 }
 

@@ -119,6 +119,21 @@ impl Config {
         Ok(cfg)
     }
 
+    /// Checks every parameter of the stages this configuration runs (the threshold
+    /// segmenter's only with `method = "threshold"`, post-processing only when enabled),
+    /// so a bad value is refused before any work and before any output is written. The
+    /// error names the table and the key.
+    pub fn validate(&self) -> Result<()> {
+        if self.segment.method == SegmentMethod::Threshold {
+            self.segment.threshold.validate().context("[segment]")?;
+        }
+        if self.postprocess.enabled {
+            self.postprocess.params.validate().context("[postprocess]")?;
+        }
+        self.mesh.validate().context("[mesh]")?;
+        Ok(())
+    }
+
     /// The effective configuration as TOML, with a header saying what it is.
     pub fn to_toml(&self, command: &str) -> Result<String> {
         let body = toml::to_string_pretty(self).context("serialising the configuration")?;

@@ -283,6 +283,44 @@ fn a_config_file_with_an_unknown_key_is_refused_by_name() {
 }
 
 #[test]
+fn an_out_of_range_value_in_any_stage_table_is_refused_before_any_output() {
+    // every stage's parameters are checked when the configuration is read, not when the
+    // stage runs: before, a bad tetrahedralize value stopped the run only after y0 and
+    // y_ca2 had been written
+    let f = fixture();
+    let d = tempfile::tempdir().unwrap();
+    for (i, (toml, table, key)) in [
+        ("[segment]\nsmall_fraction = 2.0\n", "[segment]", "small_fraction"),
+        ("[postprocess]\nupsample = 0\n", "[postprocess]", "upsample"),
+        ("[mesh.tetrahedralize]\nflip_below_deg = 31.0\n", "[mesh]", "flip_below_deg"),
+        ("[mesh.remesh]\ncluster_fraction = 0.0\n", "[mesh]", "cluster_fraction"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let cfg = d.path().join(format!("bad{i}.toml"));
+        std::fs::write(&cfg, toml).unwrap();
+        let out = d.path().join(format!("out{i}"));
+        let o = calcmesh(&[
+            "run",
+            "--image",
+            s(&f.phantom.join("image.nii.gz")),
+            "--heart",
+            s(&f.phantom.join("heart.inp")),
+            "--out",
+            s(&out),
+            "--config",
+            s(&cfg),
+        ]);
+        assert_eq!(o.status.code(), Some(1), "{toml}: {}", text(&o));
+        let t = text(&o);
+        assert!(t.contains(table) && t.contains(key) && t.contains(&format!("bad{i}.toml")), "{toml}: {t}");
+        assert!(!t.contains("panicked"), "{t}");
+        assert!(!out.exists(), "{toml}: nothing is written for a bad configuration");
+    }
+}
+
+#[test]
 fn mesh_postprocesses_an_image_resolution_segmentation_by_default() {
     let f = fixture();
     let d = tempfile::tempdir().unwrap();
