@@ -88,13 +88,18 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// `threshold` (adaptive to the luminal attenuation) or `unet` (the 3-D U-Net; needs a
-        /// build with `--features unet`).
-        #[arg(long, default_value = "threshold")]
-        method: String,
+        /// build with `--features unet`). Default: the configuration's `[segment] method`,
+        /// else `threshold`.
+        #[arg(long)]
+        method: Option<String>,
         /// U-Net model (.safetensors; see calcmesh-unet's model format). Default: the built-in
         /// model trained on phantoms (demo and tests only, not for patients).
         #[arg(long)]
         model: Option<PathBuf>,
+        /// Configuration file, as for `run`: its `[segment]` table (method, model, threshold
+        /// parameters) and `[mesh.parts]` are used, the rest is checked and ignored.
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// Segmentation post-processing (PostProcessCa2Seg, Alg. 2): y0 → y_ca2 on the 3x grid,
     /// attached to the heart, outliers removed.
@@ -108,6 +113,10 @@ enum Command {
         /// Output mask on the 3x grid (.nii or .nii.gz).
         #[arg(long)]
         out: PathBuf,
+        /// Configuration file, as for `run`: its `[postprocess]` parameters and
+        /// `[mesh.parts]` are used, the rest is checked and ignored.
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// Generate a synthetic aortic-root phantom: CTA (HU), hexahedral heart mesh with sets
     /// AORTA, LEAFLET1-3, LV, calcification truth on the image and 3x grids, truth surface.
@@ -222,6 +231,14 @@ fn main() -> ExitCode {
 
 /// The `run` / `mesh` job: the configuration file (or the defaults) with the stage flags
 /// applied on top.
+/// The configuration file (or the defaults), read and checked like `run`'s.
+fn checked_config(path: Option<&std::path::Path>) -> anyhow::Result<mesh_cmd::Config> {
+    let config = mesh_cmd::Config::load(path)?;
+    let what = path.map_or("the defaults".to_string(), |p| p.display().to_string());
+    anyhow::Context::with_context(config.validate(), || format!("{what}: invalid configuration"))?;
+    Ok(config)
+}
+
 #[allow(clippy::too_many_arguments)]
 fn pipeline_job(
     command: &'static str,
@@ -262,21 +279,31 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             return Ok(outcome_code(&outcome));
         }
-        Command::Segment { image, heart, out, method, model } => {
+        Command::Segment { image, heart, out, method, model, config } => {
+            let cfg = checked_config(config.as_deref())?;
+            let method = method.unwrap_or_else(|| match cfg.segment.method {
+                mesh_cmd::SegmentMethod::Threshold => "threshold".into(),
+                mesh_cmd::SegmentMethod::Unet => "unet".into(),
+            });
+            let model = model.or(cfg.segment.model.clone());
             if method == "unet" {
                 unet_gate::segment_file(&image, &heart, model.as_deref(), &out)?;
                 return Ok(ExitCode::SUCCESS);
             }
             anyhow::ensure!(method == "threshold", "--method {method}: use `threshold` (default) or `unet`");
             anyhow::ensure!(model.is_none(), "--model is for --method unet; the threshold segmenter has no model");
+            if config.is_some() {
+                // the file may name the U-Net as its method; its threshold table is then
+                // unchecked by Config::validate
+                anyhow::Context::context(cfg.segment.threshold.validate(), "[segment]")?;
+            }
             let img = calcmesh_io::image::read_image(&image)?;
             let heart_mesh = calcmesh_io::mesh_io::read_mesh(&heart)?;
-            let parts = calcmesh_pipeline::parts::PartMap::default();
             let seg = calcmesh_pipeline::segment::threshold(
                 &img.volume,
                 &heart_mesh,
-                &parts,
-                &calcmesh_pipeline::segment::ThresholdParams::default(),
+                &cfg.mesh.parts,
+                &cfg.segment.threshold,
             )?;
             calcmesh_io::nifti::write_nifti(&out, &seg.y0, calcmesh_io::nifti::NiftiKind::Label)?;
             println!(
@@ -288,15 +315,16 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 seg.report.lumen_sd_hu
             );
         }
-        Command::Postprocess { seg, heart, out } => {
+        Command::Postprocess { seg, heart, out, config } => {
+            let cfg = checked_config(config.as_deref())?;
+            anyhow::Context::context(cfg.postprocess.params.validate(), "[postprocess]")?;
             let y0 = calcmesh_io::image::read_image(&seg)?.volume.map(|v| (v >= 0.5) as u8);
             let heart_mesh = calcmesh_io::mesh_io::read_mesh(&heart)?;
-            let parts = calcmesh_pipeline::parts::PartMap::default();
             let post = calcmesh_pipeline::postprocess::postprocess(
                 &y0,
                 &heart_mesh,
-                &parts,
-                &calcmesh_pipeline::postprocess::PostprocessParams::default(),
+                &cfg.mesh.parts,
+                &cfg.postprocess.params,
             )?;
             calcmesh_io::nifti::write_nifti(&out, &post.y_ca2, calcmesh_io::nifti::NiftiKind::Label)?;
             println!(

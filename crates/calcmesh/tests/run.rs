@@ -321,6 +321,50 @@ fn an_out_of_range_value_in_any_stage_table_is_refused_before_any_output() {
 }
 
 #[test]
+fn segment_and_postprocess_take_their_tables_from_a_config_file() {
+    let f = fixture();
+    let d = tempfile::tempdir().unwrap();
+    let image = f.phantom.join("image.nii.gz");
+    let heart = f.phantom.join("heart.inp");
+    let segment = |cfg: Option<&Path>, out: &Path| {
+        let mut a = vec!["segment", "--image", s(&image), "--heart", s(&heart), "--out", s(out)];
+        if let Some(c) = cfg {
+            a.extend(["--config", s(c)]);
+        }
+        calcmesh(&a)
+    };
+    let voxels = |p: &Path| {
+        let v = calcmesh_io::image::read_image(p).unwrap().volume;
+        v.data.iter().filter(|&&x| x != 0.0).count()
+    };
+    let plain = d.path().join("plain.nii.gz");
+    let o = segment(None, &plain);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(voxels(&plain) > 0, "the fixture phantom has calcium the default finds");
+    // a Δ no calcium reaches: the file's threshold parameters are used
+    let cfg = d.path().join("strict.toml");
+    std::fs::write(&cfg, "[segment]\nmin_margin_hu = 5000.0\n").unwrap();
+    let strict = d.path().join("strict.nii.gz");
+    let o = segment(Some(&cfg), &strict);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(voxels(&strict), 0, "{}", text(&o));
+    // out of range: refused by table and key, nothing written
+    let bad = d.path().join("bad.toml");
+    std::fs::write(&bad, "[segment]\nlarge_fraction = 0.0\n").unwrap();
+    let out = d.path().join("bad.nii.gz");
+    let o = segment(Some(&bad), &out);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(text(&o).contains("[segment]") && text(&o).contains("large_fraction"), "{}", text(&o));
+    assert!(!out.exists());
+    std::fs::write(&bad, "[postprocess]\nupsample = 0\n").unwrap();
+    let out = d.path().join("post.nii.gz");
+    let o = calcmesh(&["postprocess", "--seg", s(&plain), "--heart", s(&heart), "--out", s(&out), "--config", s(&bad)]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(text(&o).contains("[postprocess]") && text(&o).contains("upsample"), "{}", text(&o));
+    assert!(!out.exists());
+}
+
+#[test]
 fn mesh_postprocesses_an_image_resolution_segmentation_by_default() {
     let f = fixture();
     let d = tempfile::tempdir().unwrap();
