@@ -88,7 +88,9 @@
 //!    [`ThresholdParams::small_lesion_mm3`], then falling as
 //!    `large + (small − large)·exp(−(V − V_small)/V_scale)` towards
 //!    [`ThresholdParams::large_fraction`] (0.4); and it is cut again at `f(V)`, every
-//!    other rule of this step unchanged. The law is calibrated, not derived: on the
+//!    other rule of this step unchanged, except that a lesion cut lower than ½ grows by
+//!    at most one voxel beyond its first cut (the voxels its half maximum missed are its
+//!    boundary shell; a lower flood follows streaks out of it). The law is calibrated, not derived: on the
 //!    noise-free calcium field of 60 phantoms (seeds 2001–3030, none of the evaluation
 //!    cohort's 1001–1030), the cut the truth finds best for each lesion falls from ≈ 0.63
 //!    (lesions of ≤ 10 voxels at ½) through ≈ 0.52 (11–20) to 0.41 (≥ 50), with a spread
@@ -97,11 +99,13 @@
 //!    shows the same trend but cuts lower than the best (nodules are blobs, flattened,
 //!    and pressed into tissue): on that noise-free field it scored a Dice of 0.786
 //!    against 0.801 for ½ everywhere, so the measured law is used. Measured Dice on
-//!    non-empty targets (artefacts off / on), ½ → size-adaptive: calibration cohorts
-//!    0.648 → 0.698 / 0.548 → 0.552 and 0.739 → 0.767 / 0.606 → 0.593; evaluation cohort
-//!    0.690 → 0.702 / 0.602 → 0.595. Streaks next to dense calcium enter the lower cut of
-//!    large lesions, and a small lesion whose brightest voxel is a dense core loses its
-//!    partial-volume voxels to the higher cut, so ½ stays the default.
+//!    non-empty targets, ½ → size-adaptive, artefacts off / on: calibration cohorts
+//!    0.648 → 0.698 / 0.548 → 0.559 and 0.739 → 0.767 / 0.606 → 0.602; evaluation cohort
+//!    (1001–1030) 0.690 → 0.701 / 0.602 → 0.605 (without the one-voxel limit the lower
+//!    cut let streaks in: 0.552, 0.593 and 0.595 with artefacts on). ½ stays the default:
+//!    the gain is small next to the 0.75 aimed at, and a small lesion whose brightest
+//!    voxel is a dense core loses its partial-volume voxels to the higher cut (one
+//!    phantom lesion of the unit tests: Dice 0.75 → 0.18).
 //! 5. **Region and size.** Components with no voxel within
 //!    [`ThresholdParams::root_distance_mm`] of the wall or a leaflet are removed (stents,
 //!    contrast in other vessels, bone, mitral calcium: everything away from the aortic
@@ -575,8 +579,9 @@ pub fn threshold(
         let r = roots[m] as usize;
         density[r] = density[r].max(hu[m]);
     }
+    let f0 = params.delineation_fraction;
     // one delineation pass at a fraction per lesion; returns each voxel's lesion
-    let delineate = |fracs: &[f64], min_level: &mut Option<f64>| -> Vec<u32> {
+    let delineate = |fracs: &[f64], min_level: &mut Option<f64>, shell: Option<&[bool]>| -> Vec<u32> {
         let mut owner = vec![u32::MAX; n_vox];
         let mut queue: VecDeque<usize> = VecDeque::new();
         for b in 0..parent.len() {
@@ -616,7 +621,12 @@ pub fn threshold(
                 // every local maximum of the basin that clears its own level seeds it too (a
                 // dimmer nodule merged into a brighter one's basin)
                 for &m in &cand {
-                    if roots[m] == b as u32 && owner[m] == u32::MAX && excess[m] >= loc_raw[m] && excess[m] >= lev(m) {
+                    if roots[m] == b as u32
+                        && owner[m] == u32::MAX
+                        && excess[m] >= loc_raw[m]
+                        && excess[m] >= lev(m)
+                        && (f >= f0 || shell.is_none_or(|s| s[m]))
+                    {
                         owner[m] = b as u32;
                         queue.push_back(m);
                     }
@@ -624,7 +634,11 @@ pub fn threshold(
             }
             while let Some(n) = queue.pop_front() {
                 for m in neighbours(dims, n) {
-                    if owner[m] == u32::MAX && roots[m] == b as u32 && excess[m] >= lev(m) {
+                    if owner[m] == u32::MAX
+                        && roots[m] == b as u32
+                        && excess[m] >= lev(m)
+                        && (f >= f0 || shell.is_none_or(|s| s[m]))
+                    {
                         owner[m] = b as u32;
                         queue.push_back(m);
                     }
@@ -633,9 +647,8 @@ pub fn threshold(
         }
         owner
     };
-    let f0 = params.delineation_fraction;
     let mut min_level = None;
-    let mut owner = delineate(&vec![f0; parent.len()], &mut min_level);
+    let mut owner = delineate(&vec![f0; parent.len()], &mut min_level, None);
     if params.size_adaptive {
         // each lesion again, at the fraction its volume at the first cut gives
         let mut size = vec![0usize; parent.len()];
@@ -647,7 +660,12 @@ pub fn threshold(
         let voxel_mm3 = spacing[0] * spacing[1] * spacing[2];
         let fracs: Vec<f64> = size.iter().map(|&n| size_adaptive_fraction(params, n as f64 * voxel_mm3)).collect();
         min_level = None;
-        owner = delineate(&fracs, &mut min_level);
+        // a lesion cut lower than at first grows by at most one voxel: the half-calcium
+        // voxels its half maximum missed are its boundary shell, and a lower flood would
+        // follow streaks out of it
+        let first: Vec<bool> = owner.iter().map(|&o| o != u32::MAX).collect();
+        let shell = grow_once(dims, &first);
+        owner = delineate(&fracs, &mut min_level, Some(&shell));
     }
     report.min_delineation_hu = min_level;
     let grown =
