@@ -229,16 +229,23 @@ fn main() -> ExitCode {
     }
 }
 
-/// The `run` / `mesh` job: the configuration file (or the defaults) with the stage flags
-/// applied on top.
-/// The configuration file (or the defaults), read and checked like `run`'s.
-fn checked_config(path: Option<&std::path::Path>) -> anyhow::Result<mesh_cmd::Config> {
-    let config = mesh_cmd::Config::load(path)?;
-    let what = path.map_or("the defaults".to_string(), |p| p.display().to_string());
+/// The configuration file (or the defaults) with `flags` applied on top, checked: a bad
+/// value is refused, naming the file, before any work.
+fn checked_config(
+    path: Option<&std::path::Path>,
+    flags: Option<&mesh_cmd::StageFlags>,
+) -> anyhow::Result<mesh_cmd::Config> {
+    let mut config = mesh_cmd::Config::load(path)?;
+    if let Some(f) = flags {
+        f.apply(&mut config);
+    }
+    let what = path.map_or("the defaults and flags".to_string(), |p| p.display().to_string());
     anyhow::Context::with_context(config.validate(), || format!("{what}: invalid configuration"))?;
     Ok(config)
 }
 
+/// The `run` / `mesh` job: the configuration file (or the defaults) with the stage flags
+/// applied on top.
 #[allow(clippy::too_many_arguments)]
 fn pipeline_job(
     command: &'static str,
@@ -251,10 +258,7 @@ fn pipeline_job(
     flags: &mesh_cmd::StageFlags,
     quiet: bool,
 ) -> anyhow::Result<run_cmd::Job> {
-    let mut config = mesh_cmd::Config::load(config_file.as_deref())?;
-    flags.apply(&mut config);
-    let what = config_file.as_deref().map_or("the command-line flags".to_string(), |p| p.display().to_string());
-    anyhow::Context::with_context(config.validate(), || format!("{what}: invalid configuration"))?;
+    let config = checked_config(config_file.as_deref(), Some(flags))?;
     Ok(run_cmd::Job { command, image, heart, seg, seg_fine, out, config, config_file, quiet })
 }
 
@@ -280,7 +284,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             return Ok(outcome_code(&outcome));
         }
         Command::Segment { image, heart, out, method, model, config } => {
-            let cfg = checked_config(config.as_deref())?;
+            let cfg = checked_config(config.as_deref(), None)?;
             let method = method.unwrap_or_else(|| match cfg.segment.method {
                 mesh_cmd::SegmentMethod::Threshold => "threshold".into(),
                 mesh_cmd::SegmentMethod::Unet => "unet".into(),
@@ -292,11 +296,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             anyhow::ensure!(method == "threshold", "--method {method}: use `threshold` (default) or `unet`");
             anyhow::ensure!(model.is_none(), "--model is for --method unet; the threshold segmenter has no model");
-            if config.is_some() {
-                // the file may name the U-Net as its method; its threshold table is then
-                // unchecked by Config::validate
-                anyhow::Context::context(cfg.segment.threshold.validate(), "[segment]")?;
-            }
+            // checked here too: Config::validate skips it when the file names the U-Net
+            anyhow::Context::context(cfg.segment.threshold.validate(), "[segment]")?;
             let img = calcmesh_io::image::read_image(&image)?;
             let heart_mesh = calcmesh_io::mesh_io::read_mesh(&heart)?;
             let seg = calcmesh_pipeline::segment::threshold(
@@ -316,7 +317,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             );
         }
         Command::Postprocess { seg, heart, out, config } => {
-            let cfg = checked_config(config.as_deref())?;
+            let cfg = checked_config(config.as_deref(), None)?;
+            // checked here too: Config::validate skips it when the file disables the stage
             anyhow::Context::context(cfg.postprocess.params.validate(), "[postprocess]")?;
             let y0 = calcmesh_io::image::read_image(&seg)?.volume.map(|v| (v >= 0.5) as u8);
             let heart_mesh = calcmesh_io::mesh_io::read_mesh(&heart)?;
