@@ -94,6 +94,27 @@ pub struct NudgeStats {
     pub reverted: bool,
 }
 
+/// What a pass's statistics give the caller that may undo the pass (the tetrahedralize
+/// stage, when the moved surface intersects itself).
+pub trait PassStats {
+    /// Vertex moves taken.
+    fn moves(&self) -> usize;
+    /// Marks every move undone: `reverted`, no move, the figures after equal to those
+    /// before.
+    fn revert(&mut self);
+}
+
+impl PassStats for NudgeStats {
+    fn moves(&self) -> usize {
+        self.moves
+    }
+    fn revert(&mut self) {
+        self.reverted = true;
+        self.min_dihedral_after_deg = self.min_dihedral_before_deg;
+        self.max_move_mm = 0.0;
+    }
+}
+
 fn positive(points: &[[f64; 3]], t: [u32; 4]) -> bool {
     let p = t.map(|v| points[v as usize]);
     crate::background::orient(p[0], p[1], p[2], p[3]) > 0.0
@@ -391,6 +412,17 @@ pub struct SmoothStats {
     pub mean_sj_after: f64,
     /// The moved surface intersected itself, so every move was undone (set by the caller).
     pub reverted: bool,
+}
+
+impl PassStats for SmoothStats {
+    fn moves(&self) -> usize {
+        self.moves
+    }
+    fn revert(&mut self) {
+        self.reverted = true;
+        self.mean_sj_after = self.mean_sj_before;
+        self.max_move_mm = 0.0;
+    }
 }
 
 /// Scaled Jacobian of tetrahedron `t` when it is positive (6V·√2 over the largest product

@@ -323,21 +323,21 @@ fn chamfer(s_bvh: &TriangleBvh, s_samples: &[[f64; 3]], l_bvh: &TriangleBvh, l_s
 }
 
 /// A pass of [`crate::nudge`] (`pass(points, surface, movable, clear)`, returning its
-/// statistics and its number of moves) on one solid. It works on the solid's current
+/// statistics) on one solid. It works on the solid's current
 /// surface (`current`: what peeling or an earlier pass left, else its `whole` surface),
 /// whose vertices come first in the points: the free vertices (no heart node) may move, a
 /// move towards the heart surface (`tissue()`, built on first use) must stay short of it,
 /// and when the moved surface intersects itself every point goes back to where it was.
 /// The surface, with the moved vertices, becomes `current` when anything moved or it was
-/// `current` already. Returns the statistics and whether the moves were undone.
-fn surface_pass<'t, S>(
+/// `current` already. Returns the statistics, marked reverted when the moves were undone.
+fn surface_pass<'t, S: crate::nudge::PassStats>(
     points: &mut [[f64; 3]],
     current: &mut Option<CalcSurface>,
     whole: &CalcSurface,
     tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
     params: &TetParams,
-    pass: impl FnOnce(&mut [[f64; 3]], &TriSurface, &[bool], &dyn Fn([f64; 3], [f64; 3]) -> bool) -> (S, usize),
-) -> (S, bool) {
+    pass: impl FnOnce(&mut [[f64; 3]], &TriSurface, &[bool], &dyn Fn([f64; 3], [f64; 3]) -> bool) -> S,
+) -> S {
     let had = current.is_some();
     let mut c = current.take().unwrap_or_else(|| whole.clone());
     let vn = c.surface.vertex_node.as_deref().unwrap_or(&[]);
@@ -349,7 +349,8 @@ fn surface_pass<'t, S>(
         tissue.distance(to) >= d0 || step < d0 - 10.0 * params.merge_tolerance_mm
     };
     let before: Vec<[f64; 3]> = points.to_vec();
-    let (st, moves) = pass(points, &c.surface, &movable, &clear);
+    let mut st = pass(points, &c.surface, &movable, &clear);
+    let moves = st.moves();
     let nv = c.surface.num_vertices();
     let mut undone = false;
     if moves > 0 {
@@ -358,71 +359,11 @@ fn surface_pass<'t, S>(
             points.copy_from_slice(&before);
             c.surface.vertices.copy_from_slice(&before[..nv]);
             undone = true;
+            st.revert();
         }
     }
     if (moves > 0 && !undone) || had {
         *current = Some(c);
-    }
-    (st, undone)
-}
-
-/// [`crate::nudge::nudge`] on one solid ([`surface_pass`]).
-fn nudge_solid<'t>(
-    points: &mut [[f64; 3]],
-    tets: &[[u32; 4]],
-    current: &mut Option<CalcSurface>,
-    whole: &CalcSurface,
-    tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
-    params: &TetParams,
-) -> crate::nudge::NudgeStats {
-    let (mut st, undone) = surface_pass(points, current, whole, tissue, params, |points, s, movable, clear| {
-        let st = crate::nudge::nudge(
-            points,
-            tets,
-            &s.triangles,
-            movable,
-            params.nudge_below_deg,
-            params.nudge_max_move_fraction,
-            clear,
-        );
-        (st, st.moves)
-    });
-    if undone {
-        st.reverted = true;
-        st.min_dihedral_after_deg = st.min_dihedral_before_deg;
-        st.max_move_mm = 0.0;
-    }
-    st
-}
-
-/// [`crate::nudge::smooth`] on one solid ([`surface_pass`]), never below the sliver bound
-/// of nudging and the flips.
-fn smooth_solid<'t>(
-    points: &mut [[f64; 3]],
-    tets: &[[u32; 4]],
-    current: &mut Option<CalcSurface>,
-    whole: &CalcSurface,
-    tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
-    params: &TetParams,
-) -> crate::nudge::SmoothStats {
-    let keep_deg = params.nudge_below_deg.max(params.flip_below_deg);
-    let (mut st, undone) = surface_pass(points, current, whole, tissue, params, |points, s, movable, clear| {
-        let st = crate::nudge::smooth(
-            points,
-            tets,
-            &s.triangles,
-            movable,
-            params.smooth_sweeps,
-            params.nudge_max_move_fraction,
-            keep_deg,
-            clear,
-        );
-        (st, st.moves)
-    });
-    if undone {
-        st.reverted = true;
-        st.mean_sj_after = st.mean_sj_before;
-        st.max_move_mm = 0.0;
     }
     st
 }
@@ -750,8 +691,25 @@ pub(crate) fn tetrahedralize_with(
                     for round in 0..NUDGE_FLIP_ROUNDS {
                         if params.nudge_below_deg > 0.0 {
                             // on what peeling left
-                            let st =
-                                nudge_solid(&mut out.points, &out.tets, &mut peeled_surface, &whole, &tissue, params);
+                            let tets = &out.tets;
+                            let st = surface_pass(
+                                &mut out.points,
+                                &mut peeled_surface,
+                                &whole,
+                                &tissue,
+                                params,
+                                |points, s, movable, clear| {
+                                    crate::nudge::nudge(
+                                        points,
+                                        tets,
+                                        &s.triangles,
+                                        movable,
+                                        params.nudge_below_deg,
+                                        params.nudge_max_move_fraction,
+                                        clear,
+                                    )
+                                },
+                            );
                             if round == 0 {
                                 info.nudge = st;
                             } else {
@@ -783,8 +741,28 @@ pub(crate) fn tetrahedralize_with(
                         }
                     }
                     if params.smooth_sweeps > 0 {
-                        info.smooth =
-                            smooth_solid(&mut out.points, &out.tets, &mut peeled_surface, &whole, &tissue, params);
+                        // never below the sliver bound of nudging and the flips
+                        let keep_deg = params.nudge_below_deg.max(params.flip_below_deg);
+                        let tets = &out.tets;
+                        info.smooth = surface_pass(
+                            &mut out.points,
+                            &mut peeled_surface,
+                            &whole,
+                            &tissue,
+                            params,
+                            |points, s, movable, clear| {
+                                crate::nudge::smooth(
+                                    points,
+                                    tets,
+                                    &s.triangles,
+                                    movable,
+                                    params.smooth_sweeps,
+                                    params.nudge_max_move_fraction,
+                                    keep_deg,
+                                    clear,
+                                )
+                            },
+                        );
                     }
                     // the components' new surfaces
                     let finals = match &peeled_surface {
