@@ -17,12 +17,18 @@
 //!    with each lesion cut at the fraction of its peak that the truth says is best.
 //!    `ORACLE_DUMP=1` prints each such lesion (peak, voxels at ½, truth voxels, best cut:
 //!    the data the size-adaptive cut of `segment` was calibrated on); `ORACLE_CONST=F`
-//!    cuts every lesion at F instead of its best).
+//!    cuts every lesion at F instead of its best). `--oracle-real`: the same per-lesion
+//!    ceiling on the *real* images — the segmenter run at fractions 0.15–0.85, each lesion
+//!    (component of the union of those masks) taking the fraction the truth says is best:
+//!    the most any rule that only chooses each lesion's cut can reach (≈ 15× the run time).
+//!    `--noise=HU` gives every phantom that noise σ instead of its own (the geometry, blur
+//!    and artefacts stay the same): `--noise=0` separates what noise costs from what the
+//!    background model and the cut cost.
 //! 3. `probe SEED`: one threshold-cohort case (artefacts off): its nodules and every
 //!    truth, predicted or ≥ ¼-calcium voxel with its HU and calcium fraction.
 //!
 //! ```text
-//! cargo run --release -p calcmesh-pipeline --example eval_seg -- [post|threshold|all] [CASES] [FIRST_SEED] [-v] [--diag] [--variant=JSON ...]
+//! cargo run --release -p calcmesh-pipeline --example eval_seg -- [post|threshold|all] [CASES] [FIRST_SEED] [-v] [--diag] [--oracle-real] [--noise=HU] [--variant=JSON ...]
 //! cargo run --release -p calcmesh-pipeline --example eval_seg -- probe 0 SEED [--variant=JSON]
 //! ```
 //! (defaults: all, 30 cases, seed 1; the threshold cohort uses seeds FIRST_SEED + 1000 …).
@@ -36,7 +42,7 @@ use calcmesh_mesh::Volume;
 use calcmesh_phantom::cta::gaussian_blur;
 use calcmesh_phantom::raster::coarse_fraction;
 use calcmesh_phantom::{generate, Phantom, PhantomParams, Preset};
-use calcmesh_pipeline::morphology::{dilate, edt, label_components, StructuringElement};
+use calcmesh_pipeline::morphology::{dilate, edt, label_components, neighbours, StructuringElement};
 use calcmesh_pipeline::parts::{PartMap, Role};
 use calcmesh_pipeline::postprocess::{postprocess, PostprocessParams};
 use calcmesh_pipeline::seg_metrics::{cd_heart, dice};
@@ -52,6 +58,8 @@ fn main() {
     let first: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(1);
     let verbose = args.iter().any(|a| a == "-v");
     let diag = args.iter().any(|a| a == "--diag");
+    let oracle_real_on = args.iter().any(|a| a == "--oracle-real");
+    let noise = args.iter().find_map(|a| a.strip_prefix("--noise=")).map(|v| v.parse::<f64>().expect("--noise=HU"));
     let mut variants: Vec<(String, ThresholdParams)> = args
         .iter()
         .filter_map(|a| a.strip_prefix("--variant="))
@@ -69,7 +77,7 @@ fn main() {
         eval_postprocess(cases, first);
     }
     if mode == "threshold" || mode == "all" {
-        eval_threshold(cases, first + 1000, &variants, verbose, diag);
+        eval_threshold(cases, first + 1000, &variants, Flags { verbose, diag, oracle_real: oracle_real_on, noise });
     }
 }
 
@@ -410,25 +418,7 @@ fn oracle_per_lesion(bl: &[f32], truth: &Volume<u8>) -> f64 {
                 .collect()
         })
         .collect();
-    let mut choice = vec![16usize; k];
-    let total = |choice: &[usize]| {
-        let (tp, pr) =
-            choice.iter().enumerate().fold((0.0, 0.0), |a, (c, &i)| (a.0 + counts[c][i].0, a.1 + counts[c][i].1));
-        2.0 * tp / (pr + truth_total).max(1.0)
-    };
-    for _ in 0..4 {
-        for c in 0..k {
-            let mut best = (total(&choice), choice[c]);
-            for i in 0..fracs.len() {
-                choice[c] = i;
-                let d = total(&choice);
-                if d > best.0 + 1e-12 {
-                    best = (d, i);
-                }
-            }
-            choice[c] = best.1;
-        }
-    }
+    let (mut choice, _) = best_choice(&counts, truth_total, 16);
     if let Some(f) = std::env::var("ORACLE_CONST").ok().and_then(|v| v.parse::<f64>().ok()) {
         choice.iter_mut().for_each(|c| *c = ((f - 0.10) / 0.025).round().clamp(0.0, 32.0) as usize);
     }
@@ -445,17 +435,38 @@ fn oracle_per_lesion(bl: &[f32], truth: &Volume<u8>) -> f64 {
             );
         }
     }
-    total(&choice)
+    choice_dice(&counts, truth_total, &choice)
 }
 
-fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams)], verbose: bool, diag: bool) {
+/// What `eval_threshold` prints beyond its tables.
+#[derive(Clone, Copy)]
+struct Flags {
+    /// A line per case (`-v`).
+    verbose: bool,
+    /// Error breakdown and the noise-free ceilings (`--diag`).
+    diag: bool,
+    /// The real-image per-lesion ceiling (`--oracle-real`).
+    oracle_real: bool,
+    /// The images' noise σ, HU, instead of the phantoms' own (`--noise=HU`).
+    noise: Option<f64>,
+}
+
+fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams)], flags: Flags) {
+    let Flags { verbose, diag, oracle_real: oracle_real_on, noise } = flags;
     println!("\n## Threshold segmenter\n");
     let mut cohort = Vec::new();
     for artefacts in [false, true] {
         for c in 0..cases {
             let seed = first + c as u64;
             let preset = Preset::ALL[c % Preset::ALL.len()];
-            let params = PhantomParams { seed, preset, streaks: artefacts, motion: artefacts, ..Default::default() };
+            let params = PhantomParams {
+                seed,
+                preset,
+                streaks: artefacts,
+                motion: artefacts,
+                noise_sigma: noise,
+                ..Default::default()
+            };
             match generate(&params) {
                 Ok(p) => {
                     let frac = coarse_fraction(&p.labels_fine, p.image.dims, *p.image.affine());
@@ -502,6 +513,7 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
         let mut diags: std::collections::BTreeMap<bool, Diag> = Default::default();
         let mut oracles: std::collections::BTreeMap<bool, Vec<f64>> = Default::default();
         let mut oracles_lesion: std::collections::BTreeMap<bool, Vec<f64>> = Default::default();
+        let mut oracles_real: std::collections::BTreeMap<bool, Vec<f64>> = Default::default();
         for case in &cohort {
             let t = Instant::now();
             let out = match threshold(&case.image, &case.heart, &PartMap::default(), tp) {
@@ -546,6 +558,9 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
                     r.seconds
                 );
             }
+            if oracle_real_on && truth_voxels > 0 {
+                oracles_real.entry(case.artefacts).or_default().push(oracle_real(case, tp));
+            }
             if diag {
                 if truth_voxels > 0 {
                     oracles.entry(case.artefacts).or_default().push(case.oracle);
@@ -564,6 +579,7 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
                 "per-lesion ceiling (the same field, each lesion cut at its best fraction of its peak, chosen with the truth)",
                 &oracles_lesion,
             ),
+            ("real-image per-lesion ceiling (the segmenter's cut at 0.15–0.85 of the peak, chosen per lesion with the truth)", &oracles_real),
         ];
         for (what, per_art) in ceilings {
             for (art, o) in per_art {
@@ -856,4 +872,95 @@ fn probe(seed: u64, tp: &ThresholdParams) {
             );
         }
     }
+}
+
+/// The per-lesion ceiling of the real segmenter on the real image (`--oracle-real`): the
+/// segmenter's masks at delineation fractions 0.15–0.85 (steps of 0.05), each voxel of
+/// their union given to the lesion it belongs to (the lesions are the components of the
+/// mask at ½; a union voxel goes to the one it reaches first through the union, and a
+/// component of the union with no voxel at ½ is a lesion of its own), each lesion taking
+/// the fraction that maximises the case's Dice (chosen with the truth). What no
+/// per-lesion choice of the cut can beat, the opt-in size-adaptive cut included.
+fn oracle_real(case: &Case, tp: &ThresholdParams) -> f64 {
+    let fracs: Vec<f64> = (0..=14).map(|i| 0.15 + 0.05 * i as f64).collect();
+    let half = 7;
+    let masks: Vec<Volume<u8>> = fracs
+        .iter()
+        .map(|&f| {
+            let p = ThresholdParams { delineation_fraction: f, size_adaptive: false, ..tp.clone() };
+            threshold(&case.image, &case.heart, &PartMap::default(), &p)
+                .unwrap_or_else(|e| panic!("seed {}: threshold failed: {e}", case.seed))
+                .y0
+        })
+        .collect();
+    let mut union = masks[0].clone();
+    for m in &masks[1..] {
+        for (u, &v) in union.data.iter_mut().zip(&m.data) {
+            *u |= v;
+        }
+    }
+    // lesion of every union voxel: the components at ½, grown through the union
+    // breadth-first (26-connected); what they never reach keeps its union component
+    let at_half = label_components(&masks[half]);
+    let mut lesion: Vec<u32> = at_half.labels.clone();
+    let mut queue: std::collections::VecDeque<usize> = (0..lesion.len()).filter(|&n| lesion[n] != 0).collect();
+    while let Some(n) = queue.pop_front() {
+        for m in neighbours(union.dims, n) {
+            if union.data[m] != 0 && lesion[m] == 0 {
+                lesion[m] = lesion[n];
+                queue.push_back(m);
+            }
+        }
+    }
+    let rest = label_components(&union);
+    let k_half = at_half.count() as u32;
+    for (l, &r) in lesion.iter_mut().zip(&rest.labels) {
+        if *l == 0 && r != 0 {
+            *l = k_half + r;
+        }
+    }
+    // counts[c][i] = (tp, predicted) of lesion c at fraction i
+    let mut counts = vec![vec![(0.0f64, 0.0f64); fracs.len()]; (k_half as usize) + rest.count()];
+    for (n, &l) in lesion.iter().enumerate() {
+        if l == 0 {
+            continue;
+        }
+        for (i, m) in masks.iter().enumerate() {
+            if m.data[n] != 0 {
+                counts[l as usize - 1][i].1 += 1.0;
+                counts[l as usize - 1][i].0 += (case.truth.data[n] != 0) as u8 as f64;
+            }
+        }
+    }
+    let truth_total = case.truth.data.iter().filter(|&&v| v != 0).count() as f64;
+    best_choice(&counts, truth_total, half).1
+}
+
+/// Coordinate ascent over the lesions for the choice of cut (index into each lesion's
+/// `counts`: (true-positive, predicted) voxels) that maximises the case's Dice against
+/// `truth_total` truth voxels, from `start` for every lesion: the choice and its Dice.
+fn best_choice(counts: &[Vec<(f64, f64)>], truth_total: f64, start: usize) -> (Vec<usize>, f64) {
+    let total = |choice: &[usize]| choice_dice(counts, truth_total, choice);
+    let mut choice = vec![start; counts.len()];
+    for _ in 0..4 {
+        for c in 0..counts.len() {
+            let mut best = (total(&choice), choice[c]);
+            for i in 0..counts[c].len() {
+                choice[c] = i;
+                let d = total(&choice);
+                if d > best.0 + 1e-12 {
+                    best = (d, i);
+                }
+            }
+            choice[c] = best.1;
+        }
+    }
+    let d = total(&choice);
+    (choice, d)
+}
+
+/// The case's Dice when lesion `c` takes cut `choice[c]` (see [`best_choice`]).
+fn choice_dice(counts: &[Vec<(f64, f64)>], truth_total: f64, choice: &[usize]) -> f64 {
+    let (t, p) = choice.iter().enumerate().fold((0.0, 0.0), |a, (c, &i)| (a.0 + counts[c][i].0, a.1 + counts[c][i].1));
+    2.0 * t / (p + truth_total).max(1.0)
 }

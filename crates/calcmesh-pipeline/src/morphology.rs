@@ -649,9 +649,39 @@ pub fn mask_where(dims: [usize; 3], affine: Affine, pred: impl Fn(usize) -> bool
     Volume::from_data(dims, affine, data).expect("mask_where: invalid affine")
 }
 
+/// The 26 neighbours (fewer at the grid's faces) of voxel `n` of a grid of `dims`, as
+/// linear indices (x fastest).
+pub fn neighbours(dims: [usize; 3], n: usize) -> impl Iterator<Item = usize> {
+    let p = [n % dims[0], (n / dims[0]) % dims[1], n / (dims[0] * dims[1])].map(|x| x as i64);
+    (0..27).filter(|&c| c != 13).filter_map(move |c| {
+        let q = [p[0] + c % 3 - 1, p[1] + (c / 3) % 3 - 1, p[2] + c / 9 - 1];
+        if (0..3).any(|a| q[a] < 0 || q[a] >= dims[a] as i64) {
+            return None;
+        }
+        Some(q[0] as usize + dims[0] * (q[1] as usize + dims[1] * q[2] as usize))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn neighbours_are_the_26_adjacent_voxels_inside_the_grid() {
+        let dims = [4, 5, 6];
+        let ijk = |n: usize| [n % 4, (n / 4) % 5, n / 20].map(|x| x as i64);
+        for (n, expected) in [(1 + 4 * (2 + 5 * 3), 26), (0, 7), (3 + 4 * 2, 11)] {
+            let mut got: Vec<usize> = neighbours(dims, n).collect();
+            assert_eq!(got.len(), expected, "voxel {:?}", ijk(n));
+            got.sort();
+            got.dedup();
+            assert_eq!(got.len(), expected, "a neighbour repeats");
+            for m in got {
+                let d = (0..3).map(|a| (ijk(m)[a] - ijk(n)[a]).abs()).max().unwrap();
+                assert_eq!(d, 1, "{:?} is not adjacent to {:?}", ijk(m), ijk(n));
+            }
+        }
+    }
 
     fn vol(dims: [usize; 3], f: impl Fn(usize, usize, usize) -> bool + Sync) -> Volume<u8> {
         Volume::from_fn(dims, Affine::IDENTITY, |i, j, k| f(i, j, k) as u8)

@@ -105,7 +105,9 @@
 //!    cut let streaks in: 0.552, 0.593 and 0.595 with artefacts on). ½ stays the default:
 //!    the gain is small next to the 0.75 aimed at, and a small lesion whose brightest
 //!    voxel is a dense core loses its partial-volume voxels to the higher cut (one
-//!    phantom lesion of the unit tests: Dice 0.75 → 0.18).
+//!    phantom lesion of the unit tests: Dice 0.75 → 0.18). No rule that picks one cut
+//!    per lesion can do much better on that cohort: with the cut of every lesion chosen
+//!    by the truth among 0.15–0.85 the Dice is 0.755 / 0.691 (`eval_seg --oracle-real`).
 //! 5. **Region and size.** Components with no voxel within
 //!    [`ThresholdParams::root_distance_mm`] of the wall or a leaflet are removed (stents,
 //!    contrast in other vessels, bone, mitral calcium: everything away from the aortic
@@ -113,7 +115,7 @@
 //!
 //! NaN voxels never count as calcium.
 
-use crate::morphology::{edt, label_components};
+use crate::morphology::{edt, label_components, neighbours};
 use crate::parts::{valve_box, PartMap, PartsError, Role};
 use calcmesh_mesh::voxelize::voxelize_cells;
 use calcmesh_mesh::{Volume, VolumeMesh};
@@ -864,18 +866,6 @@ fn max_filter_ball(data: &[f64], dims: [usize; 3], spacing: [f64; 3], radius_mm:
             m
         })
         .collect()
-}
-
-/// The 26-neighbours of voxel `n` inside the grid.
-fn neighbours(dims: [usize; 3], n: usize) -> impl Iterator<Item = usize> {
-    let p = [n % dims[0], (n / dims[0]) % dims[1], n / (dims[0] * dims[1])].map(|x| x as i64);
-    (0..27).filter(|&c| c != 13).filter_map(move |c| {
-        let q = [p[0] + c % 3 - 1, p[1] + (c / 3) % 3 - 1, p[2] + c / 9 - 1];
-        if (0..3).any(|a| q[a] < 0 || q[a] >= dims[a] as i64) {
-            return None;
-        }
-        Some(q[0] as usize + dims[0] * (q[1] as usize + dims[1] * q[2] as usize))
-    })
 }
 
 /// The 26-connected region reached from `seeds` through voxels where `pass` holds (the
