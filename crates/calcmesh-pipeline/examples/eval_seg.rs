@@ -19,8 +19,9 @@
 //!    the data the size-adaptive cut of `segment` was calibrated on); `ORACLE_CONST=F`
 //!    cuts every lesion at F instead of its best). `--oracle-real`: the same per-lesion
 //!    ceiling on the *real* images — the segmenter run at fractions 0.15–0.85, each lesion
-//!    (component of the union of those masks) taking the fraction the truth says is best:
-//!    the most any rule that only chooses each lesion's cut can reach (≈ 15× the run time).
+//!    (a component of its mask at ½, with the voxels of the other masks it reaches) taking
+//!    the fraction the truth says is best: the most any rule that only chooses each
+//!    lesion's cut can reach (≈ 15× the run time).
 //!    `--noise=HU` gives every phantom that noise σ instead of its own (the geometry, blur
 //!    and artefacts stay the same): `--noise=0` separates what noise costs from what the
 //!    background model and the cut cost.
@@ -939,10 +940,16 @@ fn oracle_real(case: &Case, tp: &ThresholdParams) -> f64 {
 /// Coordinate ascent over the lesions for the choice of cut (index into each lesion's
 /// `counts`: (true-positive, predicted) voxels) that maximises the case's Dice against
 /// `truth_total` truth voxels, from `start` for every lesion: the choice and its Dice.
+/// Swept until no lesion's change raises the Dice. That fixed point is the global
+/// maximum: there, with D its Dice, every lesion's choice maximises 2·TP − D·P (else
+/// changing it would raise the Dice), so any other choice has 2·ΣTP′ − D·ΣP′ ≤ D·T and a
+/// Dice ≤ D.
 fn best_choice(counts: &[Vec<(f64, f64)>], truth_total: f64, start: usize) -> (Vec<usize>, f64) {
     let total = |choice: &[usize]| choice_dice(counts, truth_total, choice);
     let mut choice = vec![start; counts.len()];
-    for _ in 0..4 {
+    let mut changed = true;
+    while changed {
+        changed = false;
         for c in 0..counts.len() {
             let mut best = (total(&choice), choice[c]);
             for i in 0..counts[c].len() {
@@ -950,6 +957,7 @@ fn best_choice(counts: &[Vec<(f64, f64)>], truth_total: f64, start: usize) -> (V
                 let d = total(&choice);
                 if d > best.0 + 1e-12 {
                     best = (d, i);
+                    changed = true;
                 }
             }
             choice[c] = best.1;
