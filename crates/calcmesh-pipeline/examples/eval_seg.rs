@@ -769,20 +769,8 @@ fn diagnose(y0: &Volume<u8>, case: &Case) -> Diag {
             if src[n] != 0 {
                 continue;
             }
-            let v = y0.ijk(n).map(|x| x as i64);
-            'nb: for dz in -1..=1i64 {
-                for dy in -1..=1i64 {
-                    for dx in -1..=1i64 {
-                        let q = [v[0] + dx, v[1] + dy, v[2] + dz];
-                        if (0..3).all(|a| q[a] >= 0 && q[a] < dims[a] as i64) {
-                            let m = y0.index(q[0] as usize, q[1] as usize, q[2] as usize);
-                            if src[m] != 0 {
-                                near[n] = src[m];
-                                break 'nb;
-                            }
-                        }
-                    }
-                }
+            if let Some(m) = neighbours(dims, n).find(|&m| src[m] != 0) {
+                near[n] = src[m];
             }
         }
     }
@@ -903,7 +891,8 @@ fn oracle_real(case: &Case, tp: &ThresholdParams) -> f64 {
     // lesion of every union voxel: the components at ½, grown through the union
     // breadth-first (26-connected); what they never reach keeps its union component
     let at_half = label_components(&masks[half]);
-    let mut lesion: Vec<u32> = at_half.labels.clone();
+    let k_half = at_half.count() as u32;
+    let mut lesion: Vec<u32> = at_half.labels;
     let mut queue: std::collections::VecDeque<usize> = (0..lesion.len()).filter(|&n| lesion[n] != 0).collect();
     while let Some(n) = queue.pop_front() {
         for m in neighbours(union.dims, n) {
@@ -914,7 +903,6 @@ fn oracle_real(case: &Case, tp: &ThresholdParams) -> f64 {
         }
     }
     let rest = label_components(&union);
-    let k_half = at_half.count() as u32;
     for (l, &r) in lesion.iter_mut().zip(&rest.labels) {
         if *l == 0 && r != 0 {
             *l = k_half + r;

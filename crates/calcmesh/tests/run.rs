@@ -153,6 +153,16 @@ fn write_heart_without_leaflets(src: &Path, dst: &Path) {
     std::fs::write(dst, inp.replace("LEAFLET", "FLAP")).unwrap();
 }
 
+/// A configuration refused when it is read: exit 1, no panic, the error names the file,
+/// the table and the key, and `out` was never written.
+fn assert_config_refused(o: &Output, out: &Path, file: &str, table: &str, key: &str) {
+    let t = text(o);
+    assert_eq!(o.status.code(), Some(1), "{file}: {t}");
+    assert!(t.contains(file) && t.contains(table) && t.contains(key), "the error names {file}, {table}, {key}: {t}");
+    assert!(!t.contains("panicked"), "{t}");
+    assert!(!out.exists(), "{file}: nothing is written for a bad configuration");
+}
+
 fn assert_failed(o: &Output, out: &Path, stage: &str, needle: &str) -> Value {
     assert!(!o.status.success(), "expected a failure: {}", text(o));
     assert_eq!(o.status.code(), Some(1), "{}", text(o));
@@ -312,11 +322,7 @@ fn an_out_of_range_value_in_any_stage_table_is_refused_before_any_output() {
             "--config",
             s(&cfg),
         ]);
-        assert_eq!(o.status.code(), Some(1), "{toml}: {}", text(&o));
-        let t = text(&o);
-        assert!(t.contains(table) && t.contains(key) && t.contains(&format!("bad{i}.toml")), "{toml}: {t}");
-        assert!(!t.contains("panicked"), "{t}");
-        assert!(!out.exists(), "{toml}: nothing is written for a bad configuration");
+        assert_config_refused(&o, &out, &format!("bad{i}.toml"), table, key);
     }
 }
 
@@ -353,15 +359,11 @@ fn segment_and_postprocess_take_their_tables_from_a_config_file() {
     std::fs::write(&bad, "[segment]\nlarge_fraction = 0.0\n").unwrap();
     let out = d.path().join("bad.nii.gz");
     let o = segment(Some(&bad), &out);
-    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
-    assert!(text(&o).contains("[segment]") && text(&o).contains("large_fraction"), "{}", text(&o));
-    assert!(!out.exists());
+    assert_config_refused(&o, &out, "bad.toml", "[segment]", "large_fraction");
     std::fs::write(&bad, "[postprocess]\nupsample = 0\n").unwrap();
     let out = d.path().join("post.nii.gz");
     let o = calcmesh(&["postprocess", "--seg", s(&plain), "--heart", s(&heart), "--out", s(&out), "--config", s(&bad)]);
-    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
-    assert!(text(&o).contains("[postprocess]") && text(&o).contains("upsample"), "{}", text(&o));
-    assert!(!out.exists());
+    assert_config_refused(&o, &out, "bad.toml", "[postprocess]", "upsample");
 }
 
 #[test]
