@@ -22,6 +22,7 @@
 //! assert_eq!(orientation_code(&a), "LPS");
 //! ```
 
+use crate::limits::Limits;
 use crate::{file_name_lower, IoError};
 use calcmesh_mesh::{Affine, Volume};
 use std::io::Read;
@@ -118,13 +119,27 @@ pub const IMAGE_EXTENSIONS: &str = ".nii, .nii.gz, .nrrd, .nhdr, .mha, .mhd";
 ///
 /// Errors name the file and the header field or data block at fault; no input panics.
 pub fn read_image(path: &Path) -> Result<Image, IoError> {
+    read_image_with(path, &Limits::default())
+}
+
+/// [`read_image`] within a memory budget ([`crate::limits`]): the file, what its header
+/// claims (stored voxels and their `f32` copy) and what decompression produces are each
+/// checked against it before they are allocated.
+pub fn read_image_with(path: &Path, limits: &Limits) -> Result<Image, IoError> {
+    // the format is checked before the file is opened
+    image_format(path)?;
+    let bytes = crate::limits::read_file(path, limits)?;
+    read_image_bytes(path, &bytes, limits)
+}
+
+fn image_format(path: &Path) -> Result<ImageFormat, IoError> {
     let name = file_name_lower(path);
     if name.ends_with(".nii") || name.ends_with(".nii.gz") {
-        crate::nifti::read_nifti(path)
+        Ok(ImageFormat::Nifti1)
     } else if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
-        crate::nrrd::read_nrrd(path)
+        Ok(ImageFormat::Nrrd)
     } else if name.ends_with(".mha") || name.ends_with(".mhd") {
-        crate::metaimage::read_metaimage(path)
+        Ok(ImageFormat::MetaImage)
     } else {
         Err(IoError::UnknownFormat { path: path.to_path_buf(), expected: IMAGE_EXTENSIONS })
     }
@@ -133,16 +148,11 @@ pub fn read_image(path: &Path) -> Result<Image, IoError> {
 /// Decodes an image held in memory as if it were the file `path`: the extension picks
 /// the format, `path` names the file in errors, and detached data files (`.nhdr`,
 /// `.mhd`) are looked up beside it.
-pub fn read_image_bytes(path: &Path, bytes: &[u8]) -> Result<Image, IoError> {
-    let name = file_name_lower(path);
-    if name.ends_with(".nii") || name.ends_with(".nii.gz") {
-        crate::nifti::nifti_from_bytes(path, bytes)
-    } else if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
-        crate::nrrd::nrrd_from_bytes(path, bytes)
-    } else if name.ends_with(".mha") || name.ends_with(".mhd") {
-        crate::metaimage::metaimage_from_bytes(path, bytes)
-    } else {
-        Err(IoError::UnknownFormat { path: path.to_path_buf(), expected: IMAGE_EXTENSIONS })
+pub fn read_image_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Image, IoError> {
+    match image_format(path)? {
+        ImageFormat::Nifti1 => crate::nifti::nifti_from_bytes(path, bytes, limits),
+        ImageFormat::Nrrd => crate::nrrd::nrrd_from_bytes(path, bytes, limits),
+        ImageFormat::MetaImage => crate::metaimage::metaimage_from_bytes(path, bytes, limits),
     }
 }
 
@@ -225,18 +235,6 @@ pub fn lps_to_ras(a: &Affine) -> Affine {
 
 // ----------------------------------------------------------------------------------------
 // Helpers shared by the readers.
-
-/// Reads a whole file, refusing directories and empty files with a clear message.
-pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, IoError> {
-    let meta = std::fs::metadata(path).map_err(|e| IoError::os(path, e))?;
-    if meta.is_dir() {
-        return Err(IoError::os(
-            path,
-            std::io::Error::new(std::io::ErrorKind::InvalidInput, "is a directory, not an image file"),
-        ));
-    }
-    std::fs::read(path).map_err(|e| IoError::os(path, e))
-}
 
 /// Refuses an empty file.
 pub(crate) fn check_not_empty(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
@@ -351,14 +349,33 @@ impl DataType {
 }
 
 /// Number of voxels and of data bytes for `dims` voxels of `dt`, or an error naming
-/// `field` when the product overflows.
-pub(crate) fn data_size(path: &Path, field: &str, dims: [usize; 3], dt: DataType) -> Result<(usize, usize), IoError> {
+/// `field` when the product overflows, or when the stored voxels and their `f32` copy
+/// would not fit in the budget (checked before either is allocated).
+pub(crate) fn data_size(
+    path: &Path,
+    field: &str,
+    dims: [usize; 3],
+    dt: DataType,
+    limits: &Limits,
+) -> Result<(usize, usize), IoError> {
     let n = dims[0].checked_mul(dims[1]).and_then(|v| v.checked_mul(dims[2]));
     let bytes = n.and_then(|n| n.checked_mul(dt.size()));
-    match (n, bytes) {
-        (Some(n), Some(b)) => Ok((n, b)),
-        _ => Err(IoError::parse(path, None, format!("{field}: {dims:?} voxels of {} is too large", dt.name()))),
-    }
+    let (n, b) = match (n, bytes) {
+        (Some(n), Some(b)) => (n, b),
+        _ => return Err(IoError::parse(path, None, format!("{field}: {dims:?} voxels of {} is too large", dt.name()))),
+    };
+    let total = (b as u64).saturating_add((n as u64).saturating_mul(4));
+    let what = format!(
+        "the image ({} × {} × {} {}: {} stored, {} as f32)",
+        dims[0],
+        dims[1],
+        dims[2],
+        dt.name(),
+        crate::limits::format_bytes(b as u64),
+        crate::limits::format_bytes(n as u64 * 4)
+    );
+    limits.check(path, &what, total)?;
+    Ok((n, b))
 }
 
 /// Reads up to `n` bytes; returns what was read and the error that stopped it early.

@@ -84,12 +84,13 @@
 //! ```
 //! # use calcmesh_mesh::{CellKind, VolumeMesh};
 //! let text = b"*NODE\n1, 0, 0, 0\n2, 1, 0, 0\n3, 0, 1, 0\n4, 0, 0, 1\n*ELEMENT, TYPE=C3D4, ELSET=Tet\n7, 1, 2, 3, 4\n";
-//! let (mesh, _info) = calcmesh_io::inp::parse_inp("mem.inp".as_ref(), text).unwrap();
+//! let (mesh, _info) = calcmesh_io::inp::parse_inp("mem.inp".as_ref(), text, &Default::default()).unwrap();
 //! assert_eq!(mesh.cell_ids, vec![7]);
 //! assert_eq!(mesh.element_set("TET").unwrap().members, vec![0]);
 //! ```
 
 use crate::atomic::write_atomic_with;
+use crate::limits::Limits;
 use crate::IoError;
 use calcmesh_mesh::mesh::{CellKind, FaceSet, NamedSet, VolumeMesh};
 use rayon::prelude::*;
@@ -125,21 +126,40 @@ pub struct SkippedKeyword {
 
 /// Reads an Abaqus `.inp` file.
 pub fn read_inp(path: &Path) -> Result<VolumeMesh, IoError> {
-    read_inp_with_info(path).map(|(m, _)| m)
+    read_inp_with(path, &Limits::default()).map(|(m, _)| m)
+}
+
+/// Reads an Abaqus `.inp` file within a memory budget, with the heading, skipped keywords
+/// and element types.
+pub fn read_inp_with(path: &Path, limits: &Limits) -> Result<(VolumeMesh, InpInfo), IoError> {
+    let bytes = crate::limits::read_file(path, limits)?;
+    parse_inp(path, &bytes, limits)
 }
 
 /// Reads an Abaqus `.inp` file and reports the heading, skipped keywords and element types.
 pub fn read_inp_with_info(path: &Path) -> Result<(VolumeMesh, InpInfo), IoError> {
-    let bytes = crate::mesh_io::read_file(path)?;
-    parse_inp(path, &bytes)
+    read_inp_with(path, &Limits::default())
 }
 
 /// Parses `.inp` text held in memory; `path` names it in errors and anchors `*INCLUDE`.
-pub fn parse_inp(path: &Path, bytes: &[u8]) -> Result<(VolumeMesh, InpInfo), IoError> {
-    let mut p = Parser::new();
+/// The text, every included file and what is parsed from them stay within `limits`.
+pub fn parse_inp(path: &Path, bytes: &[u8], limits: &Limits) -> Result<(VolumeMesh, InpInfo), IoError> {
+    let mut p = Parser::new(*limits);
     p.files.push(path.to_path_buf());
+    p.text_bytes = bytes.len() as u64;
+    p.include_stack.push(file_identity(path));
     p.parse_source(0, bytes, 0)?;
     p.finish()
+}
+
+/// How deep `*INCLUDE`s may nest (real models use two or three levels).
+pub const MAX_INCLUDE_DEPTH: usize = 16;
+
+/// `(device, inode)` of a file, to recognise a file that includes itself however it is
+/// named; `None` for text that is not a file.
+fn file_identity(path: &Path) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::metadata(path).ok().map(|m| (m.dev(), m.ino()))
 }
 
 // ---------------------------------------------------------------------------------------
@@ -334,6 +354,8 @@ struct Loc {
 enum Item {
     /// Node or cell indices `a..b`.
     Range(u32, u32),
+    /// The ids `set_ids[a..b]` (a data line's plain ids; their lines are in `id_lines`).
+    Ids(u32, u32),
     /// A node or element id.
     Id(u64, Loc),
     /// `GENERATE`: ids `first, first+step, …, ≤ last`.
@@ -395,6 +417,15 @@ impl Keyword {
 }
 
 struct Parser {
+    limits: Limits,
+    /// Bytes of the root file and every included file.
+    text_bytes: u64,
+    /// The files being parsed, outermost first (to name a file that includes itself).
+    include_stack: Vec<Option<(u64, u64)>>,
+    /// Every plain id of every set line, in order (a few bytes per set member).
+    set_ids: Vec<u64>,
+    /// `(first index into set_ids, where)` of each data line that added to `set_ids`.
+    id_lines: Vec<(u32, Loc)>,
     files: Vec<PathBuf>,
     mesh: VolumeMesh,
     /// Node ids of every cell's nodes, resolved in `finish`.
@@ -421,8 +452,13 @@ struct Parser {
 type LocalErr = (u32, String);
 
 impl Parser {
-    fn new() -> Parser {
+    fn new(limits: Limits) -> Parser {
         Parser {
+            limits,
+            text_bytes: 0,
+            include_stack: Vec::new(),
+            set_ids: Vec::new(),
+            id_lines: Vec::new(),
             files: Vec::new(),
             mesh: VolumeMesh::new(),
             conn_ids: Vec::new(),
@@ -523,20 +559,65 @@ impl Parser {
         let Some(input) = kw.param("INPUT") else {
             return Err(self.err(kw.loc, "*INCLUDE without INPUT="));
         };
-        if depth >= 16 {
-            return Err(self.err(kw.loc, "*INCLUDE nested more than 16 deep (a file includes itself?)"));
-        }
         let base = self.path(kw.loc.file).parent().map(Path::to_path_buf).unwrap_or_default();
         let p = Path::new(input);
         let full = if p.is_absolute() { p.to_path_buf() } else { base.join(p) };
-        let bytes =
-            crate::mesh_io::read_file(&full).map_err(|e| self.err(kw.loc, format!("*INCLUDE, INPUT={input}: {e}")))?;
+        let id = file_identity(&full);
+        if id.is_some() && self.include_stack.contains(&id) {
+            return Err(self.err(
+                kw.loc,
+                format!("*INCLUDE, INPUT={input}: {} includes itself (it is already being read)", full.display()),
+            ));
+        }
+        if depth + 1 >= MAX_INCLUDE_DEPTH {
+            return Err(self.unsupported(
+                kw.loc,
+                format!(
+                    "*INCLUDE, INPUT={input}: includes nested {} deep; calcmesh follows at most \
+                     {MAX_INCLUDE_DEPTH} levels: include the files from one main file instead of chaining them",
+                    depth + 2
+                ),
+            ));
+        }
+        let budget = Limits::with_max_bytes(self.limits.max_bytes.saturating_sub(self.text_bytes));
+        let bytes = crate::limits::read_file(&full, &budget)
+            .map_err(|e| self.err(kw.loc, format!("*INCLUDE, INPUT={input}: {e}")))?;
+        self.text_bytes += bytes.len() as u64;
         if self.files.len() >= u16::MAX as usize {
             return Err(self.err(kw.loc, "too many included files"));
         }
         self.files.push(full);
         let f = (self.files.len() - 1) as u16;
-        self.parse_source(f, &bytes, depth + 1)
+        self.include_stack.push(id);
+        self.parse_source(f, &bytes, depth + 1)?;
+        self.include_stack.pop();
+        Ok(())
+    }
+
+    /// Bytes held so far: the text of every file read and what was parsed from it.
+    fn used_bytes(&self) -> u64 {
+        fn cap<T>(v: &Vec<T>) -> u64 {
+            (v.capacity() * std::mem::size_of::<T>()) as u64
+        }
+        let m = &self.mesh;
+        self.text_bytes
+            + cap(&m.nodes)
+            + cap(&m.node_ids)
+            + cap(&m.cell_ids)
+            + cap(&m.kinds)
+            + cap(&m.cell_part)
+            + cap(&self.conn_ids)
+            + cap(&self.node_lines)
+            + cap(&self.cell_lines)
+            + cap(&self.set_ids)
+            + cap(&self.id_lines)
+    }
+
+    /// Refuses to go on when what is held and `more` bytes about to be allocated would
+    /// exceed the budget.
+    fn check_budget(&self, loc: Loc, what: &str, more: u64) -> Result<(), IoError> {
+        let what = format!("{what} (at line {})", loc.line);
+        self.limits.check(self.path(loc.file), &what, self.used_bytes().saturating_add(more))
     }
 
     fn instance_block(&mut self, src: &mut Src<'_>, kw: &Keyword) -> Result<(), IoError> {
@@ -624,17 +705,28 @@ impl Parser {
             }
         }
         let (block, first_line) = src.take_block();
+        // a node per line at most: the tables are sized (and the size checked) up front
+        let lines = count_lines(block);
+        self.check_budget(kw.loc, "the nodes", lines as u64 * NODE_BYTES)?;
+        self.mesh.nodes.reserve_exact(lines);
+        self.mesh.node_ids.reserve_exact(lines);
+        self.node_lines.reserve_exact(lines);
         let chunks = split_chunks(block, 1 << 20);
-        let results: Vec<Result<NodeChunk, LocalErr>> = chunks.par_iter().map(|c| parse_node_chunk(c)).collect();
         let start = self.mesh.nodes.len() as u32;
         self.node_files.push((start, kw.loc.file));
         let mut line = first_line as u32;
-        for r in results {
-            let c = r.map_err(|(l, m)| self.err(Loc { file: kw.loc.file, line: line + l }, m))?;
-            self.mesh.nodes.extend_from_slice(&c.coords);
-            self.mesh.node_ids.extend_from_slice(&c.ids);
-            self.node_lines.extend(c.lines.iter().map(|&l| l + line));
-            line += c.newlines;
+        // a few chunks at a time, each group's parse results checked against the budget
+        for group in chunks.chunks(parse_group()) {
+            let text: u64 = group.iter().map(|c| c.len() as u64).sum();
+            self.check_budget(Loc { file: kw.loc.file, line }, "the nodes", text * PARSE_EXPANSION)?;
+            let results: Vec<Result<NodeChunk, LocalErr>> = group.par_iter().map(|c| parse_node_chunk(c)).collect();
+            for r in results {
+                let c = r.map_err(|(l, m)| self.err(Loc { file: kw.loc.file, line: line + l }, m))?;
+                self.mesh.nodes.extend_from_slice(&c.coords);
+                self.mesh.node_ids.extend_from_slice(&c.ids);
+                self.node_lines.extend(c.lines.iter().map(|&l| l + line));
+                line += c.newlines;
+            }
         }
         let end = self.mesh.nodes.len() as u32;
         if u32::try_from(self.mesh.nodes.len()).is_err() {
@@ -714,21 +806,32 @@ impl Parser {
         };
         let (block, first_line) = src.take_block();
         let n = kind.num_nodes();
+        let lines = count_lines(block);
+        self.check_budget(kw.loc, "the elements", lines as u64 * (17 + 8 * n as u64))?;
+        self.mesh.cell_ids.reserve_exact(lines);
+        self.mesh.kinds.reserve_exact(lines);
+        self.mesh.cell_part.reserve_exact(lines);
+        self.conn_ids.reserve_exact(lines * n);
+        self.cell_lines.reserve_exact(lines);
         let chunks = split_chunks(block, 1 << 20);
-        let results: Vec<Result<ElemChunk, LocalErr>> =
-            chunks.par_iter().map(|c| parse_element_chunk(c, n, ty)).collect();
         let start = self.mesh.kinds.len() as u32;
         self.cell_files.push((start, kw.loc.file));
         let mut line = first_line as u32;
-        for r in results {
-            let c = r.map_err(|(l, m)| self.err(Loc { file: kw.loc.file, line: line + l }, m))?;
-            let count = c.ids.len();
-            self.mesh.cell_ids.extend_from_slice(&c.ids);
-            self.mesh.kinds.resize(self.mesh.kinds.len() + count, kind);
-            self.mesh.cell_part.resize(self.mesh.cell_part.len() + count, part_index);
-            self.conn_ids.extend_from_slice(&c.nodes);
-            self.cell_lines.extend(c.lines.iter().map(|&l| l + line));
-            line += c.newlines;
+        for group in chunks.chunks(parse_group()) {
+            let text: u64 = group.iter().map(|c| c.len() as u64).sum();
+            self.check_budget(Loc { file: kw.loc.file, line }, "the elements", text * PARSE_EXPANSION)?;
+            let results: Vec<Result<ElemChunk, LocalErr>> =
+                group.par_iter().map(|c| parse_element_chunk(c, n, ty)).collect();
+            for r in results {
+                let c = r.map_err(|(l, m)| self.err(Loc { file: kw.loc.file, line: line + l }, m))?;
+                let count = c.ids.len();
+                self.mesh.cell_ids.extend_from_slice(&c.ids);
+                self.mesh.kinds.resize(self.mesh.kinds.len() + count, kind);
+                self.mesh.cell_part.resize(self.mesh.cell_part.len() + count, part_index);
+                self.conn_ids.extend_from_slice(&c.nodes);
+                self.cell_lines.extend(c.lines.iter().map(|&l| l + line));
+                line += c.newlines;
+            }
         }
         if self.conn_ids.len() > u32::MAX as usize {
             return Err(self.err(kw.loc, "more than 4 billion cell-node entries"));
@@ -761,66 +864,108 @@ impl Parser {
                 items.push(Item::NodesOf(self.elsets.items[i].clone()));
             }
         }
+        if !generate {
+            // at most one id per comma or line: `set_ids` is sized (and checked) up front
+            let most = src.peek_block().iter().filter(|&&b| b == b',' || b == b'\n').count() + 1;
+            self.check_budget(kw.loc, &format!("*{key} {name}"), 8 * most as u64)?;
+            self.set_ids.reserve_exact(most);
+        }
         while let Some((line, l)) = src.next_data_line() {
             let loc = Loc { file: kw.loc.file, line: line as u32 };
-            let fields: Vec<&[u8]> = split_fields(trim(l)).into_iter().map(trim).filter(|f| !f.is_empty()).collect();
-            if generate {
-                let nums: Option<Vec<u64>> = fields.iter().map(|f| parse_u64(f)).collect();
-                let bad = || {
-                    self.err(
-                        loc,
-                        format!(
-                            "*{key} {name}, GENERATE: expected 'first, last[, increment]', got '{}'",
-                            lossy(trim(l))
-                        ),
-                    )
-                };
-                let nums = nums.ok_or_else(bad)?;
-                let (first, last, step) = match nums.as_slice() {
-                    [a, b] => (*a, *b, 1),
-                    [a, b, c] => (*a, *b, *c),
-                    _ => return Err(bad()),
-                };
-                if step == 0 || last < first {
-                    return Err(self.err(
-                        loc,
-                        format!(
-                            "*{key} {name}, GENERATE: need first ≤ last and increment > 0, got {first}, {last}, {step}"
-                        ),
-                    ));
-                }
-                if (last - first) / step > 100_000_000 {
-                    return Err(self.err(loc, format!("*{key} {name}, GENERATE: range {first}..{last} is too large")));
-                }
-                items.push(Item::Gen { first, last, step, loc });
+            if !generate {
+                self.set_line(&mut items, l, loc, is_elset, key, &name)?;
                 continue;
             }
-            for f in fields {
-                if let Some(id) = parse_u64(f) {
-                    items.push(Item::Id(id, loc));
-                    continue;
-                }
-                let refname = unquote(f);
-                let refname = self.local_name(&refname).to_string();
-                let table = if is_elset { &self.elsets } else { &self.nsets };
-                match table.find(&refname) {
-                    Some(i) => items.extend(table.items[i].iter().cloned()),
-                    None => {
-                        return Err(self.err(
-                            loc,
-                            format!(
-                                "*{key} {name}: '{}' is neither an id nor the name of a {} defined above this line",
-                                lossy(f),
-                                if is_elset { "element set" } else { "node set" }
-                            ),
-                        ))
-                    }
-                }
+            let fields: Vec<&[u8]> = split_fields(trim(l)).into_iter().map(trim).filter(|f| !f.is_empty()).collect();
+            let nums: Option<Vec<u64>> = fields.iter().map(|f| parse_u64(f)).collect();
+            let bad = || {
+                self.err(
+                    loc,
+                    format!("*{key} {name}, GENERATE: expected 'first, last[, increment]', got '{}'", lossy(trim(l))),
+                )
+            };
+            let nums = nums.ok_or_else(bad)?;
+            let (first, last, step) = match nums.as_slice() {
+                [a, b] => (*a, *b, 1),
+                [a, b, c] => (*a, *b, *c),
+                _ => return Err(bad()),
+            };
+            if step == 0 || last < first {
+                return Err(self.err(
+                    loc,
+                    format!(
+                        "*{key} {name}, GENERATE: need first ≤ last and increment > 0, got {first}, {last}, {step}"
+                    ),
+                ));
             }
+            if (last - first) / step > 100_000_000 {
+                return Err(self.err(loc, format!("*{key} {name}, GENERATE: range {first}..{last} is too large")));
+            }
+            items.push(Item::Gen { first, last, step, loc });
         }
         let table = if is_elset { &mut self.elsets } else { &mut self.nsets };
         let s = table.get_or_create(&name);
         table.items[s].extend(items);
+        Ok(())
+    }
+
+    /// One data line of a set without GENERATE: plain ids go into `set_ids` (8 bytes
+    /// each, one [`Item::Ids`] per run of them), set names are expanded where they stand.
+    fn set_line(
+        &mut self,
+        items: &mut Vec<Item>,
+        l: &[u8],
+        loc: Loc,
+        is_elset: bool,
+        key: &str,
+        name: &str,
+    ) -> Result<(), IoError> {
+        let mut first = self.set_ids.len();
+        for f in l.split(|&b| b == b',').map(trim).filter(|f| !f.is_empty()) {
+            if let Some(id) = parse_u64(f) {
+                self.set_ids.push(id);
+                continue;
+            }
+            self.flush_ids(items, first, loc)?;
+            let refname = unquote(f);
+            let refname = self.local_name(&refname).to_string();
+            let table = if is_elset { &self.elsets } else { &self.nsets };
+            match table.find(&refname) {
+                Some(i) => items.extend(table.items[i].iter().cloned()),
+                None => {
+                    return Err(self.err(
+                        loc,
+                        format!(
+                            "*{key} {name}: '{}' is neither an id nor the name of a {} defined above this line",
+                            lossy(trim_len(f)),
+                            if is_elset { "element set" } else { "node set" }
+                        ),
+                    ))
+                }
+            }
+            first = self.set_ids.len();
+        }
+        self.flush_ids(items, first, loc)
+    }
+
+    /// Closes the run of plain ids `set_ids[first..]` of one line into an [`Item::Ids`].
+    fn flush_ids(&mut self, items: &mut Vec<Item>, first: usize, loc: Loc) -> Result<(), IoError> {
+        let end = self.set_ids.len();
+        if end == first {
+            return Ok(());
+        }
+        let (a, b) = match (u32::try_from(first), u32::try_from(end)) {
+            (Ok(a), Ok(b)) => (a, b),
+            _ => return Err(self.err(loc, "more than 4 billion set members")),
+        };
+        // one entry per line: later runs of the same line find it as the last start ≤ theirs
+        if !matches!(self.id_lines.last(), Some((_, l)) if l.line == loc.line && l.file == loc.file) {
+            self.id_lines.push((a, loc));
+        }
+        match items.last_mut() {
+            Some(Item::Ids(_, e)) if *e == a => *e = b,
+            _ => items.push(Item::Ids(a, b)),
+        }
         Ok(())
     }
 
@@ -895,6 +1040,12 @@ impl Parser {
 
     // ----- resolution -----
 
+    /// Where the set id `set_ids[k]` was written.
+    fn id_loc(&self, k: u32) -> Loc {
+        let i = self.id_lines.partition_point(|&(s, _)| s <= k);
+        self.id_lines[i.saturating_sub(1)].1
+    }
+
     fn file_of(runs: &[(u32, u16)], index: u32) -> u16 {
         match runs.binary_search_by(|(s, _)| s.cmp(&index)) {
             Ok(i) => runs[i].1,
@@ -911,8 +1062,38 @@ impl Parser {
         Loc { file: Self::file_of(&self.cell_files, i as u32), line: self.cell_lines[i] }
     }
 
+    /// What [`Parser::finish`] will allocate on top of what is held: the id tables, the
+    /// connectivity as indices, the set marks and the resolved set members.
+    fn finish_bytes(&self) -> u64 {
+        let id_table = |ids: &[u64]| {
+            let max = ids.iter().copied().max().unwrap_or(0);
+            if (max as u128) <= 2 * ids.len() as u128 + 1_000_000 {
+                4 * (max + 1)
+            } else {
+                32 * ids.len() as u64
+            }
+        };
+        let items: u64 = [&self.elsets, &self.nsets]
+            .iter()
+            .flat_map(|t| t.items.iter().flatten())
+            .map(|it| match it {
+                Item::Range(a, b) | Item::Ids(a, b) => u64::from(b - a),
+                Item::Gen { first, last, step, .. } => (last - first) / step + 1,
+                Item::Id(..) | Item::NodesOf(_) => 1,
+            })
+            .sum();
+        let (nn, nc) = (self.mesh.node_ids.len() as u64, self.mesh.cell_ids.len() as u64);
+        // the structure check builds both id tables once more
+        2 * id_table(&self.mesh.node_ids)
+            + 2 * id_table(&self.mesh.cell_ids)
+            + 4 * self.conn_ids.len() as u64
+            + 4 * nn.max(nc)
+            + 8 * items
+    }
+
     fn finish(mut self) -> Result<(VolumeMesh, InpInfo), IoError> {
         let root = self.files[0].clone();
+        self.limits.check(&root, "the mesh and its sets", self.used_bytes() + self.finish_bytes())?;
         if self.mesh.nodes.is_empty() && self.mesh.kinds.is_empty() {
             return Err(IoError::parse(
                 &root,
@@ -1083,6 +1264,15 @@ impl Parser {
         for it in items {
             match it {
                 Item::Range(a, b) => (*a..*b).for_each(|i| push(i, &mut out)),
+                Item::Ids(a, b) => {
+                    for k in *a..*b {
+                        let id = self.set_ids[k as usize];
+                        match map.get(id) {
+                            Some(i) => push(i, &mut out),
+                            None => return Err(missing(id, self.id_loc(k))),
+                        }
+                    }
+                }
                 Item::Id(id, loc) => push(map.get(*id).ok_or_else(|| missing(*id, *loc))?, &mut out),
                 Item::Gen { first, last, step, loc } => {
                     let mut id = *first;
@@ -1151,6 +1341,24 @@ impl IdMap {
     }
 }
 
+/// Chunks of a node or element block parsed at once between two budget checks: one per
+/// worker thread.
+fn parse_group() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
+/// Bytes a node takes while it is read: id, coordinates, line.
+const NODE_BYTES: u64 = 8 + 24 + 4;
+
+/// Bytes the parse of a chunk may hold per byte of its text (a 4-byte node line `1,0\n`
+/// becomes 36 bytes of node).
+const PARSE_EXPANSION: u64 = 9;
+
+/// Lines in `block` (an upper bound on the nodes or elements it holds).
+fn count_lines(block: &[u8]) -> usize {
+    block.iter().filter(|&&b| b == b'\n').count() + 1
+}
+
 /// Trims a line for quoting in an error message.
 fn trim_len(s: &[u8]) -> &[u8] {
     &s[..s.len().min(80)]
@@ -1206,8 +1414,8 @@ impl<'a> Src<'a> {
         }
     }
 
-    /// Everything up to the next keyword line, and the line number where it starts.
-    fn take_block(&mut self) -> (&'a [u8], usize) {
+    /// Everything up to the next keyword line, without consuming it.
+    fn peek_block(&self) -> &'a [u8] {
         let start = self.pos.min(self.data.len());
         let d = self.data;
         let mut i = start;
@@ -1233,10 +1441,15 @@ impl<'a> Src<'a> {
                 }
             }
         };
-        let block = &d[start..end];
+        &d[start..end]
+    }
+
+    /// Everything up to the next keyword line, and the line number where it starts.
+    fn take_block(&mut self) -> (&'a [u8], usize) {
+        let block = self.peek_block();
         let first = self.line;
         self.line += block.iter().filter(|&&b| b == b'\n').count();
-        self.pos = end;
+        self.pos = self.pos.min(self.data.len()) + block.len();
         (block, first)
     }
 }
@@ -1742,7 +1955,7 @@ mod tests {
     use super::*;
 
     fn parse(text: &str) -> Result<(VolumeMesh, InpInfo), IoError> {
-        parse_inp(Path::new("t.inp"), text.as_bytes())
+        parse_inp(Path::new("t.inp"), text.as_bytes(), &Limits::default())
     }
 
     const TET: &str = "*NODE\n1, 0, 0, 0\n2, 1, 0, 0\n3, 0, 1, 0\n4, 0, 0, 1\n";

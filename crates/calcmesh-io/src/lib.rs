@@ -8,6 +8,7 @@
 pub mod atomic;
 pub mod image;
 pub mod inp;
+pub mod limits;
 pub mod mesh_io;
 pub mod metaimage;
 pub mod msh;
@@ -56,6 +57,26 @@ pub enum IoError {
         path: PathBuf,
         /// The accepted extensions.
         expected: &'static str,
+    },
+    /// Reading the file would take more memory than the budget allows (see
+    /// [`limits::Limits`]): a header claims more voxels, nodes or members than the budget
+    /// holds, or a compressed stream inflates past it. Raise the budget (`--max-memory`,
+    /// `[limits] max_memory`) for a genuinely large input, or crop it.
+    #[error(
+        "{path}: {what} takes {}, above the {} budget: raise --max-memory (or [limits] max_memory), \
+         or crop the input",
+        limits::format_bytes(*.bytes),
+        limits::format_bytes(*.budget)
+    )]
+    OverBudget {
+        /// The file.
+        path: PathBuf,
+        /// What would not fit (`the voxel data (512 × 512 × 400 int16)`, `the node table`, ...).
+        what: String,
+        /// The bytes it claims or has produced.
+        bytes: u64,
+        /// The budget, bytes.
+        budget: u64,
     },
     /// The data read is structurally invalid (see [`calcmesh_mesh::MeshError`]).
     #[error("{path}: {source}")]

@@ -10,6 +10,7 @@
 //! Extensions are matched case-insensitively. Anything else is an
 //! [`IoError::UnknownFormat`] listing the accepted extensions.
 
+use crate::limits::Limits;
 use crate::IoError;
 use calcmesh_mesh::VolumeMesh;
 use std::path::Path;
@@ -56,11 +57,16 @@ impl MeshFormat {
 
 /// Reads a volume mesh, choosing the reader by extension.
 pub fn read_mesh(path: &Path) -> Result<VolumeMesh, IoError> {
+    read_mesh_with(path, &Limits::default())
+}
+
+/// [`read_mesh`] within a memory budget ([`crate::limits`]).
+pub fn read_mesh_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
     match MeshFormat::from_path(path)? {
-        MeshFormat::Inp => crate::inp::read_inp(path),
-        MeshFormat::Msh => crate::msh::read_msh(path),
-        MeshFormat::Vtu => crate::vtu::read_vtu(path),
-        MeshFormat::Vtk => crate::vtk::read_vtk(path),
+        MeshFormat::Inp => crate::inp::read_inp_with(path, limits).map(|(m, _)| m),
+        MeshFormat::Msh => crate::msh::read_msh_with(path, limits),
+        MeshFormat::Vtu => crate::vtu::read_vtu_with(path, limits),
+        MeshFormat::Vtk => crate::vtk::read_vtk_with(path, limits),
     }
 }
 
@@ -114,21 +120,6 @@ pub(crate) fn check_structure(path: &Path, mesh: &VolumeMesh) -> Result<(), IoEr
     }
     mesh.validate_structure().map_err(|e| IoError::Invalid { path: path.to_path_buf(), source: e })?;
     Ok(())
-}
-
-/// Reads a whole file, with a clear error for a directory or a missing file.
-pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, IoError> {
-    match std::fs::metadata(path) {
-        Ok(md) if md.is_dir() => {
-            return Err(IoError::os(
-                path,
-                std::io::Error::other("is a directory, not a file: give the path of a mesh file"),
-            ))
-        }
-        Ok(_) => {}
-        Err(e) => return Err(IoError::os(path, e)),
-    }
-    std::fs::read(path).map_err(|e| IoError::os(path, e))
 }
 
 #[cfg(test)]

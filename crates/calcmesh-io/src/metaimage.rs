@@ -28,9 +28,10 @@
 //! with [`IoError::Unsupported`]; the data size must equal `DimSize` × the type's size.
 
 use crate::image::{
-    check_not_empty, data_size, inflate_exact, lps_to_ras, make_volume, orientation_code, read_file, split_text_header,
+    check_not_empty, data_size, inflate_exact, lps_to_ras, make_volume, orientation_code, split_text_header,
 };
 use crate::image::{DataType, Image, ImageFormat, ImageHeader};
+use crate::limits::Limits;
 use crate::IoError;
 use calcmesh_mesh::Affine;
 use std::collections::BTreeMap;
@@ -38,12 +39,13 @@ use std::path::Path;
 
 /// Reads a MetaImage `.mha` / `.mhd` file into RAS+.
 pub fn read_metaimage(path: &Path) -> Result<Image, IoError> {
-    metaimage_from_bytes(path, &read_file(path)?)
+    let limits = Limits::default();
+    metaimage_from_bytes(path, &crate::limits::read_file(path, &limits)?, &limits)
 }
 
 /// Decodes the bytes of a MetaImage header (+ attached data) as [`read_metaimage`] does; `path` names the file in errors
 /// (and locates a detached data file).
-pub fn metaimage_from_bytes(path: &Path, bytes: &[u8]) -> Result<Image, IoError> {
+pub fn metaimage_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Image, IoError> {
     check_not_empty(path, bytes)?;
     let first_end = bytes.iter().position(|&b| b == b'\n').unwrap_or(bytes.len()).min(200);
     let first = String::from_utf8_lossy(&bytes[..first_end]);
@@ -180,10 +182,10 @@ pub fn metaimage_from_bytes(path: &Path, bytes: &[u8]) -> Result<Image, IoError>
             ));
         }
         let p = path.parent().unwrap_or(Path::new(".")).join(file);
-        detached = (read_file(&p)?, p);
+        detached = (crate::limits::read_file(&p, limits)?, p);
         (detached.1.as_path(), &detached.0[..])
     };
-    let (n, nbytes) = data_size(path, "DimSize", dims, dt)?;
+    let (n, nbytes) = data_size(path, "DimSize", dims, dt, limits)?;
     let shape = format!("{} × {} × {} {}", dims[0], dims[1], dims[2], dt.name());
     let header_size =
         match get("HeaderSize") {

@@ -65,6 +65,7 @@
 
 use crate::atomic::write_atomic_with;
 use crate::inp::{push_f64, push_u64, IdMap};
+use crate::limits::Limits;
 use crate::IoError;
 use calcmesh_mesh::mesh::{CellKind, FaceSet, NamedSet, VolumeMesh};
 use std::collections::HashMap;
@@ -82,7 +83,12 @@ pub enum MshEncoding {
 
 /// Reads a Gmsh MSH 4.1 file (ASCII or binary).
 pub fn read_msh(path: &Path) -> Result<VolumeMesh, IoError> {
-    let bytes = crate::mesh_io::read_file(path)?;
+    read_msh_with(path, &Limits::default())
+}
+
+/// [`read_msh`] within a memory budget.
+pub fn read_msh_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
+    let bytes = crate::limits::read_file(path, limits)?;
     parse_msh(path, &bytes)
 }
 

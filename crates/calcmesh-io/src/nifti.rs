@@ -36,8 +36,9 @@
 //! gzip at the fastest level, with no file name and time stamp 0 in the gzip header, so
 //! equal inputs give byte-identical files. The write is atomic ([`crate::atomic`]).
 
-use crate::image::{check_not_empty, make_volume, orientation_code, polar_orthogonal, read_file, read_up_to};
+use crate::image::{check_not_empty, make_volume, orientation_code, polar_orthogonal, read_up_to};
 use crate::image::{DataType, Image, ImageFormat, ImageHeader};
+use crate::limits::Limits;
 use crate::{atomic, file_name_lower, IoError};
 use calcmesh_mesh::volume::Scalar;
 use calcmesh_mesh::{Affine, Volume};
@@ -339,12 +340,13 @@ fn mat_to_quat(m: &[[f64; 3]; 3]) -> [f64; 4] {
 /// The affine is nibabel's `get_best_affine()` (see the module docs); values are `f32`
 /// with `scl_slope`/`scl_inter` applied.
 pub fn read_nifti(path: &Path) -> Result<Image, IoError> {
-    nifti_from_bytes(path, &read_file(path)?)
+    let limits = Limits::default();
+    nifti_from_bytes(path, &crate::limits::read_file(path, &limits)?, &limits)
 }
 
 /// Decodes the bytes of a NIfTI-1 file as [`read_nifti`] does; `path` names the file in errors
 /// (and locates a detached data file).
-pub fn nifti_from_bytes(path: &Path, bytes: &[u8]) -> Result<Image, IoError> {
+pub fn nifti_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Image, IoError> {
     check_not_empty(path, bytes)?;
     let gz = bytes.starts_with(&[0x1f, 0x8b]);
     let mut reader: Box<dyn Read + '_> =
@@ -387,7 +389,7 @@ pub fn nifti_from_bytes(path: &Path, bytes: &[u8]) -> Result<Image, IoError> {
             (s, i)
         }
     };
-    let (_, nbytes) = crate::image::data_size(path, "dim", dims, dt)?;
+    let (_, nbytes) = crate::image::data_size(path, "dim", dims, dt, limits)?;
 
     let skip = vox_offset - HEADER_SIZE;
     let (ext, err) = read_up_to(&mut reader, skip);
@@ -419,8 +421,10 @@ pub fn nifti_from_bytes(path: &Path, bytes: &[u8]) -> Result<Image, IoError> {
         ));
     }
     if gz {
-        // Read on to the end: checks the gzip CRC and length of the whole stream.
-        if let Err(e) = std::io::copy(&mut reader, &mut std::io::sink()) {
+        // Read on to the end: checks the gzip CRC and length of the whole stream (what
+        // follows the voxels is bounded by the budget too, though it is not kept).
+        let mut rest = reader.take(limits.max_bytes);
+        if let Err(e) = std::io::copy(&mut rest, &mut std::io::sink()) {
             return Err(IoError::parse(path, None, format!("corrupt gzip data after the voxels: {e}")));
         }
     }

@@ -27,9 +27,10 @@
 //! [`IoError::Unsupported`]. The data size must equal `sizes` × the type's size exactly.
 
 use crate::image::{
-    check_not_empty, data_size, inflate_exact, lps_to_ras, make_volume, orientation_code, read_file, split_text_header,
+    check_not_empty, data_size, inflate_exact, lps_to_ras, make_volume, orientation_code, split_text_header,
 };
 use crate::image::{DataType, Image, ImageFormat, ImageHeader};
+use crate::limits::Limits;
 use crate::IoError;
 use calcmesh_mesh::Affine;
 use std::collections::BTreeMap;
@@ -37,12 +38,13 @@ use std::path::Path;
 
 /// Reads a NRRD file (`.nrrd`, or a `.nhdr` header with its data file) into RAS+.
 pub fn read_nrrd(path: &Path) -> Result<Image, IoError> {
-    nrrd_from_bytes(path, &read_file(path)?)
+    let limits = Limits::default();
+    nrrd_from_bytes(path, &crate::limits::read_file(path, &limits)?, &limits)
 }
 
 /// Decodes the bytes of a NRRD header (+ attached data) as [`read_nrrd`] does; `path` names the file in errors
 /// (and locates a detached data file).
-pub fn nrrd_from_bytes(path: &Path, bytes: &[u8]) -> Result<Image, IoError> {
+pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Image, IoError> {
     check_not_empty(path, bytes)?;
     let first_end = bytes.iter().position(|&b| b == b'\n').unwrap_or(bytes.len()).min(64);
     let first = String::from_utf8_lossy(&bytes[..first_end]);
@@ -227,7 +229,7 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8]) -> Result<Image, IoError> {
                 ));
             }
             let p = path.parent().unwrap_or(Path::new(".")).join(f);
-            detached = (read_file(&p)?, p);
+            detached = (crate::limits::read_file(&p, limits)?, p);
             (detached.1.as_path(), &detached.0[..])
         }
         None => match data_start {
@@ -254,7 +256,7 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8]) -> Result<Image, IoError> {
             }
         }
     }
-    let (n, nbytes) = data_size(path, "sizes", dims, dt)?;
+    let (n, nbytes) = data_size(path, "sizes", dims, dt, limits)?;
     let shape = format!("{} × {} × {} {}", dims[0], dims[1], dims[2], dt.name());
     let values = match encoding {
         Encoding::Raw => {

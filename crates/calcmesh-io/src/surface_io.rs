@@ -22,6 +22,7 @@
 //! None of these formats carries [`TriSurface::vertex_node`] or
 //! [`TriSurface::face_source`]; they are written as absent.
 
+use crate::limits::Limits;
 use crate::vtk::fmt_f64;
 use crate::{atomic, file_name_lower, IoError};
 use calcmesh_mesh::TriSurface;
@@ -33,13 +34,18 @@ const EXPECTED: &str = ".stl, .obj, .ply";
 
 /// Reads a surface, choosing the format by extension (`.stl`, `.obj`, `.ply`).
 pub fn read_surface(path: &Path) -> Result<TriSurface, IoError> {
+    read_surface_with(path, &Limits::default())
+}
+
+/// [`read_surface`] within a memory budget ([`crate::limits`]).
+pub fn read_surface_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError> {
     let name = file_name_lower(path);
     if name.ends_with(".stl") {
-        read_stl(path)
+        read_stl_with(path, limits)
     } else if name.ends_with(".obj") {
-        read_obj(path)
+        read_obj_with(path, limits)
     } else if name.ends_with(".ply") {
-        read_ply(path)
+        read_ply_with(path, limits)
     } else {
         Err(IoError::UnknownFormat { path: path.to_path_buf(), expected: EXPECTED })
     }
@@ -67,8 +73,8 @@ pub fn write_surface(path: &Path, s: &TriSurface) -> Result<(), IoError> {
     }
 }
 
-fn read_bytes(path: &Path) -> Result<Vec<u8>, IoError> {
-    let b = std::fs::read(path).map_err(|e| IoError::os(path, e))?;
+fn read_bytes(path: &Path, limits: &Limits) -> Result<Vec<u8>, IoError> {
+    let b = crate::limits::read_file(path, limits)?;
     if b.iter().all(|c| c.is_ascii_whitespace()) {
         return Err(IoError::parse(path, None, "the file is empty"));
     }
@@ -121,7 +127,12 @@ impl Merger {
 
 /// Reads a binary or ASCII STL file, merging identical corners (see the module docs).
 pub fn read_stl(path: &Path) -> Result<TriSurface, IoError> {
-    let b = read_bytes(path)?;
+    read_stl_with(path, &Limits::default())
+}
+
+/// [`read_stl`] within a memory budget.
+pub fn read_stl_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError> {
+    let b = read_bytes(path, limits)?;
     if b.len() >= 84 {
         let n = u32::from_le_bytes([b[80], b[81], b[82], b[83]]) as u64;
         if 84 + 50 * n == b.len() as u64 {
@@ -325,7 +336,12 @@ pub fn write_obj(path: &Path, s: &TriSurface) -> Result<(), IoError> {
 
 /// Reads the vertices and faces of an OBJ file (see the module docs).
 pub fn read_obj(path: &Path) -> Result<TriSurface, IoError> {
-    let b = read_bytes(path)?;
+    read_obj_with(path, &Limits::default())
+}
+
+/// [`read_obj`] within a memory budget.
+pub fn read_obj_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError> {
+    let b = read_bytes(path, limits)?;
     let text = String::from_utf8_lossy(&b);
     let mut s = TriSurface::default();
     let mut faces: Vec<(usize, Vec<i64>)> = Vec::new();
@@ -516,7 +532,12 @@ impl PlyBody<'_> {
 
 /// Reads the vertices and faces of a PLY file (see the module docs).
 pub fn read_ply(path: &Path) -> Result<TriSurface, IoError> {
-    let b = read_bytes(path)?;
+    read_ply_with(path, &Limits::default())
+}
+
+/// [`read_ply`] within a memory budget.
+pub fn read_ply_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError> {
+    let b = read_bytes(path, limits)?;
     let herr = |ln: usize, m: String| IoError::parse(path, Some(ln), m);
     let hend = b
         .windows(10)

@@ -25,6 +25,7 @@
 //! flags, part names) is `vtktypeint64`, the one integer type that VTK's legacy reader and
 //! meshio both read correctly; names are `%XX`-escaped. For big meshes prefer `.vtu`.
 
+use crate::limits::Limits;
 use crate::vtu::{
     build_mesh, check_point_index, kind_of_vtk_type, put_all, read_nonempty, scheme_arrays, vtk_cell_type,
     vtk_connectivity, vtk_type_name, wanted_cell_array, wanted_field_array, wanted_point_array, DType, RawGrid,
@@ -37,7 +38,12 @@ use std::path::Path;
 
 /// Reads a legacy `.vtk` unstructured grid (ASCII or binary).
 pub fn read_vtk(path: &Path) -> Result<VolumeMesh, IoError> {
-    let bytes = read_nonempty(path)?;
+    read_vtk_with(path, &Limits::default())
+}
+
+/// [`read_vtk`] within a memory budget.
+pub fn read_vtk_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
+    let bytes = read_nonempty(path, limits)?;
     let grid = Reader::new(path, &bytes).read()?;
     build_mesh(path, grid)
 }

@@ -61,6 +61,7 @@
 //! The few `part:NAME` field arrays are inline ASCII so that the part names can be read in
 //! the file's header.
 
+use crate::limits::Limits;
 use crate::{atomic, IoError};
 use calcmesh_mesh::{CellKind, NamedSet, VolumeMesh};
 use std::borrow::Cow;
@@ -490,8 +491,8 @@ pub(crate) fn scheme_arrays(path: &Path, mesh: &VolumeMesh) -> Result<SchemeArra
 }
 
 /// Reads a whole file, refusing an empty one.
-pub(crate) fn read_nonempty(path: &Path) -> Result<Vec<u8>, IoError> {
-    let bytes = std::fs::read(path).map_err(|e| IoError::os(path, e))?;
+pub(crate) fn read_nonempty(path: &Path, limits: &Limits) -> Result<Vec<u8>, IoError> {
+    let bytes = crate::limits::read_file(path, limits)?;
     if bytes.iter().all(|b| b.is_ascii_whitespace()) {
         return Err(IoError::parse(path, None, "the file is empty"));
     }
@@ -913,7 +914,12 @@ fn parse_xml(b: &[u8]) -> Result<Xml, (usize, String)> {
 /// Reads a `.vtu` file (see the module docs for what is supported and how ids, parts and
 /// sets are recovered).
 pub fn read_vtu(path: &Path) -> Result<VolumeMesh, IoError> {
-    let bytes = read_nonempty(path)?;
+    read_vtu_with(path, &Limits::default())
+}
+
+/// [`read_vtu`] within a memory budget.
+pub fn read_vtu_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
+    let bytes = read_nonempty(path, limits)?;
     let grid = parse_vtu(path, &bytes)?;
     build_mesh(path, grid)
 }

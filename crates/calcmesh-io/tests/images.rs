@@ -97,9 +97,9 @@ fn fixtures_cover_the_cases_they_are_meant_to() {
     let gz = std::fs::read(fixture_dir().join("nib_i16_sform_over_qform.nii.gz")).unwrap();
     let mut raw = Vec::new();
     std::io::Read::read_to_end(&mut flate2::read::GzDecoder::new(&gz[..]), &mut raw).unwrap();
-    let with_sform = read_image_bytes(Path::new("s.nii"), &raw).unwrap();
+    let with_sform = read_image_bytes(Path::new("s.nii"), &raw, &Default::default()).unwrap();
     raw[254..256].copy_from_slice(&0i16.to_le_bytes());
-    let qform_only = read_image_bytes(Path::new("q.nii"), &raw).unwrap();
+    let qform_only = read_image_bytes(Path::new("q.nii"), &raw, &Default::default()).unwrap();
     assert_eq!(
         (with_sform.header.affine_source.as_str(), qform_only.header.affine_source.as_str()),
         ("sform", "qform")
@@ -547,7 +547,7 @@ fn valid_inputs(dir: &Path) -> Vec<(String, Vec<u8>)> {
 fn read_no_panic(name: &str, bytes: &[u8]) -> Result<(), String> {
     // Detached data files are looked up beside `name`: there are none for these inputs.
     let p = fixture_dir().join(name);
-    let r = std::panic::catch_unwind(|| read_image_bytes(&p, bytes).map(|_| ()));
+    let r = std::panic::catch_unwind(|| read_image_bytes(&p, bytes, &Default::default()).map(|_| ()));
     match r {
         Ok(Ok(())) => Ok(()),
         Ok(Err(e)) => Err(e.to_string()),

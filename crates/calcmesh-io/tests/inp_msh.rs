@@ -169,7 +169,7 @@ fn our_committed_files_read_back_equal() {
 // ----- bad input: each error names the file and the line / element -----------------
 
 fn inp_err(text: &str) -> String {
-    let e = parse_inp(Path::new("bad.inp"), text.as_bytes()).unwrap_err();
+    let e = parse_inp(Path::new("bad.inp"), text.as_bytes(), &Default::default()).unwrap_err();
     let s = e.to_string();
     assert!(s.contains("bad.inp"), "error does not name the file: {s}");
     s
@@ -195,7 +195,8 @@ fn inp_duplicate_ids_name_both_lines() {
 fn inp_unknown_and_quadratic_element_types() {
     let s = inp_err(&format!("{NODES}*ELEMENT, TYPE=B31\n1, 1, 2\n"));
     assert!(s.contains("line 6") && s.contains("unknown element type B31"), "{s}");
-    let e = parse_inp(Path::new("bad.inp"), format!("{NODES}*ELEMENT, TYPE=C3D20R\n").as_bytes()).unwrap_err();
+    let e = parse_inp(Path::new("bad.inp"), format!("{NODES}*ELEMENT, TYPE=C3D20R\n").as_bytes(), &Default::default())
+        .unwrap_err();
     assert!(matches!(e, IoError::Unsupported { .. }));
     assert!(e.to_string().contains("C3D20R") && e.to_string().contains("line 6"), "{e}");
 }
