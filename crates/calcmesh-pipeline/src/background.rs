@@ -174,6 +174,32 @@ pub struct BackgroundParams {
     pub tetgen_timeout_s: f64,
 }
 
+impl BackgroundParams {
+    /// Checks every field's range (the error names the key).
+    pub fn validate(&self) -> Result<(), BackgroundError> {
+        use crate::params::{above, at_most, in_range, MAX_SECONDS};
+        (|| {
+            above("offset_voxels", self.offset_voxels, 0.0, 50.0)?;
+            above("offset_grid_fraction", self.offset_grid_fraction, 0.0, 1.0)?;
+            at_most("offset_smoothing_iterations", self.offset_smoothing_iterations, 1000)?;
+            if let Some(q) = self.quality_ratio {
+                in_range("quality_ratio", q, 1.0, 10.0)?;
+            }
+            in_range("min_dihedral_deg", self.min_dihedral_deg, 0.0, 30.0)?;
+            above("refine_spacing", self.refine_spacing, 0.0, 100.0)?;
+            in_range("refine_margin", self.refine_margin, 0.0, 100.0)?;
+            in_range("refine_clearance", self.refine_clearance, 0.0, 10.0)?;
+            at_most("small_component_voxels", self.small_component_voxels, 100_000)?;
+            in_range("small_component_clearance", self.small_component_clearance, 0.0, 10.0)?;
+            if let Some(v) = self.max_volume_mm3 {
+                above("max_volume_mm3", v, 0.0, 1e9)?;
+            }
+            above("tetgen_timeout_s", self.tetgen_timeout_s, 0.0, MAX_SECONDS)
+        })()
+        .map_err(BackgroundError::BadParams)
+    }
+}
+
 impl Default for BackgroundParams {
     fn default() -> Self {
         BackgroundParams {

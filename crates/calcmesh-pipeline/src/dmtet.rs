@@ -169,6 +169,20 @@ pub struct DmtetParams {
     pub max_repair_rounds: usize,
 }
 
+impl DmtetParams {
+    /// Checks every field's range (the error names the key).
+    pub fn validate(&self) -> Result<(), DmtetError> {
+        use crate::params::{above, at_most};
+        (|| {
+            above("probe_voxels", self.probe_voxels, 0.0, 10.0)?;
+            above("min_abs_sdf", self.min_abs_sdf, 0.0, 1.0)?;
+            above("min_boundary_sdf", self.min_boundary_sdf, 0.0, 1.0)?;
+            at_most("max_repair_rounds", self.max_repair_rounds, 1000)
+        })()
+        .map_err(DmtetError::BadParams)
+    }
+}
+
 impl Default for DmtetParams {
     fn default() -> Self {
         DmtetParams {

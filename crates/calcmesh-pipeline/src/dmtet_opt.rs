@@ -250,7 +250,14 @@ impl OptParams {
         if !(self.min_volume_fraction > 0.0 && self.min_volume_fraction < 1.0) {
             return bad(format!("opt min_volume_fraction {} must be in (0, 1)", self.min_volume_fraction));
         }
-        Ok(())
+        use crate::params::{at_most, in_range};
+        (|| {
+            at_most("opt iterations", self.iterations, 10_000)?;
+            at_most("opt max_step_halvings", self.max_step_halvings, 60)?;
+            in_range("opt fidelity_weight", self.fidelity_weight, 0.0, 1e6)?;
+            in_range("opt sdf_penalty", self.sdf_penalty, 0.0, 1e6)
+        })()
+        .map_err(DmtetError::BadParams)
     }
 }
 

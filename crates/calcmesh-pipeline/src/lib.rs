@@ -27,6 +27,7 @@ pub mod mesh_stage;
 pub mod metrics;
 pub mod morphology;
 pub mod nudge;
+mod params;
 pub mod parts;
 pub mod peel;
 pub mod postprocess;

@@ -71,6 +71,11 @@ impl MeshParams {
                 self.assemble.sliver_below_deg
             )));
         }
+        if let Some(s) = self.image_spacing_mm {
+            crate::params::above("image_spacing_mm", s, 0.0, 100.0).map_err(MeshStageError::BadParams)?;
+        }
+        self.background.validate()?;
+        self.dmtet.validate()?;
         if self.opt.enabled {
             self.opt.validate(&self.dmtet)?;
         }
@@ -329,6 +334,7 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     let offset = params.background.offset_voxels * image_spacing;
     let y = prepare_segmentation(seg, heart, offset + 3.0 * image_spacing, params.resample_factor)?;
     let calcified = y.data.iter().filter(|&&v| v != 0).count();
+    crate::parts::check_calcium_fraction(&y, heart, &roles.roles).map_err(MeshStageError::Segmentation)?;
     report.grid_dims = y.dims;
     report.grid_spacing_mm = y.spacing();
     report.calcified_voxels = calcified;

@@ -18,7 +18,7 @@
 //! claimed by two roles keeps the first in that order (a leaflet beats the wall), and the
 //! conflict is counted in [`CellRoles::conflicts`].
 
-use calcmesh_mesh::VolumeMesh;
+use calcmesh_mesh::{Volume, VolumeMesh};
 use serde::{Deserialize, Serialize};
 
 /// The anatomical role of a heart cell.
@@ -62,6 +62,49 @@ pub fn valve_box(heart: &VolumeMesh, roles: &[Role]) -> ([f64; 3], [f64; 3]) {
         }
     }
     (lo, hi)
+}
+
+/// A segmentation of which more than this fraction of the voxels in the valve's box (the
+/// bounding box of the wall and leaflet elements) is calcification is refused: real
+/// calcification fills a few per cent of it, and meshing a mask of most of it (an all-ones
+/// mask, a whole-heart label map) would take minutes to make something meaningless.
+pub const MAX_CALCIUM_FRACTION: f64 = 0.5;
+
+/// The fraction of `y`'s voxels inside the bounding box of the wall and leaflet cells that
+/// are set; `None` when that box holds no voxel of `y`.
+pub fn valve_calcium_fraction(y: &Volume<u8>, heart: &VolumeMesh, roles: &[Role]) -> Option<f64> {
+    let (lo, hi) = valve_box(heart, roles);
+    if !lo[0].is_finite() {
+        return None;
+    }
+    let (a, b) = y.index_box(lo, hi, 0.0);
+    let total = (0..3).map(|k| b[k].saturating_sub(a[k])).product::<usize>();
+    if total == 0 {
+        return None;
+    }
+    let mut set = 0usize;
+    for k in a[2]..b[2] {
+        for j in a[1]..b[1] {
+            let row = y.index(a[0], j, k);
+            set += y.data[row..row + (b[0] - a[0])].iter().filter(|&&v| v != 0).count();
+        }
+    }
+    Some(set as f64 / total as f64)
+}
+
+/// Refuses a mask of which more than [`MAX_CALCIUM_FRACTION`] of the valve's box is set,
+/// with a message that says why.
+pub fn check_calcium_fraction(y: &Volume<u8>, heart: &VolumeMesh, roles: &[Role]) -> Result<(), String> {
+    match valve_calcium_fraction(y, heart, roles) {
+        Some(f) if f > MAX_CALCIUM_FRACTION => Err(format!(
+            "{:.0} % of the region around the valve is calcium (the box of the wall and leaflet elements): \
+             is this a segmentation? Calcification fills a few per cent of it; a mask of most of it (all ones, \
+             a label map of the whole heart, an inverted mask) cannot be meshed as calcification. Give a binary \
+             mask with calcification ≥ 0.5 and everything else 0",
+            100.0 * f
+        )),
+        _ => Ok(()),
+    }
 }
 
 /// Name patterns per role (see the [module docs](self)).

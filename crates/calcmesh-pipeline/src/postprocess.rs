@@ -158,6 +158,10 @@ pub enum PostprocessError {
     /// The segmentation has no voxels.
     #[error("the segmentation is empty (dimensions {0:?}); give a label image with at least one voxel")]
     EmptyGrid([usize; 3]),
+    /// The mask covers most of the valve's region: not a calcification segmentation
+    /// (see [`crate::parts::MAX_CALCIUM_FRACTION`]).
+    #[error("{0}")]
+    NotASegmentation(String),
     /// The heart mesh does not overlap the segmentation's grid.
     #[error(
         "the heart mesh (bounding box {heart_min:?}–{heart_max:?} mm) does not overlap the segmentation grid \
@@ -249,6 +253,7 @@ pub fn postprocess(
     }
     let mut report = PostprocessReport::default();
     let roles = parts.classify(heart)?.roles;
+    crate::parts::check_calcium_fraction(y0, heart, &roles).map_err(PostprocessError::NotASegmentation)?;
     let mut t = Instant::now();
 
     // ---- heart geometry
@@ -495,7 +500,13 @@ fn check_params(p: &PostprocessParams) -> Result<(), PostprocessError> {
     if p.sphere_radius > 5.0 {
         return bad(format!("sphere_radius = {} (use at most 5)", p.sphere_radius));
     }
-    Ok(())
+    use crate::params::{at_most, in_range};
+    (|| {
+        at_most("max_iterations", p.max_iterations, 100)?;
+        in_range("offset_voxels", p.offset_voxels, 0.0, 50.0)?;
+        in_range("margin_voxels", p.margin_voxels, 0.0, 100.0)
+    })()
+    .map_err(PostprocessError::BadParams)
 }
 
 /// Surfaces, search structures and cell selections of the heart parts.

@@ -200,7 +200,17 @@ impl RemeshParams {
         if self.iterations > 1000 {
             return bad(format!("iterations {} must be at most 1000", self.iterations));
         }
-        Ok(())
+        use crate::params::{at_most, in_range};
+        (|| {
+            at_most("max_sweeps", self.max_sweeps, 1000)?;
+            at_most("max_repairs", self.max_repairs, 1000)?;
+            at_most("patience", self.patience, 1000)?;
+            at_most("smoothing", self.smoothing, 1000)?;
+            in_range("max_distance_voxels", self.max_distance_voxels, 0.0, 100.0)?;
+            in_range("mean_distance_voxels", self.mean_distance_voxels, 0.0, 100.0)?;
+            in_range("min_dihedral_guard_deg", self.min_dihedral_guard_deg, 0.0, 60.0)
+        })()
+        .map_err(RemeshError::BadParams)
     }
 }
 

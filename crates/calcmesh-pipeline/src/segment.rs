@@ -769,7 +769,21 @@ fn check_params(p: &ThresholdParams) -> Result<(), SegmentError> {
             p.size_scale_mm3
         )));
     }
-    Ok(())
+    // sizes that set a kernel's or a search's extent: bounded, so a typo cannot make the
+    // segmentation run for hours
+    use crate::params::in_range;
+    (|| {
+        in_range("smoothing_mm", p.smoothing_mm, 0.0, 10.0)?;
+        in_range("peak_reach_mm", p.peak_reach_mm, 0.0, 50.0)?;
+        in_range("lumen_scale_mm", p.lumen_scale_mm, 0.0, 100.0)?;
+        in_range("lumen_margin_mm", p.lumen_margin_mm, 0.0, 100.0)?;
+        in_range("lumen_reach_mm", p.lumen_reach_mm, 0.0, 100.0)?;
+        in_range("root_distance_mm", p.root_distance_mm, 0.0, 100.0)?;
+        in_range("root_margin_mm", p.root_margin_mm, 0.0, 200.0)?;
+        in_range("min_margin_hu", p.min_margin_hu, 0.0, 5000.0)?;
+        in_range("k_sd", p.k_sd, 0.0, 100.0)
+    })()
+    .map_err(SegmentError::BadParams)
 }
 
 /// The size-adaptive cut (module docs, step 4) of a lesion of volume `v_mm3` at the first

@@ -144,6 +144,18 @@ impl TetParams {
                 return Err(TetError::BadParams(format!("min_dihedral_deg {d} must be in 0–30")));
             }
         }
+        use crate::params::{above, at_most, in_range, MAX_SECONDS};
+        (|| {
+            in_range("quality_ratio", self.quality_ratio, 1.0, 10.0)?;
+            in_range("merge_tolerance_mm", self.merge_tolerance_mm, 0.0, 1.0)?;
+            at_most("optimize_level", usize::from(self.optimize_level), 10)?;
+            at_most("improve_passes", self.improve_passes, 100)?;
+            if let Some(v) = self.max_volume_mm3 {
+                above("max_volume_mm3", v, 0.0, 1e9)?;
+            }
+            above("timeout_s", self.timeout_s, 0.0, MAX_SECONDS)
+        })()
+        .map_err(TetError::BadParams)?;
         for (name, value, hi, off) in [
             ("peel_below_deg", self.peel_below_deg, 30.0, " (0 turns peeling off)"),
             ("peel_max_volume_fraction", self.peel_max_volume_fraction, 0.5, ""),
