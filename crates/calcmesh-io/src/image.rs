@@ -79,6 +79,10 @@ pub struct ImageHeader {
     pub units: String,
     /// Free-text description (NIfTI `descrip`, NRRD `content`, MetaImage `Comment`).
     pub description: String,
+    /// What is doubtful about the file, for the user (the readers do not log these: the
+    /// caller shows and reports them once): a guessed affine, a negative voxel size,
+    /// units other than mm.
+    pub warnings: Vec<String>,
 }
 
 impl ImageHeader {
@@ -97,6 +101,7 @@ impl ImageHeader {
             scl_inter: 0.0,
             units: "unknown".into(),
             description: String::new(),
+            warnings: Vec::new(),
         }
     }
 }

@@ -14,6 +14,7 @@ pub mod metaimage;
 pub mod msh;
 pub mod nifti;
 pub mod nrrd;
+pub mod outputs;
 pub mod surface_io;
 pub mod vtk;
 pub mod vtu;
@@ -77,6 +78,20 @@ pub enum IoError {
         bytes: u64,
         /// The budget, bytes.
         budget: u64,
+    },
+    /// An output path resolves to one of the command's inputs (see [`outputs`]): it is
+    /// refused before anything is read or written. Choose another output path or folder.
+    #[error(
+        "{path}: this output is the {role} {input} (the same file): calcmesh never overwrites or deletes its \
+         inputs; choose another output path or folder"
+    )]
+    OutputIsInput {
+        /// The output path.
+        path: PathBuf,
+        /// What the input is (`heart mesh`, `image`, ...).
+        role: String,
+        /// The input's path as given.
+        input: PathBuf,
     },
     /// The data read is structurally invalid (see [`calcmesh_mesh::MeshError`]).
     #[error("{path}: {source}")]

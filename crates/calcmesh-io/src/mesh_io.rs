@@ -70,6 +70,31 @@ pub fn read_mesh_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoErro
     }
 }
 
+/// What writing `mesh` to `path` would not keep, one line each for the user (empty when
+/// the format keeps everything calcmesh reads: nodes, elements, ids, parts, element and
+/// node sets, surfaces).
+pub fn dropped_on_write(mesh: &VolumeMesh, path: &Path) -> Vec<String> {
+    let Ok(format) = MeshFormat::from_path(path) else { return Vec::new() };
+    let mut out = Vec::new();
+    if !mesh.surfaces.is_empty() && !format.carries_surfaces() {
+        let names: Vec<&str> = mesh.surfaces.iter().map(|s| s.name.as_str()).collect();
+        out.push(format!(
+            "{} element-face surface(s) ({}) are not stored in .{} files; write .inp or .msh to keep them",
+            names.len(),
+            names.join(", "),
+            format.extension()
+        ));
+    }
+    out
+}
+
+impl MeshFormat {
+    /// Whether element-face surfaces (`*SURFACE`) survive a write and a read back.
+    pub fn carries_surfaces(self) -> bool {
+        matches!(self, MeshFormat::Inp | MeshFormat::Msh)
+    }
+}
+
 /// Writes a volume mesh, choosing the writer by extension (atomically).
 pub fn write_mesh(path: &Path, mesh: &VolumeMesh) -> Result<(), IoError> {
     match MeshFormat::from_path(path)? {

@@ -245,6 +245,9 @@ pub fn metaimage_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Resul
     header.orientation = orientation_code(volume.affine());
     header.units = "mm".into();
     header.description = get("Comment").map(|(_, c)| c.to_string()).unwrap_or_default();
+    if get("ElementSpacing").is_none() {
+        header.warnings.push("no ElementSpacing: 1 mm voxels assumed; write the image with its voxel size".into());
+    }
     Ok(Image { volume, header })
 }
 

@@ -213,7 +213,13 @@ fn grid_dims(path: &Path, dim: &[i16; 8]) -> Result<[usize; 3], IoError> {
 }
 
 /// The affine nibabel's `get_best_affine()` returns, with the name of its source.
-fn best_affine(path: &Path, hdr: &RawHeader, dims: [usize; 3]) -> Result<(Affine, &'static str), IoError> {
+/// The affine (nibabel's `get_best_affine`), where it came from, and what is doubtful
+/// about it. Voxel sizes `pixdim[1..3]` matter only without an sform: there, a zero size
+/// is refused (the voxel size is unknown, and a guessed 1 mm grid would put the
+/// calcification in the wrong place) and a negative one is taken as its absolute value
+/// with a warning, as nibabel does; no sform and no qform gives nibabel's fallback with a
+/// warning that the frame is not anatomical.
+fn best_affine(path: &Path, hdr: &RawHeader, dims: [usize; 3]) -> Result<(Affine, &'static str, Vec<String>), IoError> {
     for i in 0..4 {
         if !hdr.pixdim[i].is_finite() {
             return Err(IoError::parse(
@@ -225,15 +231,33 @@ fn best_affine(path: &Path, hdr: &RawHeader, dims: [usize; 3]) -> Result<(Affine
     }
     let code_ok = |c: i16| if (0..=5).contains(&c) { c } else { 0 };
     let (sform_code, qform_code) = (code_ok(hdr.sform_code), code_ok(hdr.qform_code));
-    // nibabel's load-time fixes of pixdim[1..3]: 0 -> 1, negative -> |v|.
-    let zoom = |i: usize| {
-        let v = hdr.pixdim[i].abs() as f64;
-        if v == 0.0 {
-            1.0
-        } else {
-            v
+    let mut warnings = Vec::new();
+    // the voxel sizes the qform or the fallback uses: nibabel takes |v| of a negative one
+    let nd = (hdr.dim[0].clamp(1, 3)) as usize;
+    let check_zooms = |warnings: &mut Vec<String>, used_by: &str| -> Result<(), IoError> {
+        for i in 1..=nd {
+            let v = hdr.pixdim[i];
+            if v == 0.0 {
+                return Err(IoError::parse(
+                    path,
+                    None,
+                    format!(
+                        "pixdim[{i}] = 0: the voxel size along axis {} is unknown and the {used_by} needs it; \
+                         fix the header (nibabel: img.header.set_zooms(...)) or write an sform",
+                        ["i", "j", "k"][i - 1]
+                    ),
+                ));
+            }
+            if v < 0.0 {
+                warnings.push(format!(
+                    "pixdim[{i}] = {v} is negative: taken as {} mm, as nibabel does (the {used_by} uses it)",
+                    -v
+                ));
+            }
         }
+        Ok(())
     };
+    let zoom = |i: usize| hdr.pixdim[i].abs() as f64;
     if sform_code != 0 {
         const ROWS: [&str; 3] = ["srow_x", "srow_y", "srow_z"];
         let mut m = Affine::IDENTITY;
@@ -250,7 +274,7 @@ fn best_affine(path: &Path, hdr: &RawHeader, dims: [usize; 3]) -> Result<(Affine
                 m.0[r][c] = v as f64;
             }
         }
-        return Ok((m, "sform"));
+        return Ok((m, "sform", warnings));
     }
     if qform_code != 0 {
         const Q: [&str; 3] = ["quatern_b", "quatern_c", "quatern_d"];
@@ -271,6 +295,7 @@ fn best_affine(path: &Path, hdr: &RawHeader, dims: [usize; 3]) -> Result<(Affine
                 ));
             }
         }
+        check_zooms(&mut warnings, "qform")?;
         let [b, c, d] = hdr.quatern.map(|v| v as f64);
         let w2 = 1.0 - (b * b + c * c + d * d);
         let a = if w2.abs() < 3.0 * f32::EPSILON as f64 {
@@ -288,15 +313,21 @@ fn best_affine(path: &Path, hdr: &RawHeader, dims: [usize; 3]) -> Result<(Affine
         let qfac = if hdr.pixdim[0] == -1.0 { -1.0 } else { 1.0 };
         let s = [zoom(1), zoom(2), zoom(3) * qfac];
         let lin: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| r[i][j] * s[j]));
-        return Ok((Affine::from_parts(lin, hdr.qoffset.map(|v| v as f64)), "qform"));
+        return Ok((Affine::from_parts(lin, hdr.qoffset.map(|v| v as f64)), "qform", warnings));
     }
     // nibabel's shape_zoom_affine with x flipped; missing dimensions count as 1 / zoom 1.
-    let nd = (hdr.dim[0].clamp(1, 3)) as usize;
+    check_zooms(&mut warnings, "fallback affine (no sform, no qform)")?;
+    warnings.push(
+        "no sform and no qform (sform_code = qform_code = 0): the affine is nibabel's fallback from the voxel \
+         sizes alone, centred on the volume with x flipped; it is not the scanner's frame, so a heart mesh in \
+         patient coordinates will not line up: write the image with its real affine (dcm2niix, 3D Slicer)"
+            .into(),
+    );
     let z = [zoom(1), if nd >= 2 { zoom(2) } else { 1.0 }, if nd >= 3 { zoom(3) } else { 1.0 }];
     let zooms = [-z[0], z[1], z[2]];
     let t: [f64; 3] = std::array::from_fn(|i| -((dims[i] as f64 - 1.0) / 2.0) * zooms[i]);
     let lin = [[zooms[0], 0.0, 0.0], [0.0, zooms[1], 0.0], [0.0, 0.0, zooms[2]]];
-    Ok((Affine::from_parts(lin, t), "pixdim (no sform/qform)"))
+    Ok((Affine::from_parts(lin, t), "pixdim (no sform/qform)", warnings))
 }
 
 /// Rotation matrix of a quaternion `(w, x, y, z)` (nibabel's `quat2mat`, normalising).
@@ -377,7 +408,7 @@ pub fn nifti_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Im
             format!("vox_offset = {vox_offset} points inside the header (must be >= {SINGLE_VOX_OFFSET})"),
         ));
     }
-    let (affine, source) = best_affine(path, &hdr, dims)?;
+    let (affine, source, mut warnings) = best_affine(path, &hdr, dims)?;
     let (slope, inter) = {
         let s = hdr.scl_slope as f64;
         let i = hdr.scl_inter as f64;
@@ -443,7 +474,9 @@ pub fn nifti_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Im
         _ => "unknown",
     };
     if units == "meter" || units == "micron" {
-        tracing::warn!(path = %path.display(), units, "NIfTI spatial units are not mm; coordinates are used as they are");
+        warnings.push(format!(
+            "spatial units are {units}, not mm: calcmesh uses the coordinates as millimetres; rescale the affine"
+        ));
     }
     let mut header = ImageHeader::new(ImageFormat::Nifti1);
     header.compressed = gz;
@@ -457,6 +490,7 @@ pub fn nifti_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Im
     header.scl_inter = inter;
     header.units = units.into();
     header.description = hdr.descrip;
+    header.warnings = warnings;
     Ok(Image { volume, header })
 }
 
@@ -714,7 +748,7 @@ mod tests {
         let mut h = header_bytes(Path::new("x.nii"), [5, 6, 7], &a, 16, 32, NiftiKind::Image).unwrap();
         h[254..256].copy_from_slice(&0i16.to_le_bytes());
         let hdr = parse_header(Path::new("x.nii"), &h).unwrap();
-        let (q, src) = best_affine(Path::new("x.nii"), &hdr, [5, 6, 7]).unwrap();
+        let (q, src, _) = best_affine(Path::new("x.nii"), &hdr, [5, 6, 7]).unwrap();
         assert_eq!(src, "qform");
         for r in 0..3 {
             for c in 0..4 {
@@ -729,12 +763,39 @@ mod tests {
         let mut h = header_bytes(Path::new("x.nii"), [5, 6, 7], &a, 16, 32, NiftiKind::Image).unwrap();
         h[252..256].copy_from_slice(&[0, 0, 0, 0]);
         let hdr = parse_header(Path::new("x.nii"), &h).unwrap();
-        let (f, src) = best_affine(Path::new("x.nii"), &hdr, [5, 6, 7]).unwrap();
+        let (f, src, warnings) = best_affine(Path::new("x.nii"), &hdr, [5, 6, 7]).unwrap();
         assert_eq!(src, "pixdim (no sform/qform)");
         let c = f.apply([2.0, 2.5, 3.0]);
         for x in c {
             assert!(x.abs() < 1e-6, "centre maps to {c:?}");
         }
         assert!(f.0[0][0] < 0.0 && f.0[1][1] > 0.0 && f.0[2][2] > 0.0);
+        assert!(warnings.iter().any(|w| w.contains("no sform and no qform")), "{warnings:?}");
+    }
+
+    /// Issue 20, item 8: a zero voxel size the affine needs is refused, a negative one is a
+    /// warning, and neither matters under an sform.
+    #[test]
+    fn zero_pixdim_is_refused_negative_warned_unless_the_sform_holds() {
+        let a = oblique();
+        let base = header_bytes(Path::new("x.nii"), [5, 6, 7], &a, 16, 32, NiftiKind::Image).unwrap();
+        let with = |codes: [i16; 2], pixdim2: f32| {
+            let mut h = base.clone();
+            h[252..254].copy_from_slice(&codes[0].to_le_bytes()); // qform_code
+            h[254..256].copy_from_slice(&codes[1].to_le_bytes()); // sform_code
+            h[84..88].copy_from_slice(&pixdim2.to_le_bytes()); // pixdim[2]
+            let hdr = parse_header(Path::new("p.nii"), &h).unwrap();
+            best_affine(Path::new("p.nii"), &hdr, [5, 6, 7])
+        };
+        for codes in [[1, 0], [0, 0]] {
+            let e = with(codes, 0.0).unwrap_err().to_string();
+            assert!(e.contains("p.nii") && e.contains("pixdim[2] = 0") && e.contains("unknown"), "{e}");
+            let (_, _, w) = with(codes, -1.5).unwrap();
+            assert!(w.iter().any(|w| w.contains("pixdim[2] = -1.5") && w.contains("1.5 mm")), "{w:?}");
+        }
+        // the sform holds the geometry: pixdim does not matter
+        let (_, src, w) = with([1, 1], 0.0).unwrap();
+        assert_eq!(src, "sform");
+        assert!(w.is_empty(), "{w:?}");
     }
 }

@@ -310,6 +310,13 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Ima
         None => "unknown".into(),
     };
     header.description = get("content").map(|(_, c)| c.to_string()).unwrap_or_default();
+    if affine_source == "spacings" {
+        header.warnings.push(format!(
+            "no \"space\" and no \"space directions\": the image has {} and no origin, so its frame is not the \
+             scanner's and a heart mesh in patient coordinates will not line up; write it with its real geometry",
+            if get("spacings").is_some() { "voxel sizes only" } else { "no voxel sizes either (1 mm assumed)" }
+        ));
+    }
     Ok(Image { volume, header })
 }
 
