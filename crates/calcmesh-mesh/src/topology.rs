@@ -53,7 +53,12 @@ pub const NO_EDGE: u32 = u32::MAX;
 /// The boundary surface of the selected solid cells of `mesh`.
 ///
 /// A face (from [`crate::CellKind::faces`], outward) of a selected solid cell is on the
-/// boundary when no other selected solid cell has a face with the same node set. Shell
+/// boundary when no other selected solid cell has a face with the same node set, and,
+/// for a quad, where no triangle face of another cell covers it (one half or both, split
+/// along either diagonal): a hex face against tetrahedra, or against a collapsed
+/// neighbour written as two triangles, is interior where it is covered, and a half-covered
+/// quad keeps its other half ([`boundary_surface_counted`] says how many such quads there
+/// were). Shell
 /// cells (tri3/quad4) are never selected. Triangles keep the face's outward orientation;
 /// quads become two triangles by [`split_quad`] applied to the face's node indices as
 /// oriented outward — the one rule used everywhere. Output:
@@ -83,6 +88,12 @@ pub const NO_EDGE: u32 = u32::MAX;
 /// assert!((topology::enclosed_volume(&s) - 1.0 / 6.0).abs() < 1e-12);
 /// ```
 pub fn boundary_surface(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> TriSurface {
+    boundary_surface_counted(mesh, select).0
+}
+
+/// [`boundary_surface`], and how many quad faces triangle faces of other cells covered:
+/// `(wholly, by half)`.
+pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> (TriSurface, (usize, usize)) {
     let nn = mesh.num_nodes();
     let nc = mesh.num_cells().min(mesh.offsets.len().saturating_sub(1));
     // faces of the selected, structurally sound solid cells, in (cell, face) order
@@ -187,6 +198,7 @@ pub fn boundary_surface(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> Tr
         }
     }
     drop(lists);
+    let (halves, covered) = cancel_covered_quads(&mut on_boundary, &face_nodes);
 
     // triangles in (cell, face) order, node indices for now
     let mut triangles: Vec<[u32; 3]> = Vec::new();
@@ -194,18 +206,31 @@ pub fn boundary_surface(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> Tr
     for f in (0..nf).filter(|&f| on_boundary[f]) {
         let (k, n) = face_nodes(f);
         let src = (face_cell[f], face_local[f]);
-        let tris: &[[u32; 3]] = &match n {
-            3 => [[k[0], k[1], k[2]], [0; 3]],
-            _ => split_quad(k),
+        let (tris, keep): ([[u32; 3]; 2], [bool; 2]) = match n {
+            3 => ([[k[0], k[1], k[2]], [0; 3]], [true, false]),
+            _ => match halves.get(&(f as u32)) {
+                Some(&(diag, keep)) => (quad_split(k, diag), keep),
+                None => (split_quad(k), [true, true]),
+            },
         };
-        for t in &tris[..if n == 3 { 1 } else { 2 }] {
+        for (t, _) in tris.iter().zip(keep).filter(|(_, k)| *k) {
             if t[0] != t[1] && t[1] != t[2] && t[0] != t[2] {
                 triangles.push(*t);
                 face_source.push(src);
             }
         }
     }
-    // compact the used nodes in ascending index order
+    (surface_of_node_triangles(mesh, triangles, face_source), covered)
+}
+
+/// The surface of `triangles` given by node index: the nodes used become the vertices,
+/// compacted in ascending node index (`vertex_node` filled).
+fn surface_of_node_triangles(
+    mesh: &VolumeMesh,
+    mut triangles: Vec<[u32; 3]>,
+    face_source: Vec<(u32, u8)>,
+) -> TriSurface {
+    let nn = mesh.num_nodes();
     let mut new_index = vec![u32::MAX; nn];
     for t in &triangles {
         for &v in t {
@@ -224,6 +249,119 @@ pub fn boundary_surface(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> Tr
     }
     let vertices = vertex_node.iter().map(|&n| mesh.nodes[n as usize]).collect();
     TriSurface { vertices, triangles, vertex_node: Some(vertex_node), face_source: Some(face_source) }
+}
+
+/// The shell cells (tri3, quad4) of `mesh` for which `select` holds, as one triangle
+/// surface: quads split by [`split_quad`], vertices compacted in ascending node index,
+/// `vertex_node` and `face_source` (`(cell, 0)`) filled. Cells with a bad node index or a
+/// repeated node are skipped.
+pub fn shell_surface(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> TriSurface {
+    let nn = mesh.num_nodes();
+    let mut triangles = Vec::new();
+    let mut face_source = Vec::new();
+    for c in 0..mesh.num_cells().min(mesh.offsets.len().saturating_sub(1)) {
+        let kind = mesh.kinds[c];
+        if kind.is_volume() || !select(c) {
+            continue;
+        }
+        let cell = mesh.cell(c);
+        if cell.len() != kind.num_nodes() || cell.iter().any(|&n| n as usize >= nn) {
+            continue;
+        }
+        let tris = if cell.len() == 3 {
+            vec![[cell[0], cell[1], cell[2]]]
+        } else {
+            split_quad([cell[0], cell[1], cell[2], cell[3]]).to_vec()
+        };
+        for t in tris {
+            if t[0] != t[1] && t[1] != t[2] && t[0] != t[2] {
+                triangles.push(t);
+                face_source.push((c as u32, 0u8));
+            }
+        }
+    }
+    surface_of_node_triangles(mesh, triangles, face_source)
+}
+
+/// The two triangles of quad `k` split along the diagonal of [`split_quad`] (`diag` 0)
+/// or along the other one (`diag` 1), in the quad's orientation.
+fn quad_split(k: [u32; 4], diag: u8) -> [[u32; 3]; 2] {
+    let first = split_quad(k);
+    if diag == 0 {
+        return first;
+    }
+    let m = (0..4).min_by_key(|&i| k[i]).unwrap();
+    if m % 2 == 0 {
+        [[k[1], k[2], k[3]], [k[1], k[3], k[0]]]
+    } else {
+        [[k[0], k[1], k[2]], [k[0], k[2], k[3]]]
+    }
+}
+
+/// How the quads that triangle faces cover are triangulated: quad face → `(diagonal,
+/// which of its two triangles stay on the boundary)`.
+type QuadHalves = std::collections::HashMap<u32, (u8, [bool; 2])>;
+
+/// Among the boundary faces (`on_boundary`), a quad one or both of whose triangles —
+/// along the diagonal of [`split_quad`], else along the other — are triangle boundary
+/// faces of other cells is partly or wholly interior: those triangle faces leave the
+/// boundary, and so does the quad when both halves are covered; a half-covered quad keeps
+/// its other half (returned in the map, with the diagonal used). Faces are visited in
+/// order and each triangle face pairs once, so the result is deterministic. Returns the
+/// map and `(quads wholly covered, quads half covered)`.
+fn cancel_covered_quads(
+    on_boundary: &mut [bool],
+    face_nodes: &impl Fn(usize) -> ([u32; 4], usize),
+) -> (QuadHalves, (usize, usize)) {
+    let key = |t: [u32; 3]| {
+        let mut k = t;
+        k.sort_unstable();
+        k
+    };
+    let mut tris: std::collections::HashMap<[u32; 3], Vec<u32>> = std::collections::HashMap::new();
+    let mut quads = Vec::new();
+    for f in 0..on_boundary.len() {
+        if !on_boundary[f] {
+            continue;
+        }
+        let (k, n) = face_nodes(f);
+        if n == 3 {
+            tris.entry(key([k[0], k[1], k[2]])).or_default().push(f as u32);
+        } else {
+            quads.push(f);
+        }
+    }
+    let mut halves = QuadHalves::new();
+    let (mut whole, mut half) = (0, 0);
+    if tris.is_empty() {
+        return (halves, (whole, half));
+    }
+    for q in quads {
+        let (k, _) = face_nodes(q);
+        for diag in [0u8, 1] {
+            let split = quad_split(k, diag);
+            let pick = |t: [u32; 3], on: &[bool], not: Option<u32>| {
+                tris.get(&key(t)).and_then(|fs| fs.iter().copied().find(|&f| on[f as usize] && Some(f) != not))
+            };
+            let a = pick(split[0], on_boundary, None);
+            let b = pick(split[1], on_boundary, a);
+            if a.is_none() && b.is_none() {
+                continue;
+            }
+            for f in [a, b].into_iter().flatten() {
+                on_boundary[f as usize] = false;
+            }
+            if a.is_some() && b.is_some() {
+                on_boundary[q] = false;
+                whole += 1;
+            } else {
+                halves.insert(q as u32, (diag, [a.is_none(), b.is_none()]));
+                half += 1;
+            }
+            break;
+        }
+    }
+    (halves, (whole, half))
 }
 
 // ---------------------------------------------------------------------------------------
@@ -519,6 +657,10 @@ impl fmt::Display for SurfaceReport {
         }
         for (k, n) in &self.edge_counts {
             write!(f, " {k}: {n};")?;
+        }
+        if self.num_triangles == 0 {
+            // no verdict on nothing: "closed: yes" of an empty surface reads as a contradiction
+            return write!(f, "\nempty: no triangles");
         }
         write!(
             f,

@@ -42,6 +42,61 @@ fn unit_cube_boundary_is_12_triangles_closed_manifold_volume_1() {
     }
 }
 
+/// A unit hex with tetrahedra on its face x = 1 (apex at x = 1.5), on the face's two
+/// halves along diagonal `diag` (0: the diagonal of `split_quad`, 1: the other), or on
+/// its first half only.
+fn hex_with_tets_on_a_face(diag: usize, both: bool) -> VolumeMesh {
+    let mut m = hex_grid(1, 1, 1, 1.0);
+    let apex = m.num_nodes() as u32;
+    m.push_node(100, [1.5, 0.5, 0.5]);
+    let cell = m.cell(0).to_vec();
+    let face = CellKind::Hex8
+        .faces()
+        .iter()
+        .find(|f| f.iter().all(|&l| m.nodes[cell[l] as usize][0] == 1.0))
+        .expect("the face x = 1");
+    let q: [u32; 4] = std::array::from_fn(|i| cell[face[i]]);
+    let [t0, t1] = if diag == 0 {
+        split_quad(q)
+    } else {
+        let r = [q[1], q[2], q[3], q[0]];
+        let s = split_quad(r);
+        // split_quad of the rotated quad may pick the same diagonal: take the other one
+        if s == split_quad(q) {
+            [[r[0], r[1], r[2]], [r[0], r[2], r[3]]]
+        } else {
+            s
+        }
+    };
+    let part = m.part_index("CALC");
+    for (i, t) in [t0, t1].iter().enumerate().take(if both { 2 } else { 1 }) {
+        m.push_cell(CellKind::Tet4, 10 + i as u64, &[t[0], t[1], t[2], apex], part);
+        assert!(calcmesh_mesh::quality::cell_min_scaled_jacobian(&m, m.num_cells() - 1) > 0.0, "positive tet");
+    }
+    m
+}
+
+#[test]
+fn a_quad_covered_by_triangles_of_either_diagonal_is_interior_where_covered() {
+    for diag in [0, 1] {
+        for both in [true, false] {
+            let case = format!("diagonal {diag}, {}", if both { "both halves" } else { "one half" });
+            let m = hex_with_tets_on_a_face(diag, both);
+            let (s, counts) = topology::boundary_surface_counted(&m, |_| true);
+            assert_eq!(counts, if both { (1, 0) } else { (0, 1) }, "{case}");
+            // 5 hex faces (10 triangles) + 4 free faces of the two tetrahedra, or + 3 of one
+            // tetrahedron and the quad's free half: 14 either way
+            assert_eq!(s.num_triangles(), 14, "{case}");
+            let r = check_surface(&s);
+            assert!(r.is_closed_manifold(), "{case}: {r}");
+            let v = 1.0 + if both { 0.5 / 3.0 } else { 0.25 / 3.0 };
+            assert!((topology::enclosed_volume(&s) - v).abs() < 1e-12, "{case}");
+            // each part alone keeps its own faces on the contact
+            assert_eq!(topology::boundary_surface(&m, |c| c == 0).num_triangles(), 12);
+        }
+    }
+}
+
 #[test]
 fn two_hexes_sharing_a_face_give_20_triangles() {
     let m = hex_grid(2, 1, 1, 1.0);
