@@ -189,9 +189,22 @@ impl Drop for Child {
 }
 
 /// In the child: wire the descriptors, run the job, exit without running any destructor.
-fn child_main(res_w: RawFd, log_w: RawFd, job: &dyn Fn(&mut dyn Sink) -> bool) -> ! {
-    // SAFETY: plain descriptor calls on descriptors this process owns; `_exit` never returns.
+fn child_main(parent: libc::pid_t, res_w: RawFd, log_w: RawFd, job: &dyn Fn(&mut dyn Sink) -> bool) -> ! {
+    // SAFETY: plain descriptor and signal calls on this process; `_exit` never returns.
     unsafe {
+        // The parent may block signals for a handler thread (the CLI does): the child
+        // takes them by default, and dies with its parent (an interrupted run leaves no
+        // TetGen running).
+        let mut none: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut none);
+        libc::pthread_sigmask(libc::SIG_SETMASK, &none, std::ptr::null_mut());
+        #[cfg(target_os = "linux")]
+        {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            if libc::getppid() != parent {
+                libc::_exit(EXIT_SETUP_FAILED);
+            }
+        }
         // Move both ends above 2 first, so that dup2 onto 1, 2, 3 cannot clobber them.
         let r = libc::fcntl(res_w, libc::F_DUPFD, 10);
         let l = libc::fcntl(log_w, libc::F_DUPFD, 10);
@@ -217,15 +230,17 @@ pub(crate) fn run_in_child(timeout: Option<Duration>, job: &dyn Fn(&mut dyn Sink
     let deadline = timeout.and_then(|t| start.checked_add(t));
     let (res_r, res_w) = pipe()?;
     let (log_r, log_w) = pipe()?;
+    // SAFETY: getpid has no preconditions.
+    let parent = unsafe { libc::getpid() };
     // SAFETY: fork has no preconditions. The child only runs `child_main`, which calls
-    // descriptor functions, the job (TetGen + writes) and `_exit`; see the crate docs on
-    // fork in multi-threaded processes.
+    // descriptor and signal functions, the job (TetGen + writes) and `_exit`; see the
+    // crate docs on fork in multi-threaded processes.
     let pid = unsafe { libc::fork() };
     if pid < 0 {
         return Err(io::Error::last_os_error());
     }
     if pid == 0 {
-        child_main(res_w.as_raw_fd(), log_w.as_raw_fd(), job);
+        child_main(parent, res_w.as_raw_fd(), log_w.as_raw_fd(), job);
     }
     let mut child = Child { pid, reaped: false };
     drop(res_w);
