@@ -36,6 +36,7 @@ pub fn run(out: &Path, preset: Preset, seed: u64, flags: &StageFlags, quiet: boo
         out: out.to_path_buf(),
         config,
         config_file: None,
+        limits: calcmesh_io::limits::Limits::default(),
         quiet,
     };
     let outcome = run_cmd::run(&job)?;

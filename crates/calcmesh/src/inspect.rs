@@ -1,9 +1,10 @@
 //! `calcmesh inspect FILE`: what is in an image, mesh or surface file.
 
 use anyhow::{Context, Result};
+use calcmesh_io::limits::Limits;
 use calcmesh_io::{file_name_lower, image, mesh_io, surface_io};
 use calcmesh_mesh::quality::{cell_min_scaled_jacobian, Stats};
-use calcmesh_mesh::topology::{boundary_surface, check_surface};
+use calcmesh_mesh::topology::{boundary_surface, boundary_surface_counted, check_surface, shell_surface};
 use calcmesh_mesh::{intersect::self_intersections, CellKind, TriSurface, VolumeMesh};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -38,7 +39,7 @@ pub fn file_kind(path: &Path) -> Option<FileKind> {
 }
 
 /// Prints a description of `path` to stdout.
-pub fn inspect(path: &Path) -> Result<()> {
+pub fn inspect(path: &Path, limits: &Limits) -> Result<()> {
     let kind = file_kind(path).with_context(|| {
         format!(
             "{}: unknown file type (images: .nii .nii.gz .nrrd .mha; {MESH_AND_SURFACE_EXTENSIONS})",
@@ -46,9 +47,9 @@ pub fn inspect(path: &Path) -> Result<()> {
         )
     })?;
     let text = match kind {
-        FileKind::Image => describe_image(&image::read_image(path)?),
-        FileKind::Mesh => describe_mesh(&mesh_io::read_mesh(path)?),
-        FileKind::Surface => describe_surface(&surface_io::read_surface(path)?),
+        FileKind::Image => describe_image(&image::read_image_with(path, limits)?),
+        FileKind::Mesh => describe_mesh(&mesh_io::read_mesh_with(path, limits)?),
+        FileKind::Surface => describe_surface(&surface_io::read_surface_with(path, limits)?),
     };
     println!("{}\n{text}", path.display());
     Ok(())
@@ -133,8 +134,35 @@ fn describe_mesh(m: &VolumeMesh) -> String {
         let q = Stats::of((0..m.num_cells()).filter(|&c| m.kinds[c] == k).map(|c| cell_min_scaled_jacobian(m, c)));
         let _ = writeln!(s, "scaled Jacobian {:<9} min {:.3}  mean {:.3}  max {:.3}", k.name(), q.min, q.mean, q.max);
     }
-    let surf = boundary_surface(m, |c| m.kinds[c].is_volume());
-    let _ = write!(s, "boundary surface of all solid elements: {}", describe_surface(&surf));
+    if m.kinds.iter().any(|k| k.is_volume()) {
+        let (surf, (covered, _)) = boundary_surface_counted(m, |c| m.kinds[c].is_volume());
+        let _ = write!(s, "outer boundary of the solid elements (faces two elements share are interior");
+        if covered > 0 {
+            let _ = write!(s, "; {covered} quad faces are covered by two triangles, e.g. hex–tetrahedron contact");
+        }
+        let _ = write!(s, "): {}", describe_surface(&surf));
+        if m.part_names.len() > 1 {
+            let _ = writeln!(s, "per part:");
+            for (p, name) in m.part_names.iter().enumerate() {
+                let ps = boundary_surface(m, |c| m.kinds[c].is_volume() && m.cell_part[c] as usize == p);
+                if ps.num_triangles() > 0 {
+                    let r = check_surface(&ps);
+                    let verdict = if r.is_closed_manifold() {
+                        "closed oriented 2-manifold"
+                    } else if r.is_closed_oriented() {
+                        "closed and oriented, not manifold"
+                    } else {
+                        "NOT closed and oriented"
+                    };
+                    let _ = writeln!(s, "  {name:<24} {} triangles, {verdict}", ps.num_triangles());
+                }
+            }
+        }
+    }
+    if m.kinds.iter().any(|k| !k.is_volume()) {
+        let shells = shell_surface(m, |_| true);
+        let _ = write!(s, "shell elements (S3/S4) as a surface: {}", describe_surface(&shells));
+    }
     s
 }
 

@@ -16,6 +16,7 @@ mod pictures;
 mod progress;
 mod report_html;
 mod run_cmd;
+mod signals;
 #[cfg(feature = "unet")]
 mod unet_cmd;
 mod unet_gate;
@@ -33,6 +34,11 @@ struct Cli {
     /// Worker threads (default: one per core). Outputs do not depend on it.
     #[arg(long, global = true, value_name = "N")]
     threads: Option<usize>,
+    /// Memory budget of each file read (e.g. 8G, 512M; default 4 GiB, or `[limits]
+    /// max_memory` of --config): a file whose header claims more is refused before
+    /// anything is allocated.
+    #[arg(long, global = true, value_name = "SIZE")]
+    max_memory: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -53,12 +59,17 @@ enum Command {
         file: PathBuf,
     },
     /// Convert a mesh between .inp, .vtu, .vtk and .msh (ids and sets kept), or a mesh or
-    /// surface to .stl/.obj/.ply.
+    /// surface to .stl/.obj/.ply (a volume mesh becomes the outer boundary of its solid
+    /// elements, contact faces between parts being interior).
     Convert {
         /// Input file.
         input: PathBuf,
         /// Output file; the format follows its extension.
         output: PathBuf,
+        /// Surface output: one file per part (OUTPUT_PART.stl), each its part's own closed
+        /// boundary.
+        #[arg(long)]
+        per_part: bool,
     },
     /// CTA + heart mesh → calcified heart mesh, the whole pipeline (Algorithm 1): segment
     /// (adaptive threshold; skipped with --seg) → post-process (PostProcessCa2Seg) →
@@ -208,6 +219,8 @@ fn outcome_code(outcome: &run_cmd::Outcome) -> ExitCode {
 }
 
 fn main() -> ExitCode {
+    // first, before any other thread starts (they inherit the blocked signals)
+    signals::install();
     let cli = Cli::parse();
     logging::init(cli.verbose, cli.quiet);
     if let Some(n) = cli.threads {
@@ -234,14 +247,23 @@ fn main() -> ExitCode {
 fn checked_config(
     path: Option<&std::path::Path>,
     flags: Option<&mesh_cmd::StageFlags>,
+    max_memory: Option<&str>,
 ) -> anyhow::Result<mesh_cmd::Config> {
     let mut config = mesh_cmd::Config::load(path)?;
     if let Some(f) = flags {
         f.apply(&mut config);
     }
+    if let Some(m) = max_memory {
+        config.limits.max_memory = m.to_string();
+    }
     let what = path.map_or("the defaults and flags".to_string(), |p| p.display().to_string());
     anyhow::Context::with_context(config.validate(), || format!("{what}: invalid configuration"))?;
     Ok(config)
+}
+
+/// The read budget of a command without a configuration file.
+fn limits_of(max_memory: Option<&str>) -> anyhow::Result<calcmesh_io::limits::Limits> {
+    mesh_cmd::LimitsConfig::default().limits(max_memory)
 }
 
 /// The `run` / `mesh` job: the configuration file (or the defaults) with the stage flags
@@ -256,19 +278,60 @@ fn pipeline_job(
     out: PathBuf,
     config_file: Option<PathBuf>,
     flags: &mesh_cmd::StageFlags,
+    max_memory: Option<&str>,
     quiet: bool,
 ) -> anyhow::Result<run_cmd::Job> {
-    let config = checked_config(config_file.as_deref(), Some(flags))?;
-    Ok(run_cmd::Job { command, image, heart, seg, seg_fine, out, config, config_file, quiet })
+    let mut job = run_cmd::Job {
+        command,
+        image,
+        heart,
+        seg,
+        seg_fine,
+        out,
+        config: mesh_cmd::Config::default(),
+        config_file,
+        limits: calcmesh_io::limits::Limits::default(),
+        quiet,
+    };
+    // before anything is read or written: no output may be an input
+    job.check_outputs()?;
+    job.config = checked_config(job.config_file.as_deref(), Some(flags), max_memory)?;
+    job.limits = job.config.limits.limits(None)?;
+    Ok(job)
+}
+
+/// Refuses `out` when it resolves to one of `inputs` (`(role, path)`), before anything is
+/// read or written.
+fn check_output(out: &std::path::Path, inputs: &[(&str, Option<&std::path::Path>)]) -> anyhow::Result<()> {
+    let mut files = calcmesh_io::outputs::InputFiles::new();
+    for (role, p) in inputs {
+        files.add_opt(role, *p);
+    }
+    Ok(files.check(out)?)
 }
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let quiet = cli.quiet;
+    let max_memory = cli.max_memory.as_deref();
     match cli.command {
-        Command::Inspect { file } => inspect::inspect(&file)?,
-        Command::Convert { input, output } => convert::convert(&input, &output)?,
+        Command::Inspect { file } => inspect::inspect(&file, &limits_of(max_memory)?)?,
+        Command::Convert { input, output, per_part } => {
+            check_output(&output, &[("input", Some(&input))])?;
+            convert::convert(&input, &output, per_part, &limits_of(max_memory)?)?
+        }
         Command::Run(a) => {
-            let job = pipeline_job("run", Some(a.image), a.heart, a.seg, a.fine, a.out, a.config, &a.flags, quiet)?;
+            let job = pipeline_job(
+                "run",
+                Some(a.image),
+                a.heart,
+                a.seg,
+                a.fine,
+                a.out,
+                a.config,
+                &a.flags,
+                max_memory,
+                quiet,
+            )?;
             let outcome = run_cmd::run(&job)?;
             if !quiet {
                 println!("report: {}", outcome.html.display());
@@ -276,7 +339,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             return Ok(outcome_code(&outcome));
         }
         Command::Mesh(a) => {
-            let job = pipeline_job("mesh", None, a.heart, Some(a.seg), a.fine, a.out, a.config, &a.flags, quiet)?;
+            let job =
+                pipeline_job("mesh", None, a.heart, Some(a.seg), a.fine, a.out, a.config, &a.flags, max_memory, quiet)?;
             let outcome = run_cmd::run(&job)?;
             if !quiet {
                 println!("calcified mesh and report in {}", job.out.display());
@@ -284,7 +348,17 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             return Ok(outcome_code(&outcome));
         }
         Command::Segment { image, heart, out, method, model, config } => {
-            let cfg = checked_config(config.as_deref(), None)?;
+            check_output(
+                &out,
+                &[
+                    ("image", Some(&image)),
+                    ("heart mesh", Some(&heart)),
+                    ("configuration", config.as_deref()),
+                    ("model", model.as_deref()),
+                ],
+            )?;
+            let cfg = checked_config(config.as_deref(), None, max_memory)?;
+            let limits = cfg.limits.limits(None)?;
             let method = method.unwrap_or_else(|| match cfg.segment.method {
                 mesh_cmd::SegmentMethod::Threshold => "threshold".into(),
                 mesh_cmd::SegmentMethod::Unet => "unet".into(),
@@ -298,8 +372,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             anyhow::ensure!(model.is_none(), "--model is for --method unet; the threshold segmenter has no model");
             // checked here too: Config::validate skips it when the file names the U-Net
             anyhow::Context::context(cfg.segment.threshold.validate(), "[segment]")?;
-            let img = calcmesh_io::image::read_image(&image)?;
-            let heart_mesh = calcmesh_io::mesh_io::read_mesh(&heart)?;
+            let img = calcmesh_io::image::read_image_with(&image, &limits)?;
+            run_cmd::warn_image(&img, "image");
+            let heart_mesh = calcmesh_io::mesh_io::read_mesh_with(&heart, &limits)?;
             let seg = calcmesh_pipeline::segment::threshold(
                 &img.volume,
                 &heart_mesh,
@@ -317,11 +392,18 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             );
         }
         Command::Postprocess { seg, heart, out, config } => {
-            let cfg = checked_config(config.as_deref(), None)?;
+            check_output(
+                &out,
+                &[("segmentation", Some(&seg)), ("heart mesh", Some(&heart)), ("configuration", config.as_deref())],
+            )?;
+            let cfg = checked_config(config.as_deref(), None, max_memory)?;
+            let limits = cfg.limits.limits(None)?;
             // checked here too: Config::validate skips it when the file disables the stage
             anyhow::Context::context(cfg.postprocess.params.validate(), "[postprocess]")?;
-            let y0 = calcmesh_io::image::read_image(&seg)?.volume.map(|v| (v >= 0.5) as u8);
-            let heart_mesh = calcmesh_io::mesh_io::read_mesh(&heart)?;
+            let y0 = calcmesh_io::image::read_image_with(&seg, &limits)?;
+            run_cmd::warn_image(&y0, "segmentation");
+            let y0 = y0.volume.map(|v| (v >= 0.5) as u8);
+            let heart_mesh = calcmesh_io::mesh_io::read_mesh_with(&heart, &limits)?;
             let post = calcmesh_pipeline::postprocess::postprocess(
                 &y0,
                 &heart_mesh,

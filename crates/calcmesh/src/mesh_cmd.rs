@@ -46,6 +46,58 @@ pub struct Config {
     pub postprocess: PostprocessConfig,
     /// `[mesh]`: the meshing core.
     pub mesh: MeshParams,
+    /// `[limits]`: the memory budget of every read.
+    pub limits: LimitsConfig,
+}
+
+/// `[limits]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LimitsConfig {
+    /// The memory budget of each file read (`"4 GiB"`, `"512 MiB"`, `"8G"`, or bytes):
+    /// what a header claims and what decompression produces are checked against it
+    /// before they are allocated. `--max-memory` overrides it. Default 4 GiB.
+    pub max_memory: String,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        LimitsConfig { max_memory: "4 GiB".into() }
+    }
+}
+
+/// Parses a size: a number of bytes, or a number with a unit `K`, `M`, `G`, `T` (powers
+/// of 1024; `KiB`, `MB`, `GiB`, ... are the same), e.g. `"4 GiB"`, `"512M"`, `"2.5G"`.
+pub fn parse_size(text: &str) -> Result<u64> {
+    let t = text.trim();
+    let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+    let (num, unit) = (t[..split].trim(), t[split..].trim());
+    let value: f64 = num.parse().map_err(|_| anyhow::anyhow!("{text:?} is not a size (e.g. \"4 GiB\", \"512M\")"))?;
+    let scale: u64 = match unit.to_ascii_uppercase().trim_end_matches('B').trim_end_matches('I') {
+        "" => 1,
+        "K" => 1 << 10,
+        "M" => 1 << 20,
+        "G" => 1 << 30,
+        "T" => 1 << 40,
+        _ => anyhow::bail!("{text:?}: unknown unit {unit:?} (use K, M, G or T)"),
+    };
+    let bytes = value * scale as f64;
+    anyhow::ensure!(
+        bytes.is_finite() && bytes >= calcmesh_io::limits::MIN_MAX_BYTES as f64 && bytes <= (1u64 << 50) as f64,
+        "{text:?}: a memory budget must be between 1 MiB and 1 PiB"
+    );
+    Ok(bytes as u64)
+}
+
+impl LimitsConfig {
+    /// The budget, with `flag` (`--max-memory`) over the file's value.
+    pub fn limits(&self, flag: Option<&str>) -> Result<calcmesh_io::limits::Limits> {
+        let (text, what) = match flag {
+            Some(f) => (f, "--max-memory"),
+            None => (self.max_memory.as_str(), "[limits] max_memory"),
+        };
+        Ok(calcmesh_io::limits::Limits::with_max_bytes(parse_size(text).with_context(|| what.to_string())?))
+    }
 }
 
 /// Which segmenter makes y0.
@@ -97,7 +149,9 @@ impl Config {
     /// depth are an error naming them.
     pub fn load(path: Option<&Path>) -> Result<Config> {
         let Some(path) = path else { return Ok(Config::default()) };
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        // a configuration is small: 1 MiB is far more than any has
+        let bytes = calcmesh_io::limits::read_file(path, &calcmesh_io::limits::Limits::with_max_bytes(1 << 20))?;
+        let text = String::from_utf8(bytes).map_err(|_| anyhow::anyhow!("{}: not UTF-8 text", path.display()))?;
         Config::parse(&text).with_context(|| format!("{}: not a valid calcmesh configuration", path.display()))
     }
 
@@ -131,6 +185,7 @@ impl Config {
             self.postprocess.params.validate().context("[postprocess]")?;
         }
         self.mesh.validate().context("[mesh]")?;
+        parse_size(&self.limits.max_memory).context("[limits] max_memory")?;
         Ok(())
     }
 
@@ -304,6 +359,23 @@ mod tests {
         }
         let e = format!("{:#}", Config::parse("[segment]\nmethod = \"magic\"\n").unwrap_err());
         assert!(e.contains("magic"), "{e}");
+    }
+
+    #[test]
+    fn sizes_parse_with_binary_units_and_bad_ones_are_named() {
+        assert_eq!(parse_size("4 GiB").unwrap(), 4 << 30);
+        assert_eq!(parse_size("512M").unwrap(), 512 << 20);
+        assert_eq!(parse_size("2.5G").unwrap(), 5 << 29);
+        assert_eq!(parse_size("8GB").unwrap(), 8 << 30);
+        assert_eq!(parse_size("1048576").unwrap(), 1 << 20);
+        for bad in ["lots", "4 XB", "-1G", "0", "NaN"] {
+            assert!(parse_size(bad).is_err(), "{bad}");
+        }
+        let c = Config::parse("[limits]\nmax_memory = \"8 GiB\"\n").unwrap();
+        assert_eq!(c.limits.limits(None).unwrap().max_bytes, 8 << 30);
+        assert_eq!(c.limits.limits(Some("1G")).unwrap().max_bytes, 1 << 30, "the flag wins");
+        let e = format!("{:#}", Config::parse("[limits]\nmax_memory = \"huge\"\n").unwrap().validate().unwrap_err());
+        assert!(e.contains("[limits] max_memory") && e.contains("huge"), "{e}");
     }
 
     #[test]

@@ -14,6 +14,14 @@
 //! output folder (files of an earlier run there are removed when the run starts; the
 //! masks y0/y_ca2 that were computed before the failure are kept for diagnosis). Every
 //! file is written atomically (temporary file + rename).
+//!
+//! The user's files are never touched: before anything is read or written,
+//! [`Job::check_outputs`] refuses a run whose output names resolve to one of its inputs
+//! (the same path, a symlink, a hard link), so the clean-up of an earlier run's outputs
+//! can never remove an input. The one exception is `config.toml` when it *is* the
+//! `--config` file (a rerun with `--config OUT/config.toml --out OUT`): it is then left as
+//! it is, comments and all, and not written. Temporary files that an interrupted run left
+//! in the folder (`.NAME.tmp-PID` of a process that no longer runs) are removed.
 
 use crate::mesh_cmd::{failed_stage, Config, SegmentMethod, StageFlags};
 use crate::progress::Stages;
@@ -46,6 +54,19 @@ pub const CONFIG_FILE: &str = "config.toml";
 pub const REPORT_JSON: &str = "report.json";
 /// The report for people.
 pub const REPORT_HTML: &str = "report.html";
+
+/// Every file a run may write into its output folder.
+pub const OUTPUT_FILES: [&str; 9] = [
+    MESH_FILES[0],
+    MESH_FILES[1],
+    MESH_FILES[2],
+    SURFACE_FILE,
+    Y0_FILE,
+    YCA2_FILE,
+    CONFIG_FILE,
+    REPORT_JSON,
+    REPORT_HTML,
+];
 
 /// Arguments of `calcmesh run`.
 #[derive(Clone, Debug, clap::Args)]
@@ -96,8 +117,56 @@ pub struct Job {
     pub config: Config,
     /// Where the configuration file came from, if any.
     pub config_file: Option<PathBuf>,
+    /// The memory budget of each read.
+    pub limits: calcmesh_io::limits::Limits,
     /// No progress bars, no summary.
     pub quiet: bool,
+}
+
+impl Job {
+    /// The inputs, by role.
+    fn inputs(&self) -> calcmesh_io::outputs::InputFiles {
+        let mut f = calcmesh_io::outputs::InputFiles::new();
+        f.add_opt("image", self.image.as_deref())
+            .add("heart mesh", &self.heart)
+            .add_opt("segmentation", self.seg.as_deref())
+            .add_opt("configuration", self.config_file.as_deref());
+        if let Some(m) = &self.config.segment.model {
+            f.add("U-Net model", m);
+        }
+        f
+    }
+
+    /// Refuses the run when any file it may write into the output folder is one of its
+    /// inputs (through symlinks and hard links too), before anything is read or written;
+    /// `config.toml` may be the `--config` file, which is then kept and not written.
+    pub fn check_outputs(&self) -> Result<()> {
+        let inputs = self.inputs();
+        for name in OUTPUT_FILES {
+            let p = self.out.join(name);
+            if name == CONFIG_FILE && self.config_is_output() {
+                continue;
+            }
+            inputs.check(&p).with_context(|| format!("--out {}", self.out.display()))?;
+        }
+        Ok(())
+    }
+
+    /// True when `OUT/config.toml` is the `--config` file itself.
+    fn config_is_output(&self) -> bool {
+        let Some(cf) = &self.config_file else { return false };
+        let mut f = calcmesh_io::outputs::InputFiles::new();
+        f.add("configuration", cf);
+        f.find(&self.out.join(CONFIG_FILE)).is_some()
+    }
+}
+
+/// Prints an image reader's warnings (a guessed affine, a negative voxel size, ...) once,
+/// on stderr; `run` also puts them in the report.
+pub fn warn_image(img: &calcmesh_io::image::Image, role: &str) {
+    for w in &img.header.warnings {
+        tracing::warn!("the {role}: {w}");
+    }
 }
 
 /// What a successful run produced.
@@ -337,7 +406,10 @@ pub fn peak_memory_mib() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
-fn remove_stale_outputs(out: &Path) {
+/// Removes what an earlier run left in `out`: its outputs (so a failed run leaves no
+/// mesh that looks like its own) and the temporary files of an interrupted write. Only
+/// after [`Job::check_outputs`]: none of these names is an input.
+fn remove_stale_outputs(out: &Path) -> Vec<PathBuf> {
     let names = MESH_FILES.iter().chain(&[SURFACE_FILE, Y0_FILE, YCA2_FILE, REPORT_JSON, REPORT_HTML]);
     for n in names {
         let p = out.join(n);
@@ -345,6 +417,7 @@ fn remove_stale_outputs(out: &Path) {
             let _ = std::fs::remove_file(&p);
         }
     }
+    calcmesh_io::atomic::remove_stale_temps(out, &OUTPUT_FILES)
 }
 
 fn path_string(p: &Path) -> String {
@@ -358,11 +431,15 @@ pub fn run(job: &Job) -> Result<Outcome> {
     let names = stage_names(job);
     let stages = Stages::new(&names, job.quiet);
     let out = &job.out;
+    job.check_outputs()?;
     std::fs::create_dir_all(out).with_context(|| format!("creating the output folder {}", out.display()))?;
-    remove_stale_outputs(out);
+    let stale_temps = remove_stale_outputs(out);
     let config_text = job.config.to_toml(job.command)?;
-    calcmesh_io::atomic::write_atomic(&out.join(CONFIG_FILE), |w| w.write_all(config_text.as_bytes()))
-        .with_context(|| format!("writing {}", out.join(CONFIG_FILE).display()))?;
+    let write_config = !job.config_is_output();
+    if write_config {
+        calcmesh_io::atomic::write_atomic(&out.join(CONFIG_FILE), |w| w.write_all(config_text.as_bytes()))
+            .with_context(|| format!("writing {}", out.join(CONFIG_FILE).display()))?;
+    }
 
     let mut report = RunReport {
         calcmesh_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -387,6 +464,28 @@ pub fn run(job: &Job) -> Result<Outcome> {
         threads: rayon::current_num_threads(),
         ..Default::default()
     };
+    if !write_config {
+        report.warnings.push(Warning {
+            stage: "read_inputs".into(),
+            code: "config_kept".into(),
+            message: format!(
+                "{} is the --config file: it is kept as it is and the effective configuration is not written over \
+                 it (it is in report.html)",
+                out.join(CONFIG_FILE).display()
+            ),
+        });
+    }
+    if !stale_temps.is_empty() {
+        report.warnings.push(Warning {
+            stage: "read_inputs".into(),
+            code: "stale_temporary_files".into(),
+            message: format!(
+                "removed {} temporary file(s) an interrupted run had left: {}",
+                stale_temps.len(),
+                stale_temps.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+            ),
+        });
+    }
     let mut ctx = Ctx { job, stages: &stages, times: Vec::new() };
     let mut state = State::default();
     let mut outputs = Outputs { written: Vec::new(), done: false };
@@ -404,7 +503,9 @@ pub fn run(job: &Job) -> Result<Outcome> {
     } else {
         outputs.done = true;
     }
-    report.outputs = std::iter::once(CONFIG_FILE.to_string())
+    report.outputs = write_config
+        .then(|| CONFIG_FILE.to_string())
+        .into_iter()
         .chain(outputs.written.iter().filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned())))
         .chain([REPORT_JSON.to_string(), REPORT_HTML.to_string()])
         .collect();
@@ -450,9 +551,10 @@ fn pipeline(ctx: &mut Ctx<'_>, st: &mut State, report: &mut RunReport) -> Result
     let cfg = &job.config;
     let parts = &cfg.mesh.parts;
     // ---- read and check inputs
-    ctx.stage("read_inputs", || {
-        let heart = mesh_io::read_mesh(&job.heart)
-            .with_context(|| format!("reading the heart mesh {}", job.heart.display()))?;
+    let mut image_warnings: Vec<(&str, Vec<String>)> = Vec::new();
+    let read = ctx.stage("read_inputs", || {
+        // the readers' errors name the file: the context names its role
+        let heart = mesh_io::read_mesh_with(&job.heart, &job.limits).context("reading the heart mesh")?;
         heart.validate().with_context(|| format!("the heart mesh {} is invalid", job.heart.display()))?;
         let roles = parts.classify(&heart).with_context(|| {
             format!(
@@ -465,14 +567,24 @@ fn pipeline(ctx: &mut Ctx<'_>, st: &mut State, report: &mut RunReport) -> Result
         st.roles = Some(roles.roles);
         st.heart = Some(heart);
         if let Some(p) = &job.image {
-            st.image = Some(image::read_image(p).with_context(|| format!("reading the image {}", p.display()))?.volume);
+            let img = image::read_image_with(p, &job.limits).context("reading the image")?;
+            image_warnings.push(("image", img.header.warnings.clone()));
+            st.image = Some(img.volume);
         }
         if let Some(p) = &job.seg {
-            let seg = image::read_image(p).with_context(|| format!("reading the segmentation {}", p.display()))?;
+            let seg = image::read_image_with(p, &job.limits).context("reading the segmentation")?;
+            image_warnings.push(("segmentation", seg.header.warnings.clone()));
             st.seg_input = Some(seg.volume);
         }
         Ok(())
-    })?;
+    });
+    for (role, ws) in image_warnings {
+        for w in ws {
+            tracing::warn!("the {role}: {w}");
+            report.warnings.push(Warning { stage: "read_inputs".into(), code: format!("{role}_header"), message: w });
+        }
+    }
+    read?;
     let heart = st.heart.clone().expect("read above");
 
     // ---- y0
@@ -734,6 +846,7 @@ mod tests {
             out: "o".into(),
             config: Config::default(),
             config_file: None,
+            limits: calcmesh_io::limits::Limits::default(),
             quiet: true,
         };
         assert!(stage_names(&job).contains(&"segment") && stage_names(&job).contains(&"postprocess"));

@@ -174,3 +174,90 @@ fn mesh_failure_names_the_stage_and_writes_no_mesh() {
         assert!(!out.join(f).exists(), "{f} must not be written on failure");
     }
 }
+
+/// Issue 20, item 12: a calcified mesh exported as a surface is the outer boundary of the
+/// union (contact faces interior, never written twice); `inspect` agrees; `--per-part`
+/// writes each part's own closed surface; a shell mesh is written as its shells, and
+/// `inspect` gives no contradictory verdict on it.
+#[test]
+fn surfaces_of_a_calcified_mesh_have_no_duplicate_contact_and_shells_export() {
+    use calcmesh_mesh::topology::check_surface;
+    let d = tempfile::tempdir().unwrap();
+    let p = small_phantom(d.path(), "default");
+    let out = d.path().join("mesh");
+    let o = calcmesh(&[
+        "mesh",
+        "-q",
+        "--seg",
+        p.join("calcification_truth.nii.gz").to_str().unwrap(),
+        "--heart",
+        p.join("heart.inp").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let calcified = out.join("calcified.inp");
+    let m = calcmesh_io::inp::read_inp(&calcified).unwrap();
+    let contact = m.surfaces.iter().find(|s| s.name == "CALC_CONTACT").map_or(0, |s| s.faces.len());
+    assert!(contact > 0, "the phantom's calcification touches the tissue");
+    let stl = d.path().join("union.stl");
+    let o = calcmesh(&["convert", calcified.to_str().unwrap(), stl.to_str().unwrap()]);
+    assert!(o.status.success() && text(&o).contains("outer boundary"), "{}", text(&o));
+    let s = calcmesh_io::surface_io::read_surface(&stl).unwrap();
+    let mut keys: Vec<[u32; 3]> = s
+        .triangles
+        .iter()
+        .map(|t| {
+            let mut k = *t;
+            k.sort_unstable();
+            k
+        })
+        .collect();
+    let n = keys.len();
+    keys.sort_unstable();
+    keys.dedup();
+    assert_eq!(keys.len(), n, "no triangle is written twice");
+    // closed and oriented; an edge may carry 4 triangles where calcification touches the
+    // tissue along that edge only (two solids meeting in a line), never a doubled face
+    let r = check_surface(&s);
+    assert!(r.is_closed_oriented(), "{r}");
+    // a shared contact face is not a self-intersection: any pair left is two different
+    // triangles crossing (before, every contact face was one, 232 on the demo)
+    let x = calcmesh_mesh::intersect::self_intersections(&s);
+    assert!(x.len() * 20 < contact, "{} crossing pairs for {contact} contact faces", x.len());
+    for [a, b] in &x {
+        assert_ne!(keys_of(&s, *a as usize), keys_of(&s, *b as usize), "a coincident pair is left");
+    }
+    let o = calcmesh(&["inspect", calcified.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("outer boundary of the solid elements"), "{}", text(&o));
+    // per part: every part's own surface is a closed manifold
+    let pp = d.path().join("part.stl");
+    let o = calcmesh(&["convert", "--per-part", calcified.to_str().unwrap(), pp.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    for part in &m.part_names {
+        let f = d.path().join(format!("part_{part}.stl"));
+        let ps = calcmesh_io::surface_io::read_surface(&f).unwrap_or_else(|e| panic!("{part}: {e}"));
+        assert!(check_surface(&ps).is_closed_manifold(), "{part}: {}", check_surface(&ps));
+    }
+    // a shell mesh
+    let shell = d.path().join("shell.inp");
+    std::fs::write(
+        &shell,
+        "*NODE\n1, 0, 0, 0\n2, 1, 0, 0\n3, 1, 1, 0\n4, 0, 1, 0\n5, 2, 0, 0\n6, 2, 1, 0\n\
+         *ELEMENT, TYPE=S4, ELSET=SKIN\n1, 1, 2, 3, 4\n2, 2, 5, 6, 3\n",
+    )
+    .unwrap();
+    let o = calcmesh(&["inspect", shell.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(!text(&o).contains("closed: yes"), "an open sheet is not called closed: {}", text(&o));
+    let o = calcmesh(&["convert", shell.to_str().unwrap(), d.path().join("shell.stl").to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(calcmesh_io::surface_io::read_surface(&d.path().join("shell.stl")).unwrap().num_triangles(), 4);
+}
+
+fn keys_of(s: &calcmesh_mesh::TriSurface, t: usize) -> [u32; 3] {
+    let mut k = s.triangles[t];
+    k.sort_unstable();
+    k
+}
