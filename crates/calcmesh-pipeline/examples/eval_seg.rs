@@ -283,8 +283,8 @@ fn eval_postprocess(cases: usize, first: u64) {
             deg.components,
             deg.would_vanish,
             seconds,
-            out.report.iterations,
-            out.report.stop_reasons
+            out.report.groups.iter().map(|g| g.iterations).collect::<Vec<_>>(),
+            out.report.groups.iter().map(|g| g.stop_reason.as_str()).collect::<Vec<_>>()
         );
         rows.push(PostCase {
             preset,

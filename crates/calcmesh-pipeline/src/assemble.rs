@@ -74,7 +74,7 @@ pub enum AssembleError {
 }
 
 /// What [`assemble`] added.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct AssembleSummary {
     /// Nodes appended.
     pub new_nodes: usize,

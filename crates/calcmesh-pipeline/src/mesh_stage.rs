@@ -138,7 +138,7 @@ pub enum MeshStageError {
 }
 
 /// The metrics of DESIGN.md's table for one run.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct MeshMetrics {
     /// TetGen meshed every component, no tetrahedron is inverted, every contact node
     /// coincides with its heart node, every surface is closed and free of
@@ -146,13 +146,16 @@ pub struct MeshMetrics {
     pub success: bool,
     /// Why not, when not.
     pub failure: Vec<String>,
-    /// Dice of the voxelised calcification surface (the kept solids) against the y_ca2 mask
+    /// Dice of the calcification mesh against y_ca2 (the segmentation it was made from, on
+    /// the 3× grid; not a ground truth): the kept solids voxelised on the y_ca2 grid, both
     /// outside the valve tissue (voxel centres inside the wall + leaflet surface removed, as
-    /// the paper's heart-subtracted y_ca2; HD95 and CD use the same target).
+    /// the paper's heart-subtracted y_ca2). HD95 and CD use the same target.
     pub dice: Option<f64>,
-    /// HD95 between the calcification surface and the mask's isosurface, mm.
+    /// HD95 against y_ca2, mm: the 95th percentile of the symmetric distances between the
+    /// calcification surface and y_ca2's isosurface (area-uniform samples).
     pub hd95_mm: Option<f64>,
-    /// Mean symmetric chamfer distance, mm.
+    /// Chamfer distance against y_ca2, mm: the mean symmetric distance between the
+    /// calcification surface and y_ca2's isosurface, ½ (mean d(a, B) + mean d(b, A)).
     pub cd_mm: Option<f64>,
     /// Distinct heart nodes shared with calcification.
     pub merged_nodes: usize,
@@ -194,7 +197,7 @@ pub const MIN_LOST_VOXELS: usize = 8;
 pub const MIN_VOLUME_RETAINED: f64 = 0.5;
 
 /// Everything [`mesh`] reports (`report.json`).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct MeshReport {
     /// True when the segmentation had no calcification near the heart (the heart mesh is
     /// returned unchanged).

@@ -112,7 +112,7 @@ pub fn surface_distances(a: &TriSurface, b: &TriSurface, n: usize) -> Option<(f6
 }
 
 /// The result of [`check_calc_surface`] on one closed calcification surface.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SurfaceCheck {
     /// Every edge used equally often in both directions (closed and oriented).
     pub closed_oriented: bool,
@@ -135,7 +135,7 @@ pub struct SurfaceCheck {
     /// that are not heart triangles.
     pub non_heart_contact_triangles: usize,
     /// Signed enclosed volume, mm³ (positive: outward orientation).
-    pub enclosed_volume: f64,
+    pub enclosed_volume_mm3: f64,
     /// The surface is a cavity of another component (a negative volume is then right);
     /// set by the caller.
     pub cavity: bool,
@@ -150,7 +150,7 @@ impl SurfaceCheck {
             && self.moved_heart_vertices == 0
             && self.untagged_vertices_on_heart == 0
             && self.non_heart_contact_triangles == 0
-            && (self.enclosed_volume > 0.0 || (self.cavity && self.enclosed_volume < 0.0))
+            && (self.enclosed_volume_mm3 > 0.0 || (self.cavity && self.enclosed_volume_mm3 < 0.0))
     }
 
     /// A one-line description of what failed (empty when [`SurfaceCheck::ok`]).
@@ -174,8 +174,8 @@ impl SurfaceCheck {
         if self.non_heart_contact_triangles > 0 {
             p.push(format!("{} contact triangles that are not heart faces", self.non_heart_contact_triangles));
         }
-        if !(self.enclosed_volume > 0.0 || (self.cavity && self.enclosed_volume < 0.0)) {
-            p.push(format!("enclosed volume {:.3e}", self.enclosed_volume));
+        if !(self.enclosed_volume_mm3 > 0.0 || (self.cavity && self.enclosed_volume_mm3 < 0.0)) {
+            p.push(format!("enclosed volume {:.3e}", self.enclosed_volume_mm3));
         }
         p.join(", ")
     }
@@ -231,7 +231,7 @@ pub fn check_calc_surface(s: &TriSurface, heart: &HeartIndex<'_>, tolerance: f64
     let rep = topology::check_surface(s);
     c.closed_oriented = rep.closed && rep.oriented && rep.num_invalid_triangles == 0 && rep.num_triangles > 0;
     c.edge_manifold = rep.edge_manifold;
-    c.enclosed_volume = rep.enclosed_volume;
+    c.enclosed_volume_mm3 = rep.enclosed_volume;
     let vn: Vec<u32> = s.vertex_node.clone().unwrap_or_else(|| vec![NO_NODE; s.num_vertices()]);
     if !rep.edge_manifold {
         let em = topology::EdgeMap::new(s);
@@ -281,7 +281,7 @@ pub fn check_calc_surface(s: &TriSurface, heart: &HeartIndex<'_>, tolerance: f64
 }
 
 /// Quality of a set of tetrahedra.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct TetQuality {
     /// Number of tetrahedra.
     pub count: usize,
@@ -326,7 +326,7 @@ pub fn tet_quality(nodes: &[[f64; 3]], tets: &[[u32; 4]]) -> TetQuality {
 pub const SLIVERS_LISTED: usize = 10;
 
 /// One calcification tetrahedron with a small dihedral angle, as the report lists it.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SliverTet {
     /// Its element id in the output mesh.
     pub element_id: u64,
@@ -344,7 +344,7 @@ pub struct SliverTet {
 }
 
 /// The calcification tetrahedra whose smallest dihedral angle is below a bound.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Slivers {
     /// The bound, degrees (0: none counted).
     pub below_deg: f64,

@@ -80,7 +80,7 @@ pub const PASSES: usize = 6;
 pub const J_KEEP: f64 = 0.9;
 
 /// What [`nudge`] did.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct NudgeStats {
     /// Vertex moves taken (a vertex moved in two sweeps counts twice).
     pub moves: usize,
@@ -400,7 +400,7 @@ fn try_vertex(
 }
 
 /// What [`smooth`] did.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SmoothStats {
     /// Vertex moves taken (a vertex moved in two sweeps counts twice).
     pub moves: usize,

@@ -180,8 +180,40 @@ pub enum PostprocessError {
     },
 }
 
+/// One group of GroupSegByLeaflets: the components assigned to it and how its closing
+/// loop ended.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct GroupReport {
+    /// `"wall"`, `"leaflet 1"`, `"leaflet 2"` or `"leaflet 3"`.
+    pub group: String,
+    /// 26-connected components of `y0` assigned to the group.
+    pub components: usize,
+    /// Rounds of FilterHeartSeg + AdaptiveClose.
+    pub iterations: usize,
+    /// Why the loop stopped: `"empty"`, `"converged"`, `"attached"`, `"max_iterations"`.
+    pub stop_reason: String,
+}
+
+/// Components removed by a filter, and their voxels on the fine grid.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct Removed {
+    /// Components removed.
+    pub components: usize,
+    /// Their voxels on the fine (y_ca2) grid.
+    pub voxels: usize,
+}
+
+/// A box of voxel indices, `lo` inclusive, `hi` exclusive.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct IndexBox {
+    /// First voxel index on each axis.
+    pub lo: [usize; 3],
+    /// One past the last voxel index on each axis.
+    pub hi: [usize; 3],
+}
+
 /// What [`postprocess`] did.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct PostprocessReport {
     /// Foreground voxels of `y0`.
     pub input_voxels: usize,
@@ -189,12 +221,9 @@ pub struct PostprocessReport {
     pub outside_box_voxels: usize,
     /// 26-connected components of `y0` inside the box.
     pub input_components: usize,
-    /// Components per group: `[wall, leaflet 1, leaflet 2, leaflet 3]`.
-    pub group_components: [usize; 4],
-    /// Rounds of FilterHeartSeg + AdaptiveClose per group.
-    pub iterations: [usize; 4],
-    /// Why each group's loop stopped: `"empty"`, `"converged"`, `"attached"`, `"max_iterations"`.
-    pub stop_reasons: [String; 4],
+    /// GroupSegByLeaflets and the closing loop, per group, in the order wall, leaflet 1,
+    /// leaflet 2, leaflet 3.
+    pub groups: [GroupReport; 4],
     /// Coarse voxels the closings added outside tissue.
     pub closing_added_voxels: usize,
     /// Fine voxels added by the contact fill.
@@ -203,22 +232,22 @@ pub struct PostprocessReport {
     pub tissue_voxels_removed: usize,
     /// Fine voxels removed beyond the offset distance.
     pub outside_offset_voxels: usize,
-    /// Islands removed for their volume, and their fine voxels.
-    pub small_islands_removed: (usize, usize),
-    /// Components removed for their distance to the heart, and their fine voxels.
-    pub far_components_removed: (usize, usize),
+    /// Islands removed for their volume (SubtractAndFilterSeg).
+    pub small_islands_removed: Removed,
+    /// Components removed for their distance to the heart.
+    pub far_components_removed: Removed,
     /// Foreground voxels of `y_ca2`.
     pub output_voxels: usize,
     /// 26-connected components of `y_ca2`.
     pub output_components: usize,
-    /// Working box on the image grid, `[lo, hi)` voxel indices.
-    pub coarse_box: ([usize; 3], [usize; 3]),
+    /// Working box on the image grid: voxel indices `lo` (inclusive) to `hi` (exclusive).
+    pub coarse_box: IndexBox,
     /// Dimensions of `y_ca2`.
     pub fine_dims: [usize; 3],
     /// Wall time, seconds.
     pub seconds: f64,
-    /// Wall time of the sub-steps, seconds.
-    pub steps: Vec<(String, f64)>,
+    /// Wall time of the sub-steps.
+    pub steps: Vec<crate::report::Step>,
     /// Degraded-but-valid conditions worth a look.
     pub warnings: Vec<String>,
 }
@@ -273,7 +302,7 @@ pub fn postprocess(
             grid_max: [0, 1, 2].map(|a| g0[a].max(g1[a])),
         });
     }
-    report.coarse_box = (lo, hi);
+    report.coarse_box = IndexBox { lo, hi };
     let yc = y0.crop(lo, hi).map(|v| (v != 0) as u8);
     report.input_voxels = y0.data.par_iter().filter(|&&v| v != 0).count();
     let inside_count = yc.data.iter().filter(|&&v| v != 0).count();
@@ -288,7 +317,11 @@ pub fn postprocess(
     let fine_dims = yc.dims.map(|d| d * k);
     let fine_affine = yc.affine().refined(k);
     report.fine_dims = fine_dims;
-    report.stop_reasons = std::array::from_fn(|_| "empty".to_string());
+    report.groups = std::array::from_fn(|g| GroupReport {
+        group: if g == WALL_GROUP { "wall".into() } else { format!("leaflet {g}") },
+        stop_reason: "empty".into(),
+        ..Default::default()
+    });
     step(&mut report, "setup", &mut t);
     if inside_count == 0 {
         report.seconds = t0.elapsed().as_secs_f64();
@@ -310,7 +343,7 @@ pub fn postprocess(
         }
     }
     for g in &group_of {
-        report.group_components[*g] += 1;
+        report.groups[*g].components += 1;
     }
     step(&mut report, "group", &mut t);
 
@@ -330,14 +363,14 @@ pub fn postprocess(
     let mut contact = Volume::filled(yc.dims, *yc.affine(), 0u8);
     let mut closed: Vec<Option<Volume<u8>>> = vec![None; 4];
     for g in 0..4 {
-        if report.group_components[g] == 0 {
+        if report.groups[g].components == 0 {
             continue;
         }
         let heart_g = coarse.group_heart(g);
         let dirs = NormalField::new(&tissue, g, &kernels, &yc);
         let out = close_group(&groups[g], &heart_g, &dirs, &kernels, &ball, params, s_mean);
-        report.iterations[g] = out.iterations;
-        report.stop_reasons[g] = out.stop.to_string();
+        report.groups[g].iterations = out.iterations;
+        report.groups[g].stop_reason = out.stop.to_string();
         for n in 0..owners.len() {
             owners.data[n] |= out.calc.data[n] << g;
             contact.data[n] |= out.contact.data[n] << g;
@@ -423,12 +456,12 @@ pub fn postprocess(
         let size = fc.sizes[c] as usize;
         if (size as f64) * fine_voxel_mm3 < params.min_island_mm3 {
             drop[c] = true;
-            report.small_islands_removed.0 += 1;
-            report.small_islands_removed.1 += size;
+            report.small_islands_removed.components += 1;
+            report.small_islands_removed.voxels += size;
         } else if min_dist[c] > params.max_heart_distance_mm {
             drop[c] = true;
-            report.far_components_removed.0 += 1;
-            report.far_components_removed.1 += size;
+            report.far_components_removed.components += 1;
+            report.far_components_removed.voxels += size;
         }
     }
     for (v, &l) in y.data.iter_mut().zip(&fc.labels) {
@@ -451,7 +484,7 @@ pub fn postprocess(
 }
 
 fn step(report: &mut PostprocessReport, name: &str, t: &mut Instant) {
-    report.steps.push((name.to_string(), t.elapsed().as_secs_f64()));
+    report.steps.push(crate::report::Step { name: name.to_string(), seconds: t.elapsed().as_secs_f64() });
     *t = Instant::now();
 }
 

@@ -1797,7 +1797,10 @@ pub fn remesh_and_tetrahedralize(
             ),
         );
     }
-    report.steps.push(("chosen_surfaces".into(), (t.elapsed().as_secs_f64() - stitch_s).max(0.0)));
+    report.steps.push(crate::report::Step {
+        name: "chosen_surfaces".into(),
+        seconds: (t.elapsed().as_secs_f64() - stitch_s).max(0.0),
+    });
     report.finish(t0);
     report.seconds = (report.seconds - stitch_s).max(0.0);
     Ok(RemeshOutput { components: out_components, calc, report, solids: solid_info })

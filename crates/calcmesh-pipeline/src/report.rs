@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 /// A warning a stage raises about a degraded but valid result.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Warning {
     /// Stage that raised it (`"background"`, `"dmtet"`, ...).
     pub stage: String,
@@ -18,17 +18,26 @@ pub struct Warning {
     pub message: String,
 }
 
+/// The wall time of a named sub-step.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct Step {
+    /// The sub-step (`"voxelize_coarse"`, `"tetgen"`, ...).
+    pub name: String,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
 /// Timings, counts and warnings of one stage.
 ///
 /// `counts` and `values` are ordered maps, so the JSON is deterministic.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct StageReport {
     /// Stage name.
     pub stage: String,
     /// Wall time of the whole stage, seconds.
     pub seconds: f64,
-    /// Wall time of named sub-steps, seconds, in the order they ran.
-    pub steps: Vec<(String, f64)>,
+    /// Wall time of named sub-steps, in the order they ran.
+    pub steps: Vec<Step>,
     /// Integer counts (`"tets"`, `"components"`, ...).
     pub counts: BTreeMap<String, u64>,
     /// Real-valued diagnostics (`"offset_min_distance_mm"`, ...).
@@ -62,7 +71,7 @@ impl StageReport {
 
     /// Records a sub-step that started at `start`.
     pub fn step(&mut self, name: &str, start: Instant) {
-        self.steps.push((name.to_string(), start.elapsed().as_secs_f64()));
+        self.steps.push(Step { name: name.to_string(), seconds: start.elapsed().as_secs_f64() });
     }
 
     /// Sets `seconds` from the stage's start.
@@ -72,7 +81,7 @@ impl StageReport {
 
     /// Seconds of a named sub-step, when recorded.
     pub fn step_seconds(&self, name: &str) -> Option<f64> {
-        self.steps.iter().find(|(n, _)| n == name).map(|(_, s)| *s)
+        self.steps.iter().find(|s| s.name == name).map(|s| s.seconds)
     }
 }
 

@@ -253,7 +253,7 @@ pub enum SegmentError {
 }
 
 /// What [`threshold`] measured and decided.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SegmentReport {
     /// Voxels in the lumen sample.
     pub lumen_voxels: usize,

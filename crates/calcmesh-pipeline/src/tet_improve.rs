@@ -66,7 +66,7 @@ const FLIP_BELOW: f64 = 0.4;
 const MIN_KEEP: f64 = 0.3;
 
 /// What [`improve`] did.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ImproveStats {
     /// Mean scaled Jacobian before.
     pub mean_before: f64,
@@ -474,7 +474,7 @@ impl<'a> Work<'a> {
 const MAX_RING: usize = 7;
 
 /// What [`flip_slivers`] did.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct SliverFlipStats {
     /// Tetrahedra below the bound before.
     pub below_before: usize,

@@ -193,7 +193,7 @@ impl Default for TetParams {
 }
 
 /// What happened to one component.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ComponentInfo {
     /// Leaflet (0–2) with the lowest mean symmetric chamfer distance, `None` without leaflets.
     pub leaflet: Option<u8>,

@@ -63,7 +63,7 @@ fn a_nodule_two_to_three_voxels_above_a_leaflet_ends_up_attached() {
     let bvh = heart_bvh(&heart);
     let before = cd_heart(&y0, &bvh).unwrap();
     let out = run(&y0, &heart, &PostprocessParams::default());
-    assert_eq!(out.report.group_components, [0, 1, 0, 0]);
+    assert_eq!(out.report.groups.each_ref().map(|g| g.components), [0, 1, 0, 0]);
     let tissue = fine_tissue(&heart, &out);
     assert_eq!(out.report.output_components, 1);
     assert!(touches(&out.y_ca2, &tissue), "the nodule must touch the leaflet");
@@ -146,7 +146,7 @@ fn two_nodules_three_voxels_apart_on_different_leaflets_are_not_fused() {
     assert_eq!(comps.count(), 2, "two input nodules");
     assert_eq!(count(&y0), 2 * 3 * 3 * 2);
     let out = run(&y0, &heart, &PostprocessParams::default());
-    assert_eq!(out.report.group_components, [0, 1, 0, 1]);
+    assert_eq!(out.report.groups.each_ref().map(|g| g.components), [0, 1, 0, 1]);
     let fc = label_components(&out.y_ca2);
     assert_eq!(fc.count(), 2, "the two nodules must stay apart");
     let tissue = fine_tissue(&heart, &out);
@@ -185,7 +185,7 @@ fn input_voxels_outside_tissue_are_kept() {
     let y0 = ball(dims, a, &[(cyl(5.0, 300.0, 1.9), 1.9)]);
     let out = run(&y0, &heart, &PostprocessParams::default());
     let tissue = fine_tissue(&heart, &out);
-    let (lo, _) = out.report.coarse_box;
+    let lo = out.report.coarse_box.lo;
     let y = &out.y_ca2;
     let mut checked = 0;
     for n in 0..y.len() {
@@ -219,7 +219,7 @@ fn a_bright_blob_outside_the_aorta_far_from_the_heart_is_removed() {
     let n = (0..out.y_ca2.len()).find(|&n| out.y_ca2.data[n] != 0).unwrap();
     let p = out.y_ca2.voxel_to_world(out.y_ca2.ijk(n).map(|x| x as f64));
     assert!(in_lumen(p), "{p:?}");
-    assert!(out.report.far_components_removed.0 >= 1, "{:?}", out.report);
+    assert!(out.report.far_components_removed.components >= 1, "{:?}", out.report);
 }
 
 #[test]
@@ -231,7 +231,7 @@ fn islands_below_the_volume_threshold_are_removed() {
     let y0 = ball(dims, a, &[(snap(cyl(5.0, 60.0, 1.875)), 0.2), (snap(cyl(5.0, 180.0, 3.0)), 1.5)]);
     let params = PostprocessParams { max_iterations: 0, ..Default::default() };
     let out = run(&y0, &heart, &params);
-    assert_eq!(out.report.small_islands_removed.0, 1);
+    assert_eq!(out.report.small_islands_removed.components, 1);
     assert_eq!(label_components(&out.y_ca2).count(), 1);
     let params = PostprocessParams { max_iterations: 0, min_island_mm3: 0.5, ..Default::default() };
     let out = run(&y0, &heart, &params);
@@ -247,7 +247,7 @@ fn output_is_the_same_whatever_the_thread_count() {
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| run(&y0, &heart, &p));
     let many = rayon::ThreadPoolBuilder::new().num_threads(4).build().unwrap().install(|| run(&y0, &heart, &p));
     assert_eq!(one.y_ca2, many.y_ca2);
-    assert_eq!(one.report.group_components, many.report.group_components);
+    assert_eq!(one.report.groups, many.report.groups);
 }
 
 #[test]
@@ -271,7 +271,7 @@ fn a_plaque_near_the_wall_far_from_the_cusps_forms_the_wall_group_and_attaches_t
     let c = snap(cyl(6.6, 0.0, 8.0));
     let y0 = ball(dims, a, &[(c, 1.3)]);
     let out = run(&y0, &heart, &PostprocessParams::default());
-    assert_eq!(out.report.group_components, [1, 0, 0, 0]);
+    assert_eq!(out.report.groups.each_ref().map(|g| g.components), [1, 0, 0, 0]);
     let wall = voxelize_cells(
         &heart,
         |cell| heart.element_set("AORTA").unwrap().members.contains(&(cell as u32)),

@@ -176,7 +176,7 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
                 },
             ),
         ]));
-        let mem = match r.peak_memory_mib.as_f64() {
+        let mem = match r.peak_memory_mib {
             Some(v) => format!("{v:.0} MiB"),
             None => "unknown".into(),
         };
@@ -232,7 +232,7 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
                 c.non_heart_contact_triangles,
                 info.map_or(0, |x| x.tets),
                 info.map_or(0, |x| x.merged_nodes),
-                num(c.enclosed_volume, 1),
+                num(c.enclosed_volume_mm3, 1),
             );
         }
         h.push_str("</table>");
@@ -345,7 +345,7 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
     for t in &r.timings {
         let _ = write!(h, "<tr><td>{}</td><td class=n>{}</td></tr>", escape(&t.stage), num(t.seconds, 3));
     }
-    let mem = match r.peak_memory_mib.as_f64() {
+    let mem = match r.peak_memory_mib {
         Some(v) => format!("{v:.1} MiB"),
         None => "unknown".into(),
     };

@@ -181,7 +181,7 @@ pub struct Outcome {
 }
 
 /// Seconds of one stage.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, schemars::JsonSchema)]
 pub struct StageTime {
     /// Stage name.
     pub stage: String,
@@ -190,7 +190,7 @@ pub struct StageTime {
 }
 
 /// A mask's size and its distance to the heart.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, schemars::JsonSchema)]
 pub struct MaskStats {
     /// Foreground voxels.
     pub voxels: usize,
@@ -204,7 +204,7 @@ pub struct MaskStats {
 
 /// Post-processing before and after (the numbers the paper's Table 1 bottom compares,
 /// without a ground truth).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, schemars::JsonSchema)]
 pub struct PostprocessSummary {
     /// y0.
     pub before: MaskStats,
@@ -222,7 +222,7 @@ pub struct PostprocessSummary {
 }
 
 /// What the U-Net segmentation did.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, schemars::JsonSchema)]
 pub struct UnetSegmentReport {
     /// The model (a file, or the built-in phantom model).
     pub model: String,
@@ -235,7 +235,7 @@ pub struct UnetSegmentReport {
 }
 
 /// Where the inputs came from.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, schemars::JsonSchema)]
 pub struct Inputs {
     /// CTA image.
     pub image: Option<String>,
@@ -252,9 +252,20 @@ pub struct Inputs {
     pub config: Option<String>,
 }
 
-/// `report.json`.
-#[derive(Clone, Debug, Default, Serialize)]
+/// The version of `report.json`'s layout ([`RunReport::schema_version`]): raised whenever
+/// a field is renamed, removed or changes meaning. Its JSON Schema is
+/// `docs/report.schema.json`.
+pub const REPORT_SCHEMA_VERSION: u32 = 1;
+
+/// `report.json`: what a `run`, `mesh` or `demo` did. Every length is in mm, volume in
+/// mm³, time in seconds. The metrics of the meshing core (`mesh.metrics`) compare the
+/// calcification mesh with y_ca2, the post-processed segmentation on the 3× grid, not
+/// with a ground truth.
+#[derive(Clone, Debug, Default, Serialize, schemars::JsonSchema)]
 pub struct RunReport {
+    /// The layout's version ([`REPORT_SCHEMA_VERSION`]; JSON Schema in
+    /// `docs/report.schema.json`).
+    pub schema_version: u32,
     /// calcmesh version.
     pub calcmesh_version: String,
     /// `run`, `mesh` or `demo`.
@@ -275,8 +286,8 @@ pub struct RunReport {
     pub timings: Vec<StageTime>,
     /// Whole run, seconds.
     pub total_seconds: f64,
-    /// Peak resident memory (Linux VmHWM), MiB, or `"unknown"`.
-    pub peak_memory_mib: serde_json::Value,
+    /// Peak resident memory (Linux VmHWM), MiB; `null` where it cannot be read.
+    pub peak_memory_mib: Option<f64>,
     /// The checks that failed (empty on success).
     pub failed_checks: Vec<String>,
     /// Segmentation by the threshold.
@@ -287,14 +298,30 @@ pub struct RunReport {
     pub postprocess: Option<PostprocessSummary>,
     /// The meshing core.
     pub mesh: Option<MeshReport>,
+    /// The grid of the y_ca2.nii.gz written (a crop of the 3× grid), when one was.
+    pub y_ca2_grid: Option<FineGrid>,
     /// The pictures of report.html.
     pub pictures: Vec<PictureInfo>,
     /// Every stage's warnings.
     pub warnings: Vec<Warning>,
 }
 
+/// Where `y_ca2.nii.gz` lies: it is a crop of the 3× grid of the image (of y0 with
+/// `--seg`), around the heart, not that whole grid.
+#[derive(Clone, Debug, Default, Serialize, schemars::JsonSchema)]
+pub struct FineGrid {
+    /// Voxels along i, j, k.
+    pub dims: [usize; 3],
+    /// Its voxel → world (RAS, mm) affine, row-major 4 × 4 (also in the file's header).
+    pub affine: [[f64; 4]; 4],
+    /// The voxel of the image's 3× grid that is its voxel (0, 0, 0): crop index
+    /// `[i, j, k]`, so fine voxel `v` is voxel `v + offset` of the full 3× grid. `null`
+    /// when the two grids are not aligned (a `--fine` segmentation on its own grid).
+    pub offset_in_3x_grid: Option<[i64; 3]>,
+}
+
 /// One picture of report.html.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, schemars::JsonSchema)]
 pub struct PictureInfo {
     /// Its anchor in report.html.
     pub id: String,
@@ -442,6 +469,7 @@ pub fn run(job: &Job) -> Result<Outcome> {
     }
 
     let mut report = RunReport {
+        schema_version: REPORT_SCHEMA_VERSION,
         calcmesh_version: env!("CARGO_PKG_VERSION").to_string(),
         command: job.command.to_string(),
         inputs: Inputs {
@@ -525,8 +553,7 @@ pub fn run(job: &Job) -> Result<Outcome> {
     }
     report.timings = ctx.times.clone();
     report.total_seconds = t0.elapsed().as_secs_f64();
-    report.peak_memory_mib =
-        peak_memory_mib().map_or("unknown".into(), |m| serde_json::json!((m * 10.0).round() / 10.0));
+    report.peak_memory_mib = peak_memory_mib().map(|m| (m * 10.0).round() / 10.0);
     let html = crate::report_html::html(&report, &pictures, &config_text);
     let html_path = out.join(REPORT_HTML);
     calcmesh_io::atomic::write_atomic(&html_path, |w| w.write_all(html.as_bytes()))
@@ -680,8 +707,23 @@ fn pipeline(ctx: &mut Ctx<'_>, st: &mut State, report: &mut RunReport) -> Result
     report.failed_checks = output.report.metrics.failure.clone();
     report.success = output.report.metrics.success;
     report.mesh = Some(output.report.clone());
+    let written = st.y_ca2.as_ref().or(output.y_ca2.as_ref());
+    let reference = st.y0.as_ref().map(|v| *v.affine()).or(st.image.as_ref().map(|v| *v.affine()));
+    report.y_ca2_grid = written.map(|y| fine_grid(y, reference));
     st.mesh = Some(output);
     Ok(())
+}
+
+/// [`FineGrid`] of `y`, its offset taken in the 3× grid of `reference`.
+fn fine_grid(y: &Volume<u8>, reference: Option<calcmesh_mesh::Affine>) -> FineGrid {
+    let offset = reference.and_then(|r| {
+        let f = r.refined(3).inverse()?.apply(y.affine().apply([0.0; 3]));
+        let o = f.map(|x| x.round());
+        // aligned: the same voxel size and no fractional shift
+        let same_size = (0..3).all(|a| (y.spacing()[a] - r.refined(3).spacing()[a]).abs() < 1e-6);
+        (same_size && (0..3).all(|a| (f[a] - o[a]).abs() < 1e-3)).then(|| o.map(|x| x as i64))
+    });
+    FineGrid { dims: y.dims, affine: y.affine().0, offset_in_3x_grid: offset }
 }
 
 fn fmt_opt(v: Option<f64>) -> String {
@@ -719,8 +761,8 @@ pub fn postprocess_summary(
             cd_heart_mm: cd1,
         },
         dice_with_input: dice_on_fine_grid(y0, y_ca2),
-        islands_removed: report.small_islands_removed.0,
-        far_components_removed: report.far_components_removed.0,
+        islands_removed: report.small_islands_removed.components,
+        far_components_removed: report.far_components_removed.components,
         report,
     }
 }
@@ -795,7 +837,7 @@ fn print_summary(r: &RunReport) {
         (None, true) => "success: every check passed".to_string(),
         (None, false) => format!("mesh written, but {} check(s) failed", r.failed_checks.len()),
     };
-    let mem = match r.peak_memory_mib.as_f64() {
+    let mem = match r.peak_memory_mib {
         Some(m) => format!("{m:.0} MiB"),
         None => "unknown".into(),
     };
@@ -825,6 +867,31 @@ mod tests {
         let got = dice_on_fine_grid(&coarse, &fine).unwrap();
         assert!((want - got).abs() < 1e-12, "{want} {got}");
         assert!(want > 0.0 && want < 1.0);
+    }
+
+    /// `docs/report.schema.json` is the schema the report types generate (their doc
+    /// comments are its descriptions). After an intended change of the report, rerun
+    /// with `CALCMESH_UPDATE_SCHEMA=1` and raise [`REPORT_SCHEMA_VERSION`] when a field was
+    /// renamed, removed or changed meaning.
+    #[test]
+    fn the_committed_report_schema_is_what_the_report_types_generate() {
+        let schema = serde_json::to_string_pretty(&schemars::schema_for!(RunReport)).unwrap() + "\n";
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/report.schema.json");
+        if std::env::var_os("CALCMESH_UPDATE_SCHEMA").is_some() {
+            std::fs::write(&path, &schema).unwrap();
+        }
+        let committed = std::fs::read_to_string(&path).unwrap_or_default();
+        assert!(
+            committed == schema,
+            "docs/report.schema.json is out of date: rerun this test with CALCMESH_UPDATE_SCHEMA=1"
+        );
+        let v: serde_json::Value = serde_json::from_str(&schema).unwrap();
+        assert_eq!(v["properties"]["schema_version"]["type"], "integer");
+        // the fields the issue asked to be named clearly are described
+        let text = schema.to_lowercase();
+        for needle in ["chamfer", "y_ca2", "enclosed_volume_mm3", "stop_reason"] {
+            assert!(text.contains(needle), "the schema describes {needle}");
+        }
     }
 
     #[test]

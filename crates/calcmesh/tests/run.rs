@@ -424,3 +424,166 @@ fn mesh_postprocesses_an_image_resolution_segmentation_by_default() {
     }
     assert!(inps[0] == inps[1], "calcified.inp differs between --threads 1 and 2");
 }
+
+/// A small JSON Schema (2020-12) validator for what schemars generates: `type`,
+/// `properties`, `required`, `additionalProperties`, `items`, `prefixItems`,
+/// `minItems`/`maxItems`, `enum`, `const`, `minimum`, `$ref` to `#/$defs/...`, `anyOf`,
+/// `oneOf`, `allOf`. Returns the first violation, with its JSON path.
+fn violation(schema: &Value, root: &Value, v: &Value, path: &str) -> Option<String> {
+    if let Some(b) = schema.as_bool() {
+        return (!b).then(|| format!("{path}: not allowed"));
+    }
+    if let Some(r) = schema["$ref"].as_str() {
+        let name = r.strip_prefix("#/$defs/").unwrap_or_else(|| panic!("unsupported $ref {r}"));
+        if let Some(e) = violation(&root["$defs"][name], root, v, path) {
+            return Some(e);
+        }
+    }
+    if let Some(t) = schema.get("type") {
+        let types: Vec<&str> = match t {
+            Value::String(s) => vec![s.as_str()],
+            Value::Array(a) => a.iter().filter_map(|x| x.as_str()).collect(),
+            _ => vec![],
+        };
+        let ok = types.iter().any(|t| match *t {
+            "object" => v.is_object(),
+            "array" => v.is_array(),
+            "string" => v.is_string(),
+            "boolean" => v.is_boolean(),
+            "null" => v.is_null(),
+            "number" => v.is_number(),
+            "integer" => v.is_i64() || v.is_u64(),
+            _ => false,
+        });
+        if !ok {
+            return Some(format!("{path}: {v} is not of type {t}"));
+        }
+    }
+    for key in ["anyOf", "oneOf"] {
+        if let Some(alts) = schema[key].as_array() {
+            let errors: Vec<Option<String>> = alts.iter().map(|a| violation(a, root, v, path)).collect();
+            let n = errors.iter().filter(|e| e.is_none()).count();
+            if n == 0 {
+                // the deepest reason: the first alternative that is not plain `null`
+                let why = errors.into_iter().flatten().find(|e| !e.contains("is not of type \"null\""));
+                return Some(why.unwrap_or_else(|| format!("{path}: no {key} alternative matches {v}")));
+            }
+            if key == "oneOf" && n > 1 {
+                return Some(format!("{path}: {n} of the oneOf alternatives match {v}"));
+            }
+        }
+    }
+    if let Some(all) = schema["allOf"].as_array() {
+        if let Some(e) = all.iter().find_map(|a| violation(a, root, v, path)) {
+            return Some(e);
+        }
+    }
+    if let Some(e) = schema["enum"].as_array() {
+        if !e.contains(v) {
+            return Some(format!("{path}: {v} is not one of {e:?}"));
+        }
+    }
+    if let Some(c) = schema.get("const") {
+        if c != v {
+            return Some(format!("{path}: {v} is not {c}"));
+        }
+    }
+    if let (Some(min), Some(x)) = (schema["minimum"].as_f64(), v.as_f64()) {
+        if x < min {
+            return Some(format!("{path}: {x} < minimum {min}"));
+        }
+    }
+    if let Some(o) = v.as_object() {
+        for r in schema["required"].as_array().into_iter().flatten() {
+            if !o.contains_key(r.as_str().unwrap()) {
+                return Some(format!("{path}: required key {r} is missing"));
+            }
+        }
+        let props = schema["properties"].as_object();
+        for (k, x) in o {
+            let sub = match props.and_then(|p| p.get(k)) {
+                Some(s) => s,
+                None => match schema.get("additionalProperties") {
+                    Some(s) => s,
+                    None if props.is_some() => continue,
+                    None => continue,
+                },
+            };
+            if let Some(e) = violation(sub, root, x, &format!("{path}.{k}")) {
+                return Some(e);
+            }
+        }
+    }
+    if let Some(a) = v.as_array() {
+        if let Some(n) = schema["minItems"].as_u64() {
+            if (a.len() as u64) < n {
+                return Some(format!("{path}: {} items < minItems {n}", a.len()));
+            }
+        }
+        if let Some(n) = schema["maxItems"].as_u64() {
+            if (a.len() as u64) > n {
+                return Some(format!("{path}: {} items > maxItems {n}", a.len()));
+            }
+        }
+        let prefix = schema["prefixItems"].as_array();
+        for (i, x) in a.iter().enumerate() {
+            let sub = prefix.and_then(|p| p.get(i)).or_else(|| schema.get("items"));
+            if let Some(sub) = sub {
+                if let Some(e) = violation(sub, root, x, &format!("{path}[{i}]")) {
+                    return Some(e);
+                }
+            }
+        }
+    }
+    None
+}
+
+/// Issue 20, item 13: report.json has a schema version and passes the JSON Schema in
+/// docs/, which describes every field; a failed run's report passes too.
+#[test]
+fn report_json_follows_the_documented_schema() {
+    let f = fixture();
+    let schema: Value = serde_json::from_str(
+        &std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/report.schema.json")).unwrap(),
+    )
+    .unwrap();
+    let r = report(&f.run);
+    assert_eq!(r["schema_version"], 1);
+    assert_eq!(violation(&schema, &schema, &r, "report"), None);
+    // the validator is not a rubber stamp
+    let mut bad = r.clone();
+    bad["mesh"]["metrics"]["dice"] = Value::String("high".into());
+    assert!(violation(&schema, &schema, &bad, "report").unwrap().contains("report.mesh.metrics.dice"));
+    let mut missing = r.clone();
+    missing.as_object_mut().unwrap().remove("success");
+    assert!(violation(&schema, &schema, &missing, "report").unwrap().contains("success"));
+    // the y_ca2 written is a crop of the image's 3x grid, located in the report
+    let g = &r["y_ca2_grid"];
+    assert!(g["offset_in_3x_grid"].is_array(), "{g}");
+    // every property of every object has a description
+    fn undocumented(s: &Value, path: &str, out: &mut Vec<String>) {
+        if let Some(p) = s["properties"].as_object() {
+            for (k, v) in p {
+                if v.get("description").is_none() {
+                    out.push(format!("{path}.{k}"));
+                }
+            }
+        }
+        if let Some(d) = s["$defs"].as_object() {
+            for (k, v) in d {
+                undocumented(v, k, out);
+            }
+        }
+    }
+    let mut missing_docs = Vec::new();
+    undocumented(&schema, "RunReport", &mut missing_docs);
+    assert!(missing_docs.is_empty(), "fields without a description: {missing_docs:?}");
+    // a failed run's report follows it too
+    let d = tempfile::tempdir().unwrap();
+    let heart = d.path().join("noleaflets.inp");
+    write_heart_without_leaflets(&f.phantom.join("heart.inp"), &heart);
+    let out = d.path().join("out");
+    let o = calcmesh(&["run", "--image", s(&f.phantom.join("image.nii.gz")), "--heart", s(&heart), "--out", s(&out)]);
+    assert!(!o.status.success());
+    assert_eq!(violation(&schema, &schema, &report(&out), "failed report"), None);
+}
