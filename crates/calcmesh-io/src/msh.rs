@@ -89,7 +89,7 @@ pub fn read_msh(path: &Path) -> Result<VolumeMesh, IoError> {
 /// [`read_msh`] within a memory budget.
 pub fn read_msh_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
     let bytes = crate::limits::read_file(path, limits)?;
-    parse_msh(path, &bytes)
+    parse_msh_with(path, &bytes, limits)
 }
 
 /// Writes `mesh` as ASCII MSH 4.1 (atomically).
@@ -153,6 +153,11 @@ fn from_gmsh_type(t: i64) -> Result<GmshType, String> {
     })
 }
 
+/// Memory per node while reading: coordinates and tag.
+const NODE_BYTES: u64 = 32;
+/// Memory per cell while reading, beyond its nodes: kind, tag, part, offset.
+const CELL_BYTES: u64 = 17;
+
 fn nodes_of_type(t: &GmshType) -> usize {
     match t {
         GmshType::Cell(k) => k.num_nodes(),
@@ -174,6 +179,7 @@ struct Cur<'a> {
     size_t: usize,
     path: &'a Path,
     section: &'static str,
+    limits: &'a Limits,
 }
 
 impl<'a> Cur<'a> {
@@ -281,14 +287,21 @@ impl<'a> Cur<'a> {
             .ok_or_else(|| self.err(format!("'{}' is not a number", lossy(t))))
     }
 
-    /// A count that must fit in what is left of the file (guards allocations).
-    fn count(&mut self, what: &str, min_bytes_each: usize) -> Result<usize, IoError> {
+    /// A count that must fit in the budget (`mem_each` bytes of memory per item) and in
+    /// what is left of the file (`min_bytes_each` bytes of file per item).
+    fn count(&mut self, what: &str, min_bytes_each: usize, mem_each: u64) -> Result<usize, IoError> {
         let n = self.size()?;
+        self.claim(&format!("${} ({n} {what} entries)", self.section), n, mem_each)?;
         let left = (self.d.len() - self.pos.min(self.d.len())) as u64;
         if n > left / min_bytes_each.max(1) as u64 + 1 {
             return Err(self.err(format!("{what} count {n} is larger than the file can hold (truncated or corrupt)")));
         }
         Ok(n as usize)
+    }
+
+    /// Refuses `n` items of `mem_each` bytes over the budget, before they are read.
+    fn claim(&self, what: &str, n: u64, mem_each: u64) -> Result<(), IoError> {
+        self.limits.check_items(self.path, what, n, mem_each)
     }
 
     fn expect_end(&mut self, name: &str) -> Result<(), IoError> {
@@ -391,8 +404,13 @@ struct Reader<'a> {
 
 /// Parses MSH 4.1 data held in memory; `path` names it in errors.
 pub fn parse_msh(path: &Path, bytes: &[u8]) -> Result<VolumeMesh, IoError> {
+    parse_msh_with(path, bytes, &Limits::default())
+}
+
+/// [`parse_msh`] within a memory budget.
+pub fn parse_msh_with(path: &Path, bytes: &[u8], limits: &Limits) -> Result<VolumeMesh, IoError> {
     let mut r = Reader {
-        cur: Cur { d: bytes, pos: 0, line: 1, binary: false, swap: false, size_t: 8, path, section: "" },
+        cur: Cur { d: bytes, pos: 0, line: 1, binary: false, swap: false, size_t: 8, path, section: "", limits },
         names: HashMap::new(),
         entity_phys: HashMap::new(),
         mesh: VolumeMesh::new(),
@@ -520,13 +538,13 @@ impl<'a> Reader<'a> {
                 for _ in 0..(if dim == 0 { 3 } else { 6 }) {
                     self.cur.float()?;
                 }
-                let np = self.cur.count("physical tag", 4)?;
+                let np = self.cur.count("physical tag", 4, 8)?;
                 let mut phys = Vec::with_capacity(np);
                 for _ in 0..np {
                     phys.push(self.cur.int()?);
                 }
                 if dim > 0 {
-                    let nb = self.cur.count("bounding entity", 4)?;
+                    let nb = self.cur.count("bounding entity", 4, 0)?;
                     for _ in 0..nb {
                         self.cur.int()?;
                     }
@@ -539,8 +557,8 @@ impl<'a> Reader<'a> {
 
     fn nodes(&mut self) -> Result<(), IoError> {
         self.cur.section = "Nodes";
-        let nblocks = self.cur.count("node block", 8)?;
-        let total = self.cur.count("node", 8)?;
+        let nblocks = self.cur.count("node block", 8, 0)?;
+        let total = self.cur.count("node", 8, NODE_BYTES)?;
         self.cur.size()?;
         self.cur.size()?;
         self.mesh.nodes.reserve(total);
@@ -549,7 +567,9 @@ impl<'a> Reader<'a> {
             let edim = self.cur.int()?;
             let _etag = self.cur.int()?;
             let param = self.cur.int()?;
-            let n = self.cur.count("node", 8)?;
+            let n = self.cur.count("node", 8, NODE_BYTES)?;
+            let held = (self.mesh.nodes.len() + n) as u64;
+            self.cur.claim(&format!("$Nodes ({held} nodes so far)"), held, NODE_BYTES)?;
             for _ in 0..n {
                 let t = self.cur.size()?;
                 self.mesh.node_ids.push(t);
@@ -587,8 +607,8 @@ impl<'a> Reader<'a> {
 
     fn elements(&mut self) -> Result<(), IoError> {
         self.cur.section = "Elements";
-        let nblocks = self.cur.count("element block", 8)?;
-        let total = self.cur.count("element", 8)?;
+        let nblocks = self.cur.count("element block", 8, 0)?;
+        let total = self.cur.count("element", 8, 8)?;
         self.cur.size()?;
         self.cur.size()?;
         self.mesh.kinds.reserve(total);
@@ -598,7 +618,7 @@ impl<'a> Reader<'a> {
             let edim = self.cur.int()?;
             let etag = self.cur.int()?;
             let etype = self.cur.int()?;
-            let n = self.cur.count("element", 8)?;
+            let n = self.cur.count("element", 8, 8)?;
             let ty = from_gmsh_type(etype).map_err(|m| {
                 if m.starts_with("unknown") {
                     self.cur.err(format!("element block of entity ({edim}, {etag}): {m}"))
@@ -611,6 +631,20 @@ impl<'a> Reader<'a> {
             })?;
             let nn = nodes_of_type(&ty);
             let phys = self.entity_phys.get(&(edim, etag)).cloned().unwrap_or_default();
+            // cells: kind, id, part, offset and 8 + 4 bytes per node; point and line
+            // elements: a (set, node, line) record per node and set
+            let each = match ty {
+                GmshType::Cell(_) => CELL_BYTES + 12 * nn as u64,
+                _ => 24 * (nn * phys.len()) as u64,
+            };
+            let held = match ty {
+                GmshType::Cell(_) => {
+                    self.mesh.kinds.len() as u64 * (CELL_BYTES + 12) + self.conn_tags.len() as u64 * 12
+                }
+                _ => self.nset_tags.len() as u64 * 24,
+            };
+            let what = format!("$Elements (the elements so far and the {n} of the block at line {header_line})");
+            self.cur.limits.check(self.cur.path, &what, held.saturating_add((n as u64).saturating_mul(each)))?;
             match ty {
                 GmshType::Cell(kind) => {
                     let part_name = phys.first().map(|&t| self.group_name(edim, t)).unwrap_or_default();
@@ -677,7 +711,7 @@ impl<'a> Reader<'a> {
         let bin = self.cur.binary;
         self.cur.binary = false;
         let r = (|| {
-            let n = self.cur.count("surface", 4)?;
+            let n = self.cur.count("surface", 4, 48)?;
             for _ in 0..n {
                 self.cur.skip_ws();
                 let line = self.cur.line;
@@ -687,8 +721,14 @@ impl<'a> Reader<'a> {
                     return Err(self.cur.err(format!("expected '\"name\" count', found '{s}'")));
                 };
                 let name = name.trim().trim_matches('"').to_string();
-                let count: usize = count.parse().map_err(|_| self.cur.err(format!("bad face count '{count}'")))?;
-                let mut faces = Vec::with_capacity(count.min(1 << 20));
+                let count: u64 = count.parse().map_err(|_| self.cur.err(format!("bad face count '{count}'")))?;
+                self.cur.claim(&format!("$CalcmeshSurfaces, surface {name} ({count} faces)"), count, 16)?;
+                // a face takes at least 4 bytes of text ("1 0\n")
+                let left = (self.cur.d.len() - self.cur.pos.min(self.cur.d.len())) as u64;
+                if count > left / 4 + 1 {
+                    return Err(self.cur.err(format!("surface {name}: {count} faces is more than the file can hold")));
+                }
+                let mut faces = Vec::with_capacity(count as usize);
                 for _ in 0..count {
                     let e = self.cur.size()?;
                     let f = self.cur.size()?;

@@ -130,17 +130,36 @@ pub fn read_stl(path: &Path) -> Result<TriSurface, IoError> {
     read_stl_with(path, &Limits::default())
 }
 
+/// Memory per triangle read from STL, with its share of the merged vertices and of the
+/// merging table (a closed surface has half as many vertices as triangles).
+const STL_BYTES_PER_TRIANGLE: u64 = 100;
+
 /// [`read_stl`] within a memory budget.
 pub fn read_stl_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError> {
     let b = read_bytes(path, limits)?;
+    let start = b.iter().position(|c| !c.is_ascii_whitespace()).unwrap_or(0);
+    let ascii = b[start..].len() >= 5 && b[start..start + 5].eq_ignore_ascii_case(b"solid");
     if b.len() >= 84 {
         let n = u32::from_le_bytes([b[80], b[81], b[82], b[83]]) as u64;
-        if 84 + 50 * n == b.len() as u64 {
+        let binary = 84 + 50 * n == b.len() as u64;
+        if binary || !ascii {
+            // the count of a binary header is a claim like any other
+            limits.check_items(
+                path,
+                &format!("the binary STL ({n} triangles in its header)"),
+                n,
+                STL_BYTES_PER_TRIANGLE,
+            )?;
+        }
+        if binary {
             return nonempty(path, read_stl_binary(path, &b, n as usize)?);
         }
     }
-    let start = b.iter().position(|c| !c.is_ascii_whitespace()).unwrap_or(0);
-    if b[start..].len() >= 5 && b[start..start + 5].eq_ignore_ascii_case(b"solid") {
+    if ascii {
+        // a facet is at least 7 lines: count them by their "vertex" keywords
+        let corners = b.windows(6).filter(|w| w.eq_ignore_ascii_case(b"vertex")).count() as u64;
+        let what = format!("the ASCII STL ({} facets)", corners / 3);
+        limits.check_items(path, &what, corners / 3, STL_BYTES_PER_TRIANGLE)?;
         return nonempty(path, read_stl_ascii(path, &b)?);
     }
     if b.len() >= 84 {
@@ -339,12 +358,33 @@ pub fn read_obj(path: &Path) -> Result<TriSurface, IoError> {
     read_obj_with(path, &Limits::default())
 }
 
+/// Memory per OBJ vertex (its coordinates) and per triangle (its indices and the line it
+/// came from), checked against the budget before the file is parsed.
+const OBJ_BYTES_PER_VERTEX: u64 = 24;
+const OBJ_BYTES_PER_TRIANGLE: u64 = 16;
+
 /// [`read_obj`] within a memory budget.
 pub fn read_obj_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError> {
     let b = read_bytes(path, limits)?;
     let text = String::from_utf8_lossy(&b);
+    // what the parse will hold: one vertex per `v` line, n - 2 triangles per `f` line of n
+    let (mut nv, mut nt) = (0u64, 0u64);
+    for line in text.lines() {
+        let mut tok = line.split_whitespace();
+        match tok.next() {
+            Some("v") => nv += 1,
+            Some("f") => nt += (tok.count() as u64).saturating_sub(2),
+            _ => {}
+        }
+    }
+    let bytes = nv.saturating_mul(OBJ_BYTES_PER_VERTEX).saturating_add(nt.saturating_mul(OBJ_BYTES_PER_TRIANGLE));
+    limits.check(path, &format!("the OBJ mesh ({nv} vertices, {nt} triangles)"), bytes)?;
     let mut s = TriSurface::default();
-    let mut faces: Vec<(usize, Vec<i64>)> = Vec::new();
+    s.vertices.reserve(nv as usize);
+    s.triangles.reserve(nt as usize);
+    // 1-based line of each triangle, to name a face whose vertex turns out to be missing
+    let mut lines: Vec<u32> = Vec::with_capacity(nt as usize);
+    let mut idx: Vec<u32> = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let ln = i + 1;
         let err = |msg: String| IoError::parse(path, Some(ln), msg);
@@ -366,38 +406,37 @@ pub fn read_obj_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError
                 s.vertices.push(p);
             }
             Some("f") => {
-                let mut f = Vec::with_capacity(3);
-                for t in tok {
-                    let idx = t.split('/').next().unwrap_or("");
-                    f.push(idx.parse::<i64>().map_err(|_| err(format!("face index {t:?} is not an integer")))?);
-                }
-                if f.len() < 3 {
-                    return Err(err(format!("a face needs at least 3 vertices, found {}", f.len())));
-                }
+                idx.clear();
                 // relative indices count from the vertices defined so far
                 let nv = s.vertices.len() as i64;
-                let abs: Vec<i64> = f.iter().map(|&k| if k < 0 { nv + k + 1 } else { k }).collect();
-                faces.push((ln, abs));
+                for t in tok {
+                    let k = t.split('/').next().unwrap_or("");
+                    let k = k.parse::<i64>().map_err(|_| err(format!("face index {t:?} is not an integer")))?;
+                    let k = if k < 0 { nv + k + 1 } else { k };
+                    if k < 1 || k > u32::MAX as i64 {
+                        return Err(err(format!("face refers to vertex {k}, but vertices are numbered from 1")));
+                    }
+                    idx.push((k - 1) as u32);
+                }
+                if idx.len() < 3 {
+                    return Err(err(format!("a face needs at least 3 vertices, found {}", idx.len())));
+                }
+                for j in 1..idx.len() - 1 {
+                    s.triangles.push([idx[0], idx[j], idx[j + 1]]);
+                    lines.push(ln.min(u32::MAX as usize) as u32);
+                }
             }
             _ => {}
         }
     }
     let nv = s.vertices.len();
-    for (ln, f) in faces {
-        let mut idx = Vec::with_capacity(f.len());
-        for &k in &f {
-            if k < 1 || k as usize > nv {
-                return Err(IoError::parse(
-                    path,
-                    Some(ln),
-                    format!("face refers to vertex {k}, but there are {nv} vertices (1-based)"),
-                ));
-            }
-            idx.push((k - 1) as u32);
-        }
-        for j in 1..idx.len() - 1 {
-            s.triangles.push([idx[0], idx[j], idx[j + 1]]);
-        }
+    if let Some(t) = s.triangles.iter().position(|t| t.iter().any(|&k| k as usize >= nv)) {
+        let k = s.triangles[t].iter().map(|&k| k as u64 + 1).max().unwrap_or(0);
+        return Err(IoError::parse(
+            path,
+            Some(lines[t] as usize),
+            format!("face refers to vertex {k}, but there are {nv} vertices (1-based)"),
+        ));
     }
     s.validate().map_err(|source| IoError::Invalid { path: path.to_path_buf(), source })?;
     nonempty(path, s)
@@ -477,7 +516,7 @@ enum PlyProp {
 
 struct PlyElement {
     name: String,
-    count: usize,
+    count: u64,
     props: Vec<PlyProp>,
 }
 
@@ -594,6 +633,15 @@ pub fn read_ply_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError
     if !format_seen {
         return Err(herr(2, "PLY header has no format line".into()));
     }
+    // what the counts of the header claim: 24 bytes per vertex, 12 per face (a triangle)
+    for e in &elements {
+        let each = match e.name.as_str() {
+            "vertex" => 24,
+            "face" => 12,
+            _ => 0,
+        };
+        limits.check_items(path, &format!("PLY element {} ({} entries)", e.name, e.count), e.count, each)?;
+    }
     let mut body = PlyBody { b: &b, pos: body_start, binary };
     let mut s = TriSurface::default();
     let mut saw_vertex = false;
@@ -610,7 +658,7 @@ pub fn read_ply_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError
         let remaining = b.len().saturating_sub(body.pos);
         if is_vertex {
             saw_vertex = true;
-            s.vertices.reserve(e.count.min(remaining / 3 + 1));
+            s.vertices.reserve((e.count as usize).min(remaining / 3 + 1));
         }
         for k in 0..e.count {
             let mut p = [0.0f64; 3];
@@ -630,7 +678,8 @@ pub fn read_ply_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError
                         if !(0.0..=1e6).contains(&n) || n.fract() != 0.0 {
                             return Err(ctx(format!("bad list length {n}")));
                         }
-                        let mut idx = Vec::with_capacity(n as usize);
+                        // a list cannot hold more values than the bytes left
+                        let mut idx = Vec::with_capacity((n as usize).min(b.len() - body.pos.min(b.len())));
                         for _ in 0..n as usize {
                             idx.push(body.value(*it).map_err(ctx)?);
                         }

@@ -44,7 +44,7 @@ pub fn read_vtk(path: &Path) -> Result<VolumeMesh, IoError> {
 /// [`read_vtk`] within a memory budget.
 pub fn read_vtk_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
     let bytes = read_nonempty(path, limits)?;
-    let grid = Reader::new(path, &bytes).read()?;
+    let grid = Reader::new(path, &bytes, limits).read()?;
     build_mesh(path, grid)
 }
 
@@ -133,11 +133,17 @@ struct Reader<'a> {
     b: &'a [u8],
     pos: usize,
     binary: bool,
+    limits: &'a Limits,
 }
 
 impl<'a> Reader<'a> {
-    fn new(path: &'a Path, b: &'a [u8]) -> Self {
-        Reader { path, b, pos: 0, binary: false }
+    fn new(path: &'a Path, b: &'a [u8], limits: &'a Limits) -> Self {
+        Reader { path, b, pos: 0, binary: false, limits }
+    }
+
+    /// Refuses `count` items of `bytes_each` over the budget, before they are read.
+    fn claim(&self, what: &str, count: usize, bytes_each: u64) -> Result<(), IoError> {
+        self.limits.check_items(self.path, what, count as u64, bytes_each)
     }
 
     fn err(&self, at: usize, msg: impl Into<String>) -> IoError {
@@ -214,6 +220,7 @@ impl<'a> Reader<'a> {
             let bytes = self.take_bytes(n, what, at)?;
             Ok(Values::Bin { ty, big_endian: true, bytes: std::borrow::Cow::Borrowed(bytes) })
         } else {
+            self.claim(&format!("{what} ({count} values)"), count, 8)?;
             self.ascii(count, ty, what, at)
         }
     }
@@ -251,6 +258,7 @@ impl<'a> Reader<'a> {
     }
 
     fn int_values(&mut self, count: usize, ty: &LType, what: &str, at: usize) -> Result<Vec<i64>, IoError> {
+        self.claim(&format!("{what} ({count} values)"), count, 8)?;
         let v = self.values(count, ty, what, at)?;
         v.map_i64(|m| self.err(at, format!("{what}: {m}")), |_, x| Ok(x))
     }
@@ -314,6 +322,7 @@ impl<'a> Reader<'a> {
                 "POINTS" => {
                     let n = num(1, "the number of points")?;
                     let ty = ltype(2)?;
+                    self.claim(&format!("POINTS ({n} points)"), n, crate::vtu::BYTES_PER_POINT + 24)?;
                     if n >= u32::MAX as usize {
                         return Err(IoError::unsupported(self.path, "more than 2^32 - 1 points"));
                     }
@@ -325,6 +334,8 @@ impl<'a> Reader<'a> {
                 "CELLS" => {
                     let a = num(1, "the number of cells")?;
                     let m = num(2, "the size")?;
+                    self.claim(&format!("CELLS ({a} cells)"), a, crate::vtu::BYTES_PER_CELL)?;
+                    self.claim(&format!("CELLS / CONNECTIVITY ({m} entries)"), m, 16)?;
                     if let Some((oat, oline)) = self.take_line_if("OFFSETS") {
                         let oty = legacy_type(oline.split_whitespace().nth(1).unwrap_or("int"))
                             .unwrap_or(LType::Num(DType::I64));
@@ -383,6 +394,7 @@ impl<'a> Reader<'a> {
                 }
                 "CELL_TYPES" => {
                     let n = num(1, "the number of cells")?;
+                    self.claim(&format!("CELL_TYPES ({n} cells)"), n, 9)?;
                     let v = self.int_values(n, &LType::Num(DType::I32), "CELL_TYPES", at)?;
                     let mut t = Vec::with_capacity(n);
                     for (c, &x) in v.iter().enumerate() {
@@ -561,6 +573,7 @@ impl<'a> Reader<'a> {
         if ncomp != 1 {
             return Err(self.err(at, format!("{name}: expected 1 component, found {ncomp}")));
         }
+        self.claim(&format!("{name} ({count} values)"), count, 8)?;
         let v = v.map_i64(|m| self.err(at, format!("{name}: {m}")), |_, x| Ok(x))?;
         match active {
             Active::Point(_) => g.point_arrays.push((name, v)),

@@ -911,6 +911,16 @@ fn parse_xml(b: &[u8]) -> Result<Xml, (usize, String)> {
 // VTU reading
 // ---------------------------------------------------------------------------------------
 
+/// Memory a reader holds per point: coordinates and node id (checked against the budget
+/// before a point is read; shared with the legacy reader).
+pub(crate) const BYTES_PER_POINT: u64 = 32;
+/// Memory per cell: kind, element id, part, CSR offset (connectivity counted apart).
+pub(crate) const BYTES_PER_CELL: u64 = 17;
+/// Memory per connectivity entry while it is decoded: the file's integer and the index.
+pub(crate) const BYTES_PER_CONNECTIVITY_ENTRY: u64 = 12;
+/// Memory per XML tag of the parsed tree (an element with its name, attributes, links).
+const XML_BYTES_PER_TAG: u64 = 256;
+
 /// Reads a `.vtu` file (see the module docs for what is supported and how ids, parts and
 /// sets are recovered).
 pub fn read_vtu(path: &Path) -> Result<VolumeMesh, IoError> {
@@ -920,12 +930,13 @@ pub fn read_vtu(path: &Path) -> Result<VolumeMesh, IoError> {
 /// [`read_vtu`] within a memory budget.
 pub fn read_vtu_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
     let bytes = read_nonempty(path, limits)?;
-    let grid = parse_vtu(path, &bytes)?;
+    let grid = parse_vtu(path, &bytes, limits)?;
     build_mesh(path, grid)
 }
 
 struct Ctx<'a> {
     path: &'a Path,
+    limits: &'a Limits,
     bytes: &'a [u8],
     big_endian: bool,
     header64: bool,
@@ -963,9 +974,14 @@ impl<'a> Ctx<'a> {
     }
 
     /// Strips the VTK binary header (and decompresses) from the bytes of one array.
-    fn unpack(&self, b: Cow<'a, [u8]>) -> Result<Cow<'a, [u8]>, String> {
+    /// `expect_bytes` is the size the array must have (from the counts of its piece):
+    /// a zlib header announcing another size, or more than the budget, is refused before
+    /// anything is inflated.
+    fn unpack(&self, e: &Elem, b: Cow<'a, [u8]>, expect_bytes: Option<u64>) -> Result<Cow<'a, [u8]>, IoError> {
+        let what = Self::what(e);
+        let err = |m: String| self.err(e, format!("{what}: {m}"));
         let hs = if self.header64 { 8 } else { 4 };
-        let trunc = || "the data is truncated (shorter than its header says)".to_string();
+        let trunc = || err("the data is truncated (shorter than its header says)".to_string());
         if !self.compressed {
             let nbytes = self.header_word(&b, 0).ok_or_else(trunc)?;
             let end = (hs as u64).checked_add(nbytes).filter(|&e| e <= b.len() as u64).ok_or_else(trunc)? as usize;
@@ -979,34 +995,66 @@ impl<'a> Ctx<'a> {
             });
         }
         let nblocks = self.header_word(&b, 0).ok_or_else(trunc)?;
+        let block = self.header_word(&b, 1).ok_or_else(trunc)?;
+        let last = self.header_word(&b, 2).ok_or_else(trunc)?;
+        let announced = match nblocks {
+            0 => 0,
+            n => (n - 1).saturating_mul(block).saturating_add(if last != 0 { last } else { block }),
+        };
+        self.limits.check(self.path, &format!("{what} (as its zlib header announces)"), announced)?;
+        if let Some(want) = expect_bytes.filter(|&w| w != announced) {
+            return Err(err(format!("its zlib header announces {announced} bytes; the array needs {want}")));
+        }
         let head_len = nblocks.checked_add(3).and_then(|w| w.checked_mul(hs as u64)).ok_or_else(trunc)?;
         if head_len > b.len() as u64 {
             return Err(trunc());
         }
+        // every block's compressed range and inflated size, checked before inflating
         let nblocks = nblocks as usize;
-        let block = self.header_word(&b, 1).ok_or_else(trunc)?;
-        let last = self.header_word(&b, 2).ok_or_else(trunc)?;
         let mut pos = head_len as usize;
-        let mut out = Vec::new();
+        let mut jobs = Vec::with_capacity(nblocks);
         for k in 0..nblocks {
             let csize = self.header_word(&b, 3 + k).ok_or_else(trunc)?;
             let end = (pos as u64).checked_add(csize).filter(|&e| e <= b.len() as u64).ok_or_else(trunc)? as usize;
             let want = if k + 1 == nblocks && last != 0 { last } else { block };
-            let before = out.len();
-            let mut dec = flate2::read::ZlibDecoder::new(&b[pos..end]);
-            // read at most one byte more than announced: a longer block is an error, not a bomb
-            (&mut dec)
-                .take(want.saturating_add(1))
-                .read_to_end(&mut out)
-                .map_err(|e| format!("zlib block {k} does not decompress: {e}"))?;
-            if (out.len() - before) as u64 != want {
-                return Err(format!(
-                    "zlib block {k} decompresses to {} bytes; the header says {want}",
-                    out.len() - before
-                ));
-            }
+            jobs.push((pos..end, want as usize));
             pos = end;
         }
+        // zlib inflates at most 1032-fold: a header announcing more is corrupt
+        if announced > 1032 * (pos - head_len as usize) as u64 + 64 {
+            return Err(err(format!("its zlib header announces {announced} bytes, more than its data can inflate to")));
+        }
+        let mut out = vec![0u8; announced as usize];
+        let mut slices = Vec::with_capacity(nblocks);
+        let mut rest: &mut [u8] = &mut out;
+        for (k, (range, want)) in jobs.into_iter().enumerate() {
+            let (slot, tail) = rest.split_at_mut(want);
+            slices.push((k, range, slot));
+            rest = tail;
+        }
+        use rayon::prelude::*;
+        slices.into_par_iter().try_for_each(|(k, range, slot)| {
+            let mut dec = flate2::read::ZlibDecoder::new(&b[range]);
+            let mut got = 0;
+            // fill the block's slot, then make sure nothing is left: a longer block is an
+            // error, not a bomb
+            while got < slot.len() {
+                match dec.read(&mut slot[got..]) {
+                    Ok(0) => break,
+                    Ok(n) => got += n,
+                    Err(e) => return Err(err(format!("zlib block {k} does not decompress: {e}"))),
+                }
+            }
+            let extra = dec.read(&mut [0u8; 1]).map_err(|e| err(format!("zlib block {k} does not decompress: {e}")))?;
+            if got != slot.len() || extra != 0 {
+                let more = if extra != 0 { "more than" } else { "only" };
+                return Err(err(format!(
+                    "zlib block {k} decompresses to {more} {got} bytes; the header says {}",
+                    slot.len()
+                )));
+            }
+            Ok(())
+        })?;
         Ok(Cow::Owned(out))
     }
 
@@ -1026,13 +1074,14 @@ impl<'a> Ctx<'a> {
                 .ok_or_else(|| self.err(e, format!("{what}: bad NumberOfComponents {s:?}")))?,
         };
         let format = e.attr("format").unwrap_or("ascii");
+        let expect_bytes = expect.map(|n| (n as u64).saturating_mul(ncomp as u64).saturating_mul(ty.size() as u64));
         let values = match format {
             "ascii" => parse_ascii_values(&self.bytes[e.text.0..e.text.1], ty, expect)
                 .map_err(|m| self.err(e, format!("{what}: {m}")))?,
             "binary" => {
                 let raw = decode_base64(&self.bytes[e.text.0..e.text.1])
                     .map_err(|m| self.err(e, format!("{what}: bad base64: {m}")))?;
-                let bytes = self.unpack(Cow::Owned(raw)).map_err(|m| self.err(e, format!("{what}: {m}")))?;
+                let bytes = self.unpack(e, Cow::Owned(raw), expect_bytes)?;
                 Values::Bin { ty, big_endian: self.big_endian, bytes }
             }
             "appended" => {
@@ -1055,7 +1104,7 @@ impl<'a> Ctx<'a> {
                 } else {
                     Cow::Borrowed(&self.bytes[at..])
                 };
-                let bytes = self.unpack(chunk).map_err(|m| self.err(e, format!("{what}: {m}")))?;
+                let bytes = self.unpack(e, chunk, expect_bytes)?;
                 Values::Bin { ty, big_endian: self.big_endian, bytes }
             }
             other => return Err(self.err(e, format!("{what}: unknown format {other:?}"))),
@@ -1119,7 +1168,11 @@ pub(crate) fn decode_base64(text: &[u8]) -> Result<Vec<u8>, String> {
     Ok(out)
 }
 
-fn parse_vtu(path: &Path, b: &[u8]) -> Result<RawGrid, IoError> {
+fn parse_vtu(path: &Path, b: &[u8], limits: &Limits) -> Result<RawGrid, IoError> {
+    // every element of the XML tree costs a few hundred bytes: count them first
+    let xml_end = find_bytes(b, 0, b"<AppendedData").unwrap_or(b.len());
+    let tags = b[..xml_end].iter().filter(|&&c| c == b'<').count() as u64;
+    limits.check_items(path, &format!("the XML tree ({tags} tags)"), tags, XML_BYTES_PER_TAG)?;
     let xml = parse_xml(b).map_err(|(pos, m)| IoError::parse(path, Some(line_of(b, pos)), format!("XML: {m}")))?;
     let root = &xml.root;
     let at = |e: &Elem, m: String| IoError::parse(path, Some(line_of(b, e.pos)), m);
@@ -1174,6 +1227,7 @@ fn parse_vtu(path: &Path, b: &[u8]) -> Result<RawGrid, IoError> {
     offsets.sort_unstable();
     let ctx = Ctx {
         path,
+        limits,
         bytes: b,
         big_endian,
         header64,
@@ -1205,6 +1259,13 @@ fn parse_vtu(path: &Path, b: &[u8]) -> Result<RawGrid, IoError> {
         };
         let np = count("NumberOfPoints")?;
         let nc = count("NumberOfCells")?;
+        limits.check_items(
+            path,
+            &format!("the point table of piece {pi} ({np} points)"),
+            np as u64,
+            BYTES_PER_POINT,
+        )?;
+        limits.check_items(path, &format!("the cell table of piece {pi} ({nc} cells)"), nc as u64, BYTES_PER_CELL)?;
         let base_point = g.points.len();
         if base_point as u64 + np as u64 >= u32::MAX as u64 {
             return Err(IoError::unsupported(path, "more than 2^32 - 1 points"));
@@ -1262,6 +1323,8 @@ fn parse_vtu(path: &Path, b: &[u8]) -> Result<RawGrid, IoError> {
                 local.push(o as u32);
             }
             let nconn = prev as usize;
+            let what = format!("the connectivity of piece {pi} ({nconn} entries)");
+            limits.check_items(path, &what, nconn as u64, BYTES_PER_CONNECTIVITY_ENTRY)?;
             let ca = ctx.decode(ce, Some(nconn))?;
             let conn_base = g.connectivity.len() as u64;
             if conn_base + nconn as u64 > u32::MAX as u64 {

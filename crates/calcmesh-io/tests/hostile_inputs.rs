@@ -260,6 +260,107 @@ fn a_big_node_set_costs_a_few_bytes_per_member() {
     assert!(e.contains("bigset.inp") && e.contains("budget"), "{e}");
 }
 
+/// Asserts that `path`, read under `limits`, is refused for its budget: the error names
+/// the file and the budget, and the read stayed within it.
+fn assert_over_budget(path: &Path, limits: &Limits, what: &str) -> String {
+    let e = assert_bounded(path, limits, what).expect_err(what);
+    let name = path.file_name().unwrap().to_string_lossy();
+    assert!(e.contains(&*name) && e.contains("budget") && e.contains("--max-memory"), "{what}: {e}");
+    e
+}
+
+/// A VTU of one tetrahedron whose points are inline zlib-compressed binary with the given
+/// header words (UInt64) and compressed data.
+fn vtu_with_zlib_points(header: &[u64], compressed: &[u8]) -> String {
+    use base64::Engine;
+    let e = base64::engine::general_purpose::STANDARD;
+    let words: Vec<u8> = header.iter().flat_map(|w| w.to_le_bytes()).collect();
+    let points = format!("{}{}", e.encode(&words), e.encode(compressed));
+    format!(
+        "<VTKFile type=\"UnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\" \
+         compressor=\"vtkZLibDataCompressor\"><UnstructuredGrid><Piece NumberOfPoints=\"4\" NumberOfCells=\"1\">\
+         <Points><DataArray type=\"Float64\" NumberOfComponents=\"3\" format=\"binary\">{points}</DataArray></Points>\
+         <Cells><DataArray type=\"Int64\" Name=\"connectivity\" format=\"ascii\">0 1 2 3</DataArray>\
+         <DataArray type=\"Int64\" Name=\"offsets\" format=\"ascii\">4</DataArray>\
+         <DataArray type=\"UInt8\" Name=\"types\" format=\"ascii\">10</DataArray></Cells></Piece>\
+         </UnstructuredGrid></VTKFile>\n"
+    )
+}
+
+fn zlib(bytes: &[u8]) -> Vec<u8> {
+    let mut e = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
+    e.write_all(bytes).unwrap();
+    e.finish().unwrap()
+}
+
+#[test]
+fn mesh_and_surface_headers_claiming_too_much_are_refused_before_allocating() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let d = tempfile::tempdir().unwrap();
+    let small = Limits::with_max_bytes(64 * MIB as u64);
+    let meshes = fixtures().join("meshes");
+    let write = |name: &str, bytes: &[u8]| {
+        let p = d.path().join(name);
+        std::fs::write(&p, bytes).unwrap();
+        p
+    };
+    // VTU and PLY may hold binary data: their headers are edited as bytes
+    let edit = |b: &[u8], from: &str, to: &str| -> Vec<u8> {
+        let at = b.windows(from.len()).position(|w| w == from.as_bytes()).expect(from);
+        [&b[..at], to.as_bytes(), &b[at + from.len()..]].concat()
+    };
+    let ours = std::fs::read(meshes.join("ours_mixed.vtu")).unwrap();
+    let legacy = std::fs::read_to_string(meshes.join("vtk_legacy_ascii.vtk")).unwrap();
+    let msh = std::fs::read_to_string(meshes.join("ours_mixed.msh")).unwrap();
+    let ply = std::fs::read(meshes.join("ours.ply")).unwrap();
+    let stl = std::fs::read(meshes.join("ours_binary.stl")).unwrap();
+    let tera = "1000000000000";
+    let mut cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        ("points.vtu", edit(&ours, "NumberOfPoints=\"12\"", &format!("NumberOfPoints=\"{tera}\"")), "point table"),
+        ("cells.vtu", edit(&ours, "NumberOfCells=\"6\"", &format!("NumberOfCells=\"{tera}\"")), "cell table"),
+        ("points.vtk", legacy.replacen("POINTS 12", &format!("POINTS {tera}"), 1).into(), "POINTS"),
+        ("cells.vtk", legacy.replacen("CELLS 7 30", &format!("CELLS {tera} 30"), 1).into(), "CELLS"),
+        ("nodes.msh", msh.replacen("$Nodes\n1 13", &format!("$Nodes\n1 {tera}"), 1).into(), "$Nodes"),
+        ("elements.msh", msh.replacen("$Elements\n5 8", &format!("$Elements\n5 {tera}"), 1).into(), "$Elements"),
+        ("vertex.ply", edit(&ply, "element vertex 12", &format!("element vertex {tera}")), "PLY element vertex"),
+    ];
+    // zlib headers: one block of a terabyte; 2^40 blocks of 32 KiB
+    let z = zlib(&[0u8; 96]);
+    let one_tb = vtu_with_zlib_points(&[1, 1 << 40, 1 << 40, z.len() as u64], &z);
+    let many = vtu_with_zlib_points(&[1 << 40, 1 << 15, 0, z.len() as u64], &z);
+    cases.push(("zlib_block.vtu", one_tb.into(), "zlib header"));
+    cases.push(("zlib_blocks.vtu", many.into(), "zlib header"));
+    // a binary STL whose count says 4 billion triangles
+    let mut huge = stl.clone();
+    huge[80..84].copy_from_slice(&u32::MAX.to_le_bytes());
+    cases.push(("count.stl", huge, "binary STL"));
+    for (name, bytes, needle) in cases {
+        assert_ne!(bytes.len(), 0, "{name}");
+        let p = write(name, &bytes);
+        for limits in [Limits::default(), small] {
+            let e = assert_over_budget(&p, &limits, name);
+            assert!(e.contains(needle), "{name}: {e}");
+        }
+    }
+    // the unaltered zlib file reads: the header, not the layout, was at fault
+    let ok = vtu_with_zlib_points(&[1, 96, 96, z.len() as u64], &z);
+    assert!(assert_bounded(&write("zlib_ok.vtu", ok.as_bytes()), &small, "zlib ok").is_ok());
+}
+
+#[test]
+fn a_zlib_block_inflating_past_its_header_is_refused_without_inflating_it() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let d = tempfile::tempdir().unwrap();
+    // the header says 96 bytes; the block holds 256 MiB of zeros
+    let z = zlib(&vec![0u8; 256 * MIB]);
+    let p = d.path().join("bomb.vtu");
+    std::fs::write(&p, vtu_with_zlib_points(&[1, 96, 96, z.len() as u64], &z)).unwrap();
+    let t = std::time::Instant::now();
+    let e = assert_bounded(&p, &Limits::with_max_bytes(16 * MIB as u64), "zlib bomb").unwrap_err();
+    assert!(e.contains("bomb.vtu") && e.contains("zlib block 0"), "{e}");
+    assert!(t.elapsed().as_secs_f64() < 2.0, "the block is not inflated to its end");
+}
+
 // ---------------------------------------------------------------------------------------
 // Random mutations of valid files of every format
 

@@ -454,7 +454,7 @@ fn bad_input_gives_errors_that_name_the_file_and_the_fault() {
         (
             "huge.vtu",
             vtu_text.replacen("NumberOfPoints=\"12\"", "NumberOfPoints=\"9000000000000000000\"", 1),
-            vec!["2^32"],
+            vec!["point table", "9000000000000000000 points", "budget"],
         ),
         ("hugecells.vtk", vtk_text.replacen("CELLS 7 30", "CELLS 7 9000000000000000000", 1), vec!["CONNECTIVITY"]),
     ];
