@@ -1,57 +1,41 @@
 //! Writes the `ours_*` fixture files (calcmesh's own VTU / VTK / STL / OBJ / PLY output of a
-//! small mixed mesh) that `tests/fixtures/meshes/make_mesh_fixtures_vtk.py --check` reads
-//! back with meshio and VTK.
+//! small mixed mesh, and the 11-node, 3-cell VTU) that
+//! `tests/fixtures/meshes/make_mesh_fixtures_vtk.py --check` reads back with meshio and
+//! VTK; with `--sweep`, writes the sweep of small VTU meshes instead (the script writes
+//! them to a temporary folder and records their hashes).
 //!
 //! ```text
 //! cargo run -p calcmesh-io --example write_vtk_fixtures -- crates/calcmesh-io/tests/fixtures/meshes
+//! cargo run -p calcmesh-io --example write_vtk_fixtures -- --sweep DIR
 //! ```
 
+#[path = "../tests/fixtures/meshes/fixture_meshes.rs"]
+mod fixture_meshes;
+
 use calcmesh_io::{surface_io, vtk, vtu};
-use calcmesh_mesh::{CellKind, NamedSet, TriSurface, VolumeMesh};
+use calcmesh_mesh::TriSurface;
 use std::path::PathBuf;
 
-/// The mesh of the fixture script (and of `mixed_mesh()` in tests/vtk_surface.rs).
-fn mixed_mesh() -> VolumeMesh {
-    let pts = [
-        [0.0, 0.0, 0.0],
-        [1.0, 0.0, 0.0],
-        [1.0, 1.0, 0.0],
-        [0.0, 1.0, 0.0],
-        [0.0, 0.0, 1.0],
-        [1.0, 0.0, 1.0],
-        [1.0, 1.0, 1.0],
-        [0.0, 1.0, 1.0],
-        [2.0, 0.0, 0.0],
-        [2.0, 0.0, 1.0],
-        [0.5, 0.5, 1.5],
-        [0.25, 0.25, -1.0],
-    ];
-    let mut m = VolumeMesh::new();
-    for (i, p) in pts.iter().enumerate() {
-        m.push_node(10 * i as u64 + 7, *p);
-    }
-    let heart = m.part_index("HEART");
-    let shell = m.part_index("SHELL");
-    m.part_index("EMPTY");
-    m.push_cell(CellKind::Tet4, 5, &[0, 3, 1, 11], heart);
-    m.push_cell(CellKind::Hex8, 1, &[0, 1, 2, 3, 4, 5, 6, 7], heart);
-    m.push_cell(CellKind::Wedge6, 9, &[1, 8, 2, 5, 9, 6], heart);
-    m.push_cell(CellKind::Pyramid5, 2, &[4, 5, 6, 7, 10], heart);
-    m.push_cell(CellKind::Tri3, 30, &[1, 8, 9], shell);
-    m.push_cell(CellKind::Quad4, 31, &[0, 1, 5, 4], shell);
-    m.element_sets.push(NamedSet { name: "SOLIDS".into(), members: vec![0, 1, 2, 3] });
-    m.element_sets.push(NamedSet { name: "shell set".into(), members: vec![4, 5] });
-    m.node_sets.push(NamedSet { name: "BASE".into(), members: vec![0, 1, 2, 3, 8] });
-    m
-}
-
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let dir = PathBuf::from(std::env::args().nth(1).ok_or("usage: write_vtk_fixtures DIR")?);
-    let m = mixed_mesh();
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let usage = "usage: write_vtk_fixtures DIR | write_vtk_fixtures --sweep DIR";
+    if args.first().map(String::as_str) == Some("--sweep") {
+        let dir = PathBuf::from(args.get(1).ok_or(usage)?);
+        let sweep = fixture_meshes::sweep();
+        for (name, m) in &sweep {
+            m.validate()?;
+            vtu::write_vtu(&dir.join(name), m)?;
+        }
+        println!("wrote {} sweep meshes in {}", sweep.len(), dir.display());
+        return Ok(());
+    }
+    let dir = PathBuf::from(args.first().ok_or(usage)?);
+    let m = fixture_meshes::mixed_mesh();
     m.validate()?;
     vtu::write_vtu(&dir.join("ours_mixed.vtu"), &m)?;
     vtk::write_vtk(&dir.join("ours_mixed_ascii.vtk"), &m, false)?;
     vtk::write_vtk(&dir.join("ours_mixed_binary.vtk"), &m, true)?;
+    vtu::write_vtu(&dir.join("ours_11_nodes_3_cells.vtu"), &fixture_meshes::eleven_nodes_three_cells())?;
     let s = TriSurface::new(m.nodes.clone(), vec![[1, 8, 9], [0, 1, 5], [0, 5, 4]]);
     surface_io::write_stl(&dir.join("ours_binary.stl"), &s, true)?;
     surface_io::write_stl(&dir.join("ours_ascii.stl"), &s, false)?;

@@ -12,9 +12,12 @@
 //! VTK's `%XX` escapes. `long` / `unsigned_long` are read as 64-bit (what VTK writes on
 //! Linux and macOS, and what meshio assumes).
 //!
-//! Cell kinds, the wedge permutation and the data scheme (`node_id`, `element_id`, `part`,
-//! `elset:NAME`, `nset:NAME`, `part:NAME`) are those of [`crate::vtu`]; the same rules give
-//! defaults for files without them.
+//! Cell kinds, the wedge node order (both orders read, decided per file by the sign of the
+//! wedges' volumes) and the data scheme (`node_id`, `element_id`, `part`, `elset:NAME`,
+//! `nset:NAME`, and the field data `part:NAME` and `surface:NAME`) are those of
+//! [`crate::vtu`]; the same rules give defaults for files without them. Every count of the
+//! file (`POINTS n`, `CELLS n size`, `CELL_TYPES n`, the values of a kept or ASCII array) is
+//! checked against the memory budget ([`crate::limits`]) before it is read.
 //!
 //! # What is written
 //!
@@ -22,14 +25,17 @@
 //! ParaView ≥ 5.9 and meshio. Points are `double`; in ASCII they are printed with the
 //! shortest decimal that reads back to the same `f64`, so both encodings round-trip
 //! coordinates bit for bit. Binary is big-endian. Every integer array (ids, `part`, set
-//! flags, part names) is `vtktypeint64`, the one integer type that VTK's legacy reader and
-//! meshio both read correctly; names are `%XX`-escaped. For big meshes prefer `.vtu`.
+//! flags, part names, surfaces) is `vtktypeint64`, the one integer type that VTK's legacy
+//! reader and meshio both read correctly; names are `%XX`-escaped. Wedges are in calcmesh's
+//! (VTK ≥ 9.7) node order, see [`crate::vtu`]. The part names and surfaces are a
+//! dataset-level `FIELD FieldData`: VTK and ParaView read them, meshio 5.3.5 skips them
+//! (it reads them from `.vtu`). For big meshes prefer `.vtu`.
 
 use crate::limits::Limits;
 use crate::vtu::{
     build_mesh, check_point_index, kind_of_vtk_type, put_all, read_nonempty, scheme_arrays, vtk_cell_type,
-    vtk_connectivity, vtk_type_name, wanted_cell_array, wanted_field_array, wanted_point_array, DType, RawGrid,
-    SchemeArrays, SchemeData, Values,
+    vtk_type_name, wanted_cell_array, wanted_field_array, wanted_point_array, DType, RawGrid, SchemeArray,
+    SchemeArrays, SchemeData, Values, SURFACE_PREFIX,
 };
 use crate::{atomic, IoError};
 use calcmesh_mesh::VolumeMesh;
@@ -496,8 +502,20 @@ impl<'a> Reader<'a> {
                             Active::None => {
                                 let v = self.values(count, &ty, &nm, fat)?;
                                 if wanted_field_array(&nm) {
+                                    let surface = nm.starts_with(SURFACE_PREFIX);
+                                    if surface && ncomp != 2 {
+                                        return Err(self.err(
+                                            fat,
+                                            format!("FIELD array {nm}: a surface has 2 components (element id, face), found {ncomp}"),
+                                        ));
+                                    }
+                                    self.claim(&format!("FIELD array {nm} ({count} values)"), count, 8)?;
                                     let v = v.map_i64(|m| self.err(fat, format!("{nm}: {m}")), |_, x| Ok(x))?;
-                                    g.field_arrays.push((nm, v));
+                                    if surface {
+                                        g.surface_arrays.push((nm, v));
+                                    } else {
+                                        g.field_arrays.push((nm, v));
+                                    }
                                 }
                             }
                             Active::Point(n) | Active::Cell(n) => {
@@ -617,11 +635,11 @@ fn write_text_lines(w: &mut dyn Write, n: usize, mut f: impl FnMut(usize, &mut S
     w.write_all(s.as_bytes())
 }
 
-fn write_field(w: &mut dyn Write, binary: bool, arrays: &[(String, SchemeData)]) -> io::Result<()> {
+fn write_field(w: &mut dyn Write, binary: bool, arrays: &[SchemeArray]) -> io::Result<()> {
     writeln!(w, "FIELD FieldData {}", arrays.len())?;
-    for (name, d) in arrays {
-        writeln!(w, "{} 1 {} vtktypeint64", encode_name(name), d.len())?;
-        write_ints(w, binary, d)?;
+    for a in arrays {
+        writeln!(w, "{} {} {} vtktypeint64", encode_name(&a.name), a.ncomp, a.data.len() / a.ncomp)?;
+        write_ints(w, binary, &a.data)?;
     }
     Ok(())
 }
@@ -655,7 +673,7 @@ fn write_body(w: &mut dyn Write, mesh: &VolumeMesh, a: &SchemeArrays, binary: bo
         }
         w.write_all(s.as_bytes())?;
     }
-    let conn = vtk_connectivity(mesh);
+    let conn = &mesh.connectivity;
     writeln!(w, "CELLS {} {}", nc + 1, conn.len())?;
     writeln!(w, "OFFSETS vtktypeint64")?;
     write_ints(w, binary, &SchemeData::I64(mesh.offsets.iter().map(|&o| o as i64).collect()))?;

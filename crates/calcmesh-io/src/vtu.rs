@@ -13,18 +13,38 @@
 //! Cells: VTK types 10 tetra, 12 hexahedron, 13 wedge, 14 pyramid, 5 triangle, 9 quad. Any
 //! other type is an error naming the cell index and the VTK type.
 //!
-//! # Wedge orientation
+//! Every size the file claims is checked against the read's memory budget
+//! ([`crate::limits`]) before anything is allocated for it: the number of XML tags, each
+//! piece's `NumberOfPoints` and `NumberOfCells` (32 and 17 bytes each), the connectivity
+//! its offsets imply, and the size every zlib header announces, which must also be exactly
+//! what the array needs. A zlib block is inflated into the room its header announced and
+//! no further.
 //!
-//! In VTK up to 9.6 (ParaView up to 6.0), and in meshio, the wedge (type 13) has its first
-//! triangle's normal pointing *out of* the cell; Abaqus / Gmsh (and
-//! [`calcmesh_mesh::VolumeMesh`]) point it into the cell. Readers and writers here permute
-//! `[0,1,2,3,4,5] ↔ [0,2,1,3,5,4]` (the permutation meshio uses), so a positive calcmesh
-//! wedge is positive in those tools. The fixture script
-//! `tests/fixtures/meshes/make_mesh_fixtures_vtk.py --check` proves it with VTK's own
-//! `vtkCellSizeFilter` (ParaView's "Cell Size") and `vtkMeshQuality`: with VTK 9.6.0 the
-//! wedge calcmesh writes has volume +0.5 and the unpermuted one −0.5. VTK 9.7 switched its
-//! wedge to the Abaqus order without changing the file version, so VTK ≥ 9.7 reports these
-//! wedges (and meshio's) as inverted; the script records that too.
+//! # Wedge node order
+//!
+//! calcmesh writes a wedge (type 13) in its own node order, Abaqus's and Gmsh's: the first
+//! triangle `0,1,2`, by the right-hand rule, points to the second, `3,4,5`. This is the
+//! order VTK documents since VTK 9.7 (merge request vtk/vtk!12988 made `vtkWedge`'s faces,
+//! volume and triangulation agree with its parametric coordinates, where point 3 lies above
+//! point 0). VTK up to 9.6 — so ParaView up to 6.0, e.g. ParaView 5.11 on VTK 9.2 — and
+//! meshio 5.3.5 use the mirror order `[0,2,1,3,5,4]`, and neither the XML nor the legacy
+//! format says which order a file is in (VTK 9.7 still writes `version="0.1"` / `5.1`).
+//! So in those older tools the wedges calcmesh writes show a *negative* volume (ParaView's
+//! "Cell Size" −0.5 for a unit wedge; the `vtkCellValidator` of VTK 9.2.6 and 9.6.0
+//! flags "faces oriented incorrectly") although they are correct, and meshio gives their nodes in the
+//! mirror of the Abaqus order: converting a calcmesh `.vtu` to `.inp` or `.msh` with
+//! meshio inverts the wedges (convert with calcmesh). Tetrahedra, hexahedra and pyramids
+//! are the same in every VTK. `tests/fixtures/meshes/make_mesh_fixtures_vtk.py --check`
+//! measures all this with VTK's `vtkCellSizeFilter`, `vtkMeshQuality` and
+//! `vtkCellValidator` (pip VTK 9.2.6, 9.6.0 and 9.7.2) and records what VTK 9.7.2 saw.
+//!
+//! The readers take both orders, deciding for the whole file by the sign of the wedges'
+//! volumes (`wedge_volume`, the sum of the tetrahedra `0123`, `1234`, `2345` in
+//! calcmesh's order): when more wedges have a negative than a positive volume as they
+//! stand, the file is in the old order and every wedge is permuted `[0,2,1,3,5,4]`. The
+//! choice is per file, not per wedge, so that a wedge inverted in a file is read as
+//! inverted (and reported by validation) instead of being silently flipped; a file mixing
+//! both orders gets a warning naming how many wedges are in the minority order.
 //!
 //! # Data scheme (shared with the legacy `.vtk` format in [`crate::vtk`])
 //!
@@ -36,14 +56,20 @@
 //! | `part` | cell data | Int32 | the part index of each cell (index into the part names) |
 //! | `elset:NAME` | cell data | UInt8 | 1 where the cell is in element set `NAME`, one array per set |
 //! | `part:NAME` | field data | Int32, one value | the index that `part` uses for the part called `NAME` |
+//! | `surface:NAME` | field data | Int64, 2 components | surface `NAME`, one `(element id, face)` tuple per face |
 //!
 //! Every array is a plain numeric array, so ParaView can colour or threshold by any of them
-//! and meshio reads them all (meshio cannot read String arrays, hence the part names in the
+//! and meshio reads them all (meshio cannot read String arrays, hence the names in the
 //! array names). Sets are stored as membership flags: a set read back lists its members in
 //! increasing index order, once each (the order inside a set and repeated members are not
 //! kept). Sets in a mesh that calcmesh reads are always in that form already when they come
-//! from `.vtu`, `.vtk` or `.msh`. Face surfaces ([`calcmesh_mesh::mesh::FaceSet`]) are not
-//! stored.
+//! from `.vtu`, `.vtk` or `.msh`.
+//!
+//! Face surfaces ([`calcmesh_mesh::mesh::FaceSet`], Abaqus's element-based `*SURFACE`) are
+//! kept exactly, order and repeats included: the face index is the local face of
+//! [`CellKind::faces`], which numbers faces as Abaqus does (`S1` is face 0; see
+//! [`crate::inp`]) and not as VTK's `GetFace`; faces name their cell by element id, so a
+//! surface survives tools that reorder cells as long as they keep `element_id`.
 //!
 //! Files written by other tools need none of these arrays: node ids then default to
 //! `1..=N` and element ids to `1..=C` (`GlobalNodeId` / `GlobalElementId` are used when
@@ -55,14 +81,25 @@
 //!
 //! # What is written
 //!
-//! One `<Piece>`, `header_type="UInt64"`, `Int64` connectivity and offsets, `UInt8` types,
-//! `Float64` points, every array in `<AppendedData encoding="raw">` without compression
-//! (the fastest to write and to read: no base64, no zlib; ParaView, VTK and meshio read it).
-//! The few `part:NAME` field arrays are inline ASCII so that the part names can be read in
-//! the file's header.
+//! One `<Piece>`, `header_type="UInt64"`, `compressor="vtkZLibDataCompressor"`, `Int64`
+//! connectivity and offsets, `UInt8` types, `Float64` points, and every array in
+//! `<AppendedData encoding="base64">`, as VTK itself writes it: each array cut in blocks of
+//! 32 KiB, each block its own zlib stream (level 1), the header (block count, block size,
+//! size of the last partial block, compressed size of each block) and the blocks
+//! base64-encoded separately. Blocks are compressed in parallel; the bytes do not depend on
+//! the number of threads. An array without values (a surface without faces) is written
+//! inline as ASCII text holding one space, because meshio 5.3.5 cannot read an empty
+//! compressed array.
+//!
+//! Why not raw appended data, which is faster to write and read: meshio 5.3.5 mis-reads it
+//! (`buffer size must be a multiple of element size` and worse on 54 of the 295 small
+//! meshes of the fixture script's sweep, among them an 11-node, 3-cell one), while VTK,
+//! ParaView and meshio all read base64 zlib. It is also smaller: the demo's calcified mesh
+//! takes 0.80 MB instead of 2.11 MB.
 
 use crate::limits::Limits;
 use crate::{atomic, IoError};
+use calcmesh_mesh::mesh::FaceSet;
 use calcmesh_mesh::{CellKind, NamedSet, VolumeMesh};
 use std::borrow::Cow;
 use std::collections::BTreeMap;
@@ -85,6 +122,9 @@ pub const ELSET_PREFIX: &str = "elset:";
 pub const NSET_PREFIX: &str = "nset:";
 /// Prefix of the field-data arrays that name the parts (one Int32 value: the part index).
 pub const PART_NAME_PREFIX: &str = "part:";
+/// Prefix of the field-data arrays that hold the face surfaces: Int64, 2 components,
+/// one `(element id, local face index into CellKind::faces)` tuple per face.
+pub const SURFACE_PREFIX: &str = "surface:";
 /// Cell-data arrays of other tools read as part labels, in order of preference.
 pub const FOREIGN_PART_ARRAYS: [&str; 4] = ["gmsh:physical", "CellEntityIds", "MaterialIds", "medit:ref"];
 /// Name of the single part of a file that has no part information.
@@ -144,7 +184,8 @@ pub(crate) fn vtk_type_name(t: i64) -> &'static str {
     }
 }
 
-/// VTK wedge node order ↔ calcmesh (Abaqus/Gmsh) wedge node order; an involution.
+/// The wedge node order of VTK ≤ 9.6 ↔ calcmesh's (Abaqus/Gmsh, and VTK ≥ 9.7) order;
+/// an involution. Used only to read files in the old order (see the module docs).
 pub(crate) const WEDGE_PERMUTATION: [usize; 6] = [0, 2, 1, 3, 5, 4];
 
 /// True for the cell-data arrays the readers use.
@@ -163,7 +204,7 @@ pub(crate) fn wanted_point_array(name: &str) -> bool {
 
 /// True for the field-data arrays the readers use.
 pub(crate) fn wanted_field_array(name: &str) -> bool {
-    name.starts_with(PART_NAME_PREFIX)
+    name.starts_with(PART_NAME_PREFIX) || name.starts_with(SURFACE_PREFIX)
 }
 
 /// An unstructured grid as found in a VTK file, before the calcmesh scheme is applied.
@@ -179,8 +220,10 @@ pub(crate) struct RawGrid {
     pub point_arrays: Vec<(String, Vec<i64>)>,
     /// Wanted single-component cell arrays, in file order.
     pub cell_arrays: Vec<(String, Vec<i64>)>,
-    /// Wanted field arrays (all their values), in file order.
+    /// Wanted field arrays other than surfaces (all their values), in file order.
     pub field_arrays: Vec<(String, Vec<i64>)>,
+    /// `surface:NAME` field arrays: `(element id, face)` pairs, flattened, in file order.
+    pub surface_arrays: Vec<(String, Vec<i64>)>,
 }
 
 /// Checks a VTK connectivity index, naming the cell when it is out of range.
@@ -231,6 +274,7 @@ pub(crate) fn build_mesh(path: &Path, g: RawGrid) -> Result<VolumeMesh, IoError>
     }
     let find = |arrays: &[(String, Vec<i64>)], name: &str| arrays.iter().position(|(n, _)| n == name);
 
+    let old_wedges = wedges_in_old_order(path, &g);
     let mut mesh = VolumeMesh::new();
     mesh.nodes = g.points;
     mesh.node_ids = match find(&g.point_arrays, NODE_ID_ARRAY).or_else(|| find(&g.point_arrays, "GlobalNodeId")) {
@@ -271,7 +315,7 @@ pub(crate) fn build_mesh(path: &Path, g: RawGrid) -> Result<VolumeMesh, IoError>
             ));
         }
         mesh.kinds.push(kind);
-        if kind == CellKind::Wedge6 {
+        if kind == CellKind::Wedge6 && old_wedges {
             mesh.connectivity.extend(WEDGE_PERMUTATION.iter().map(|&j| cell[j]));
         } else {
             mesh.connectivity.extend_from_slice(cell);
@@ -293,7 +337,85 @@ pub(crate) fn build_mesh(path: &Path, g: RawGrid) -> Result<VolumeMesh, IoError>
         }
     }
     check_structure(&mesh).map_err(|source| IoError::Invalid { path: path.to_path_buf(), source })?;
+    mesh.surfaces = surfaces_from(path, &mesh, &g.surface_arrays)?;
     Ok(mesh)
+}
+
+/// Signed volume of a wedge whose nodes are in calcmesh's order (positive when the first
+/// triangle, by the right-hand rule, points to the second): the sum of the tetrahedra
+/// (0,1,2,3), (1,2,3,4), (2,3,4,5).
+pub(crate) fn wedge_volume(p: &[[f64; 3]; 6]) -> f64 {
+    use calcmesh_mesh::quality::tet_volume;
+    tet_volume(p[0], p[1], p[2], p[3]) + tet_volume(p[1], p[2], p[3], p[4]) + tet_volume(p[2], p[3], p[4], p[5])
+}
+
+/// True when the file's wedges are in the node order of VTK ≤ 9.6: more of them have a
+/// negative than a positive [`wedge_volume`] as they stand (see the module docs).
+fn wedges_in_old_order(path: &Path, g: &RawGrid) -> bool {
+    let (mut pos, mut neg) = (0usize, 0usize);
+    for c in 0..g.types.len() {
+        let cell = &g.connectivity[g.offsets[c] as usize..g.offsets[c + 1] as usize];
+        if g.types[c] != 13 || cell.len() != 6 {
+            continue;
+        }
+        let v = wedge_volume(&std::array::from_fn(|k| g.points[cell[k] as usize]));
+        if v > 0.0 {
+            pos += 1;
+        } else if v < 0.0 {
+            neg += 1;
+        }
+    }
+    if pos > 0 && neg > 0 {
+        tracing::warn!(
+            "{}: {} of {} wedges are in the other node order than the rest (VTK ≤ 9.6 and VTK ≥ 9.7 orders \
+             mixed); they are read as inverted cells",
+            path.display(),
+            pos.min(neg),
+            pos + neg
+        );
+    }
+    neg > pos
+}
+
+/// The face surfaces of `surface:NAME` field arrays: `(element id, face)` pairs resolved
+/// to cell indices.
+fn surfaces_from(path: &Path, mesh: &VolumeMesh, arrays: &[(String, Vec<i64>)]) -> Result<Vec<FaceSet>, IoError> {
+    if arrays.is_empty() {
+        return Ok(Vec::new());
+    }
+    let cells = crate::inp::IdMap::build(&mesh.cell_ids)
+        .map_err(|(_, b)| IoError::parse(path, None, format!("element id {} appears twice", mesh.cell_ids[b])))?;
+    let mut out = Vec::with_capacity(arrays.len());
+    for (array, v) in arrays {
+        let mut faces = Vec::with_capacity(v.len() / 2);
+        for (k, pair) in v.chunks_exact(2).enumerate() {
+            let (id, f) = (pair[0], pair[1]);
+            let c = u64::try_from(id).ok().and_then(|id| cells.get(id)).ok_or_else(|| {
+                IoError::parse(
+                    path,
+                    None,
+                    format!("field data {array}: face {k} names element {id}, which the file does not have"),
+                )
+            })?;
+            let kind = mesh.kinds[c as usize];
+            let nf = kind.faces().len() as i64;
+            if !(0..nf).contains(&f) {
+                return Err(IoError::parse(
+                    path,
+                    None,
+                    format!(
+                        "field data {array}: face {k}: element {id} ({}) has no face {f}; faces are numbered 0..{} \
+                         as calcmesh's CellKind::faces (Abaqus S1 = 0)",
+                        kind.name(),
+                        nf - 1
+                    ),
+                ));
+            }
+            faces.push((c, f as u8));
+        }
+        out.push(FaceSet { name: array[SURFACE_PREFIX.len()..].to_string(), faces });
+    }
+    Ok(out)
 }
 
 /// [`VolumeMesh::validate_structure`], with the same errors in the same order of
@@ -445,11 +567,25 @@ impl SchemeData {
     }
 }
 
-/// The arrays of the data scheme for a mesh: (point, cell, field) arrays.
+/// One named array of the scheme: `data` holds `data.len() / ncomp` tuples.
+pub(crate) struct SchemeArray {
+    pub name: String,
+    pub ncomp: usize,
+    pub data: SchemeData,
+}
+
+impl SchemeArray {
+    fn new(name: String, data: SchemeData) -> SchemeArray {
+        SchemeArray { name, ncomp: 1, data }
+    }
+}
+
+/// The arrays of the data scheme for a mesh: point, cell and field arrays.
 pub(crate) struct SchemeArrays {
-    pub point: Vec<(String, SchemeData)>,
-    pub cell: Vec<(String, SchemeData)>,
-    pub field: Vec<(String, SchemeData)>,
+    pub point: Vec<SchemeArray>,
+    pub cell: Vec<SchemeArray>,
+    /// `part:NAME` then `surface:NAME` arrays.
+    pub field: Vec<SchemeArray>,
 }
 
 /// Checks a mesh before writing it and builds its scheme arrays.
@@ -466,31 +602,52 @@ pub(crate) fn scheme_arrays(path: &Path, mesh: &VolumeMesh) -> Result<SchemeArra
     if mesh.part_names.len() > i32::MAX as usize {
         return Err(IoError::unsupported(path, "more parts than an Int32 part array can number"));
     }
-    let mut point = vec![(NODE_ID_ARRAY.to_string(), SchemeData::I64(to_i64(&mesh.node_ids, "node")?))];
+    let cell_ids = to_i64(&mesh.cell_ids, "element")?;
+    let mut point = vec![SchemeArray::new(NODE_ID_ARRAY.into(), SchemeData::I64(to_i64(&mesh.node_ids, "node")?))];
     for s in &mesh.node_sets {
         let mut f = vec![0u8; mesh.num_nodes()];
         s.members.iter().for_each(|&m| f[m as usize] = 1);
-        point.push((format!("{NSET_PREFIX}{}", s.name), SchemeData::U8(f)));
+        point.push(SchemeArray::new(format!("{NSET_PREFIX}{}", s.name), SchemeData::U8(f)));
+    }
+    let mut field: Vec<SchemeArray> = mesh
+        .part_names
+        .iter()
+        .enumerate()
+        .map(|(i, n)| SchemeArray::new(format!("{PART_NAME_PREFIX}{n}"), SchemeData::I32(vec![i as i32])))
+        .collect();
+    for s in &mesh.surfaces {
+        let mut pairs = Vec::with_capacity(2 * s.faces.len());
+        for &(c, f) in &s.faces {
+            let kind = mesh.kinds[c as usize];
+            if f as usize >= kind.faces().len() {
+                return Err(IoError::unsupported(
+                    path,
+                    format!(
+                        "surface {}: element {} ({}) has no face {f} (faces 0..{})",
+                        s.name,
+                        mesh.cell_ids[c as usize],
+                        kind.name(),
+                        kind.faces().len() - 1
+                    ),
+                ));
+            }
+            pairs.extend([cell_ids[c as usize], f as i64]);
+        }
+        field.push(SchemeArray { name: format!("{SURFACE_PREFIX}{}", s.name), ncomp: 2, data: SchemeData::I64(pairs) });
     }
     let mut cell = vec![
-        (ELEMENT_ID_ARRAY.to_string(), SchemeData::I64(to_i64(&mesh.cell_ids, "element")?)),
-        (PART_ARRAY.to_string(), SchemeData::I32(mesh.cell_part.iter().map(|&p| p as i32).collect())),
+        SchemeArray::new(ELEMENT_ID_ARRAY.into(), SchemeData::I64(cell_ids)),
+        SchemeArray::new(PART_ARRAY.into(), SchemeData::I32(mesh.cell_part.iter().map(|&p| p as i32).collect())),
     ];
     for s in &mesh.element_sets {
         let mut f = vec![0u8; mesh.num_cells()];
         s.members.iter().for_each(|&m| f[m as usize] = 1);
-        cell.push((format!("{ELSET_PREFIX}{}", s.name), SchemeData::U8(f)));
+        cell.push(SchemeArray::new(format!("{ELSET_PREFIX}{}", s.name), SchemeData::U8(f)));
     }
-    let field = mesh
-        .part_names
-        .iter()
-        .enumerate()
-        .map(|(i, n)| (format!("{PART_NAME_PREFIX}{n}"), SchemeData::I32(vec![i as i32])))
-        .collect();
     Ok(SchemeArrays { point, cell, field })
 }
 
-/// Reads a whole file, refusing an empty one.
+/// Reads a whole file, refusing an empty one./// Reads a whole file, refusing an empty one.
 pub(crate) fn read_nonempty(path: &Path, limits: &Limits) -> Result<Vec<u8>, IoError> {
     let bytes = crate::limits::read_file(path, limits)?;
     if bytes.iter().all(|b| b.is_ascii_whitespace()) {
@@ -1244,8 +1401,19 @@ fn parse_vtu(path: &Path, b: &[u8], limits: &Limits) -> Result<RawGrid, IoError>
             let name = da.attr("Name").unwrap_or("");
             if wanted_field_array(name) {
                 let a = ctx.decode(da, None)?;
+                let surface = name.starts_with(SURFACE_PREFIX);
+                if surface && a.ncomp != 2 {
+                    return Err(ctx.err(
+                        da,
+                        format!("{}: a surface has 2 components (element id, face), found {}", Ctx::what(da), a.ncomp),
+                    ));
+                }
                 let v = a.values.map_i64(|m| ctx.err(da, format!("{}: {m}", Ctx::what(da))), |_, v| Ok(v))?;
-                g.field_arrays.push((name.to_string(), v));
+                if surface {
+                    g.surface_arrays.push((name.to_string(), v));
+                } else {
+                    g.field_arrays.push((name.to_string(), v));
+                }
             }
         }
     }
@@ -1441,121 +1609,189 @@ pub(crate) fn put_all<const N: usize>(
     w.write_all(&buf)
 }
 
-/// Connectivity in VTK node order (wedges permuted), as a flat iterator's worth of calls.
-pub(crate) fn vtk_connectivity(mesh: &VolumeMesh) -> Vec<u32> {
-    let mut out = Vec::with_capacity(mesh.connectivity.len());
-    for c in 0..mesh.num_cells() {
-        let cell = mesh.cell(c);
-        if mesh.kinds[c] == CellKind::Wedge6 {
-            out.extend(WEDGE_PERMUTATION.iter().map(|&j| cell[j]));
-        } else {
-            out.extend_from_slice(cell);
-        }
+/// Uncompressed size of one zlib block (VTK's default).
+const BLOCK: usize = 1 << 15;
+
+/// zlib compression level of the written arrays (1 = fastest .. 9 = smallest): 1 writes
+/// the demo mesh 2 % larger than 6 and a million hexahedra 7 times faster.
+const ZLIB_LEVEL: u32 = 1;
+
+/// One array of the appended section: VTK's compression header (block count, block
+/// size, size of the last partial block or 0, compressed size of each block; UInt64) and
+/// the compressed blocks. The two are base64-encoded separately, as VTK writes them.
+struct Packed {
+    header: Vec<u8>,
+    blocks: Vec<u8>,
+}
+
+impl Packed {
+    /// Characters of this array in the appended section.
+    fn encoded_len(&self) -> usize {
+        self.header.len().div_ceil(3) * 4 + self.blocks.len().div_ceil(3) * 4
     }
+}
+
+/// Compresses `raw` block by block, in parallel; the result does not depend on the number
+/// of threads (every block is its own zlib stream, as the format prescribes).
+fn pack(raw: &[u8]) -> Packed {
+    use flate2::{write::ZlibEncoder, Compression};
+    use rayon::prelude::*;
+    let blocks: Vec<Vec<u8>> = raw
+        .par_chunks(BLOCK)
+        .map(|c| {
+            let mut e = ZlibEncoder::new(Vec::with_capacity(c.len() / 2 + 64), Compression::new(ZLIB_LEVEL));
+            e.write_all(c).expect("compressing into memory");
+            e.finish().expect("compressing into memory")
+        })
+        .collect();
+    let mut header = Vec::with_capacity(8 * (3 + blocks.len()));
+    let words = [blocks.len(), BLOCK, raw.len() % BLOCK].into_iter().chain(blocks.iter().map(Vec::len));
+    words.for_each(|w| header.extend_from_slice(&(w as u64).to_le_bytes()));
+    Packed { header, blocks: blocks.concat() }
+}
+
+/// Writes `bytes` as base64, padded at its end only.
+fn put_base64(w: &mut dyn Write, bytes: &[u8]) -> io::Result<()> {
+    use base64::Engine;
+    let e = base64::engine::general_purpose::STANDARD;
+    let mut text = String::new();
+    for chunk in bytes.chunks(3 << 14) {
+        text.clear();
+        e.encode_string(chunk, &mut text);
+        w.write_all(text.as_bytes())?;
+    }
+    Ok(())
+}
+
+/// Little-endian bytes of `n` values.
+fn le_bytes<const N: usize>(n: usize, f: impl Fn(usize) -> [u8; N]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(N * n);
+    (0..n).for_each(|i| out.extend_from_slice(&f(i)));
     out
 }
 
-/// Writes a `.vtu` file: one piece, appended raw binary, UInt64 headers, Int64
-/// connectivity and offsets, with the data scheme of the module docs.
+fn scheme_bytes(d: &SchemeData) -> Vec<u8> {
+    match d {
+        SchemeData::I64(v) => le_bytes(v.len(), |i| v[i].to_le_bytes()),
+        SchemeData::I32(v) => le_bytes(v.len(), |i| v[i].to_le_bytes()),
+        SchemeData::U8(v) => v.clone(),
+    }
+}
+
+fn scheme_type(d: &SchemeData) -> &'static str {
+    match d {
+        SchemeData::I64(_) => "Int64",
+        SchemeData::I32(_) => "Int32",
+        SchemeData::U8(_) => "UInt8",
+    }
+}
+
+/// Writes a `.vtu` file: one piece, every array zlib-compressed in base64 appended data,
+/// UInt64 headers, Int64 connectivity and offsets, with the data scheme of the module
+/// docs.
 pub fn write_vtu(path: &Path, mesh: &VolumeMesh) -> Result<(), IoError> {
     let arrays = scheme_arrays(path, mesh)?;
     atomic::write_atomic(path, |w| write_vtu_body(w, mesh, &arrays))
 }
 
-fn scheme_xml(d: &SchemeData) -> (&'static str, usize) {
-    match d {
-        SchemeData::I64(v) => ("Int64", 8 * v.len()),
-        SchemeData::I32(v) => ("Int32", 4 * v.len()),
-        SchemeData::U8(v) => ("UInt8", v.len()),
-    }
+/// One `<DataArray>` of the file, its values packed (or `None` when it has none).
+struct Written<'a> {
+    /// FieldData, PointData, CellData, Points or Cells.
+    section: &'static str,
+    name: &'a str,
+    ty: &'static str,
+    ncomp: usize,
+    tuples: usize,
+    packed: Option<Packed>,
 }
 
 fn write_vtu_body(w: &mut dyn Write, mesh: &VolumeMesh, a: &SchemeArrays) -> io::Result<()> {
     let np = mesh.num_nodes();
     let nc = mesh.num_cells();
-    let mut offset = 0usize;
-    let mut next = |nbytes: usize| {
-        let o = offset;
-        offset += 8 + nbytes;
-        o
-    };
+    let some = |raw: Vec<u8>| (!raw.is_empty()).then(|| pack(&raw));
+    let mut arrays: Vec<Written> = Vec::new();
+    for (section, list) in [("FieldData", &a.field), ("PointData", &a.point), ("CellData", &a.cell)] {
+        for s in list {
+            let (ty, tuples) = (scheme_type(&s.data), s.data.len() / s.ncomp);
+            arrays.push(Written {
+                section,
+                name: &s.name,
+                ty,
+                ncomp: s.ncomp,
+                tuples,
+                packed: some(scheme_bytes(&s.data)),
+            });
+        }
+    }
+    let points = le_bytes(3 * np, |i| mesh.nodes[i / 3][i % 3].to_le_bytes());
+    arrays.push(Written {
+        section: "Points",
+        name: "Points",
+        ty: "Float64",
+        ncomp: 3,
+        tuples: np,
+        packed: some(points),
+    });
+    let conn = &mesh.connectivity;
+    let cells = [
+        ("connectivity", "Int64", conn.len(), le_bytes(conn.len(), |i| (conn[i] as i64).to_le_bytes())),
+        ("offsets", "Int64", nc, le_bytes(nc, |c| (mesh.offsets[c + 1] as i64).to_le_bytes())),
+        ("types", "UInt8", nc, (0..nc).map(|c| vtk_cell_type(mesh.kinds[c])).collect()),
+    ];
+    for (name, ty, tuples, raw) in cells {
+        arrays.push(Written { section: "Cells", name, ty, ncomp: 1, tuples, packed: some(raw) });
+    }
+
     let mut s = String::new();
     s.push_str("<?xml version=\"1.0\"?>\n");
     s.push_str(&format!(
         "<!-- written by calcmesh {}: point data node_id, nset:NAME; cell data element_id, part, elset:NAME; \
-         field data part:NAME = part index -->\n",
+         field data part:NAME = part index, surface:NAME = (element_id, face) pairs; wedges in VTK >= 9.7 order -->\n",
         env!("CARGO_PKG_VERSION")
     ));
     s.push_str(
-        "<VTKFile type=\"UnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\">\n",
+        "<VTKFile type=\"UnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\" \
+         compressor=\"vtkZLibDataCompressor\">\n",
     );
     s.push_str("  <UnstructuredGrid>\n");
+    let mut offset = 0usize;
+    let mut tag = |s: &mut String, d: &Written, indent: &str| {
+        let mut attrs = format!("type=\"{}\" Name=\"{}\"", d.ty, xml_escape(d.name));
+        if d.ncomp != 1 {
+            attrs.push_str(&format!(" NumberOfComponents=\"{}\"", d.ncomp));
+        }
+        if d.section == "FieldData" {
+            attrs.push_str(&format!(" NumberOfTuples=\"{}\"", d.tuples));
+        }
+        match &d.packed {
+            Some(p) => {
+                s.push_str(&format!("{indent}<DataArray {attrs} format=\"appended\" offset=\"{offset}\"/>\n"));
+                offset += p.encoded_len();
+            }
+            // meshio 5.3.5 cannot read an empty compressed array; empty text it reads
+            None => s.push_str(&format!("{indent}<DataArray {attrs} format=\"ascii\"> </DataArray>\n")),
+        }
+    };
+    let of = |section: &'static str| arrays.iter().filter(move |d| d.section == section);
     if !a.field.is_empty() {
         s.push_str("    <FieldData>\n");
-        for (name, d) in &a.field {
-            let (ty, _) = scheme_xml(d);
-            let text = match d {
-                SchemeData::I32(v) => v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(" "),
-                SchemeData::I64(v) => v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(" "),
-                SchemeData::U8(v) => v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(" "),
-            };
-            s.push_str(&format!(
-                "      <DataArray type=\"{ty}\" Name=\"{}\" NumberOfTuples=\"{}\" format=\"ascii\">{text}</DataArray>\n",
-                xml_escape(name),
-                d.len()
-            ));
-        }
+        of("FieldData").for_each(|d| tag(&mut s, d, "      "));
         s.push_str("    </FieldData>\n");
     }
     s.push_str(&format!("    <Piece NumberOfPoints=\"{np}\" NumberOfCells=\"{nc}\">\n"));
-    for (tag, list) in [("PointData", &a.point), ("CellData", &a.cell)] {
-        s.push_str(&format!("      <{tag}>\n"));
-        for (name, d) in list {
-            let (ty, nbytes) = scheme_xml(d);
-            s.push_str(&format!(
-                "        <DataArray type=\"{ty}\" Name=\"{}\" format=\"appended\" offset=\"{}\"/>\n",
-                xml_escape(name),
-                next(nbytes)
-            ));
+    for section in ["PointData", "CellData", "Points", "Cells"] {
+        s.push_str(&format!("      <{section}>\n"));
+        of(section).for_each(|d| tag(&mut s, d, "        "));
+        if section != "Cells" {
+            s.push_str(&format!("      </{section}>\n"));
         }
-        s.push_str(&format!("      </{tag}>\n"));
     }
-    s.push_str("      <Points>\n");
-    s.push_str(&format!(
-        "        <DataArray type=\"Float64\" Name=\"Points\" NumberOfComponents=\"3\" format=\"appended\" offset=\"{}\"/>\n",
-        next(24 * np)
-    ));
-    s.push_str("      </Points>\n      <Cells>\n");
-    let nconn = mesh.connectivity.len();
-    for (name, ty, nbytes) in
-        [("connectivity", "Int64", 8 * nconn), ("offsets", "Int64", 8 * nc), ("types", "UInt8", nc)]
-    {
-        s.push_str(&format!(
-            "        <DataArray type=\"{ty}\" Name=\"{name}\" format=\"appended\" offset=\"{}\"/>\n",
-            next(nbytes)
-        ));
-    }
-    s.push_str("      </Cells>\n    </Piece>\n  </UnstructuredGrid>\n  <AppendedData encoding=\"raw\">\n   _");
+    s.push_str("      </Cells>\n    </Piece>\n  </UnstructuredGrid>\n  <AppendedData encoding=\"base64\">\n   _");
     w.write_all(s.as_bytes())?;
-
-    let header = |w: &mut dyn Write, nbytes: usize| w.write_all(&(nbytes as u64).to_le_bytes());
-    for (_, d) in a.point.iter().chain(&a.cell) {
-        header(w, scheme_xml(d).1)?;
-        match d {
-            SchemeData::I64(v) => put_all(w, v.len(), |i| v[i].to_le_bytes())?,
-            SchemeData::I32(v) => put_all(w, v.len(), |i| v[i].to_le_bytes())?,
-            SchemeData::U8(v) => w.write_all(v)?,
-        }
+    for p in arrays.iter().filter_map(|d| d.packed.as_ref()) {
+        put_base64(w, &p.header)?;
+        put_base64(w, &p.blocks)?;
     }
-    header(w, 24 * np)?;
-    put_all(w, 3 * np, |i| mesh.nodes[i / 3][i % 3].to_le_bytes())?;
-    let conn = vtk_connectivity(mesh);
-    header(w, 8 * nconn)?;
-    put_all(w, nconn, |i| (conn[i] as i64).to_le_bytes())?;
-    header(w, 8 * nc)?;
-    put_all(w, nc, |c| (mesh.offsets[c + 1] as i64).to_le_bytes())?;
-    header(w, nc)?;
-    put_all(w, nc, |c| [vtk_cell_type(mesh.kinds[c])])?;
     w.write_all(b"\n  </AppendedData>\n</VTKFile>\n")
 }
 

@@ -205,9 +205,8 @@ fn gmsh_native_file_survives_msh_inp_msh() {
 }
 
 #[test]
-fn inp_vtu_msh_inp_keeps_ids_and_sets() {
-    // The issue's chain. VTU does not store face surfaces (see `calcmesh_io::vtu`), so
-    // they are left out of the comparison; everything else must be exact.
+fn inp_vtu_msh_inp_keeps_ids_sets_and_surfaces() {
+    // The issue's chain (issue 2), surfaces included since issue 20.
     let m = sample();
     let d = tempfile::tempdir().unwrap();
     let paths = ["a.inp", "b.vtu", "c.msh", "d.inp"].map(|f| d.path().join(f));
@@ -217,15 +216,43 @@ fn inp_vtu_msh_inp_keeps_ids_and_sets() {
         write_mesh(p, &cur).unwrap();
         cur = read_mesh(p).unwrap();
     }
-    let (mut got, mut want) = (by_id(&cur), by_id(&m));
-    got.surfaces.clear();
-    want.surfaces.clear();
-    assert_eq!(got, want);
+    assert_eq!(by_id(&cur), by_id(&m));
     assert_eq!(parts_by_id(&cur), parts_by_id(&m));
     // and .vtk (legacy) in the chain too
     let e = d.path().join("e.vtk");
     write_mesh(&e, &cur).unwrap();
-    let mut back = by_id(&read_mesh(&e).unwrap());
-    back.surfaces.clear();
-    assert_eq!(back, want);
+    assert_eq!(by_id(&read_mesh(&e).unwrap()), by_id(&m));
+}
+
+#[test]
+fn inp_vtu_inp_and_inp_vtk_inp_give_identical_surfaces() {
+    // issue 20, item 10: *SURFACE face sets were lost through .vtu and .vtk
+    let m = sample();
+    let d = tempfile::tempdir().unwrap();
+    let a = d.path().join("a.inp");
+    write_inp(&a, &m).unwrap();
+    let m1 = read_inp(&a).unwrap();
+    for (mid, encodings) in [("b.vtu", vec![None]), ("b.vtk", vec![Some(false), Some(true)])] {
+        for binary in encodings {
+            let b = d.path().join(mid);
+            match binary {
+                None => calcmesh_io::vtu::write_vtu(&b, &m1).unwrap(),
+                Some(bin) => calcmesh_io::vtk::write_vtk(&b, &m1, bin).unwrap(),
+            }
+            let m2 = read_mesh(&b).unwrap();
+            // the same faces in the same order, each on the same element
+            assert_eq!(m2.surfaces, m1.surfaces, "{mid} {binary:?}");
+            let c = d.path().join("c.inp");
+            write_inp(&c, &m2).unwrap();
+            let m3 = read_inp(&c).unwrap();
+            assert_eq!(by_id(&m3).surfaces, by_id(&m).surfaces, "inp → {mid} → inp ({binary:?})");
+            assert_eq!(by_id(&m3), by_id(&m), "inp → {mid} → inp ({binary:?})");
+            // and the .inp text of the surfaces is the same
+            let surfaces_text = |p: &Path| {
+                let t = std::fs::read_to_string(p).unwrap();
+                t[t.find("*SURFACE").expect("the deck has *SURFACE blocks")..].to_string()
+            };
+            assert_eq!(surfaces_text(&c), surfaces_text(&a), "{mid}: *SURFACE blocks");
+        }
+    }
 }

@@ -3,6 +3,7 @@
 //! committed output (checked there with meshio and VTK), and bad input.
 
 use calcmesh_io::{surface_io, vtk, vtu, IoError};
+use calcmesh_mesh::mesh::FaceSet;
 use calcmesh_mesh::quality::{cross, dot, sub};
 use calcmesh_mesh::{CellKind, NamedSet, TriSurface, VolumeMesh};
 use std::path::{Path, PathBuf};
@@ -11,20 +12,9 @@ fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/meshes").join(name)
 }
 
-const POINTS: [[f64; 3]; 12] = [
-    [0.0, 0.0, 0.0],
-    [1.0, 0.0, 0.0],
-    [1.0, 1.0, 0.0],
-    [0.0, 1.0, 0.0],
-    [0.0, 0.0, 1.0],
-    [1.0, 0.0, 1.0],
-    [1.0, 1.0, 1.0],
-    [0.0, 1.0, 1.0],
-    [2.0, 0.0, 0.0],
-    [2.0, 0.0, 1.0],
-    [0.5, 0.5, 1.5],
-    [0.25, 0.25, -1.0],
-];
+#[path = "fixtures/meshes/fixture_meshes.rs"]
+mod fixture_meshes;
+use fixture_meshes::{mixed_mesh, POINTS};
 
 /// (kind, nodes in Abaqus order, element id) of the fixture mesh.
 const CELLS: [(CellKind, &[u32], u64); 6] = [
@@ -35,25 +25,6 @@ const CELLS: [(CellKind, &[u32], u64); 6] = [
     (CellKind::Tri3, &[1, 8, 9], 30),
     (CellKind::Quad4, &[0, 1, 5, 4], 31),
 ];
-
-/// The mesh of the fixture script, with parts and sets (the same as the example
-/// `write_vtk_fixtures`).
-fn mixed_mesh() -> VolumeMesh {
-    let mut m = VolumeMesh::new();
-    for (i, p) in POINTS.iter().enumerate() {
-        m.push_node(10 * i as u64 + 7, *p);
-    }
-    let heart = m.part_index("HEART");
-    let shell = m.part_index("SHELL");
-    m.part_index("EMPTY");
-    for (k, (kind, nodes, id)) in CELLS.iter().enumerate() {
-        m.push_cell(*kind, *id, nodes, if k < 4 { heart } else { shell });
-    }
-    m.element_sets.push(NamedSet { name: "SOLIDS".into(), members: vec![0, 1, 2, 3] });
-    m.element_sets.push(NamedSet { name: "shell set".into(), members: vec![4, 5] });
-    m.node_sets.push(NamedSet { name: "BASE".into(), members: vec![0, 1, 2, 3, 8] });
-    m
-}
 
 /// Equal meshes, with node coordinates compared bit for bit.
 fn assert_same(a: &VolumeMesh, b: &VolumeMesh, what: &str) {
@@ -70,6 +41,7 @@ fn assert_same(a: &VolumeMesh, b: &VolumeMesh, what: &str) {
     assert_eq!(a.part_names, b.part_names, "{what}: part names");
     assert_eq!(a.element_sets, b.element_sets, "{what}: element sets");
     assert_eq!(a.node_sets, b.node_sets, "{what}: node sets");
+    assert_eq!(a.surfaces, b.surfaces, "{what}: surfaces");
 }
 
 /// The mixed mesh with coordinates that no short decimal or f32 holds exactly.
@@ -205,13 +177,15 @@ fn committed_calcmesh_files_read_back_and_are_what_the_writers_write_now() {
     // these files were checked with meshio and VTK by make_mesh_fixtures_vtk.py --check
     let m = mixed_mesh();
     let dir = tempfile::tempdir().unwrap();
-    for (fixture_name, (name, write, read)) in
-        ["ours_mixed.vtu", "ours_mixed_ascii.vtk", "ours_mixed_binary.vtk"].into_iter().zip(formats())
+    let eleven = fixture_meshes::eleven_nodes_three_cells();
+    let cases = ["ours_mixed.vtu", "ours_mixed_ascii.vtk", "ours_mixed_binary.vtk"].into_iter().zip(formats());
+    for (fixture_name, (name, write, read), mesh) in
+        cases.map(|(f, w)| (f, w, &m)).chain([("ours_11_nodes_3_cells.vtu", formats().remove(0), &eleven)])
     {
         let back = read(&fixture(fixture_name)).unwrap();
-        assert_same(&m, &back, fixture_name);
+        assert_same(mesh, &back, fixture_name);
         let p = dir.path().join(name);
-        write(&p, &m).unwrap();
+        write(&p, mesh).unwrap();
         assert_eq!(
             normalize_version(&std::fs::read(&p).unwrap()),
             normalize_version(&std::fs::read(fixture(fixture_name)).unwrap()),
@@ -240,10 +214,92 @@ fn committed_calcmesh_files_read_back_and_are_what_the_writers_write_now() {
     }
 }
 
+/// FNV-1a, 64 bits (the hash the fixture script records).
+fn fnv1a64(data: &[u8]) -> String {
+    let mut h: u64 = 0xCBF29CE484222325;
+    for &b in data {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100000001B3);
+    }
+    format!("{h:016x}")
+}
+
+fn checked() -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(fixture("ours_vtk_checked.json")).unwrap()).unwrap()
+}
+
 #[test]
-fn a_positive_wedge_is_written_in_vtks_mirrored_order() {
-    // VTK (<= 9.6, ParaView <= 6.0, meshio): the wedge's first triangle, by the right-hand
-    // rule, points away from its second triangle. calcmesh: towards it.
+fn the_sweep_meshio_and_vtk_read_is_what_the_writer_writes_now() {
+    // issue 20: meshio 5.3.5 could not read 54 of these 258 + 37 meshes when calcmesh wrote
+    // raw appended data; make_mesh_fixtures_vtk.py --check read all of them with meshio and
+    // VTK and recorded the hash of each file
+    let json = checked();
+    let files = json["sweep"]["files"].as_object().unwrap();
+    let sweep = fixture_meshes::sweep();
+    assert_eq!(files.len(), sweep.len());
+    assert_eq!(json["sweep"]["meshio_read"].as_u64(), Some(sweep.len() as u64));
+    assert_eq!(json["sweep"]["vtk_read"].as_u64(), Some(sweep.len() as u64));
+    let dir = scratch();
+    for (name, mesh) in &sweep {
+        let p = dir.path().join(name);
+        vtu::write_vtu(&p, mesh).unwrap();
+        let bytes = normalize_version(&std::fs::read(&p).unwrap());
+        let want = &files[name.as_str()];
+        assert_eq!(
+            (bytes.len() as u64, fnv1a64(&bytes)),
+            (want["bytes"].as_u64().unwrap(), want["fnv1a64"].as_str().unwrap().to_string()),
+            "{name}: not the bytes meshio and VTK were shown; rerun make_mesh_fixtures_vtk.py --check"
+        );
+        assert_same(mesh, &vtu::read_vtu(&p).unwrap(), name);
+    }
+}
+
+#[test]
+fn what_meshio_and_vtk_saw_agrees_with_calcmesh() {
+    let json = checked();
+    let vtk_version = json["tools"]["vtk"].as_str().unwrap();
+    assert!(vtk_version.starts_with("9.7") || vtk_version.starts_with("9.8"), "recorded with VTK {vtk_version}");
+    let m = mixed_mesh();
+    for name in ["ours_mixed.vtu", "ours_mixed_ascii.vtk", "ours_mixed_binary.vtk"] {
+        // VTK >= 9.7: every solid positive by both of VTK's volume measures, every cell valid
+        let v = &json["vtk"][name];
+        let sizes: Vec<f64> = v["cell_size"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        let volumes = [1.0 / 6.0, 1.0, 0.5, 1.0 / 6.0];
+        for (c, want) in volumes.iter().enumerate() {
+            assert!((sizes[c] - want).abs() < 1e-12, "{name}: cell {c}: VTK's size {} vs {want}", sizes[c]);
+            assert!(v["mesh_quality"][c].as_f64().unwrap() > 0.0, "{name}: cell {c}");
+        }
+        assert!(v["validity_state"].as_array().unwrap().iter().all(|s| s.as_u64() == Some(0)), "{name}: {v}");
+        // meshio (5.3.5) gives the wedge in the mirror of calcmesh's order
+        let cells = &json["meshio"][name]["cells"];
+        let wedge: Vec<u32> = cells[2][1].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect();
+        let mirrored: Vec<u32> = [0, 2, 1, 3, 5, 4].iter().map(|&k| m.cell(2)[k]).collect();
+        assert_eq!((cells[2][0].as_str(), wedge), (Some("wedge"), mirrored), "{name}");
+        for c in [0, 1, 3, 4, 5] {
+            let got: Vec<u32> = cells[c][1].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect();
+            assert_eq!(got, m.cell(c), "{name}: cell {c}");
+        }
+    }
+    // the wedge in the old order is negative there: the sign test can fail
+    assert!(json["vtk"]["wedge_in_the_old_order"]["cell_size"][0].as_f64().unwrap() < 0.0);
+    // meshio's surface:NAME field data are calcmesh's surfaces, as (element id, face) pairs
+    let fd = &json["meshio"]["ours_mixed.vtu"]["field_data"];
+    for s in &m.surfaces {
+        let pairs: Vec<[u64; 2]> = s.faces.iter().map(|&(c, f)| [m.cell_ids[c as usize], f as u64]).collect();
+        let got: Vec<[u64; 2]> = fd[format!("surface:{}", s.name)]
+            .as_array()
+            .unwrap_or_else(|| panic!("meshio saw no surface:{}", s.name))
+            .iter()
+            .map(|p| [p[0].as_u64().unwrap(), p[1].as_u64().unwrap()])
+            .collect();
+        assert_eq!(got, pairs, "surface {}", s.name);
+    }
+}
+
+#[test]
+fn wedges_are_written_in_calcmeshs_order_and_read_in_either() {
+    // VTK >= 9.7 (and calcmesh, Abaqus, Gmsh): the wedge's first triangle, by the
+    // right-hand rule, points to its second triangle. VTK <= 9.6 and meshio: away from it.
     let m = mixed_mesh();
     let wedge = 2;
     assert_eq!(m.kinds[wedge], CellKind::Wedge6);
@@ -252,28 +308,89 @@ fn a_positive_wedge_is_written_in_vtks_mirrored_order() {
     let p = dir.path().join("w.vtk");
     vtk::write_vtk(&p, &m, false).unwrap();
     let text = std::fs::read_to_string(&p).unwrap();
-    let conn: Vec<usize> = text
-        .split("CONNECTIVITY vtktypeint64\n")
-        .nth(1)
-        .unwrap()
-        .split("CELL_TYPES")
-        .next()
-        .unwrap()
-        .split_whitespace()
-        .map(|t| t.parse().unwrap())
-        .collect();
+    let conn_text = text.split("CONNECTIVITY vtktypeint64\n").nth(1).unwrap().split("CELL_TYPES").next().unwrap();
+    let conn: Vec<usize> = conn_text.split_whitespace().map(|t| t.parse().unwrap()).collect();
     let start = m.offsets[wedge] as usize;
     let w: Vec<[f64; 3]> = conn[start..start + 6].iter().map(|&n| POINTS[n]).collect();
     let normal = cross(sub(w[1], w[0]), sub(w[2], w[0]));
     let centroid = |a: &[[f64; 3]]| [0, 1, 2].map(|k| a.iter().map(|p| p[k]).sum::<f64>() / 3.0);
     let up = sub(centroid(&w[3..6]), centroid(&w[0..3]));
-    assert!(
-        dot(normal, up) < 0.0,
-        "file order {:?}: base normal must point away from the top",
-        &conn[start..start + 6]
-    );
-    // ... and reading restores the calcmesh order
+    assert!(dot(normal, up) > 0.0, "file order {:?}: base normal must point to the top", &conn[start..start + 6]);
     assert_eq!(vtk::read_vtk(&p).unwrap().cell(wedge), m.cell(wedge));
+    // the same file with the wedge in the old order reads as the same mesh
+    let old: Vec<String> = conn
+        .iter()
+        .enumerate()
+        .map(|(k, &n)| {
+            let j = k.wrapping_sub(start);
+            if j < 6 {
+                conn[start + [0, 2, 1, 3, 5, 4][j]].to_string()
+            } else {
+                n.to_string()
+            }
+        })
+        .collect();
+    let old_text = text.replacen(conn_text, &format!("{}\n", old.join(" ")), 1);
+    let q = dir.path().join("old.vtk");
+    std::fs::write(&q, &old_text).unwrap();
+    assert_same(&m, &vtk::read_vtk(&q).unwrap(), "old wedge order");
+    // a file whose wedges are mostly in one order reads them in that order: the others
+    // come out inverted (and are reported as such), not silently flipped
+    let mut three = m.clone();
+    let base = three.num_nodes() as u32;
+    for k in 0..2u32 {
+        for n in [1usize, 8, 2, 5, 9, 6] {
+            let p = POINTS[n];
+            three.push_node(1000 + three.num_nodes() as u64, [p[0], p[1] + 2.0 * (k + 1) as f64, p[2]]);
+        }
+        let nodes: Vec<u32> = (0..6).map(|i| base + 6 * k + i).collect();
+        three.push_cell(CellKind::Wedge6, 100 + k as u64, &nodes, 0);
+    }
+    let mut flipped = three.clone();
+    let c = flipped.offsets[wedge] as usize;
+    flipped.connectivity[c..c + 6].copy_from_slice(&[0, 2, 1, 3, 5, 4].map(|k| three.cell(wedge)[k]));
+    let r = dir.path().join("mixed.vtu");
+    vtu::write_vtu(&r, &flipped).unwrap();
+    let back = vtu::read_vtu(&r).unwrap();
+    assert_eq!(back.connectivity, flipped.connectivity, "the majority order (calcmesh's) is kept");
+    assert!(back.validate().is_err(), "the odd wedge is inverted");
+}
+
+#[test]
+fn surfaces_survive_vtu_and_vtk_and_bad_ones_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut m = mixed_mesh();
+    m.surfaces.push(FaceSet { name: "odd <name> & \"quotes\"".into(), faces: vec![(5, 0), (5, 0), (0, 0)] });
+    for (name, write, read) in formats() {
+        let p = dir.path().join(name);
+        write(&p, &m).unwrap();
+        assert_eq!(read(&p).unwrap().surfaces, m.surfaces, "{name}: order and repeats kept");
+    }
+    // a face the cell does not have is refused by the writer, naming the element
+    let mut bad = mixed_mesh();
+    bad.surfaces[0].faces.push((4, 3));
+    let e = err_string(vtu::write_vtu(&dir.path().join("bad.vtu"), &bad));
+    assert!(e.contains("element 30") && e.contains("tri3") && e.contains("face 3"), "{e}");
+    // and by the readers
+    let text = std::fs::read_to_string(fixture("ours_mixed_ascii.vtk")).unwrap();
+    let cases = [
+        (
+            text.replacen("surface:TOP%20FACES 2 5 vtktypeint64\n9 1", "surface:TOP%20FACES 2 5 vtktypeint64\n77 1", 1),
+            "element 77",
+        ),
+        (
+            text.replacen("surface:TOP%20FACES 2 5 vtktypeint64\n9 1", "surface:TOP%20FACES 2 5 vtktypeint64\n9 5", 1),
+            "no face 5",
+        ),
+        (text.replacen("surface:TOP%20FACES 2 5", "surface:TOP%20FACES 1 10", 1), "2 components"),
+    ];
+    for (t, needle) in cases {
+        assert_ne!(t, text, "{needle}: the fixture changed");
+        let p = dir.path().join("bad.vtk");
+        std::fs::write(&p, t).unwrap();
+        let e = err_string(vtk::read_vtk(&p));
+        assert!(e.contains("bad.vtk") && e.contains(needle), "{e}");
+    }
 }
 
 fn fixture_surface() -> TriSurface {
