@@ -46,8 +46,11 @@
 //!   groups (gmsh's "physical curves" are mostly boundary conditions).
 //! * Physical groups without a name read as `physical_<dim>_<tag>`. Named groups
 //!   without elements are read as empty sets.
-//! * **Surfaces** ([`VolumeMesh::surfaces`]) have no Gmsh equivalent; they are written
-//!   in a section of calcmesh's own, which Gmsh and meshio skip:
+//! * **Surfaces** ([`VolumeMesh::surfaces`], `(element, local face)` pairs) are written
+//!   in a section of calcmesh's own, which Gmsh and meshio skip as the format prescribes
+//!   for unknown sections (checked with gmsh 4.15 and meshio 5.3.5 by
+//!   `make_mesh_fixtures_inp_msh.py check`): calcmesh reads them back exactly, other tools
+//!   do not see them.
 //!
 //!   ```text
 //!   $CalcmeshSurfaces
@@ -58,6 +61,15 @@
 //!   $EndCalcmeshSurfaces
 //!   ```
 //!   (always ASCII, also in binary files).
+//!
+//!   Why not what Gmsh has: Gmsh's nearest equivalent is a physical group of dimension 2
+//!   holding triangle and quadrangle *elements* laid on the faces. Those would be elements
+//!   of their own, with tags, that Gmsh, meshio, FEniCS and every solver reading the file
+//!   count as cells: the file would no longer hold the mesh's elements and nothing else,
+//!   which calcmesh promises, and a reader could not tell a face element from one of the
+//!   mesh's real shells (Tri3 / Quad4 cells, written the same way). Users who need the
+//!   surfaces in another tool get them from `.inp` (`*SURFACE`) or `.vtu`
+//!   (`surface:NAME` field data); [`conversion_losses`] says so at conversion.
 //!
 //! All nodes are written in one node block classified on the first entity; node order
 //! is the mesh's order. Coordinates in ASCII files use the shortest representation that
@@ -927,6 +939,100 @@ fn dim_of(kind: CellKind) -> u8 {
     } else {
         2
     }
+}
+
+/// What a `.msh` written from `mesh` does not keep, or keeps where only calcmesh reads it,
+/// one sentence each, for a converter to warn about; empty when the file holds the mesh
+/// exactly as calcmesh will read it back.
+pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
+    let mut out = Vec::new();
+    if !mesh.surfaces.is_empty() {
+        let names: Vec<&str> = mesh.surfaces.iter().map(|s| s.name.as_str()).collect();
+        out.push(format!(
+            "surfaces {}: kept in calcmesh's own $CalcmeshSurfaces section, which calcmesh reads back and Gmsh and \
+             meshio skip (write .inp or .vtu to use them in other tools)",
+            names.join(", ")
+        ));
+    }
+    let reordered: Vec<&str> = mesh
+        .element_sets
+        .iter()
+        .chain(&mesh.node_sets)
+        .filter(|s| {
+            let mut seen = std::collections::HashSet::with_capacity(s.members.len());
+            !s.members.iter().all(|m| seen.insert(*m))
+        })
+        .map(|s| s.name.as_str())
+        .collect();
+    if !reordered.is_empty() {
+        out.push(format!("sets {}: repeated members are kept once", reordered.join(", ")));
+    }
+    // parts, as the writer turns them into physical groups
+    let nc = mesh.num_cells();
+    let mut cells_of = vec![Vec::new(); mesh.part_names.len()];
+    for c in 0..nc {
+        cells_of[mesh.cell_part[c] as usize].push(c as u32);
+    }
+    let (mut empty, mut own, mut dropped) = (Vec::new(), Vec::new(), Vec::new());
+    for (p, name) in mesh.part_names.iter().enumerate() {
+        if name.is_empty() {
+            continue;
+        }
+        match mesh.element_sets.iter().find(|s| &s.name == name) {
+            _ if cells_of[p].is_empty() => empty.push(name.as_str()),
+            None => own.push(name.as_str()),
+            Some(s) => {
+                let inside = s.members.iter().filter(|&&m| mesh.cell_part[m as usize] as usize == p).count();
+                if inside != cells_of[p].len() {
+                    dropped.push(name.as_str());
+                }
+            }
+        }
+    }
+    if !empty.is_empty() {
+        out.push(format!("parts {} have no cells and are not written", empty.join(", ")));
+    }
+    if !own.is_empty() {
+        out.push(format!(
+            "parts {}: written as physical groups of their own, they come back as element sets too",
+            own.join(", ")
+        ));
+    }
+    if !dropped.is_empty() {
+        out.push(format!(
+            "parts {}: not written (the element set of the same name does not hold all their cells), their cells \
+             come back in the part of their first physical group",
+            dropped.join(", ")
+        ));
+    }
+    // cells come back grouped by entity (dimension, part, sets) and kind, as written
+    let mut memberships = vec![Vec::new(); nc];
+    for (s, set) in mesh.element_sets.iter().enumerate() {
+        for &m in &set.members {
+            memberships[m as usize].push(s as u32);
+        }
+    }
+    let mut entity: HashMap<(u8, u32, Vec<u32>), usize> = HashMap::new();
+    let mut kind_rank: HashMap<(usize, CellKind), usize> = HashMap::new();
+    let mut key = Vec::with_capacity(nc);
+    for (c, sets) in memberships.iter_mut().enumerate() {
+        sets.sort_unstable();
+        sets.dedup();
+        let d = dim_of(mesh.kinds[c]);
+        let n = entity.len();
+        let e = *entity.entry((d, mesh.cell_part[c], std::mem::take(sets))).or_insert(n);
+        let n = kind_rank.len();
+        let k = *kind_rank.entry((e, mesh.kinds[c])).or_insert(n);
+        key.push((3 - d, e, k));
+    }
+    if key.windows(2).any(|w| w[0] > w[1]) {
+        out.push(
+            "cells come back grouped by dimension, part, element sets and kind (their ids are kept, their order in \
+             the file is not)"
+                .to_string(),
+        );
+    }
+    out
 }
 
 /// Writes `mesh` as MSH 4.1 in the given encoding (atomically).

@@ -73,6 +73,37 @@ pub fn write_surface(path: &Path, s: &TriSurface) -> Result<(), IoError> {
     }
 }
 
+/// What the file [`write_surface`] writes at `path` does not keep of `s`, one sentence
+/// each, for a converter to warn about; empty when reading it back gives `s`.
+pub fn conversion_losses(path: &Path, s: &TriSurface) -> Vec<String> {
+    let name = file_name_lower(path);
+    let mut out = Vec::new();
+    if s.vertex_node.is_some() || s.face_source.is_some() {
+        out.push(
+            "the surface's link to its volume mesh (the node of each vertex, the cell face of each triangle) is \
+             not stored"
+                .to_string(),
+        );
+    }
+    if name.ends_with(".stl") {
+        if s.vertices.iter().flatten().any(|&x| x as f32 as f64 != x) {
+            out.push("binary STL rounds coordinates to 32-bit floats".to_string());
+        }
+        // STL repeats every corner; reading merges equal coordinates in order of first use
+        let mut m = Merger::new();
+        (0..s.triangles.len()).for_each(|t| m.triangle(s.corners(t).map(|p| p.map(|x| x as f32 as f64))));
+        let same = m.dropped == 0 && m.surface.vertices.len() == s.vertices.len() && m.surface.triangles == s.triangles;
+        if !same {
+            out.push(
+                "STL stores no vertices: reading it back merges corners with equal coordinates, numbered in order of \
+                 first use, and drops unused vertices and triangles that collapse"
+                    .to_string(),
+            );
+        }
+    }
+    out
+}
+
 fn read_bytes(path: &Path, limits: &Limits) -> Result<Vec<u8>, IoError> {
     let b = crate::limits::read_file(path, limits)?;
     if b.iter().all(|c| c.is_ascii_whitespace()) {

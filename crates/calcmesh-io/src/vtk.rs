@@ -60,6 +60,22 @@ pub fn write_vtk(path: &Path, mesh: &VolumeMesh, binary: bool) -> Result<(), IoE
     atomic::write_atomic(path, |w| write_body(w, mesh, &a, binary))
 }
 
+/// What a legacy `.vtk` written from `mesh` does not keep, or keeps in a way some readers
+/// take differently, one sentence each, for a converter to warn about: what
+/// [`crate::vtu::conversion_losses`] says, and that meshio does not read the surfaces.
+pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
+    let mut out = crate::vtu::conversion_losses(mesh);
+    if !mesh.surfaces.is_empty() {
+        let names: Vec<&str> = mesh.surfaces.iter().map(|s| s.name.as_str()).collect();
+        out.push(format!(
+            "surfaces {}: written as dataset-level FIELD arrays, which VTK, ParaView and calcmesh read and meshio \
+             5.3.5 skips (write .vtu for meshio)",
+            names.join(", ")
+        ));
+    }
+    out
+}
+
 /// Formats an `f64` with the shortest decimal that parses back to the same value.
 pub(crate) fn fmt_f64(x: f64) -> String {
     let a = x.abs();

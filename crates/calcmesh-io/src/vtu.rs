@@ -647,6 +647,35 @@ pub(crate) fn scheme_arrays(path: &Path, mesh: &VolumeMesh) -> Result<SchemeArra
     Ok(SchemeArrays { point, cell, field })
 }
 
+/// What a `.vtu` written from `mesh` does not keep, or keeps in a way some readers take
+/// differently, one sentence each, for a converter to warn about; empty when every tool
+/// reads the file as the mesh. (The legacy `.vtk` has its own:
+/// [`crate::vtk::conversion_losses`].)
+pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
+    let mut out = Vec::new();
+    let reordered = |sets: &[NamedSet]| -> Vec<String> {
+        sets.iter().filter(|s| !s.members.windows(2).all(|w| w[0] < w[1])).map(|s| s.name.clone()).collect()
+    };
+    for (what, names) in [("element sets", reordered(&mesh.element_sets)), ("node sets", reordered(&mesh.node_sets))] {
+        if !names.is_empty() {
+            out.push(format!(
+                "{what} {}: the order of their members and repeated members are not kept (sets are stored as \
+                 membership flags: members come back in increasing order, once each)",
+                names.join(", ")
+            ));
+        }
+    }
+    let wedges = mesh.kinds.iter().filter(|&&k| k == CellKind::Wedge6).count();
+    if wedges > 0 {
+        out.push(format!(
+            "{wedges} wedges are written in the node order of VTK >= 9.7 (Abaqus's): ParaView <= 6.0 (VTK <= 9.6) \
+             shows them with negative volume and meshio 5.3.5 reads them mirrored, so a meshio conversion to .inp \
+             or .msh inverts them; calcmesh reads them correctly"
+        ));
+    }
+    out
+}
+
 /// Reads a whole file, refusing an empty one./// Reads a whole file, refusing an empty one.
 pub(crate) fn read_nonempty(path: &Path, limits: &Limits) -> Result<Vec<u8>, IoError> {
     let bytes = crate::limits::read_file(path, limits)?;

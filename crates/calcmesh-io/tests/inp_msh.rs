@@ -4,7 +4,7 @@
 
 use calcmesh_io::inp::{parse_inp, read_inp, read_inp_with_info, write_inp};
 use calcmesh_io::mesh_io::{read_mesh, write_mesh};
-use calcmesh_io::msh::{read_msh, write_msh_with, MshEncoding};
+use calcmesh_io::msh::{self, read_msh, write_msh_with, MshEncoding};
 use calcmesh_io::IoError;
 use calcmesh_mesh::mesh::{CellKind, FaceSet, NamedSet, VolumeMesh};
 use serde_json::Value;
@@ -316,5 +316,33 @@ fn set_named_like_a_part_but_smaller_is_not_enlarged() {
         write_mesh(&f, &m).unwrap();
         let r = read_mesh(&f).unwrap();
         assert_eq!(elset_ids(&r, "P"), vec![1], "{ext}");
+    }
+}
+
+#[test]
+fn msh_conversion_losses_predict_what_reading_back_gives() {
+    let d = tempfile::tempdir().unwrap();
+    let base = our_fixture_mesh();
+    // the same mesh without sets, its cells interleaved between two parts
+    let mut interleaved = base.clone();
+    interleaved.element_sets.clear();
+    let q = interleaved.part_index("Q");
+    interleaved.cell_part[0] = q;
+    interleaved.cell_part[2] = q;
+    let mut no_surface = base.clone();
+    no_surface.surfaces.clear();
+    for (what, m) in [("ours", &base), ("interleaved", &interleaved), ("no surface", &no_surface)] {
+        let l = msh::conversion_losses(m);
+        let f = d.path().join("x.msh");
+        write_msh_with(&f, m, MshEncoding::Ascii).unwrap();
+        let r = read_msh(&f).unwrap();
+        let said = |k: &str| l.iter().any(|s| s.contains(k));
+        assert_eq!(said("$CalcmeshSurfaces"), !m.surfaces.is_empty(), "{what}: {l:?}");
+        assert_eq!(said("grouped"), r.cell_ids != m.cell_ids, "{what}: {l:?}");
+        let extra_sets = r.element_sets.iter().any(|s| m.element_set(&s.name).is_none());
+        assert_eq!(said("element sets too"), extra_sets, "{what}: {l:?}");
+        assert_eq!(r.surfaces.len(), m.surfaces.len(), "{what}: calcmesh reads the surfaces back");
+        assert_eq!(said("grouped"), what == "interleaved", "{what}: the case is the one meant");
+        assert_eq!(said("element sets too"), what == "interleaved", "{what}: part Q has no set of its own");
     }
 }

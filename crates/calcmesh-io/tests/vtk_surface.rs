@@ -698,3 +698,27 @@ fn corrupted_bytes_never_panic() {
         }
     }
 }
+
+#[test]
+fn conversion_losses_name_what_each_format_does_not_keep() {
+    let m = mixed_mesh();
+    let l = vtu::conversion_losses(&m);
+    assert_eq!(l.len(), 1, "{l:?}");
+    assert!(l[0].contains("1 wedges") && l[0].contains("VTK >= 9.7") && l[0].contains("meshio"), "{l:?}");
+    let l = vtk::conversion_losses(&m);
+    assert!(l.iter().any(|s| s.contains("TOP FACES") && s.contains("meshio")), "{l:?}");
+    // a mesh without wedges or surfaces, with sorted sets, goes through exactly
+    let plain = fixture_meshes::row(&[CellKind::Tet4, CellKind::Hex8]);
+    assert!(vtu::conversion_losses(&plain).is_empty());
+    let mut unsorted = plain.clone();
+    unsorted.element_sets[0].members = vec![1, 0, 0];
+    let l = vtu::conversion_losses(&unsorted);
+    assert!(l.len() == 1 && l[0].contains("THIRDS") && l[0].contains("order"), "{l:?}");
+    // surfaces: STL rounds to f32 and renumbers; OBJ and PLY keep everything
+    let s = awkward_surface();
+    let l = surface_io::conversion_losses(Path::new("a.stl"), &s);
+    assert!(l.iter().any(|x| x.contains("32-bit")), "{l:?}");
+    assert!(surface_io::conversion_losses(Path::new("a.obj"), &s).is_empty());
+    assert!(surface_io::conversion_losses(Path::new("a.ply"), &s).is_empty());
+    assert!(surface_io::conversion_losses(Path::new("a.stl"), &fixture_surface()).iter().any(|x| x.contains("merges")));
+}
