@@ -92,7 +92,7 @@
 //! compressed array.
 //!
 //! Why not raw appended data, which is faster to write and read: meshio 5.3.5 mis-reads it
-//! (`buffer size must be a multiple of element size` and worse on 54 of the 295 small
+//! (`buffer size must be a multiple of element size` and worse on 63 of the 590 small
 //! meshes of the fixture script's sweep, among them an 11-node, 3-cell one), while VTK,
 //! ParaView and meshio all read base64 zlib. It is also smaller: the demo's calcified mesh
 //! takes 0.80 MB instead of 2.11 MB.

@@ -230,7 +230,7 @@ fn checked() -> serde_json::Value {
 
 #[test]
 fn the_sweep_meshio_and_vtk_read_is_what_the_writer_writes_now() {
-    // issue 20: meshio 5.3.5 could not read 54 of these 258 + 37 meshes when calcmesh wrote
+    // issue 20: meshio 5.3.5 could not read 63 of these 590 meshes when calcmesh wrote
     // raw appended data; make_mesh_fixtures_vtk.py --check read all of them with meshio and
     // VTK and recorded the hash of each file
     let json = checked();
@@ -708,7 +708,7 @@ fn conversion_losses_name_what_each_format_does_not_keep() {
     let l = vtk::conversion_losses(&m);
     assert!(l.iter().any(|s| s.contains("TOP FACES") && s.contains("meshio")), "{l:?}");
     // a mesh without wedges or surfaces, with sorted sets, goes through exactly
-    let plain = fixture_meshes::row(&[CellKind::Tet4, CellKind::Hex8]);
+    let plain = fixture_meshes::row_with_sets(&[CellKind::Tet4, CellKind::Hex8]);
     assert!(vtu::conversion_losses(&plain).is_empty());
     let mut unsorted = plain.clone();
     unsorted.element_sets[0].members = vec![1, 0, 0];
