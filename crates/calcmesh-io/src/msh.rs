@@ -46,8 +46,11 @@
 //!   groups (gmsh's "physical curves" are mostly boundary conditions).
 //! * Physical groups without a name read as `physical_<dim>_<tag>`. Named groups
 //!   without elements are read as empty sets.
-//! * **Surfaces** ([`VolumeMesh::surfaces`]) have no Gmsh equivalent; they are written
-//!   in a section of calcmesh's own, which Gmsh and meshio skip:
+//! * **Surfaces** ([`VolumeMesh::surfaces`], `(element, local face)` pairs) are written
+//!   in a section of calcmesh's own, which Gmsh and meshio skip as the format prescribes
+//!   for unknown sections (checked with gmsh 4.15 and meshio 5.3.5 by
+//!   `make_mesh_fixtures_inp_msh.py check`): calcmesh reads them back exactly, other tools
+//!   do not see them.
 //!
 //!   ```text
 //!   $CalcmeshSurfaces
@@ -58,6 +61,15 @@
 //!   $EndCalcmeshSurfaces
 //!   ```
 //!   (always ASCII, also in binary files).
+//!
+//!   Why not what Gmsh has: Gmsh's nearest equivalent is a physical group of dimension 2
+//!   holding triangle and quadrangle *elements* laid on the faces. Those would be elements
+//!   of their own, with tags, that Gmsh, meshio, FEniCS and every solver reading the file
+//!   count as cells: the file would no longer hold the mesh's elements and nothing else,
+//!   which calcmesh promises, and a reader could not tell a face element from one of the
+//!   mesh's real shells (Tri3 / Quad4 cells, written the same way). Users who need the
+//!   surfaces in another tool get them from `.inp` (`*SURFACE`) or `.vtu`
+//!   (`surface:NAME` field data); [`conversion_losses`] says so at conversion.
 //!
 //! All nodes are written in one node block classified on the first entity; node order
 //! is the mesh's order. Coordinates in ASCII files use the shortest representation that
@@ -89,7 +101,7 @@ pub fn read_msh(path: &Path) -> Result<VolumeMesh, IoError> {
 /// [`read_msh`] within a memory budget.
 pub fn read_msh_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
     let bytes = crate::limits::read_file(path, limits)?;
-    parse_msh(path, &bytes)
+    parse_msh_with(path, &bytes, limits)
 }
 
 /// Writes `mesh` as ASCII MSH 4.1 (atomically).
@@ -153,6 +165,11 @@ fn from_gmsh_type(t: i64) -> Result<GmshType, String> {
     })
 }
 
+/// Memory per node while reading: coordinates and tag.
+const NODE_BYTES: u64 = 32;
+/// Memory per cell while reading, beyond its nodes: kind, tag, part, offset.
+const CELL_BYTES: u64 = 17;
+
 fn nodes_of_type(t: &GmshType) -> usize {
     match t {
         GmshType::Cell(k) => k.num_nodes(),
@@ -174,6 +191,7 @@ struct Cur<'a> {
     size_t: usize,
     path: &'a Path,
     section: &'static str,
+    limits: &'a Limits,
 }
 
 impl<'a> Cur<'a> {
@@ -281,14 +299,21 @@ impl<'a> Cur<'a> {
             .ok_or_else(|| self.err(format!("'{}' is not a number", lossy(t))))
     }
 
-    /// A count that must fit in what is left of the file (guards allocations).
-    fn count(&mut self, what: &str, min_bytes_each: usize) -> Result<usize, IoError> {
+    /// A count that must fit in the budget (`mem_each` bytes of memory per item) and in
+    /// what is left of the file (`min_bytes_each` bytes of file per item).
+    fn count(&mut self, what: &str, min_bytes_each: usize, mem_each: u64) -> Result<usize, IoError> {
         let n = self.size()?;
+        self.claim(&format!("${} ({n} {what} entries)", self.section), n, mem_each)?;
         let left = (self.d.len() - self.pos.min(self.d.len())) as u64;
         if n > left / min_bytes_each.max(1) as u64 + 1 {
             return Err(self.err(format!("{what} count {n} is larger than the file can hold (truncated or corrupt)")));
         }
         Ok(n as usize)
+    }
+
+    /// Refuses `n` items of `mem_each` bytes over the budget, before they are read.
+    fn claim(&self, what: &str, n: u64, mem_each: u64) -> Result<(), IoError> {
+        self.limits.check_items(self.path, what, n, mem_each)
     }
 
     fn expect_end(&mut self, name: &str) -> Result<(), IoError> {
@@ -391,8 +416,13 @@ struct Reader<'a> {
 
 /// Parses MSH 4.1 data held in memory; `path` names it in errors.
 pub fn parse_msh(path: &Path, bytes: &[u8]) -> Result<VolumeMesh, IoError> {
+    parse_msh_with(path, bytes, &Limits::default())
+}
+
+/// [`parse_msh`] within a memory budget.
+pub fn parse_msh_with(path: &Path, bytes: &[u8], limits: &Limits) -> Result<VolumeMesh, IoError> {
     let mut r = Reader {
-        cur: Cur { d: bytes, pos: 0, line: 1, binary: false, swap: false, size_t: 8, path, section: "" },
+        cur: Cur { d: bytes, pos: 0, line: 1, binary: false, swap: false, size_t: 8, path, section: "", limits },
         names: HashMap::new(),
         entity_phys: HashMap::new(),
         mesh: VolumeMesh::new(),
@@ -520,13 +550,13 @@ impl<'a> Reader<'a> {
                 for _ in 0..(if dim == 0 { 3 } else { 6 }) {
                     self.cur.float()?;
                 }
-                let np = self.cur.count("physical tag", 4)?;
+                let np = self.cur.count("physical tag", 4, 8)?;
                 let mut phys = Vec::with_capacity(np);
                 for _ in 0..np {
                     phys.push(self.cur.int()?);
                 }
                 if dim > 0 {
-                    let nb = self.cur.count("bounding entity", 4)?;
+                    let nb = self.cur.count("bounding entity", 4, 0)?;
                     for _ in 0..nb {
                         self.cur.int()?;
                     }
@@ -539,8 +569,8 @@ impl<'a> Reader<'a> {
 
     fn nodes(&mut self) -> Result<(), IoError> {
         self.cur.section = "Nodes";
-        let nblocks = self.cur.count("node block", 8)?;
-        let total = self.cur.count("node", 8)?;
+        let nblocks = self.cur.count("node block", 8, 0)?;
+        let total = self.cur.count("node", 8, NODE_BYTES)?;
         self.cur.size()?;
         self.cur.size()?;
         self.mesh.nodes.reserve(total);
@@ -549,7 +579,9 @@ impl<'a> Reader<'a> {
             let edim = self.cur.int()?;
             let _etag = self.cur.int()?;
             let param = self.cur.int()?;
-            let n = self.cur.count("node", 8)?;
+            let n = self.cur.count("node", 8, NODE_BYTES)?;
+            let held = (self.mesh.nodes.len() + n) as u64;
+            self.cur.claim(&format!("$Nodes ({held} nodes so far)"), held, NODE_BYTES)?;
             for _ in 0..n {
                 let t = self.cur.size()?;
                 self.mesh.node_ids.push(t);
@@ -587,8 +619,8 @@ impl<'a> Reader<'a> {
 
     fn elements(&mut self) -> Result<(), IoError> {
         self.cur.section = "Elements";
-        let nblocks = self.cur.count("element block", 8)?;
-        let total = self.cur.count("element", 8)?;
+        let nblocks = self.cur.count("element block", 8, 0)?;
+        let total = self.cur.count("element", 8, 8)?;
         self.cur.size()?;
         self.cur.size()?;
         self.mesh.kinds.reserve(total);
@@ -598,7 +630,7 @@ impl<'a> Reader<'a> {
             let edim = self.cur.int()?;
             let etag = self.cur.int()?;
             let etype = self.cur.int()?;
-            let n = self.cur.count("element", 8)?;
+            let n = self.cur.count("element", 8, 8)?;
             let ty = from_gmsh_type(etype).map_err(|m| {
                 if m.starts_with("unknown") {
                     self.cur.err(format!("element block of entity ({edim}, {etag}): {m}"))
@@ -611,6 +643,20 @@ impl<'a> Reader<'a> {
             })?;
             let nn = nodes_of_type(&ty);
             let phys = self.entity_phys.get(&(edim, etag)).cloned().unwrap_or_default();
+            // cells: kind, id, part, offset and 8 + 4 bytes per node; point and line
+            // elements: a (set, node, line) record per node and set
+            let each = match ty {
+                GmshType::Cell(_) => CELL_BYTES + 12 * nn as u64,
+                _ => 24 * (nn * phys.len()) as u64,
+            };
+            let held = match ty {
+                GmshType::Cell(_) => {
+                    self.mesh.kinds.len() as u64 * (CELL_BYTES + 12) + self.conn_tags.len() as u64 * 12
+                }
+                _ => self.nset_tags.len() as u64 * 24,
+            };
+            let what = format!("$Elements (the elements so far and the {n} of the block at line {header_line})");
+            self.cur.limits.check(self.cur.path, &what, held.saturating_add((n as u64).saturating_mul(each)))?;
             match ty {
                 GmshType::Cell(kind) => {
                     let part_name = phys.first().map(|&t| self.group_name(edim, t)).unwrap_or_default();
@@ -677,7 +723,7 @@ impl<'a> Reader<'a> {
         let bin = self.cur.binary;
         self.cur.binary = false;
         let r = (|| {
-            let n = self.cur.count("surface", 4)?;
+            let n = self.cur.count("surface", 4, 48)?;
             for _ in 0..n {
                 self.cur.skip_ws();
                 let line = self.cur.line;
@@ -687,8 +733,14 @@ impl<'a> Reader<'a> {
                     return Err(self.cur.err(format!("expected '\"name\" count', found '{s}'")));
                 };
                 let name = name.trim().trim_matches('"').to_string();
-                let count: usize = count.parse().map_err(|_| self.cur.err(format!("bad face count '{count}'")))?;
-                let mut faces = Vec::with_capacity(count.min(1 << 20));
+                let count: u64 = count.parse().map_err(|_| self.cur.err(format!("bad face count '{count}'")))?;
+                self.cur.claim(&format!("$CalcmeshSurfaces, surface {name} ({count} faces)"), count, 16)?;
+                // a face takes at least 4 bytes of text ("1 0\n")
+                let left = (self.cur.d.len() - self.cur.pos.min(self.cur.d.len())) as u64;
+                if count > left / 4 + 1 {
+                    return Err(self.cur.err(format!("surface {name}: {count} faces is more than the file can hold")));
+                }
+                let mut faces = Vec::with_capacity(count as usize);
                 for _ in 0..count {
                     let e = self.cur.size()?;
                     let f = self.cur.size()?;
@@ -887,6 +939,100 @@ fn dim_of(kind: CellKind) -> u8 {
     } else {
         2
     }
+}
+
+/// What a `.msh` written from `mesh` does not keep, or keeps where only calcmesh reads it,
+/// one sentence each, for a converter to warn about; empty when the file holds the mesh
+/// exactly as calcmesh will read it back.
+pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
+    let mut out = Vec::new();
+    if !mesh.surfaces.is_empty() {
+        let names: Vec<&str> = mesh.surfaces.iter().map(|s| s.name.as_str()).collect();
+        out.push(format!(
+            "surfaces {}: kept in calcmesh's own $CalcmeshSurfaces section, which calcmesh reads back and Gmsh and \
+             meshio skip (write .inp or .vtu to use them in other tools)",
+            names.join(", ")
+        ));
+    }
+    let reordered: Vec<&str> = mesh
+        .element_sets
+        .iter()
+        .chain(&mesh.node_sets)
+        .filter(|s| {
+            let mut seen = std::collections::HashSet::with_capacity(s.members.len());
+            !s.members.iter().all(|m| seen.insert(*m))
+        })
+        .map(|s| s.name.as_str())
+        .collect();
+    if !reordered.is_empty() {
+        out.push(format!("sets {}: repeated members are kept once", reordered.join(", ")));
+    }
+    // parts, as the writer turns them into physical groups
+    let nc = mesh.num_cells();
+    let mut cells_of = vec![Vec::new(); mesh.part_names.len()];
+    for c in 0..nc {
+        cells_of[mesh.cell_part[c] as usize].push(c as u32);
+    }
+    let (mut empty, mut own, mut dropped) = (Vec::new(), Vec::new(), Vec::new());
+    for (p, name) in mesh.part_names.iter().enumerate() {
+        if name.is_empty() {
+            continue;
+        }
+        match mesh.element_sets.iter().find(|s| &s.name == name) {
+            _ if cells_of[p].is_empty() => empty.push(name.as_str()),
+            None => own.push(name.as_str()),
+            Some(s) => {
+                let inside = s.members.iter().filter(|&&m| mesh.cell_part[m as usize] as usize == p).count();
+                if inside != cells_of[p].len() {
+                    dropped.push(name.as_str());
+                }
+            }
+        }
+    }
+    if !empty.is_empty() {
+        out.push(format!("parts {} have no cells and are not written", empty.join(", ")));
+    }
+    if !own.is_empty() {
+        out.push(format!(
+            "parts {}: written as physical groups of their own, they come back as element sets too",
+            own.join(", ")
+        ));
+    }
+    if !dropped.is_empty() {
+        out.push(format!(
+            "parts {}: not written (the element set of the same name does not hold all their cells), their cells \
+             come back in the part of their first physical group",
+            dropped.join(", ")
+        ));
+    }
+    // cells come back grouped by entity (dimension, part, sets) and kind, as written
+    let mut memberships = vec![Vec::new(); nc];
+    for (s, set) in mesh.element_sets.iter().enumerate() {
+        for &m in &set.members {
+            memberships[m as usize].push(s as u32);
+        }
+    }
+    let mut entity: HashMap<(u8, u32, Vec<u32>), usize> = HashMap::new();
+    let mut kind_rank: HashMap<(usize, CellKind), usize> = HashMap::new();
+    let mut key = Vec::with_capacity(nc);
+    for (c, sets) in memberships.iter_mut().enumerate() {
+        sets.sort_unstable();
+        sets.dedup();
+        let d = dim_of(mesh.kinds[c]);
+        let n = entity.len();
+        let e = *entity.entry((d, mesh.cell_part[c], std::mem::take(sets))).or_insert(n);
+        let n = kind_rank.len();
+        let k = *kind_rank.entry((e, mesh.kinds[c])).or_insert(n);
+        key.push((3 - d, e, k));
+    }
+    if key.windows(2).any(|w| w[0] > w[1]) {
+        out.push(
+            "cells come back grouped by dimension, part, element sets and kind (their ids are kept, their order in \
+             the file is not)"
+                .to_string(),
+        );
+    }
+    out
 }
 
 /// Writes `mesh` as MSH 4.1 in the given encoding (atomically).

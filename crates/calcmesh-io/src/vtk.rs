@@ -12,9 +12,12 @@
 //! VTK's `%XX` escapes. `long` / `unsigned_long` are read as 64-bit (what VTK writes on
 //! Linux and macOS, and what meshio assumes).
 //!
-//! Cell kinds, the wedge permutation and the data scheme (`node_id`, `element_id`, `part`,
-//! `elset:NAME`, `nset:NAME`, `part:NAME`) are those of [`crate::vtu`]; the same rules give
-//! defaults for files without them.
+//! Cell kinds, the wedge node order (both orders read, decided per file by the sign of the
+//! wedges' volumes) and the data scheme (`node_id`, `element_id`, `part`, `elset:NAME`,
+//! `nset:NAME`, and the field data `part:NAME` and `surface:NAME`) are those of
+//! [`crate::vtu`]; the same rules give defaults for files without them. Every count of the
+//! file (`POINTS n`, `CELLS n size`, `CELL_TYPES n`, the values of a kept or ASCII array) is
+//! checked against the memory budget ([`crate::limits`]) before it is read.
 //!
 //! # What is written
 //!
@@ -22,14 +25,17 @@
 //! ParaView ≥ 5.9 and meshio. Points are `double`; in ASCII they are printed with the
 //! shortest decimal that reads back to the same `f64`, so both encodings round-trip
 //! coordinates bit for bit. Binary is big-endian. Every integer array (ids, `part`, set
-//! flags, part names) is `vtktypeint64`, the one integer type that VTK's legacy reader and
-//! meshio both read correctly; names are `%XX`-escaped. For big meshes prefer `.vtu`.
+//! flags, part names, surfaces) is `vtktypeint64`, the one integer type that VTK's legacy
+//! reader and meshio both read correctly; names are `%XX`-escaped. Wedges are in calcmesh's
+//! (VTK ≥ 9.7) node order, see [`crate::vtu`]. The part names and surfaces are a
+//! dataset-level `FIELD FieldData`: VTK and ParaView read them, meshio 5.3.5 skips them
+//! (it reads them from `.vtu`). For big meshes prefer `.vtu`.
 
 use crate::limits::Limits;
 use crate::vtu::{
     build_mesh, check_point_index, kind_of_vtk_type, put_all, read_nonempty, scheme_arrays, vtk_cell_type,
-    vtk_connectivity, vtk_type_name, wanted_cell_array, wanted_field_array, wanted_point_array, DType, RawGrid,
-    SchemeArrays, SchemeData, Values,
+    vtk_type_name, wanted_cell_array, wanted_field_array, wanted_point_array, DType, RawGrid, SchemeArray,
+    SchemeArrays, SchemeData, Values, SURFACE_PREFIX,
 };
 use crate::{atomic, IoError};
 use calcmesh_mesh::VolumeMesh;
@@ -44,7 +50,7 @@ pub fn read_vtk(path: &Path) -> Result<VolumeMesh, IoError> {
 /// [`read_vtk`] within a memory budget.
 pub fn read_vtk_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
     let bytes = read_nonempty(path, limits)?;
-    let grid = Reader::new(path, &bytes).read()?;
+    let grid = Reader::new(path, &bytes, limits).read()?;
     build_mesh(path, grid)
 }
 
@@ -52,6 +58,22 @@ pub fn read_vtk_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError
 pub fn write_vtk(path: &Path, mesh: &VolumeMesh, binary: bool) -> Result<(), IoError> {
     let a = scheme_arrays(path, mesh)?;
     atomic::write_atomic(path, |w| write_body(w, mesh, &a, binary))
+}
+
+/// What a legacy `.vtk` written from `mesh` does not keep, or keeps in a way some readers
+/// take differently, one sentence each, for a converter to warn about: what
+/// [`crate::vtu::conversion_losses`] says, and that meshio does not read the surfaces.
+pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
+    let mut out = crate::vtu::conversion_losses(mesh);
+    if !mesh.surfaces.is_empty() {
+        let names: Vec<&str> = mesh.surfaces.iter().map(|s| s.name.as_str()).collect();
+        out.push(format!(
+            "surfaces {}: written as dataset-level FIELD arrays, which VTK, ParaView and calcmesh read and meshio \
+             5.3.5 skips (write .vtu for meshio)",
+            names.join(", ")
+        ));
+    }
+    out
 }
 
 /// Formats an `f64` with the shortest decimal that parses back to the same value.
@@ -133,11 +155,17 @@ struct Reader<'a> {
     b: &'a [u8],
     pos: usize,
     binary: bool,
+    limits: &'a Limits,
 }
 
 impl<'a> Reader<'a> {
-    fn new(path: &'a Path, b: &'a [u8]) -> Self {
-        Reader { path, b, pos: 0, binary: false }
+    fn new(path: &'a Path, b: &'a [u8], limits: &'a Limits) -> Self {
+        Reader { path, b, pos: 0, binary: false, limits }
+    }
+
+    /// Refuses `count` items of `bytes_each` over the budget, before they are read.
+    fn claim(&self, what: &str, count: usize, bytes_each: u64) -> Result<(), IoError> {
+        self.limits.check_items(self.path, what, count as u64, bytes_each)
     }
 
     fn err(&self, at: usize, msg: impl Into<String>) -> IoError {
@@ -214,6 +242,7 @@ impl<'a> Reader<'a> {
             let bytes = self.take_bytes(n, what, at)?;
             Ok(Values::Bin { ty, big_endian: true, bytes: std::borrow::Cow::Borrowed(bytes) })
         } else {
+            self.claim(&format!("{what} ({count} values)"), count, 8)?;
             self.ascii(count, ty, what, at)
         }
     }
@@ -251,6 +280,7 @@ impl<'a> Reader<'a> {
     }
 
     fn int_values(&mut self, count: usize, ty: &LType, what: &str, at: usize) -> Result<Vec<i64>, IoError> {
+        self.claim(&format!("{what} ({count} values)"), count, 8)?;
         let v = self.values(count, ty, what, at)?;
         v.map_i64(|m| self.err(at, format!("{what}: {m}")), |_, x| Ok(x))
     }
@@ -314,6 +344,7 @@ impl<'a> Reader<'a> {
                 "POINTS" => {
                     let n = num(1, "the number of points")?;
                     let ty = ltype(2)?;
+                    self.claim(&format!("POINTS ({n} points)"), n, crate::vtu::BYTES_PER_POINT + 24)?;
                     if n >= u32::MAX as usize {
                         return Err(IoError::unsupported(self.path, "more than 2^32 - 1 points"));
                     }
@@ -325,6 +356,8 @@ impl<'a> Reader<'a> {
                 "CELLS" => {
                     let a = num(1, "the number of cells")?;
                     let m = num(2, "the size")?;
+                    self.claim(&format!("CELLS ({a} cells)"), a, crate::vtu::BYTES_PER_CELL)?;
+                    self.claim(&format!("CELLS / CONNECTIVITY ({m} entries)"), m, 16)?;
                     if let Some((oat, oline)) = self.take_line_if("OFFSETS") {
                         let oty = legacy_type(oline.split_whitespace().nth(1).unwrap_or("int"))
                             .unwrap_or(LType::Num(DType::I64));
@@ -383,6 +416,7 @@ impl<'a> Reader<'a> {
                 }
                 "CELL_TYPES" => {
                     let n = num(1, "the number of cells")?;
+                    self.claim(&format!("CELL_TYPES ({n} cells)"), n, 9)?;
                     let v = self.int_values(n, &LType::Num(DType::I32), "CELL_TYPES", at)?;
                     let mut t = Vec::with_capacity(n);
                     for (c, &x) in v.iter().enumerate() {
@@ -484,8 +518,20 @@ impl<'a> Reader<'a> {
                             Active::None => {
                                 let v = self.values(count, &ty, &nm, fat)?;
                                 if wanted_field_array(&nm) {
+                                    let surface = nm.starts_with(SURFACE_PREFIX);
+                                    if surface && ncomp != 2 {
+                                        return Err(self.err(
+                                            fat,
+                                            format!("FIELD array {nm}: a surface has 2 components (element id, face), found {ncomp}"),
+                                        ));
+                                    }
+                                    self.claim(&format!("FIELD array {nm} ({count} values)"), count, 8)?;
                                     let v = v.map_i64(|m| self.err(fat, format!("{nm}: {m}")), |_, x| Ok(x))?;
-                                    g.field_arrays.push((nm, v));
+                                    if surface {
+                                        g.surface_arrays.push((nm, v));
+                                    } else {
+                                        g.field_arrays.push((nm, v));
+                                    }
                                 }
                             }
                             Active::Point(n) | Active::Cell(n) => {
@@ -561,6 +607,7 @@ impl<'a> Reader<'a> {
         if ncomp != 1 {
             return Err(self.err(at, format!("{name}: expected 1 component, found {ncomp}")));
         }
+        self.claim(&format!("{name} ({count} values)"), count, 8)?;
         let v = v.map_i64(|m| self.err(at, format!("{name}: {m}")), |_, x| Ok(x))?;
         match active {
             Active::Point(_) => g.point_arrays.push((name, v)),
@@ -604,11 +651,11 @@ fn write_text_lines(w: &mut dyn Write, n: usize, mut f: impl FnMut(usize, &mut S
     w.write_all(s.as_bytes())
 }
 
-fn write_field(w: &mut dyn Write, binary: bool, arrays: &[(String, SchemeData)]) -> io::Result<()> {
+fn write_field(w: &mut dyn Write, binary: bool, arrays: &[SchemeArray]) -> io::Result<()> {
     writeln!(w, "FIELD FieldData {}", arrays.len())?;
-    for (name, d) in arrays {
-        writeln!(w, "{} 1 {} vtktypeint64", encode_name(name), d.len())?;
-        write_ints(w, binary, d)?;
+    for a in arrays {
+        writeln!(w, "{} {} {} vtktypeint64", encode_name(&a.name), a.ncomp, a.data.len() / a.ncomp)?;
+        write_ints(w, binary, &a.data)?;
     }
     Ok(())
 }
@@ -642,7 +689,7 @@ fn write_body(w: &mut dyn Write, mesh: &VolumeMesh, a: &SchemeArrays, binary: bo
         }
         w.write_all(s.as_bytes())?;
     }
-    let conn = vtk_connectivity(mesh);
+    let conn = &mesh.connectivity;
     writeln!(w, "CELLS {} {}", nc + 1, conn.len())?;
     writeln!(w, "OFFSETS vtktypeint64")?;
     write_ints(w, binary, &SchemeData::I64(mesh.offsets.iter().map(|&o| o as i64).collect()))?;
