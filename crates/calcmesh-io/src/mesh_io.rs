@@ -70,28 +70,26 @@ pub fn read_mesh_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoErro
     }
 }
 
-/// What writing `mesh` to `path` would not keep, one line each for the user (empty when
-/// the format keeps everything calcmesh reads: nodes, elements, ids, parts, element and
-/// node sets, surfaces).
-pub fn dropped_on_write(mesh: &VolumeMesh, path: &Path) -> Vec<String> {
-    let Ok(format) = MeshFormat::from_path(path) else { return Vec::new() };
-    let mut out = Vec::new();
-    if !mesh.surfaces.is_empty() && !format.carries_surfaces() {
-        let names: Vec<&str> = mesh.surfaces.iter().map(|s| s.name.as_str()).collect();
-        out.push(format!(
-            "{} element-face surface(s) ({}) are not stored in .{} files; write .inp or .msh to keep them",
-            names.len(),
-            names.join(", "),
-            format.extension()
-        ));
+/// Decodes a mesh held in memory as if it were the file `path` (the extension picks the
+/// format; `*INCLUDE`s are looked up beside it), within `limits`.
+pub fn mesh_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<VolumeMesh, IoError> {
+    match MeshFormat::from_path(path)? {
+        MeshFormat::Inp => crate::inp::parse_inp(path, bytes, limits).map(|(m, _)| m),
+        MeshFormat::Msh => crate::msh::parse_msh_with(path, bytes, limits),
+        MeshFormat::Vtu => crate::vtu::vtu_from_bytes(path, bytes, limits),
+        MeshFormat::Vtk => crate::vtk::vtk_from_bytes(path, bytes, limits),
     }
-    out
 }
 
-impl MeshFormat {
-    /// Whether element-face surfaces (`*SURFACE`) survive a write and a read back.
-    pub fn carries_surfaces(self) -> bool {
-        matches!(self, MeshFormat::Inp | MeshFormat::Msh)
+/// What writing `mesh` to `path` would not keep, or keep only for some readers, one
+/// sentence each for the user (empty when nothing is lost; `.inp` keeps everything
+/// calcmesh reads). The per-format lists are each writer's `conversion_losses`.
+pub fn dropped_on_write(mesh: &VolumeMesh, path: &Path) -> Vec<String> {
+    match MeshFormat::from_path(path) {
+        Ok(MeshFormat::Inp) | Err(_) => Vec::new(),
+        Ok(MeshFormat::Msh) => crate::msh::conversion_losses(mesh),
+        Ok(MeshFormat::Vtu) => crate::vtu::conversion_losses(mesh),
+        Ok(MeshFormat::Vtk) => crate::vtk::conversion_losses(mesh),
     }
 }
 

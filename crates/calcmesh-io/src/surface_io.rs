@@ -104,12 +104,27 @@ pub fn conversion_losses(path: &Path, s: &TriSurface) -> Vec<String> {
     out
 }
 
-fn read_bytes(path: &Path, limits: &Limits) -> Result<Vec<u8>, IoError> {
-    let b = crate::limits::read_file(path, limits)?;
+/// Refuses a file with nothing but white space in it.
+fn check_nonempty(path: &Path, b: &[u8]) -> Result<(), IoError> {
     if b.iter().all(|c| c.is_ascii_whitespace()) {
         return Err(IoError::parse(path, None, "the file is empty"));
     }
-    Ok(b)
+    Ok(())
+}
+
+/// Decodes a surface held in memory as if it were the file `path` (the extension picks
+/// the format), within `limits`: what [`read_surface_with`] does after reading the file.
+pub fn surface_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<TriSurface, IoError> {
+    let name = file_name_lower(path);
+    if name.ends_with(".stl") {
+        stl_from_bytes(path, bytes, limits)
+    } else if name.ends_with(".obj") {
+        obj_from_bytes(path, bytes, limits)
+    } else if name.ends_with(".ply") {
+        ply_from_bytes(path, bytes, limits)
+    } else {
+        Err(IoError::UnknownFormat { path: path.to_path_buf(), expected: EXPECTED })
+    }
 }
 
 fn check_before_write(path: &Path, s: &TriSurface) -> Result<(), IoError> {
@@ -167,7 +182,12 @@ const STL_BYTES_PER_TRIANGLE: u64 = 100;
 
 /// [`read_stl`] within a memory budget.
 pub fn read_stl_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError> {
-    let b = read_bytes(path, limits)?;
+    stl_from_bytes(path, &crate::limits::read_file(path, limits)?, limits)
+}
+
+/// [`read_stl_with`] of bytes held in memory; `path` names them in errors.
+pub fn stl_from_bytes(path: &Path, b: &[u8], limits: &Limits) -> Result<TriSurface, IoError> {
+    check_nonempty(path, b)?;
     let start = b.iter().position(|c| !c.is_ascii_whitespace()).unwrap_or(0);
     let ascii = b[start..].len() >= 5 && b[start..start + 5].eq_ignore_ascii_case(b"solid");
     if b.len() >= 84 {
@@ -183,7 +203,7 @@ pub fn read_stl_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError
             )?;
         }
         if binary {
-            return nonempty(path, read_stl_binary(path, &b, n as usize)?);
+            return nonempty(path, read_stl_binary(path, b, n as usize)?);
         }
     }
     if ascii {
@@ -191,7 +211,7 @@ pub fn read_stl_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError
         let corners = b.windows(6).filter(|w| w.eq_ignore_ascii_case(b"vertex")).count() as u64;
         let what = format!("the ASCII STL ({} facets)", corners / 3);
         limits.check_items(path, &what, corners / 3, STL_BYTES_PER_TRIANGLE)?;
-        return nonempty(path, read_stl_ascii(path, &b)?);
+        return nonempty(path, read_stl_ascii(path, b)?);
     }
     if b.len() >= 84 {
         let n = u32::from_le_bytes([b[80], b[81], b[82], b[83]]) as u64;
@@ -396,8 +416,13 @@ const OBJ_BYTES_PER_TRIANGLE: u64 = 16;
 
 /// [`read_obj`] within a memory budget.
 pub fn read_obj_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError> {
-    let b = read_bytes(path, limits)?;
-    let text = String::from_utf8_lossy(&b);
+    obj_from_bytes(path, &crate::limits::read_file(path, limits)?, limits)
+}
+
+/// [`read_obj_with`] of bytes held in memory; `path` names them in errors.
+pub fn obj_from_bytes(path: &Path, b: &[u8], limits: &Limits) -> Result<TriSurface, IoError> {
+    check_nonempty(path, b)?;
+    let text = String::from_utf8_lossy(b);
     // what the parse will hold: one vertex per `v` line, n - 2 triangles per `f` line of n
     let (mut nv, mut nt) = (0u64, 0u64);
     for line in text.lines() {
@@ -607,7 +632,12 @@ pub fn read_ply(path: &Path) -> Result<TriSurface, IoError> {
 
 /// [`read_ply`] within a memory budget.
 pub fn read_ply_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError> {
-    let b = read_bytes(path, limits)?;
+    ply_from_bytes(path, &crate::limits::read_file(path, limits)?, limits)
+}
+
+/// [`read_ply_with`] of bytes held in memory; `path` names them in errors.
+pub fn ply_from_bytes(path: &Path, b: &[u8], limits: &Limits) -> Result<TriSurface, IoError> {
+    check_nonempty(path, b)?;
     let herr = |ln: usize, m: String| IoError::parse(path, Some(ln), m);
     let hend = b
         .windows(10)
@@ -673,7 +703,7 @@ pub fn read_ply_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError
         };
         limits.check_items(path, &format!("PLY element {} ({} entries)", e.name, e.count), e.count, each)?;
     }
-    let mut body = PlyBody { b: &b, pos: body_start, binary };
+    let mut body = PlyBody { b: b, pos: body_start, binary };
     let mut s = TriSurface::default();
     let mut saw_vertex = false;
     for e in &elements {

@@ -33,7 +33,7 @@
 
 use crate::limits::Limits;
 use crate::vtu::{
-    build_mesh, check_point_index, kind_of_vtk_type, put_all, read_nonempty, scheme_arrays, vtk_cell_type,
+    build_mesh, check_nonempty, check_point_index, kind_of_vtk_type, put_all, scheme_arrays, vtk_cell_type,
     vtk_type_name, wanted_cell_array, wanted_field_array, wanted_point_array, DType, RawGrid, SchemeArray,
     SchemeArrays, SchemeData, Values, SURFACE_PREFIX,
 };
@@ -49,8 +49,13 @@ pub fn read_vtk(path: &Path) -> Result<VolumeMesh, IoError> {
 
 /// [`read_vtk`] within a memory budget.
 pub fn read_vtk_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
-    let bytes = read_nonempty(path, limits)?;
-    let grid = Reader::new(path, &bytes, limits).read()?;
+    vtk_from_bytes(path, &crate::limits::read_file(path, limits)?, limits)
+}
+
+/// [`read_vtk_with`] of bytes held in memory; `path` names them in errors.
+pub fn vtk_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<VolumeMesh, IoError> {
+    check_nonempty(path, bytes)?;
+    let grid = Reader::new(path, bytes, limits).read()?;
     build_mesh(path, grid)
 }
 

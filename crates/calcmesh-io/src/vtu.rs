@@ -677,12 +677,12 @@ pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
 }
 
 /// Reads a whole file, refusing an empty one./// Reads a whole file, refusing an empty one.
-pub(crate) fn read_nonempty(path: &Path, limits: &Limits) -> Result<Vec<u8>, IoError> {
-    let bytes = crate::limits::read_file(path, limits)?;
+/// Refuses a file with nothing but white space in it.
+pub(crate) fn check_nonempty(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
     if bytes.iter().all(|b| b.is_ascii_whitespace()) {
         return Err(IoError::parse(path, None, "the file is empty"));
     }
-    Ok(bytes)
+    Ok(())
 }
 
 /// 1-based line number of a byte offset.
@@ -1115,8 +1115,13 @@ pub fn read_vtu(path: &Path) -> Result<VolumeMesh, IoError> {
 
 /// [`read_vtu`] within a memory budget.
 pub fn read_vtu_with(path: &Path, limits: &Limits) -> Result<VolumeMesh, IoError> {
-    let bytes = read_nonempty(path, limits)?;
-    let grid = parse_vtu(path, &bytes, limits)?;
+    vtu_from_bytes(path, &crate::limits::read_file(path, limits)?, limits)
+}
+
+/// [`read_vtu_with`] of bytes held in memory; `path` names them in errors.
+pub fn vtu_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<VolumeMesh, IoError> {
+    check_nonempty(path, bytes)?;
+    let grid = parse_vtu(path, bytes, limits)?;
     build_mesh(path, grid)
 }
 

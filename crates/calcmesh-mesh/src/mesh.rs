@@ -5,8 +5,9 @@
 //! Cells use the Abaqus / Gmsh node order, which for tet4, hex8 and pyramid5 is also
 //! VTK's. A cell is *positively oriented* when its first face, read with the right-hand
 //! rule, points into the cell (towards node 3 of a tet, the top of a hex or wedge, the
-//! apex of a pyramid). VTK's wedge is the mirror image (its base points outward): the VTK
-//! readers and writers permute `[0,1,2,3,4,5] ↔ [0,2,1,3,5,4]`.
+//! apex of a pyramid). VTK documents the same wedge order since 9.7 (older VTK and
+//! meshio use its mirror image); the VTK writers write this order and the readers take a
+//! file in the mirrored order by the sign of its wedges' volumes (see `calcmesh_io::vtu`).
 //!
 //! ```text
 //!  tet4            hex8                 wedge6             pyramid5

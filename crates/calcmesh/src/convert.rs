@@ -85,6 +85,9 @@ pub fn convert(input: &Path, output: &Path, per_part: bool, limits: &Limits) -> 
             if s.num_triangles() == 0 {
                 bail!("{}: no solid or shell elements: nothing to write as a surface", input.display());
             }
+            for w in surface_io::conversion_losses(output, &s) {
+                tracing::info!("{}: {w}", output.display());
+            }
             surface_io::write_surface(output, &s)?;
             let what = if m.kinds.iter().any(|k| k.is_volume()) { "outer boundary" } else { "shell elements" };
             println!("{} -> {}: {what}, {} triangles", input.display(), output.display(), s.num_triangles());
@@ -94,6 +97,9 @@ pub fn convert(input: &Path, output: &Path, per_part: bool, limits: &Limits) -> 
                 bail!("--per-part is for a volume mesh input");
             }
             let s = surface_io::read_surface_with(input, limits)?;
+            for w in surface_io::conversion_losses(output, &s) {
+                tracing::info!("{}: {w}", output.display());
+            }
             surface_io::write_surface(output, &s)?;
             println!("{} -> {}: {} triangles", input.display(), output.display(), s.num_triangles());
         }
