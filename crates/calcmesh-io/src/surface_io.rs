@@ -703,7 +703,7 @@ pub fn ply_from_bytes(path: &Path, b: &[u8], limits: &Limits) -> Result<TriSurfa
         };
         limits.check_items(path, &format!("PLY element {} ({} entries)", e.name, e.count), e.count, each)?;
     }
-    let mut body = PlyBody { b: b, pos: body_start, binary };
+    let mut body = PlyBody { b, pos: body_start, binary };
     let mut s = TriSurface::default();
     let mut saw_vertex = false;
     for e in &elements {
