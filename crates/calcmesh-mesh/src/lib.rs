@@ -20,12 +20,16 @@
 
 pub mod affine;
 pub mod intersect;
+pub mod isosurface;
 pub mod mesh;
 pub mod quality;
 pub mod shapes;
 pub mod spatial;
 pub mod surface;
+pub mod tet;
 pub mod topology;
+pub mod union_find;
+pub mod vec3;
 pub mod volume;
 pub mod voxelize;
 

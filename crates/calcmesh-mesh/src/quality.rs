@@ -5,46 +5,19 @@
 //! of the three unit edge vectors leaving it, normalised so that the regular element
 //! scores 1; a cell's value is the minimum over its corners.
 
+use crate::tet::{corner_value, TET_CORNERS};
 use crate::{CellKind, VolumeMesh};
 
-/// `b - a`.
-#[inline]
-pub fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-/// Cross product.
-#[inline]
-pub fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
-/// Dot product.
-#[inline]
-pub fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-/// Euclidean norm.
-#[inline]
-pub fn norm(a: [f64; 3]) -> f64 {
-    dot(a, a).sqrt()
-}
+pub use crate::tet::{
+    dihedral_range as tet_dihedral_range, scaled_jacobian as tet_scaled_jacobian, volume as tet_volume,
+};
+pub use crate::vec3::{cross, dot, norm, sub};
 
-/// Corner → its three edge neighbours, ordered so that a positive cell has positive
-/// determinant (local indices).
-const TET_CORNERS: [[usize; 4]; 4] = [[0, 1, 2, 3], [1, 2, 0, 3], [2, 0, 1, 3], [3, 0, 2, 1]];
 const HEX_CORNERS: [[usize; 4]; 8] =
     [[0, 1, 3, 4], [1, 2, 0, 5], [2, 3, 1, 6], [3, 0, 2, 7], [4, 7, 5, 0], [5, 4, 6, 1], [6, 5, 7, 2], [7, 6, 4, 3]];
 const WEDGE_CORNERS: [[usize; 4]; 6] =
     [[0, 1, 2, 3], [1, 2, 0, 4], [2, 0, 1, 5], [3, 5, 4, 0], [4, 3, 5, 1], [5, 4, 3, 2]];
 const PYRAMID_CORNERS: [[usize; 4]; 4] = [[0, 1, 3, 4], [1, 2, 0, 4], [2, 3, 1, 4], [3, 0, 2, 4]];
-
-fn corner_value(p: &[[f64; 3]], c: [usize; 4]) -> f64 {
-    let e = [sub(p[c[1]], p[c[0]]), sub(p[c[2]], p[c[0]]), sub(p[c[3]], p[c[0]])];
-    let l = norm(e[0]) * norm(e[1]) * norm(e[2]);
-    if l == 0.0 || !l.is_finite() {
-        return 0.0;
-    }
-    dot(e[0], cross(e[1], e[2])) / l
-}
 
 /// Minimum corner scaled Jacobian of a solid cell given its node positions in cell order
 /// (1 for the regular element, ≤ 0 when inverted or degenerate). Shells score 1.
@@ -68,44 +41,6 @@ pub fn cell_min_scaled_jacobian(mesh: &VolumeMesh, c: usize) -> f64 {
         p[k] = mesh.nodes[n as usize];
     }
     scaled_jacobian(mesh.kinds[c], &p[..cell.len()])
-}
-
-/// Signed volume of a tetrahedron (positive when `d` sees `a, b, c` counter-clockwise).
-#[inline]
-pub fn tet_volume(a: [f64; 3], b: [f64; 3], c: [f64; 3], d: [f64; 3]) -> f64 {
-    dot(sub(b, a), cross(sub(c, a), sub(d, a))) / 6.0
-}
-
-/// Scaled Jacobian of a tetrahedron.
-pub fn tet_scaled_jacobian(t: [[f64; 3]; 4]) -> f64 {
-    scaled_jacobian(CellKind::Tet4, &t)
-}
-
-/// Minimum and maximum interior dihedral angle of a tetrahedron, in degrees.
-pub fn tet_dihedral_range(t: [[f64; 3]; 4]) -> (f64, f64) {
-    // face normals (outward) of the faces opposite each vertex
-    const FACES: [[usize; 3]; 4] = [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]];
-    let mut n = [[0.0; 3]; 4];
-    for (i, f) in FACES.iter().enumerate() {
-        n[i] = cross(sub(t[f[1]], t[f[0]]), sub(t[f[2]], t[f[0]]));
-        let l = norm(n[i]);
-        if l == 0.0 {
-            return (0.0, 180.0);
-        }
-        n[i] = n[i].map(|x| x / l);
-    }
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for i in 0..4 {
-        for j in i + 1..4 {
-            // interior dihedral at the edge shared by faces i and j (outward normals,
-            // or all inward for an inverted tet: the angle is the same)
-            let c = (-dot(n[i], n[j])).clamp(-1.0, 1.0);
-            let a = c.acos().to_degrees();
-            lo = lo.min(a);
-            hi = hi.max(a);
-        }
-    }
-    (lo, hi)
 }
 
 /// Smallest interior angle of a triangle, degrees (0 for a degenerate one).

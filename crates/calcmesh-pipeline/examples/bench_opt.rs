@@ -14,11 +14,12 @@
 //! 3. `--sweep`: the same cohort through background → DMTet(Opt) → TetGen for a grid of
 //!    learning rates, ε and λ (the study behind the defaults).
 
+use calcmesh_mesh::isosurface::grid_isosurface;
 use calcmesh_mesh::quality::triangle_min_angle;
 use calcmesh_mesh::{voxelize, Volume, VolumeMesh};
 use calcmesh_phantom::{generate_model, PhantomParams, Preset};
 use calcmesh_pipeline::background::{background, BackgroundMesh, BackgroundParams};
-use calcmesh_pipeline::dmtet::{dmtet, grid_isosurface, DmtetOutput, DmtetParams};
+use calcmesh_pipeline::dmtet::{dmtet, DmtetOutput, DmtetParams};
 use calcmesh_pipeline::dmtet_opt::{dmtet_opt, OptParams};
 use calcmesh_pipeline::mesh_stage::{mesh, prepare_segmentation, MeshParams, MeshReport};
 use calcmesh_pipeline::metrics::{check_calc_surface, dice, surface_distances, tet_quality, HeartIndex};

@@ -152,7 +152,7 @@ pub fn assemble(
         let next_el = first_el + ti as u64;
         let nodes = t.map(|v| map[v as usize]);
         let p = nodes.map(|v| out.nodes[v as usize]);
-        if crate::background::orient(p[0], p[1], p[2], p[3]) <= 0.0 {
+        if calcmesh_mesh::tet::orient(p[0], p[1], p[2], p[3]) <= 0.0 {
             return Err(AssembleError::Inverted { tet: ti, element_id: next_el });
         }
         let cell = out.push_cell(CellKind::Tet4, next_el, &nodes, part);

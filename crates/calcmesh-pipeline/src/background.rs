@@ -18,7 +18,7 @@
 //! The level set `{ D = L }` of the distance `D` to the heart surface, sampled exactly
 //! (closest point on the triangles, [`TriangleBvh`]) at the nodes of a coarse grid of
 //! spacing `g` and contoured by marching tetrahedra on the grid's Kuhn subdivision
-//! ([`crate::dmtet::grid_isosurface`]), then Taubin-smoothed with every vertex's total
+//! ([`calcmesh_mesh::isosurface::grid_isosurface`]), then Taubin-smoothed with every vertex's total
 //! displacement clamped to `s = g/2`. With the offset distance `d`:
 //!
 //! * `D` is 1-Lipschitz, so the piecewise-linear interpolant differs from `D` by at most
@@ -101,9 +101,12 @@
 
 use crate::parts::{CellRoles, Role};
 use crate::report::StageReport;
-use calcmesh_mesh::quality::{cross, dot, norm, sub};
+use calcmesh_mesh::isosurface::{grid_isosurface, KUHN_NEIGHBOURS};
 use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::surface::NO_NODE;
+use calcmesh_mesh::tet::{orient, TET_FACES};
+use calcmesh_mesh::union_find::UnionFind;
+use calcmesh_mesh::vec3::{norm, sub};
 use calcmesh_mesh::{intersect, topology, Affine, TriSurface, Volume, VolumeMesh};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -462,20 +465,6 @@ impl BackgroundMesh {
     }
 }
 
-/// Outward faces of a positively oriented tetrahedron, face `i` opposite vertex... in the
-/// order of `calcmesh_mesh::CellKind::Tet4.faces()`: `[0,2,1]` (opposite 3), `[0,1,3]`
-/// (opposite 2), `[1,2,3]` (opposite 0), `[0,3,2]` (opposite 1).
-pub const TET_FACES: [[usize; 3]; 4] = [[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]];
-
-/// Exact orientation of a tetrahedron: positive when `d` is on the side of `(a, b, c)`
-/// that its right-hand normal points to (the sign of `quality::tet_volume`).
-pub fn orient(a: [f64; 3], b: [f64; 3], c: [f64; 3], d: [f64; 3]) -> f64 {
-    let p = |x: [f64; 3]| robust::Coord3D { x: x[0], y: x[1], z: x[2] };
-    // robust::orient3d is positive when d is below the plane of a, b, c seen
-    // counter-clockwise from above, i.e. the opposite of our convention
-    -robust::orient3d(p(a), p(b), p(c), p(d))
-}
-
 /// The wall + leaflet surface of `heart`, checked (see the [module docs](self)).
 pub fn heart_surface(
     heart: &VolumeMesh,
@@ -637,7 +626,7 @@ pub fn offset_surface(
         })
         .collect();
     let field = Volume::from_data(dims, affine, values).map_err(|e| BackgroundError::Offset(e.to_string()))?;
-    let mut surface = crate::dmtet::grid_isosurface(&field, 0.0);
+    let mut surface = grid_isosurface(&field, 0.0);
     if surface.num_triangles() == 0 {
         return Err(BackgroundError::Offset("the distance field has no level set".into()));
     }
@@ -735,7 +724,7 @@ fn cavity_points(field: &Volume<f32>) -> Vec<[f64; 3]> {
             if field.data[v] < best.0 {
                 best = (field.data[v], v);
             }
-            for o in crate::dmtet::KUHN_NEIGHBOURS {
+            for o in KUHN_NEIGHBOURS {
                 let (ni, nj, nk) = (i as i64 + o[0], j as i64 + o[1], k as i64 + o[2]);
                 if ni < 0 || nj < 0 || nk < 0 || ni >= d[0] as i64 || nj >= d[1] as i64 || nk >= d[2] as i64 {
                     continue;
@@ -1073,14 +1062,7 @@ pub fn background(
 /// cell of the component), components found over shared nodes.
 fn tissue_hole_points(heart: &VolumeMesh, roles: &CellRoles, _hs: &TriSurface) -> Vec<[f64; 3]> {
     let nn = heart.num_nodes();
-    let mut parent: Vec<u32> = (0..nn as u32).collect();
-    fn find(p: &mut [u32], mut x: u32) -> u32 {
-        while p[x as usize] != x {
-            p[x as usize] = p[p[x as usize] as usize];
-            x = p[x as usize];
-        }
-        x
-    }
+    let mut sets = UnionFind::new(nn);
     let sel: Vec<usize> = (0..heart.num_cells())
         .filter(|&c| heart.kinds[c].is_volume() && roles.roles.get(c).is_some_and(|r| r.is_valve_tissue()))
         .collect();
@@ -1089,11 +1071,11 @@ fn tissue_hole_points(heart: &VolumeMesh, roles: &CellRoles, _hs: &TriSurface) -
         if cell.iter().any(|&v| v as usize >= nn) {
             continue;
         }
-        let r0 = find(&mut parent, cell[0]);
+        let r0 = sets.find(cell[0]);
         for &v in &cell[1..] {
-            let r = find(&mut parent, v);
+            let r = sets.find(v);
             if r != r0 {
-                parent[r as usize] = r0;
+                sets.link(r, r0);
             }
         }
     }
@@ -1103,7 +1085,7 @@ fn tissue_hole_points(heart: &VolumeMesh, roles: &CellRoles, _hs: &TriSurface) -
         if cell.iter().any(|&v| v as usize >= nn) {
             continue;
         }
-        let r = find(&mut parent, cell[0]);
+        let r = sets.find(cell[0]);
         // the best-shaped cell of the component gives the hole point (its centroid is
         // well inside the tissue)
         let q = calcmesh_mesh::quality::cell_min_scaled_jacobian(heart, c);
@@ -1214,11 +1196,6 @@ fn hollow(
         keep_region.push(votes[1] > 0);
     }
     Ok(region.iter().map(|&r| keep_region[r as usize]).collect())
-}
-
-/// Signed volume helper used in tests and checks: `dot(b − a, (c − a) × (d − a)) / 6`.
-pub fn signed_volume(a: [f64; 3], b: [f64; 3], c: [f64; 3], d: [f64; 3]) -> f64 {
-    dot(sub(b, a), cross(sub(c, a), sub(d, a))) / 6.0
 }
 
 impl BackgroundMesh {

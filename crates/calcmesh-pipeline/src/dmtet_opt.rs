@@ -130,9 +130,11 @@
 //! order (no atomics, no order-dependent float reductions), so the result is bit-identical
 //! for any thread count.
 
-use crate::background::{orient, signed_volume, BackgroundMesh, NodeRole};
+use crate::background::{BackgroundMesh, NodeRole};
 use crate::dmtet::{dmtet_keyed, DmtetError, DmtetOutput, DmtetParams, VertexKey};
 use crate::rng::SplitMix64;
+use calcmesh_mesh::tet::{orient, volume as signed_volume};
+use calcmesh_mesh::vec3::{add, cross, dot, norm, scale, sub};
 use calcmesh_mesh::volume::Scalar;
 use calcmesh_mesh::Volume;
 use rayon::prelude::*;
@@ -325,31 +327,6 @@ impl Csr {
     fn row(&self, i: usize) -> &[u32] {
         &self.idx[self.off[i] as usize..self.off[i + 1] as usize]
     }
-}
-
-#[inline]
-fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-#[inline]
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-#[inline]
-fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-#[inline]
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-#[inline]
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
-#[inline]
-fn norm(a: [f64; 3]) -> f64 {
-    dot(a, a).sqrt()
 }
 
 /// Sequential sum in index order (deterministic; the terms are computed in parallel).

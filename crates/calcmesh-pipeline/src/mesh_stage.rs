@@ -15,7 +15,7 @@
 
 use crate::assemble::{assemble, AssembleError, AssembleParams, AssembleSummary};
 use crate::background::{background, BackgroundError, BackgroundParams};
-use crate::dmtet::{dmtet, grid_isosurface, CalcSurface, DmtetError, DmtetParams};
+use crate::dmtet::{combine, dmtet, CalcSurface, DmtetError, DmtetParams};
 use crate::dmtet_opt::{dmtet_opt, OptParams};
 use crate::metrics::{
     check_calc_surface, dice, slivers, surface_distances, tet_quality, HeartIndex, Slivers, SurfaceCheck, TetQuality,
@@ -24,6 +24,7 @@ use crate::parts::{PartMap, PartsError};
 use crate::remesh::{remesh_and_tetrahedralize, RemeshError, RemeshParams};
 use crate::report::{StageReport, Warning};
 use crate::tetrahedralize::{tetrahedralize, ComponentInfo, TetError, TetParams};
+use calcmesh_mesh::isosurface::grid_isosurface;
 use calcmesh_mesh::volume::Scalar;
 use calcmesh_mesh::{voxelize, MeshError, TriSurface, Volume, VolumeMesh};
 use serde::{Deserialize, Serialize};
@@ -553,21 +554,6 @@ pub fn kept_components(components: &[CalcSurface], calc: &crate::tetrahedralize:
         .filter(|c| solid_rank.get(&c.solid).and_then(|&k| calc.components.get(k)).is_some_and(|ci| !ci.dropped))
         .cloned()
         .collect()
-}
-
-/// All components in one surface (a heart node shared by two components appears once per
-/// component); `vertex_node` filled.
-pub fn combine(components: &[CalcSurface]) -> TriSurface {
-    let mut s = TriSurface { vertex_node: Some(Vec::new()), ..Default::default() };
-    for c in components {
-        let off = s.vertices.len() as u32;
-        s.vertices.extend_from_slice(&c.surface.vertices);
-        s.triangles.extend(c.surface.triangles.iter().map(|t| t.map(|v| v + off)));
-        if let (Some(dst), Some(src)) = (s.vertex_node.as_mut(), c.surface.vertex_node.as_ref()) {
-            dst.extend_from_slice(src);
-        }
-    }
-    s
 }
 
 #[cfg(test)]

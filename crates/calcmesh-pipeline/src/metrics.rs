@@ -308,7 +308,7 @@ pub fn tet_quality(nodes: &[[f64; 3]], tets: &[[u32; 4]]) -> TetQuality {
             let p = t.map(|v| nodes[v as usize]);
             let sj = tet_scaled_jacobian(p);
             let (lo, hi) = tet_dihedral_range(p);
-            let vol = crate::background::orient(p[0], p[1], p[2], p[3]);
+            let vol = calcmesh_mesh::tet::orient(p[0], p[1], p[2], p[3]);
             (sj, lo, hi, vol <= 0.0)
         })
         .collect();
@@ -463,7 +463,7 @@ mod tests {
         let s = 1.0 / 2f64.sqrt();
         let nodes = vec![[1.0, 0.0, -s], [-1.0, 0.0, -s], [0.0, 1.0, s], [0.0, -1.0, s]];
         let mut t = [0u32, 1, 2, 3];
-        if crate::background::orient(nodes[0], nodes[1], nodes[2], nodes[3]) < 0.0 {
+        if calcmesh_mesh::tet::orient(nodes[0], nodes[1], nodes[2], nodes[3]) < 0.0 {
             t.swap(1, 2);
         }
         let q = tet_quality(&nodes, &[t]);

@@ -1,7 +1,7 @@
 //! Binary morphology on voxel masks: exact Euclidean distance transform, 26-connected
 //! component labelling, dilation / erosion / closing with arbitrary structuring elements,
 //! and the *adaptive* (spatially variant) ellipsoidal kernels of the paper's
-//! FilterHeartSeg and AdaptiveClose (see [`crate::postprocess`]).
+//! FilterHeartSeg and AdaptiveClose (the post-processing stage).
 //!
 //! Masks are [`Volume<u8>`] (nonzero = foreground). Every operation keeps the grid and
 //! its affine. Operations that take an index box `[lo, hi)` only compute, and only
@@ -10,6 +10,8 @@
 //! Border rule: dilation never reaches outside the grid; erosion treats voxels outside
 //! the grid (or the box) as foreground, so that a closing `ε(δ(X))` always contains `X`.
 
+use calcmesh_mesh::union_find::UnionFind;
+use calcmesh_mesh::vec3::norm;
 use calcmesh_mesh::{Affine, Volume};
 use rayon::prelude::*;
 
@@ -199,9 +201,6 @@ fn hemisphere_directions(count: usize) -> Vec<[f64; 3]> {
 }
 
 #[inline]
-fn norm(a: [f64; 3]) -> f64 {
-    (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
-}
 
 /// Clamps a box to the grid.
 fn clamp_box(b: IndexBox, dims: [usize; 3]) -> IndexBox {
@@ -430,15 +429,8 @@ pub fn label_components(mask: &Volume<u8>) -> Components {
     let n = mask.len();
     let mut labels = vec![0u32; n];
     // union–find over provisional labels
-    let mut parent: Vec<u32> = vec![0];
-    fn find(parent: &mut [u32], mut a: u32) -> u32 {
-        while parent[a as usize] != a {
-            let g = parent[parent[a as usize] as usize];
-            parent[a as usize] = g;
-            a = g;
-        }
-        a
-    }
+    // label 0 is the background, its own set
+    let mut sets = UnionFind::new(1);
     // the 13 neighbours that precede a voxel in raster order
     let mut back: Vec<[i64; 3]> = Vec::new();
     for dk in -1..=1i64 {
@@ -468,32 +460,29 @@ pub fn label_components(mask: &Volume<u8>) -> Components {
                         continue;
                     }
                     if cur == 0 {
-                        cur = find(&mut parent, l);
+                        cur = sets.find(l);
                     } else {
-                        let (ra, rb) = (find(&mut parent, cur), find(&mut parent, l));
+                        let (ra, rb) = (sets.find(cur), sets.find(l));
                         if ra != rb {
-                            let (lo, hi) = (ra.min(rb), ra.max(rb));
-                            parent[hi as usize] = lo;
-                            cur = lo;
+                            cur = sets.union_min(ra, rb);
                         }
                     }
                 }
                 if cur == 0 {
-                    cur = parent.len() as u32;
-                    parent.push(cur);
+                    cur = sets.push();
                 }
                 labels[idx] = cur;
             }
         }
     }
     // final labels in order of first appearance
-    let mut final_of = vec![0u32; parent.len()];
+    let mut final_of = vec![0u32; sets.len()];
     let mut sizes: Vec<u32> = Vec::new();
     for l in labels.iter_mut() {
         if *l == 0 {
             continue;
         }
-        let r = find(&mut parent, *l) as usize;
+        let r = sets.find(*l) as usize;
         if final_of[r] == 0 {
             sizes.push(0);
             final_of[r] = sizes.len() as u32;

@@ -60,11 +60,10 @@
 //! grid slab of the unit tests, 0.5 thick, had top vertices at up to 0.93 after four
 //! sweeps without it).
 
-use crate::peel::min_dihedral as min_dih;
-use crate::tet_improve::q as sj;
 use calcmesh_mesh::intersect;
 use calcmesh_mesh::quality::{cross, dot, norm, sub};
 use calcmesh_mesh::spatial::TriangleBvh;
+use calcmesh_mesh::tet::{min_dihedral_of as min_dih, orient, scaled_jacobian_of as sj, tets_at};
 use serde::{Deserialize, Serialize};
 
 /// Sweeps over the slivers' corners (on 12 phantoms, `examples/diag_quality.rs`: 3 gave a
@@ -117,7 +116,7 @@ impl PassStats for NudgeStats {
 
 fn positive(points: &[[f64; 3]], t: [u32; 4]) -> bool {
     let p = t.map(|v| points[v as usize]);
-    crate::background::orient(p[0], p[1], p[2], p[3]) > 0.0
+    orient(p[0], p[1], p[2], p[3]) > 0.0
 }
 
 fn tri_normal(points: &[[f64; 3]], f: [u32; 3]) -> [f64; 3] {
@@ -189,7 +188,7 @@ impl<'a> Sweeps<'a> {
     fn new(points: &[[f64; 3]], tets: &[[u32; 4]], plc: &'a [[u32; 3]], surface_vertices: usize) -> Self {
         let n = points.len();
         let ns = surface_vertices.min(n);
-        let around = crate::tet_improve::tets_at(n, tets);
+        let around = tets_at(n, tets);
         let mut tris_at: Vec<Vec<u32>> = vec![Vec::new(); surface_vertices];
         for (i, f) in plc.iter().enumerate() {
             for &v in f {
@@ -629,7 +628,7 @@ mod tests {
         let mut tets = vec![[0, 1, 2, 6], [0, 2, 3, 6], [0, 3, 7, 6], [0, 7, 4, 6], [0, 4, 5, 6], [0, 5, 1, 6]];
         for t in tets.iter_mut() {
             let q = t.map(|v| p[v as usize]);
-            if crate::background::orient(q[0], q[1], q[2], q[3]) < 0.0 {
+            if orient(q[0], q[1], q[2], q[3]) < 0.0 {
                 t.swap(0, 1);
             }
         }
@@ -679,7 +678,7 @@ mod tests {
         let mut tets = vec![[0, 1, 2, 4], [0, 1, 4, 3], [1, 2, 4, 3], [2, 0, 4, 3]];
         for t in tets.iter_mut() {
             let q = t.map(|v| p0[v as usize]);
-            if crate::background::orient(q[0], q[1], q[2], q[3]) < 0.0 {
+            if orient(q[0], q[1], q[2], q[3]) < 0.0 {
                 t.swap(0, 1);
             }
         }

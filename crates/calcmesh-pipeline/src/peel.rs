@@ -36,8 +36,7 @@
 //! sweep is repeated, since a peel exposes new boundary faces; the removed volume is
 //! capped at a fraction of the solid's. Deterministic.
 
-use crate::tet_improve::{sorted3, tet_volume_of as volume};
-use calcmesh_mesh::quality::tet_dihedral_range;
+use calcmesh_mesh::tet::{min_dihedral_of as min_dihedral, sorted3, volume_of as volume};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
@@ -81,11 +80,6 @@ fn edge(a: u32, b: u32) -> [u32; 2] {
 /// outward.
 fn outward_faces(t: [u32; 4]) -> [[u32; 3]; 4] {
     [[t[1], t[2], t[3]], [t[0], t[3], t[2]], [t[0], t[1], t[3]], [t[0], t[2], t[1]]]
-}
-
-/// The smallest dihedral angle of tetrahedron `t` of `points`, degrees.
-pub(crate) fn min_dihedral(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
-    tet_dihedral_range(t.map(|v| points[v as usize])).0
 }
 
 /// Where a boundary face came from.

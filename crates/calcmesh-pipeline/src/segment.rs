@@ -117,6 +117,7 @@
 
 use crate::morphology::{edt, label_components, neighbours};
 use crate::parts::{valve_box, PartMap, PartsError, Role};
+use calcmesh_mesh::union_find::UnionFind;
 use calcmesh_mesh::voxelize::voxelize_cells;
 use calcmesh_mesh::{Volume, VolumeMesh};
 use rayon::prelude::*;
@@ -508,23 +509,15 @@ pub fn threshold(
         (0..n_vox).filter(|&n| domain[n] && (excess[n] >= floor || excess_s[n] > noise_margin)).collect();
     cand.sort_by(|&a, &b| excess_s[b].total_cmp(&excess_s[a]).then(a.cmp(&b)));
     let mut basin = vec![u32::MAX; n_vox];
-    let mut parent: Vec<u32> = Vec::new();
+    let mut sets = UnionFind::new(0);
     let mut peak_s: Vec<f64> = Vec::new();
     let mut peak_raw: Vec<(f64, usize)> = Vec::new();
-    fn find(parent: &mut [u32], mut a: u32) -> u32 {
-        while parent[a as usize] != a {
-            let g = parent[parent[a as usize] as usize];
-            parent[a as usize] = g;
-            a = g;
-        }
-        a
-    }
     let better = |x: (f64, usize), y: (f64, usize)| if y.0 > x.0 || (y.0 == x.0 && y.1 < x.1) { y } else { x };
     for &v in &cand {
         let mut roots: Vec<u32> = Vec::new();
         for m in neighbours(dims, v) {
             if basin[m] != u32::MAX {
-                let r = find(&mut parent, basin[m]);
+                let r = sets.find(basin[m]);
                 if !roots.contains(&r) {
                     roots.push(r);
                 }
@@ -536,8 +529,7 @@ pub fn threshold(
             .max_by(|&a, &b| peak_s[a as usize].total_cmp(&peak_s[b as usize]).then(b.cmp(&a)))
         {
             None => {
-                let b = parent.len() as u32;
-                parent.push(b);
+                let b = sets.push();
                 peak_s.push(excess_s[v]);
                 peak_raw.push((excess[v], v));
                 b
@@ -545,7 +537,7 @@ pub fn threshold(
             Some(main) => {
                 for &r in &roots {
                     if r != main && peak_s[r as usize] - excess_s[v] < h {
-                        parent[r as usize] = main;
+                        sets.link(r, main);
                         peak_raw[main as usize] = better(peak_raw[main as usize], peak_raw[r as usize]);
                     }
                 }
@@ -556,7 +548,7 @@ pub fn threshold(
         peak_raw[main as usize] = better(peak_raw[main as usize], (excess[v], v));
     }
     let roots: Vec<u32> =
-        (0..n_vox).map(|n| if basin[n] == u32::MAX { u32::MAX } else { find(&mut parent, basin[n]) }).collect();
+        (0..n_vox).map(|n| if basin[n] == u32::MAX { u32::MAX } else { sets.find(basin[n]) }).collect();
     // a lesion: a basin whose smoothed peak clears the noise and whose raw peak clears Δ;
     // delineated at half of the nearest peak (never above half its own), connected to a
     // peak within its basin
@@ -576,7 +568,7 @@ pub fn threshold(
         (Vec::new(), Vec::new(), Vec::new(), Vec::new())
     };
     // each lesion's density H: its brightest voxel (HU)
-    let mut density = vec![f64::NEG_INFINITY; parent.len()];
+    let mut density = vec![f64::NEG_INFINITY; sets.len()];
     for &m in &cand {
         let r = roots[m] as usize;
         density[r] = density[r].max(hu[m]);
@@ -586,8 +578,8 @@ pub fn threshold(
     let delineate = |fracs: &[f64], min_level: &mut Option<f64>, shell: Option<&[bool]>| -> Vec<u32> {
         let mut owner = vec![u32::MAX; n_vox];
         let mut queue: VecDeque<usize> = VecDeque::new();
-        for b in 0..parent.len() {
-            if parent[b] != b as u32 || peak_s[b] <= noise_margin || peak_raw[b].0 <= params.min_margin_hu {
+        for b in 0..sets.len() {
+            if !sets.is_root(b as u32) || peak_s[b] <= noise_margin || peak_raw[b].0 <= params.min_margin_hu {
                 continue;
             }
             // Bettinger's rule on the image itself: the brightest voxel above LA + Δ
@@ -650,10 +642,10 @@ pub fn threshold(
         owner
     };
     let mut min_level = None;
-    let mut owner = delineate(&vec![f0; parent.len()], &mut min_level, None);
+    let mut owner = delineate(&vec![f0; sets.len()], &mut min_level, None);
     if params.size_adaptive {
         // each lesion again, at the fraction its volume at the first cut gives
-        let mut size = vec![0usize; parent.len()];
+        let mut size = vec![0usize; sets.len()];
         for &o in &owner {
             if o != u32::MAX {
                 size[o as usize] += 1;

@@ -52,7 +52,10 @@
 //! stitching sees the same surface. Operations run in a fixed order (vertex, tetrahedron
 //! and face indices) with no randomness: the result is deterministic.
 
-use calcmesh_mesh::quality::{cross, dot, norm, sub, tet_scaled_jacobian, tet_volume};
+use calcmesh_mesh::tet::{
+    opposite_faces as faces, scaled_jacobian_of as q, sorted3, tets_at, volume_of as tet_volume_of,
+};
+use calcmesh_mesh::vec3::{cross, dot, norm, sub};
 use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet};
 
@@ -86,28 +89,6 @@ pub struct ImproveStats {
     pub seconds: f64,
 }
 
-/// The scaled Jacobian of tetrahedron `t` of `points`.
-pub(crate) fn q(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
-    tet_scaled_jacobian(t.map(|v| points[v as usize]))
-}
-
-/// Signed volume of tetrahedron `t` of `points`.
-pub(crate) fn tet_volume_of(points: &[[f64; 3]], t: [u32; 4]) -> f64 {
-    let p = t.map(|v| points[v as usize]);
-    tet_volume(p[0], p[1], p[2], p[3])
-}
-
-/// A face's corners in increasing order (its key in face maps).
-pub(crate) fn sorted3(mut f: [u32; 3]) -> [u32; 3] {
-    f.sort_unstable();
-    f
-}
-
-/// The faces of a tetrahedron, each opposite corner `i`.
-fn faces(t: [u32; 4]) -> [[u32; 3]; 4] {
-    [[t[1], t[2], t[3]], [t[0], t[2], t[3]], [t[0], t[1], t[3]], [t[0], t[1], t[2]]]
-}
-
 /// The working mesh: tetrahedra with a dead flag and vertex → tetrahedra lists.
 struct Work<'a> {
     points: &'a mut [[f64; 3]],
@@ -129,17 +110,6 @@ struct Work<'a> {
     /// When set, a flip must also keep the cavity's smallest scaled Jacobian at least this
     /// fraction of what it was.
     j_keep: Option<f64>,
-}
-
-/// The tetrahedra (indices into `tets`) at each of the `n` points.
-pub(crate) fn tets_at(n: usize, tets: &[[u32; 4]]) -> Vec<Vec<u32>> {
-    let mut around = vec![Vec::new(); n];
-    for (i, t) in tets.iter().enumerate() {
-        for &v in t {
-            around[v as usize].push(i as u32);
-        }
-    }
-    around
 }
 
 /// How many tetrahedra each face (sorted corners) is in.
@@ -497,7 +467,7 @@ pub struct SliverFlipStats {
 /// of what it was. Only interior faces and edges change: the boundary triangles (faces of
 /// one tetrahedron) and every vertex stay as they are. Deterministic (index order).
 pub fn flip_slivers(points: &mut [[f64; 3]], tets: &mut Vec<[u32; 4]>, below_deg: f64) -> SliverFlipStats {
-    let dih = crate::peel::min_dihedral;
+    let dih = calcmesh_mesh::tet::min_dihedral_of;
     // how many angles are below the bound, and the smallest
     let tally = |angles: &mut dyn Iterator<Item = f64>| {
         angles.fold((0, f64::INFINITY), |(n, m), a| (n + (a < below_deg) as usize, m.min(a)))
@@ -776,7 +746,7 @@ mod tests {
     #[test]
     fn edge_removal_takes_a_sliver_off_an_interior_edge_and_keeps_the_boundary() {
         let worst = |p: &[[f64; 3]], t: &[[u32; 4]]| {
-            t.iter().map(|&x| crate::peel::min_dihedral(p, x)).fold(f64::INFINITY, f64::min)
+            t.iter().map(|&x| calcmesh_mesh::tet::min_dihedral_of(p, x)).fold(f64::INFINITY, f64::min)
         };
         for n in 3..=MAX_RING {
             let (mut p, mut tets) = ring_of(n);

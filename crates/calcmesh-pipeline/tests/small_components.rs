@@ -5,11 +5,12 @@
 
 mod common;
 
+use calcmesh_mesh::isosurface::grid_isosurface;
 use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::voxelize::voxelize_surface;
 use calcmesh_phantom::{generate_model, PhantomParams, Preset};
 use calcmesh_pipeline::background::{background, NodeRole};
-use calcmesh_pipeline::dmtet::{boundary_probe, grid_isosurface, sample_sdf};
+use calcmesh_pipeline::dmtet::{boundary_probe, sample_sdf};
 use calcmesh_pipeline::dmtet_opt::dmtet_opt;
 use calcmesh_pipeline::mesh_stage::{mesh, prepare_segmentation, MeshParams};
 use calcmesh_pipeline::morphology::label_components;

@@ -7,10 +7,10 @@
 //! triangles are exactly background faces, as TetGen `-Y` guarantees for real meshes.
 #![allow(dead_code)]
 
+use calcmesh_mesh::isosurface::KUHN_TETS;
 use calcmesh_mesh::surface::NO_NODE;
 use calcmesh_mesh::{topology, Affine, CellKind, NamedSet, TriSurface, Volume, VolumeMesh};
 use calcmesh_pipeline::background::{BackgroundMesh, NodeRole};
-use calcmesh_pipeline::dmtet::KUHN_TETS;
 use calcmesh_pipeline::parts::{PartMap, Role};
 use std::collections::BTreeMap;
 
@@ -177,7 +177,7 @@ impl LatticeHeart {
         let no = node_roles.iter().filter(|r| **r == NodeRole::OffsetBoundary).count();
         let mut faces: BTreeMap<[u32; 3], ([u32; 3], usize)> = BTreeMap::new();
         for t in &tets {
-            for f in calcmesh_pipeline::background::TET_FACES {
+            for f in calcmesh_mesh::tet::TET_FACES {
                 let tri = [t[f[0]], t[f[1]], t[f[2]]];
                 let mut k = tri;
                 k.sort_unstable();
