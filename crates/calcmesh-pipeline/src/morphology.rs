@@ -200,8 +200,6 @@ fn hemisphere_directions(count: usize) -> Vec<[f64; 3]> {
     d
 }
 
-#[inline]
-
 /// Clamps a box to the grid.
 fn clamp_box(b: IndexBox, dims: [usize; 3]) -> IndexBox {
     let hi = [0, 1, 2].map(|a| b.1[a].min(dims[a]));
