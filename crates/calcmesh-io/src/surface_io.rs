@@ -717,6 +717,17 @@ pub fn ply_from_bytes(path: &Path, b: &[u8], limits: &Limits) -> Result<TriSurfa
             return Err(IoError::parse(path, None, "PLY vertex element lacks x, y or z"));
         }
         let remaining = b.len().saturating_sub(body.pos);
+        if e.props.is_empty() {
+            // no data to read: nothing to loop over, however many the header claims
+            continue;
+        }
+        if e.count > remaining as u64 {
+            return Err(IoError::parse(
+                path,
+                None,
+                format!("PLY element {} claims {} entries, but only {remaining} bytes follow", e.name, e.count),
+            ));
+        }
         if is_vertex {
             saw_vertex = true;
             s.vertices.reserve((e.count as usize).min(remaining / 3 + 1));

@@ -314,7 +314,9 @@ impl<'a> Reader<'a> {
         let mut active = Active::None;
         while let Some((at, line)) = self.next_line() {
             let tok: Vec<&str> = line.split_whitespace().collect();
-            let kw = tok[0].to_ascii_uppercase();
+            // a line of white space other than ASCII's (a vertical tab) has no token
+            let Some(first) = tok.first() else { continue };
+            let kw = first.to_ascii_uppercase();
             let num = |i: usize, what: &str| -> Result<usize, IoError> {
                 tok.get(i)
                     .and_then(|s| s.parse::<usize>().ok())

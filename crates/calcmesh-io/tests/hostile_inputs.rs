@@ -493,3 +493,32 @@ fn random_mutations_of_every_format_never_panic_nor_exceed_the_budget() {
     assert!(errors > reads / 20, "only {errors} of {reads} mutated files were refused: is the mutator mutating?");
     eprintln!("{reads} mutated reads of {} seed files, {errors} refused with an error", seeds.len());
 }
+
+// ---------------------------------------------------------------------------------------
+// Inputs the fuzz targets found (fuzz/README.md), kept as regression tests
+
+#[test]
+fn fuzz_vtk_a_line_of_non_ascii_white_space_is_an_error_not_a_panic() {
+    // a legacy VTK line holding only a vertical tab (white space to split_whitespace, not
+    // to the line reader) indexed an empty token list
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let p = fixtures().join("fuzz/vtk_blank_token_line.vtk");
+    assert!(assert_bounded(&p, &Limits::default(), "vtk fuzz case").is_err());
+}
+
+#[test]
+fn fuzz_ply_a_huge_count_of_an_element_without_properties_is_not_looped_over() {
+    // `element ver|1ex2 4000...` with no properties: 4·10⁸ iterations of nothing
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let p = fixtures().join("fuzz/ply_empty_element_count.ply");
+    let t = std::time::Instant::now();
+    let e = assert_bounded(&p, &Limits::default(), "ply fuzz case").unwrap_err();
+    assert!(t.elapsed().as_secs_f64() < 0.1, "{:?}", t.elapsed());
+    assert!(e.contains("no vertex element"), "{e}");
+    // and an element with properties cannot claim more entries than bytes follow
+    let d = tempfile::tempdir().unwrap();
+    let q = d.path().join("claim.ply");
+    std::fs::write(&q, b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0\0\0").unwrap();
+    let e = assert_bounded(&q, &Limits::default(), "ply claim").unwrap_err();
+    assert!(e.contains("claims 1000000 entries"), "{e}");
+}
