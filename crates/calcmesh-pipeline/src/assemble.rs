@@ -61,7 +61,7 @@ impl Default for AssembleParams {
 #[non_exhaustive]
 pub enum AssembleError {
     /// The heart mesh already has a set or part with a name the output needs.
-    #[error("the heart mesh already has a set or part called {0:?}; choose other names in the [assemble] config")]
+    #[error("the heart mesh already has a set or part called {0:?}; choose other names in the [mesh.assemble] table of the configuration")]
     NameTaken(String),
     /// A calcification tetrahedron is inverted or flat after stitching.
     #[error("calcification tetrahedron {tet} (element id {element_id}) has non-positive volume after stitching")]

@@ -1,26 +1,35 @@
-//! The C-MAC pipeline (paper Algorithm 1), one module per stage.
+//! The C-MAC pipeline (paper Algorithm 1): one entry point, [`calcify::calcify`], over one
+//! module per stage.
 //!
-//! | module | paper | status |
+//! ```text
+//! calcify(Input, heart, &Config) ─► check_inputs ─► segment ─► postprocess ─► mesh_stage::mesh
+//!   (prepare ─► background ─► dmtet (+ dmtet_opt) ─► remesh ─► tetrahedralize (+ improve)
+//!    ─► assemble ─► metrics) ─► Calcified
+//! ```
+//!
+//! | module | paper | what |
 //! |---|---|---|
-//! | [`segment`] | DLCa2Seg: luminal-attenuation-adaptive threshold (the U-Net is the `calcmesh-unet` crate) | done |
-//! | [`postprocess`] | PostProcessCa2Seg (Alg. 2) | done |
-//! | [`background`] | GenerateBackgroundMesh (Alg. 3) | done |
-//! | [`dmtet`] | DMTet (Eq. 1, 4, 5) | done |
-//! | [`dmtet_opt`] | DMTetOpt (Alg. 4, Eq. 6) | done |
-//! | [`remesh`] | ConstrainedRemesh (Alg. 5) | done |
-//! | [`tetrahedralize`] | TetGen + stitching | done |
-//! | [`tet_improve`] | flips and smoothing of TetGen's interior | done |
-//! | [`peel`] | boundary slivers taken off each solid | done |
-//! | [`nudge`] | the remaining slivers' free and interior corners moved off them | done |
-//! | [`assemble`] | — | done |
-//! | [`metrics`] | Tables 1–2 | done |
-//! | [`mesh_stage`] | segmentation + heart mesh → calcified heart mesh | done |
+//! | [`calcify`] | Algorithm 1 | the entry point: input, configuration, one report |
+//! | [`config`] | — | the configuration schema: one table per stage, ranges checked |
+//! | [`segment`] | DLCa2Seg | luminal-attenuation-adaptive threshold (the U-Net is the `calcmesh-unet` crate, a [`calcify::Segmenter`]) |
+//! | [`postprocess`] | PostProcessCa2Seg (Alg. 2) | y0 → y_ca2 on the 3× grid |
+//! | [`background`] | GenerateBackgroundMesh (Alg. 3) | the background tetrahedra around the heart surface |
+//! | [`dmtet`] | DMTet (Eq. 1, 4, 5) | the calcification surface on the background |
+//! | [`dmtet_opt`] | DMTetOpt (Alg. 4, Eq. 6) | its optimisation |
+//! | [`remesh`] | ConstrainedRemesh (Alg. 5) | remeshing, every candidate tetrahedralised |
+//! | [`tetrahedralize`] | TetGen + stitching | calcification tetrahedra on the heart's nodes |
+//! | [`tet_improve`], [`peel`], [`nudge`] | — | improvement passes after TetGen |
+//! | [`assemble`] | — | heart + calcification → one mesh |
+//! | [`metrics`] | Tables 1–2 | quality and agreement with y_ca2 |
+//! | [`mesh_stage`] | — | segmentation + heart mesh → calcified heart mesh (the meshing core) |
 //!
 //! [`parts`] says which element sets are wall, leaflets and LV; [`report`] holds the
 //! per-stage reports; [`morphology`] and [`seg_metrics`] serve the segmentation stages.
 
 pub mod assemble;
 pub mod background;
+pub mod calcify;
+pub mod config;
 pub mod dmtet;
 pub mod dmtet_opt;
 pub mod mesh_stage;

@@ -138,6 +138,22 @@ pub enum MeshStageError {
     BadParams(String),
 }
 
+impl MeshStageError {
+    /// The stage the error comes from (for a report): `check_inputs`, `prepare`,
+    /// `background`, `dmtet`, `remesh`, `tetrahedralize` or `assemble`.
+    pub fn stage(&self) -> &'static str {
+        match self {
+            MeshStageError::Heart(_) | MeshStageError::Parts(_) => "check_inputs",
+            MeshStageError::Segmentation(_) | MeshStageError::BadParams(_) => "prepare",
+            MeshStageError::Background(_) => "background",
+            MeshStageError::Dmtet(_) => "dmtet",
+            MeshStageError::Remesh(_) => "remesh",
+            MeshStageError::Tetrahedralize(_) => "tetrahedralize",
+            MeshStageError::Assemble(_) => "assemble",
+        }
+    }
+}
+
 /// The metrics of DESIGN.md's table for one run.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct MeshMetrics {

@@ -148,7 +148,7 @@ pub enum PartsError {
     /// No cell was classified as wall or as leaflet.
     #[error(
         "the heart mesh has no {missing} cells: no element set or part name matches {patterns:?} \
-         (sets found: {available:?}); rename the sets or give the patterns in the [parts] config"
+         (sets found: {available:?}); rename the sets, or give their names in the [mesh.parts] table of the configuration"
     )]
     MissingRole {
         /// `"aortic wall"` or `"leaflet"`.

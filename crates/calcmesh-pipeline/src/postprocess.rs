@@ -249,7 +249,7 @@ pub struct PostprocessReport {
     /// Wall time of the sub-steps.
     pub steps: Vec<crate::report::Step>,
     /// Degraded-but-valid conditions worth a look.
-    pub warnings: Vec<String>,
+    pub warnings: Vec<crate::report::Warning>,
 }
 
 /// The result of [`postprocess`].
@@ -308,10 +308,15 @@ pub fn postprocess(
     let inside_count = yc.data.iter().filter(|&&v| v != 0).count();
     report.outside_box_voxels = report.input_voxels - inside_count;
     if report.outside_box_voxels > 0 {
-        report.warnings.push(format!(
-            "{} segmentation voxels lie outside the working box (farther than {:.1} mm from the valve's bounding box) and were dropped",
-            report.outside_box_voxels, margin
-        ));
+        report.warnings.push(crate::report::Warning {
+            stage: "postprocess".into(),
+            code: "outside_working_box".into(),
+            message: format!(
+                "{} segmentation voxels lie outside the working box (farther than {:.1} mm from the valve's \
+                 bounding box) and were dropped",
+                report.outside_box_voxels, margin
+            ),
+        });
     }
     let k = params.upsample;
     let fine_dims = yc.dims.map(|d| d * k);

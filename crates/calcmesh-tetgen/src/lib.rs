@@ -181,8 +181,9 @@ pub enum TetgenError {
     },
     /// TetGen did not finish in time; its process was killed.
     #[error(
-        "TetGen did not finish within {seconds} s and was stopped; raise Options::timeout, ask \
-         for fewer tetrahedra (larger a, looser q), or check the input for nearly degenerate parts"
+        "TetGen did not finish within {seconds} s and was stopped; raise the time limit (calcmesh: \
+         [mesh.tetrahedralize] timeout_s for the calcification, [mesh.background] tetgen_timeout_s for the \
+         background mesh), or check the input for nearly degenerate parts"
     )]
     TimedOut {
         /// The time limit, in seconds.

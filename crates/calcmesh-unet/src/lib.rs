@@ -18,6 +18,7 @@
 //! a GPU build would add `cuda = ["burn/cuda"]` and pick `Device::cuda(0)`.
 
 pub mod augment;
+pub mod calcify;
 pub mod chamfer;
 pub mod data;
 pub mod infer;

@@ -60,7 +60,9 @@
 use anyhow::{bail, Context, Result};
 use calcmesh_io::{image, mesh_io};
 use calcmesh_phantom::{PhantomParams, Preset};
-use calcmesh_pipeline::mesh_stage::{mesh, MeshParams, MeshReport};
+use calcmesh_pipeline::calcify::{calcify, Input, Mask};
+use calcmesh_pipeline::config::{Config, PostprocessConfig};
+use calcmesh_pipeline::mesh_stage::{MeshParams, MeshReport};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -481,7 +483,7 @@ pub fn run(args: &EvalMeshArgs, quiet: bool) -> Result<()> {
     if !(args.timeout.is_finite() && args.timeout > 0.0) {
         bail!("--timeout {} must be a positive number of seconds", args.timeout);
     }
-    let base = crate::mesh_cmd::Config::load(args.config.as_deref())?.mesh;
+    let base = crate::mesh_cmd::load_config(args.config.as_deref())?.mesh;
     {
         // the ablation turns DMTetOpt and remeshing on in some variants: check them too
         let mut all = base.clone();
@@ -866,7 +868,20 @@ fn one_case(spec: &str) -> Result<()> {
     Ok(())
 }
 
+/// The meshing core on one case through [`calcify`]: the segmentation is y_ca2 when the
+/// run's resample factor is 1 (the phantoms' 3× truth, `y_ca2.*` files), else it is
+/// resampled that many times (`seg.*` files); it is not post-processed.
 fn mesh_case(spec: &RunSpec) -> Result<MeshReport> {
+    let config = Config {
+        mesh: spec.params.clone(),
+        postprocess: PostprocessConfig { enabled: false, ..Default::default() },
+        ..Default::default()
+    };
+    let run = |seg: Mask<'_>, heart: &calcmesh_mesh::VolumeMesh| -> Result<MeshReport> {
+        let input = if spec.params.resample_factor == 1 { Input::Fine(seg) } else { Input::Segmentation(seg) };
+        let out = calcify(input, heart, &config).map_err(|e| anyhow::anyhow!("stage {}: {e}", e.stage))?;
+        out.report.mesh.context("no mesh report")
+    };
     match &spec.case {
         Case::Phantom { seed, preset, size } => {
             let ph = calcmesh_phantom::generate_model(&PhantomParams {
@@ -876,12 +891,12 @@ fn mesh_case(spec: &RunSpec) -> Result<MeshReport> {
                 ..Default::default()
             })
             .context("generating the phantom")?;
-            Ok(mesh(&ph.truth_fine, &ph.heart, &spec.params)?.report)
+            run(Mask::U8(&ph.truth_fine), &ph.heart)
         }
         Case::Files { seg, heart, .. } => {
             let s = image::read_image(seg)?.volume;
             let h = mesh_io::read_mesh(heart)?;
-            Ok(mesh(&s, &h, &spec.params)?.report)
+            run(Mask::F32(&s), &h)
         }
     }
 }

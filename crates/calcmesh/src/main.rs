@@ -211,7 +211,7 @@ fn outcome_code(outcome: &run_cmd::Outcome) -> ExitCode {
     } else {
         eprintln!(
             "warning: the mesh did not pass every check: {}; see {}",
-            outcome.report.failed_checks.join("; "),
+            outcome.report.result.failed_checks.join("; "),
             outcome.html.display()
         );
         ExitCode::from(2)
@@ -249,11 +249,13 @@ fn checked_config(
     flags: Option<&mesh_cmd::StageFlags>,
     max_memory: Option<&str>,
 ) -> anyhow::Result<mesh_cmd::Config> {
-    let mut config = mesh_cmd::Config::load(path)?;
+    let mut config = mesh_cmd::load_config(path)?;
     if let Some(f) = flags {
         f.apply(&mut config);
     }
     if let Some(m) = max_memory {
+        // refused here naming the flag, not the table it overrides
+        config.limits.max_bytes(Some(m)).map_err(anyhow::Error::msg)?;
         config.limits.max_memory = m.to_string();
     }
     let what = path.map_or("the defaults and flags".to_string(), |p| p.display().to_string());
@@ -263,7 +265,7 @@ fn checked_config(
 
 /// The read budget of a command without a configuration file.
 fn limits_of(max_memory: Option<&str>) -> anyhow::Result<calcmesh_io::limits::Limits> {
-    mesh_cmd::LimitsConfig::default().limits(max_memory)
+    mesh_cmd::read_limits(&mesh_cmd::LimitsConfig::default(), max_memory)
 }
 
 /// The `run` / `mesh` job: the configuration file (or the defaults) with the stage flags
@@ -296,7 +298,7 @@ fn pipeline_job(
     // before anything is read or written: no output may be an input
     job.check_outputs()?;
     job.config = checked_config(job.config_file.as_deref(), Some(flags), max_memory)?;
-    job.limits = job.config.limits.limits(None)?;
+    job.limits = mesh_cmd::read_limits(&job.config.limits, None)?;
     Ok(job)
 }
 
@@ -358,7 +360,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 ],
             )?;
             let cfg = checked_config(config.as_deref(), None, max_memory)?;
-            let limits = cfg.limits.limits(None)?;
+            let limits = mesh_cmd::read_limits(&cfg.limits, None)?;
             let method = method.unwrap_or_else(|| match cfg.segment.method {
                 mesh_cmd::SegmentMethod::Threshold => "threshold".into(),
                 mesh_cmd::SegmentMethod::Unet => "unet".into(),
@@ -397,7 +399,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 &[("segmentation", Some(&seg)), ("heart mesh", Some(&heart)), ("configuration", config.as_deref())],
             )?;
             let cfg = checked_config(config.as_deref(), None, max_memory)?;
-            let limits = cfg.limits.limits(None)?;
+            let limits = mesh_cmd::read_limits(&cfg.limits, None)?;
             // checked here too: Config::validate skips it when the file disables the stage
             anyhow::Context::context(cfg.postprocess.params.validate(), "[postprocess]")?;
             let y0 = calcmesh_io::image::read_image_with(&seg, &limits)?;

@@ -2,9 +2,10 @@
 //! [`calcmesh_viz::figures`] — slices with contours, 3-D renders of the valve, element
 //! quality histograms, the stage timings.
 
-use crate::run_cmd::{Job, StageTime, State};
+use crate::run_cmd::{Job, State};
 use calcmesh_mesh::topology::boundary_surface;
 use calcmesh_mesh::{TriSurface, Volume};
+use calcmesh_pipeline::calcify::StageTime;
 use calcmesh_pipeline::parts::Role;
 use calcmesh_viz::chart::{bar_chart, Bar};
 use calcmesh_viz::figures::{
@@ -108,12 +109,12 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
     // the final mesh's calcification: the boundary of its calcification elements (what
     // TetGen made and assembly kept; components dropped for touching no heart node are
     // not in it), and its nodes that are heart nodes (heart nodes come first, unchanged)
-    let calc_final: Option<TriSurface> = st.mesh.as_ref().and_then(|m| {
-        let part = m.mesh.part_names.iter().position(|p| *p == job.config.mesh.assemble.part)? as u32;
-        Some(boundary_surface(&m.mesh, |c| m.mesh.cell_part[c] == part))
+    let calc_final: Option<TriSurface> = st.calcified.as_ref().and_then(|(m, _)| {
+        let part = m.part_names.iter().position(|p| *p == job.config.mesh.assemble.part)? as u32;
+        Some(boundary_surface(m, |c| m.cell_part[c] == part))
     });
     let calc = calc_final.as_ref().filter(|s| s.num_triangles() > 0);
-    let y_ca2 = st.y_ca2.as_ref().or(st.mesh.as_ref().and_then(|m| m.y_ca2.as_ref()));
+    let y_ca2 = st.y_ca2.as_ref();
 
     // ---- slices
     let seg_background: Option<Volume<f32>> = if st.image.is_some() {
@@ -146,7 +147,7 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
         masks.push(MaskLayer { mask: y0, color: palette::Y0, label: "y0: segmentation (image grid)", fill: false });
     }
     if let Some(y) = y_ca2 {
-        let label = if st.y_ca2.is_some() { "y_ca2: post-processed (3x grid)" } else { "y_ca2: resampled mask" };
+        let label = if st.postprocessed { "y_ca2: post-processed (3x grid)" } else { "y_ca2: resampled mask" };
         masks.push(MaskLayer { mask: y, color: palette::YCA2, label, fill: true });
     }
     let focus = calc
@@ -195,13 +196,13 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
         },
         || {
             timed(|| {
-                let (Some(f), Some(m), Some(calc)) = (frame, st.mesh.as_ref(), calc) else { return None };
+                let (Some(f), Some((m, _)), Some(calc)) = (frame, st.calcified.as_ref(), calc) else { return None };
                 let contact: Vec<[f64; 3]> = calc
                     .vertex_node
                     .iter()
                     .flatten()
                     .filter(|&&n| (n as usize) < heart.num_nodes())
-                    .map(|&n| m.mesh.nodes[n as usize])
+                    .map(|&n| m.nodes[n as usize])
                     .collect();
                 let fig = ValveFigure {
                     heart,
@@ -237,8 +238,7 @@ pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<
     }
 
     // ---- element quality of the calcification tetrahedra
-    if let Some(m) = &st.mesh {
-        let mesh = &m.mesh;
+    if let Some((mesh, _)) = &st.calcified {
         if let Some(part) = mesh.part_names.iter().position(|p| *p == job.config.mesh.assemble.part) {
             let tets: Vec<[u32; 4]> = (0..mesh.num_cells())
                 .filter(|&c| mesh.cell_part[c] == part as u32 && mesh.cell(c).len() == 4)

@@ -86,7 +86,7 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
         escape(&r.calcmesh_version)
     );
     // ---- status
-    let (class, text) = match (&r.failed_stage, r.success) {
+    let (class, text) = match (&r.failed_stage, r.result.success) {
         (Some(stage), _) => (
             "bad",
             format!(
@@ -98,7 +98,10 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
         (None, true) => ("ok", "SUCCESS — calcified mesh written; every check passed.".to_string()),
         (None, false) => (
             "warn",
-            format!("CHECKS FAILED — the mesh was written but did not pass: {}", escape(&r.failed_checks.join("; "))),
+            format!(
+                "CHECKS FAILED — the mesh was written but did not pass: {}",
+                escape(&r.result.failed_checks.join("; "))
+            ),
         ),
     };
     let _ = write!(h, "<div class='status {class}'>{text}</div>");
@@ -128,7 +131,7 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
     h.push_str(&kv_table(&io_rows));
 
     // ---- key numbers
-    if let Some(m) = &r.mesh {
+    if let Some(m) = &r.result.mesh {
         let q = &m.metrics.quality;
         h.push_str("<h2>Key numbers</h2><div class=grid>");
         let kept = m.components.iter().filter(|c| !c.dropped).count();
@@ -268,16 +271,16 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
     }
 
     // ---- segmentation and post-processing
-    if r.segment.is_some() || r.segment_unet.is_some() || r.postprocess.is_some() {
+    if r.result.segment.is_some() || r.result.postprocess.is_some() {
         h.push_str("<h2>Segmentation and post-processing</h2><div class=grid>");
-        if let Some(u) = &r.segment_unet {
+        if let Some(u) = r.result.segment.as_ref().filter(|s| s.threshold.is_none()) {
             h.push_str(&kv_table(&[
-                ("segmenter", format!("U-Net, {}", escape(&u.model))),
+                ("segmenter", escape(&u.segmenter)),
                 ("y0 voxels / components", format!("{} / {}", u.voxels, u.components)),
                 ("time, s", num(u.seconds, 1)),
             ]));
         }
-        if let Some(s) = &r.segment {
+        if let Some(s) = r.result.segment.as_ref().and_then(|s| s.threshold.as_ref()) {
             h.push_str(&kv_table(&[
                 ("segmenter", "adaptive threshold (luminal attenuation)".into()),
                 ("lumen attenuation, HU", format!("{} ± {}", num(s.lumen_mean_hu, 0), num(s.lumen_sd_hu, 0))),
@@ -289,7 +292,7 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
                 ("y0 voxels", s.voxels.to_string()),
             ]));
         }
-        if let Some(p) = &r.postprocess {
+        if let Some(p) = &r.result.postprocess {
             let _ = write!(
                 h,
                 "<table><tr><th></th><th>before (y0)</th><th>after (y_ca2)</th></tr>\
@@ -342,7 +345,7 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
 
     // ---- timings
     h.push_str("<h2>Stage timings</h2><table><tr><th>stage</th><th>seconds</th></tr>");
-    for t in &r.timings {
+    for t in &r.result.timings {
         let _ = write!(h, "<tr><td>{}</td><td class=n>{}</td></tr>", escape(&t.stage), num(t.seconds, 3));
     }
     let mem = match r.peak_memory_mib {
@@ -358,11 +361,11 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
 
     // ---- warnings
     h.push_str("<h2>Warnings</h2>");
-    if r.warnings.is_empty() {
+    if r.result.warnings.is_empty() {
         h.push_str("<p>None.</p>");
     } else {
         h.push_str("<ul class=w>");
-        for w in &r.warnings {
+        for w in &r.result.warnings {
             let _ = write!(
                 h,
                 "<li><code>{}</code> / <code>{}</code>: {}</li>",

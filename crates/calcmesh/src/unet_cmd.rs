@@ -227,13 +227,9 @@ pub fn segment_unet(image: &Path, heart: &Path, model: Option<&Path>, out: &Path
     Ok(())
 }
 
-/// The U-Net mask of `image` inside the heart mesh's box (what `run` uses for y0 with
-/// `[segment] method = "unet"`). `model`: `None` = the shipped phantom model.
-pub fn segment_volume(
-    image: &calcmesh_mesh::Volume<f32>,
-    heart: &calcmesh_mesh::VolumeMesh,
-    model: Option<&Path>,
-) -> anyhow::Result<calcmesh_mesh::Volume<u8>> {
-    let seg = load_segmenter(model)?;
-    seg.segment_heart(image, heart).with_context(|| format!("the U-Net {}", model_name(model)))
+/// The U-Net as Algorithm 1's segmenter (what `run` uses with `[segment] method =
+/// "unet"`). `model`: `None` = the shipped phantom model.
+pub fn segmenter(model: Option<&Path>) -> anyhow::Result<Box<dyn calcmesh_pipeline::calcify::Segmenter>> {
+    let segmenter = load_segmenter(model)?;
+    Ok(Box::new(calcmesh_unet::calcify::UnetSegmenter { segmenter, model: model_name(model) }))
 }

@@ -2,7 +2,6 @@
 //! one without it, where `segment --method unet`, `[segment] method = "unet"` and `train`
 //! fail with a message saying how to rebuild (never a panic).
 
-use calcmesh_mesh::{Volume, VolumeMesh};
 use std::path::Path;
 
 /// The error of a U-Net request in a build without the `unet` feature.
@@ -23,13 +22,13 @@ pub fn segment_file(image: &Path, heart: &Path, model: Option<&Path>, out: &Path
     }
 }
 
-/// y0 of `image` by the U-Net (`run` with `[segment] method = "unet"`).
-pub fn segment_volume(image: &Volume<f32>, heart: &VolumeMesh, model: Option<&Path>) -> anyhow::Result<Volume<u8>> {
+/// The U-Net as Algorithm 1's segmenter (`run` with `[segment] method = "unet"`).
+pub fn segmenter(model: Option<&Path>) -> anyhow::Result<Box<dyn calcmesh_pipeline::calcify::Segmenter>> {
     #[cfg(feature = "unet")]
-    return crate::unet_cmd::segment_volume(image, heart, model);
+    return crate::unet_cmd::segmenter(model);
     #[cfg(not(feature = "unet"))]
     {
-        let _ = (image, heart, model);
+        let _ = model;
         anyhow::bail!("segment.method = \"unet\": {NOT_BUILT}")
     }
 }

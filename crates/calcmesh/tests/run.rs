@@ -182,7 +182,7 @@ fn assert_failed(o: &Output, out: &Path, stage: &str, needle: &str) -> Value {
 }
 
 #[test]
-fn a_heart_without_leaflet_sets_fails_in_read_inputs_and_removes_an_old_mesh() {
+fn a_heart_without_leaflet_sets_fails_in_check_inputs_and_removes_an_old_mesh() {
     let f = fixture();
     let d = tempfile::tempdir().unwrap();
     let heart = d.path().join("noleaflets.inp");
@@ -192,7 +192,7 @@ fn a_heart_without_leaflet_sets_fails_in_read_inputs_and_removes_an_old_mesh() {
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("calcified.inp"), "stale").unwrap();
     let o = calcmesh(&["run", "--image", s(&f.phantom.join("image.nii.gz")), "--heart", s(&heart), "--out", s(&out)]);
-    assert_failed(&o, &out, "read_inputs", "leaflet");
+    assert_failed(&o, &out, "check_inputs", "leaflet");
 }
 
 #[test]
@@ -548,7 +548,7 @@ fn report_json_follows_the_documented_schema() {
     )
     .unwrap();
     let r = report(&f.run);
-    assert_eq!(r["schema_version"], 1);
+    assert_eq!(r["schema_version"], 2);
     assert_eq!(violation(&schema, &schema, &r, "report"), None);
     // the validator is not a rubber stamp
     let mut bad = r.clone();

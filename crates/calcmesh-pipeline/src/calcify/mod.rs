@@ -1,0 +1,399 @@
+//! Algorithm 1 end to end: the library's one door.
+//!
+//! ```text
+//! Input::Image ─► segment (Segmenter) ─► y0 ─┐
+//! Input::Segmentation (y0) ──────────────────┴► postprocess (or resample) ─► y_ca2 ─┐
+//! Input::Fine (y_ca2) ─────────────────────────────────────────────────────────────┴►
+//!   mesh_stage::mesh: prepare, background, dmtet (+opt), remesh, tetrahedralize
+//!   (+ improve), assemble, metrics ─► Calcified
+//! ```
+//!
+//! [`calcify`] takes a CTA, a segmentation on the image grid or a y_ca2 on the fine grid,
+//! the heart mesh, and a [`Config`]; it returns the calcified heart mesh, the masks and
+//! one report, or a [`CalcifyError`] naming the stage that failed with what it computed
+//! before the failure. It does no I/O. Each stage opens a `tracing` span named after it
+//! (`check_inputs`, `segment`, `postprocess`, `background`, ...), so a caller can follow
+//! progress through a subscriber.
+//!
+//! ```
+//! use calcmesh_pipeline::calcify::{calcify, Input};
+//! use calcmesh_pipeline::config::Config;
+//! let p = calcmesh_phantom::generate(&calcmesh_phantom::PhantomParams {
+//!     size: 48,
+//!     seed: 2,
+//!     ..Default::default()
+//! })
+//! .unwrap();
+//! let out = calcify(Input::Image(&p.image), &p.heart, &Config::default()).unwrap();
+//! // the heart is kept node for node, id for id; the calcification is appended
+//! assert_eq!(&out.mesh.node_ids[..p.heart.num_nodes()], &p.heart.node_ids[..]);
+//! assert!(out.mesh.num_cells() > p.heart.num_cells());
+//! assert!(out.report.success, "{:?}", out.report.failed_checks);
+//! ```
+
+mod segmenter;
+mod summary;
+
+pub use segmenter::{Segmented, Segmenter, SegmenterError, ThresholdSegmenter};
+pub use summary::{
+    dice_on_fine_grid, fine_grid, postprocess_summary, segment_summary, FineGrid, MaskStats, PostprocessSummary,
+    SegmentSummary,
+};
+
+use crate::config::{Config, ConfigError, SegmentMethod};
+use crate::mesh_stage::{self, MeshOutput, MeshReport, MeshStageError};
+use crate::parts::{PartsError, Role};
+use crate::postprocess::{self, PostprocessError};
+use crate::report::Warning;
+use calcmesh_mesh::spatial::TriangleBvh;
+use calcmesh_mesh::topology::boundary_surface;
+use calcmesh_mesh::{MeshError, TriSurface, Volume, VolumeMesh};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// What [`calcify`] starts from.
+#[derive(Clone, Copy, Debug)]
+pub enum Input<'a> {
+    /// A CTA in HU: segmented (the `[segment]` table's method), then post-processed.
+    Image(&'a Volume<f32>),
+    /// A calcification segmentation on the image grid, y0 (≥ ½ is calcium: a 0/1 mask,
+    /// a probability): post-processed, or with `[postprocess] enabled = false` resampled
+    /// `mesh.resample_factor` times finer.
+    Segmentation(Mask<'a>),
+    /// A y_ca2 on the fine grid already (the `y_ca2.nii.gz` of an earlier run): meshed as
+    /// it is.
+    Fine(Mask<'a>),
+}
+
+/// A segmentation as read (`f32`) or as made (`u8`); voxels ≥ ½ are calcium.
+#[derive(Clone, Copy, Debug)]
+pub enum Mask<'a> {
+    /// Values as a file held them.
+    F32(&'a Volume<f32>),
+    /// A 0/1 mask.
+    U8(&'a Volume<u8>),
+}
+
+impl<'a> From<&'a Volume<f32>> for Mask<'a> {
+    fn from(v: &'a Volume<f32>) -> Self {
+        Mask::F32(v)
+    }
+}
+
+impl<'a> From<&'a Volume<u8>> for Mask<'a> {
+    fn from(v: &'a Volume<u8>) -> Self {
+        Mask::U8(v)
+    }
+}
+
+impl Mask<'_> {
+    /// The 0/1 mask of voxels ≥ ½.
+    fn binary(self) -> Volume<u8> {
+        match self {
+            Mask::F32(v) => v.map(|x| u8::from(x >= 0.5)),
+            Mask::U8(v) => v.map(|x| u8::from(x >= 1)),
+        }
+    }
+
+    fn affine(self) -> calcmesh_mesh::Affine {
+        match self {
+            Mask::F32(v) => *v.affine(),
+            Mask::U8(v) => *v.affine(),
+        }
+    }
+}
+
+/// The segmenter and other parts a caller supplies (see [`calcify_with`]).
+#[derive(Clone, Copy, Default)]
+pub struct Hooks<'a> {
+    /// The segmenter of an [`Input::Image`]; `None`: the `[segment]` table's, which must
+    /// then be the built-in adaptive threshold (`method = "unet"` needs the U-Net crate's
+    /// segmenter here).
+    pub segmenter: Option<&'a dyn Segmenter>,
+}
+
+/// Seconds of one stage.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct StageTime {
+    /// Stage name.
+    pub stage: String,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
+/// Everything [`calcify`] did: every stage's report, in the order they ran.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct CalcifyReport {
+    /// Every stage ran and the mesh passed every check.
+    pub success: bool,
+    /// The checks that failed (empty on success).
+    pub failed_checks: Vec<String>,
+    /// How y0 was made (`null` when a segmentation was given).
+    pub segment: Option<SegmentSummary>,
+    /// Post-processing (`null` when it did not run).
+    pub postprocess: Option<PostprocessSummary>,
+    /// The meshing core.
+    pub mesh: Option<MeshReport>,
+    /// Where the y_ca2 that was meshed lies.
+    pub y_ca2_grid: Option<FineGrid>,
+    /// Per-stage wall time, in the order they ran.
+    pub timings: Vec<StageTime>,
+    /// Every stage's warnings.
+    pub warnings: Vec<Warning>,
+}
+
+/// The calcified heart mesh and what it was made from.
+#[derive(Clone, Debug, Default)]
+pub struct Calcified {
+    /// The heart mesh, unchanged, with the calcification appended (nodes and elements with
+    /// ids above the heart's, its element sets, the contact node set and surface).
+    pub mesh: VolumeMesh,
+    /// The calcification surface of the kept solids (`vertex_node`: heart node or
+    /// `NO_NODE`).
+    pub calc_surface: TriSurface,
+    /// y0 on the image grid (`None` for an [`Input::Fine`]).
+    pub y0: Option<Volume<u8>>,
+    /// The y_ca2 that was meshed: post-processed, resampled or given; a crop of the fine
+    /// grid around the heart ([`CalcifyReport::y_ca2_grid`]).
+    pub y_ca2: Option<Volume<u8>>,
+    /// The report.
+    pub report: CalcifyReport,
+}
+
+/// Why a stage failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum StageError {
+    /// The configuration is out of range.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The heart mesh is structurally invalid (the source names the element).
+    #[error("the heart mesh is invalid")]
+    Heart(#[from] MeshError),
+    /// The heart mesh's element sets do not name wall and leaflets (the source says
+    /// which sets there are).
+    #[error("the heart mesh's element sets must name the aortic wall and the three leaflets")]
+    Parts(#[from] PartsError),
+    /// The segmenter failed.
+    #[error(transparent)]
+    Segmenter(#[from] SegmenterError),
+    /// Post-processing failed.
+    #[error(transparent)]
+    Postprocess(#[from] PostprocessError),
+    /// The meshing core failed.
+    #[error(transparent)]
+    Mesh(#[from] MeshStageError),
+}
+
+/// What was computed before a stage failed (for a caller that writes it out for
+/// diagnosis).
+#[derive(Clone, Debug, Default)]
+pub struct Partial {
+    /// y0, when it was made.
+    pub y0: Option<Volume<u8>>,
+    /// y_ca2, when post-processing ran.
+    pub y_ca2: Option<Volume<u8>>,
+    /// The report up to the failure.
+    pub report: CalcifyReport,
+}
+
+/// A failed [`calcify`]: the stage, the error (which names what and where), and what was
+/// computed before.
+#[derive(Debug, thiserror::Error)]
+#[error("{error}")]
+pub struct CalcifyError {
+    /// The stage that failed: `check_inputs`, `segment`, `postprocess`, `prepare`,
+    /// `background`, `dmtet`, `remesh`, `tetrahedralize`, `assemble`.
+    pub stage: &'static str,
+    /// Why.
+    pub error: Box<StageError>,
+    /// What was computed before.
+    pub partial: Box<Partial>,
+}
+
+/// [`calcify_with`] with the built-in segmenter.
+pub fn calcify(input: Input<'_>, heart: &VolumeMesh, config: &Config) -> Result<Calcified, CalcifyError> {
+    calcify_with(input, heart, config, Hooks::default())
+}
+
+/// Algorithm 1 on `input` and `heart` with `config` (see the [module docs](self)).
+pub fn calcify_with(
+    input: Input<'_>,
+    heart: &VolumeMesh,
+    config: &Config,
+    hooks: Hooks<'_>,
+) -> Result<Calcified, CalcifyError> {
+    let mut run = Run { partial: Partial::default() };
+    let roles = run.stage("check_inputs", || check_inputs(heart, config))?;
+    // ---- y0
+    let y0 = match input {
+        Input::Image(img) => Some(run.segment(img, heart, config, hooks)?),
+        Input::Segmentation(s) => Some(s.binary()),
+        Input::Fine(_) => None,
+    };
+    run.partial.y0 = y0.clone();
+    // ---- y_ca2
+    if let (Some(y0), true) = (&y0, config.postprocess.enabled) {
+        let post = run.stage("postprocess", || {
+            Ok(postprocess::postprocess(y0, heart, &config.mesh.parts, &config.postprocess.params)?)
+        })?;
+        let t = Instant::now();
+        let tissue = boundary_surface(heart, |c| roles.get(c).is_some_and(|r| *r != Role::Other));
+        let summary = postprocess_summary(y0, &post.y_ca2, post.report.clone(), &TriangleBvh::new(&tissue));
+        run.time("postprocess_metrics", t);
+        run.partial.report.warnings.extend(post.report.warnings.iter().cloned());
+        run.partial.report.postprocess = Some(summary);
+        run.partial.y_ca2 = Some(post.y_ca2);
+    }
+    // ---- the meshing core
+    let out = run.mesh(input, y0.as_ref(), heart, config)?;
+    let mut report = run.partial.report;
+    report.warnings.extend(out.report.warnings.iter().cloned());
+    report.failed_checks = out.report.metrics.failure.clone();
+    report.success = out.report.metrics.success;
+    let meshed = run.partial.y_ca2.or(out.y_ca2);
+    let reference = match input {
+        Input::Image(v) => Some(*v.affine()),
+        Input::Segmentation(m) => Some(m.affine()),
+        Input::Fine(_) => None,
+    };
+    report.y_ca2_grid = meshed.as_ref().map(|y| fine_grid(y, reference));
+    report.mesh = Some(out.report);
+    Ok(Calcified { mesh: out.mesh, calc_surface: out.calc_surface, y0, y_ca2: meshed, report })
+}
+
+/// The heart mesh is valid and its sets name the tissue; the configuration is in range.
+/// Returns the role of each cell.
+fn check_inputs(heart: &VolumeMesh, config: &Config) -> Result<Vec<Role>, StageError> {
+    let _span = tracing::info_span!("check_inputs").entered();
+    config.validate()?;
+    heart.validate()?;
+    Ok(config.mesh.parts.classify(heart)?.roles)
+}
+
+/// One calcify run's bookkeeping: timings and what was computed so far.
+struct Run {
+    partial: Partial,
+}
+
+impl Run {
+    fn time(&mut self, stage: &str, since: Instant) {
+        self.partial.report.timings.push(StageTime { stage: stage.into(), seconds: since.elapsed().as_secs_f64() });
+    }
+
+    fn fail(&mut self, stage: &'static str, error: StageError) -> CalcifyError {
+        CalcifyError { stage, error: Box::new(error), partial: Box::new(std::mem::take(&mut self.partial)) }
+    }
+
+    /// Runs a stage, timed; its error is tagged with the stage. (The stage opens its own
+    /// span, named after it.)
+    fn stage<T>(&mut self, name: &'static str, f: impl FnOnce() -> Result<T, StageError>) -> Result<T, CalcifyError> {
+        let t = Instant::now();
+        let r = f();
+        self.time(name, t);
+        r.map_err(|e| self.fail(name, e))
+    }
+
+    /// y0 of `img` by the hooks' segmenter, else the configured one.
+    fn segment(
+        &mut self,
+        img: &Volume<f32>,
+        heart: &VolumeMesh,
+        config: &Config,
+        hooks: Hooks<'_>,
+    ) -> Result<Volume<u8>, CalcifyError> {
+        let threshold = ThresholdSegmenter(&config.segment.threshold);
+        let segmenter: &dyn Segmenter = match (hooks.segmenter, config.segment.method) {
+            (Some(s), _) => s,
+            (None, SegmentMethod::Threshold) => &threshold,
+            (None, SegmentMethod::Unet) => {
+                let e = SegmenterError::Other(
+                    "[segment] method = \"unet\": the U-Net segmenter is not built in; pass it to calcify_with \
+                     (calcmesh_unet), or use method = \"threshold\""
+                        .into(),
+                );
+                return Err(self.fail("segment", e.into()));
+            }
+        };
+        let t = Instant::now();
+        let seg = self.stage("segment", || {
+            let _span = tracing::info_span!("segment").entered();
+            Ok(segmenter.segment(img, heart, &config.mesh.parts)?)
+        })?;
+        let summary = segment_summary(&seg.y0, segmenter.name(), t.elapsed().as_secs_f64(), seg.threshold);
+        self.partial.report.segment = Some(summary);
+        Ok(seg.y0)
+    }
+
+    /// The meshing core on y_ca2 (post-processed), the fine input, or y0 resampled.
+    fn mesh(
+        &mut self,
+        input: Input<'_>,
+        y0: Option<&Volume<u8>>,
+        heart: &VolumeMesh,
+        config: &Config,
+    ) -> Result<MeshOutput, CalcifyError> {
+        let mut params = config.mesh.clone();
+        let t = Instant::now();
+        let result = match (&self.partial.y_ca2, input) {
+            (Some(y), _) => {
+                // y_ca2 is on the fine grid; the offset counts in image voxels
+                params.resample_factor = 1;
+                if params.image_spacing_mm.is_none() {
+                    let sp = y0.map_or([1.0; 3], |v| v.spacing());
+                    params.image_spacing_mm = Some(sp[0].min(sp[1]).min(sp[2]));
+                }
+                mesh_stage::mesh(y, heart, &params)
+            }
+            (None, Input::Fine(f)) => {
+                params.resample_factor = 1;
+                match f {
+                    Mask::F32(v) => mesh_stage::mesh(v, heart, &params),
+                    Mask::U8(v) => mesh_stage::mesh(v, heart, &params),
+                }
+            }
+            (None, _) => mesh_stage::mesh(y0.expect("y0 without a fine input"), heart, &params),
+        };
+        match result {
+            Ok(out) => {
+                for s in &out.report.stages {
+                    self.partial.report.timings.push(StageTime { stage: s.stage.clone(), seconds: s.seconds });
+                }
+                Ok(out)
+            }
+            Err(e) => {
+                let stage = e.stage();
+                let seconds = t.elapsed().as_secs_f64();
+                self.partial.report.timings.push(StageTime { stage: format!("mesh (failed in {stage})"), seconds });
+                Err(self.fail(stage, e.into()))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_unet_configuration_without_its_segmenter_says_what_to_do() {
+        let p =
+            calcmesh_phantom::generate(&calcmesh_phantom::PhantomParams { size: 32, ..Default::default() }).unwrap();
+        let mut c = Config::default();
+        c.segment.method = SegmentMethod::Unet;
+        let e = calcify(Input::Image(&p.image), &p.heart, &c).unwrap_err();
+        assert_eq!(e.stage, "segment");
+        assert!(e.to_string().contains("calcify_with"), "{e}");
+    }
+
+    #[test]
+    fn an_invalid_configuration_fails_in_check_inputs_before_any_work() {
+        let p =
+            calcmesh_phantom::generate(&calcmesh_phantom::PhantomParams { size: 32, ..Default::default() }).unwrap();
+        let mut c = Config::default();
+        c.mesh.opt.iterations = 1_000_000_000;
+        let e = calcify(Input::Image(&p.image), &p.heart, &c).unwrap_err();
+        assert_eq!(e.stage, "check_inputs");
+        assert!(e.to_string().contains("iterations") && e.partial.y0.is_none(), "{e}");
+    }
+}
