@@ -21,6 +21,7 @@
 pub mod affine;
 pub mod intersect;
 pub mod mesh;
+mod predicates;
 pub mod quality;
 pub mod shapes;
 pub mod spatial;

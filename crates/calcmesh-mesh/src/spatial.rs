@@ -25,10 +25,9 @@
 //!   inside and 0 outside a closed surface, meaningful for slightly open ones too; not
 //!   exact on or very near the surface.
 
-use crate::intersect::{segment_intersects_triangle, triangle_box};
+use crate::predicates::{o3, segment_intersects_triangle, triangle_box};
 use crate::quality::{cross, dot, norm, sub};
 use crate::TriSurface;
-use robust::{orient3d, Coord3D};
 
 /// Most triangles in a leaf.
 pub const LEAF_SIZE: usize = 4;
@@ -295,12 +294,6 @@ enum Ray {
     Count(i64),
     OnSurface,
     Degenerate,
-}
-
-#[inline]
-fn o3(a: [f64; 3], b: [f64; 3], c: [f64; 3], d: [f64; 3]) -> f64 {
-    let c3 = |p: [f64; 3]| Coord3D { x: p[0], y: p[1], z: p[2] };
-    orient3d(c3(a), c3(b), c3(c), c3(d))
 }
 
 impl TriangleBvh {
