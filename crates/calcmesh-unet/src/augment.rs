@@ -2,9 +2,10 @@
 //! (cubic B-spline free-form deformation), plus an optional small intensity jitter.
 //!
 //! A crop of edge `c` is sampled at voxel positions `x + o + u(x)` of the source image, where
-//! `o` is the crop's corner (chosen by [`crate::data::Case::sample_centre`], its random part is
-//! the translation) and `u` is the B-spline displacement: control points on a
-//! `control³` lattice spanning the crop carry displacements drawn from N(0, σ²) voxels, and
+//! `o` is the crop's corner (the caller places it around a centre drawn by the data module's
+//! `Case::sample_centre`, whose random part is the translation) and `u` is the B-spline
+//! displacement: control points on a `control³` lattice spanning the crop carry
+//! displacements drawn from N(0, σ²) voxels, and
 //! `u(x) = Σ B(a) B(b) B(c) g[...]` with the uniform cubic B-spline basis. The image is
 //! resampled trilinearly (outside the image: −1000 HU, air), the label trilinearly then
 //! thresholded at ½ (so it deforms with the image).

@@ -42,7 +42,7 @@
 //! predicted voxel on an empty target cost, and a missed target costs its whole Dice). The
 //! batch value is the mean over the samples, the empty ones counting 0.
 
-use crate::loss::Target;
+use crate::target::Target;
 use burn::prelude::*;
 use burn::tensor::Int;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};

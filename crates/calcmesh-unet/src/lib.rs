@@ -26,6 +26,7 @@ pub mod model;
 pub mod plot;
 pub mod safetensors;
 pub mod sdf;
+mod target;
 pub mod train;
 pub mod weights;
 

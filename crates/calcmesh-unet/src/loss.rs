@@ -33,6 +33,7 @@
 //!   The points are found on the CPU each step, so a step costs more than GDL's (see the
 //!   crate README).
 
+pub use crate::target::Target;
 use burn::prelude::*;
 use burn::tensor::activation::{log_sigmoid, sigmoid};
 use serde::{Deserialize, Serialize};
@@ -123,19 +124,6 @@ pub fn lambda_schedule(t: f64, lambda_max: f64, ramp: [f64; 2]) -> f64 {
     } else {
         lambda_max * (t - ramp[0]) / (ramp[1] - ramp[0])
     }
-}
-
-/// The target of a batch.
-#[derive(Clone, Debug)]
-pub struct Target {
-    /// Labels in {0, 1}, `[n, 1, d, h, w]`.
-    pub y: Tensor<5>,
-    /// Foreground voxels of each sample.
-    pub fg_counts: Vec<f64>,
-    /// Voxels per sample.
-    pub voxels: usize,
-    /// Clipped SDF of the labels (for the boundary loss).
-    pub sdf: Option<Tensor<5>>,
 }
 
 fn per_sample(t: Tensor<5>) -> Tensor<2> {

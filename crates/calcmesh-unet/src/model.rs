@@ -22,8 +22,8 @@
 //! # Tensor layout
 //!
 //! Tensors are `[batch, channel, k, j, i]`: a [`calcmesh_mesh::Volume`]'s data (i fastest) is
-//! a C-order array of shape `[nk, nj, ni]`. See [`crate::weights`] for importing models
-//! trained on `(i, j, k)` arrays (nibabel/MONAI order).
+//! a C-order array of shape `[nk, nj, ni]`. The weights module imports models trained on
+//! `(i, j, k)` arrays (nibabel/MONAI order).
 
 use burn::module::Module;
 use burn::nn::conv::{Conv3d, Conv3dConfig, ConvTranspose3d, ConvTranspose3dConfig};
@@ -143,7 +143,8 @@ impl Block {
     }
 }
 
-/// The network; build it with [`UNetConfig::init`] or load it with [`crate::weights`].
+/// The network; build it with [`UNetConfig::init`] or load it with `load_model` (weights
+/// module).
 #[derive(Module, Debug)]
 pub struct UNet {
     /// Encoder blocks, one per level (level 0 first).
