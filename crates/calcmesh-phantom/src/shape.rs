@@ -92,8 +92,8 @@ pub struct RootShape {
     pub free_edge_centre_fraction: f64,
     /// Downward sag of the leaflet belly where it leaves the wall (closed), rad.
     pub belly_sag: f64,
-    /// Opening of the leaflets: 0 closed (diastole), 1 partly open (see
-    /// [`crate::heart::OPEN_REACH`]).
+    /// Opening of the leaflets: 0 closed (diastole), 1 partly open (the heart mesh scales
+    /// it by its `OPEN_REACH`: the free edge moves at most half-way to the sinus wall).
     pub open_fraction: f64,
     /// LV myocardium below the LVOT: length of the meshed segment, mm.
     pub lv_length: f64,
