@@ -94,52 +94,86 @@ pub fn boundary_surface(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> Tr
 /// [`boundary_surface`], and how many quad faces triangle faces of other cells covered:
 /// `(wholly, by half)`.
 pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> (TriSurface, (usize, usize)) {
-    let nn = mesh.num_nodes();
-    let nc = mesh.num_cells().min(mesh.offsets.len().saturating_sub(1));
-    // faces of the selected, structurally sound solid cells, in (cell, face) order
-    let mut face_cell: Vec<u32> = Vec::new();
-    let mut face_local: Vec<u8> = Vec::new();
-    for c in 0..nc {
-        let kind = mesh.kinds[c];
-        if !kind.is_volume() || !select(c) {
-            continue;
+    let faces = CellFaces::of_selected_cells(mesh, select);
+    let (start, bucket) = bucket_by_smallest_node(&faces);
+    let mut on_boundary = unmatched_faces(&faces, &start, &bucket);
+    let (halves, covered) = cancel_covered_quads(&mut on_boundary, &|f| faces.nodes(f));
+    let (triangles, face_source) = boundary_triangles(&faces, &on_boundary, &halves);
+    (surface_of_node_triangles(mesh, triangles, face_source), covered)
+}
+
+/// The faces of the selected, structurally sound solid cells of a mesh, in (cell, local
+/// face) order.
+struct CellFaces<'a> {
+    mesh: &'a VolumeMesh,
+    cell: Vec<u32>,
+    local: Vec<u8>,
+}
+
+impl<'a> CellFaces<'a> {
+    /// Every face of the volume cells with `select(c)` whose node count and node indices are
+    /// sound (others are skipped, not a panic).
+    fn of_selected_cells(mesh: &'a VolumeMesh, select: impl Fn(usize) -> bool) -> CellFaces<'a> {
+        let nn = mesh.num_nodes();
+        let nc = mesh.num_cells().min(mesh.offsets.len().saturating_sub(1));
+        let mut cell: Vec<u32> = Vec::new();
+        let mut local: Vec<u8> = Vec::new();
+        for c in 0..nc {
+            let kind = mesh.kinds[c];
+            if !kind.is_volume() || !select(c) {
+                continue;
+            }
+            let (s, e) = (mesh.offsets[c] as usize, mesh.offsets[c + 1] as usize);
+            if e < s || e > mesh.connectivity.len() || e - s != kind.num_nodes() {
+                continue;
+            }
+            if mesh.connectivity[s..e].iter().any(|&n| n as usize >= nn) {
+                continue;
+            }
+            for l in 0..kind.faces().len() {
+                cell.push(c as u32);
+                local.push(l as u8);
+            }
         }
-        let (s, e) = (mesh.offsets[c] as usize, mesh.offsets[c + 1] as usize);
-        if e < s || e > mesh.connectivity.len() || e - s != kind.num_nodes() {
-            continue;
-        }
-        if mesh.connectivity[s..e].iter().any(|&n| n as usize >= nn) {
-            continue;
-        }
-        for l in 0..kind.faces().len() {
-            face_cell.push(c as u32);
-            face_local.push(l as u8);
-        }
+        assert!(cell.len() < u32::MAX as usize, "more than 2^32 faces");
+        CellFaces { mesh, cell, local }
     }
-    let nf = face_cell.len();
-    assert!(nf < u32::MAX as usize, "more than 2^32 faces");
-    let face_nodes = |f: usize| -> ([u32; 4], usize) {
-        let c = face_cell[f] as usize;
-        let cell = mesh.cell(c);
-        let lf = mesh.kinds[c].faces()[face_local[f] as usize];
+
+    fn len(&self) -> usize {
+        self.cell.len()
+    }
+
+    /// The node indices of face `f` in the cell's outward order (unused slots `u32::MAX`),
+    /// and how many there are (3 or 4).
+    fn nodes(&self, f: usize) -> ([u32; 4], usize) {
+        let c = self.cell[f] as usize;
+        let cell = self.mesh.cell(c);
+        let lf = self.mesh.kinds[c].faces()[self.local[f] as usize];
         let mut k = [u32::MAX; 4];
         for (i, &l) in lf.iter().enumerate() {
             k[i] = cell[l];
         }
         (k, lf.len())
-    };
-    let face_key = |f: usize| -> [u32; 4] {
-        let (mut k, n) = face_nodes(f);
+    }
+
+    /// The sorted node indices of face `f`: equal for the two sides of an interior face.
+    fn key(&self, f: usize) -> [u32; 4] {
+        let (mut k, n) = self.nodes(f);
         k[..n].sort_unstable();
         k
-    };
+    }
+}
 
-    // bucket the faces by their smallest node (counting sort, stable in face order)
+/// The faces bucketed by their smallest node (counting sort, stable in face order): the
+/// faces of node `v` are `bucket[start[v]..start[v + 1]]`.
+fn bucket_by_smallest_node(faces: &CellFaces) -> (Vec<u32>, Vec<u32>) {
+    let nn = faces.mesh.num_nodes();
+    let nf = faces.len();
     let mins: Vec<u32> = (0..nf)
         .into_par_iter()
         .with_min_len(1 << 14)
         .map(|f| {
-            let (k, n) = face_nodes(f);
+            let (k, n) = faces.nodes(f);
             *k[..n].iter().min().unwrap()
         })
         .collect();
@@ -151,17 +185,19 @@ pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> boo
         start[i + 1] += start[i];
     }
     let mut bucket = vec![0u32; nf];
-    {
-        let mut fill = start.clone();
-        for (f, &m) in mins.iter().enumerate() {
-            bucket[fill[m as usize] as usize] = f as u32;
-            fill[m as usize] += 1;
-        }
+    let mut fill = start.clone();
+    for (f, &m) in mins.iter().enumerate() {
+        bucket[fill[m as usize] as usize] = f as u32;
+        fill[m as usize] += 1;
     }
-    drop(mins);
+    (start, bucket)
+}
 
-    // within each bucket, a face whose sorted node set occurs once is a boundary face
+/// Per face, whether no other face has its node set (a boundary face), matched within the
+/// buckets of [`bucket_by_smallest_node`].
+fn unmatched_faces(faces: &CellFaces, start: &[u32], bucket: &[u32]) -> Vec<bool> {
     const CHUNK: usize = 1 << 13;
+    let nn = faces.mesh.num_nodes();
     let lists: Vec<Vec<u32>> = (0..nn.div_ceil(CHUNK))
         .into_par_iter()
         .map(|ci| {
@@ -174,7 +210,7 @@ pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> boo
                     continue;
                 }
                 local.clear();
-                local.extend(b.iter().map(|&f| (face_key(f as usize), f)));
+                local.extend(b.iter().map(|&f| (faces.key(f as usize), f)));
                 local.sort_unstable();
                 let mut i = 0;
                 while i < local.len() {
@@ -191,21 +227,24 @@ pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> boo
             out
         })
         .collect();
-    let mut on_boundary = vec![false; nf];
+    let mut on_boundary = vec![false; faces.len()];
     for l in &lists {
         for &f in l {
             on_boundary[f as usize] = true;
         }
     }
-    drop(lists);
-    let (halves, covered) = cancel_covered_quads(&mut on_boundary, &face_nodes);
+    on_boundary
+}
 
-    // triangles in (cell, face) order, node indices for now
+/// The triangles of the boundary faces in (cell, face) order, by node index, with the
+/// `(cell, local face)` of each: a quad split by [`split_quad`], or keeping the half that
+/// `halves` says is uncovered; triangles with a repeated node dropped.
+fn boundary_triangles(faces: &CellFaces, on_boundary: &[bool], halves: &QuadHalves) -> (Vec<[u32; 3]>, Vec<(u32, u8)>) {
     let mut triangles: Vec<[u32; 3]> = Vec::new();
     let mut face_source: Vec<(u32, u8)> = Vec::new();
-    for f in (0..nf).filter(|&f| on_boundary[f]) {
-        let (k, n) = face_nodes(f);
-        let src = (face_cell[f], face_local[f]);
+    for f in (0..faces.len()).filter(|&f| on_boundary[f]) {
+        let (k, n) = faces.nodes(f);
+        let src = (faces.cell[f], faces.local[f]);
         let (tris, keep): ([[u32; 3]; 2], [bool; 2]) = match n {
             3 => ([[k[0], k[1], k[2]], [0; 3]], [true, false]),
             _ => match halves.get(&(f as u32)) {
@@ -220,7 +259,7 @@ pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> boo
             }
         }
     }
-    (surface_of_node_triangles(mesh, triangles, face_source), covered)
+    (triangles, face_source)
 }
 
 /// The surface of `triangles` given by node index: the nodes used become the vertices,
