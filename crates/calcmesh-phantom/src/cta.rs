@@ -228,10 +228,10 @@ enum Tissue {
     Air,
 }
 
-impl Anatomy {
-    /// Draws the chest around a placed root.
-    pub fn draw(rng: &mut impl Rng, shape: &RootShape, frame: &Frame) -> Anatomy {
-        let hu = Densities {
+impl Densities {
+    /// Draws the densities of one case.
+    fn draw(rng: &mut impl Rng) -> Densities {
+        Densities {
             blood: rng.gen_range(300.0..500.0),
             blood_gradient: rng.gen_range(-0.12..0.12),
             lv_blood_factor: rng.gen_range(0.95..1.05),
@@ -243,85 +243,122 @@ impl Anatomy {
             fat: rng.gen_range(-110.0..-75.0),
             soft: rng.gen_range(20.0..60.0),
             lung: rng.gen_range(-880.0..-820.0),
-        };
+        }
+    }
+}
+
+/// Uniform in `±s`.
+fn jitter(rng: &mut dyn rand::RngCore, s: f64) -> f64 {
+    rng.gen_range(-s..s)
+}
+
+/// The LV cavity below the root: `(base, long axis, cavity)`, the base at the bottom of the
+/// LV ring, the axis pointing left, anterior and down.
+fn draw_lv_cavity(rng: &mut impl Rng, shape: &RootShape, frame: &Frame) -> ([f64; 3], [f64; 3], Ellipsoid) {
+    let j = jitter;
+    let lv_base = frame.to_world([0.0, 0.0, shape.z_lv_bot()]);
+    let lv_axis = normalize([-0.55 + j(rng, 0.1), 0.45 + j(rng, 0.1), -0.7 + j(rng, 0.1)]);
+    let lc = rng.gen_range(36.0..46.0);
+    let rc = rng.gen_range(19.0..25.0);
+    let lv_centre = add(lv_base, scale(lv_axis, 0.8 * lc));
+    let u = normalize(cross(lv_axis, [0.0, 0.0, 1.0]));
+    let v = cross(lv_axis, u);
+    let lv_cavity =
+        Ellipsoid { centre: lv_centre, axes: [lv_axis, u, v], semi: [lc, rc, rc * rng.gen_range(0.9..1.0)] };
+    (lv_base, lv_axis, lv_cavity)
+}
+
+/// The left atrium, right atrium and right ventricle around the annulus centre `a`.
+fn draw_chambers(rng: &mut impl Rng, a: [f64; 3]) -> [Ellipsoid; 3] {
+    let j = jitter;
+    let off = |x: f64, y: f64, z: f64| add(a, [x, y, z]);
+    let la = Ellipsoid::aligned(off(-6.0 + j(rng, 3.0), -40.0 + j(rng, 3.0), -4.0), [27.0, 19.0, 21.0]);
+    let ra = Ellipsoid::aligned(off(40.0 + j(rng, 3.0), -8.0, -18.0 + j(rng, 3.0)), [19.0, 21.0, 25.0]);
+    let rv = Ellipsoid::aligned(off(10.0 + j(rng, 4.0), 36.0 + j(rng, 3.0), -40.0 + j(rng, 4.0)), [34.0, 17.0, 26.0]);
+    [la, ra, rv]
+}
+
+/// The pulmonary artery and the descending aorta around the annulus centre `a`.
+fn draw_great_vessels(rng: &mut impl Rng, shape: &RootShape, a: [f64; 3]) -> (Tube, Tube) {
+    let off = |x: f64, y: f64, z: f64| add(a, [x, y, z]);
+    let pa = Tube {
+        points: vec![off(2.0, 40.0, -22.0), off(-6.0, 38.0, 2.0), off(-16.0, 26.0, 30.0), off(-22.0, 8.0, 55.0)],
+        radius: rng.gen_range(10.0..13.0),
+    };
+    let desc_aorta = Tube {
+        points: vec![off(-24.0, -60.0, -200.0), off(-24.0, -60.0, 200.0)],
+        radius: shape.r_ann * rng.gen_range(0.85..1.0),
+    };
+    (pa, desc_aorta)
+}
+
+/// The coronaries from the sinuses facing left (LCA: LAD and LCx) and anterior-right (RCA):
+/// `([left sinus, right sinus], [LAD, LCx, RCA])`.
+fn coronary_arteries(shape: &RootShape, frame: &Frame) -> ([usize; 2], Vec<Tube>) {
+    let sinus_dir = |k: usize| {
+        let t = shape.commissure(k) + 0.5 * shape.span(k);
+        frame.dir_to_world([t.cos(), t.sin(), 0.0])
+    };
+    let left = (0..3).min_by(|&x, &y| sinus_dir(x)[0].partial_cmp(&sinus_dir(y)[0]).unwrap()).unwrap();
+    let right = (0..3)
+        .filter(|&k| k != left)
+        .max_by(|&x, &y| {
+            let s = |k: usize| sinus_dir(k)[1] + 0.5 * sinus_dir(k)[0];
+            s(x).partial_cmp(&s(y)).unwrap()
+        })
+        .unwrap();
+    let ostium = |k: usize| {
+        let t = shape.commissure(k) + 0.5 * shape.span(k);
+        let z = 0.5 * shape.z_stj;
+        let r = shape.r_inner(t, z) - 0.5;
+        frame.to_world([r * t.cos(), r * t.sin(), z])
+    };
+    let lo = ostium(left);
+    let ld = sinus_dir(left);
+    let l1 = add(lo, scale(ld, shape.wall_thickness + 10.0));
+    let lad = Tube {
+        points: vec![
+            lo,
+            l1,
+            add(l1, [-8.0, 18.0, -14.0]),
+            add(l1, [-18.0, 32.0, -40.0]),
+            add(l1, [-30.0, 40.0, -75.0]),
+        ],
+        radius: 1.8,
+    };
+    let lcx = Tube {
+        points: vec![l1, add(l1, [-14.0, -8.0, -8.0]), add(l1, [-28.0, -14.0, -22.0]), add(l1, [-40.0, -12.0, -45.0])],
+        radius: 1.5,
+    };
+    let ro = ostium(right);
+    let rd = sinus_dir(right);
+    let r1 = add(ro, scale(rd, shape.wall_thickness + 10.0));
+    let rca = Tube {
+        points: vec![ro, r1, add(r1, [12.0, 6.0, -14.0]), add(r1, [20.0, 2.0, -38.0]), add(r1, [16.0, -8.0, -65.0])],
+        radius: 1.7,
+    };
+    ([left, right], vec![lad, lcx, rca])
+}
+
+/// Radius beyond which no point belongs to the root or the LV ring, mm.
+fn root_bound(shape: &RootShape) -> f64 {
+    let r_max = (shape.r_ann * (1.0 + shape.ellipticity) + shape.sinus_bulge * 1.2)
+        .max(shape.r_stj)
+        .max(shape.r_asc)
+        .max(shape.r_ann * (1.0 + shape.ellipticity) + shape.lv_flare);
+    r_max + shape.wall_thickness.max(shape.lv_thickness) + 2.0
+}
+
+impl Anatomy {
+    /// Draws the chest around a placed root.
+    pub fn draw(rng: &mut impl Rng, shape: &RootShape, frame: &Frame) -> Anatomy {
+        let hu = Densities::draw(rng);
         let a = frame.origin;
-        let j = |rng: &mut dyn rand::RngCore, s: f64| rng.gen_range(-s..s);
-        let lv_base = frame.to_world([0.0, 0.0, shape.z_lv_bot()]);
-        let lv_axis = normalize([-0.55 + j(rng, 0.1), 0.45 + j(rng, 0.1), -0.7 + j(rng, 0.1)]);
-        let lc = rng.gen_range(36.0..46.0);
-        let rc = rng.gen_range(19.0..25.0);
-        let lv_centre = add(lv_base, scale(lv_axis, 0.8 * lc));
-        let u = normalize(cross(lv_axis, [0.0, 0.0, 1.0]));
-        let v = cross(lv_axis, u);
-        let lv_cavity =
-            Ellipsoid { centre: lv_centre, axes: [lv_axis, u, v], semi: [lc, rc, rc * rng.gen_range(0.9..1.0)] };
+        let (lv_base, lv_axis, lv_cavity) = draw_lv_cavity(rng, shape, frame);
+        let [la, ra, rv] = draw_chambers(rng, a);
+        let (pa, desc_aorta) = draw_great_vessels(rng, shape, a);
+        let (coronary_sinus, coronaries) = coronary_arteries(shape, frame);
         let off = |x: f64, y: f64, z: f64| add(a, [x, y, z]);
-        let la = Ellipsoid::aligned(off(-6.0 + j(rng, 3.0), -40.0 + j(rng, 3.0), -4.0), [27.0, 19.0, 21.0]);
-        let ra = Ellipsoid::aligned(off(40.0 + j(rng, 3.0), -8.0, -18.0 + j(rng, 3.0)), [19.0, 21.0, 25.0]);
-        let rv =
-            Ellipsoid::aligned(off(10.0 + j(rng, 4.0), 36.0 + j(rng, 3.0), -40.0 + j(rng, 4.0)), [34.0, 17.0, 26.0]);
-        let pa = Tube {
-            points: vec![off(2.0, 40.0, -22.0), off(-6.0, 38.0, 2.0), off(-16.0, 26.0, 30.0), off(-22.0, 8.0, 55.0)],
-            radius: rng.gen_range(10.0..13.0),
-        };
-        let desc_aorta = Tube {
-            points: vec![off(-24.0, -60.0, -200.0), off(-24.0, -60.0, 200.0)],
-            radius: shape.r_ann * rng.gen_range(0.85..1.0),
-        };
-        // coronaries from the sinuses facing left (LCA) and anterior-right (RCA)
-        let sinus_dir = |k: usize| {
-            let t = shape.commissure(k) + 0.5 * shape.span(k);
-            frame.dir_to_world([t.cos(), t.sin(), 0.0])
-        };
-        let left = (0..3).min_by(|&x, &y| sinus_dir(x)[0].partial_cmp(&sinus_dir(y)[0]).unwrap()).unwrap();
-        let right = (0..3)
-            .filter(|&k| k != left)
-            .max_by(|&x, &y| {
-                let s = |k: usize| sinus_dir(k)[1] + 0.5 * sinus_dir(k)[0];
-                s(x).partial_cmp(&s(y)).unwrap()
-            })
-            .unwrap();
-        let ostium = |k: usize| {
-            let t = shape.commissure(k) + 0.5 * shape.span(k);
-            let z = 0.5 * shape.z_stj;
-            let r = shape.r_inner(t, z) - 0.5;
-            frame.to_world([r * t.cos(), r * t.sin(), z])
-        };
-        let lo = ostium(left);
-        let ld = sinus_dir(left);
-        let l1 = add(lo, scale(ld, shape.wall_thickness + 10.0));
-        let lad = Tube {
-            points: vec![
-                lo,
-                l1,
-                add(l1, [-8.0, 18.0, -14.0]),
-                add(l1, [-18.0, 32.0, -40.0]),
-                add(l1, [-30.0, 40.0, -75.0]),
-            ],
-            radius: 1.8,
-        };
-        let lcx = Tube {
-            points: vec![
-                l1,
-                add(l1, [-14.0, -8.0, -8.0]),
-                add(l1, [-28.0, -14.0, -22.0]),
-                add(l1, [-40.0, -12.0, -45.0]),
-            ],
-            radius: 1.5,
-        };
-        let ro = ostium(right);
-        let rd = sinus_dir(right);
-        let r1 = add(ro, scale(rd, shape.wall_thickness + 10.0));
-        let rca = Tube {
-            points: vec![
-                ro,
-                r1,
-                add(r1, [12.0, 6.0, -14.0]),
-                add(r1, [20.0, 2.0, -38.0]),
-                add(r1, [16.0, -8.0, -65.0]),
-            ],
-            radius: 1.7,
-        };
         let envelope = Ellipsoid::aligned(off(-4.0, 10.0, -28.0), [72.0, 64.0, 62.0]);
         let lungs = [
             Ellipsoid::aligned(off(-78.0, -12.0, 5.0), [46.0, 75.0, 110.0]),
@@ -340,20 +377,14 @@ impl Anatomy {
             rv,
             pa,
             desc_aorta,
-            coronaries: vec![lad, lcx, rca],
+            coronaries,
             envelope,
             lungs,
             body_centre: [a[0], a[1] - 22.0],
             body_semi: [155.0, 118.0],
-            coronary_sinus: [left, right],
+            coronary_sinus,
             spheres: Vec::new(),
-            root_bound: {
-                let r_max = (shape.r_ann * (1.0 + shape.ellipticity) + shape.sinus_bulge * 1.2)
-                    .max(shape.r_stj)
-                    .max(shape.r_asc)
-                    .max(shape.r_ann * (1.0 + shape.ellipticity) + shape.lv_flare);
-                r_max + shape.wall_thickness.max(shape.lv_thickness) + 2.0
-            },
+            root_bound: root_bound(shape),
         };
         anatomy.prepare();
         anatomy
