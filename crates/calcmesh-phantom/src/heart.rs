@@ -209,50 +209,85 @@ pub fn build_heart(
     with_lv: bool,
     frame: &Frame,
 ) -> Result<(VolumeMesh, HeartLayout), HeartError> {
-    let nl_col = res.columns_per_leaflet;
-    if nl_col < 8 || !nl_col.is_multiple_of(2) || nl_col > 200 {
-        return Err(HeartError::Resolution(format!("columns_per_leaflet = {nl_col}; use an even number in 8..=200")));
+    res.check(with_lv)?;
+    let mut layout = HeartLayout::new(shape, res, with_lv);
+    place_wall_nodes(&mut layout, shape, res);
+    for k in 0..3 {
+        add_leaflet(&mut layout, shape, res, k);
     }
-    if !(2..=8).contains(&res.wall_layers) {
-        return Err(HeartError::Resolution(format!("wall_layers = {}; use 2..=8", res.wall_layers)));
+    let mut mesh = assemble_cells(&layout, res, frame);
+    add_node_sets(&mut mesh, &layout, with_lv);
+    Ok((mesh, layout))
+}
+
+impl MeshResolution {
+    /// Every count in its range (`lv_rows` only `with_lv`), else the first field out of it.
+    fn check(&self, with_lv: bool) -> Result<(), HeartError> {
+        let res = self;
+        let nl_col = res.columns_per_leaflet;
+        if nl_col < 8 || !nl_col.is_multiple_of(2) || nl_col > 200 {
+            return Err(HeartError::Resolution(format!(
+                "columns_per_leaflet = {nl_col}; use an even number in 8..=200"
+            )));
+        }
+        if !(2..=8).contains(&res.wall_layers) {
+            return Err(HeartError::Resolution(format!("wall_layers = {}; use 2..=8", res.wall_layers)));
+        }
+        if !(1..=4).contains(&res.leaflet_layers) {
+            return Err(HeartError::Resolution(format!("leaflet_layers = {}; use 1..=4", res.leaflet_layers)));
+        }
+        for (name, v) in
+            [("leaflet_rows", res.leaflet_rows), ("rows_below", res.rows_below), ("rows_above", res.rows_above)]
+        {
+            if !(2..=200).contains(&v) {
+                return Err(HeartError::Resolution(format!("{name} = {v}; use 2..=200")));
+            }
+        }
+        if with_lv && !(1..=100).contains(&res.lv_rows) {
+            return Err(HeartError::Resolution(format!("lv_rows = {}; use 1..=100", res.lv_rows)));
+        }
+        Ok(())
     }
-    if !(1..=4).contains(&res.leaflet_layers) {
-        return Err(HeartError::Resolution(format!("leaflet_layers = {}; use 1..=4", res.leaflet_layers)));
-    }
-    for (name, v) in
-        [("leaflet_rows", res.leaflet_rows), ("rows_below", res.rows_below), ("rows_above", res.rows_above)]
-    {
-        if !(2..=200).contains(&v) {
-            return Err(HeartError::Resolution(format!("{name} = {v}; use 2..=200")));
+}
+
+impl HeartLayout {
+    /// The row and column structure of the wall grid, its nodes all at the origin and no
+    /// leaflets yet.
+    fn new(shape: &RootShape, res: &MeshResolution, with_lv: bool) -> HeartLayout {
+        let nl_col = res.columns_per_leaflet;
+        let nt = res.leaflet_layers;
+        let n_theta = 3 * nl_col;
+        let n_layers = res.wall_layers + 1;
+        let lv_rows = if with_lv { res.lv_rows } else { 0 };
+        let row_wall = lv_rows;
+        let row_attach = row_wall + res.rows_below;
+        let row_strip_top = row_attach + nt;
+        let n_rows = row_strip_top + res.rows_above + 1;
+        HeartLayout {
+            n_theta,
+            n_rows,
+            n_layers,
+            row_wall,
+            row_attach,
+            theta: column_angles(shape, nl_col),
+            leaflets: Vec::new(),
+            local_nodes: vec![[0.0; 3]; n_theta * n_rows * n_layers],
+            leaflet_top_normals: Vec::new(),
         }
     }
-    if with_lv && !(1..=100).contains(&res.lv_rows) {
-        return Err(HeartError::Resolution(format!("lv_rows = {}; use 1..=100", res.lv_rows)));
-    }
+}
+
+/// Places the wall and LV nodes: LV rows flat with radial layers; wall rows evenly from the
+/// LVOT to the attachment curve, through the attachment strip, then to the top, each row's
+/// layers along the inner surface normal.
+fn place_wall_nodes(layout: &mut HeartLayout, shape: &RootShape, res: &MeshResolution) {
     let nt = res.leaflet_layers;
-    let n_theta = 3 * nl_col;
-    let n_layers = res.wall_layers + 1;
-    let lv_rows = if with_lv { res.lv_rows } else { 0 };
-    let row_wall = lv_rows;
-    let row_attach = row_wall + res.rows_below;
+    let (n_rows, n_layers) = (layout.n_rows, layout.n_layers);
+    let (row_wall, row_attach) = (layout.row_wall, layout.row_attach);
+    let lv_rows = row_wall;
     let row_strip_top = row_attach + nt;
-    let n_rows = row_strip_top + res.rows_above + 1;
-    let theta = column_angles(shape, nl_col);
-
-    let mut layout = HeartLayout {
-        n_theta,
-        n_rows,
-        n_layers,
-        row_wall,
-        row_attach,
-        theta: theta.clone(),
-        leaflets: Vec::new(),
-        local_nodes: vec![[0.0; 3]; n_theta * n_rows * n_layers],
-        leaflet_top_normals: Vec::new(),
-    };
-
-    // --- wall and LV nodes
-    for (i, &t) in theta.iter().enumerate() {
+    for i in 0..layout.theta.len() {
+        let t = layout.theta[i];
         let a = shape.attachment_z(t);
         let delta = shape.attachment_strip(t);
         let (c, s) = (t.cos(), t.sin());
@@ -286,126 +321,174 @@ pub fn build_heart(
             }
         }
     }
+}
 
-    // --- leaflets
+/// Adds leaflet `k` to the layout: its sheet nodes (the attachment row is the wall's), its
+/// grid and its top-surface normals.
+fn add_leaflet(layout: &mut HeartLayout, shape: &RootShape, res: &MeshResolution, k: usize) {
+    let nu = res.columns_per_leaflet - 2;
+    let nv = res.leaflet_rows;
+    let mid = leaflet_mid_surface(layout, shape, res, k);
+    let normals = grid_normals(&mid, nu, nv);
+    let grid = leaflet_sheet(layout, shape, res, k, &mid, &normals);
+    // top-surface normals: the mid-surface normals, with the attachment row's taken
+    // from the next row (the strip there is vertical)
+    let mut top = normals.clone();
+    for j in 0..=nu {
+        top[j] = normals[(nu + 1) + j];
+    }
+    layout.leaflet_top_normals.push(top);
+    layout.leaflets.push(grid);
+}
+
+/// The mid-surface of leaflet `k` on its `(j, kk)` grid (`kk·(nu+1) + j`): per column a
+/// cubic Bézier from the attachment, leaving the wall inwards with the belly sag, to the
+/// free edge on the shrunken sector's coaptation lines (moved towards the sinus wall when
+/// partly open).
+fn leaflet_mid_surface(layout: &HeartLayout, shape: &RootShape, res: &MeshResolution, k: usize) -> Vec<[f64; 3]> {
+    let nl_col = res.columns_per_leaflet;
+    let (row_attach, row_strip_top) = (layout.row_attach, layout.row_attach + res.leaflet_layers);
+    let theta = &layout.theta;
     let h = coaptation_offset(shape);
     let nu = nl_col - 2;
     let nv = res.leaflet_rows;
-    for k in 0..3 {
-        let first_column = k * nl_col + 1;
-        let ta = shape.commissure(k);
-        let tb = shape.commissure(k + 1);
-        let ca = [ta.cos(), ta.sin()];
-        let cb = [tb.cos(), tb.sin()];
-        let alpha = tb - ta;
-        let bis = {
-            let b = [ca[0] + cb[0], ca[1] + cb[1]];
-            let l = norm2(b);
-            [b[0] / l, b[1] / l]
-        };
-        // the apex of the shrunken sector (both coaptation planes moved in by h)
-        let apex = [bis[0] * h / (alpha / 2.0).sin(), bis[1] * h / (alpha / 2.0).sin()];
-        let z_low = shape.nadir_z[k];
-        let z_com = 0.5 * (shape.commissure_z[k] + shape.commissure_z[(k + 1) % 3]);
-        let z_fc = z_low + shape.free_edge_centre_fraction * (z_com - z_low);
-        let attach_mid = |j: usize| -> [f64; 3] {
-            let i = first_column + j;
-            let lo = layout.local_nodes[layout.wall_node(i, row_attach, 0) as usize];
-            let hi = layout.local_nodes[layout.wall_node(i, row_strip_top, 0) as usize];
-            lerp(lo, hi, 0.5)
-        };
-        let inset = 2.0 + 0.1 * shape.r_ann;
-        let end_point = |j: usize, c: [f64; 2]| -> [f64; 3] {
-            // the closed free edge's end: on the offset coaptation line, `inset` from the wall
-            let m = attach_mid(j);
-            let along = (m[0] * c[0] + m[1] * c[1] - inset).max(apex[0] * c[0] + apex[1] * c[1] + 1.0);
-            let rho = along - (apex[0] * c[0] + apex[1] * c[1]);
-            [apex[0] + rho * c[0], apex[1] + rho * c[1], m[2]]
-        };
-        let end_a = end_point(0, ca);
-        let end_b = end_point(nu, cb);
-        let open = shape.open_fraction;
-        let mut mid = vec![[0.0; 3]; (nu + 1) * (nv + 1)];
-        for j in 0..=nu {
-            let u = j as f64 / nu as f64;
-            let p0 = attach_mid(j);
-            // closed free edge
-            let (end, s) = if u <= 0.5 { (end_a, 1.0 - 2.0 * u) } else { (end_b, 2.0 * u - 1.0) };
-            let fz = z_fc + (end[2] - z_fc) * s * s;
-            let mut f = [apex[0] + (end[0] - apex[0]) * s, apex[1] + (end[1] - apex[1]) * s, fz];
-            // partly open: the free edge moves towards the wall of the leaflet's own sinus,
-            // at most half-way (`OPEN_REACH`), fading to the fixed ends
-            if open > 0.0 {
-                let t = theta[first_column + j];
-                let r_open = 0.72 * shape.r_inner(t, z_com);
-                let fo = [r_open * t.cos(), r_open * t.sin(), z_com - 0.5];
-                let w = OPEN_REACH * open * (std::f64::consts::PI * u).sin();
-                f = lerp(f, fo, w);
-            }
-            let dh = [f[0] - p0[0], f[1] - p0[1]];
-            let lh = norm2(dh);
-            let to_apex = {
-                let d = [apex[0] - p0[0], apex[1] - p0[1]];
-                let l = norm2(d).max(1e-9);
-                [d[0] / l, d[1] / l]
-            };
-            let len = (lh * lh + (f[2] - p0[2]).powi(2)).sqrt();
-            let belly = (std::f64::consts::PI * u).sin().sqrt();
-            let sag = shape.belly_sag * belly * (1.0 - open) - 0.5 * open * belly;
-            let l1 = 0.35 * lh.max(0.3 * len);
-            let p1 = [p0[0] + l1 * sag.cos() * to_apex[0], p0[1] + l1 * sag.cos() * to_apex[1], p0[2] - l1 * sag.sin()];
-            let hc = shape.coaptation_height.min(0.4 * len) * (1.0 - open);
-            let p2 = [f[0], f[1], f[2] - hc.max(0.25 * len * (1.0 - open).max(0.3))];
-            for kk in 0..=nv {
-                let t = kk as f64 / nv as f64;
-                let b = [(1.0 - t).powi(3), 3.0 * t * (1.0 - t).powi(2), 3.0 * t * t * (1.0 - t), t.powi(3)];
-                mid[kk * (nu + 1) + j] = [0, 1, 2].map(|a| b[0] * p0[a] + b[1] * p1[a] + b[2] * p2[a] + b[3] * f[a]);
-            }
+    let first_column = k * nl_col + 1;
+    let ta = shape.commissure(k);
+    let tb = shape.commissure(k + 1);
+    let ca = [ta.cos(), ta.sin()];
+    let cb = [tb.cos(), tb.sin()];
+    let alpha = tb - ta;
+    let bis = {
+        let b = [ca[0] + cb[0], ca[1] + cb[1]];
+        let l = norm2(b);
+        [b[0] / l, b[1] / l]
+    };
+    // the apex of the shrunken sector (both coaptation planes moved in by h)
+    let apex = [bis[0] * h / (alpha / 2.0).sin(), bis[1] * h / (alpha / 2.0).sin()];
+    let z_low = shape.nadir_z[k];
+    let z_com = 0.5 * (shape.commissure_z[k] + shape.commissure_z[(k + 1) % 3]);
+    let z_fc = z_low + shape.free_edge_centre_fraction * (z_com - z_low);
+    let attach_mid = |j: usize| -> [f64; 3] {
+        let i = first_column + j;
+        let lo = layout.local_nodes[layout.wall_node(i, row_attach, 0) as usize];
+        let hi = layout.local_nodes[layout.wall_node(i, row_strip_top, 0) as usize];
+        lerp(lo, hi, 0.5)
+    };
+    let inset = 2.0 + 0.1 * shape.r_ann;
+    let end_point = |j: usize, c: [f64; 2]| -> [f64; 3] {
+        // the closed free edge's end: on the offset coaptation line, `inset` from the wall
+        let m = attach_mid(j);
+        let along = (m[0] * c[0] + m[1] * c[1] - inset).max(apex[0] * c[0] + apex[1] * c[1] + 1.0);
+        let rho = along - (apex[0] * c[0] + apex[1] * c[1]);
+        [apex[0] + rho * c[0], apex[1] + rho * c[1], m[2]]
+    };
+    let end_a = end_point(0, ca);
+    let end_b = end_point(nu, cb);
+    let open = shape.open_fraction;
+    let mut mid = vec![[0.0; 3]; (nu + 1) * (nv + 1)];
+    for j in 0..=nu {
+        let u = j as f64 / nu as f64;
+        let p0 = attach_mid(j);
+        // closed free edge
+        let (end, s) = if u <= 0.5 { (end_a, 1.0 - 2.0 * u) } else { (end_b, 2.0 * u - 1.0) };
+        let fz = z_fc + (end[2] - z_fc) * s * s;
+        let mut f = [apex[0] + (end[0] - apex[0]) * s, apex[1] + (end[1] - apex[1]) * s, fz];
+        // partly open: the free edge moves towards the wall of the leaflet's own sinus,
+        // at most half-way (`OPEN_REACH`), fading to the fixed ends
+        if open > 0.0 {
+            let t = theta[first_column + j];
+            let r_open = 0.72 * shape.r_inner(t, z_com);
+            let fo = [r_open * t.cos(), r_open * t.sin(), z_com - 0.5];
+            let w = OPEN_REACH * open * (std::f64::consts::PI * u).sin();
+            f = lerp(f, fo, w);
         }
-        // normals of the mid-surface (central differences on the grid)
-        let at = |j: usize, kk: usize| mid[kk * (nu + 1) + j];
-        let mut normals = vec![[0.0; 3]; (nu + 1) * (nv + 1)];
+        let dh = [f[0] - p0[0], f[1] - p0[1]];
+        let lh = norm2(dh);
+        let to_apex = {
+            let d = [apex[0] - p0[0], apex[1] - p0[1]];
+            let l = norm2(d).max(1e-9);
+            [d[0] / l, d[1] / l]
+        };
+        let len = (lh * lh + (f[2] - p0[2]).powi(2)).sqrt();
+        let belly = (std::f64::consts::PI * u).sin().sqrt();
+        let sag = shape.belly_sag * belly * (1.0 - open) - 0.5 * open * belly;
+        let l1 = 0.35 * lh.max(0.3 * len);
+        let p1 = [p0[0] + l1 * sag.cos() * to_apex[0], p0[1] + l1 * sag.cos() * to_apex[1], p0[2] - l1 * sag.sin()];
+        let hc = shape.coaptation_height.min(0.4 * len) * (1.0 - open);
+        let p2 = [f[0], f[1], f[2] - hc.max(0.25 * len * (1.0 - open).max(0.3))];
+        for kk in 0..=nv {
+            let t = kk as f64 / nv as f64;
+            let b = [(1.0 - t).powi(3), 3.0 * t * (1.0 - t).powi(2), 3.0 * t * t * (1.0 - t), t.powi(3)];
+            mid[kk * (nu + 1) + j] = [0, 1, 2].map(|a| b[0] * p0[a] + b[1] * p1[a] + b[2] * p2[a] + b[3] * f[a]);
+        }
+    }
+    mid
+}
+
+/// Unit normals of a surface sampled on a `(nu+1) × (nv+1)` grid (`kk·(nu+1) + j`), by
+/// central differences (one-sided at the edges).
+fn grid_normals(mid: &[[f64; 3]], nu: usize, nv: usize) -> Vec<[f64; 3]> {
+    let at = |j: usize, kk: usize| mid[kk * (nu + 1) + j];
+    let mut normals = vec![[0.0; 3]; (nu + 1) * (nv + 1)];
+    for kk in 0..=nv {
+        for j in 0..=nu {
+            let du = sub(at((j + 1).min(nu), kk), at(j.saturating_sub(1), kk));
+            let dv = sub(at(j, (kk + 1).min(nv)), at(j, kk.saturating_sub(1)));
+            normals[kk * (nu + 1) + j] = normalize(cross(du, dv));
+        }
+    }
+    normals
+}
+
+/// The nodes of leaflet `k`'s sheet: row `kk = 0` is the wall's attachment strip, the
+/// other rows are new nodes (appended to `layout.local_nodes`) spread through the
+/// thickness about the mid-surface.
+fn leaflet_sheet(
+    layout: &mut HeartLayout,
+    shape: &RootShape,
+    res: &MeshResolution,
+    k: usize,
+    mid: &[[f64; 3]],
+    normals: &[[f64; 3]],
+) -> LeafletGrid {
+    let nl_col = res.columns_per_leaflet;
+    let nt = res.leaflet_layers;
+    let (row_attach, row_strip_top) = (layout.row_attach, layout.row_attach + nt);
+    let nu = nl_col - 2;
+    let nv = res.leaflet_rows;
+    let first_column = k * nl_col + 1;
+    let at = |j: usize, kk: usize| mid[kk * (nu + 1) + j];
+    let mut grid = LeafletGrid { nu, nv, nt, first_column, nodes: vec![0; (nu + 1) * (nv + 1) * (nt + 1)] };
+    for w in 0..=nt {
         for kk in 0..=nv {
             for j in 0..=nu {
-                let du = sub(at((j + 1).min(nu), kk), at(j.saturating_sub(1), kk));
-                let dv = sub(at(j, (kk + 1).min(nv)), at(j, kk.saturating_sub(1)));
-                normals[kk * (nu + 1) + j] = normalize(cross(du, dv));
-            }
-        }
-        let mut grid = LeafletGrid { nu, nv, nt, first_column, nodes: vec![0; (nu + 1) * (nv + 1) * (nt + 1)] };
-        for w in 0..=nt {
-            for kk in 0..=nv {
-                for j in 0..=nu {
-                    let slot = (w * (nv + 1) + kk) * (nu + 1) + j;
-                    if kk == 0 {
-                        grid.nodes[slot] = layout.wall_node(first_column + j, row_attach + w, 0);
-                    } else {
-                        // thickness direction: from the attachment strip's (vertical) to the
-                        // sheet normal over the first rows, so the first elements are not sheared
-                        let i = first_column + j;
-                        let lo = layout.local_nodes[layout.wall_node(i, row_attach, 0) as usize];
-                        let hi = layout.local_nodes[layout.wall_node(i, row_strip_top, 0) as usize];
-                        let strip = sub(hi, lo);
-                        let blend = crate::shape::smoothstep(kk as f64 / BLEND_ROWS);
-                        let dir = lerp(strip, scale(normals[kk * (nu + 1) + j], shape.leaflet_thickness), blend);
-                        let p = add(at(j, kk), scale(dir, w as f64 / nt as f64 - 0.5));
-                        grid.nodes[slot] = layout.local_nodes.len() as u32;
-                        layout.local_nodes.push(p);
-                    }
+                let slot = (w * (nv + 1) + kk) * (nu + 1) + j;
+                if kk == 0 {
+                    grid.nodes[slot] = layout.wall_node(first_column + j, row_attach + w, 0);
+                } else {
+                    // thickness direction: from the attachment strip's (vertical) to the
+                    // sheet normal over the first rows, so the first elements are not sheared
+                    let i = first_column + j;
+                    let lo = layout.local_nodes[layout.wall_node(i, row_attach, 0) as usize];
+                    let hi = layout.local_nodes[layout.wall_node(i, row_strip_top, 0) as usize];
+                    let strip = sub(hi, lo);
+                    let blend = crate::shape::smoothstep(kk as f64 / BLEND_ROWS);
+                    let dir = lerp(strip, scale(normals[kk * (nu + 1) + j], shape.leaflet_thickness), blend);
+                    let p = add(at(j, kk), scale(dir, w as f64 / nt as f64 - 0.5));
+                    grid.nodes[slot] = layout.local_nodes.len() as u32;
+                    layout.local_nodes.push(p);
                 }
             }
         }
-        // top-surface normals: the mid-surface normals, with the attachment row's taken
-        // from the next row (the strip there is vertical)
-        let mut top = normals.clone();
-        for j in 0..=nu {
-            top[j] = normals[(nu + 1) + j];
-        }
-        layout.leaflet_top_normals.push(top);
-        layout.leaflets.push(grid);
     }
+    grid
+}
 
-    // --- assemble the VolumeMesh
+/// The nodes in world coordinates (ids 1..) and the hexahedra with their element sets;
+/// element ids run AORTA, LEAFLET1..3, LV.
+fn assemble_cells(layout: &HeartLayout, res: &MeshResolution, frame: &Frame) -> VolumeMesh {
+    let (n_theta, n_rows, row_wall) = (layout.n_theta, layout.n_rows, layout.row_wall);
+    let (nt, nv, nu) = (res.leaflet_layers, res.leaflet_rows, res.columns_per_leaflet - 2);
     let mut mesh = VolumeMesh::new();
     for (i, p) in layout.local_nodes.iter().enumerate() {
         mesh.push_node(i as u64 + 1, frame.to_world(*p));
@@ -422,7 +505,6 @@ pub fn build_heart(
         let n = |di: usize, dm: usize, dl: usize| layout.wall_node(i + di, m + dm, l + dl);
         [n(0, 0, 0), n(1, 0, 0), n(1, 1, 0), n(0, 1, 0), n(0, 0, 1), n(1, 0, 1), n(1, 1, 1), n(0, 1, 1)]
     };
-    // element ids: AORTA, LEAFLET1..3, LV
     for m in row_wall..n_rows - 1 {
         for i in 0..n_theta {
             for l in 0..res.wall_layers {
@@ -460,7 +542,13 @@ pub fn build_heart(
     for (name, members) in PART_NAMES.iter().zip(sets) {
         mesh.element_sets.push(NamedSet { name: name.to_string(), members });
     }
-    // node sets for boundary conditions
+    mesh
+}
+
+/// The node sets for boundary conditions: the outlet and inlet rings, the LV base (only
+/// `with_lv`) and the leaflets' attachment nodes, each sorted.
+fn add_node_sets(mesh: &mut VolumeMesh, layout: &HeartLayout, with_lv: bool) {
+    let (n_theta, n_rows, n_layers, row_wall) = (layout.n_theta, layout.n_rows, layout.n_layers, layout.row_wall);
     let ring = |m: usize| -> Vec<u32> {
         let mut v: Vec<u32> = (0..n_theta)
             .flat_map(|i| (0..n_layers).map(move |l| (i, l)))
@@ -481,7 +569,6 @@ pub fn build_heart(
         .collect();
     attach.sort_unstable();
     mesh.node_sets.push(NamedSet { name: "ATTACHMENT".into(), members: attach });
-    Ok((mesh, layout))
 }
 
 #[cfg(test)]
