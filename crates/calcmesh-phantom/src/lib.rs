@@ -36,7 +36,7 @@ pub mod shape;
 
 use calcmesh_mesh::{quality, Affine, TriSurface, Volume, VolumeMesh};
 use cta::{Anatomy, Densities, Imaging};
-use heart::{build_heart, HeartError, MeshResolution, PART_NAMES};
+use heart::{build_heart, HeartError, MeshResolution};
 use nodules::{Nodule, PresetRule, Site};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -524,26 +524,7 @@ pub fn generate_model(params: &PhantomParams) -> Result<PhantomModel, PhantomErr
     let shape = RootShape::draw(&mut rng, params.open_fraction);
     let frame = draw_frame(&mut rng);
     let anatomy = Anatomy::draw(&mut rng, &shape, &frame);
-    let mut imaging = Imaging {
-        blur_sigma: rng.gen_range(0.5..0.8),
-        bloom_sigma: rng.gen_range(0.3..0.7),
-        noise_sigma: rng.gen_range(10.0..40.0),
-        noise_correlation: rng.gen_range(0.5..0.9),
-        streaks: params.streaks,
-        motion: params.motion,
-        motion_vector: {
-            let l = rng.gen_range(1.5..3.0);
-            let d: [f64; 3] = [rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-0.3..0.3)];
-            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-6);
-            d.map(|x: f64| l * x / n)
-        },
-    };
-    if let Some(b) = params.blur_sigma {
-        imaging.blur_sigma = b;
-    }
-    if let Some(n) = params.noise_sigma {
-        imaging.noise_sigma = n;
-    }
+    let imaging = draw_imaging(&mut rng, params);
     let noise_seed = rng.gen::<u64>();
 
     let (heart, layout) = build_heart(&shape, &params.mesh, params.with_lv, &frame)?;
@@ -564,61 +545,7 @@ pub fn generate_model(params: &PhantomParams) -> Result<PhantomModel, PhantomErr
         None => TriSurface::default(),
     };
 
-    // info
-    let inv = affine.inverse().expect("image affine is invertible");
-    let mesh_inside_image = heart.nodes.iter().all(|p| {
-        let v = inv.apply(*p);
-        (0..3).all(|a| v[a] >= -0.5 && v[a] <= dims[a] as f64 - 0.5)
-    });
-    let sj: Vec<f64> = (0..heart.num_cells()).map(|c| quality::cell_min_scaled_jacobian(&heart, c)).collect();
-    let mesh_info = MeshInfo {
-        nodes: heart.num_nodes(),
-        elements: heart.num_cells(),
-        sets: heart.element_sets.iter().map(|s| (s.name.clone(), s.members.len())).collect(),
-        min_scaled_jacobian: sj.iter().cloned().fold(f64::INFINITY, f64::min),
-        mean_scaled_jacobian: sj.iter().sum::<f64>() / sj.len().max(1) as f64,
-    };
-    let mut names = [String::from("non"), String::from("non"), String::from("non")];
-    names[anatomy.coronary_sinus[0]] = "left".into();
-    names[anatomy.coronary_sinus[1]] = "right".into();
-    let sinus_max = (0..3)
-        .map(|k| {
-            let t = shape.commissure(k) + 0.5 * shape.span(k);
-            (0..=40).map(|i| shape.r_inner(t, shape.z_stj * i as f64 / 40.0)).fold(0.0, f64::max)
-        })
-        .fold(0.0, f64::max);
-    let derived = Derived {
-        annulus_diameter: 2.0 * shape.r_ann,
-        sinus_diameter: 2.0 * sinus_max,
-        stj_diameter: 2.0 * shape.r_stj,
-        ascending_diameter: 2.0 * shape.r_asc,
-        commissure_heights: shape.commissure_z,
-        leaflet_names: names,
-    };
-    let fine_voxel = fine_affine.determinant().abs();
-    let fine_count = truth_fine.data.iter().filter(|&&v| v != 0).count();
-    let truth_info = TruthInfo {
-        fine_voxels: fine_count,
-        volume_mm3: fine_count as f64 * fine_voxel,
-        voxels: truth.data.iter().filter(|&&v| v != 0).count(),
-        surface_triangles: truth_surface.num_triangles(),
-        surface_vertices: truth_surface.num_vertices(),
-    };
-    let nodule_info = nodules
-        .iter()
-        .zip(stats)
-        .enumerate()
-        .map(|(i, (n, s))| NoduleInfo {
-            index: i,
-            site: n.site,
-            leaflet: n.leaflet.map(|k| k + 1),
-            size: n.size,
-            penetration: n.penetration,
-            hu: n.hu,
-            centre: frame.to_world(n.lobes[0].centre),
-            stats: s,
-        })
-        .collect();
+    let derived = derived_dimensions(&shape, &anatomy);
     let info = PhantomInfo {
         generator: format!("calcmesh-phantom {}", env!("CARGO_PKG_VERSION")),
         params: params.clone(),
@@ -628,19 +555,18 @@ pub fn generate_model(params: &PhantomParams) -> Result<PhantomModel, PhantomErr
             affine: affine.0,
             fine_dims,
             fine_affine: fine_affine.0,
-            mesh_inside_image,
+            mesh_inside_image: mesh_inside_image(&heart, &affine, dims),
         },
         root_frame: frame,
         root: shape,
         derived,
         densities: anatomy.hu.clone(),
         imaging,
-        mesh: mesh_info,
-        nodules: nodule_info,
+        mesh: mesh_info(&heart),
+        nodules: nodule_info(&nodules, stats, &frame),
         nodules_dropped: dropped,
-        truth: truth_info,
+        truth: truth_info(&truth, &truth_fine, &fine_affine, &truth_surface),
     };
-    let _ = PART_NAMES;
     Ok(PhantomModel {
         heart,
         truth,
@@ -655,6 +581,105 @@ pub fn generate_model(params: &PhantomParams) -> Result<PhantomModel, PhantomErr
         affine,
         noise_seed,
     })
+}
+
+/// Draws the image formation settings; `params` may fix the blur and the noise.
+fn draw_imaging(rng: &mut impl Rng, params: &PhantomParams) -> Imaging {
+    let mut imaging = Imaging {
+        blur_sigma: rng.gen_range(0.5..0.8),
+        bloom_sigma: rng.gen_range(0.3..0.7),
+        noise_sigma: rng.gen_range(10.0..40.0),
+        noise_correlation: rng.gen_range(0.5..0.9),
+        streaks: params.streaks,
+        motion: params.motion,
+        motion_vector: {
+            let l = rng.gen_range(1.5..3.0);
+            let d: [f64; 3] = [rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-0.3..0.3)];
+            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-6);
+            d.map(|x: f64| l * x / n)
+        },
+    };
+    if let Some(b) = params.blur_sigma {
+        imaging.blur_sigma = b;
+    }
+    if let Some(n) = params.noise_sigma {
+        imaging.noise_sigma = n;
+    }
+    imaging
+}
+
+/// Every node of `heart` lies in the image (voxel centres ± ½ voxel).
+fn mesh_inside_image(heart: &VolumeMesh, affine: &Affine, dims: [usize; 3]) -> bool {
+    let inv = affine.inverse().expect("image affine is invertible");
+    heart.nodes.iter().all(|p| {
+        let v = inv.apply(*p);
+        (0..3).all(|a| v[a] >= -0.5 && v[a] <= dims[a] as f64 - 0.5)
+    })
+}
+
+/// Counts and element quality of the heart mesh.
+fn mesh_info(heart: &VolumeMesh) -> MeshInfo {
+    let sj: Vec<f64> = (0..heart.num_cells()).map(|c| quality::cell_min_scaled_jacobian(heart, c)).collect();
+    MeshInfo {
+        nodes: heart.num_nodes(),
+        elements: heart.num_cells(),
+        sets: heart.element_sets.iter().map(|s| (s.name.clone(), s.members.len())).collect(),
+        min_scaled_jacobian: sj.iter().cloned().fold(f64::INFINITY, f64::min),
+        mean_scaled_jacobian: sj.iter().sum::<f64>() / sj.len().max(1) as f64,
+    }
+}
+
+/// The root's clinical diameters and the leaflets' names after the coronary sinuses.
+fn derived_dimensions(shape: &RootShape, anatomy: &Anatomy) -> Derived {
+    let mut names = [String::from("non"), String::from("non"), String::from("non")];
+    names[anatomy.coronary_sinus[0]] = "left".into();
+    names[anatomy.coronary_sinus[1]] = "right".into();
+    let sinus_max = (0..3)
+        .map(|k| {
+            let t = shape.commissure(k) + 0.5 * shape.span(k);
+            (0..=40).map(|i| shape.r_inner(t, shape.z_stj * i as f64 / 40.0)).fold(0.0, f64::max)
+        })
+        .fold(0.0, f64::max);
+    Derived {
+        annulus_diameter: 2.0 * shape.r_ann,
+        sinus_diameter: 2.0 * sinus_max,
+        stj_diameter: 2.0 * shape.r_stj,
+        ascending_diameter: 2.0 * shape.r_asc,
+        commissure_heights: shape.commissure_z,
+        leaflet_names: names,
+    }
+}
+
+/// Voxel counts, volume and surface size of the ground truth.
+fn truth_info(truth: &Volume<u8>, truth_fine: &Volume<u8>, fine_affine: &Affine, surface: &TriSurface) -> TruthInfo {
+    let fine_voxel = fine_affine.determinant().abs();
+    let fine_count = truth_fine.data.iter().filter(|&&v| v != 0).count();
+    TruthInfo {
+        fine_voxels: fine_count,
+        volume_mm3: fine_count as f64 * fine_voxel,
+        voxels: truth.data.iter().filter(|&&v| v != 0).count(),
+        surface_triangles: surface.num_triangles(),
+        surface_vertices: surface.num_vertices(),
+    }
+}
+
+/// What `phantom.json` says of each nodule (leaflets 1-based, centre in world mm).
+fn nodule_info(nodules: &[Nodule], stats: Vec<NoduleStats>, frame: &Frame) -> Vec<NoduleInfo> {
+    nodules
+        .iter()
+        .zip(stats)
+        .enumerate()
+        .map(|(i, (n, s))| NoduleInfo {
+            index: i,
+            site: n.site,
+            leaflet: n.leaflet.map(|k| k + 1),
+            size: n.size,
+            penetration: n.penetration,
+            hu: n.hu,
+            centre: frame.to_world(n.lobes[0].centre),
+            stats: s,
+        })
+        .collect()
 }
 
 impl PhantomModel {
