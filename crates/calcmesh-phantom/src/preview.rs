@@ -91,12 +91,18 @@ fn grid(panels: &[Canvas], cols: usize, title: &str) -> Canvas {
 
 /// Writes the preview pictures; returns their paths.
 pub fn write_previews(ph: &Phantom, dir: &Path) -> Result<Vec<PathBuf>, PhantomError> {
-    let frame = &ph.info.root_frame;
-    let shape = &ph.info.root;
-    let img = &ph.image;
-    let inv = img.affine().inverse().expect("image affine is invertible");
-    // slice through the valve: the centre of the calcification if any, else the root
-    let focus = if ph.truth_surface.num_vertices() > 0 {
+    let all_faces = boundary_faces(&ph.heart, |_| true);
+    let section = faces_surface(&ph.heart, &all_faces);
+    let mut out = write_slices(ph, dir, &section)?;
+    out.push(write_valve_reformats(ph, dir, &section)?);
+    out.push(write_heart_renders(ph, dir)?);
+    Ok(out)
+}
+
+/// Where the slices cross: the centre of the calcification if any, else on the root axis
+/// below the sinotubular junction.
+fn focus_point(ph: &Phantom) -> [f64; 3] {
+    if ph.truth_surface.num_vertices() > 0 {
         let n = ph.truth_surface.num_vertices() as f64;
         let mut c = [0.0; 3];
         for v in &ph.truth_surface.vertices {
@@ -106,9 +112,17 @@ pub fn write_previews(ph: &Phantom, dir: &Path) -> Result<Vec<PathBuf>, PhantomE
         }
         c
     } else {
-        frame.to_world([0.0, 0.0, 0.35 * shape.z_stj])
-    };
-    let fv = inv.apply(focus).map(|x| x.round().max(0.0) as usize);
+        ph.info.root_frame.to_world([0.0, 0.0, 0.35 * ph.info.root.z_stj])
+    }
+}
+
+/// The axial, coronal and sagittal slices through the focus, with the truth outlined
+/// ([`SLICES`]) and with the mesh section too ([`SLICES_MESH`]).
+fn write_slices(ph: &Phantom, dir: &Path, section: &(TriSurface, Vec<Rgb>)) -> Result<Vec<PathBuf>, PhantomError> {
+    let (heart_surface, heart_cols) = section;
+    let img = &ph.image;
+    let inv = img.affine().inverse().expect("image affine is invertible");
+    let fv = inv.apply(focus_point(ph)).map(|x| x.round().max(0.0) as usize);
     let scale = (384 / img.dims[0].max(1)).clamp(1, 6);
     let title = format!(
         "PHANTOM SEED {}  PRESET {}  {}^3 AT {:.2} MM  W 800 L 200",
@@ -117,10 +131,6 @@ pub fn write_previews(ph: &Phantom, dir: &Path) -> Result<Vec<PathBuf>, PhantomE
         img.dims[0],
         img.spacing()[0]
     );
-    let leaflets: Vec<usize> = (0..ph.heart.num_cells()).filter(|&c| ph.heart.cell_part[c] != 0).collect();
-    let all_faces = boundary_faces(&ph.heart, |_| true);
-    let (heart_surface, heart_cols) = faces_surface(&ph.heart, &all_faces);
-    let _ = leaflets;
     let mut clean = Vec::new();
     let mut overlay = Vec::new();
     for (plane, axis) in [(Plane::Axial, 2), (Plane::Coronal, 1), (Plane::Sagittal, 0)] {
@@ -128,7 +138,7 @@ pub fn write_previews(ph: &Phantom, dir: &Path) -> Result<Vec<PathBuf>, PhantomE
         let (mut c, view) = render_slice(img, plane, idx, Window::CARDIAC, scale);
         let mut m = c.clone();
         outline_mask(&mut c, &view, &ph.truth_fine, colors::RED);
-        draw_section(&mut m, &view, &heart_surface, &heart_cols, 1.0);
+        draw_section(&mut m, &view, heart_surface, heart_cols, 1.0);
         outline_mask(&mut m, &view, &ph.truth_fine, colors::RED);
         let t = format!("{} {}", plane.name(), idx);
         panel_title(&mut c, &t);
@@ -143,8 +153,16 @@ pub fn write_previews(ph: &Phantom, dir: &Path) -> Result<Vec<PathBuf>, PhantomE
     let p = dir.join(SLICES_MESH);
     grid(&overlay, 3, &format!("{title}  MESH SECTION + TRUTH")).save_png(&p)?;
     out.push(p);
+    Ok(out)
+}
 
-    // valve reformats: short axis through the leaflets, long axis through the root
+/// The valve reformats ([`VALVE`]): short axis through the leaflets and through the
+/// sinuses, long axis through the root.
+fn write_valve_reformats(ph: &Phantom, dir: &Path, section: &(TriSurface, Vec<Rgb>)) -> Result<PathBuf, PhantomError> {
+    let (heart_surface, heart_cols) = section;
+    let frame = &ph.info.root_frame;
+    let shape = &ph.info.root;
+    let img = &ph.image;
     let ex = frame.axes[0];
     let ey = frame.axes[1];
     let ez = frame.axes[2];
@@ -163,16 +181,23 @@ pub fn write_previews(ph: &Phantom, dir: &Path) -> Result<Vec<PathBuf>, PhantomE
     ] {
         let view = ObliqueView { centre, right, down, mm_per_pixel: fov / px as f64, width: px, height: px };
         let mut c = render_oblique(img, &view, Window::CARDIAC);
-        draw_section(&mut c, &view, &heart_surface, &heart_cols, 1.0);
+        draw_section(&mut c, &view, heart_surface, heart_cols, 1.0);
         outline_mask(&mut c, &view, &ph.truth_fine, colors::RED);
         panel_title(&mut c, name);
         valve.push(c);
     }
     let p = dir.join(VALVE);
     grid(&valve, 3, &format!("VALVE REFORMATS  SEED {}  MESH SECTION + TRUTH", ph.info.params.seed)).save_png(&p)?;
-    out.push(p);
+    Ok(p)
+}
 
-    // 3-D renders
+/// The 3-D renders of the heart mesh by part with the truth surface ([`HEART`]): from the
+/// aorta with the wall cut above the commissures, and a cut-away side view; a legend below.
+fn write_heart_renders(ph: &Phantom, dir: &Path) -> Result<PathBuf, PhantomError> {
+    let frame = &ph.info.root_frame;
+    let shape = &ph.info.root;
+    let ey = frame.axes[1];
+    let ez = frame.axes[2];
     let local = |n: u32| frame.to_local(ph.heart.nodes[n as usize]);
     let cut_z = shape.commissure_z.iter().cloned().fold(f64::NEG_INFINITY, f64::max) + 2.0;
     let mut renders = Vec::new();
@@ -196,24 +221,7 @@ pub fn write_previews(ph: &Phantom, dir: &Path) -> Result<Vec<PathBuf>, PhantomE
     ];
     for (name, forward, up, select) in views {
         let faces = boundary_faces(&ph.heart, &select);
-        let mut scene = Scene { edge_color: [20, 20, 20], ..Default::default() };
-        for (f, part) in &faces {
-            let col = colors::PARTS[*part as usize % colors::PARTS.len()];
-            let pts: Vec<[f64; 3]> = f.iter().map(|&n| ph.heart.nodes[n as usize]).collect();
-            let ts: Vec<[u32; 3]> =
-                if f.len() == 4 { split_quad([f[0], f[1], f[2], f[3]]).to_vec() } else { vec![[f[0], f[1], f[2]]] };
-            for t in ts {
-                scene.triangles.push(t.map(|n| ph.heart.nodes[n as usize]));
-                scene.colors.push(col);
-            }
-            for e in 0..pts.len() {
-                scene.edges.push([pts[e], pts[(e + 1) % pts.len()]]);
-            }
-        }
-        for t in 0..ph.truth_surface.num_triangles() {
-            scene.triangles.push(ph.truth_surface.corners(t));
-            scene.colors.push(colors::CALCIUM);
-        }
+        let scene = heart_scene(ph, &faces);
         let pts: Vec<[f64; 3]> =
             faces.iter().flat_map(|(f, _)| f.iter().map(|&n| ph.heart.nodes[n as usize])).collect();
         let cam = Camera::framing(&pts, forward, up);
@@ -221,6 +229,41 @@ pub fn write_previews(ph: &Phantom, dir: &Path) -> Result<Vec<PathBuf>, PhantomE
         c.text(8, 8, name, 1, [30, 30, 30]);
         renders.push(c);
     }
+    let legend = part_legend();
+    let sheet = grid(&renders, 2, &format!("HEART MESH  {} HEX  SEED {}", ph.heart.num_cells(), ph.info.params.seed));
+    let mut full = Canvas::new(sheet.width, sheet.height + legend.height, colors::DARK);
+    full.blit(&sheet, 0, 0);
+    full.blit(&legend, 0, sheet.height as i64);
+    let p = dir.join(HEART);
+    full.save_png(&p)?;
+    Ok(p)
+}
+
+/// The boundary faces coloured by part with their edges, and the truth surface.
+fn heart_scene(ph: &Phantom, faces: &[(Vec<u32>, u32)]) -> Scene {
+    let mut scene = Scene { edge_color: [20, 20, 20], ..Default::default() };
+    for (f, part) in faces {
+        let col = colors::PARTS[*part as usize % colors::PARTS.len()];
+        let pts: Vec<[f64; 3]> = f.iter().map(|&n| ph.heart.nodes[n as usize]).collect();
+        let ts: Vec<[u32; 3]> =
+            if f.len() == 4 { split_quad([f[0], f[1], f[2], f[3]]).to_vec() } else { vec![[f[0], f[1], f[2]]] };
+        for t in ts {
+            scene.triangles.push(t.map(|n| ph.heart.nodes[n as usize]));
+            scene.colors.push(col);
+        }
+        for e in 0..pts.len() {
+            scene.edges.push([pts[e], pts[(e + 1) % pts.len()]]);
+        }
+    }
+    for t in 0..ph.truth_surface.num_triangles() {
+        scene.triangles.push(ph.truth_surface.corners(t));
+        scene.colors.push(colors::CALCIUM);
+    }
+    scene
+}
+
+/// The part colours and the calcification's, named, on one strip as wide as two renders.
+fn part_legend() -> Canvas {
     let mut legend = Canvas::new(2 * 444 + 4, 22, colors::DARK);
     let mut x = 6;
     for (i, name) in crate::heart::PART_NAMES.iter().enumerate() {
@@ -230,14 +273,5 @@ pub fn write_previews(ph: &Phantom, dir: &Path) -> Result<Vec<PathBuf>, PhantomE
     }
     legend.fill_rect(x, 6, 10, 10, colors::CALCIUM);
     legend.text(x + 14, 7, "CALCIFICATION", 1, colors::WHITE);
-    let mut sheet =
-        grid(&renders, 2, &format!("HEART MESH  {} HEX  SEED {}", ph.heart.num_cells(), ph.info.params.seed));
-    let mut full = Canvas::new(sheet.width, sheet.height + legend.height, colors::DARK);
-    full.blit(&sheet, 0, 0);
-    full.blit(&legend, 0, sheet.height as i64);
-    sheet = full;
-    let p = dir.join(HEART);
-    sheet.save_png(&p)?;
-    out.push(p);
-    Ok(out)
+    legend
 }
