@@ -1,8 +1,73 @@
-//! Reference shapes for tests, examples and benchmarks: closed, outward-oriented triangle
-//! surfaces whose properties are known exactly.
+//! Reference shapes for tests, examples and benchmarks, whose properties are known
+//! exactly: closed, outward-oriented triangle surfaces ([`icosphere`]) and structured
+//! hexahedral blocks ([`hex_grid`]).
 
-use crate::TriSurface;
+use crate::{CellKind, TriSurface, VolumeMesh};
 use std::collections::HashMap;
+
+/// The part name of every cell of [`hex_grid`].
+pub const HEX_GRID_PART: &str = "block";
+
+/// A block of `nx × ny × nz` cubic hex8 cells of edge `h`, from the origin along +x, +y, +z:
+/// one part ([`HEX_GRID_PART`]), no sets, every cell positively oriented.
+///
+/// Numbering, `i` fastest (the order of a C array `[k][j][i]`):
+///
+/// * node `(i, j, k)`, `i ≤ nx`, `j ≤ ny`, `k ≤ nz`, at `(i·h, j·h, k·h)`, has index
+///   `i + (nx+1)·(j + (ny+1)·k)` and id index + 1;
+/// * cell `(i, j, k)` has index `i + nx·(j + ny·k)` and id index + 1; its nodes are the
+///   corners `(i, j, k) + d` in the hex8 order below, `d` one of
+///
+/// ```text
+///        7 ─────── 6        d: 0 (0,0,0)  1 (1,0,0)  2 (1,1,0)  3 (0,1,0)
+///       ╱│        ╱│           4 (0,0,1)  5 (1,0,1)  6 (1,1,1)  7 (0,1,1)
+///      4 ─────── 5 │
+///      │ 3 ──────│─ 2     z
+///      │╱        │╱      │ y
+///      0 ─────── 1       │╱
+///                        └── x
+/// ```
+///
+/// ```
+/// use calcmesh_mesh::shapes;
+/// let m = shapes::hex_grid(3, 2, 1, 0.5);
+/// assert_eq!((m.num_nodes(), m.num_cells()), (4 * 3 * 2, 3 * 2));
+/// assert_eq!(m.nodes[4 + 4 * 3], [0.0, 0.5, 0.5]); // node (0, 1, 1)
+/// assert_eq!(m.cell(1), [1, 2, 6, 5, 13, 14, 18, 17]);
+/// m.validate().unwrap();
+/// ```
+pub fn hex_grid(nx: usize, ny: usize, nz: usize, h: f64) -> VolumeMesh {
+    let mut m = VolumeMesh::new();
+    let part = m.part_index(HEX_GRID_PART);
+    let nid = |i: usize, j: usize, k: usize| (i + (nx + 1) * (j + (ny + 1) * k)) as u32;
+    for k in 0..=nz {
+        for j in 0..=ny {
+            for i in 0..=nx {
+                m.push_node(nid(i, j, k) as u64 + 1, [i as f64 * h, j as f64 * h, k as f64 * h]);
+            }
+        }
+    }
+    let mut id = 1;
+    for k in 0..nz {
+        for j in 0..ny {
+            for i in 0..nx {
+                let c = [
+                    nid(i, j, k),
+                    nid(i + 1, j, k),
+                    nid(i + 1, j + 1, k),
+                    nid(i, j + 1, k),
+                    nid(i, j, k + 1),
+                    nid(i + 1, j, k + 1),
+                    nid(i + 1, j + 1, k + 1),
+                    nid(i, j + 1, k + 1),
+                ];
+                m.push_cell(CellKind::Hex8, id, &c, part);
+                id += 1;
+            }
+        }
+    }
+    m
+}
 
 /// The icosahedron subdivided `level` times (each triangle into four by its edge
 /// midpoints, every new point projected onto the sphere), of radius `radius` around
@@ -85,7 +150,39 @@ pub fn icosphere(level: usize, radius: f64, center: [f64; 3]) -> TriSurface {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::topology;
+    use crate::{quality, topology};
+
+    #[test]
+    fn hex_grid_is_numbered_i_fastest_with_positive_unit_cells() {
+        let (nx, ny, nz, h) = (4, 3, 2, 0.25);
+        let m = hex_grid(nx, ny, nz, h);
+        m.validate().unwrap();
+        assert_eq!(m.num_nodes(), (nx + 1) * (ny + 1) * (nz + 1));
+        assert_eq!(m.num_cells(), nx * ny * nz);
+        assert_eq!(m.part_names, [HEX_GRID_PART]);
+        assert!(m.element_sets.is_empty() && m.node_sets.is_empty() && m.surfaces.is_empty());
+        assert_eq!(m.node_ids, (1..=m.num_nodes() as u64).collect::<Vec<_>>());
+        assert_eq!(m.cell_ids, (1..=m.num_cells() as u64).collect::<Vec<_>>());
+        let mut n = 0;
+        for k in 0..=nz {
+            for j in 0..=ny {
+                for i in 0..=nx {
+                    assert_eq!(m.nodes[n], [i as f64 * h, j as f64 * h, k as f64 * h], "node {n}");
+                    n += 1;
+                }
+            }
+        }
+        for c in 0..m.num_cells() {
+            assert_eq!(m.kinds[c], CellKind::Hex8);
+            assert!((quality::cell_min_scaled_jacobian(&m, c) - 1.0).abs() < 1e-12, "cell {c}");
+            // its first corner is node (i, j, k) of cell (i, j, k)
+            let (i, j, k) = (c % nx, c / nx % ny, c / (nx * ny));
+            assert_eq!(m.nodes[m.cell(c)[0] as usize], [i as f64 * h, j as f64 * h, k as f64 * h]);
+        }
+        let s = topology::boundary_surface(&m, |_| true);
+        let v = topology::enclosed_volume(&s);
+        assert!((v - (nx * ny * nz) as f64 * h.powi(3)).abs() < 1e-12, "volume {v}");
+    }
 
     #[test]
     fn icosphere_is_closed_oriented_and_on_its_sphere() {

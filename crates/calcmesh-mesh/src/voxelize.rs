@@ -228,7 +228,6 @@ fn first_voxel_after_crossing(a: [f64; 3], b: [f64; 3], c: [f64; 3], s: i8, j: f
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::CellKind;
 
     /// A closed axis-aligned box surface `[lo, hi]`, outward normals.
     fn box_surface(lo: [f64; 3], hi: [f64; 3]) -> TriSurface {
@@ -427,38 +426,10 @@ mod tests {
 
     #[test]
     fn cells_voxelise_as_their_union_without_internal_faces() {
-        // 3×2×2 block of unit hexes on voxel-centre-free positions
-        let mut m = VolumeMesh::new();
-        let id = |i: usize, j: usize, k: usize| (i + 4 * (j + 3 * k)) as u32;
-        for k in 0..3 {
-            for j in 0..3 {
-                for i in 0..4 {
-                    m.push_node(
-                        id(i, j, k) as u64 + 1,
-                        [i as f64 * 2.0 + 0.5, j as f64 * 2.0 + 0.5, k as f64 * 2.0 + 0.5],
-                    );
-                }
-            }
-        }
-        let p = m.part_index("BLOCK");
-        let mut e = 1;
-        for k in 0..2 {
-            for j in 0..2 {
-                for i in 0..3 {
-                    let n = [
-                        id(i, j, k),
-                        id(i + 1, j, k),
-                        id(i + 1, j + 1, k),
-                        id(i, j + 1, k),
-                        id(i, j, k + 1),
-                        id(i + 1, j, k + 1),
-                        id(i + 1, j + 1, k + 1),
-                        id(i, j + 1, k + 1),
-                    ];
-                    m.push_cell(CellKind::Hex8, e, &n, p);
-                    e += 1;
-                }
-            }
+        // 3×2×2 block of hexes of edge 2 on voxel-centre-free positions
+        let mut m = crate::shapes::hex_grid(3, 2, 2, 2.0);
+        for p in &mut m.nodes {
+            *p = p.map(|x| x + 0.5);
         }
         m.validate().unwrap();
         let all = voxelize_cells(&m, |_| true, [10, 8, 8], Affine::IDENTITY);

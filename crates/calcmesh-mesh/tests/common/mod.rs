@@ -6,45 +6,15 @@ use calcmesh_mesh::{CellKind, TriSurface, VolumeMesh};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// An `nx × ny × nz` block of unit-spaced (× `h`) hex8 cells, positively oriented;
-/// node (i, j, k) has index i + (nx+1)(j + (ny+1)k).
-pub fn hex_grid(nx: usize, ny: usize, nz: usize, h: f64) -> VolumeMesh {
-    let mut m = VolumeMesh::new();
-    let part = m.part_index("block");
-    let nid = |i: usize, j: usize, k: usize| (i + (nx + 1) * (j + (ny + 1) * k)) as u32;
-    for k in 0..=nz {
-        for j in 0..=ny {
-            for i in 0..=nx {
-                m.push_node(nid(i, j, k) as u64 + 1, [i as f64 * h, j as f64 * h, k as f64 * h]);
-            }
-        }
-    }
-    let mut id = 1;
-    for k in 0..nz {
-        for j in 0..ny {
-            for i in 0..nx {
-                let c = [
-                    nid(i, j, k),
-                    nid(i + 1, j, k),
-                    nid(i + 1, j + 1, k),
-                    nid(i, j + 1, k),
-                    nid(i, j, k + 1),
-                    nid(i + 1, j, k + 1),
-                    nid(i + 1, j + 1, k + 1),
-                    nid(i, j + 1, k + 1),
-                ];
-                m.push_cell(CellKind::Hex8, id, &c, part);
-                id += 1;
-            }
-        }
-    }
-    m
-}
+/// The structured hex block of the shapes module: node (i, j, k) has index
+/// i + (nx+1)(j + (ny+1)k).
+pub use calcmesh_mesh::shapes::hex_grid;
 
 /// Adds a unit hex with its lower corner at `o`, reusing existing nodes at the same
-/// position (so cells touching at a face, edge or vertex share nodes).
+/// position (so cells touching at a face, edge or vertex share nodes), in the part of
+/// [`hex_grid`].
 pub fn add_hex(m: &mut VolumeMesh, o: [f64; 3]) {
-    let part = m.part_index("block");
+    let part = m.part_index(calcmesh_mesh::shapes::HEX_GRID_PART);
     let mut idx = |p: [f64; 3]| -> u32 {
         if let Some(i) = m.nodes.iter().position(|q| *q == p) {
             return i as u32;
