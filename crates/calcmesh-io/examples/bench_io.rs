@@ -9,41 +9,24 @@
 //! folder that is removed at the end. Each read is checked against the mesh written.
 
 use calcmesh_io::mesh_io::{read_mesh, write_mesh};
-use calcmesh_mesh::mesh::{CellKind, FaceSet, NamedSet, VolumeMesh};
+use calcmesh_mesh::mesh::{FaceSet, NamedSet, VolumeMesh};
+use calcmesh_mesh::shapes;
 use std::time::Instant;
 
+/// The `n³` block of `shapes::hex_grid` in the unit cube, stretched and shifted, with the
+/// cells of the lower half in part `WALL`, the others in `LEAFLET`.
 fn grid(n: usize) -> VolumeMesh {
-    let mut m = VolumeMesh::new();
     let np = n + 1;
-    let h = 1.0 / n as f64;
-    for k in 0..np {
-        for j in 0..np {
-            for i in 0..np {
-                let id = (i + np * (j + np * k)) as u64 + 1;
-                // irrational-looking coordinates, so that the text is full length
-                m.push_node(id, [i as f64 * h * 1.1, j as f64 * h * 0.7 + 0.123456789, k as f64 * h * 1.3]);
-            }
-        }
+    let mut m = shapes::hex_grid(n, n, n, 1.0 / n as f64);
+    for p in &mut m.nodes {
+        // irrational-looking coordinates, so that the text is full length
+        *p = [p[0] * 1.1, p[1] * 0.7 + 0.123456789, p[2] * 1.3];
     }
-    let node = |i: usize, j: usize, k: usize| (i + np * (j + np * k)) as u32;
-    let wall = m.part_index("WALL");
+    m.part_names[0] = "WALL".into(); // the grid's one part
     let leaf = m.part_index("LEAFLET");
-    for k in 0..n {
-        for j in 0..n {
-            for i in 0..n {
-                let c = [
-                    node(i, j, k),
-                    node(i + 1, j, k),
-                    node(i + 1, j + 1, k),
-                    node(i, j + 1, k),
-                    node(i, j, k + 1),
-                    node(i + 1, j, k + 1),
-                    node(i + 1, j + 1, k + 1),
-                    node(i, j + 1, k + 1),
-                ];
-                let part = if k < n / 2 { wall } else { leaf };
-                m.push_cell(CellKind::Hex8, (i + n * (j + n * k)) as u64 + 1, &c, part);
-            }
+    for (c, part) in m.cell_part.iter_mut().enumerate() {
+        if c / (n * n) >= n / 2 {
+            *part = leaf;
         }
     }
     let half = (n * n * (n / 2)) as u32;

@@ -9,38 +9,25 @@
 //! mesh written.
 
 use calcmesh_io::{vtk, vtu};
-use calcmesh_mesh::{CellKind, NamedSet, VolumeMesh};
+use calcmesh_mesh::{shapes, NamedSet, VolumeMesh};
 use std::time::Instant;
 
+/// The `n³` block of `shapes::hex_grid` (edge 0.5 mm) with offset ids and the cells of the
+/// lower half in part `WALL`, the others in `LEAFLET`.
 fn hex_grid(n: usize) -> VolumeMesh {
-    let mut m = VolumeMesh::new();
+    let mut m = shapes::hex_grid(n, n, n, 0.5);
     let np = n + 1;
-    for k in 0..np {
-        for j in 0..np {
-            for i in 0..np {
-                m.push_node(1000 + (m.nodes.len() as u64), [i as f64 * 0.5, j as f64 * 0.5, k as f64 * 0.5]);
-            }
-        }
+    for (k, id) in m.node_ids.iter_mut().enumerate() {
+        *id = 1000 + k as u64;
     }
-    let wall = m.part_index("WALL");
+    for (c, id) in m.cell_ids.iter_mut().enumerate() {
+        *id = 5 + c as u64;
+    }
+    m.part_names[0] = "WALL".into(); // the grid's one part
     let leaflet = m.part_index("LEAFLET");
-    let id = |i: usize, j: usize, k: usize| (i + np * (j + np * k)) as u32;
-    for k in 0..n {
-        for j in 0..n {
-            for i in 0..n {
-                let c = [
-                    id(i, j, k),
-                    id(i + 1, j, k),
-                    id(i + 1, j + 1, k),
-                    id(i, j + 1, k),
-                    id(i, j, k + 1),
-                    id(i + 1, j, k + 1),
-                    id(i + 1, j + 1, k + 1),
-                    id(i, j + 1, k + 1),
-                ];
-                let part = if k < n / 2 { wall } else { leaflet };
-                m.push_cell(CellKind::Hex8, 5 + m.kinds.len() as u64, &c, part);
-            }
+    for (c, part) in m.cell_part.iter_mut().enumerate() {
+        if c / (n * n) >= n / 2 {
+            *part = leaflet;
         }
     }
     let nc = m.num_cells() as u32;

@@ -6,6 +6,7 @@ use calcmesh_io::inp::{read_inp, write_inp};
 use calcmesh_io::mesh_io::{read_mesh, write_mesh};
 use calcmesh_io::msh::{read_msh, write_msh_with, MshEncoding};
 use calcmesh_mesh::mesh::{CellKind, FaceSet, NamedSet, VolumeMesh};
+use calcmesh_mesh::shapes;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
@@ -15,16 +16,12 @@ use std::path::Path;
 fn sample() -> VolumeMesh {
     let mut m = VolumeMesh::new();
     let (nx, ny, nz) = (4usize, 4usize, 3usize);
-    let np = |i: usize, j: usize, k: usize| (i + (nx + 1) * (j + (ny + 1) * k)) as u32;
-    let total = (nx + 1) * (ny + 1) * (nz + 1);
-    for k in 0..=nz {
-        for j in 0..=ny {
-            for i in 0..=nx {
-                let idx = np(i, j, k) as u64;
-                let id = 7 * (total as u64 - idx) + 3; // descending, sparse
-                m.push_node(id, [i as f64 * 0.1 + 1e-9 * j as f64, j as f64 / 3.0, k as f64 * std::f64::consts::PI]);
-            }
-        }
+    // the lattice of shapes::hex_grid (node (i, j, k) at (i, j, k)), moved and renumbered
+    let lattice = shapes::hex_grid(nx, ny, nz, 1.0);
+    let total = lattice.num_nodes();
+    for (idx, &[i, j, k]) in lattice.nodes.iter().enumerate() {
+        let id = 7 * (total as u64 - idx as u64) + 3; // descending, sparse
+        m.push_node(id, [i * 0.1 + 1e-9 * j, j / 3.0, k * std::f64::consts::PI]);
     }
     let wall = m.part_index("WALL");
     let leaf = m.part_index("left leaflet");
@@ -33,44 +30,32 @@ fn sample() -> VolumeMesh {
         next_id += 13;
         next_id
     };
-    for k in 0..nz {
-        for j in 0..ny {
-            for i in 0..nx {
-                let h = [
-                    np(i, j, k),
-                    np(i + 1, j, k),
-                    np(i + 1, j + 1, k),
-                    np(i, j + 1, k),
-                    np(i, j, k + 1),
-                    np(i + 1, j, k + 1),
-                    np(i + 1, j + 1, k + 1),
-                    np(i, j + 1, k + 1),
-                ];
-                let part = if j < 2 { wall } else { leaf };
-                if (i + j + k) % 3 == 0 {
-                    // two wedges
-                    m.push_cell(CellKind::Wedge6, id(), &[h[0], h[1], h[2], h[4], h[5], h[6]], part);
-                    m.push_cell(CellKind::Wedge6, id(), &[h[0], h[2], h[3], h[4], h[6], h[7]], part);
-                } else if i == nx - 1 && j == ny - 1 && k == nz - 1 {
-                    // a pyramid on the bottom face and a tet under the top face, sharing an apex
-                    let c = m.push_node(1, [0.35, 3.5 / 3.0, 2.5 * std::f64::consts::PI]); // id 1: smallest
-                    m.push_cell(CellKind::Pyramid5, id(), &[h[0], h[1], h[2], h[3], c], part);
-                    m.push_cell(CellKind::Tet4, id(), &[h[4], h[6], h[5], c], part);
-                } else {
-                    m.push_cell(CellKind::Hex8, id(), &h, part);
-                }
-            }
+    for c in 0..lattice.num_cells() {
+        let h: [u32; 8] = lattice.cell(c).try_into().unwrap();
+        let (i, j, k) = (c % nx, c / nx % ny, c / (nx * ny));
+        let part = if j < 2 { wall } else { leaf };
+        if (i + j + k) % 3 == 0 {
+            // two wedges
+            m.push_cell(CellKind::Wedge6, id(), &[h[0], h[1], h[2], h[4], h[5], h[6]], part);
+            m.push_cell(CellKind::Wedge6, id(), &[h[0], h[2], h[3], h[4], h[6], h[7]], part);
+        } else if i == nx - 1 && j == ny - 1 && k == nz - 1 {
+            // a pyramid on the bottom face and a tet under the top face, sharing an apex
+            let c = m.push_node(1, [0.35, 3.5 / 3.0, 2.5 * std::f64::consts::PI]); // id 1: smallest
+            m.push_cell(CellKind::Pyramid5, id(), &[h[0], h[1], h[2], h[3], c], part);
+            m.push_cell(CellKind::Tet4, id(), &[h[4], h[6], h[5], c], part);
+        } else {
+            m.push_cell(CellKind::Hex8, id(), &h, part);
         }
     }
     let shells = m.part_index("SHELL");
-    for j in 0..ny {
-        for i in 0..nx {
-            let q = [np(i, j, 0), np(i, j + 1, 0), np(i + 1, j + 1, 0), np(i + 1, j, 0)];
-            if (i + j) % 2 == 0 {
-                m.push_cell(CellKind::Quad4, id(), &q, shells);
-            } else {
-                m.push_cell(CellKind::Tri3, id(), &[q[0], q[1], q[2]], shells);
-            }
+    for c in 0..nx * ny {
+        // the bottom face of cell (i, j, 0), facing up: (i,j,0) (i,j+1,0) (i+1,j+1,0) (i+1,j,0)
+        let h = lattice.cell(c);
+        let q = [h[0], h[3], h[2], h[1]];
+        if (c % nx + c / nx) % 2 == 0 {
+            m.push_cell(CellKind::Quad4, id(), &q, shells);
+        } else {
+            m.push_cell(CellKind::Tri3, id(), &[q[0], q[1], q[2]], shells);
         }
     }
     let nc = m.num_cells() as u32;
