@@ -1809,11 +1809,7 @@ pub fn remesh_and_tetrahedralize(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// An icosphere of radius `r` centred at `c`, `level` 1→4 subdivisions.
-    pub(super) fn icosphere(level: usize, r: f64, c: [f64; 3]) -> TriSurface {
-        calcmesh_mesh::shapes::icosphere(level, r, c)
-    }
+    use calcmesh_mesh::shapes::icosphere;
 
     fn calc(s: TriSurface) -> CalcSurface {
         let n = s.num_triangles();

@@ -8,7 +8,7 @@
 #![allow(dead_code)]
 
 use calcmesh_mesh::surface::NO_NODE;
-use calcmesh_mesh::{topology, Affine, CellKind, NamedSet, TriSurface, Volume, VolumeMesh};
+use calcmesh_mesh::{shapes, topology, Affine, CellKind, NamedSet, TriSurface, Volume, VolumeMesh};
 use calcmesh_pipeline::background::{BackgroundMesh, NodeRole};
 use calcmesh_pipeline::dmtet::KUHN_TETS;
 use calcmesh_pipeline::parts::{PartMap, Role};
@@ -61,29 +61,26 @@ impl LatticeHeart {
     /// The heart as a hex mesh: only the nodes its cubes use, in lattice order, ids from 1;
     /// element sets AORTA, LEAFLET1..3.
     pub fn mesh(&self) -> VolumeMesh {
-        let mut used = vec![false; (N + 1).pow(3)];
+        // the lattice is shapes::hex_grid's: node and cube numbering as `lattice_index`
+        let lattice = shapes::hex_grid(N, N, N, 1.0);
+        let cube = |c: &[usize; 3]| lattice.cell(c[0] + N * (c[1] + N * c[2]));
+        let mut used = vec![false; lattice.num_nodes()];
         for c in self.cubes.keys() {
-            for d in 0..8 {
-                used[lattice_index(c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)) as usize] = true;
+            for &l in cube(c) {
+                used[l as usize] = true;
             }
         }
         let mut m = VolumeMesh::new();
         let mut idx = vec![u32::MAX; used.len()];
-        for k in 0..=N {
-            for j in 0..=N {
-                for i in 0..=N {
-                    let l = lattice_index(i, j, k) as usize;
-                    if used[l] {
-                        idx[l] = m.push_node(m.num_nodes() as u64 + 1, [i as f64, j as f64, k as f64]);
-                    }
-                }
+        for (l, p) in lattice.nodes.iter().enumerate() {
+            if used[l] {
+                idx[l] = m.push_node(m.num_nodes() as u64 + 1, *p);
             }
         }
         let part = m.part_index("HEART");
         let mut sets: BTreeMap<&str, Vec<u32>> = BTreeMap::new();
         for (c, role) in &self.cubes {
-            let v = |dx: usize, dy: usize, dz: usize| idx[lattice_index(c[0] + dx, c[1] + dy, c[2] + dz) as usize];
-            let hex = [v(0, 0, 0), v(1, 0, 0), v(1, 1, 0), v(0, 1, 0), v(0, 0, 1), v(1, 0, 1), v(1, 1, 1), v(0, 1, 1)];
+            let hex: Vec<u32> = cube(c).iter().map(|&l| idx[l as usize]).collect();
             let cell = m.push_cell(CellKind::Hex8, m.num_cells() as u64 + 1, &hex, part);
             let name = match role {
                 Role::Wall => "AORTA",
