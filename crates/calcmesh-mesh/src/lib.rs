@@ -22,6 +22,7 @@ pub mod affine;
 pub mod intersect;
 pub mod isosurface;
 pub mod mesh;
+mod predicates;
 pub mod quality;
 pub mod shapes;
 pub mod spatial;
