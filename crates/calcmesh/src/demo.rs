@@ -1,8 +1,9 @@
 //! `calcmesh demo`: generates the built-in phantom, writes it, and runs `calcmesh run`
 //! on the written files (the same code path as a user's case).
 
+use crate::job::Job;
 use crate::mesh_cmd::{Config, StageFlags};
-use crate::run_cmd::{self, Job, Outcome};
+use crate::run_cmd::{self, Outcome};
 use anyhow::{Context, Result};
 use calcmesh_phantom::{files, generate, PhantomParams, Preset};
 use std::path::Path;

@@ -20,6 +20,32 @@ pub fn read_limits(limits: &LimitsConfig, flag: Option<&str>) -> Result<calcmesh
     Ok(calcmesh_io::limits::Limits::with_max_bytes(limits.max_bytes(flag).map_err(anyhow::Error::msg)?))
 }
 
+/// The configuration file (or the defaults) with `flags` applied on top, checked: a bad
+/// value is refused, naming the file, before any work.
+pub fn checked_config(
+    path: Option<&std::path::Path>,
+    flags: Option<&StageFlags>,
+    max_memory: Option<&str>,
+) -> anyhow::Result<Config> {
+    let mut config = load_config(path)?;
+    if let Some(f) = flags {
+        f.apply(&mut config);
+    }
+    if let Some(m) = max_memory {
+        // refused here naming the flag, not the table it overrides
+        config.limits.max_bytes(Some(m)).map_err(anyhow::Error::msg)?;
+        config.limits.max_memory = m.to_string();
+    }
+    let what = path.map_or("the defaults and flags".to_string(), |p| p.display().to_string());
+    anyhow::Context::with_context(config.validate(), || format!("{what}: invalid configuration"))?;
+    Ok(config)
+}
+
+/// The read budget of a command without a configuration file.
+pub fn limits_of(max_memory: Option<&str>) -> anyhow::Result<calcmesh_io::limits::Limits> {
+    read_limits(&LimitsConfig::default(), max_memory)
+}
+
 /// Flags of `run`, `mesh` and `demo` that override the configuration file.
 #[derive(Clone, Debug, Default, clap::Args)]
 pub struct StageFlags {

@@ -2,7 +2,7 @@
 //! [`calcmesh_viz::figures`] — slices with contours, 3-D renders of the valve, element
 //! quality histograms, the stage timings.
 
-use crate::run_cmd::{Job, State};
+use crate::job::{Job, State};
 use calcmesh_mesh::topology::boundary_surface;
 use calcmesh_mesh::{TriSurface, Volume};
 use calcmesh_pipeline::calcify::StageTime;
@@ -99,175 +99,218 @@ pub fn timing_chart(times: &[StageTime], total: f64) -> Canvas {
 pub fn render(st: &State, job: &Job, times: &[StageTime], elapsed: f64) -> (Vec<Picture>, Vec<String>) {
     let mut errors = Vec::new();
     let mut out = Vec::new();
-    let (Some(heart), Some(roles), Some(heart_surface)) = (&st.heart, &st.roles, &st.heart_surface) else {
-        let c = timed(|| Some(timing_chart(times, elapsed))).expect("drawn");
-        out.extend(picture("timings", "Stage timing chart", "Wall time per stage.".into(), &c, &mut errors));
-        return (out, errors);
-    };
-    let tissue: Vec<Tissue> = roles.iter().map(|&r| tissue_of(r)).collect();
-    let frame = root_frame(heart, &tissue);
-    // the final mesh's calcification: the boundary of its calcification elements (what
-    // TetGen made and assembly kept; components dropped for touching no heart node are
-    // not in it), and its nodes that are heart nodes (heart nodes come first, unchanged)
-    let calc_final: Option<TriSurface> = st.calcified.as_ref().and_then(|(m, _)| {
-        let part = m.part_names.iter().position(|p| *p == job.config.mesh.assemble.part)? as u32;
-        Some(boundary_surface(m, |c| m.cell_part[c] == part))
-    });
-    let calc = calc_final.as_ref().filter(|s| s.num_triangles() > 0);
-    let y_ca2 = st.y_ca2.as_ref();
-
-    // ---- slices
-    let seg_background: Option<Volume<f32>> = if st.image.is_some() {
-        None
-    } else {
-        st.seg_input.clone().or_else(|| st.y0.as_ref().map(|v| v.map(f32::from)))
-    };
-    let (background, window, bg_label) = match (&st.image, &seg_background) {
-        (Some(img), _) => (Some(img), Window::CARDIAC, "CTA, window W 800 / L 200 HU".to_string()),
-        (None, Some(s)) => {
-            (Some(s), Window { width: 1.6, level: 0.8 }, "the input segmentation (grey = calcified)".into())
+    if let (Some(heart), Some(roles), Some(heart_surface)) = (&st.heart, &st.roles, &st.heart_surface) {
+        let scene = Scene::new(st, job, roles, heart_surface);
+        let (slices, valve) = rayon::join(|| timed(|| scene.slices(roles)), || timed(|| scene.valve(heart)));
+        if let Some(c) = &slices {
+            out.extend(picture(
+                "slices",
+                "CT slices with segmentation and mesh contours",
+                scene.slices_caption(),
+                c,
+                &mut errors,
+            ));
         }
-        _ => (None, Window::CARDIAC, String::new()),
-    };
-    let heart_cols: Vec<[u8; 3]> = heart_surface
-        .face_source
-        .as_ref()
-        .map(|src| {
-            src.iter()
-                .map(|(c, _)| match roles.get(*c as usize) {
-                    Some(Role::Leaflet(_)) => palette::LEAFLET,
-                    Some(Role::Lv) => palette::LV,
-                    _ => palette::WALL,
-                })
-                .collect()
-        })
-        .unwrap_or_else(|| vec![palette::WALL]);
-    let mut masks = Vec::new();
-    if let Some(y0) = &st.y0 {
-        masks.push(MaskLayer { mask: y0, color: palette::Y0, label: "y0: segmentation (image grid)", fill: false });
-    }
-    if let Some(y) = y_ca2 {
-        let label = if st.postprocessed { "y_ca2: post-processed (3x grid)" } else { "y_ca2: resampled mask" };
-        masks.push(MaskLayer { mask: y, color: palette::YCA2, label, fill: true });
-    }
-    let focus = calc
-        .and_then(focus_point)
-        .or_else(|| y_ca2.and_then(mask_focus))
-        .or_else(|| st.y0.as_ref().and_then(mask_focus))
-        .or(frame.map(|f| f.centre));
-    let (slices, valve) = rayon::join(
-        || {
-            timed(|| {
-                let (Some(bg), Some(f), Some(focus)) = (background, frame, focus) else { return None };
-                let fov = (2.0 * f.radius + 24.0).clamp(40.0, 120.0);
-                let mut legend_heart = vec![(palette::WALL, "aortic wall (mesh section)".to_string())];
-                legend_heart.push((palette::LEAFLET, "leaflets (mesh section)".to_string()));
-                if roles.contains(&Role::Lv) {
-                    legend_heart.push((palette::LV, "LV (mesh section)".to_string()));
-                }
-                let fig = SliceFigure {
-                    background: bg,
-                    window,
-                    background_label: bg_label.clone(),
-                    sections_below: vec![SectionLayer {
-                        surface: heart_surface,
-                        colors: heart_cols.clone(),
-                        width: 1.0,
-                        legend: legend_heart,
-                    }],
-                    masks: masks.clone(),
-                    sections_above: calc
-                        .map(|s| SectionLayer {
-                            surface: s,
-                            colors: vec![palette::CALC],
-                            width: 1.0,
-                            legend: vec![(palette::CALC, "calcification mesh (section)".to_string())],
-                        })
-                        .into_iter()
-                        .collect(),
-                    frame: f,
-                    focus,
-                    fov_mm: fov,
-                    panel_px: 340,
-                    title: "Slices through the aortic root".into(),
-                };
-                Some(slice_figure(&fig))
-            })
-        },
-        || {
-            timed(|| {
-                let (Some(f), Some((m, _)), Some(calc)) = (frame, st.calcified.as_ref(), calc) else { return None };
-                let contact: Vec<[f64; 3]> = calc
-                    .vertex_node
-                    .iter()
-                    .flatten()
-                    .filter(|&&n| (n as usize) < heart.num_nodes())
-                    .map(|&n| m.nodes[n as usize])
-                    .collect();
-                let fig = ValveFigure {
-                    heart,
-                    tissue: &tissue,
-                    calcification: calc,
-                    contact_nodes: contact,
-                    frame: f,
-                    panel_px: 400,
-                    title: "Calcified valve".into(),
-                };
-                Some(valve_figure(&fig))
-            })
-        },
-    );
-    if let Some(c) = &slices {
-        let planes = "Axial, coronal and sagittal slices and the valve's short-axis (perpendicular to the root axis, \
-                      seen from the ventricle) and long-axis (seen from the front, aorta up) reformats, all through \
-                      one point on the calcification";
-        let cap = format!(
-            "{planes}. Grey: {bg_label}. Contours: heart mesh section (green wall, blue leaflets), y0 outline \
-             (yellow), y_ca2 (magenta tint), section of the final mesh's calcification elements (orange). Orientation letters R/L, A/P, S/I at the \
-             edges (radiological convention: patient right on screen left); bar = 10 mm."
-        );
-        out.extend(picture("slices", "CT slices with segmentation and mesh contours", cap, c, &mut errors));
-    }
-    if let Some(c) = &valve {
-        let cap = "Heart mesh grey (element edges dark), calcification orange, contact nodes (calcification nodes \
-                   that are heart nodes) red. Left: seen from the aorta down the root axis, wall above the leaflets \
-                   cut away. Middle: the same without the calcification, showing where it is attached. Right: seen \
-                   from the front with the front half of the wall (and of the LV) removed."
-            .to_string();
-        out.extend(picture("valve", "3-D view of the calcified valve", cap, c, &mut errors));
-    }
-
-    // ---- element quality of the calcification tetrahedra
-    if let Some((mesh, _)) = &st.calcified {
-        if let Some(part) = mesh.part_names.iter().position(|p| *p == job.config.mesh.assemble.part) {
-            let tets: Vec<[u32; 4]> = (0..mesh.num_cells())
-                .filter(|&c| mesh.cell_part[c] == part as u32 && mesh.cell(c).len() == 4)
-                .map(|c| {
-                    let n = mesh.cell(c);
-                    [n[0], n[1], n[2], n[3]]
-                })
-                .collect();
-            if !tets.is_empty() {
-                let c =
-                    timed(|| Some(quality_figure(&mesh.nodes, &tets, "Quality of the calcification tetrahedra", 520)))
-                        .expect("drawn");
-                let cap = format!(
-                    "{} calcification tetrahedra. Left: scaled Jacobian (1 for a regular tetrahedron; the paper's |J|). \
-                     Right: smallest and largest dihedral angle of each tetrahedron (slivers have both near 0 and \
-                     180 degrees).",
-                    tets.len()
-                );
-                out.extend(picture("quality", "Element quality", cap, &c, &mut errors));
-            }
+        if let Some(c) = &valve {
+            out.extend(picture("valve", "3-D view of the calcified valve", VALVE_CAPTION.into(), c, &mut errors));
+        }
+        if let Some((c, n)) = quality(st, job) {
+            let cap = format!(
+                "{n} calcification tetrahedra. Left: scaled Jacobian (1 for a regular tetrahedron; the paper's |J|). \
+                 Right: smallest and largest dihedral angle of each tetrahedron (slivers have both near 0 and \
+                 180 degrees)."
+            );
+            out.extend(picture("quality", "Element quality", cap, &c, &mut errors));
         }
     }
     let c = timed(|| Some(timing_chart(times, elapsed))).expect("drawn");
-    out.extend(picture(
-        "timings",
-        "Stage timing chart",
-        "Wall time per stage (the pictures and the report itself are timed in report.json).".into(),
-        &c,
-        &mut errors,
-    ));
+    let cap = if out.is_empty() {
+        "Wall time per stage."
+    } else {
+        "Wall time per stage (the pictures and the report itself are timed in report.json)."
+    };
+    out.extend(picture("timings", "Stage timing chart", cap.into(), &c, &mut errors));
     (out, errors)
+}
+
+const VALVE_CAPTION: &str = "Heart mesh grey (element edges dark), calcification orange, contact nodes (calcification \
+    nodes that are heart nodes) red. Left: seen from the aorta down the root axis, wall above the leaflets cut away. \
+    Middle: the same without the calcification, showing where it is attached. Right: seen from the front with the \
+    front half of the wall (and of the LV) removed.";
+
+/// What the slice and valve figures are drawn from.
+struct Scene<'a> {
+    st: &'a State,
+    heart_surface: &'a TriSurface,
+    tissue: Vec<Tissue>,
+    frame: Option<calcmesh_viz::figures::RootFrame>,
+    /// The final mesh's calcification: the boundary of its calcification elements (what
+    /// TetGen made and assembly kept), heart nodes first and unchanged.
+    calc: Option<TriSurface>,
+    /// The grey background of the slices, when it is not the CTA: the input segmentation.
+    seg_background: Option<Volume<f32>>,
+}
+
+impl<'a> Scene<'a> {
+    fn new(st: &'a State, job: &Job, roles: &[Role], heart_surface: &'a TriSurface) -> Scene<'a> {
+        let tissue: Vec<Tissue> = roles.iter().map(|&r| tissue_of(r)).collect();
+        let frame = st.heart.as_ref().and_then(|h| root_frame(h, &tissue));
+        let calc = st
+            .calcified
+            .as_ref()
+            .and_then(|(m, _)| {
+                let part = m.part_names.iter().position(|p| *p == job.config.mesh.assemble.part)? as u32;
+                Some(boundary_surface(m, |c| m.cell_part[c] == part))
+            })
+            .filter(|s| s.num_triangles() > 0);
+        let seg_background = if st.image.is_some() {
+            None
+        } else {
+            st.seg_input.clone().or_else(|| st.y0.as_ref().map(|v| v.map(f32::from)))
+        };
+        Scene { st, heart_surface, tissue, frame, calc, seg_background }
+    }
+
+    fn background(&self) -> (Option<&Volume<f32>>, Window, String) {
+        match (&self.st.image, &self.seg_background) {
+            (Some(img), _) => (Some(img), Window::CARDIAC, "CTA, window W 800 / L 200 HU".to_string()),
+            (None, Some(s)) => {
+                (Some(s), Window { width: 1.6, level: 0.8 }, "the input segmentation (grey = calcified)".into())
+            }
+            _ => (None, Window::CARDIAC, String::new()),
+        }
+    }
+
+    fn slices_caption(&self) -> String {
+        let planes = "Axial, coronal and sagittal slices and the valve's short-axis (perpendicular to the root axis, \
+                      seen from the ventricle) and long-axis (seen from the front, aorta up) reformats, all through \
+                      one point on the calcification";
+        format!(
+            "{planes}. Grey: {}. Contours: heart mesh section (green wall, blue leaflets), y0 outline \
+             (yellow), y_ca2 (magenta tint), section of the final mesh's calcification elements (orange). \
+             Orientation letters R/L, A/P, S/I at the edges (radiological convention: patient right on screen \
+             left); bar = 10 mm.",
+            self.background().2
+        )
+    }
+
+    /// The heart section's colour per triangle of the heart surface.
+    fn heart_colors(&self, roles: &[Role]) -> Vec<[u8; 3]> {
+        self.heart_surface
+            .face_source
+            .as_ref()
+            .map(|src| {
+                src.iter()
+                    .map(|(c, _)| match roles.get(*c as usize) {
+                        Some(Role::Leaflet(_)) => palette::LEAFLET,
+                        Some(Role::Lv) => palette::LV,
+                        _ => palette::WALL,
+                    })
+                    .collect()
+            })
+            .unwrap_or_else(|| vec![palette::WALL])
+    }
+
+    fn masks(&self) -> Vec<MaskLayer<'a>> {
+        let mut masks = Vec::new();
+        if let Some(y0) = &self.st.y0 {
+            masks.push(MaskLayer { mask: y0, color: palette::Y0, label: "y0: segmentation (image grid)", fill: false });
+        }
+        if let Some(y) = &self.st.y_ca2 {
+            let label = if self.st.postprocessed { "y_ca2: post-processed (3x grid)" } else { "y_ca2: resampled mask" };
+            masks.push(MaskLayer { mask: y, color: palette::YCA2, label, fill: true });
+        }
+        masks
+    }
+
+    /// The slice figure, through one point on the calcification (else on the masks, else
+    /// the root's centre).
+    fn slices(&self, roles: &[Role]) -> Option<Canvas> {
+        let (Some(bg), window, bg_label) = self.background() else { return None };
+        let f = self.frame?;
+        let focus = self
+            .calc
+            .as_ref()
+            .and_then(focus_point)
+            .or_else(|| self.st.y_ca2.as_ref().and_then(mask_focus))
+            .or_else(|| self.st.y0.as_ref().and_then(mask_focus))
+            .or(Some(f.centre))?;
+        let fov = (2.0 * f.radius + 24.0).clamp(40.0, 120.0);
+        let mut legend_heart = vec![(palette::WALL, "aortic wall (mesh section)".to_string())];
+        legend_heart.push((palette::LEAFLET, "leaflets (mesh section)".to_string()));
+        if roles.contains(&Role::Lv) {
+            legend_heart.push((palette::LV, "LV (mesh section)".to_string()));
+        }
+        let fig = SliceFigure {
+            background: bg,
+            window,
+            background_label: bg_label,
+            sections_below: vec![SectionLayer {
+                surface: self.heart_surface,
+                colors: self.heart_colors(roles),
+                width: 1.0,
+                legend: legend_heart,
+            }],
+            masks: self.masks(),
+            sections_above: self
+                .calc
+                .as_ref()
+                .map(|s| SectionLayer {
+                    surface: s,
+                    colors: vec![palette::CALC],
+                    width: 1.0,
+                    legend: vec![(palette::CALC, "calcification mesh (section)".to_string())],
+                })
+                .into_iter()
+                .collect(),
+            frame: f,
+            focus,
+            fov_mm: fov,
+            panel_px: 340,
+            title: "Slices through the aortic root".into(),
+        };
+        Some(slice_figure(&fig))
+    }
+
+    /// The 3-D views of the calcified valve, with its contact nodes.
+    fn valve(&self, heart: &calcmesh_mesh::VolumeMesh) -> Option<Canvas> {
+        let (Some(f), Some((m, _)), Some(calc)) = (self.frame, self.st.calcified.as_ref(), self.calc.as_ref()) else {
+            return None;
+        };
+        let contact: Vec<[f64; 3]> = calc
+            .vertex_node
+            .iter()
+            .flatten()
+            .filter(|&&n| (n as usize) < heart.num_nodes())
+            .map(|&n| m.nodes[n as usize])
+            .collect();
+        let fig = ValveFigure {
+            heart,
+            tissue: &self.tissue,
+            calcification: calc,
+            contact_nodes: contact,
+            frame: f,
+            panel_px: 400,
+            title: "Calcified valve".into(),
+        };
+        Some(valve_figure(&fig))
+    }
+}
+
+/// The quality histograms of the calcification tetrahedra, and how many there are.
+fn quality(st: &State, job: &Job) -> Option<((Canvas, f64), usize)> {
+    let (mesh, _) = st.calcified.as_ref()?;
+    let part = mesh.part_names.iter().position(|p| *p == job.config.mesh.assemble.part)?;
+    let tets: Vec<[u32; 4]> = (0..mesh.num_cells())
+        .filter(|&c| mesh.cell_part[c] == part as u32 && mesh.cell(c).len() == 4)
+        .map(|c| {
+            let n = mesh.cell(c);
+            [n[0], n[1], n[2], n[3]]
+        })
+        .collect();
+    if tets.is_empty() {
+        return None;
+    }
+    let c = timed(|| Some(quality_figure(&mesh.nodes, &tets, "Quality of the calcification tetrahedra", 520)))?;
+    Some((c, tets.len()))
 }

@@ -5,7 +5,7 @@
 //! Stages inside one library call (the meshing core runs background, DMTet, remesh and
 //! TetGen in one function) are followed through their `tracing` spans: the library opens
 //! an `info_span!("background")` etc. per stage, and [`SpanLayer`] (installed by
-//! [`crate::logging::init`]) moves the active [`Stages`] forward when it sees a span named
+//! the CLI's logging set-up) moves the active [`Stages`] forward when it sees a span named
 //! after one of its stages. Log lines are printed through [`suspend`] so that they never
 //! tear a bar.
 

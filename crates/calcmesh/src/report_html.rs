@@ -3,8 +3,9 @@
 //! the pictures, the stage timings, the warnings and the effective configuration.
 
 use crate::pictures::Picture;
-use crate::run_cmd::RunReport;
+use crate::run_report::RunReport;
 use base64::Engine;
+use calcmesh_pipeline::mesh_stage::MeshReport;
 use std::fmt::Write;
 
 /// HTML-escapes text.
@@ -85,7 +86,24 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
         escape(&r.command),
         escape(&r.calcmesh_version)
     );
-    // ---- status
+    status_section(&mut h, r);
+    inputs_section(&mut h, r);
+    if let Some(m) = &r.result.mesh {
+        key_numbers_section(&mut h, r, m);
+        checks_section(&mut h, m);
+        slivers_section(&mut h, m);
+    }
+    segmentation_section(&mut h, r);
+    pictures_section(&mut h, pictures);
+    timings_section(&mut h, r);
+    warnings_section(&mut h, r);
+    let _ = write!(h, "<h2>Effective configuration</h2><pre>{}</pre>", escape(config_toml));
+    h.push_str("<p class=sub>Everything on this page is also in report.json.</p></body></html>\n");
+    h
+}
+
+/// The run's outcome, in one coloured line.
+fn status_section(h: &mut String, r: &RunReport) {
     let (class, text) = match (&r.failed_stage, r.result.success) {
         (Some(stage), _) => (
             "bad",
@@ -105,8 +123,10 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
         ),
     };
     let _ = write!(h, "<div class='status {class}'>{text}</div>");
+}
 
-    // ---- inputs and outputs
+/// The inputs and the files written.
+fn inputs_section(h: &mut String, r: &RunReport) {
     let mut io_rows: Vec<(&str, String)> = Vec::new();
     if let Some(i) = &r.inputs.image {
         io_rows.push(("CTA image", format!("<code>{}</code>", escape(i))));
@@ -129,148 +149,154 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
     io_rows.push(("outputs", files.join(" ")));
     h.push_str("<h2>Inputs and outputs</h2>");
     h.push_str(&kv_table(&io_rows));
+}
 
-    // ---- key numbers
-    if let Some(m) = &r.result.mesh {
-        let q = &m.metrics.quality;
-        h.push_str("<h2>Key numbers</h2><div class=grid>");
-        let kept = m.components.iter().filter(|c| !c.dropped).count();
-        h.push_str(&kv_table(&[
-            ("success", yes(m.metrics.success).to_string()),
-            ("calcification components (kept / found)", format!("{kept} / {}", m.components.len())),
-            ("calcification tetrahedra", q.count.to_string()),
-            ("new nodes / new elements", format!("{} / {}", m.assembled.new_nodes, m.assembled.new_elements)),
-            ("merged (contact) nodes", m.metrics.merged_nodes.to_string()),
-            ("contact faces", m.assembled.contact_faces.to_string()),
-            ("slivers peeled: tetrahedra / contact faces / mm³", {
-                let kept = || m.components.iter().filter(|c| !c.dropped);
-                format!(
-                    "{} / {} / {}",
-                    kept().map(|c| c.peel.peeled).sum::<usize>(),
-                    kept().map(|c| c.peel.contact_faces_removed).sum::<usize>(),
-                    num(kept().map(|c| c.peel.volume_mm3).sum::<f64>(), 4)
-                )
-            }),
-            ("calcified voxels (y_ca2 grid)", m.calcified_voxels.to_string()),
-            (
-                "empty segmentation",
-                if m.empty_segmentation { "yes: heart returned unchanged".into() } else { "no".into() },
-            ),
-        ]));
-        h.push_str(&kv_table(&[
-            ("Dice vs segmentation (y_ca2)", opt(m.metrics.dice, 3)),
-            ("HD95 vs segmentation, mm", opt(m.metrics.hd95_mm, 3)),
-            ("CD vs segmentation, mm", opt(m.metrics.cd_mm, 3)),
-            ("mean scaled Jacobian |J|", num(q.mean_scaled_jacobian, 3)),
-            ("min scaled Jacobian", num(q.min_scaled_jacobian, 3)),
-            ("min / max dihedral angle, °", format!("{} / {}", num(q.min_dihedral_deg, 1), num(q.max_dihedral_deg, 1))),
-            ("inverted tetrahedra", q.inverted.to_string()),
-            (
-                "tetrahedra with a dihedral angle below the sliver bound",
-                match (&m.metrics.slivers.element_set, m.metrics.slivers.below_deg > 0.0) {
-                    (_, false) => "not counted (assemble.sliver_below_deg = 0)".into(),
-                    (Some(set), true) => format!(
-                        "{} below {}° (element set <code>{}</code>)",
-                        m.metrics.slivers.count,
-                        num(m.metrics.slivers.below_deg, 1),
-                        escape(set)
-                    ),
-                    (None, true) => format!("none below {}°", num(m.metrics.slivers.below_deg, 1)),
-                },
-            ),
-        ]));
-        let mem = match r.peak_memory_mib {
-            Some(v) => format!("{v:.0} MiB"),
-            None => "unknown".into(),
+/// The meshing core's counts, metrics and timings.
+fn key_numbers_section(h: &mut String, r: &RunReport, m: &MeshReport) {
+    let q = &m.metrics.quality;
+    h.push_str("<h2>Key numbers</h2><div class=grid>");
+    let kept = m.components.iter().filter(|c| !c.dropped).count();
+    h.push_str(&kv_table(&[
+        ("success", yes(m.metrics.success).to_string()),
+        ("calcification components (kept / found)", format!("{kept} / {}", m.components.len())),
+        ("calcification tetrahedra", q.count.to_string()),
+        ("new nodes / new elements", format!("{} / {}", m.assembled.new_nodes, m.assembled.new_elements)),
+        ("merged (contact) nodes", m.metrics.merged_nodes.to_string()),
+        ("contact faces", m.assembled.contact_faces.to_string()),
+        ("slivers peeled: tetrahedra / contact faces / mm³", {
+            let kept = || m.components.iter().filter(|c| !c.dropped);
+            format!(
+                "{} / {} / {}",
+                kept().map(|c| c.peel.peeled).sum::<usize>(),
+                kept().map(|c| c.peel.contact_faces_removed).sum::<usize>(),
+                num(kept().map(|c| c.peel.volume_mm3).sum::<f64>(), 4)
+            )
+        }),
+        ("calcified voxels (y_ca2 grid)", m.calcified_voxels.to_string()),
+        ("empty segmentation", if m.empty_segmentation { "yes: heart returned unchanged".into() } else { "no".into() }),
+    ]));
+    h.push_str(&kv_table(&[
+        ("Dice vs segmentation (y_ca2)", opt(m.metrics.dice, 3)),
+        ("HD95 vs segmentation, mm", opt(m.metrics.hd95_mm, 3)),
+        ("CD vs segmentation, mm", opt(m.metrics.cd_mm, 3)),
+        ("mean scaled Jacobian |J|", num(q.mean_scaled_jacobian, 3)),
+        ("min scaled Jacobian", num(q.min_scaled_jacobian, 3)),
+        ("min / max dihedral angle, °", format!("{} / {}", num(q.min_dihedral_deg, 1), num(q.max_dihedral_deg, 1))),
+        ("inverted tetrahedra", q.inverted.to_string()),
+        (
+            "tetrahedra with a dihedral angle below the sliver bound",
+            match (&m.metrics.slivers.element_set, m.metrics.slivers.below_deg > 0.0) {
+                (_, false) => "not counted (assemble.sliver_below_deg = 0)".into(),
+                (Some(set), true) => format!(
+                    "{} below {}° (element set <code>{}</code>)",
+                    m.metrics.slivers.count,
+                    num(m.metrics.slivers.below_deg, 1),
+                    escape(set)
+                ),
+                (None, true) => format!("none below {}°", num(m.metrics.slivers.below_deg, 1)),
+            },
+        ),
+    ]));
+    let mem = match r.peak_memory_mib {
+        Some(v) => format!("{v:.0} MiB"),
+        None => "unknown".into(),
+    };
+    h.push_str(&kv_table(&[
+        ("total wall time, s", num(r.total_seconds, 2)),
+        ("meshing core, s", num(m.seconds, 2)),
+        ("peak memory", mem),
+        ("threads", r.threads.to_string()),
+        ("y_ca2 grid", format!("{:?} at {} mm", m.grid_dims, num(m.grid_spacing_mm[0], 3))),
+    ]));
+    h.push_str(
+        "</div><p class=sub>Paper (C-MAC, Table 2, 35 patients): success 100 %, Dice 0.831, HD95 \
+                1.035 mm, CD 0.226 mm, merged nodes 3576, |J| 0.588. Dice/HD95/CD here compare the final \
+                calcification surface with the mask it was meshed from (y_ca2), not with a ground truth.</p>",
+    );
+}
+
+/// The checks of each calcification surface.
+fn checks_section(h: &mut String, m: &MeshReport) {
+    h.push_str(
+        "<h2>Checks per calcification component</h2><table><tr><th>#</th><th>leaflet</th><th>closed, oriented</th>\
+                <th>edge-manifold</th><th>self-intersections</th><th>moved heart vertices</th>\
+                <th>contact triangles</th><th>contact not on heart faces</th><th>tets</th><th>merged nodes</th>\
+                <th>TetGen switches</th><th>volume, mm³</th></tr>",
+    );
+    // checks are per DMTet surface (cavities included); component infos are per solid
+    // (an outer surface with its cavities), in the order of the outer surfaces
+    let mut solid = 0;
+    for (i, c) in m.metrics.surface_checks.iter().enumerate() {
+        let info = if c.cavity {
+            None
+        } else {
+            solid += 1;
+            m.components.get(solid - 1)
         };
-        h.push_str(&kv_table(&[
-            ("total wall time, s", num(r.total_seconds, 2)),
-            ("meshing core, s", num(m.seconds, 2)),
-            ("peak memory", mem),
-            ("threads", r.threads.to_string()),
-            ("y_ca2 grid", format!("{:?} at {} mm", m.grid_dims, num(m.grid_spacing_mm[0], 3))),
-        ]));
-        h.push_str(
-            "</div><p class=sub>Paper (C-MAC, Table 2, 35 patients): success 100 %, Dice 0.831, HD95 \
-                    1.035 mm, CD 0.226 mm, merged nodes 3576, |J| 0.588. Dice/HD95/CD here compare the final \
-                    calcification surface with the mask it was meshed from (y_ca2), not with a ground truth.</p>",
+        let leaflet = info.and_then(|x| x.leaflet).map_or("wall / none".into(), |l| format!("{}", l + 1));
+        let tetgen = match info {
+            Some(x) if x.tetgen_error.is_some() => {
+                format!("<span class=fail>{}</span>", escape(x.tetgen_error.as_deref().unwrap_or("")))
+            }
+            Some(x) if x.dropped => "<span class=fail>dropped</span>".into(),
+            Some(x) => escape(x.switches.as_deref().unwrap_or("ok")),
+            None if c.cavity => "cavity, meshed with its solid".into(),
+            None => "—".into(),
+        };
+        let _ = write!(
+            h,
+            "<tr><td class=n>{i}{}</td><td>{leaflet}</td><td>{}</td><td>{}</td><td class=n>{}</td><td class=n>{}</td>\
+             <td class=n>{}</td><td class=n>{}</td><td class=n>{}</td><td class=n>{}</td><td>{tetgen}</td><td class=n>{}</td></tr>",
+            if c.cavity { " (cavity)" } else { "" },
+            yes(c.closed_oriented),
+            yes(c.edge_manifold),
+            c.self_intersections,
+            c.moved_heart_vertices,
+            c.contact_triangles,
+            c.non_heart_contact_triangles,
+            info.map_or(0, |x| x.tets),
+            info.map_or(0, |x| x.merged_nodes),
+            num(c.enclosed_volume_mm3, 1),
         );
-        // checks
-        h.push_str(
-            "<h2>Checks per calcification component</h2><table><tr><th>#</th><th>leaflet</th><th>closed, oriented</th>\
-                    <th>edge-manifold</th><th>self-intersections</th><th>moved heart vertices</th>\
-                    <th>contact triangles</th><th>contact not on heart faces</th><th>tets</th><th>merged nodes</th>\
-                    <th>TetGen switches</th><th>volume, mm³</th></tr>",
+    }
+    h.push_str("</table>");
+}
+
+/// The worst calcification tetrahedra.
+fn slivers_section(h: &mut String, m: &MeshReport) {
+    let sl = &m.metrics.slivers;
+    if !sl.worst.is_empty() {
+        let _ = write!(
+            h,
+            "<h2>Worst calcification tetrahedra</h2><p class=sub>The {} with the smallest dihedral angles of the {} \
+             below {}°{}. With three or four heart-node corners, the heart's faces fix most of a tetrahedron's \
+             shape: there the calcification is a thin film on the heart surface.</p><table><tr><th>element id</th>\
+             <th>min / max dihedral, °</th><th>scaled Jacobian</th><th>heart-node corners</th><th>centroid, mm</th></tr>",
+            sl.worst.len(),
+            sl.count,
+            num(sl.below_deg, 1),
+            sl.element_set.as_deref().map_or(String::new(), |s| format!(" (all in element set <code>{}</code>)", escape(s)))
         );
-        // checks are per DMTet surface (cavities included); component infos are per solid
-        // (an outer surface with its cavities), in the order of the outer surfaces
-        let mut solid = 0;
-        for (i, c) in m.metrics.surface_checks.iter().enumerate() {
-            let info = if c.cavity {
-                None
-            } else {
-                solid += 1;
-                m.components.get(solid - 1)
-            };
-            let leaflet = info.and_then(|x| x.leaflet).map_or("wall / none".into(), |l| format!("{}", l + 1));
-            let tetgen = match info {
-                Some(x) if x.tetgen_error.is_some() => {
-                    format!("<span class=fail>{}</span>", escape(x.tetgen_error.as_deref().unwrap_or("")))
-                }
-                Some(x) if x.dropped => "<span class=fail>dropped</span>".into(),
-                Some(x) => escape(x.switches.as_deref().unwrap_or("ok")),
-                None if c.cavity => "cavity, meshed with its solid".into(),
-                None => "—".into(),
-            };
+        for w in &sl.worst {
             let _ = write!(
                 h,
-                "<tr><td class=n>{i}{}</td><td>{leaflet}</td><td>{}</td><td>{}</td><td class=n>{}</td><td class=n>{}</td>\
-                 <td class=n>{}</td><td class=n>{}</td><td class=n>{}</td><td class=n>{}</td><td>{tetgen}</td><td class=n>{}</td></tr>",
-                if c.cavity { " (cavity)" } else { "" },
-                yes(c.closed_oriented),
-                yes(c.edge_manifold),
-                c.self_intersections,
-                c.moved_heart_vertices,
-                c.contact_triangles,
-                c.non_heart_contact_triangles,
-                info.map_or(0, |x| x.tets),
-                info.map_or(0, |x| x.merged_nodes),
-                num(c.enclosed_volume_mm3, 1),
+                "<tr><td class=n>{}</td><td class=n>{} / {}</td><td class=n>{}</td><td class=n>{}</td><td class=n>({}, {}, {})</td></tr>",
+                w.element_id,
+                num(w.min_dihedral_deg, 2),
+                num(w.max_dihedral_deg, 1),
+                num(w.scaled_jacobian, 3),
+                w.heart_corners,
+                num(w.centroid_mm[0], 2),
+                num(w.centroid_mm[1], 2),
+                num(w.centroid_mm[2], 2)
             );
         }
         h.push_str("</table>");
-        let sl = &m.metrics.slivers;
-        if !sl.worst.is_empty() {
-            let _ = write!(
-                h,
-                "<h2>Worst calcification tetrahedra</h2><p class=sub>The {} with the smallest dihedral angles of the {} \
-                 below {}°{}. With three or four heart-node corners, the heart's faces fix most of a tetrahedron's \
-                 shape: there the calcification is a thin film on the heart surface.</p><table><tr><th>element id</th>\
-                 <th>min / max dihedral, °</th><th>scaled Jacobian</th><th>heart-node corners</th><th>centroid, mm</th></tr>",
-                sl.worst.len(),
-                sl.count,
-                num(sl.below_deg, 1),
-                sl.element_set.as_deref().map_or(String::new(), |s| format!(" (all in element set <code>{}</code>)", escape(s)))
-            );
-            for w in &sl.worst {
-                let _ = write!(
-                    h,
-                    "<tr><td class=n>{}</td><td class=n>{} / {}</td><td class=n>{}</td><td class=n>{}</td><td class=n>({}, {}, {})</td></tr>",
-                    w.element_id,
-                    num(w.min_dihedral_deg, 2),
-                    num(w.max_dihedral_deg, 1),
-                    num(w.scaled_jacobian, 3),
-                    w.heart_corners,
-                    num(w.centroid_mm[0], 2),
-                    num(w.centroid_mm[1], 2),
-                    num(w.centroid_mm[2], 2)
-                );
-            }
-            h.push_str("</table>");
-        }
     }
+}
 
-    // ---- segmentation and post-processing
+/// How y0 was made and what post-processing changed.
+fn segmentation_section(h: &mut String, r: &RunReport) {
     if r.result.segment.is_some() || r.result.postprocess.is_some() {
         h.push_str("<h2>Segmentation and post-processing</h2><div class=grid>");
         if let Some(u) = r.result.segment.as_ref().filter(|s| s.threshold.is_none()) {
@@ -322,8 +348,10 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
         }
         h.push_str("</div>");
     }
+}
 
-    // ---- pictures
+/// The pictures, embedded as PNG data.
+fn pictures_section(h: &mut String, pictures: &[Picture]) {
     if !pictures.is_empty() {
         h.push_str("<h2>Pictures</h2>");
         let b64 = base64::engine::general_purpose::STANDARD;
@@ -342,8 +370,10 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
             );
         }
     }
+}
 
-    // ---- timings
+/// The stage timings.
+fn timings_section(h: &mut String, r: &RunReport) {
     h.push_str("<h2>Stage timings</h2><table><tr><th>stage</th><th>seconds</th></tr>");
     for t in &r.result.timings {
         let _ = write!(h, "<tr><td>{}</td><td class=n>{}</td></tr>", escape(&t.stage), num(t.seconds, 3));
@@ -358,8 +388,10 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
         num(r.total_seconds, 3),
         r.threads
     );
+}
 
-    // ---- warnings
+/// Every stage's warnings.
+fn warnings_section(h: &mut String, r: &RunReport) {
     h.push_str("<h2>Warnings</h2>");
     if r.result.warnings.is_empty() {
         h.push_str("<p>None.</p>");
@@ -376,9 +408,6 @@ pub fn html(r: &RunReport, pictures: &[Picture], config_toml: &str) -> String {
         }
         h.push_str("</ul>");
     }
-    let _ = write!(h, "<h2>Effective configuration</h2><pre>{}</pre>", escape(config_toml));
-    h.push_str("<p class=sub>Everything on this page is also in report.json.</p></body></html>\n");
-    h
 }
 
 #[cfg(test)]

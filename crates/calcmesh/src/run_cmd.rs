@@ -22,46 +22,21 @@
 //! it is, comments and all, and not written. Temporary files that an interrupted run left
 //! in the folder (`.NAME.tmp-PID` of a process that no longer runs) are removed.
 
-use crate::mesh_cmd::{Config, SegmentMethod, StageFlags};
+use crate::job::{
+    Job, State, CONFIG_FILE, MESH_FILES, OUTPUT_FILES, REPORT_HTML, REPORT_JSON, SURFACE_FILE, Y0_FILE, YCA2_FILE,
+};
+use crate::mesh_cmd::{SegmentMethod, StageFlags};
 use crate::progress::Stages;
+use crate::run_report::{Inputs, PictureInfo, RunReport, REPORT_SCHEMA_VERSION};
 use anyhow::{Context, Result};
 use calcmesh_io::{image, mesh_io, nifti, surface_io};
 use calcmesh_mesh::topology::boundary_surface;
-use calcmesh_mesh::{TriSurface, Volume, VolumeMesh};
 use calcmesh_pipeline::calcify::{calcify_with, CalcifyError, CalcifyReport, Hooks, Input, StageTime};
 use calcmesh_pipeline::parts::Role;
 use calcmesh_pipeline::report::Warning;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-
-/// The calcified mesh files.
-pub const MESH_FILES: [&str; 3] = ["calcified.inp", "calcified.vtu", "calcified.msh"];
-/// The calcification surface.
-pub const SURFACE_FILE: &str = "calcification_surface.ply";
-/// y0, the segmentation at image resolution.
-pub const Y0_FILE: &str = "y0.nii.gz";
-/// y_ca2, the post-processed segmentation on the fine grid.
-pub const YCA2_FILE: &str = "y_ca2.nii.gz";
-/// The effective configuration.
-pub const CONFIG_FILE: &str = "config.toml";
-/// The machine-readable report.
-pub const REPORT_JSON: &str = "report.json";
-/// The report for people.
-pub const REPORT_HTML: &str = "report.html";
-
-/// Every file a run may write into its output folder.
-pub const OUTPUT_FILES: [&str; 9] = [
-    MESH_FILES[0],
-    MESH_FILES[1],
-    MESH_FILES[2],
-    SURFACE_FILE,
-    Y0_FILE,
-    YCA2_FILE,
-    CONFIG_FILE,
-    REPORT_JSON,
-    REPORT_HTML,
-];
 
 /// Arguments of `calcmesh run`.
 #[derive(Clone, Debug, clap::Args)]
@@ -93,69 +68,6 @@ pub struct RunArgs {
     pub flags: StageFlags,
 }
 
-/// One run: inputs, configuration, output folder.
-#[derive(Clone, Debug)]
-pub struct Job {
-    /// The command, for the report (`run`, `mesh`, `demo`).
-    pub command: &'static str,
-    /// The CTA (required to segment; otherwise only drawn).
-    pub image: Option<PathBuf>,
-    /// The heart mesh.
-    pub heart: PathBuf,
-    /// A segmentation to use instead of segmenting.
-    pub seg: Option<PathBuf>,
-    /// The segmentation is y_ca2 already.
-    pub seg_fine: bool,
-    /// Output folder.
-    pub out: PathBuf,
-    /// Effective configuration.
-    pub config: Config,
-    /// Where the configuration file came from, if any.
-    pub config_file: Option<PathBuf>,
-    /// The memory budget of each read.
-    pub limits: calcmesh_io::limits::Limits,
-    /// No progress bars, no summary.
-    pub quiet: bool,
-}
-
-impl Job {
-    /// The inputs, by role.
-    fn inputs(&self) -> calcmesh_io::outputs::InputFiles {
-        let mut f = calcmesh_io::outputs::InputFiles::new();
-        f.add_opt("image", self.image.as_deref())
-            .add("heart mesh", &self.heart)
-            .add_opt("segmentation", self.seg.as_deref())
-            .add_opt("configuration", self.config_file.as_deref());
-        if let Some(m) = &self.config.segment.model {
-            f.add("U-Net model", m);
-        }
-        f
-    }
-
-    /// Refuses the run when any file it may write into the output folder is one of its
-    /// inputs (through symlinks and hard links too), before anything is read or written;
-    /// `config.toml` may be the `--config` file, which is then kept and not written.
-    pub fn check_outputs(&self) -> Result<()> {
-        let inputs = self.inputs();
-        for name in OUTPUT_FILES {
-            let p = self.out.join(name);
-            if name == CONFIG_FILE && self.config_is_output() {
-                continue;
-            }
-            inputs.check(&p).with_context(|| format!("--out {}", self.out.display()))?;
-        }
-        Ok(())
-    }
-
-    /// True when `OUT/config.toml` is the `--config` file itself.
-    fn config_is_output(&self) -> bool {
-        let Some(cf) = &self.config_file else { return false };
-        let mut f = calcmesh_io::outputs::InputFiles::new();
-        f.add("configuration", cf);
-        f.find(&self.out.join(CONFIG_FILE)).is_some()
-    }
-}
-
 /// Prints an image reader's warnings (a guessed affine, a negative voxel size, ...) once,
 /// on stderr; `run` also puts them in the report.
 pub fn warn_image(img: &calcmesh_io::image::Image, role: &str) {
@@ -173,100 +85,6 @@ pub struct Outcome {
     pub html: PathBuf,
     /// The report.
     pub report: RunReport,
-}
-
-/// Where the inputs came from.
-#[derive(Clone, Debug, Default, Serialize, schemars::JsonSchema)]
-pub struct Inputs {
-    /// CTA image.
-    pub image: Option<String>,
-    /// Heart mesh.
-    pub heart: String,
-    /// Given segmentation.
-    pub segmentation: Option<String>,
-    /// `image` (y0), `fine` (y_ca2) or `none` (segmented here).
-    pub segmentation_grid: String,
-    /// How y0 was made when it was segmented here: `adaptive threshold` or `U-Net (MODEL)`;
-    /// `None` with a given segmentation.
-    pub segmenter: Option<String>,
-    /// Configuration file.
-    pub config: Option<String>,
-}
-
-/// The version of `report.json`'s layout ([`RunReport::schema_version`]): raised whenever
-/// a field is renamed, removed or changes meaning. Its JSON Schema is
-/// `docs/report.schema.json`.
-pub const REPORT_SCHEMA_VERSION: u32 = 2;
-
-/// `report.json`: what a `run`, `mesh` or `demo` did. Every length is in mm, volume in
-/// mm³, time in seconds. The metrics of the meshing core (`mesh.metrics`) compare the
-/// calcification mesh with y_ca2, the post-processed segmentation on the 3× grid, not
-/// with a ground truth.
-#[derive(Clone, Debug, Default, Serialize, schemars::JsonSchema)]
-pub struct RunReport {
-    /// The layout's version ([`REPORT_SCHEMA_VERSION`]; JSON Schema in
-    /// `docs/report.schema.json`).
-    pub schema_version: u32,
-    /// calcmesh version.
-    pub calcmesh_version: String,
-    /// `run`, `mesh` or `demo`.
-    pub command: String,
-    /// The stage that failed, if one did.
-    pub failed_stage: Option<String>,
-    /// Why it failed.
-    pub error: Option<String>,
-    /// Inputs.
-    pub inputs: Inputs,
-    /// Files written into the output folder.
-    pub outputs: Vec<String>,
-    /// Rayon threads.
-    pub threads: usize,
-    /// Whole run, seconds.
-    pub total_seconds: f64,
-    /// Peak resident memory (Linux VmHWM), MiB; `null` where it cannot be read.
-    pub peak_memory_mib: Option<f64>,
-    /// The pictures of report.html.
-    pub pictures: Vec<PictureInfo>,
-    /// What Algorithm 1 did (success, the stages' reports, timings and warnings; the
-    /// file reading and writing of the command are among the timings).
-    #[serde(flatten)]
-    pub result: CalcifyReport,
-}
-
-/// One picture of report.html.
-#[derive(Clone, Debug, Serialize, schemars::JsonSchema)]
-pub struct PictureInfo {
-    /// Its anchor in report.html.
-    pub id: String,
-    /// Width × height, pixels.
-    pub size: [usize; 2],
-    /// PNG size, bytes.
-    pub png_bytes: usize,
-    /// Wall time to draw and encode it, seconds (slices and 3-D are drawn in parallel).
-    pub seconds: f64,
-}
-
-/// Everything computed so far (what the pictures and the failure report can use).
-#[derive(Default)]
-pub struct State {
-    /// The CTA.
-    pub image: Option<Volume<f32>>,
-    /// The heart.
-    pub heart: Option<VolumeMesh>,
-    /// Role per heart cell.
-    pub roles: Option<Vec<Role>>,
-    /// Boundary surface of the heart (valve tissue and LV), with provenance.
-    pub heart_surface: Option<TriSurface>,
-    /// The segmentation read from --seg.
-    pub seg_input: Option<Volume<f32>>,
-    /// y0.
-    pub y0: Option<Volume<u8>>,
-    /// The y_ca2 that was meshed (post-processed, resampled or given).
-    pub y_ca2: Option<Volume<u8>>,
-    /// y_ca2 came from post-processing.
-    pub postprocessed: bool,
-    /// The calcified heart mesh and the calcification surface.
-    pub calcified: Option<(VolumeMesh, TriSurface)>,
 }
 
 /// Files written by this run, removed again if a later write fails or the run fails.
@@ -643,6 +461,7 @@ fn print_summary(r: &RunReport) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mesh_cmd::Config;
 
     /// `docs/report.schema.json` is the schema the report types generate (their doc
     /// comments are its descriptions). After an intended change of the report, rerun
