@@ -27,6 +27,7 @@
 
 use crate::predicates::{o3, segment_intersects_triangle, triangle_box};
 use crate::quality::{cross, dot, norm, sub};
+use crate::vec3::{add, scale};
 use crate::TriSurface;
 
 /// Most triangles in a leaf.
@@ -138,16 +139,6 @@ fn box_dist2(lo: &[f64; 3], hi: &[f64; 3], p: [f64; 3]) -> f64 {
 #[inline]
 fn boxes_overlap(alo: &[f64; 3], ahi: &[f64; 3], blo: &[f64; 3], bhi: &[f64; 3]) -> bool {
     (0..3).all(|k| alo[k] <= bhi[k] && blo[k] <= ahi[k])
-}
-
-#[inline]
-fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-
-#[inline]
-fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
-    [a[0] * s, a[1] * s, a[2] * s]
 }
 
 /// The point of the closed triangle `abc` closest to `p` (Ericson, *Real-Time Collision

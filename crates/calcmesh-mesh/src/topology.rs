@@ -35,6 +35,7 @@
 
 use crate::mesh::split_quad;
 use crate::quality::{cross, dot, norm, sub};
+use crate::union_find::UnionFind;
 use crate::{MeshError, TriSurface, VolumeMesh};
 use rayon::prelude::*;
 use std::fmt;
@@ -846,14 +847,7 @@ fn vertex_fans(s: &TriSurface) -> (Vec<u32>, usize) {
     let unused = (0..nv).filter(|&v| start[v] == start[v + 1]).count();
     // the fan at v is connected iff its link graph (one edge w1-w2 per triangle
     // (v, w1, w2)) is connected; a small union-find over the link vertices
-    fn root(p: &mut [u32], mut x: u32) -> u32 {
-        while p[x as usize] != x {
-            p[x as usize] = p[p[x as usize] as usize];
-            x = p[x as usize];
-        }
-        x
-    }
-    type Buffers = (Vec<u32>, Vec<(u32, u32)>, Vec<u32>);
+    type Buffers = (Vec<u32>, Vec<(u32, u32)>, UnionFind);
     let non_manifold = |(verts, links, parent): &mut Buffers, v: usize| -> bool {
         let tris = &list[start[v] as usize..start[v + 1] as usize];
         if tris.len() <= 1 {
@@ -871,15 +865,14 @@ fn vertex_fans(s: &TriSurface) -> (Vec<u32>, usize) {
         }
         verts.sort_unstable();
         verts.dedup();
-        parent.clear();
-        parent.extend(0..verts.len() as u32);
+        parent.reset(verts.len());
         let mut comps = verts.len();
         for &(w1, w2) in links.iter() {
             let i1 = verts.binary_search(&w1).unwrap() as u32;
             let i2 = verts.binary_search(&w2).unwrap() as u32;
-            let (a, b) = (root(parent, i1), root(parent, i2));
+            let (a, b) = (parent.find(i1), parent.find(i2));
             if a != b {
-                parent[a as usize] = b;
+                parent.link(a, b);
                 comps -= 1;
             }
         }
@@ -888,7 +881,7 @@ fn vertex_fans(s: &TriSurface) -> (Vec<u32>, usize) {
     let flags: Vec<bool> = (0..nv)
         .into_par_iter()
         .with_min_len(1 << 12)
-        .map_init(|| (Vec::new(), Vec::new(), Vec::new()), non_manifold)
+        .map_init(|| (Vec::new(), Vec::new(), UnionFind::new(0)), non_manifold)
         .collect();
     let bad: Vec<u32> = (0..nv as u32).filter(|&v| flags[v as usize]).collect();
     (bad, unused)
@@ -910,21 +903,11 @@ pub fn connected_components(s: &TriSurface) -> (usize, Vec<u32>) {
 /// out-of-range index is a component of its own. O(F α(V)).
 pub fn vertex_components(s: &TriSurface) -> (usize, Vec<u32>) {
     let nv = s.num_vertices();
-    let mut parent: Vec<u32> = (0..nv as u32).collect();
-    fn root(p: &mut [u32], mut x: u32) -> u32 {
-        while p[x as usize] != x {
-            p[x as usize] = p[p[x as usize] as usize];
-            x = p[x as usize];
-        }
-        x
-    }
+    let mut parent = UnionFind::new(nv);
     let in_range = |t: &[u32; 3]| t.iter().all(|&v| (v as usize) < nv);
     for t in s.triangles.iter().filter(|t| in_range(t)) {
         for k in 1..3 {
-            let (a, b) = (root(&mut parent, t[0]), root(&mut parent, t[k]));
-            if a != b {
-                parent[a.max(b) as usize] = a.min(b);
-            }
+            parent.union_min(t[0], t[k]);
         }
     }
     let mut comp_of_root = vec![u32::MAX; nv];
@@ -937,7 +920,7 @@ pub fn vertex_components(s: &TriSurface) -> (usize, Vec<u32>) {
                 count += 1;
                 return count - 1;
             }
-            let r = root(&mut parent, t[0]) as usize;
+            let r = parent.find(t[0]) as usize;
             if comp_of_root[r] == u32::MAX {
                 comp_of_root[r] = count;
                 count += 1;

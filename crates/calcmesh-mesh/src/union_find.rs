@@ -24,6 +24,13 @@ impl UnionFind {
         UnionFind { parent: (0..n as u32).collect() }
     }
 
+    /// Makes it `n` singletons again, keeping the allocation (for a union–find reused
+    /// across many small problems).
+    pub fn reset(&mut self, n: usize) {
+        self.parent.clear();
+        self.parent.extend(0..n as u32);
+    }
+
     /// Number of elements.
     pub fn len(&self) -> usize {
         self.parent.len()

@@ -36,6 +36,17 @@ pub fn norm(a: [f64; 3]) -> f64 {
     dot(a, a).sqrt()
 }
 
+/// `a / |a|`, computed as `a · (1 / |a|)`; the zero vector stays zero.
+#[inline]
+pub fn normalize(a: [f64; 3]) -> [f64; 3] {
+    let l = norm(a);
+    if l > 0.0 {
+        scale(a, 1.0 / l)
+    } else {
+        a
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -47,5 +58,7 @@ mod tests {
         assert_eq!(add([1.0, 2.0, 3.0], scale([1.0, 1.0, 1.0], 2.0)), [3.0, 4.0, 5.0]);
         assert_eq!(norm([3.0, 4.0, 0.0]), 5.0);
         assert_eq!(dot([1.0, 2.0, 3.0], [4.0, 5.0, 6.0]), 32.0);
+        assert_eq!(normalize([0.0, 3.0, 4.0]), [0.0, 0.6000000000000001, 0.8]);
+        assert_eq!(normalize([0.0; 3]), [0.0; 3]);
     }
 }

@@ -15,6 +15,7 @@
 use crate::nodules::Nodule;
 use crate::raster::{label, FineRoi};
 use crate::shape::{Frame, RootShape};
+use calcmesh_mesh::vec3::{add, cross, dot, normalize, scale};
 use calcmesh_mesh::{Affine, Volume};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -197,20 +198,6 @@ pub struct Anatomy {
     /// Bounding spheres: LV myocardium, LA, RA, RV (with walls), PA, descending aorta,
     /// coronaries.
     spheres: Vec<([f64; 3], f64)>,
-}
-
-fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-fn normalize(a: [f64; 3]) -> [f64; 3] {
-    let l = dot(a, a).sqrt();
-    scale(a, 1.0 / l)
 }
 
 /// What a point of the chest is.
@@ -596,10 +583,6 @@ impl Anatomy {
         }
         (Tissue::Air, dmin.min(d_body))
     }
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 /// Separable Gaussian blur, σ in voxels per axis, edges clamped.

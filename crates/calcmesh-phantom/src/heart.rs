@@ -27,6 +27,7 @@
 //! right-handed, so every hex `(0,0,0) (1,0,0) (1,1,0) (0,1,0)` + top is positive.
 
 use crate::shape::{Frame, RootShape};
+use calcmesh_mesh::vec3::{add, cross, normalize, scale, sub};
 use calcmesh_mesh::{CellKind, NamedSet, VolumeMesh};
 use serde::{Deserialize, Serialize};
 
@@ -141,31 +142,11 @@ pub enum HeartError {
     Resolution(String),
 }
 
-fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
 fn lerp(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
     add(a, scale(sub(b, a), t))
 }
 fn norm2(a: [f64; 2]) -> f64 {
     (a[0] * a[0] + a[1] * a[1]).sqrt()
-}
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
-fn normalize(a: [f64; 3]) -> [f64; 3] {
-    let l = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
-    if l > 0.0 {
-        scale(a, 1.0 / l)
-    } else {
-        a
-    }
 }
 
 /// Half-thickness offset of the free edge from the coaptation planes.

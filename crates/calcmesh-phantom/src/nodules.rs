@@ -9,6 +9,7 @@
 
 use crate::heart::HeartLayout;
 use crate::shape::RootShape;
+use calcmesh_mesh::vec3::cross;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
@@ -206,9 +207,6 @@ fn unit_random(rng: &mut impl Rng) -> [f64; 3] {
     [r * t.cos(), r * t.sin(), z]
 }
 
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
 fn normalize(a: [f64; 3]) -> [f64; 3] {
     let l = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
     a.map(|x| x / l)

@@ -22,6 +22,7 @@ use crate::slice::{
 use crate::{colors, Canvas, Plane, Rgb, Window};
 use calcmesh_mesh::quality::{tet_dihedral_range, tet_scaled_jacobian};
 use calcmesh_mesh::topology::boundary_surface;
+use calcmesh_mesh::vec3::{cross, dot, sub};
 use calcmesh_mesh::{TriSurface, Volume, VolumeMesh};
 
 /// The anatomical class of a heart cell, for colours and cut-aways.
@@ -82,15 +83,6 @@ pub struct RootFrame {
     pub leaflet_top: f64,
 }
 
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
 fn unit(a: [f64; 3]) -> Option<[f64; 3]> {
     let l = dot(a, a).sqrt();
     (l > 1e-12 && l.is_finite()).then(|| a.map(|x| x / l))

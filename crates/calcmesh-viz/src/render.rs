@@ -2,6 +2,7 @@
 //! lines, for pictures of meshes.
 
 use crate::canvas::{Canvas, Rgb};
+use calcmesh_mesh::vec3::{cross, dot};
 
 /// An orthographic camera.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -16,12 +17,6 @@ pub struct Camera {
     pub half_height: f64,
 }
 
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
 fn normalize(a: [f64; 3]) -> [f64; 3] {
     let l = dot(a, a).sqrt();
     if l > 0.0 {
