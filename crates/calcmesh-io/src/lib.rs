@@ -7,6 +7,7 @@
 
 pub mod atomic;
 pub mod image;
+mod image_common;
 pub mod inp;
 pub mod limits;
 pub mod mesh_io;

@@ -27,10 +27,10 @@
 //! x and y are negated. Data lists, multi-channel and array element types are refused
 //! with [`IoError::Unsupported`]; the data size must equal `DimSize` × the type's size.
 
-use crate::image::{
+use crate::image_common::{
     check_not_empty, data_size, inflate_exact, lps_to_ras, make_volume, orientation_code, split_text_header,
 };
-use crate::image::{DataType, Image, ImageFormat, ImageHeader};
+use crate::image_common::{DataType, Image, ImageFormat, ImageHeader};
 use crate::limits::Limits;
 use crate::IoError;
 use calcmesh_mesh::Affine;

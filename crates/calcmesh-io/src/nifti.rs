@@ -36,8 +36,8 @@
 //! gzip at the fastest level, with no file name and time stamp 0 in the gzip header, so
 //! equal inputs give byte-identical files. The write is atomic ([`crate::atomic`]).
 
-use crate::image::{check_not_empty, make_volume, orientation_code, polar_orthogonal, read_up_to};
-use crate::image::{DataType, Image, ImageFormat, ImageHeader};
+use crate::image_common::{check_not_empty, make_volume, orientation_code, polar_orthogonal, read_up_to};
+use crate::image_common::{DataType, Image, ImageFormat, ImageHeader};
 use crate::limits::Limits;
 use crate::{atomic, file_name_lower, IoError};
 use calcmesh_mesh::volume::Scalar;
@@ -420,7 +420,7 @@ pub fn nifti_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Im
             (s, i)
         }
     };
-    let (_, nbytes) = crate::image::data_size(path, "dim", dims, dt, limits)?;
+    let (_, nbytes) = crate::image_common::data_size(path, "dim", dims, dt, limits)?;
 
     let skip = vox_offset - HEADER_SIZE;
     let (ext, err) = read_up_to(&mut reader, skip);

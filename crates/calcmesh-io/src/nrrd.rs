@@ -26,10 +26,10 @@
 //! than one value per voxel and data-file lists are refused with
 //! [`IoError::Unsupported`]. The data size must equal `sizes` × the type's size exactly.
 
-use crate::image::{
+use crate::image_common::{
     check_not_empty, data_size, inflate_exact, lps_to_ras, make_volume, orientation_code, split_text_header,
 };
-use crate::image::{DataType, Image, ImageFormat, ImageHeader};
+use crate::image_common::{DataType, Image, ImageFormat, ImageHeader};
 use crate::limits::Limits;
 use crate::IoError;
 use calcmesh_mesh::Affine;
