@@ -90,6 +90,8 @@
 //! ```
 
 use crate::atomic::write_atomic_with;
+use crate::encode::{push_f64, push_u64};
+use crate::ids::IdMap;
 use crate::limits::Limits;
 use crate::IoError;
 use calcmesh_mesh::mesh::{CellKind, FaceSet, NamedSet, VolumeMesh};
@@ -1227,7 +1229,7 @@ impl Parser {
             );
         }
         self.info.skipped = skipped;
-        crate::mesh_io::check_structure(&root, &self.mesh)?;
+        crate::structure::check_structure(&root, &self.mesh)?;
         Ok((self.mesh, self.info))
     }
 
@@ -1298,46 +1300,6 @@ impl Parser {
             }
         }
         Ok(out)
-    }
-}
-
-/// Id → index lookup: a dense table when the ids are compact, else a hash map.
-pub(crate) enum IdMap {
-    Dense(Vec<u32>),
-    Hash(HashMap<u64, u32>),
-}
-
-impl IdMap {
-    /// Builds the map; `Err((first, second))` are the indices of a repeated id.
-    pub(crate) fn build(ids: &[u64]) -> Result<IdMap, (usize, usize)> {
-        let max = ids.par_iter().copied().max().unwrap_or(0);
-        if (max as u128) <= 2 * ids.len() as u128 + 1_000_000 {
-            let mut table = vec![u32::MAX; max as usize + 1];
-            for (i, &id) in ids.iter().enumerate() {
-                let slot = &mut table[id as usize];
-                if *slot != u32::MAX {
-                    return Err((*slot as usize, i));
-                }
-                *slot = i as u32;
-            }
-            Ok(IdMap::Dense(table))
-        } else {
-            let mut m = HashMap::with_capacity(ids.len());
-            for (i, &id) in ids.iter().enumerate() {
-                if let Some(first) = m.insert(id, i as u32) {
-                    return Err((first as usize, i));
-                }
-            }
-            Ok(IdMap::Hash(m))
-        }
-    }
-
-    #[inline]
-    pub(crate) fn get(&self, id: u64) -> Option<u32> {
-        match self {
-            IdMap::Dense(t) => t.get(id as usize).copied().filter(|&i| i != u32::MAX),
-            IdMap::Hash(m) => m.get(&id).copied(),
-        }
     }
 }
 
@@ -1687,7 +1649,7 @@ pub fn write_inp(path: &Path, mesh: &VolumeMesh) -> Result<(), IoError> {
 
 /// Writes `mesh` as an Abaqus `.inp` file (atomically).
 pub fn write_inp_with(path: &Path, mesh: &VolumeMesh, opts: &InpWriteOptions) -> Result<(), IoError> {
-    crate::mesh_io::check_structure(path, mesh)?;
+    crate::structure::check_structure(path, mesh)?;
     let plan = WritePlan::new(path, mesh, opts)?;
     write_atomic_with(path, |w| plan.write(w, mesh).map_err(|e| IoError::os(path, e)))
 }
@@ -1926,28 +1888,6 @@ fn write_id_list(w: &mut dyn Write, members: &[u32], ids: &[u64]) -> std::io::Re
         buf.extend_from_slice(if k % 16 == 15 || k + 1 == members.len() { b"\n" } else { b", " });
     }
     w.write_all(&buf)
-}
-
-#[inline]
-pub(crate) fn push_u64(buf: &mut Vec<u8>, mut v: u64) {
-    let mut tmp = [0u8; 20];
-    let mut i = 20;
-    loop {
-        i -= 1;
-        tmp[i] = b'0' + (v % 10) as u8;
-        v /= 10;
-        if v == 0 {
-            break;
-        }
-    }
-    buf.extend_from_slice(&tmp[i..]);
-}
-
-/// Shortest representation that parses back to the same `f64` (Rust's `{:?}`).
-#[inline]
-pub(crate) fn push_f64(buf: &mut Vec<u8>, x: f64) {
-    use std::io::Write as _;
-    let _ = write!(buf, "{x:?}");
 }
 
 #[cfg(test)]

@@ -6,6 +6,8 @@
 //! run never leaves a half-written file.
 
 pub mod atomic;
+mod encode;
+mod ids;
 pub mod image;
 mod image_common;
 pub mod inp;
@@ -16,8 +18,11 @@ pub mod msh;
 pub mod nifti;
 pub mod nrrd;
 pub mod outputs;
+mod structure;
 pub mod surface_io;
 pub mod vtk;
+pub mod vtk_scheme;
+mod vtk_values;
 pub mod vtu;
 
 use std::path::{Path, PathBuf};

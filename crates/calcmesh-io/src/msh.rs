@@ -76,7 +76,8 @@
 //! reads back to the same `f64`.
 
 use crate::atomic::write_atomic_with;
-use crate::inp::{push_f64, push_u64, IdMap};
+use crate::encode::{push_f64, push_u64};
+use crate::ids::IdMap;
 use crate::limits::Limits;
 use crate::IoError;
 use calcmesh_mesh::mesh::{CellKind, FaceSet, NamedSet, VolumeMesh};
@@ -861,7 +862,7 @@ impl<'a> Reader<'a> {
                 self.ignored_lines
             );
         }
-        crate::mesh_io::check_structure(path, &self.mesh)?;
+        crate::structure::check_structure(path, &self.mesh)?;
         Ok(self.mesh)
     }
 }
@@ -1037,7 +1038,7 @@ pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
 
 /// Writes `mesh` as MSH 4.1 in the given encoding (atomically).
 pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> Result<(), IoError> {
-    crate::mesh_io::check_structure(path, mesh)?;
+    crate::structure::check_structure(path, mesh)?;
     if mesh.node_ids.contains(&0) || mesh.cell_ids.contains(&0) {
         return Err(IoError::unsupported(path, "node or element id 0: Gmsh tags must be ≥ 1"));
     }

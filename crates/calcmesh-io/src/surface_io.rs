@@ -22,8 +22,8 @@
 //! None of these formats carries [`TriSurface::vertex_node`] or
 //! [`TriSurface::face_source`]; they are written as absent.
 
+use crate::encode::{fmt_f64, put_all};
 use crate::limits::Limits;
-use crate::vtk::fmt_f64;
 use crate::{atomic, file_name_lower, IoError};
 use calcmesh_mesh::TriSurface;
 use std::collections::HashMap;
@@ -517,8 +517,8 @@ pub fn write_ply(path: &Path, s: &TriSurface) -> Result<(), IoError> {
             s.vertices.len(),
             s.triangles.len()
         )?;
-        crate::vtu::put_all(w, 3 * s.vertices.len(), |i| s.vertices[i / 3][i % 3].to_le_bytes())?;
-        crate::vtu::put_all(w, s.triangles.len(), |t| {
+        put_all(w, 3 * s.vertices.len(), |i| s.vertices[i / 3][i % 3].to_le_bytes())?;
+        put_all(w, s.triangles.len(), |t| {
             let mut r = [0u8; 13];
             r[0] = 3;
             for k in 0..3 {

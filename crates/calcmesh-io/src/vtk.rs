@@ -15,9 +15,9 @@
 //! Cell kinds, the wedge node order (both orders read, decided per file by the sign of the
 //! wedges' volumes) and the data scheme (`node_id`, `element_id`, `part`, `elset:NAME`,
 //! `nset:NAME`, and the field data `part:NAME` and `surface:NAME`) are those of
-//! [`crate::vtu`]; the same rules give defaults for files without them. Every count of the
-//! file (`POINTS n`, `CELLS n size`, `CELL_TYPES n`, the values of a kept or ASCII array) is
-//! checked against the memory budget ([`crate::limits`]) before it is read.
+//! [`crate::vtk_scheme`]; the same rules give defaults for files without them. Every count
+//! of the file (`POINTS n`, `CELLS n size`, `CELL_TYPES n`, the values of a kept or ASCII
+//! array) is checked against the memory budget ([`crate::limits`]) before it is read.
 //!
 //! # What is written
 //!
@@ -27,16 +27,18 @@
 //! coordinates bit for bit. Binary is big-endian. Every integer array (ids, `part`, set
 //! flags, part names, surfaces) is `vtktypeint64`, the one integer type that VTK's legacy
 //! reader and meshio both read correctly; names are `%XX`-escaped. Wedges are in calcmesh's
-//! (VTK ≥ 9.7) node order, see [`crate::vtu`]. The part names and surfaces are a
+//! (VTK ≥ 9.7) node order, see [`crate::vtk_scheme`]. The part names and surfaces are a
 //! dataset-level `FIELD FieldData`: VTK and ParaView read them, meshio 5.3.5 skips them
 //! (it reads them from `.vtu`). For big meshes prefer `.vtu`.
 
+use crate::encode::{fmt_f64, put_all};
 use crate::limits::Limits;
-use crate::vtu::{
-    build_mesh, check_nonempty, check_point_index, kind_of_vtk_type, put_all, scheme_arrays, vtk_cell_type,
-    vtk_type_name, wanted_cell_array, wanted_field_array, wanted_point_array, DType, RawGrid, SchemeArray,
-    SchemeArrays, SchemeData, Values, SURFACE_PREFIX,
+use crate::vtk_scheme::{
+    build_mesh, check_point_index, kind_of_vtk_type, scheme_arrays, vtk_cell_type, vtk_type_name, wanted_cell_array,
+    wanted_field_array, wanted_point_array, RawGrid, SchemeArray, SchemeArrays, SchemeData, BYTES_PER_CELL,
+    BYTES_PER_POINT, SURFACE_PREFIX,
 };
+use crate::vtk_values::{check_nonempty, line_of, parse_ascii_values, DType, Values};
 use crate::{atomic, IoError};
 use calcmesh_mesh::VolumeMesh;
 use std::io::{self, Write};
@@ -67,9 +69,9 @@ pub fn write_vtk(path: &Path, mesh: &VolumeMesh, binary: bool) -> Result<(), IoE
 
 /// What a legacy `.vtk` written from `mesh` does not keep, or keeps in a way some readers
 /// take differently, one sentence each, for a converter to warn about: what
-/// [`crate::vtu::conversion_losses`] says, and that meshio does not read the surfaces.
+/// [`crate::vtk_scheme::conversion_losses`] says, and that meshio does not read the surfaces.
 pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
-    let mut out = crate::vtu::conversion_losses(mesh);
+    let mut out = crate::vtk_scheme::conversion_losses(mesh);
     if !mesh.surfaces.is_empty() {
         let names: Vec<&str> = mesh.surfaces.iter().map(|s| s.name.as_str()).collect();
         out.push(format!(
@@ -79,16 +81,6 @@ pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
         ));
     }
     out
-}
-
-/// Formats an `f64` with the shortest decimal that parses back to the same value.
-pub(crate) fn fmt_f64(x: f64) -> String {
-    let a = x.abs();
-    if x == 0.0 || (1e-5..1e16).contains(&a) || !x.is_finite() {
-        format!("{x}")
-    } else {
-        format!("{x:e}")
-    }
 }
 
 /// VTK's escaping of array names: bytes outside `!`..`~` and `%` become `%XX`.
@@ -174,7 +166,7 @@ impl<'a> Reader<'a> {
     }
 
     fn err(&self, at: usize, msg: impl Into<String>) -> IoError {
-        IoError::parse(self.path, Some(crate::vtu::line_of(self.b, at)), msg)
+        IoError::parse(self.path, Some(line_of(self.b, at)), msg)
     }
 
     /// The next line as is (without its newline); `None` at the end of the file.
@@ -281,7 +273,7 @@ impl<'a> Reader<'a> {
             k += 1;
         }
         self.pos = i;
-        crate::vtu::parse_ascii_values(&b[start..i], ty, Some(count)).map_err(|m| self.err(at, format!("{what}: {m}")))
+        parse_ascii_values(&b[start..i], ty, Some(count)).map_err(|m| self.err(at, format!("{what}: {m}")))
     }
 
     fn int_values(&mut self, count: usize, ty: &LType, what: &str, at: usize) -> Result<Vec<i64>, IoError> {
@@ -349,7 +341,7 @@ impl<'a> Reader<'a> {
                 "POINTS" => {
                     let n = num(1, "the number of points")?;
                     let ty = ltype(2)?;
-                    self.claim(&format!("POINTS ({n} points)"), n, crate::vtu::BYTES_PER_POINT + 24)?;
+                    self.claim(&format!("POINTS ({n} points)"), n, BYTES_PER_POINT + 24)?;
                     if n >= u32::MAX as usize {
                         return Err(IoError::unsupported(self.path, "more than 2^32 - 1 points"));
                     }
@@ -361,7 +353,7 @@ impl<'a> Reader<'a> {
                 "CELLS" => {
                     let a = num(1, "the number of cells")?;
                     let m = num(2, "the size")?;
-                    self.claim(&format!("CELLS ({a} cells)"), a, crate::vtu::BYTES_PER_CELL)?;
+                    self.claim(&format!("CELLS ({a} cells)"), a, BYTES_PER_CELL)?;
                     self.claim(&format!("CELLS / CONNECTIVITY ({m} entries)"), m, 16)?;
                     if let Some((oat, oline)) = self.take_line_if("OFFSETS") {
                         let oty = legacy_type(oline.split_whitespace().nth(1).unwrap_or("int"))
@@ -569,7 +561,7 @@ impl<'a> Reader<'a> {
             return Err(self.err(self.b.len(), format!("CELL_TYPES lists {} cells, CELLS lists {nc}", types.len())));
         }
         let np = g.points.len();
-        let line = Some(crate::vtu::line_of(self.b, cat));
+        let line = Some(line_of(self.b, cat));
         g.connectivity = conn
             .iter()
             .enumerate()
@@ -725,13 +717,5 @@ mod tests {
         assert_eq!(e, "elset:my%20set%251");
         assert_eq!(decode_name(&e), n);
         assert_eq!(decode_name("a%2"), "a%2");
-    }
-
-    #[test]
-    fn float_text_round_trips_bit_for_bit() {
-        for x in [0.1, -1.0 / 3.0, 1e-300, 6.02e23, 123456.789, -0.0, 5e-6, 1e16] {
-            let s = fmt_f64(x);
-            assert_eq!(s.parse::<f64>().unwrap().to_bits(), x.to_bits(), "{s}");
-        }
     }
 }
