@@ -140,6 +140,69 @@ fn is_name_char(c: u8) -> bool {
     c.is_ascii_alphanumeric() || matches!(c, b'_' | b'-' | b'.' | b':') || c >= 0x80
 }
 
+/// The start tag `<name key="value" ...>` or `<name .../>` at `b[i]`: the element, whether
+/// it closes itself, and the offset just after the tag.
+fn parse_start_tag(b: &[u8], i: usize) -> Result<(Elem, bool, usize), (usize, String)> {
+    let n = b.len();
+    let start = i;
+    let mut j = i + 1;
+    while j < n && is_name_char(b[j]) {
+        j += 1;
+    }
+    if j == i + 1 {
+        return Err((i, "'<' not followed by a tag name".into()));
+    }
+    let mut e = Elem { name: String::from_utf8_lossy(&b[i + 1..j]).into_owned(), pos: start, ..Elem::default() };
+    let self_closing;
+    loop {
+        while j < n && b[j].is_ascii_whitespace() {
+            j += 1;
+        }
+        if j >= n {
+            return Err((start, format!("unterminated start tag <{}", e.name)));
+        }
+        if b[j] == b'>' {
+            self_closing = false;
+            j += 1;
+            break;
+        }
+        if b[j..].starts_with(b"/>") {
+            self_closing = true;
+            j += 2;
+            break;
+        }
+        let k0 = j;
+        while j < n && is_name_char(b[j]) {
+            j += 1;
+        }
+        if j == k0 {
+            return Err((j, format!("bad character in start tag <{}", e.name)));
+        }
+        let key = String::from_utf8_lossy(&b[k0..j]).into_owned();
+        while j < n && b[j].is_ascii_whitespace() {
+            j += 1;
+        }
+        if j >= n || b[j] != b'=' {
+            return Err((k0, format!("attribute {key} of <{}> has no value", e.name)));
+        }
+        j += 1;
+        while j < n && b[j].is_ascii_whitespace() {
+            j += 1;
+        }
+        let q = *b.get(j).ok_or((k0, format!("attribute {key} of <{}> has no value", e.name)))?;
+        if q != b'"' && q != b'\'' {
+            return Err((j, format!("attribute {key} of <{}> is not quoted", e.name)));
+        }
+        let v0 = j + 1;
+        let v1 = b[v0..].iter().position(|&c| c == q).map(|p| p + v0);
+        let v1 = v1.ok_or((k0, format!("unterminated value of attribute {key}")))?;
+        let value = decode_entities(&b[v0..v1]).map_err(|m| (k0, m))?;
+        e.attrs.push((key, value));
+        j = v1 + 1;
+    }
+    Ok((e, self_closing, j))
+}
+
 /// Parses the XML part of a VTK file, stopping at `<AppendedData>`.
 fn parse_xml(b: &[u8]) -> Result<Xml, (usize, String)> {
     let n = b.len();
@@ -195,63 +258,8 @@ fn parse_xml(b: &[u8]) -> Result<Xml, (usize, String)> {
             }
         } else {
             let start = i;
-            let mut j = i + 1;
-            while j < n && is_name_char(b[j]) {
-                j += 1;
-            }
-            if j == i + 1 {
-                return Err((i, "'<' not followed by a tag name".into()));
-            }
-            let mut e =
-                Elem { name: String::from_utf8_lossy(&b[i + 1..j]).into_owned(), pos: start, ..Elem::default() };
-            let self_closing;
-            loop {
-                while j < n && b[j].is_ascii_whitespace() {
-                    j += 1;
-                }
-                if j >= n {
-                    return Err((start, format!("unterminated start tag <{}", e.name)));
-                }
-                if b[j] == b'>' {
-                    self_closing = false;
-                    j += 1;
-                    break;
-                }
-                if b[j..].starts_with(b"/>") {
-                    self_closing = true;
-                    j += 2;
-                    break;
-                }
-                let k0 = j;
-                while j < n && is_name_char(b[j]) {
-                    j += 1;
-                }
-                if j == k0 {
-                    return Err((j, format!("bad character in start tag <{}", e.name)));
-                }
-                let key = String::from_utf8_lossy(&b[k0..j]).into_owned();
-                while j < n && b[j].is_ascii_whitespace() {
-                    j += 1;
-                }
-                if j >= n || b[j] != b'=' {
-                    return Err((k0, format!("attribute {key} of <{}> has no value", e.name)));
-                }
-                j += 1;
-                while j < n && b[j].is_ascii_whitespace() {
-                    j += 1;
-                }
-                let q = *b.get(j).ok_or((k0, format!("attribute {key} of <{}> has no value", e.name)))?;
-                if q != b'"' && q != b'\'' {
-                    return Err((j, format!("attribute {key} of <{}> is not quoted", e.name)));
-                }
-                let v0 = j + 1;
-                let v1 = b[v0..].iter().position(|&c| c == q).map(|p| p + v0);
-                let v1 = v1.ok_or((k0, format!("unterminated value of attribute {key}")))?;
-                let value = decode_entities(&b[v0..v1]).map_err(|m| (k0, m))?;
-                e.attrs.push((key, value));
-                j = v1 + 1;
-            }
-            i = j;
+            let (e, self_closing, end) = parse_start_tag(b, i)?;
+            i = end;
             let is_appended = e.name == "AppendedData" && !self_closing;
             stack.push(e);
             if is_appended {
@@ -542,6 +550,40 @@ fn parse_vtu(path: &Path, b: &[u8], limits: &Limits) -> Result<RawGrid, IoError>
     let tags = b[..xml_end].iter().filter(|&&c| c == b'<').count() as u64;
     limits.check_items(path, &format!("the XML tree ({tags} tags)"), tags, XML_BYTES_PER_TAG)?;
     let xml = parse_xml(b).map_err(|(pos, m)| IoError::parse(path, Some(line_of(b, pos)), format!("XML: {m}")))?;
+    let (ctx, ug) = file_context(path, b, limits, &xml)?;
+    let mut g = RawGrid { offsets: vec![0], ..RawGrid::default() };
+    read_field_data(&ctx, ug, &mut g)?;
+    let mut names: Option<(Vec<String>, Vec<String>)> = None;
+    let mut npieces = 0;
+    for (pi, piece) in ug.children_named("Piece").enumerate() {
+        npieces += 1;
+        let (pnames, cnames) = read_piece(&ctx, pi, piece, &mut g)?;
+        match &names {
+            None => names = Some((pnames, cnames)),
+            Some((p0, c0)) => {
+                if *p0 != pnames || *c0 != cnames {
+                    return Err(IoError::unsupported(
+                        path,
+                        format!("piece {pi} has other data arrays than piece 0; calcmesh merges pieces only when they carry the same arrays"),
+                    ));
+                }
+            }
+        }
+    }
+    if npieces == 0 {
+        return Err(ctx.err(ug, "<UnstructuredGrid> has no <Piece>"));
+    }
+    Ok(g)
+}
+
+/// The file-wide settings of the `<VTKFile>` root (byte order, header type, compressor,
+/// appended data) and its `<UnstructuredGrid>`.
+fn file_context<'a, 'x>(
+    path: &'a Path,
+    b: &'a [u8],
+    limits: &'a Limits,
+    xml: &'x Xml,
+) -> Result<(Ctx<'a>, &'x Elem), IoError> {
     let root = &xml.root;
     let at = |e: &Elem, m: String| IoError::parse(path, Some(line_of(b, e.pos)), m);
     if root.name != "VTKFile" {
@@ -605,8 +647,11 @@ fn parse_vtu(path: &Path, b: &[u8], limits: &Limits) -> Result<RawGrid, IoError>
         appended_end,
         offsets,
     };
+    Ok((ctx, ug))
+}
 
-    let mut g = RawGrid { offsets: vec![0], ..RawGrid::default() };
+/// The wanted `<FieldData>` arrays: part names and surfaces.
+fn read_field_data(ctx: &Ctx<'_>, ug: &Elem, g: &mut RawGrid) -> Result<(), IoError> {
     for fd in ug.children_named("FieldData") {
         for da in fd.children_named("DataArray") {
             let name = da.attr("Name").unwrap_or("");
@@ -628,149 +673,167 @@ fn parse_vtu(path: &Path, b: &[u8], limits: &Limits) -> Result<RawGrid, IoError>
             }
         }
     }
-    let mut names: Option<(Vec<String>, Vec<String>)> = None;
-    let mut npieces = 0;
-    for (pi, piece) in ug.children_named("Piece").enumerate() {
-        npieces += 1;
-        let count = |key: &str| -> Result<usize, IoError> {
-            let s = piece.attr(key).ok_or_else(|| at(piece, format!("<Piece> {pi} has no {key}")))?;
-            s.trim().parse::<usize>().map_err(|_| at(piece, format!("<Piece> {pi}: bad {key} {s:?}")))
-        };
-        let np = count("NumberOfPoints")?;
-        let nc = count("NumberOfCells")?;
-        limits.check_items(
-            path,
-            &format!("the point table of piece {pi} ({np} points)"),
-            np as u64,
-            BYTES_PER_POINT,
-        )?;
-        limits.check_items(path, &format!("the cell table of piece {pi} ({nc} cells)"), nc as u64, BYTES_PER_CELL)?;
-        let base_point = g.points.len();
-        if base_point as u64 + np as u64 >= u32::MAX as u64 {
-            return Err(IoError::unsupported(path, "more than 2^32 - 1 points"));
+    Ok(())
+}
+
+/// Appends piece `pi` to `g`; returns the names of its wanted point and cell arrays.
+fn read_piece(ctx: &Ctx<'_>, pi: usize, piece: &Elem, g: &mut RawGrid) -> Result<(Vec<String>, Vec<String>), IoError> {
+    let (path, limits) = (ctx.path, ctx.limits);
+    let count = |key: &str| -> Result<usize, IoError> {
+        let s = piece.attr(key).ok_or_else(|| ctx.err(piece, format!("<Piece> {pi} has no {key}")))?;
+        s.trim().parse::<usize>().map_err(|_| ctx.err(piece, format!("<Piece> {pi}: bad {key} {s:?}")))
+    };
+    let np = count("NumberOfPoints")?;
+    let nc = count("NumberOfCells")?;
+    limits.check_items(path, &format!("the point table of piece {pi} ({np} points)"), np as u64, BYTES_PER_POINT)?;
+    limits.check_items(path, &format!("the cell table of piece {pi} ({nc} cells)"), nc as u64, BYTES_PER_CELL)?;
+    let base_point = g.points.len();
+    if base_point as u64 + np as u64 >= u32::MAX as u64 {
+        return Err(IoError::unsupported(path, "more than 2^32 - 1 points"));
+    }
+    if np > 0 {
+        read_points(ctx, pi, piece, np, g)?;
+    }
+    if nc > 0 {
+        read_cells(ctx, pi, piece, np, nc, base_point, g)?;
+    }
+    read_piece_arrays(ctx, pi, piece, np, nc, g)
+}
+
+/// The `<Points>` of a piece with `np > 0` points.
+fn read_points(ctx: &Ctx<'_>, pi: usize, piece: &Elem, np: usize, g: &mut RawGrid) -> Result<(), IoError> {
+    let pe = piece.child("Points").and_then(|p| p.child("DataArray"));
+    let pe = pe.ok_or_else(|| ctx.err(piece, format!("<Piece> {pi} has no <Points><DataArray>")))?;
+    let a = ctx.decode(pe, Some(np))?;
+    if a.ncomp != 3 {
+        return Err(ctx.err(pe, format!("{}: points need 3 components, found {}", Ctx::what(pe), a.ncomp)));
+    }
+    let f = a.values.to_f64();
+    g.points.extend(f.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
+    Ok(())
+}
+
+/// The `<Cells>` of a piece with `nc > 0` cells, its point indices shifted by `base_point`
+/// (the points of the pieces before it).
+fn read_cells(
+    ctx: &Ctx<'_>,
+    pi: usize,
+    piece: &Elem,
+    np: usize,
+    nc: usize,
+    base_point: usize,
+    g: &mut RawGrid,
+) -> Result<(), IoError> {
+    let (path, limits, b) = (ctx.path, ctx.limits, ctx.bytes);
+    let cells = piece.child("Cells").ok_or_else(|| ctx.err(piece, format!("<Piece> {pi} has no <Cells>")))?;
+    let get = |name: &str| {
+        cells
+            .children_named("DataArray")
+            .find(|d| d.attr("Name") == Some(name))
+            .ok_or_else(|| ctx.err(cells, format!("<Cells> of piece {pi} has no DataArray {name:?}")))
+    };
+    let (te, oe, ce) = (get("types")?, get("offsets")?, get("connectivity")?);
+    let types = ctx.int_array(te, nc)?;
+    let mut cell_types = Vec::with_capacity(nc);
+    for (c, &t) in types.iter().enumerate() {
+        if kind_of_vtk_type(t).is_none() {
+            return Err(IoError::unsupported(
+                path,
+                format!(
+                    "cell {} has VTK type {t} ({}); calcmesh reads only tetra (10), hexahedron (12), wedge (13), \
+                         pyramid (14), triangle (5) and quad (9) cells — remove or convert the others",
+                    g.types.len() + c,
+                    vtk_type_name(t)
+                ),
+            ));
         }
-        if np > 0 {
-            let pe = piece.child("Points").and_then(|p| p.child("DataArray"));
-            let pe = pe.ok_or_else(|| at(piece, format!("<Piece> {pi} has no <Points><DataArray>")))?;
-            let a = ctx.decode(pe, Some(np))?;
-            if a.ncomp != 3 {
-                return Err(ctx.err(pe, format!("{}: points need 3 components, found {}", Ctx::what(pe), a.ncomp)));
+        cell_types.push(t as u8);
+    }
+    let ends = ctx.int_array(oe, nc)?;
+    let mut local = Vec::with_capacity(nc + 1);
+    local.push(0u32);
+    let mut prev = 0i64;
+    for (c, &o) in ends.iter().enumerate() {
+        if o < prev || o > u32::MAX as i64 {
+            return Err(ctx.err(
+                oe,
+                format!(
+                    "{}: offset of cell {c} ({o}) is smaller than the one before ({prev}) or too large",
+                    Ctx::what(oe)
+                ),
+            ));
+        }
+        prev = o;
+        local.push(o as u32);
+    }
+    let nconn = prev as usize;
+    let what = format!("the connectivity of piece {pi} ({nconn} entries)");
+    limits.check_items(path, &what, nconn as u64, BYTES_PER_CONNECTIVITY_ENTRY)?;
+    let ca = ctx.decode(ce, Some(nconn))?;
+    let conn_base = g.connectivity.len() as u64;
+    if conn_base + nconn as u64 > u32::MAX as u64 {
+        return Err(IoError::unsupported(path, "more than 2^32 - 1 connectivity entries"));
+    }
+    let line = Some(line_of(b, ce.pos));
+    let conn = ca.values.map_i64(
+        |m| IoError::parse(path, line, format!("<DataArray Name=\"connectivity\">: {m}")),
+        |k, v| {
+            if (v as u64) < np as u64 {
+                return Ok(v as u32 + base_point as u32);
             }
-            let f = a.values.to_f64();
-            g.points.extend(f.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
-        }
-        if nc > 0 {
-            let cells = piece.child("Cells").ok_or_else(|| at(piece, format!("<Piece> {pi} has no <Cells>")))?;
-            let get = |name: &str| {
-                cells
-                    .children_named("DataArray")
-                    .find(|d| d.attr("Name") == Some(name))
-                    .ok_or_else(|| at(cells, format!("<Cells> of piece {pi} has no DataArray {name:?}")))
-            };
-            let (te, oe, ce) = (get("types")?, get("offsets")?, get("connectivity")?);
-            let types = ctx.int_array(te, nc)?;
-            let mut cell_types = Vec::with_capacity(nc);
-            for (c, &t) in types.iter().enumerate() {
-                if kind_of_vtk_type(t).is_none() {
-                    return Err(IoError::unsupported(
-                        path,
-                        format!(
-                            "cell {} has VTK type {t} ({}); calcmesh reads only tetra (10), hexahedron (12), wedge (13), \
-                             pyramid (14), triangle (5) and quad (9) cells — remove or convert the others",
-                            g.types.len() + c,
-                            vtk_type_name(t)
-                        ),
-                    ));
+            check_point_index(path, line, "<DataArray Name=\"connectivity\">", v, k, np, &local, &cell_types)
+        },
+    )?;
+    g.connectivity.extend_from_slice(&conn);
+    g.offsets.extend(local[1..].iter().map(|&o| o + conn_base as u32));
+    g.types.extend_from_slice(&cell_types);
+    Ok(())
+}
+
+/// The wanted `<PointData>` and `<CellData>` arrays of piece `pi`, appended to those of
+/// the pieces before it (which must carry the same ones); returns their names.
+fn read_piece_arrays(
+    ctx: &Ctx<'_>,
+    pi: usize,
+    piece: &Elem,
+    np: usize,
+    nc: usize,
+    g: &mut RawGrid,
+) -> Result<(Vec<String>, Vec<String>), IoError> {
+    let path = ctx.path;
+    let mut pnames = Vec::new();
+    let mut cnames = Vec::new();
+    for (section, n, wanted, out, nm) in [
+        ("PointData", np, wanted_point_array as fn(&str) -> bool, &mut g.point_arrays, &mut pnames),
+        ("CellData", nc, wanted_cell_array as fn(&str) -> bool, &mut g.cell_arrays, &mut cnames),
+    ] {
+        let mut k = 0;
+        for sec in piece.children_named(section) {
+            for da in sec.children_named("DataArray") {
+                let name = da.attr("Name").unwrap_or("");
+                if !wanted(name) {
+                    continue;
                 }
-                cell_types.push(t as u8);
-            }
-            let ends = ctx.int_array(oe, nc)?;
-            let mut local = Vec::with_capacity(nc + 1);
-            local.push(0u32);
-            let mut prev = 0i64;
-            for (c, &o) in ends.iter().enumerate() {
-                if o < prev || o > u32::MAX as i64 {
-                    return Err(ctx.err(
-                        oe,
-                        format!(
-                            "{}: offset of cell {c} ({o}) is smaller than the one before ({prev}) or too large",
-                            Ctx::what(oe)
-                        ),
-                    ));
-                }
-                prev = o;
-                local.push(o as u32);
-            }
-            let nconn = prev as usize;
-            let what = format!("the connectivity of piece {pi} ({nconn} entries)");
-            limits.check_items(path, &what, nconn as u64, BYTES_PER_CONNECTIVITY_ENTRY)?;
-            let ca = ctx.decode(ce, Some(nconn))?;
-            let conn_base = g.connectivity.len() as u64;
-            if conn_base + nconn as u64 > u32::MAX as u64 {
-                return Err(IoError::unsupported(path, "more than 2^32 - 1 connectivity entries"));
-            }
-            let line = Some(line_of(b, ce.pos));
-            let conn = ca.values.map_i64(
-                |m| IoError::parse(path, line, format!("<DataArray Name=\"connectivity\">: {m}")),
-                |k, v| {
-                    if (v as u64) < np as u64 {
-                        return Ok(v as u32 + base_point as u32);
-                    }
-                    check_point_index(path, line, "<DataArray Name=\"connectivity\">", v, k, np, &local, &cell_types)
-                },
-            )?;
-            g.connectivity.extend_from_slice(&conn);
-            g.offsets.extend(local[1..].iter().map(|&o| o + conn_base as u32));
-            g.types.extend_from_slice(&cell_types);
-        }
-        let mut pnames = Vec::new();
-        let mut cnames = Vec::new();
-        for (section, n, wanted, out, nm) in [
-            ("PointData", np, wanted_point_array as fn(&str) -> bool, &mut g.point_arrays, &mut pnames),
-            ("CellData", nc, wanted_cell_array as fn(&str) -> bool, &mut g.cell_arrays, &mut cnames),
-        ] {
-            let mut k = 0;
-            for sec in piece.children_named(section) {
-                for da in sec.children_named("DataArray") {
-                    let name = da.attr("Name").unwrap_or("");
-                    if !wanted(name) {
-                        continue;
-                    }
-                    let v = ctx.int_array(da, n)?;
-                    nm.push(name.to_string());
-                    if pi == 0 {
-                        out.push((name.to_string(), v));
-                    } else {
-                        match out.get_mut(k) {
-                            Some((n0, v0)) if n0 == name => v0.extend_from_slice(&v),
-                            _ => {
-                                return Err(IoError::unsupported(
-                                    path,
-                                    format!("piece {pi} has other {section} arrays than piece 0; calcmesh merges pieces only when they carry the same arrays"),
-                                ))
-                            }
+                let v = ctx.int_array(da, n)?;
+                nm.push(name.to_string());
+                if pi == 0 {
+                    out.push((name.to_string(), v));
+                } else {
+                    match out.get_mut(k) {
+                        Some((n0, v0)) if n0 == name => v0.extend_from_slice(&v),
+                        _ => {
+                            return Err(IoError::unsupported(
+                                path,
+                                format!("piece {pi} has other {section} arrays than piece 0; calcmesh merges pieces only when they carry the same arrays"),
+                            ))
                         }
                     }
-                    k += 1;
                 }
-            }
-        }
-        match &names {
-            None => names = Some((pnames, cnames)),
-            Some((p0, c0)) => {
-                if *p0 != pnames || *c0 != cnames {
-                    return Err(IoError::unsupported(
-                        path,
-                        format!("piece {pi} has other data arrays than piece 0; calcmesh merges pieces only when they carry the same arrays"),
-                    ));
-                }
+                k += 1;
             }
         }
     }
-    if npieces == 0 {
-        return Err(at(ug, "<UnstructuredGrid> has no <Piece>".into()));
-    }
-    Ok(g)
+    Ok((pnames, cnames))
 }
 
 fn collect_offsets(e: &Elem, out: &mut Vec<usize>) {
