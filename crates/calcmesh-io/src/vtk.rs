@@ -147,6 +147,18 @@ enum Active {
     Cell(usize),
 }
 
+/// What the sections read so far hold.
+struct Sections {
+    g: RawGrid,
+    dataset: bool,
+    points_read: bool,
+    /// The position of the connectivity, the CSR offsets and the connectivity as read.
+    cells: Option<(usize, Vec<u32>, Vec<i64>)>,
+    types: Option<Vec<u8>>,
+    /// The data section the attribute arrays belong to.
+    active: Active,
+}
+
 struct Reader<'a> {
     path: &'a Path,
     b: &'a [u8],
@@ -283,6 +295,23 @@ impl<'a> Reader<'a> {
     }
 
     fn read(mut self) -> Result<RawGrid, IoError> {
+        self.read_preamble()?;
+        let mut s = Sections {
+            g: RawGrid::default(),
+            dataset: false,
+            points_read: false,
+            cells: None,
+            types: None,
+            active: Active::None,
+        };
+        while let Some((at, line)) = self.next_line() {
+            self.section(&mut s, at, &line)?;
+        }
+        self.finish(s)
+    }
+
+    /// The version line, the title, and the `ASCII` / `BINARY` line.
+    fn read_preamble(&mut self) -> Result<(), IoError> {
         let (_, l1) = self.raw_line().unwrap_or_default();
         if !l1.trim_start().starts_with("# vtk DataFile Version") {
             return Err(self.err(0, "not a legacy VTK file: the first line must be '# vtk DataFile Version x.y'"));
@@ -297,269 +326,306 @@ impl<'a> Reader<'a> {
             "BINARY" => true,
             other => return Err(self.err(at, format!("line 3 must be ASCII or BINARY, found {other:?}"))),
         };
+        Ok(())
+    }
 
-        let mut g = RawGrid::default();
-        let mut dataset = false;
-        let mut points_read = false;
-        let mut cells: Option<(usize, Vec<u32>, Vec<i64>)> = None; // line pos, CSR offsets, raw connectivity
-        let mut types: Option<Vec<u8>> = None;
-        let mut active = Active::None;
-        while let Some((at, line)) = self.next_line() {
-            let tok: Vec<&str> = line.split_whitespace().collect();
-            let kw = tok[0].to_ascii_uppercase();
-            let num = |i: usize, what: &str| -> Result<usize, IoError> {
-                tok.get(i)
-                    .and_then(|s| s.parse::<usize>().ok())
-                    .ok_or_else(|| self.err(at, format!("{}: expected {what} as item {} of {line:?}", tok[0], i + 1)))
-            };
-            let ltype = |i: usize| -> Result<LType, IoError> {
-                let s = tok.get(i).copied().unwrap_or("");
-                legacy_type(s).ok_or_else(|| self.err(at, format!("{}: unknown data type {s:?}", tok[0])))
-            };
-            let name = |i: usize| -> Result<String, IoError> {
-                tok.get(i)
-                    .map(|s| decode_name(s))
-                    .ok_or_else(|| self.err(at, format!("{}: expected an array name", tok[0])))
-            };
-            let n_active = || -> Result<usize, IoError> {
-                match active {
-                    Active::Point(n) | Active::Cell(n) => Ok(n),
-                    Active::None => Err(self.err(at, format!("{} before POINT_DATA or CELL_DATA", tok[0]))),
+    /// One section, from its keyword line `line` at byte `at` through its data.
+    fn section(&mut self, s: &mut Sections, at: usize, line: &str) -> Result<(), IoError> {
+        let tok: Vec<&str> = line.split_whitespace().collect();
+        let kw = tok[0].to_ascii_uppercase();
+        let num = |i: usize, what: &str| -> Result<usize, IoError> {
+            tok.get(i)
+                .and_then(|s| s.parse::<usize>().ok())
+                .ok_or_else(|| self.err(at, format!("{}: expected {what} as item {} of {line:?}", tok[0], i + 1)))
+        };
+        let ltype = |i: usize| -> Result<LType, IoError> {
+            let s = tok.get(i).copied().unwrap_or("");
+            legacy_type(s).ok_or_else(|| self.err(at, format!("{}: unknown data type {s:?}", tok[0])))
+        };
+        let name = |i: usize| -> Result<String, IoError> {
+            tok.get(i)
+                .map(|s| decode_name(s))
+                .ok_or_else(|| self.err(at, format!("{}: expected an array name", tok[0])))
+        };
+        let n_active = || -> Result<usize, IoError> {
+            match s.active {
+                Active::Point(n) | Active::Cell(n) => Ok(n),
+                Active::None => Err(self.err(at, format!("{} before POINT_DATA or CELL_DATA", tok[0]))),
+            }
+        };
+        match kw.as_str() {
+            "DATASET" => {
+                let t = tok.get(1).copied().unwrap_or("");
+                if !t.eq_ignore_ascii_case("UNSTRUCTURED_GRID") {
+                    return Err(IoError::unsupported(
+                        self.path,
+                        format!("DATASET {t}: calcmesh reads only UNSTRUCTURED_GRID legacy VTK files"),
+                    ));
                 }
-            };
-            match kw.as_str() {
-                "DATASET" => {
-                    let t = tok.get(1).copied().unwrap_or("");
-                    if !t.eq_ignore_ascii_case("UNSTRUCTURED_GRID") {
-                        return Err(IoError::unsupported(
-                            self.path,
-                            format!("DATASET {t}: calcmesh reads only UNSTRUCTURED_GRID legacy VTK files"),
-                        ));
+                s.dataset = true;
+            }
+            "POINTS" => {
+                let n = num(1, "the number of points")?;
+                let ty = ltype(2)?;
+                s.g.points = self.points(at, n, &ty)?;
+                s.points_read = true;
+            }
+            "CELLS" => {
+                let a = num(1, "the number of cells")?;
+                let m = num(2, "the size")?;
+                s.cells = Some(self.cells(at, a, m)?);
+            }
+            "CELL_TYPES" => {
+                let n = num(1, "the number of cells")?;
+                s.types = Some(self.cell_types(at, n)?);
+            }
+            "POINT_DATA" => {
+                let n = num(1, "the number of points")?;
+                if s.points_read && n != s.g.points.len() {
+                    return Err(self.err(at, format!("POINT_DATA {n}: the file has {} points", s.g.points.len())));
+                }
+                s.active = Active::Point(n);
+            }
+            "CELL_DATA" => {
+                let n = num(1, "the number of cells")?;
+                if let Some(nc) = s.cells.as_ref().map(|c| c.1.len() - 1) {
+                    if n != nc {
+                        return Err(self.err(at, format!("CELL_DATA {n}: the file has {nc} cells")));
                     }
-                    dataset = true;
                 }
-                "POINTS" => {
-                    let n = num(1, "the number of points")?;
-                    let ty = ltype(2)?;
-                    self.claim(&format!("POINTS ({n} points)"), n, BYTES_PER_POINT + 24)?;
-                    if n >= u32::MAX as usize {
-                        return Err(IoError::unsupported(self.path, "more than 2^32 - 1 points"));
-                    }
-                    let count = n.checked_mul(3).ok_or_else(|| self.err(at, "POINTS: count overflows"))?;
-                    let v = self.values(count, &ty, "POINTS", at)?;
-                    g.points = v.to_f64().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-                    points_read = true;
+                s.active = Active::Cell(n);
+            }
+            "METADATA" => self.skip_metadata(),
+            "SCALARS" => {
+                let nm = name(1)?;
+                let ty = ltype(2)?;
+                let ncomp = if tok.len() > 3 { num(3, "the number of components")? } else { 1 };
+                let n = n_active()?;
+                self.take_line_if("LOOKUP_TABLE");
+                let count = n.checked_mul(ncomp).ok_or_else(|| self.err(at, "SCALARS: count overflows"))?;
+                self.attribute(&mut s.g, s.active, nm, ncomp, count, &ty, at)?;
+            }
+            "VECTORS" | "NORMALS" | "TENSORS" | "TENSORS6" | "GLOBAL_IDS" | "PEDIGREE_IDS" => {
+                let nm = name(1)?;
+                let ty = ltype(2)?;
+                let ncomp = match kw.as_str() {
+                    "VECTORS" | "NORMALS" => 3,
+                    "TENSORS" => 9,
+                    "TENSORS6" => 6,
+                    _ => 1,
+                };
+                let count = n_active()?.checked_mul(ncomp).ok_or_else(|| self.err(at, "count overflows"))?;
+                self.attribute(&mut s.g, s.active, nm, ncomp, count, &ty, at)?;
+            }
+            "TEXTURE_COORDINATES" => {
+                let dim = num(2, "the dimension")?;
+                let ty = ltype(3)?;
+                let count = n_active()?.checked_mul(dim).ok_or_else(|| self.err(at, "count overflows"))?;
+                self.values(count, &ty, &kw, at)?;
+            }
+            "COLOR_SCALARS" | "LOOKUP_TABLE" => {
+                let k = num(2, "a count")?;
+                let count = if kw == "LOOKUP_TABLE" { k.checked_mul(4) } else { n_active()?.checked_mul(k) };
+                let count = count.ok_or_else(|| self.err(at, "count overflows"))?;
+                let ty = if self.binary { DType::U8 } else { DType::F32 };
+                self.values(count, &LType::Num(ty), &kw, at)?;
+            }
+            "FIELD" => {
+                let k = num(2, "the number of arrays")?;
+                self.field(&mut s.g, s.active, at, k)?;
+            }
+            _ => {
+                return Err(self.err(at, format!("unknown keyword {:?} (expected a legacy VTK section such as POINTS, CELLS, CELL_TYPES, POINT_DATA, CELL_DATA)", tok[0])));
+            }
+        }
+        Ok(())
+    }
+
+    /// The `n` points of a `POINTS n type` section (`at` is its line).
+    fn points(&mut self, at: usize, n: usize, ty: &LType) -> Result<Vec<[f64; 3]>, IoError> {
+        self.claim(&format!("POINTS ({n} points)"), n, BYTES_PER_POINT + 24)?;
+        if n >= u32::MAX as usize {
+            return Err(IoError::unsupported(self.path, "more than 2^32 - 1 points"));
+        }
+        let count = n.checked_mul(3).ok_or_else(|| self.err(at, "POINTS: count overflows"))?;
+        let v = self.values(count, ty, "POINTS", at)?;
+        Ok(v.to_f64().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+    }
+
+    /// The cells of a `CELLS a m` section (`at` is its line): the `OFFSETS` and
+    /// `CONNECTIVITY` arrays of version 5.1 when they follow, else the classic list of
+    /// `count i0 i1 ...`. Returns the position of the connectivity for messages, the CSR
+    /// offsets and the connectivity as read.
+    fn cells(&mut self, at: usize, a: usize, m: usize) -> Result<(usize, Vec<u32>, Vec<i64>), IoError> {
+        self.claim(&format!("CELLS ({a} cells)"), a, BYTES_PER_CELL)?;
+        self.claim(&format!("CELLS / CONNECTIVITY ({m} entries)"), m, 16)?;
+        if let Some((oat, oline)) = self.take_line_if("OFFSETS") {
+            self.cells_offsets(oat, &oline, a, m)
+        } else {
+            self.cells_classic(at, a, m)
+        }
+    }
+
+    /// Version 5.1 cells: `OFFSETS` (its line `oline` at `oat`), then `CONNECTIVITY`.
+    fn cells_offsets(
+        &mut self,
+        oat: usize,
+        oline: &str,
+        a: usize,
+        m: usize,
+    ) -> Result<(usize, Vec<u32>, Vec<i64>), IoError> {
+        let oty = legacy_type(oline.split_whitespace().nth(1).unwrap_or("int")).unwrap_or(LType::Num(DType::I64));
+        let offs = self.int_values(a, &oty, "OFFSETS", oat)?;
+        let (cat, cline) = self
+            .take_line_if("CONNECTIVITY")
+            .ok_or_else(|| self.err(self.pos, "OFFSETS is not followed by CONNECTIVITY"))?;
+        let cty = legacy_type(cline.split_whitespace().nth(1).unwrap_or("int")).unwrap_or(LType::Num(DType::I64));
+        let conn = self.int_values(m, &cty, "CONNECTIVITY", cat)?;
+        if offs.first().is_some_and(|&o| o != 0) || (a == 0 && m != 0) {
+            return Err(self.err(oat, "OFFSETS must start with 0"));
+        }
+        let mut csr = Vec::with_capacity(a);
+        let mut prev = 0i64;
+        for (c, &o) in offs.iter().enumerate() {
+            if o < prev || o > m as i64 {
+                return Err(self.err(
+                    oat,
+                    format!("OFFSETS: entry {c} ({o}) is out of order or beyond the {m} connectivity entries"),
+                ));
+            }
+            prev = o;
+            csr.push(o as u32);
+        }
+        if a > 0 && prev != m as i64 {
+            return Err(self.err(oat, format!("OFFSETS: the last offset is {prev}, but CONNECTIVITY has {m} entries")));
+        }
+        if csr.is_empty() {
+            csr.push(0);
+        }
+        Ok((cat, csr, conn))
+    }
+
+    /// Classic cells: `a` lists of `count i0 i1 ...`, `m` integers in all.
+    fn cells_classic(&mut self, at: usize, a: usize, m: usize) -> Result<(usize, Vec<u32>, Vec<i64>), IoError> {
+        let v = self.int_values(m, &LType::Num(DType::I32), "CELLS", at)?;
+        let mut csr = vec![0u32];
+        let mut conn = Vec::with_capacity(m.saturating_sub(a));
+        let mut k = 0usize;
+        for c in 0..a {
+            let cnt = *v
+                .get(k)
+                .ok_or_else(|| self.err(at, format!("CELLS: cell {c} is missing (the size {m} is too small)")))?;
+            let end = usize::try_from(cnt).ok().and_then(|n| k.checked_add(1 + n)).filter(|&e| e <= v.len());
+            let end =
+                end.ok_or_else(|| self.err(at, format!("CELLS: cell {c} claims {cnt} points, beyond the size {m}")))?;
+            conn.extend_from_slice(&v[k + 1..end]);
+            csr.push(conn.len() as u32);
+            k = end;
+        }
+        if k != m {
+            return Err(self.err(at, format!("CELLS: {a} cells use {k} of the {m} declared entries")));
+        }
+        Ok((at, csr, conn))
+    }
+
+    /// The `n` VTK types of a `CELL_TYPES n` section, each one calcmesh reads.
+    fn cell_types(&mut self, at: usize, n: usize) -> Result<Vec<u8>, IoError> {
+        self.claim(&format!("CELL_TYPES ({n} cells)"), n, 9)?;
+        let v = self.int_values(n, &LType::Num(DType::I32), "CELL_TYPES", at)?;
+        let mut t = Vec::with_capacity(n);
+        for (c, &x) in v.iter().enumerate() {
+            if kind_of_vtk_type(x).is_none() {
+                return Err(IoError::unsupported(
+                    self.path,
+                    format!(
+                        "cell {c} has VTK type {x} ({}); calcmesh reads only tetra (10), hexahedron (12), \
+                         wedge (13), pyramid (14), triangle (5) and quad (9) cells — remove or convert the others",
+                        vtk_type_name(x)
+                    ),
+                ));
+            }
+            t.push(x as u8);
+        }
+        Ok(t)
+    }
+
+    /// The `k` arrays of a `FIELD` section (`at` is its line): field data outside
+    /// `POINT_DATA` / `CELL_DATA`, attribute arrays inside them.
+    fn field(&mut self, g: &mut RawGrid, active: Active, at: usize, k: usize) -> Result<(), IoError> {
+        for _ in 0..k {
+            let (fat, fline) = loop {
+                let (fat, fline) =
+                    self.next_line().ok_or_else(|| self.err(at, "FIELD: the file ends before all its arrays"))?;
+                if fline.eq_ignore_ascii_case("METADATA") {
+                    self.skip_metadata();
+                    continue;
                 }
-                "CELLS" => {
-                    let a = num(1, "the number of cells")?;
-                    let m = num(2, "the size")?;
-                    self.claim(&format!("CELLS ({a} cells)"), a, BYTES_PER_CELL)?;
-                    self.claim(&format!("CELLS / CONNECTIVITY ({m} entries)"), m, 16)?;
-                    if let Some((oat, oline)) = self.take_line_if("OFFSETS") {
-                        let oty = legacy_type(oline.split_whitespace().nth(1).unwrap_or("int"))
-                            .unwrap_or(LType::Num(DType::I64));
-                        let offs = self.int_values(a, &oty, "OFFSETS", oat)?;
-                        let (cat, cline) = self
-                            .take_line_if("CONNECTIVITY")
-                            .ok_or_else(|| self.err(self.pos, "OFFSETS is not followed by CONNECTIVITY"))?;
-                        let cty = legacy_type(cline.split_whitespace().nth(1).unwrap_or("int"))
-                            .unwrap_or(LType::Num(DType::I64));
-                        let conn = self.int_values(m, &cty, "CONNECTIVITY", cat)?;
-                        if offs.first().is_some_and(|&o| o != 0) || (a == 0 && m != 0) {
-                            return Err(self.err(oat, "OFFSETS must start with 0"));
-                        }
-                        let mut csr = Vec::with_capacity(a);
-                        let mut prev = 0i64;
-                        for (c, &o) in offs.iter().enumerate() {
-                            if o < prev || o > m as i64 {
-                                return Err(self.err(oat, format!("OFFSETS: entry {c} ({o}) is out of order or beyond the {m} connectivity entries")));
-                            }
-                            prev = o;
-                            csr.push(o as u32);
-                        }
-                        if a > 0 && prev != m as i64 {
+                break (fat, fline);
+            };
+            let ft: Vec<&str> = fline.split_whitespace().collect();
+            if ft.len() != 4 {
+                return Err(
+                    self.err(fat, format!("FIELD array: expected 'name components tuples type', found {fline:?}"))
+                );
+            }
+            let (ncomp, ntup) = match (ft[1].parse::<usize>(), ft[2].parse::<usize>()) {
+                (Ok(a), Ok(b)) => (a, b),
+                _ => return Err(self.err(fat, format!("FIELD array: bad sizes in {fline:?}"))),
+            };
+            let ty = legacy_type(ft[3])
+                .ok_or_else(|| self.err(fat, format!("FIELD array: unknown data type {:?}", ft[3])))?;
+            let nm = decode_name(ft[0]);
+            let count = ncomp.checked_mul(ntup).ok_or_else(|| self.err(fat, "FIELD array: size overflows"))?;
+            match active {
+                Active::None => {
+                    let v = self.values(count, &ty, &nm, fat)?;
+                    if wanted_field_array(&nm) {
+                        let surface = nm.starts_with(SURFACE_PREFIX);
+                        if surface && ncomp != 2 {
                             return Err(self.err(
-                                oat,
-                                format!("OFFSETS: the last offset is {prev}, but CONNECTIVITY has {m} entries"),
-                            ));
-                        }
-                        if csr.is_empty() {
-                            csr.push(0);
-                        }
-                        cells = Some((cat, csr, conn));
-                    } else {
-                        let v = self.int_values(m, &LType::Num(DType::I32), "CELLS", at)?;
-                        let mut csr = vec![0u32];
-                        let mut conn = Vec::with_capacity(m.saturating_sub(a));
-                        let mut k = 0usize;
-                        for c in 0..a {
-                            let cnt = *v.get(k).ok_or_else(|| {
-                                self.err(at, format!("CELLS: cell {c} is missing (the size {m} is too small)"))
-                            })?;
-                            let end =
-                                usize::try_from(cnt).ok().and_then(|n| k.checked_add(1 + n)).filter(|&e| e <= v.len());
-                            let end = end.ok_or_else(|| {
-                                self.err(at, format!("CELLS: cell {c} claims {cnt} points, beyond the size {m}"))
-                            })?;
-                            conn.extend_from_slice(&v[k + 1..end]);
-                            csr.push(conn.len() as u32);
-                            k = end;
-                        }
-                        if k != m {
-                            return Err(self.err(at, format!("CELLS: {a} cells use {k} of the {m} declared entries")));
-                        }
-                        cells = Some((at, csr, conn));
-                    }
-                }
-                "CELL_TYPES" => {
-                    let n = num(1, "the number of cells")?;
-                    self.claim(&format!("CELL_TYPES ({n} cells)"), n, 9)?;
-                    let v = self.int_values(n, &LType::Num(DType::I32), "CELL_TYPES", at)?;
-                    let mut t = Vec::with_capacity(n);
-                    for (c, &x) in v.iter().enumerate() {
-                        if kind_of_vtk_type(x).is_none() {
-                            return Err(IoError::unsupported(
-                                self.path,
+                                fat,
                                 format!(
-                                    "cell {c} has VTK type {x} ({}); calcmesh reads only tetra (10), hexahedron (12), \
-                                     wedge (13), pyramid (14), triangle (5) and quad (9) cells — remove or convert the others",
-                                    vtk_type_name(x)
+                                    "FIELD array {nm}: a surface has 2 components (element id, face), found {ncomp}"
                                 ),
                             ));
                         }
-                        t.push(x as u8);
-                    }
-                    types = Some(t);
-                }
-                "POINT_DATA" => {
-                    let n = num(1, "the number of points")?;
-                    if points_read && n != g.points.len() {
-                        return Err(self.err(at, format!("POINT_DATA {n}: the file has {} points", g.points.len())));
-                    }
-                    active = Active::Point(n);
-                }
-                "CELL_DATA" => {
-                    let n = num(1, "the number of cells")?;
-                    if let Some(nc) = cells.as_ref().map(|c| c.1.len() - 1) {
-                        if n != nc {
-                            return Err(self.err(at, format!("CELL_DATA {n}: the file has {nc} cells")));
-                        }
-                    }
-                    active = Active::Cell(n);
-                }
-                "METADATA" => self.skip_metadata(),
-                "SCALARS" => {
-                    let nm = name(1)?;
-                    let ty = ltype(2)?;
-                    let ncomp = if tok.len() > 3 { num(3, "the number of components")? } else { 1 };
-                    let n = n_active()?;
-                    self.take_line_if("LOOKUP_TABLE");
-                    let count = n.checked_mul(ncomp).ok_or_else(|| self.err(at, "SCALARS: count overflows"))?;
-                    self.attribute(&mut g, active, nm, ncomp, count, &ty, at)?;
-                }
-                "VECTORS" | "NORMALS" | "TENSORS" | "TENSORS6" | "GLOBAL_IDS" | "PEDIGREE_IDS" => {
-                    let nm = name(1)?;
-                    let ty = ltype(2)?;
-                    let ncomp = match kw.as_str() {
-                        "VECTORS" | "NORMALS" => 3,
-                        "TENSORS" => 9,
-                        "TENSORS6" => 6,
-                        _ => 1,
-                    };
-                    let count = n_active()?.checked_mul(ncomp).ok_or_else(|| self.err(at, "count overflows"))?;
-                    self.attribute(&mut g, active, nm, ncomp, count, &ty, at)?;
-                }
-                "TEXTURE_COORDINATES" => {
-                    let dim = num(2, "the dimension")?;
-                    let ty = ltype(3)?;
-                    let count = n_active()?.checked_mul(dim).ok_or_else(|| self.err(at, "count overflows"))?;
-                    self.values(count, &ty, &kw, at)?;
-                }
-                "COLOR_SCALARS" | "LOOKUP_TABLE" => {
-                    let k = num(2, "a count")?;
-                    let count = if kw == "LOOKUP_TABLE" { k.checked_mul(4) } else { n_active()?.checked_mul(k) };
-                    let count = count.ok_or_else(|| self.err(at, "count overflows"))?;
-                    let ty = if self.binary { DType::U8 } else { DType::F32 };
-                    self.values(count, &LType::Num(ty), &kw, at)?;
-                }
-                "FIELD" => {
-                    let k = num(2, "the number of arrays")?;
-                    for _ in 0..k {
-                        let (fat, fline) = loop {
-                            let (fat, fline) = self
-                                .next_line()
-                                .ok_or_else(|| self.err(at, "FIELD: the file ends before all its arrays"))?;
-                            if fline.eq_ignore_ascii_case("METADATA") {
-                                self.skip_metadata();
-                                continue;
-                            }
-                            break (fat, fline);
-                        };
-                        let ft: Vec<&str> = fline.split_whitespace().collect();
-                        if ft.len() != 4 {
-                            return Err(self.err(
-                                fat,
-                                format!("FIELD array: expected 'name components tuples type', found {fline:?}"),
-                            ));
-                        }
-                        let (ncomp, ntup) = match (ft[1].parse::<usize>(), ft[2].parse::<usize>()) {
-                            (Ok(a), Ok(b)) => (a, b),
-                            _ => return Err(self.err(fat, format!("FIELD array: bad sizes in {fline:?}"))),
-                        };
-                        let ty = legacy_type(ft[3])
-                            .ok_or_else(|| self.err(fat, format!("FIELD array: unknown data type {:?}", ft[3])))?;
-                        let nm = decode_name(ft[0]);
-                        let count =
-                            ncomp.checked_mul(ntup).ok_or_else(|| self.err(fat, "FIELD array: size overflows"))?;
-                        match active {
-                            Active::None => {
-                                let v = self.values(count, &ty, &nm, fat)?;
-                                if wanted_field_array(&nm) {
-                                    let surface = nm.starts_with(SURFACE_PREFIX);
-                                    if surface && ncomp != 2 {
-                                        return Err(self.err(
-                                            fat,
-                                            format!("FIELD array {nm}: a surface has 2 components (element id, face), found {ncomp}"),
-                                        ));
-                                    }
-                                    self.claim(&format!("FIELD array {nm} ({count} values)"), count, 8)?;
-                                    let v = v.map_i64(|m| self.err(fat, format!("{nm}: {m}")), |_, x| Ok(x))?;
-                                    if surface {
-                                        g.surface_arrays.push((nm, v));
-                                    } else {
-                                        g.field_arrays.push((nm, v));
-                                    }
-                                }
-                            }
-                            Active::Point(n) | Active::Cell(n) => {
-                                if ntup != n && (wanted_point_array(&nm) || wanted_cell_array(&nm)) {
-                                    return Err(self.err(
-                                        fat,
-                                        format!("FIELD array {nm}: {ntup} tuples, but the data section has {n}"),
-                                    ));
-                                }
-                                self.attribute(&mut g, active, nm, ncomp, count, &ty, fat)?;
-                            }
+                        self.claim(&format!("FIELD array {nm} ({count} values)"), count, 8)?;
+                        let v = v.map_i64(|m| self.err(fat, format!("{nm}: {m}")), |_, x| Ok(x))?;
+                        if surface {
+                            g.surface_arrays.push((nm, v));
+                        } else {
+                            g.field_arrays.push((nm, v));
                         }
                     }
                 }
-                _ => {
-                    return Err(self.err(at, format!("unknown keyword {:?} (expected a legacy VTK section such as POINTS, CELLS, CELL_TYPES, POINT_DATA, CELL_DATA)", tok[0])));
+                Active::Point(n) | Active::Cell(n) => {
+                    if ntup != n && (wanted_point_array(&nm) || wanted_cell_array(&nm)) {
+                        return Err(
+                            self.err(fat, format!("FIELD array {nm}: {ntup} tuples, but the data section has {n}"))
+                        );
+                    }
+                    self.attribute(g, active, nm, ncomp, count, &ty, fat)?;
                 }
             }
         }
-        if !dataset {
+        Ok(())
+    }
+
+    /// The checks once every section is read, and the grid they make.
+    fn finish(&self, s: Sections) -> Result<RawGrid, IoError> {
+        if !s.dataset {
             return Err(self.err(self.b.len(), "no DATASET line"));
         }
-        if !points_read {
+        if !s.points_read {
             return Err(self.err(self.b.len(), "no POINTS section"));
         }
-        let (cat, csr, conn) = cells.ok_or_else(|| self.err(self.b.len(), "no CELLS section"))?;
-        let types = types.ok_or_else(|| self.err(self.b.len(), "no CELL_TYPES section"))?;
+        let (cat, csr, conn) = s.cells.ok_or_else(|| self.err(self.b.len(), "no CELLS section"))?;
+        let types = s.types.ok_or_else(|| self.err(self.b.len(), "no CELL_TYPES section"))?;
         let nc = csr.len() - 1;
         if types.len() != nc {
             return Err(self.err(self.b.len(), format!("CELL_TYPES lists {} cells, CELLS lists {nc}", types.len())));
         }
+        let mut g = s.g;
         let np = g.points.len();
         let line = Some(line_of(self.b, cat));
         g.connectivity = conn
