@@ -1038,6 +1038,29 @@ pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
 
 /// Writes `mesh` as MSH 4.1 in the given encoding (atomically).
 pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> Result<(), IoError> {
+    check_writable(path, mesh)?;
+    let groups = physical_groups(path, mesh);
+    let (mut entities, mut dim_count) = cell_entities(mesh, &groups);
+    point_entities(mesh, &groups, &mut entities, &mut dim_count);
+    let host = node_host(&mut entities, &mut dim_count);
+    let bin = encoding == MshEncoding::Binary;
+    let mut o = Out { bin, buf: Vec::with_capacity(64 * (mesh.num_nodes() + mesh.num_cells()) + 1024) };
+    put_header(&mut o, &groups);
+    let mut by_dim: [Vec<&Entity>; 4] = Default::default();
+    for e in &entities {
+        by_dim[e.dim as usize].push(e);
+    }
+    put_entities(&mut o, mesh, &by_dim);
+    put_nodes(&mut o, mesh, host);
+    put_elements(&mut o, mesh, &entities, &by_dim);
+    put_surfaces(&mut o, mesh);
+    let buf = o.buf;
+    write_atomic_with(path, |w| w.write_all(&buf).map_err(|e| IoError::os(path, e)))
+}
+
+/// Refuses what MSH cannot hold: an id 0, a name with a quote or newline (and checks the
+/// structure, so that a bad index is an error, not a panic).
+fn check_writable(path: &Path, mesh: &VolumeMesh) -> Result<(), IoError> {
     crate::structure::check_structure(path, mesh)?;
     if mesh.node_ids.contains(&0) || mesh.cell_ids.contains(&0) {
         return Err(IoError::unsupported(path, "node or element id 0: Gmsh tags must be ≥ 1"));
@@ -1055,9 +1078,29 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
             return Err(IoError::unsupported(path, format!("surface name {:?} cannot be written to MSH", s.name)));
         }
     }
+    Ok(())
+}
+
+/// The physical groups of a mesh, and which of them each element set, part and node set
+/// is written as.
+struct Groups {
+    /// `(dimension, tag, name)`, in tag order.
+    names: Vec<(u8, i32, String)>,
+    /// The tag of each element set, per dimension (2 and 3 are used).
+    set_tag: Vec<[Option<i32>; 4]>,
+    /// The tag of each part, per dimension: its own group, or that of the element set of
+    /// the same name when the set holds all its cells.
+    part_tag: Vec<[Option<i32>; 4]>,
+    /// The tag of each node set (dimension 0).
+    node_set_tag: Vec<i32>,
+}
+
+/// Numbers the physical groups: the element sets first (a 3-D group, then a 2-D one,
+/// for the dimensions of their cells), then the parts that have no element set of their
+/// name, then the node sets.
+fn physical_groups(path: &Path, mesh: &VolumeMesh) -> Groups {
     let nc = mesh.num_cells();
-    // --- physical groups: (dim, tag, name) ---
-    let mut groups: Vec<(u8, i32, String)> = Vec::new();
+    let mut names: Vec<(u8, i32, String)> = Vec::new();
     let mut next_tag = 1i32;
     // element set -> tag per dim (index 2, 3)
     let mut set_tag: Vec<[Option<i32>; 4]> = vec![[None; 4]; mesh.element_sets.len()];
@@ -1072,7 +1115,7 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
         for d in [3usize, 2] {
             if dims[d] {
                 set_tag[s][d] = Some(next_tag);
-                groups.push((d as u8, next_tag, set.name.clone()));
+                names.push((d as u8, next_tag, set.name.clone()));
                 next_tag += 1;
             }
         }
@@ -1108,7 +1151,7 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
                 for d in [3usize, 2] {
                     if part_dims[p][d] {
                         part_tag[p][d] = Some(next_tag);
-                        groups.push((d as u8, next_tag, pname.clone()));
+                        names.push((d as u8, next_tag, pname.clone()));
                         next_tag += 1;
                     }
                 }
@@ -1118,10 +1161,16 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
     let mut node_set_tag = Vec::with_capacity(mesh.node_sets.len());
     for set in &mesh.node_sets {
         node_set_tag.push(next_tag);
-        groups.push((0, next_tag, set.name.clone()));
+        names.push((0, next_tag, set.name.clone()));
         next_tag += 1;
     }
-    // --- cell memberships (CSR) ---
+    Groups { names, set_tag, part_tag, node_set_tag }
+}
+
+/// The element sets of each cell, as CSR `(offsets, members)`: cell `c` is in the sets
+/// `members[offsets[c]..offsets[c + 1]]`, in set order.
+fn cell_set_memberships(mesh: &VolumeMesh) -> (Vec<u32>, Vec<u32>) {
+    let nc = mesh.num_cells();
     let mut cnt = vec![0u32; nc + 1];
     for set in &mesh.element_sets {
         for &m in &set.members {
@@ -1139,7 +1188,15 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
             fill[m as usize] += 1;
         }
     }
-    // --- cell entities ---
+    (cnt, memb)
+}
+
+/// One entity per (dimension, part, element sets) of the cells, in the order of their
+/// first cell, with its cells in blocks by kind; and the number of entities per
+/// dimension.
+fn cell_entities(mesh: &VolumeMesh, g: &Groups) -> (Vec<Entity>, [i32; 4]) {
+    let nc = mesh.num_cells();
+    let (cnt, memb) = cell_set_memberships(mesh);
     let mut entities: Vec<Entity> = Vec::new();
     let mut ent_by_key: HashMap<(u8, u32, Vec<u32>), usize> = HashMap::new();
     let mut dim_count = [0i32; 4];
@@ -1156,11 +1213,11 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
             None => {
                 dim_count[d as usize] += 1;
                 let mut phys = Vec::new();
-                if let Some(t) = part_tag[p as usize][d as usize] {
+                if let Some(t) = g.part_tag[p as usize][d as usize] {
                     phys.push(t);
                 }
                 for &s in &key.2 {
-                    if let Some(t) = set_tag[s as usize][d as usize] {
+                    if let Some(t) = g.set_tag[s as usize][d as usize] {
                         if !phys.contains(&t) {
                             phys.push(t);
                         }
@@ -1183,8 +1240,12 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
             None => ent.blocks.push((kind, vec![c as u32])),
         }
     }
-    // --- node-set point entities ---
-    let nn = mesh.num_nodes();
+    (entities, dim_count)
+}
+
+/// One point entity per combination of node sets, holding the nodes in exactly those
+/// sets, in the order of their first appearance.
+fn point_entities(mesh: &VolumeMesh, g: &Groups, entities: &mut Vec<Entity>, dim_count: &mut [i32; 4]) {
     let mut node_memb: Vec<Vec<u32>> = Vec::new();
     let mut node_slot: HashMap<u32, usize> = HashMap::new();
     let mut order: Vec<u32> = Vec::new();
@@ -1208,7 +1269,7 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
             Some(&e) => e,
             None => {
                 dim_count[0] += 1;
-                let phys = key.iter().map(|&s| node_set_tag[s as usize]).collect();
+                let phys = key.iter().map(|&s| g.node_set_tag[s as usize]).collect();
                 entities.push(Entity { dim: 0, tag: dim_count[0], phys, blocks: Vec::new(), points: Vec::new() });
                 point_ent.insert(key, entities.len() - 1);
                 entities.len() - 1
@@ -1216,7 +1277,11 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
         };
         entities[e].points.push(n);
     }
-    // the entity that hosts every node
+}
+
+/// The entity that hosts every node (the first volume, else surface, else point entity;
+/// an empty volume entity is added when there is none).
+fn node_host(entities: &mut Vec<Entity>, dim_count: &mut [i32; 4]) -> (u8, i32) {
     let host = entities
         .iter()
         .filter(|e| e.dim == 3)
@@ -1224,7 +1289,7 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
         .chain(entities.iter().filter(|e| e.dim == 0))
         .map(|e| (e.dim, e.tag))
         .next();
-    let host = match host {
+    match host {
         Some(h) => h,
         None => {
             dim_count[3] += 1;
@@ -1237,10 +1302,12 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
             });
             (3, dim_count[3])
         }
-    };
-    // --- output ---
-    let bin = encoding == MshEncoding::Binary;
-    let mut o = Out { bin, buf: Vec::with_capacity(64 * (nn + nc) + 1024) };
+    }
+}
+
+/// `$MeshFormat` and `$PhysicalNames`.
+fn put_header(o: &mut Out, g: &Groups) {
+    let bin = o.bin;
     o.text("$MeshFormat\n");
     o.text(if bin { "4.1 1 8\n" } else { "4.1 0 8\n" });
     if bin {
@@ -1248,20 +1315,19 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
         o.text("\n");
     }
     o.text("$EndMeshFormat\n");
-    if !groups.is_empty() {
+    if !g.names.is_empty() {
         o.text("$PhysicalNames\n");
-        o.text(&format!("{}\n", groups.len()));
-        for (d, t, name) in &groups {
+        o.text(&format!("{}\n", g.names.len()));
+        for (d, t, name) in &g.names {
             o.text(&format!("{d} {t} \"{name}\"\n"));
         }
         o.text("$EndPhysicalNames\n");
     }
-    // entities, by dimension
+}
+
+/// `$Entities`, by dimension.
+fn put_entities(o: &mut Out, mesh: &VolumeMesh, by_dim: &[Vec<&Entity>; 4]) {
     o.text("$Entities\n");
-    let mut by_dim: [Vec<&Entity>; 4] = Default::default();
-    for e in &entities {
-        by_dim[e.dim as usize].push(e);
-    }
     for d in 0..4 {
         o.s(by_dim[d].len() as u64);
     }
@@ -1286,7 +1352,11 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
     }
     o.end_binary();
     o.text("$EndEntities\n");
-    // nodes: one block
+}
+
+/// `$Nodes`: one block, in the host entity.
+fn put_nodes(o: &mut Out, mesh: &VolumeMesh, host: (u8, i32)) {
+    let nn = mesh.num_nodes();
     o.text("$Nodes\n");
     let (min_id, max_id) =
         (mesh.node_ids.iter().min().copied().unwrap_or(0), mesh.node_ids.iter().max().copied().unwrap_or(0));
@@ -1312,7 +1382,12 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
     }
     o.end_binary();
     o.text("$EndNodes\n");
-    // elements
+}
+
+/// `$Elements`: the cell blocks of the volume, then surface entities, then the points of
+/// the node sets (tagged after the largest element id).
+fn put_elements(o: &mut Out, mesh: &VolumeMesh, entities: &[Entity], by_dim: &[Vec<&Entity>; 4]) {
+    let nc = mesh.num_cells();
     let num_blocks: usize = entities.iter().map(|e| e.blocks.len() + usize::from(!e.points.is_empty())).sum();
     let num_points: usize = entities.iter().map(|e| e.points.len()).sum();
     let first_point_tag = mesh.max_cell_id() + 1;
@@ -1361,6 +1436,10 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
     }
     o.end_binary();
     o.text("$EndElements\n");
+}
+
+/// `$CalcmeshSurfaces`: each face surface as `(element id, face)` lines.
+fn put_surfaces(o: &mut Out, mesh: &VolumeMesh) {
     if !mesh.surfaces.is_empty() {
         o.text("$CalcmeshSurfaces\n");
         o.text(&format!("{}\n", mesh.surfaces.len()));
@@ -1377,8 +1456,6 @@ pub fn write_msh_with(path: &Path, mesh: &VolumeMesh, encoding: MshEncoding) -> 
         }
         o.text("$EndCalcmeshSurfaces\n");
     }
-    let buf = o.buf;
-    write_atomic_with(path, |w| w.write_all(&buf).map_err(|e| IoError::os(path, e)))
 }
 
 fn entity_box(mesh: &VolumeMesh, e: &Entity) -> Option<([f64; 3], [f64; 3])> {
