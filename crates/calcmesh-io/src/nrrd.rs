@@ -32,9 +32,9 @@ use crate::image_common::{
 use crate::image_common::{DataType, Image, ImageFormat, ImageHeader};
 use crate::limits::Limits;
 use crate::IoError;
-use calcmesh_mesh::Affine;
+use calcmesh_mesh::{Affine, Volume};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Reads a NRRD file (`.nrrd`, or a `.nhdr` header with its data file) into RAS+.
 pub fn read_nrrd(path: &Path) -> Result<Image, IoError> {
@@ -46,6 +46,36 @@ pub fn read_nrrd(path: &Path) -> Result<Image, IoError> {
 /// (and locates a detached data file).
 pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Image, IoError> {
     check_not_empty(path, bytes)?;
+    check_magic(path, bytes)?;
+    let (lines, data_start) = split_text_header(bytes, true, |_| false);
+    let f = Fields::parse(path, &lines)?;
+    let header_lines = lines.len() + 1;
+    let (dt, dim, sizes) = type_and_sizes(&f)?;
+    let geo = geometry(&f, dim, &sizes)?;
+    let layout = data_layout(&f, dt)?;
+    let detached = data_file(&f, limits)?;
+    let (data_path, payload): (&Path, &[u8]) = match &detached {
+        Some((b, p)) => (p.as_path(), &b[..]),
+        None => match data_start {
+            Some(s) => (path, &bytes[s..]),
+            None => {
+                return Err(IoError::parse(
+                    path,
+                    Some(header_lines),
+                    "the header has no blank line ending it and no \"data file\": no voxel data",
+                ))
+            }
+        },
+    };
+    let payload = skip_lines(data_path, payload, layout.line_skip)?;
+    let values = decode_voxels(path, data_path, payload, geo.dims, dt, &layout, limits)?;
+    let volume = make_volume(path, "space directions / space origin", geo.dims, geo.affine, values)?;
+    let header = nrrd_header(&f, dt, geo, layout.encoding, &volume);
+    Ok(Image { volume, header })
+}
+
+/// Refuses a first line other than the magic `NRRD0001` … `NRRD0005`.
+fn check_magic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
     let first_end = bytes.iter().position(|&b| b == b'\n').unwrap_or(bytes.len()).min(64);
     let first = String::from_utf8_lossy(&bytes[..first_end]);
     let first = first.trim_end();
@@ -59,41 +89,67 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Ima
             format!("wrong magic: first line is {first:?} (expected \"NRRD0001\" … \"NRRD0005\"): not a NRRD file"),
         ));
     }
-    let (lines, data_start) = split_text_header(bytes, true, |_| false);
-    let mut fields: BTreeMap<String, (usize, String)> = BTreeMap::new();
-    for (no, text) in lines.iter().skip(1) {
-        let t = text.trim();
-        if t.starts_with('#') || t.is_empty() {
-            continue;
-        }
-        if let Some(kv) = t.find(":=") {
-            if t[..kv].find(": ").is_none() {
-                continue; // key/value pair
+    Ok(())
+}
+
+/// The header's fields by canonical name, each with its line and value.
+struct Fields<'p> {
+    path: &'p Path,
+    map: BTreeMap<String, (usize, String)>,
+}
+
+impl<'p> Fields<'p> {
+    /// The `field: value` lines after the magic; comments and `key:=value` pairs are
+    /// skipped, a field given twice is an error.
+    fn parse(path: &'p Path, lines: &[(usize, std::borrow::Cow<'_, str>)]) -> Result<Fields<'p>, IoError> {
+        let mut fields: BTreeMap<String, (usize, String)> = BTreeMap::new();
+        for (no, text) in lines.iter().skip(1) {
+            let t = text.trim();
+            if t.starts_with('#') || t.is_empty() {
+                continue;
+            }
+            if let Some(kv) = t.find(":=") {
+                if t[..kv].find(": ").is_none() {
+                    continue; // key/value pair
+                }
+            }
+            let Some(colon) = t.find(": ").or_else(|| t.strip_suffix(':').map(|s| s.len())) else {
+                return Err(IoError::parse(path, Some(*no), format!("{t:?} is not a \"field: value\" line")));
+            };
+            let key = canonical_field(&t[..colon]);
+            let value = t[colon + 1..].trim().to_string();
+            if let Some((prev, _)) = fields.insert(key.clone(), (*no, value)) {
+                return Err(IoError::parse(
+                    path,
+                    Some(*no),
+                    format!("field \"{key}\" given twice (also on line {prev})"),
+                ));
             }
         }
-        let Some(colon) = t.find(": ").or_else(|| t.strip_suffix(':').map(|s| s.len())) else {
-            return Err(IoError::parse(path, Some(*no), format!("{t:?} is not a \"field: value\" line")));
-        };
-        let key = canonical_field(&t[..colon]);
-        let value = t[colon + 1..].trim().to_string();
-        if let Some((prev, _)) = fields.insert(key.clone(), (*no, value)) {
-            return Err(IoError::parse(path, Some(*no), format!("field \"{key}\" given twice (also on line {prev})")));
-        }
+        Ok(Fields { path, map: fields })
     }
-    let header_lines = lines.len() + 1;
-    let get = |k: &str| fields.get(k).map(|(l, v)| (*l, v.as_str()));
-    let need = |k: &str| get(k).ok_or_else(|| IoError::parse(path, None, format!("missing required field \"{k}\"")));
 
-    // --- type, dimension, sizes
-    let (tline, tname) = need("type")?;
+    fn get(&self, k: &str) -> Option<(usize, &str)> {
+        self.map.get(k).map(|(l, v)| (*l, v.as_str()))
+    }
+
+    fn need(&self, k: &str) -> Result<(usize, &str), IoError> {
+        self.get(k).ok_or_else(|| IoError::parse(self.path, None, format!("missing required field \"{k}\"")))
+    }
+}
+
+/// `type`, `dimension` and `sizes` (one per axis, fastest first).
+fn type_and_sizes(f: &Fields<'_>) -> Result<(DataType, usize, Vec<usize>), IoError> {
+    let path = f.path;
+    let (tline, tname) = f.need("type")?;
     let dt = nrrd_type(path, tline, tname)?;
-    let (dline, dstr) = need("dimension")?;
+    let (dline, dstr) = f.need("dimension")?;
     let dim: usize = dstr
         .parse()
         .ok()
         .filter(|d| (1..=16).contains(d))
         .ok_or_else(|| IoError::parse(path, Some(dline), format!("dimension: {dstr:?} is not a number 1..16")))?;
-    let (sline, sstr) = need("sizes")?;
+    let (sline, sstr) = f.need("sizes")?;
     let sizes: Vec<usize> = sstr
         .split_whitespace()
         .map(|s| s.parse::<usize>().ok().filter(|&v| v >= 1))
@@ -106,80 +162,128 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Ima
                 format!("sizes: {sstr:?} must be {dim} whole numbers >= 1 (dimension is {dim})"),
             )
         })?;
+    Ok((dt, dim, sizes))
+}
 
-    // --- geometry
-    let space = get("space");
-    let space_dim = get("space dimension");
+/// Where the voxels are: the RAS+ affine, the three spatial sizes, and where they came
+/// from.
+struct Geometry {
+    affine: Affine,
+    dims: [usize; 3],
+    source_space: String,
+    affine_source: &'static str,
+}
+
+/// The geometry from `space` / `space dimension` with `space directions` and `space
+/// origin`, else from `spacings`; converted to RAS+.
+fn geometry(f: &Fields<'_>, dim: usize, sizes: &[usize]) -> Result<Geometry, IoError> {
+    let space = f.get("space");
+    let space_dim = f.get("space dimension");
     let (affine_file, source_space, flip, affine_source, dims) = if space.is_some() || space_dim.is_some() {
-        let (name, flip) = match space {
-            Some((l, s)) => space_frame(path, l, s)?,
-            None => {
-                let (l, s) = space_dim.unwrap_or((0, ""));
-                if s.trim() != "3" {
-                    return Err(IoError::unsupported(
-                        path,
-                        format!("line {l}: space dimension {s}: only 3-D space is read"),
-                    ));
-                }
-                ("unspecified".to_string(), false)
-            }
-        };
-        let (dirline, dirs) = need("space directions")?;
-        let dirs = parse_directions(path, dirline, dirs, dim)?;
-        let spatial: Vec<usize> = (0..dim).filter(|&a| dirs[a].is_some()).collect();
-        if spatial.len() != 3 {
-            return Err(IoError::unsupported(
-                path,
-                format!("line {dirline}: space directions: {} spatial axes; calcmesh reads 3-D images", spatial.len()),
-            ));
-        }
-        for a in 0..dim {
-            if dirs[a].is_none() && sizes[a] != 1 {
-                return Err(IoError::unsupported(
-                    path,
-                    format!("axis {a} is non-spatial with {} samples (a vector or time axis); calcmesh reads scalar 3-D images: extract one component first", sizes[a]),
-                ));
-            }
-        }
-        let origin = match get("space origin") {
-            Some((l, s)) => parse_vector(path, l, "space origin", s)?,
-            None => [0.0; 3],
-        };
-        let mut lin = [[0.0; 3]; 3];
-        for (c, &a) in spatial.iter().enumerate() {
-            let v = dirs[a].unwrap_or([0.0; 3]);
-            for r in 0..3 {
-                lin[r][c] = v[r];
-            }
-        }
-        let dims = [sizes[spatial[0]], sizes[spatial[1]], sizes[spatial[2]]];
-        (Affine::from_parts(lin, origin), name, flip, "space directions", dims)
+        space_geometry(f, space, space_dim, dim, sizes)?
     } else {
-        if dim != 3 {
-            return Err(IoError::unsupported(
-                path,
-                format!("dimension {dim} without a \"space\" field; calcmesh reads 3-D images"),
-            ));
-        }
-        let spacing = match get("spacings") {
-            Some((l, s)) => {
-                let v = parse_numbers(path, l, "spacings", s)?;
-                if v.len() != 3 {
-                    return Err(IoError::parse(path, Some(l), format!("spacings: {} values for dimension 3", v.len())));
-                }
-                if let Some(bad) = v.iter().find(|x| !x.is_finite() || **x == 0.0) {
-                    return Err(IoError::parse(path, Some(l), format!("spacings: {bad} is not a usable voxel size")));
-                }
-                [v[0], v[1], v[2]]
-            }
-            None => [1.0; 3],
-        };
-        (Affine::scaling(spacing), "unspecified".to_string(), false, "spacings", [sizes[0], sizes[1], sizes[2]])
+        spacings_geometry(f, dim, sizes)?
     };
     let affine = if flip { lps_flip(&affine_file, &source_space) } else { affine_file };
+    Ok(Geometry { affine, dims, source_space, affine_source })
+}
 
-    // --- data
-    let (eline, enc) = need("encoding")?;
+/// The affine in the file's space, the space's name, whether x/y are to be negated, the
+/// affine's source and the spatial sizes.
+type FileGeometry = (Affine, String, bool, &'static str, [usize; 3]);
+
+/// The geometry of a file with a `space` or a `space dimension` field.
+fn space_geometry(
+    f: &Fields<'_>,
+    space: Option<(usize, &str)>,
+    space_dim: Option<(usize, &str)>,
+    dim: usize,
+    sizes: &[usize],
+) -> Result<FileGeometry, IoError> {
+    let path = f.path;
+    let (name, flip) = match space {
+        Some((l, s)) => space_frame(path, l, s)?,
+        None => {
+            let (l, s) = space_dim.unwrap_or((0, ""));
+            if s.trim() != "3" {
+                return Err(IoError::unsupported(
+                    path,
+                    format!("line {l}: space dimension {s}: only 3-D space is read"),
+                ));
+            }
+            ("unspecified".to_string(), false)
+        }
+    };
+    let (dirline, dirs) = f.need("space directions")?;
+    let dirs = parse_directions(path, dirline, dirs, dim)?;
+    let spatial: Vec<usize> = (0..dim).filter(|&a| dirs[a].is_some()).collect();
+    if spatial.len() != 3 {
+        return Err(IoError::unsupported(
+            path,
+            format!("line {dirline}: space directions: {} spatial axes; calcmesh reads 3-D images", spatial.len()),
+        ));
+    }
+    for a in 0..dim {
+        if dirs[a].is_none() && sizes[a] != 1 {
+            return Err(IoError::unsupported(
+                path,
+                format!("axis {a} is non-spatial with {} samples (a vector or time axis); calcmesh reads scalar 3-D images: extract one component first", sizes[a]),
+            ));
+        }
+    }
+    let origin = match f.get("space origin") {
+        Some((l, s)) => parse_vector(path, l, "space origin", s)?,
+        None => [0.0; 3],
+    };
+    let mut lin = [[0.0; 3]; 3];
+    for (c, &a) in spatial.iter().enumerate() {
+        let v = dirs[a].unwrap_or([0.0; 3]);
+        for r in 0..3 {
+            lin[r][c] = v[r];
+        }
+    }
+    let dims = [sizes[spatial[0]], sizes[spatial[1]], sizes[spatial[2]]];
+    Ok((Affine::from_parts(lin, origin), name, flip, "space directions", dims))
+}
+
+/// The geometry of a file without `space`: an axis-aligned grid of `spacings` (1 mm when
+/// absent) at the origin.
+fn spacings_geometry(f: &Fields<'_>, dim: usize, sizes: &[usize]) -> Result<FileGeometry, IoError> {
+    let path = f.path;
+    if dim != 3 {
+        return Err(IoError::unsupported(
+            path,
+            format!("dimension {dim} without a \"space\" field; calcmesh reads 3-D images"),
+        ));
+    }
+    let spacing = match f.get("spacings") {
+        Some((l, s)) => {
+            let v = parse_numbers(path, l, "spacings", s)?;
+            if v.len() != 3 {
+                return Err(IoError::parse(path, Some(l), format!("spacings: {} values for dimension 3", v.len())));
+            }
+            if let Some(bad) = v.iter().find(|x| !x.is_finite() || **x == 0.0) {
+                return Err(IoError::parse(path, Some(l), format!("spacings: {bad} is not a usable voxel size")));
+            }
+            [v[0], v[1], v[2]]
+        }
+        None => [1.0; 3],
+    };
+    Ok((Affine::scaling(spacing), "unspecified".to_string(), false, "spacings", [sizes[0], sizes[1], sizes[2]]))
+}
+
+/// How the voxel data is stored: `encoding`, `endian`, `byte skip`, `line skip`.
+struct DataLayout {
+    encoding: Encoding,
+    big_endian: bool,
+    /// Bytes before the data (after decompression); −1: the data are the last bytes.
+    byte_skip: i64,
+    line_skip: usize,
+}
+
+fn data_layout(f: &Fields<'_>, dt: DataType) -> Result<DataLayout, IoError> {
+    let path = f.path;
+    let (eline, enc) = f.need("encoding")?;
     let enc = enc.to_ascii_lowercase();
     let encoding = match enc.as_str() {
         "raw" => Encoding::Raw,
@@ -193,7 +297,7 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Ima
         }
         _ => return Err(IoError::parse(path, Some(eline), format!("encoding: {enc:?} is not a NRRD encoding"))),
     };
-    let big_endian = match get("endian") {
+    let big_endian = match f.get("endian") {
         Some((_, e)) if e.eq_ignore_ascii_case("little") => false,
         Some((_, e)) if e.eq_ignore_ascii_case("big") => true,
         Some((l, e)) => return Err(IoError::parse(path, Some(l), format!("endian: {e:?} (expected little or big)"))),
@@ -207,7 +311,7 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Ima
         None => false,
     };
     let int_field = |k: &str, min: i64| -> Result<i64, IoError> {
-        match get(k) {
+        match f.get(k) {
             None => Ok(0),
             Some((l, s)) => s
                 .parse::<i64>()
@@ -218,32 +322,26 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Ima
     };
     let byte_skip = int_field("byte skip", -1)?;
     let line_skip = int_field("line skip", 0)? as usize;
+    Ok(DataLayout { encoding, big_endian, byte_skip, line_skip })
+}
 
-    let detached;
-    let (data_path, payload): (&Path, &[u8]) = match get("data file") {
-        Some((l, f)) => {
-            if f.starts_with("LIST") || f.contains('%') || f.split_whitespace().count() > 1 {
-                return Err(IoError::unsupported(
-                    path,
-                    format!("line {l}: data file {f:?}: multi-file data is not supported; join into one file"),
-                ));
-            }
-            let p = path.parent().unwrap_or(Path::new(".")).join(f);
-            detached = (crate::limits::read_file(&p, limits)?, p);
-            (detached.1.as_path(), &detached.0[..])
-        }
-        None => match data_start {
-            Some(s) => (path, &bytes[s..]),
-            None => {
-                return Err(IoError::parse(
-                    path,
-                    Some(header_lines),
-                    "the header has no blank line ending it and no \"data file\": no voxel data",
-                ))
-            }
-        },
-    };
-    let mut payload = payload;
+/// The detached data file named by `data file` (relative to the header's folder), read
+/// within the budget: its bytes and path; `None` for attached data.
+fn data_file(f: &Fields<'_>, limits: &Limits) -> Result<Option<(Vec<u8>, PathBuf)>, IoError> {
+    let path = f.path;
+    let Some((l, name)) = f.get("data file") else { return Ok(None) };
+    if name.starts_with("LIST") || name.contains('%') || name.split_whitespace().count() > 1 {
+        return Err(IoError::unsupported(
+            path,
+            format!("line {l}: data file {name:?}: multi-file data is not supported; join into one file"),
+        ));
+    }
+    let p = path.parent().unwrap_or(Path::new(".")).join(name);
+    Ok(Some((crate::limits::read_file(&p, limits)?, p)))
+}
+
+/// `payload` without its first `line_skip` lines.
+fn skip_lines<'a>(data_path: &Path, mut payload: &'a [u8], line_skip: usize) -> Result<&'a [u8], IoError> {
     for _ in 0..line_skip {
         match payload.iter().position(|&b| b == b'\n') {
             Some(e) => payload = &payload[e + 1..],
@@ -256,9 +354,24 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Ima
             }
         }
     }
+    Ok(payload)
+}
+
+/// The voxels of `payload` (from `data_path`) as `f32`, checked against the budget and
+/// against the size `dims` × the type's size exactly.
+fn decode_voxels(
+    path: &Path,
+    data_path: &Path,
+    payload: &[u8],
+    dims: [usize; 3],
+    dt: DataType,
+    layout: &DataLayout,
+    limits: &Limits,
+) -> Result<Vec<f32>, IoError> {
+    let (big_endian, byte_skip) = (layout.big_endian, layout.byte_skip);
     let (n, nbytes) = data_size(path, "sizes", dims, dt, limits)?;
     let shape = format!("{} × {} × {} {}", dims[0], dims[1], dims[2], dt.name());
-    let values = match encoding {
+    Ok(match layout.encoding {
         Encoding::Raw => {
             let raw = if byte_skip == -1 {
                 if payload.len() < nbytes {
@@ -290,15 +403,19 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Ima
             let text = String::from_utf8_lossy(payload);
             dt.decode_ascii(data_path, &text, n)?
         }
-    };
-    let volume = make_volume(path, "space directions / space origin", dims, affine, values)?;
+    })
+}
+
+/// What the header said besides the voxels, and the warning for a file without a world
+/// frame.
+fn nrrd_header(f: &Fields<'_>, dt: DataType, geo: Geometry, encoding: Encoding, volume: &Volume<f32>) -> ImageHeader {
     let mut header = ImageHeader::new(ImageFormat::Nrrd);
     header.compressed = encoding == Encoding::Gzip;
     header.datatype = dt.name().into();
-    header.affine_source = affine_source.into();
-    header.source_space = source_space;
+    header.affine_source = geo.affine_source.into();
+    header.source_space = geo.source_space;
     header.orientation = orientation_code(volume.affine());
-    header.units = match get("space units") {
+    header.units = match f.get("space units") {
         Some((_, u)) => {
             let us: Vec<&str> = u.split('"').map(str::trim).filter(|s| !s.is_empty()).collect();
             if !us.is_empty() && us.iter().all(|x| *x == us[0]) {
@@ -309,15 +426,15 @@ pub fn nrrd_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Ima
         }
         None => "unknown".into(),
     };
-    header.description = get("content").map(|(_, c)| c.to_string()).unwrap_or_default();
-    if affine_source == "spacings" {
+    header.description = f.get("content").map(|(_, c)| c.to_string()).unwrap_or_default();
+    if geo.affine_source == "spacings" {
         header.warnings.push(format!(
             "no \"space\" and no \"space directions\": the image has {} and no origin, so its frame is not the \
              scanner's and a heart mesh in patient coordinates will not line up; write it with its real geometry",
-            if get("spacings").is_some() { "voxel sizes only" } else { "no voxel sizes either (1 mm assumed)" }
+            if f.get("spacings").is_some() { "voxel sizes only" } else { "no voxel sizes either (1 mm assumed)" }
         ));
     }
-    Ok(Image { volume, header })
+    header
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
