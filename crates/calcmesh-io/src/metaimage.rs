@@ -33,9 +33,9 @@ use crate::image_common::{
 use crate::image_common::{DataType, Image, ImageFormat, ImageHeader};
 use crate::limits::Limits;
 use crate::IoError;
-use calcmesh_mesh::Affine;
+use calcmesh_mesh::{Affine, Volume};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Reads a MetaImage `.mha` / `.mhd` file into RAS+.
 pub fn read_metaimage(path: &Path) -> Result<Image, IoError> {
@@ -47,9 +47,43 @@ pub fn read_metaimage(path: &Path) -> Result<Image, IoError> {
 /// (and locates a detached data file).
 pub fn metaimage_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Image, IoError> {
     check_not_empty(path, bytes)?;
+    check_first_line(path, bytes)?;
+    let is_data_line =
+        |t: &str| t.split_once('=').is_some_and(|(k, _)| k.trim().eq_ignore_ascii_case("ElementDataFile"));
+    let (lines, data_start) = split_text_header(bytes, false, is_data_line);
+    let keys = Keys::parse(path, &lines)?;
+    let Some(data_start) = data_start else {
+        return Err(IoError::parse(
+            path,
+            Some(lines.len()),
+            "missing required key ElementDataFile (it ends the header)",
+        ));
+    };
+    let (dt, ndims, dims) = type_and_sizes(&keys)?;
+    let affine = geometry(&keys, ndims)?;
+    let storage = Storage {
+        big_endian: keys.boolean("BinaryDataByteOrderMSB")?,
+        compressed: keys.boolean("CompressedData")?,
+        binary: match keys.get("BinaryData") {
+            None => true,
+            Some(_) => keys.boolean("BinaryData")?,
+        },
+    };
+    let detached = data_file(&keys, limits)?;
+    let (data_path, payload): (&Path, &[u8]) = match &detached {
+        Some((b, p)) => (p.as_path(), &b[..]),
+        None => (path, &bytes[data_start..]),
+    };
+    let values = decode_voxels(&keys, data_path, payload, dims, dt, &storage, limits)?;
+    let volume = make_volume(path, "TransformMatrix / ElementSpacing / Offset", dims, affine, values)?;
+    let header = metaimage_header(&keys, dt, storage.compressed, &volume);
+    Ok(Image { volume, header })
+}
+
+/// MetaIO has no magic number: refuses a first line that is not a known MetaIO key.
+fn check_first_line(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
     let first_end = bytes.iter().position(|&b| b == b'\n').unwrap_or(bytes.len()).min(200);
     let first = String::from_utf8_lossy(&bytes[..first_end]);
-    // MetaIO has no magic number: the first line must be a known MetaIO key.
     let looks_like_key = first.split_once('=').is_some_and(|(k, _)| is_known_key(k.trim()));
     if !looks_like_key {
         return Err(IoError::parse(
@@ -61,78 +95,57 @@ pub fn metaimage_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Resul
             ),
         ));
     }
-    let is_data_line =
-        |t: &str| t.split_once('=').is_some_and(|(k, _)| k.trim().eq_ignore_ascii_case("ElementDataFile"));
-    let (lines, data_start) = split_text_header(bytes, false, is_data_line);
-    let mut fields: BTreeMap<String, (usize, String)> = BTreeMap::new();
-    for (no, text) in &lines {
-        let t = text.trim();
-        if t.is_empty() {
-            continue;
+    Ok(())
+}
+
+/// The header's keys in canonical spelling, each with its line and value.
+struct Keys<'p> {
+    path: &'p Path,
+    map: BTreeMap<String, (usize, String)>,
+}
+
+impl<'p> Keys<'p> {
+    /// The `Key = Value` lines; a key given twice is an error.
+    fn parse(path: &'p Path, lines: &[(usize, std::borrow::Cow<'_, str>)]) -> Result<Keys<'p>, IoError> {
+        let mut fields: BTreeMap<String, (usize, String)> = BTreeMap::new();
+        for (no, text) in lines {
+            let t = text.trim();
+            if t.is_empty() {
+                continue;
+            }
+            let Some((k, v)) = t.split_once('=') else {
+                return Err(IoError::parse(path, Some(*no), format!("{t:?} is not a \"Key = Value\" line")));
+            };
+            let key = canonical_key(k.trim());
+            if let Some((prev, _)) = fields.insert(key.clone(), (*no, v.trim().to_string())) {
+                return Err(IoError::parse(path, Some(*no), format!("{key} given twice (also on line {prev})")));
+            }
         }
-        let Some((k, v)) = t.split_once('=') else {
-            return Err(IoError::parse(path, Some(*no), format!("{t:?} is not a \"Key = Value\" line")));
-        };
-        let key = canonical_key(k.trim());
-        if let Some((prev, _)) = fields.insert(key.clone(), (*no, v.trim().to_string())) {
-            return Err(IoError::parse(path, Some(*no), format!("{key} given twice (also on line {prev})")));
-        }
+        Ok(Keys { path, map: fields })
     }
-    let get = |k: &str| fields.get(k).map(|(l, v)| (*l, v.as_str()));
-    let need = |k: &str| get(k).ok_or_else(|| IoError::parse(path, None, format!("missing required key {k}")));
-    let boolean = |k: &str| -> Result<bool, IoError> {
-        match get(k) {
+
+    fn get(&self, k: &str) -> Option<(usize, &str)> {
+        self.map.get(k).map(|(l, v)| (*l, v.as_str()))
+    }
+
+    fn need(&self, k: &str) -> Result<(usize, &str), IoError> {
+        self.get(k).ok_or_else(|| IoError::parse(self.path, None, format!("missing required key {k}")))
+    }
+
+    /// A `True` / `False` key (`1` / `0` too); false when absent.
+    fn boolean(&self, k: &str) -> Result<bool, IoError> {
+        match self.get(k) {
             None => Ok(false),
             Some((_, v)) if v.eq_ignore_ascii_case("true") || v == "1" => Ok(true),
             Some((_, v)) if v.eq_ignore_ascii_case("false") || v == "0" => Ok(false),
-            Some((l, v)) => Err(IoError::parse(path, Some(l), format!("{k}: {v:?} (expected True or False)"))),
+            Some((l, v)) => Err(IoError::parse(self.path, Some(l), format!("{k}: {v:?} (expected True or False)"))),
         }
-    };
-    let Some(data_start) = data_start else {
-        return Err(IoError::parse(
-            path,
-            Some(lines.len()),
-            "missing required key ElementDataFile (it ends the header)",
-        ));
-    };
+    }
 
-    if let Some((l, o)) = get("ObjectType") {
-        if !o.eq_ignore_ascii_case("Image") {
-            return Err(IoError::unsupported(path, format!("line {l}: ObjectType = {o}: only images are read")));
-        }
-    }
-    let (nl, nd) = need("NDims")?;
-    let ndims: usize = nd
-        .parse()
-        .ok()
-        .filter(|n| (1..=10).contains(n))
-        .ok_or_else(|| IoError::parse(path, Some(nl), format!("NDims: {nd:?} is not a number 1..10")))?;
-    let (dl, ds) = need("DimSize")?;
-    let sizes: Vec<usize> = ds
-        .split_whitespace()
-        .map(|s| s.parse::<usize>().ok().filter(|&v| v >= 1))
-        .collect::<Option<Vec<_>>>()
-        .filter(|v| v.len() == ndims)
-        .ok_or_else(|| IoError::parse(path, Some(dl), format!("DimSize: {ds:?} must be {ndims} whole numbers >= 1")))?;
-    if ndims < 3 || sizes[3..].iter().any(|&s| s != 1) {
-        return Err(IoError::unsupported(
-            path,
-            format!("line {dl}: DimSize = {ds}: calcmesh reads 3-D images (NDims = 3, or 4 with a last size of 1)"),
-        ));
-    }
-    if let Some((l, c)) = get("ElementNumberOfChannels") {
-        if c.trim() != "1" {
-            return Err(IoError::unsupported(
-                path,
-                format!("line {l}: ElementNumberOfChannels = {c}: calcmesh reads scalar images; extract one channel"),
-            ));
-        }
-    }
-    let (tl, ts) = need("ElementType")?;
-    let dt = met_type(path, tl, ts)?;
-
-    let numbers = |k: &str, count: usize, default: Vec<f64>| -> Result<Vec<f64>, IoError> {
-        let Some((l, s)) = get(k) else { return Ok(default) };
+    /// `count` finite numbers, or `default` when the key is absent.
+    fn numbers(&self, k: &str, count: usize, default: Vec<f64>, ndims: usize) -> Result<Vec<f64>, IoError> {
+        let path = self.path;
+        let Some((l, s)) = self.get(k) else { return Ok(default) };
         let v: Vec<f64> = s
             .split_whitespace()
             .map(|t| t.parse::<f64>().map_err(|_| IoError::parse(path, Some(l), format!("{k}: {t:?} is not a number"))))
@@ -148,11 +161,57 @@ pub fn metaimage_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Resul
             return Err(IoError::parse(path, Some(l), format!("{k}: {bad} is not finite")));
         }
         Ok(v)
-    };
-    let spacing = numbers("ElementSpacing", ndims, vec![1.0; ndims])?;
-    let offset = numbers("Offset", ndims, vec![0.0; ndims])?;
+    }
+}
+
+/// `ObjectType`, `NDims`, `DimSize`, `ElementNumberOfChannels` and `ElementType`: the voxel
+/// type, the number of dimensions and the three spatial sizes.
+fn type_and_sizes(keys: &Keys<'_>) -> Result<(DataType, usize, [usize; 3]), IoError> {
+    let path = keys.path;
+    if let Some((l, o)) = keys.get("ObjectType") {
+        if !o.eq_ignore_ascii_case("Image") {
+            return Err(IoError::unsupported(path, format!("line {l}: ObjectType = {o}: only images are read")));
+        }
+    }
+    let (nl, nd) = keys.need("NDims")?;
+    let ndims: usize = nd
+        .parse()
+        .ok()
+        .filter(|n| (1..=10).contains(n))
+        .ok_or_else(|| IoError::parse(path, Some(nl), format!("NDims: {nd:?} is not a number 1..10")))?;
+    let (dl, ds) = keys.need("DimSize")?;
+    let sizes: Vec<usize> = ds
+        .split_whitespace()
+        .map(|s| s.parse::<usize>().ok().filter(|&v| v >= 1))
+        .collect::<Option<Vec<_>>>()
+        .filter(|v| v.len() == ndims)
+        .ok_or_else(|| IoError::parse(path, Some(dl), format!("DimSize: {ds:?} must be {ndims} whole numbers >= 1")))?;
+    if ndims < 3 || sizes[3..].iter().any(|&s| s != 1) {
+        return Err(IoError::unsupported(
+            path,
+            format!("line {dl}: DimSize = {ds}: calcmesh reads 3-D images (NDims = 3, or 4 with a last size of 1)"),
+        ));
+    }
+    if let Some((l, c)) = keys.get("ElementNumberOfChannels") {
+        if c.trim() != "1" {
+            return Err(IoError::unsupported(
+                path,
+                format!("line {l}: ElementNumberOfChannels = {c}: calcmesh reads scalar images; extract one channel"),
+            ));
+        }
+    }
+    let (tl, ts) = keys.need("ElementType")?;
+    let dt = met_type(path, tl, ts)?;
+    Ok((dt, ndims, [sizes[0], sizes[1], sizes[2]]))
+}
+
+/// The RAS+ voxel→world affine from `ElementSpacing`, `Offset` and `TransformMatrix`
+/// (ITK's LPS world).
+fn geometry(keys: &Keys<'_>, ndims: usize) -> Result<Affine, IoError> {
+    let spacing = keys.numbers("ElementSpacing", ndims, vec![1.0; ndims], ndims)?;
+    let offset = keys.numbers("Offset", ndims, vec![0.0; ndims], ndims)?;
     let eye: Vec<f64> = (0..ndims * ndims).map(|n| if n / ndims == n % ndims { 1.0 } else { 0.0 }).collect();
-    let matrix = numbers("TransformMatrix", ndims * ndims, eye)?;
+    let matrix = keys.numbers("TransformMatrix", ndims * ndims, eye, ndims)?;
     // Column c of the 3×3 linear part = direction of axis c (values c·n .. c·n+2) × spacing.
     let mut lin = [[0.0; 3]; 3];
     for c in 0..3 {
@@ -161,42 +220,62 @@ pub fn metaimage_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Resul
         }
     }
     let lps = Affine::from_parts(lin, [offset[0], offset[1], offset[2]]);
-    let affine = lps_to_ras(&lps);
-    let dims = [sizes[0], sizes[1], sizes[2]];
+    Ok(lps_to_ras(&lps))
+}
 
-    let big_endian = boolean("BinaryDataByteOrderMSB")?;
-    let compressed = boolean("CompressedData")?;
-    let binary = match get("BinaryData") {
-        None => true,
-        Some(_) => boolean("BinaryData")?,
-    };
-    let (fl, file) = need("ElementDataFile")?;
-    let detached;
-    let (data_path, payload): (&Path, &[u8]) = if file.eq_ignore_ascii_case("LOCAL") {
-        (path, &bytes[data_start..])
-    } else {
-        if file.starts_with("LIST") || file.contains('%') || file.split_whitespace().count() > 1 {
-            return Err(IoError::unsupported(
-                path,
-                format!("line {fl}: ElementDataFile = {file}: multi-file data is not supported; save as one .mha"),
-            ));
-        }
-        let p = path.parent().unwrap_or(Path::new(".")).join(file);
-        detached = (crate::limits::read_file(&p, limits)?, p);
-        (detached.1.as_path(), &detached.0[..])
-    };
+/// How the voxel data is stored.
+struct Storage {
+    /// `BinaryDataByteOrderMSB`.
+    big_endian: bool,
+    /// `CompressedData`: one zlib stream.
+    compressed: bool,
+    /// `BinaryData` (true when absent); false: ASCII numbers.
+    binary: bool,
+}
+
+/// The detached data file named by `ElementDataFile` (relative to the header's folder),
+/// read within the budget: its bytes and path; `None` for `LOCAL` data.
+fn data_file(keys: &Keys<'_>, limits: &Limits) -> Result<Option<(Vec<u8>, PathBuf)>, IoError> {
+    let path = keys.path;
+    let (fl, file) = keys.need("ElementDataFile")?;
+    if file.eq_ignore_ascii_case("LOCAL") {
+        return Ok(None);
+    }
+    if file.starts_with("LIST") || file.contains('%') || file.split_whitespace().count() > 1 {
+        return Err(IoError::unsupported(
+            path,
+            format!("line {fl}: ElementDataFile = {file}: multi-file data is not supported; save as one .mha"),
+        ));
+    }
+    let p = path.parent().unwrap_or(Path::new(".")).join(file);
+    Ok(Some((crate::limits::read_file(&p, limits)?, p)))
+}
+
+/// The voxels of `payload` (from `data_path`) as `f32`, checked against the budget and
+/// against the size `DimSize` × the type's size exactly.
+fn decode_voxels(
+    keys: &Keys<'_>,
+    data_path: &Path,
+    payload: &[u8],
+    dims: [usize; 3],
+    dt: DataType,
+    storage: &Storage,
+    limits: &Limits,
+) -> Result<Vec<f32>, IoError> {
+    let path = keys.path;
     let (n, nbytes) = data_size(path, "DimSize", dims, dt, limits)?;
     let shape = format!("{} × {} × {} {}", dims[0], dims[1], dims[2], dt.name());
     let header_size =
-        match get("HeaderSize") {
+        match keys.get("HeaderSize") {
             None => 0i64,
             Some((l, s)) => s.parse::<i64>().ok().filter(|&v| v >= -1).ok_or_else(|| {
                 IoError::parse(path, Some(l), format!("HeaderSize: {s:?} is not a whole number >= -1"))
             })?,
         };
-    let values = if compressed {
+    let big_endian = storage.big_endian;
+    Ok(if storage.compressed {
         let mut stream = payload;
-        if let Some((l, s)) = get("CompressedDataSize") {
+        if let Some((l, s)) = keys.get("CompressedDataSize") {
             let size: usize = s
                 .parse()
                 .map_err(|_| IoError::parse(path, Some(l), format!("CompressedDataSize: {s:?} is not a byte count")))?;
@@ -211,7 +290,7 @@ pub fn metaimage_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Resul
         }
         let raw = inflate_exact(data_path, "voxel data", stream, nbytes, false)?;
         dt.decode(&raw, big_endian, 1.0, 0.0)
-    } else if !binary {
+    } else if !storage.binary {
         dt.decode_ascii(data_path, &String::from_utf8_lossy(payload), n)?
     } else {
         let raw = if header_size == -1 {
@@ -235,8 +314,12 @@ pub fn metaimage_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Resul
             rest
         };
         dt.decode(raw, big_endian, 1.0, 0.0)
-    };
-    let volume = make_volume(path, "TransformMatrix / ElementSpacing / Offset", dims, affine, values)?;
+    })
+}
+
+/// What the header said besides the voxels, and the warning for a file without a voxel
+/// size.
+fn metaimage_header(keys: &Keys<'_>, dt: DataType, compressed: bool, volume: &Volume<f32>) -> ImageHeader {
     let mut header = ImageHeader::new(ImageFormat::MetaImage);
     header.compressed = compressed;
     header.datatype = dt.name().into();
@@ -244,11 +327,11 @@ pub fn metaimage_from_bytes(path: &Path, bytes: &[u8], limits: &Limits) -> Resul
     header.source_space = "LPS".into();
     header.orientation = orientation_code(volume.affine());
     header.units = "mm".into();
-    header.description = get("Comment").map(|(_, c)| c.to_string()).unwrap_or_default();
-    if get("ElementSpacing").is_none() {
+    header.description = keys.get("Comment").map(|(_, c)| c.to_string()).unwrap_or_default();
+    if keys.get("ElementSpacing").is_none() {
         header.warnings.push("no ElementSpacing: 1 mm voxels assumed; write the image with its voxel size".into());
     }
-    Ok(Image { volume, header })
+    header
 }
 
 fn truncated(path: &Path, expected: usize, found: usize, shape: &str) -> IoError {
