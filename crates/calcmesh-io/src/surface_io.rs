@@ -638,6 +638,33 @@ pub fn read_ply_with(path: &Path, limits: &Limits) -> Result<TriSurface, IoError
 /// [`read_ply_with`] of bytes held in memory; `path` names them in errors.
 pub fn ply_from_bytes(path: &Path, b: &[u8], limits: &Limits) -> Result<TriSurface, IoError> {
     check_nonempty(path, b)?;
+    let (binary, elements, body_start) = ply_header(path, b)?;
+    // what the counts of the header claim: 24 bytes per vertex, 12 per face (a triangle)
+    for e in &elements {
+        let each = match e.name.as_str() {
+            "vertex" => 24,
+            "face" => 12,
+            _ => 0,
+        };
+        limits.check_items(path, &format!("PLY element {} ({} entries)", e.name, e.count), e.count, each)?;
+    }
+    let mut body = PlyBody { b, pos: body_start, binary };
+    let mut s = TriSurface::default();
+    let mut saw_vertex = false;
+    for e in &elements {
+        saw_vertex |= e.name == "vertex";
+        read_ply_element(path, &mut body, e, &mut s)?;
+    }
+    if !saw_vertex {
+        return Err(IoError::parse(path, None, "PLY file has no vertex element"));
+    }
+    s.validate().map_err(|source| IoError::Invalid { path: path.to_path_buf(), source })?;
+    nonempty(path, s)
+}
+
+/// The PLY header up to `end_header`: the body's encoding (`None` for ASCII,
+/// `Some(big_endian)` for binary), its elements, and the offset where the body starts.
+fn ply_header(path: &Path, b: &[u8]) -> Result<(Option<bool>, Vec<PlyElement>, usize), IoError> {
     let herr = |ln: usize, m: String| IoError::parse(path, Some(ln), m);
     let hend = b
         .windows(10)
@@ -694,91 +721,75 @@ pub fn ply_from_bytes(path: &Path, b: &[u8], limits: &Limits) -> Result<TriSurfa
     if !format_seen {
         return Err(herr(2, "PLY header has no format line".into()));
     }
-    // what the counts of the header claim: 24 bytes per vertex, 12 per face (a triangle)
-    for e in &elements {
-        let each = match e.name.as_str() {
-            "vertex" => 24,
-            "face" => 12,
-            _ => 0,
-        };
-        limits.check_items(path, &format!("PLY element {} ({} entries)", e.name, e.count), e.count, each)?;
+    Ok((binary, elements, body_start))
+}
+
+/// The `e.count` entries of element `e`: vertices (their `x`, `y`, `z`) and faces (their
+/// `vertex_indices`, fanned into triangles) go into `s`, other data is skipped.
+fn read_ply_element(path: &Path, body: &mut PlyBody<'_>, e: &PlyElement, s: &mut TriSurface) -> Result<(), IoError> {
+    let is_vertex = e.name == "vertex";
+    let is_face = e.name == "face";
+    let xyz: Vec<Option<usize>> = ["x", "y", "z"]
+        .iter()
+        .map(|n| e.props.iter().position(|p| matches!(p, PlyProp::Scalar(m, _) if m == n)))
+        .collect();
+    if is_vertex && xyz.iter().any(|x| x.is_none()) {
+        return Err(IoError::parse(path, None, "PLY vertex element lacks x, y or z"));
     }
-    let mut body = PlyBody { b, pos: body_start, binary };
-    let mut s = TriSurface::default();
-    let mut saw_vertex = false;
-    for e in &elements {
-        let is_vertex = e.name == "vertex";
-        let is_face = e.name == "face";
-        let xyz: Vec<Option<usize>> = ["x", "y", "z"]
-            .iter()
-            .map(|n| e.props.iter().position(|p| matches!(p, PlyProp::Scalar(m, _) if m == n)))
-            .collect();
-        if is_vertex && xyz.iter().any(|x| x.is_none()) {
-            return Err(IoError::parse(path, None, "PLY vertex element lacks x, y or z"));
+    let b = body.b;
+    let remaining = b.len().saturating_sub(body.pos);
+    if is_vertex {
+        s.vertices.reserve((e.count as usize).min(remaining / 3 + 1));
+    }
+    for k in 0..e.count {
+        let mut p = [0.0f64; 3];
+        for (j, prop) in e.props.iter().enumerate() {
+            let ctx = |m: String| IoError::parse(path, None, format!("PLY {} {k}: {m}", e.name));
+            match prop {
+                PlyProp::Scalar(_, t) => {
+                    let v = body.value(*t).map_err(ctx)?;
+                    if is_vertex {
+                        if let Some(a) = xyz.iter().position(|&x| x == Some(j)) {
+                            p[a] = v;
+                        }
+                    }
+                }
+                PlyProp::List(name, ct, it) => {
+                    let n = body.value(*ct).map_err(ctx)?;
+                    if !(0.0..=1e6).contains(&n) || n.fract() != 0.0 {
+                        return Err(ctx(format!("bad list length {n}")));
+                    }
+                    // a list cannot hold more values than the bytes left
+                    let mut idx = Vec::with_capacity((n as usize).min(b.len() - body.pos.min(b.len())));
+                    for _ in 0..n as usize {
+                        idx.push(body.value(*it).map_err(ctx)?);
+                    }
+                    if is_face && (name == "vertex_indices" || name == "vertex_index") {
+                        if idx.len() < 3 {
+                            return Err(ctx(format!("a face needs at least 3 vertices, found {}", idx.len())));
+                        }
+                        let mut f = Vec::with_capacity(idx.len());
+                        for &v in &idx {
+                            if v < 0.0 || v.fract() != 0.0 || v >= u32::MAX as f64 {
+                                return Err(ctx(format!("bad vertex index {v}")));
+                            }
+                            f.push(v as u32);
+                        }
+                        for j in 1..f.len() - 1 {
+                            s.triangles.push([f[0], f[j], f[j + 1]]);
+                        }
+                    }
+                }
+            }
         }
-        let remaining = b.len().saturating_sub(body.pos);
         if is_vertex {
-            saw_vertex = true;
-            s.vertices.reserve((e.count as usize).min(remaining / 3 + 1));
-        }
-        for k in 0..e.count {
-            let mut p = [0.0f64; 3];
-            for (j, prop) in e.props.iter().enumerate() {
-                let ctx = |m: String| IoError::parse(path, None, format!("PLY {} {k}: {m}", e.name));
-                match prop {
-                    PlyProp::Scalar(_, t) => {
-                        let v = body.value(*t).map_err(ctx)?;
-                        if is_vertex {
-                            if let Some(a) = xyz.iter().position(|&x| x == Some(j)) {
-                                p[a] = v;
-                            }
-                        }
-                    }
-                    PlyProp::List(name, ct, it) => {
-                        let n = body.value(*ct).map_err(ctx)?;
-                        if !(0.0..=1e6).contains(&n) || n.fract() != 0.0 {
-                            return Err(ctx(format!("bad list length {n}")));
-                        }
-                        // a list cannot hold more values than the bytes left
-                        let mut idx = Vec::with_capacity((n as usize).min(b.len() - body.pos.min(b.len())));
-                        for _ in 0..n as usize {
-                            idx.push(body.value(*it).map_err(ctx)?);
-                        }
-                        if is_face && (name == "vertex_indices" || name == "vertex_index") {
-                            if idx.len() < 3 {
-                                return Err(ctx(format!("a face needs at least 3 vertices, found {}", idx.len())));
-                            }
-                            let mut f = Vec::with_capacity(idx.len());
-                            for &v in &idx {
-                                if v < 0.0 || v.fract() != 0.0 || v >= u32::MAX as f64 {
-                                    return Err(ctx(format!("bad vertex index {v}")));
-                                }
-                                f.push(v as u32);
-                            }
-                            for j in 1..f.len() - 1 {
-                                s.triangles.push([f[0], f[j], f[j + 1]]);
-                            }
-                        }
-                    }
-                }
+            if !p.iter().all(|x| x.is_finite()) {
+                return Err(IoError::parse(path, None, format!("PLY vertex {k} has a non-finite coordinate {p:?}")));
             }
-            if is_vertex {
-                if !p.iter().all(|x| x.is_finite()) {
-                    return Err(IoError::parse(
-                        path,
-                        None,
-                        format!("PLY vertex {k} has a non-finite coordinate {p:?}"),
-                    ));
-                }
-                s.vertices.push(p);
-            }
+            s.vertices.push(p);
         }
     }
-    if !saw_vertex {
-        return Err(IoError::parse(path, None, "PLY file has no vertex element"));
-    }
-    s.validate().map_err(|source| IoError::Invalid { path: path.to_path_buf(), source })?;
-    nonempty(path, s)
+    Ok(())
 }
 
 #[cfg(test)]
