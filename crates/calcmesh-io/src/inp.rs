@@ -1103,7 +1103,24 @@ impl Parser {
                 "no *NODE or *ELEMENT data: the file is empty or not an Abaqus input file",
             ));
         }
-        // node ids -> index
+        let (node_map, cell_map) = self.id_maps(&root)?;
+        self.resolve_connectivity(&node_map)?;
+        self.resolve_sets(&node_map, &cell_map)?;
+        // parts / instance sanity
+        if self.parts_seen > 0 && self.instance.is_none() {
+            tracing::warn!("{}: *PART without *INSTANCE: reading the part's mesh as the model", root.display());
+        }
+        if self.in_instance {
+            tracing::warn!("{}: *INSTANCE without *END INSTANCE", root.display());
+        }
+        self.info.skipped = self.skipped_keywords(&root);
+        crate::structure::check_structure(&root, &self.mesh)?;
+        Ok((self.mesh, self.info))
+    }
+
+    /// Node id → index and element id → index; a repeated id is an error naming both
+    /// definitions, and so is a file without elements.
+    fn id_maps(&self, root: &Path) -> Result<(IdMap, IdMap), IoError> {
         let node_map = IdMap::build(&self.mesh.node_ids).map_err(|(first, second)| {
             let (l1, l2) = (self.node_loc(first), self.node_loc(second));
             self.err(
@@ -1118,7 +1135,7 @@ impl Parser {
         })?;
         if self.mesh.kinds.is_empty() {
             return Err(IoError::parse(
-                &root,
+                root,
                 None,
                 format!(
                     "the file defines {} nodes but no elements (*ELEMENT); calcmesh needs a volume mesh",
@@ -1138,7 +1155,12 @@ impl Parser {
                 ),
             )
         })?;
-        // connectivity
+        Ok((node_map, cell_map))
+    }
+
+    /// The CSR offsets of the cells and their connectivity as node indices; a node id that
+    /// no `*NODE` defines is an error naming the element.
+    fn resolve_connectivity(&mut self, node_map: &IdMap) -> Result<(), IoError> {
         let mut offsets = Vec::with_capacity(self.mesh.kinds.len() + 1);
         offsets.push(0u32);
         let mut acc = 0u32;
@@ -1160,7 +1182,11 @@ impl Parser {
         self.mesh.offsets = offsets;
         self.mesh.connectivity = conn;
         self.conn_ids = Vec::new();
-        // sets
+        Ok(())
+    }
+
+    /// The element sets, node sets and surfaces, their members resolved to indices.
+    fn resolve_sets(&mut self, node_map: &IdMap, cell_map: &IdMap) -> Result<(), IoError> {
         let nc = self.mesh.kinds.len();
         let nn = self.mesh.nodes.len();
         let mut mark = vec![0u32; nc.max(nn)];
@@ -1168,13 +1194,13 @@ impl Parser {
         let mut element_sets = Vec::with_capacity(self.elsets.names.len());
         for (name, items) in self.elsets.names.iter().zip(&self.elsets.items) {
             stamp += 1;
-            let members = self.resolve(name, items, &cell_map, "element", &mut mark, stamp, None)?;
+            let members = self.resolve(name, items, cell_map, "element", &mut mark, stamp, None)?;
             element_sets.push(NamedSet { name: name.clone(), members });
         }
         let mut node_sets = Vec::with_capacity(self.nsets.names.len());
         for (name, items) in self.nsets.names.iter().zip(&self.nsets.items) {
             stamp += 1;
-            let members = self.resolve(name, items, &node_map, "node", &mut mark, stamp, Some(&cell_map))?;
+            let members = self.resolve(name, items, node_map, "node", &mut mark, stamp, Some(cell_map))?;
             node_sets.push(NamedSet { name: name.clone(), members });
         }
         // surfaces
@@ -1185,7 +1211,7 @@ impl Parser {
             let mut faces = Vec::new();
             for e in &s.entries {
                 stamp += 1;
-                let cells = self.resolve(&s.name, &e.items, &cell_map, "element", &mut mark, stamp, None)?;
+                let cells = self.resolve(&s.name, &e.items, cell_map, "element", &mut mark, stamp, None)?;
                 for c in cells {
                     let kind = self.mesh.kinds[c as usize];
                     let f = abaqus_face(kind, &e.label).map_err(|m| {
@@ -1201,14 +1227,12 @@ impl Parser {
         self.mesh.element_sets = element_sets;
         self.mesh.node_sets = node_sets;
         self.mesh.surfaces = surfaces;
-        // parts / instance sanity
-        if self.parts_seen > 0 && self.instance.is_none() {
-            tracing::warn!("{}: *PART without *INSTANCE: reading the part's mesh as the model", root.display());
-        }
-        if self.in_instance {
-            tracing::warn!("{}: *INSTANCE without *END INSTANCE", root.display());
-        }
-        // skipped keywords
+        Ok(())
+    }
+
+    /// The keywords skipped, in file order (the main file first), with a warning listing
+    /// them.
+    fn skipped_keywords(&self, root: &Path) -> Vec<SkippedKeyword> {
         let mut skipped: Vec<SkippedKeyword> = self
             .skipped
             .iter()
@@ -1219,7 +1243,7 @@ impl Parser {
                 count: c,
             })
             .collect();
-        skipped.sort_by_key(|s| (s.file != root, s.first_line));
+        skipped.sort_by_key(|s| (s.file.as_path() != root, s.first_line));
         if !skipped.is_empty() {
             let list: Vec<String> = skipped.iter().map(|s| format!("*{} ×{}", s.keyword, s.count)).collect();
             tracing::warn!(
@@ -1228,9 +1252,7 @@ impl Parser {
                 list.join(", ")
             );
         }
-        self.info.skipped = skipped;
-        crate::structure::check_structure(&root, &self.mesh)?;
-        Ok((self.mesh, self.info))
+        skipped
     }
 
     fn other_file(&self, l1: Loc, l2: Loc) -> String {
