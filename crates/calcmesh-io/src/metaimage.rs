@@ -10,7 +10,7 @@
 //! |---|---|
 //! | `ObjectType` | must be `Image` |
 //! | `NDims` | 3 (or 4 with a last size of 1) |
-//! | `DimSize` | voxels per axis, fastest first (the order of [`Volume`](calcmesh_mesh::Volume)) |
+//! | `DimSize` | voxels per axis, fastest first (the order of [`Volume`]) |
 //! | `ElementType` | `MET_UCHAR`, `MET_CHAR`, `MET_USHORT`, `MET_SHORT`, `MET_UINT`, `MET_INT`, `MET_ULONG`, `MET_LONG` (4 bytes), `MET_ULONG_LONG`, `MET_LONG_LONG`, `MET_FLOAT`, `MET_DOUBLE` |
 //! | `ElementSpacing` | voxel size per axis (mm) |
 //! | `Offset` (`Position`, `Origin`) | world position of the centre of voxel (0,0,0) |

@@ -7,7 +7,7 @@
 //! header names its data with `data file: <name>` (relative to the header's folder).
 //!
 //! Fields used:
-//! - `dimension`, `sizes` (fastest axis first: the order of [`Volume`](calcmesh_mesh::Volume)), `type`
+//! - `dimension`, `sizes` (fastest axis first: the order of [`Volume`]), `type`
 //!   (`uchar`/`uint8`, `short`/`int16`, `float`, `double`, … in all the spec's spellings),
 //!   `encoding` (`raw`, `gzip`/`gz`, `ascii`/`text`/`txt`), `endian` (`little`/`big`,
 //!   required for multi-byte raw or gzip data), `byte skip` (after decompression; −1 for

@@ -1,5 +1,6 @@
-//! The structure check every mesh reader runs on what it built and every writer on what
-//! it is given.
+//! The fast structure check that the `.inp` and `.msh` readers run on the mesh they built
+//! and their writers on the mesh they are given (the VTK formats use the data scheme's
+//! own).
 
 use crate::ids::IdMap;
 use crate::IoError;
