@@ -195,6 +195,25 @@ struct Cur<'a> {
     limits: &'a Limits,
 }
 
+/// `s` as a `u64`, exactly as `str::parse::<u64>` reads it (an optional `+`, then one or
+/// more ASCII digits, no overflow), without a UTF-8 check first: sizes are most of the
+/// tokens of a mesh.
+fn parse_size(s: &[u8]) -> Option<u64> {
+    let digits = s.strip_prefix(b"+").unwrap_or(s);
+    if digits.is_empty() {
+        return None;
+    }
+    let mut v: u64 = 0;
+    for &b in digits {
+        let d = b.wrapping_sub(b'0');
+        if d > 9 {
+            return None;
+        }
+        v = v.checked_mul(10)?.checked_add(d as u64)?;
+    }
+    Some(v)
+}
+
 impl<'a> Cur<'a> {
     fn err(&self, msg: impl std::fmt::Display) -> IoError {
         if self.binary && !matches!(self.section, "MeshFormat" | "PhysicalNames" | "CalcmeshSurfaces" | "") {
@@ -283,10 +302,7 @@ impl<'a> Cur<'a> {
             });
         }
         let t = self.token()?;
-        std::str::from_utf8(t)
-            .ok()
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(|| self.err(format!("'{}' is not a non-negative integer", lossy(t))))
+        parse_size(t).ok_or_else(|| self.err(format!("'{}' is not a non-negative integer", lossy(t))))
     }
 
     fn float(&mut self) -> Result<f64, IoError> {
@@ -1474,6 +1490,42 @@ fn entity_box(mesh: &VolumeMesh, e: &Entity) -> Option<([f64; 3], [f64; 3])> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sizes_parse_as_str_parse_does() {
+        let cases: [&[u8]; 17] = [
+            b"",
+            b"+",
+            b"0",
+            b"+0",
+            b"007",
+            b"00000000000000000000000001",
+            b"18446744073709551615",
+            b"18446744073709551616",
+            b"99999999999999999999",
+            b"-1",
+            b"-0",
+            b"1a",
+            b" 1",
+            b"++1",
+            b"+-1",
+            "\u{661}".as_bytes(),
+            b"\xff1",
+        ];
+        let by_str = |t: &[u8]| std::str::from_utf8(t).ok().and_then(|s| s.parse::<u64>().ok());
+        for t in cases {
+            assert_eq!(parse_size(t), by_str(t), "{t:?}");
+        }
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        for _ in 0..20_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let len = (x % 24) as usize;
+            let t: Vec<u8> = (0..len).map(|k| b"0123456789+-a \xff"[((x >> (k % 60)) % 15) as usize]).collect();
+            assert_eq!(parse_size(&t), by_str(&t), "{t:?}");
+        }
+    }
 
     fn two_cells() -> VolumeMesh {
         let mut m = VolumeMesh::new();
