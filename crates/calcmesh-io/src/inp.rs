@@ -90,6 +90,8 @@
 //! ```
 
 use crate::atomic::write_atomic_with;
+use crate::encode::{push_f64, push_u64};
+use crate::ids::IdMap;
 use crate::limits::Limits;
 use crate::IoError;
 use calcmesh_mesh::mesh::{CellKind, FaceSet, NamedSet, VolumeMesh};
@@ -1101,7 +1103,24 @@ impl Parser {
                 "no *NODE or *ELEMENT data: the file is empty or not an Abaqus input file",
             ));
         }
-        // node ids -> index
+        let (node_map, cell_map) = self.id_maps(&root)?;
+        self.resolve_connectivity(&node_map)?;
+        self.resolve_sets(&node_map, &cell_map)?;
+        // parts / instance sanity
+        if self.parts_seen > 0 && self.instance.is_none() {
+            tracing::warn!("{}: *PART without *INSTANCE: reading the part's mesh as the model", root.display());
+        }
+        if self.in_instance {
+            tracing::warn!("{}: *INSTANCE without *END INSTANCE", root.display());
+        }
+        self.info.skipped = self.skipped_keywords(&root);
+        crate::structure::check_structure(&root, &self.mesh)?;
+        Ok((self.mesh, self.info))
+    }
+
+    /// Node id → index and element id → index; a repeated id is an error naming both
+    /// definitions, and so is a file without elements.
+    fn id_maps(&self, root: &Path) -> Result<(IdMap, IdMap), IoError> {
         let node_map = IdMap::build(&self.mesh.node_ids).map_err(|(first, second)| {
             let (l1, l2) = (self.node_loc(first), self.node_loc(second));
             self.err(
@@ -1116,7 +1135,7 @@ impl Parser {
         })?;
         if self.mesh.kinds.is_empty() {
             return Err(IoError::parse(
-                &root,
+                root,
                 None,
                 format!(
                     "the file defines {} nodes but no elements (*ELEMENT); calcmesh needs a volume mesh",
@@ -1136,7 +1155,12 @@ impl Parser {
                 ),
             )
         })?;
-        // connectivity
+        Ok((node_map, cell_map))
+    }
+
+    /// The CSR offsets of the cells and their connectivity as node indices; a node id that
+    /// no `*NODE` defines is an error naming the element.
+    fn resolve_connectivity(&mut self, node_map: &IdMap) -> Result<(), IoError> {
         let mut offsets = Vec::with_capacity(self.mesh.kinds.len() + 1);
         offsets.push(0u32);
         let mut acc = 0u32;
@@ -1158,7 +1182,11 @@ impl Parser {
         self.mesh.offsets = offsets;
         self.mesh.connectivity = conn;
         self.conn_ids = Vec::new();
-        // sets
+        Ok(())
+    }
+
+    /// The element sets, node sets and surfaces, their members resolved to indices.
+    fn resolve_sets(&mut self, node_map: &IdMap, cell_map: &IdMap) -> Result<(), IoError> {
         let nc = self.mesh.kinds.len();
         let nn = self.mesh.nodes.len();
         let mut mark = vec![0u32; nc.max(nn)];
@@ -1166,13 +1194,13 @@ impl Parser {
         let mut element_sets = Vec::with_capacity(self.elsets.names.len());
         for (name, items) in self.elsets.names.iter().zip(&self.elsets.items) {
             stamp += 1;
-            let members = self.resolve(name, items, &cell_map, "element", &mut mark, stamp, None)?;
+            let members = self.resolve(name, items, cell_map, "element", &mut mark, stamp, None)?;
             element_sets.push(NamedSet { name: name.clone(), members });
         }
         let mut node_sets = Vec::with_capacity(self.nsets.names.len());
         for (name, items) in self.nsets.names.iter().zip(&self.nsets.items) {
             stamp += 1;
-            let members = self.resolve(name, items, &node_map, "node", &mut mark, stamp, Some(&cell_map))?;
+            let members = self.resolve(name, items, node_map, "node", &mut mark, stamp, Some(cell_map))?;
             node_sets.push(NamedSet { name: name.clone(), members });
         }
         // surfaces
@@ -1183,7 +1211,7 @@ impl Parser {
             let mut faces = Vec::new();
             for e in &s.entries {
                 stamp += 1;
-                let cells = self.resolve(&s.name, &e.items, &cell_map, "element", &mut mark, stamp, None)?;
+                let cells = self.resolve(&s.name, &e.items, cell_map, "element", &mut mark, stamp, None)?;
                 for c in cells {
                     let kind = self.mesh.kinds[c as usize];
                     let f = abaqus_face(kind, &e.label).map_err(|m| {
@@ -1199,14 +1227,12 @@ impl Parser {
         self.mesh.element_sets = element_sets;
         self.mesh.node_sets = node_sets;
         self.mesh.surfaces = surfaces;
-        // parts / instance sanity
-        if self.parts_seen > 0 && self.instance.is_none() {
-            tracing::warn!("{}: *PART without *INSTANCE: reading the part's mesh as the model", root.display());
-        }
-        if self.in_instance {
-            tracing::warn!("{}: *INSTANCE without *END INSTANCE", root.display());
-        }
-        // skipped keywords
+        Ok(())
+    }
+
+    /// The keywords skipped, in file order (the main file first), with a warning listing
+    /// them.
+    fn skipped_keywords(&self, root: &Path) -> Vec<SkippedKeyword> {
         let mut skipped: Vec<SkippedKeyword> = self
             .skipped
             .iter()
@@ -1217,7 +1243,7 @@ impl Parser {
                 count: c,
             })
             .collect();
-        skipped.sort_by_key(|s| (s.file != root, s.first_line));
+        skipped.sort_by_key(|s| (s.file.as_path() != root, s.first_line));
         if !skipped.is_empty() {
             let list: Vec<String> = skipped.iter().map(|s| format!("*{} ×{}", s.keyword, s.count)).collect();
             tracing::warn!(
@@ -1226,9 +1252,7 @@ impl Parser {
                 list.join(", ")
             );
         }
-        self.info.skipped = skipped;
-        crate::mesh_io::check_structure(&root, &self.mesh)?;
-        Ok((self.mesh, self.info))
+        skipped
     }
 
     fn other_file(&self, l1: Loc, l2: Loc) -> String {
@@ -1298,46 +1322,6 @@ impl Parser {
             }
         }
         Ok(out)
-    }
-}
-
-/// Id → index lookup: a dense table when the ids are compact, else a hash map.
-pub(crate) enum IdMap {
-    Dense(Vec<u32>),
-    Hash(HashMap<u64, u32>),
-}
-
-impl IdMap {
-    /// Builds the map; `Err((first, second))` are the indices of a repeated id.
-    pub(crate) fn build(ids: &[u64]) -> Result<IdMap, (usize, usize)> {
-        let max = ids.par_iter().copied().max().unwrap_or(0);
-        if (max as u128) <= 2 * ids.len() as u128 + 1_000_000 {
-            let mut table = vec![u32::MAX; max as usize + 1];
-            for (i, &id) in ids.iter().enumerate() {
-                let slot = &mut table[id as usize];
-                if *slot != u32::MAX {
-                    return Err((*slot as usize, i));
-                }
-                *slot = i as u32;
-            }
-            Ok(IdMap::Dense(table))
-        } else {
-            let mut m = HashMap::with_capacity(ids.len());
-            for (i, &id) in ids.iter().enumerate() {
-                if let Some(first) = m.insert(id, i as u32) {
-                    return Err((first as usize, i));
-                }
-            }
-            Ok(IdMap::Hash(m))
-        }
-    }
-
-    #[inline]
-    pub(crate) fn get(&self, id: u64) -> Option<u32> {
-        match self {
-            IdMap::Dense(t) => t.get(id as usize).copied().filter(|&i| i != u32::MAX),
-            IdMap::Hash(m) => m.get(&id).copied(),
-        }
     }
 }
 
@@ -1687,7 +1671,7 @@ pub fn write_inp(path: &Path, mesh: &VolumeMesh) -> Result<(), IoError> {
 
 /// Writes `mesh` as an Abaqus `.inp` file (atomically).
 pub fn write_inp_with(path: &Path, mesh: &VolumeMesh, opts: &InpWriteOptions) -> Result<(), IoError> {
-    crate::mesh_io::check_structure(path, mesh)?;
+    crate::structure::check_structure(path, mesh)?;
     let plan = WritePlan::new(path, mesh, opts)?;
     write_atomic_with(path, |w| plan.write(w, mesh).map_err(|e| IoError::os(path, e)))
 }
@@ -1926,28 +1910,6 @@ fn write_id_list(w: &mut dyn Write, members: &[u32], ids: &[u64]) -> std::io::Re
         buf.extend_from_slice(if k % 16 == 15 || k + 1 == members.len() { b"\n" } else { b", " });
     }
     w.write_all(&buf)
-}
-
-#[inline]
-pub(crate) fn push_u64(buf: &mut Vec<u8>, mut v: u64) {
-    let mut tmp = [0u8; 20];
-    let mut i = 20;
-    loop {
-        i -= 1;
-        tmp[i] = b'0' + (v % 10) as u8;
-        v /= 10;
-        if v == 0 {
-            break;
-        }
-    }
-    buf.extend_from_slice(&tmp[i..]);
-}
-
-/// Shortest representation that parses back to the same `f64` (Rust's `{:?}`).
-#[inline]
-pub(crate) fn push_f64(buf: &mut Vec<u8>, x: f64) {
-    use std::io::Write as _;
-    let _ = write!(buf, "{x:?}");
 }
 
 #[cfg(test)]

@@ -20,64 +20,11 @@
 //! what the array needs. A zlib block is inflated into the room its header announced and
 //! no further.
 //!
-//! # Wedge node order
+//! # Wedge node order and data scheme
 //!
-//! calcmesh writes a wedge (type 13) in its own node order, Abaqus's and Gmsh's: the first
-//! triangle `0,1,2`, by the right-hand rule, points to the second, `3,4,5`. This is the
-//! order VTK documents since VTK 9.7 (merge request vtk/vtk!12988 made `vtkWedge`'s faces,
-//! volume and triangulation agree with its parametric coordinates, where point 3 lies above
-//! point 0). VTK up to 9.6 — so ParaView up to 6.0, e.g. ParaView 5.11 on VTK 9.2 — and
-//! meshio 5.3.5 use the mirror order `[0,2,1,3,5,4]`, and neither the XML nor the legacy
-//! format says which order a file is in (VTK 9.7 still writes `version="0.1"` / `5.1`).
-//! So in those older tools the wedges calcmesh writes show a *negative* volume (ParaView's
-//! "Cell Size" −0.5 for a unit wedge; the `vtkCellValidator` of VTK 9.2.6 and 9.6.0
-//! flags "faces oriented incorrectly") although they are correct, and meshio gives their nodes in the
-//! mirror of the Abaqus order: converting a calcmesh `.vtu` to `.inp` or `.msh` with
-//! meshio inverts the wedges (convert with calcmesh). Tetrahedra, hexahedra and pyramids
-//! are the same in every VTK. `tests/fixtures/meshes/make_mesh_fixtures_vtk.py --check`
-//! measures all this with VTK's `vtkCellSizeFilter`, `vtkMeshQuality` and
-//! `vtkCellValidator` (pip VTK 9.2.6, 9.6.0 and 9.7.2) and records what VTK 9.7.2 saw.
-//!
-//! The readers take both orders, deciding for the whole file by the sign of the wedges'
-//! volumes (`wedge_volume`, the sum of the tetrahedra `0123`, `1234`, `2345` in
-//! calcmesh's order): when more wedges have a negative than a positive volume as they
-//! stand, the file is in the old order and every wedge is permuted `[0,2,1,3,5,4]`. The
-//! choice is per file, not per wedge, so that a wedge inverted in a file is read as
-//! inverted (and reported by validation) instead of being silently flipped; a file mixing
-//! both orders gets a warning naming how many wedges are in the minority order.
-//!
-//! # Data scheme (shared with the legacy `.vtk` format in [`crate::vtk`])
-//!
-//! | array | where | type | meaning |
-//! |---|---|---|---|
-//! | `node_id` | point data | Int64 | the node id of each point |
-//! | `nset:NAME` | point data | UInt8 | 1 where the point is in node set `NAME`, one array per set |
-//! | `element_id` | cell data | Int64 | the element id of each cell |
-//! | `part` | cell data | Int32 | the part index of each cell (index into the part names) |
-//! | `elset:NAME` | cell data | UInt8 | 1 where the cell is in element set `NAME`, one array per set |
-//! | `part:NAME` | field data | Int32, one value | the index that `part` uses for the part called `NAME` |
-//! | `surface:NAME` | field data | Int64, 2 components | surface `NAME`, one `(element id, face)` tuple per face |
-//!
-//! Every array is a plain numeric array, so ParaView can colour or threshold by any of them
-//! and meshio reads them all (meshio cannot read String arrays, hence the names in the
-//! array names). Sets are stored as membership flags: a set read back lists its members in
-//! increasing index order, once each (the order inside a set and repeated members are not
-//! kept). Sets in a mesh that calcmesh reads are always in that form already when they come
-//! from `.vtu`, `.vtk` or `.msh`.
-//!
-//! Face surfaces ([`calcmesh_mesh::mesh::FaceSet`], Abaqus's element-based `*SURFACE`) are
-//! kept exactly, order and repeats included: the face index is the local face of
-//! [`CellKind::faces`], which numbers faces as Abaqus does (`S1` is face 0; see
-//! [`crate::inp`]) and not as VTK's `GetFace`; faces name their cell by element id, so a
-//! surface survives tools that reorder cells as long as they keep `element_id`.
-//!
-//! Files written by other tools need none of these arrays: node ids then default to
-//! `1..=N` and element ids to `1..=C` (`GlobalNodeId` / `GlobalElementId` are used when
-//! present). The part of each cell comes from the first of these cell arrays that is present:
-//! `part`, `gmsh:physical` (meshio from Gmsh), `CellEntityIds` (VTK/ParaView, dolfinx),
-//! `MaterialIds`, `medit:ref`. The parts are named by the `part:NAME` field arrays when they
-//! name every index used, else `PART_<value>` (parts in increasing value order). A file with
-//! none of them has one part, `default`.
+//! Those of [`crate::vtk_scheme`]: ids, parts, sets and surfaces are arrays of plain
+//! numbers, and wedges are in calcmesh's (VTK ≥ 9.7) node order; the reader takes both
+//! wedge orders.
 //!
 //! # What is written
 //!
@@ -98,784 +45,21 @@
 //! takes 0.80 MB instead of 2.11 MB.
 
 use crate::limits::Limits;
+use crate::vtk_scheme::{
+    build_mesh, check_point_index, kind_of_vtk_type, scheme_arrays, vtk_cell_type, vtk_type_name, wanted_cell_array,
+    wanted_field_array, wanted_point_array, RawGrid, SchemeArrays, SchemeData, BYTES_PER_CELL,
+    BYTES_PER_CONNECTIVITY_ENTRY, BYTES_PER_POINT,
+};
+pub use crate::vtk_scheme::{
+    conversion_losses, DEFAULT_PART, ELEMENT_ID_ARRAY, ELSET_PREFIX, FOREIGN_PART_ARRAYS, NODE_ID_ARRAY, NSET_PREFIX,
+    PART_ARRAY, PART_NAME_PREFIX, SURFACE_PREFIX,
+};
+use crate::vtk_values::{check_nonempty, line_of, parse_ascii_values, DType, Values};
 use crate::{atomic, IoError};
-use calcmesh_mesh::mesh::FaceSet;
-use calcmesh_mesh::{CellKind, NamedSet, VolumeMesh};
+use calcmesh_mesh::VolumeMesh;
 use std::borrow::Cow;
-use std::collections::BTreeMap;
 use std::io::{self, Read, Write};
 use std::path::Path;
-
-// ---------------------------------------------------------------------------------------
-// The data scheme shared by the XML and legacy formats.
-// ---------------------------------------------------------------------------------------
-
-/// Point-data array with the node id of each point (Int64).
-pub const NODE_ID_ARRAY: &str = "node_id";
-/// Cell-data array with the element id of each cell (Int64).
-pub const ELEMENT_ID_ARRAY: &str = "element_id";
-/// Cell-data array with the part index of each cell (Int32).
-pub const PART_ARRAY: &str = "part";
-/// Prefix of the per-element-set UInt8 cell-data flag arrays.
-pub const ELSET_PREFIX: &str = "elset:";
-/// Prefix of the per-node-set UInt8 point-data flag arrays.
-pub const NSET_PREFIX: &str = "nset:";
-/// Prefix of the field-data arrays that name the parts (one Int32 value: the part index).
-pub const PART_NAME_PREFIX: &str = "part:";
-/// Prefix of the field-data arrays that hold the face surfaces: Int64, 2 components,
-/// one `(element id, local face index into CellKind::faces)` tuple per face.
-pub const SURFACE_PREFIX: &str = "surface:";
-/// Cell-data arrays of other tools read as part labels, in order of preference.
-pub const FOREIGN_PART_ARRAYS: [&str; 4] = ["gmsh:physical", "CellEntityIds", "MaterialIds", "medit:ref"];
-/// Name of the single part of a file that has no part information.
-pub const DEFAULT_PART: &str = "default";
-
-/// VTK cell type numbers of the kinds calcmesh knows.
-pub(crate) fn vtk_cell_type(kind: CellKind) -> u8 {
-    match kind {
-        CellKind::Tri3 => 5,
-        CellKind::Quad4 => 9,
-        CellKind::Tet4 => 10,
-        CellKind::Hex8 => 12,
-        CellKind::Wedge6 => 13,
-        CellKind::Pyramid5 => 14,
-    }
-}
-
-/// The calcmesh kind of a VTK cell type, `None` when unsupported.
-pub(crate) fn kind_of_vtk_type(t: i64) -> Option<CellKind> {
-    Some(match t {
-        5 => CellKind::Tri3,
-        9 => CellKind::Quad4,
-        10 => CellKind::Tet4,
-        12 => CellKind::Hex8,
-        13 => CellKind::Wedge6,
-        14 => CellKind::Pyramid5,
-        _ => return None,
-    })
-}
-
-/// A readable name of a VTK cell type, for messages.
-pub(crate) fn vtk_type_name(t: i64) -> &'static str {
-    match t {
-        1 => "VTK_VERTEX",
-        2 => "VTK_POLY_VERTEX",
-        3 => "VTK_LINE",
-        4 => "VTK_POLY_LINE",
-        5 => "VTK_TRIANGLE",
-        6 => "VTK_TRIANGLE_STRIP",
-        7 => "VTK_POLYGON",
-        8 => "VTK_PIXEL",
-        9 => "VTK_QUAD",
-        10 => "VTK_TETRA",
-        11 => "VTK_VOXEL",
-        12 => "VTK_HEXAHEDRON",
-        13 => "VTK_WEDGE",
-        14 => "VTK_PYRAMID",
-        21 => "VTK_QUADRATIC_EDGE",
-        22 => "VTK_QUADRATIC_TRIANGLE",
-        23 => "VTK_QUADRATIC_QUAD",
-        24 => "VTK_QUADRATIC_TETRA",
-        25 => "VTK_QUADRATIC_HEXAHEDRON",
-        26 => "VTK_QUADRATIC_WEDGE",
-        27 => "VTK_QUADRATIC_PYRAMID",
-        42 => "VTK_POLYHEDRON",
-        _ => "an unknown VTK cell type",
-    }
-}
-
-/// The wedge node order of VTK ≤ 9.6 ↔ calcmesh's (Abaqus/Gmsh, and VTK ≥ 9.7) order;
-/// an involution. Used only to read files in the old order (see the module docs).
-pub(crate) const WEDGE_PERMUTATION: [usize; 6] = [0, 2, 1, 3, 5, 4];
-
-/// True for the cell-data arrays the readers use.
-pub(crate) fn wanted_cell_array(name: &str) -> bool {
-    name == ELEMENT_ID_ARRAY
-        || name == "GlobalElementId"
-        || name == PART_ARRAY
-        || FOREIGN_PART_ARRAYS.contains(&name)
-        || name.starts_with(ELSET_PREFIX)
-}
-
-/// True for the point-data arrays the readers use.
-pub(crate) fn wanted_point_array(name: &str) -> bool {
-    name == NODE_ID_ARRAY || name == "GlobalNodeId" || name.starts_with(NSET_PREFIX)
-}
-
-/// True for the field-data arrays the readers use.
-pub(crate) fn wanted_field_array(name: &str) -> bool {
-    name.starts_with(PART_NAME_PREFIX) || name.starts_with(SURFACE_PREFIX)
-}
-
-/// An unstructured grid as found in a VTK file, before the calcmesh scheme is applied.
-/// Connectivity is in VTK node order, already checked against the number of points.
-#[derive(Default)]
-pub(crate) struct RawGrid {
-    pub points: Vec<[f64; 3]>,
-    pub types: Vec<u8>,
-    /// CSR offsets with a leading 0 (`types.len() + 1` entries).
-    pub offsets: Vec<u32>,
-    pub connectivity: Vec<u32>,
-    /// Wanted single-component point arrays, in file order.
-    pub point_arrays: Vec<(String, Vec<i64>)>,
-    /// Wanted single-component cell arrays, in file order.
-    pub cell_arrays: Vec<(String, Vec<i64>)>,
-    /// Wanted field arrays other than surfaces (all their values), in file order.
-    pub field_arrays: Vec<(String, Vec<i64>)>,
-    /// `surface:NAME` field arrays: `(element id, face)` pairs, flattened, in file order.
-    pub surface_arrays: Vec<(String, Vec<i64>)>,
-}
-
-/// Checks a VTK connectivity index, naming the cell when it is out of range.
-/// `ends` are the cells' end offsets (VTK XML style) or CSR offsets with a leading 0.
-pub(crate) fn check_point_index(
-    path: &Path,
-    line: Option<usize>,
-    where_: &str,
-    value: i64,
-    k: usize,
-    num_points: usize,
-    csr_offsets: &[u32],
-    types: &[u8],
-) -> Result<u32, IoError> {
-    if value >= 0 && (value as u64) < num_points as u64 {
-        return Ok(value as u32);
-    }
-    // cell c holds positions csr_offsets[c]..csr_offsets[c+1]
-    let c = csr_offsets.partition_point(|&o| o as usize <= k).saturating_sub(1);
-    let t = types.get(c).copied().unwrap_or(0) as i64;
-    Err(IoError::parse(
-        path,
-        line,
-        format!(
-            "{where_}: cell {c} ({}, type {t}) refers to point {value}, but the file has {num_points} points \
-             (point indices are 0-based and must be below the number of points)",
-            vtk_type_name(t)
-        ),
-    ))
-}
-
-/// Applies the calcmesh data scheme to a raw grid and checks the result.
-pub(crate) fn build_mesh(path: &Path, g: RawGrid) -> Result<VolumeMesh, IoError> {
-    let np = g.points.len();
-    let nc = g.types.len();
-    if nc == 0 {
-        return Err(IoError::parse(
-            path,
-            None,
-            "the file has no cells; calcmesh needs a mesh with at least one element",
-        ));
-    }
-    debug_assert_eq!(g.offsets.len(), nc + 1);
-    for (i, p) in g.points.iter().enumerate() {
-        if !p.iter().all(|x| x.is_finite()) {
-            return Err(IoError::parse(path, None, format!("Points: point {i} has a non-finite coordinate {p:?}")));
-        }
-    }
-    let find = |arrays: &[(String, Vec<i64>)], name: &str| arrays.iter().position(|(n, _)| n == name);
-
-    let old_wedges = wedges_in_old_order(path, &g);
-    let mut mesh = VolumeMesh::new();
-    mesh.nodes = g.points;
-    mesh.node_ids = match find(&g.point_arrays, NODE_ID_ARRAY).or_else(|| find(&g.point_arrays, "GlobalNodeId")) {
-        Some(a) => ids_from(path, &g.point_arrays[a], "point")?,
-        None => (1..=np as u64).collect(),
-    };
-    mesh.cell_ids = match find(&g.cell_arrays, ELEMENT_ID_ARRAY).or_else(|| find(&g.cell_arrays, "GlobalElementId")) {
-        Some(a) => ids_from(path, &g.cell_arrays[a], "cell")?,
-        None => (1..=nc as u64).collect(),
-    };
-
-    mesh.kinds.reserve(nc);
-    mesh.connectivity.reserve(g.connectivity.len());
-    mesh.offsets.reserve(nc);
-    for c in 0..nc {
-        let t = g.types[c];
-        let kind = kind_of_vtk_type(t as i64).ok_or_else(|| {
-            IoError::unsupported(
-                path,
-                format!(
-                    "cell {c} has VTK type {t} ({}); calcmesh reads only tetra (10), hexahedron (12), wedge (13), \
-                     pyramid (14), triangle (5) and quad (9) cells — remove or convert the others",
-                    vtk_type_name(t as i64)
-                ),
-            )
-        })?;
-        let cell = &g.connectivity[g.offsets[c] as usize..g.offsets[c + 1] as usize];
-        if cell.len() != kind.num_nodes() {
-            return Err(IoError::parse(
-                path,
-                None,
-                format!(
-                    "cell {c} ({}, type {t}) has {} points; expected {}",
-                    vtk_type_name(t as i64),
-                    cell.len(),
-                    kind.num_nodes()
-                ),
-            ));
-        }
-        mesh.kinds.push(kind);
-        if kind == CellKind::Wedge6 && old_wedges {
-            mesh.connectivity.extend(WEDGE_PERMUTATION.iter().map(|&j| cell[j]));
-        } else {
-            mesh.connectivity.extend_from_slice(cell);
-        }
-        mesh.offsets.push(mesh.connectivity.len() as u32);
-    }
-
-    let (cell_part, part_names) = parts_from(path, nc, &g.cell_arrays, &g.field_arrays)?;
-    mesh.cell_part = cell_part;
-    mesh.part_names = part_names;
-    for (name, v) in &g.cell_arrays {
-        if let Some(set) = name.strip_prefix(ELSET_PREFIX) {
-            mesh.element_sets.push(flags_to_set(set, v));
-        }
-    }
-    for (name, v) in &g.point_arrays {
-        if let Some(set) = name.strip_prefix(NSET_PREFIX) {
-            mesh.node_sets.push(flags_to_set(set, v));
-        }
-    }
-    check_structure(&mesh).map_err(|source| IoError::Invalid { path: path.to_path_buf(), source })?;
-    mesh.surfaces = surfaces_from(path, &mesh, &g.surface_arrays)?;
-    Ok(mesh)
-}
-
-/// Signed volume of a wedge whose nodes are in calcmesh's order (positive when the first
-/// triangle, by the right-hand rule, points to the second): the sum of the tetrahedra
-/// (0,1,2,3), (1,2,3,4), (2,3,4,5).
-pub(crate) fn wedge_volume(p: &[[f64; 3]; 6]) -> f64 {
-    use calcmesh_mesh::quality::tet_volume;
-    tet_volume(p[0], p[1], p[2], p[3]) + tet_volume(p[1], p[2], p[3], p[4]) + tet_volume(p[2], p[3], p[4], p[5])
-}
-
-/// True when the file's wedges are in the node order of VTK ≤ 9.6: more of them have a
-/// negative than a positive [`wedge_volume`] as they stand (see the module docs).
-fn wedges_in_old_order(path: &Path, g: &RawGrid) -> bool {
-    let (mut pos, mut neg) = (0usize, 0usize);
-    for c in 0..g.types.len() {
-        let cell = &g.connectivity[g.offsets[c] as usize..g.offsets[c + 1] as usize];
-        if g.types[c] != 13 || cell.len() != 6 {
-            continue;
-        }
-        let v = wedge_volume(&std::array::from_fn(|k| g.points[cell[k] as usize]));
-        if v > 0.0 {
-            pos += 1;
-        } else if v < 0.0 {
-            neg += 1;
-        }
-    }
-    if pos > 0 && neg > 0 {
-        tracing::warn!(
-            "{}: {} of {} wedges are in the other node order than the rest (VTK ≤ 9.6 and VTK ≥ 9.7 orders \
-             mixed); they are read as inverted cells",
-            path.display(),
-            pos.min(neg),
-            pos + neg
-        );
-    }
-    neg > pos
-}
-
-/// The face surfaces of `surface:NAME` field arrays: `(element id, face)` pairs resolved
-/// to cell indices.
-fn surfaces_from(path: &Path, mesh: &VolumeMesh, arrays: &[(String, Vec<i64>)]) -> Result<Vec<FaceSet>, IoError> {
-    if arrays.is_empty() {
-        return Ok(Vec::new());
-    }
-    let cells = crate::inp::IdMap::build(&mesh.cell_ids)
-        .map_err(|(_, b)| IoError::parse(path, None, format!("element id {} appears twice", mesh.cell_ids[b])))?;
-    let mut out = Vec::with_capacity(arrays.len());
-    for (array, v) in arrays {
-        let mut faces = Vec::with_capacity(v.len() / 2);
-        for (k, pair) in v.chunks_exact(2).enumerate() {
-            let (id, f) = (pair[0], pair[1]);
-            let c = u64::try_from(id).ok().and_then(|id| cells.get(id)).ok_or_else(|| {
-                IoError::parse(
-                    path,
-                    None,
-                    format!("field data {array}: face {k} names element {id}, which the file does not have"),
-                )
-            })?;
-            let kind = mesh.kinds[c as usize];
-            let nf = kind.faces().len() as i64;
-            if !(0..nf).contains(&f) {
-                return Err(IoError::parse(
-                    path,
-                    None,
-                    format!(
-                        "field data {array}: face {k}: element {id} ({}) has no face {f}; faces are numbered 0..{} \
-                         as calcmesh's CellKind::faces (Abaqus S1 = 0)",
-                        kind.name(),
-                        nf - 1
-                    ),
-                ));
-            }
-            faces.push((c, f as u8));
-        }
-        out.push(FaceSet { name: array[SURFACE_PREFIX.len()..].to_string(), faces });
-    }
-    Ok(out)
-}
-
-/// [`VolumeMesh::validate_structure`], with the same errors in the same order of
-/// precedence, but fast on big meshes: ids are checked for uniqueness by one pass when they
-/// increase (the usual case) and by sorting otherwise, instead of by hashing.
-pub(crate) fn check_structure(m: &VolumeMesh) -> Result<(), calcmesh_mesh::MeshError> {
-    use calcmesh_mesh::MeshError;
-    let (nn, nc) = (m.num_nodes(), m.num_cells());
-    let lens = [
-        ("node_ids", nn, m.node_ids.len()),
-        ("cell_ids", nc, m.cell_ids.len()),
-        ("cell_part", nc, m.cell_part.len()),
-        ("offsets", nc + 1, m.offsets.len()),
-    ];
-    if lens.iter().any(|&(_, e, g)| e != g) || m.offsets.last().map(|&o| o as usize) != Some(m.connectivity.len()) {
-        return m.validate_structure(); // reports the mismatch exactly as the model does
-    }
-    for (i, p) in m.nodes.iter().enumerate() {
-        if !p.iter().all(|x| x.is_finite()) {
-            return Err(MeshError::NonFiniteNode { node: i, node_id: m.node_ids[i], coords: *p });
-        }
-    }
-    if let Some((id, first, second)) = first_duplicate(&m.node_ids) {
-        return Err(MeshError::DuplicateNodeId { id, first, second });
-    }
-    if let Some((id, first, second)) = first_duplicate(&m.cell_ids) {
-        return Err(MeshError::DuplicateElementId { id, first, second });
-    }
-    for c in 0..nc {
-        let (a, b) = (m.offsets[c] as usize, m.offsets[c + 1] as usize);
-        let kind = m.kinds[c];
-        let bad_cell = b < a || b - a != kind.num_nodes();
-        let cell = if bad_cell { &[][..] } else { &m.connectivity[a..b] };
-        let out_of_range = cell.iter().any(|&n| n as usize >= nn);
-        let repeated = (1..cell.len()).any(|k| cell[..k].contains(&cell[k]));
-        if bad_cell || out_of_range || repeated || m.cell_part[c] as usize >= m.part_names.len() {
-            return m.validate_structure(); // the exact message for this cell
-        }
-    }
-    let sets_ok = m.element_sets.iter().all(|s| s.members.iter().all(|&x| (x as usize) < nc))
-        && m.node_sets.iter().all(|s| s.members.iter().all(|&x| (x as usize) < nn))
-        && m.surfaces.iter().all(|s| s.faces.iter().all(|&(x, _)| (x as usize) < nc));
-    if !sets_ok {
-        return m.validate_structure();
-    }
-    Ok(())
-}
-
-/// The duplicate that a first-to-last scan with a "seen" map finds first:
-/// `(id, first index, second index)` with the smallest second index.
-fn first_duplicate(ids: &[u64]) -> Option<(u64, usize, usize)> {
-    if ids.windows(2).all(|w| w[0] < w[1]) {
-        return None;
-    }
-    let mut order: Vec<u32> = (0..ids.len() as u32).collect();
-    order.sort_unstable_by_key(|&i| (ids[i as usize], i));
-    // runs of equal ids are contiguous, indices increasing inside a run: the scan meets
-    // the second member of some run first, at the smallest such index
-    let mut best: Option<(u64, usize, usize)> = None;
-    let mut k = 0;
-    while k + 1 < order.len() {
-        let (a, b) = (order[k] as usize, order[k + 1] as usize);
-        if ids[a] == ids[b] && !matches!(best, Some((_, _, s)) if s <= b) {
-            best = Some((ids[a], a, b));
-        }
-        // skip to the next run
-        let mut j = k + 1;
-        while j < order.len() && ids[order[j] as usize] == ids[a] {
-            j += 1;
-        }
-        k = j;
-    }
-    best
-}
-
-fn ids_from(path: &Path, (name, v): &(String, Vec<i64>), what: &str) -> Result<Vec<u64>, IoError> {
-    v.iter()
-        .enumerate()
-        .map(|(i, &x)| {
-            u64::try_from(x).map_err(|_| {
-                IoError::parse(path, None, format!("{name}: {what} {i} has the negative id {x}; ids must be ≥ 0"))
-            })
-        })
-        .collect()
-}
-
-fn flags_to_set(name: &str, flags: &[i64]) -> NamedSet {
-    NamedSet {
-        name: name.to_string(),
-        members: flags.iter().enumerate().filter(|(_, &f)| f != 0).map(|(i, _)| i as u32).collect(),
-    }
-}
-
-/// Part label per cell and part names, following the rules in the module docs.
-fn parts_from(
-    path: &Path,
-    nc: usize,
-    cell_arrays: &[(String, Vec<i64>)],
-    field_arrays: &[(String, Vec<i64>)],
-) -> Result<(Vec<u32>, Vec<String>), IoError> {
-    let source =
-        std::iter::once(PART_ARRAY).chain(FOREIGN_PART_ARRAYS).find_map(|n| cell_arrays.iter().find(|(a, _)| a == n));
-    let Some((array, values)) = source else {
-        return Ok((vec![0; nc], vec![DEFAULT_PART.to_string()]));
-    };
-    // names from the field data, only for our own `part` array
-    let mut named: BTreeMap<i64, String> = BTreeMap::new();
-    if array == PART_ARRAY {
-        for (n, v) in field_arrays {
-            if let (Some(name), Some(&idx)) = (n.strip_prefix(PART_NAME_PREFIX), v.first()) {
-                if named.insert(idx, name.to_string()).is_some() {
-                    return Err(IoError::parse(
-                        path,
-                        None,
-                        format!("field data: two part names share the part index {idx}"),
-                    ));
-                }
-            }
-        }
-    }
-    let k = named.len() as i64;
-    let dense = named.keys().copied().eq(0..k) && values.iter().all(|&v| (0..k).contains(&v));
-    if dense && k > 0 {
-        return Ok((values.iter().map(|&v| v as u32).collect(), named.into_values().collect()));
-    }
-    let mut used: BTreeMap<i64, u32> = values.iter().map(|&v| (v, 0)).collect();
-    let mut names = Vec::with_capacity(used.len());
-    for (i, (v, slot)) in used.iter_mut().enumerate() {
-        *slot = i as u32;
-        names.push(named.get(v).cloned().unwrap_or_else(|| format!("PART_{v}")));
-    }
-    Ok((values.iter().map(|v| used[v]).collect(), names))
-}
-
-/// One array of the scheme, ready to write.
-pub(crate) enum SchemeData {
-    I64(Vec<i64>),
-    I32(Vec<i32>),
-    U8(Vec<u8>),
-}
-
-impl SchemeData {
-    pub(crate) fn len(&self) -> usize {
-        match self {
-            SchemeData::I64(v) => v.len(),
-            SchemeData::I32(v) => v.len(),
-            SchemeData::U8(v) => v.len(),
-        }
-    }
-}
-
-/// One named array of the scheme: `data` holds `data.len() / ncomp` tuples.
-pub(crate) struct SchemeArray {
-    pub name: String,
-    pub ncomp: usize,
-    pub data: SchemeData,
-}
-
-impl SchemeArray {
-    fn new(name: String, data: SchemeData) -> SchemeArray {
-        SchemeArray { name, ncomp: 1, data }
-    }
-}
-
-/// The arrays of the data scheme for a mesh: point, cell and field arrays.
-pub(crate) struct SchemeArrays {
-    pub point: Vec<SchemeArray>,
-    pub cell: Vec<SchemeArray>,
-    /// `part:NAME` then `surface:NAME` arrays.
-    pub field: Vec<SchemeArray>,
-}
-
-/// Checks a mesh before writing it and builds its scheme arrays.
-pub(crate) fn scheme_arrays(path: &Path, mesh: &VolumeMesh) -> Result<SchemeArrays, IoError> {
-    check_structure(mesh).map_err(|source| IoError::Invalid { path: path.to_path_buf(), source })?;
-    let to_i64 = |ids: &[u64], what: &str| -> Result<Vec<i64>, IoError> {
-        ids.iter()
-            .map(|&id| {
-                i64::try_from(id)
-                    .map_err(|_| IoError::unsupported(path, format!("{what} id {id} does not fit VTK's Int64 ids")))
-            })
-            .collect()
-    };
-    if mesh.part_names.len() > i32::MAX as usize {
-        return Err(IoError::unsupported(path, "more parts than an Int32 part array can number"));
-    }
-    let cell_ids = to_i64(&mesh.cell_ids, "element")?;
-    let mut point = vec![SchemeArray::new(NODE_ID_ARRAY.into(), SchemeData::I64(to_i64(&mesh.node_ids, "node")?))];
-    for s in &mesh.node_sets {
-        let mut f = vec![0u8; mesh.num_nodes()];
-        s.members.iter().for_each(|&m| f[m as usize] = 1);
-        point.push(SchemeArray::new(format!("{NSET_PREFIX}{}", s.name), SchemeData::U8(f)));
-    }
-    let mut field: Vec<SchemeArray> = mesh
-        .part_names
-        .iter()
-        .enumerate()
-        .map(|(i, n)| SchemeArray::new(format!("{PART_NAME_PREFIX}{n}"), SchemeData::I32(vec![i as i32])))
-        .collect();
-    for s in &mesh.surfaces {
-        let mut pairs = Vec::with_capacity(2 * s.faces.len());
-        for &(c, f) in &s.faces {
-            let kind = mesh.kinds[c as usize];
-            if f as usize >= kind.faces().len() {
-                return Err(IoError::unsupported(
-                    path,
-                    format!(
-                        "surface {}: element {} ({}) has no face {f} (faces 0..{})",
-                        s.name,
-                        mesh.cell_ids[c as usize],
-                        kind.name(),
-                        kind.faces().len() - 1
-                    ),
-                ));
-            }
-            pairs.extend([cell_ids[c as usize], f as i64]);
-        }
-        field.push(SchemeArray { name: format!("{SURFACE_PREFIX}{}", s.name), ncomp: 2, data: SchemeData::I64(pairs) });
-    }
-    let mut cell = vec![
-        SchemeArray::new(ELEMENT_ID_ARRAY.into(), SchemeData::I64(cell_ids)),
-        SchemeArray::new(PART_ARRAY.into(), SchemeData::I32(mesh.cell_part.iter().map(|&p| p as i32).collect())),
-    ];
-    for s in &mesh.element_sets {
-        let mut f = vec![0u8; mesh.num_cells()];
-        s.members.iter().for_each(|&m| f[m as usize] = 1);
-        cell.push(SchemeArray::new(format!("{ELSET_PREFIX}{}", s.name), SchemeData::U8(f)));
-    }
-    Ok(SchemeArrays { point, cell, field })
-}
-
-/// What a `.vtu` written from `mesh` does not keep, or keeps in a way some readers take
-/// differently, one sentence each, for a converter to warn about; empty when every tool
-/// reads the file as the mesh. (The legacy `.vtk` has its own:
-/// [`crate::vtk::conversion_losses`].)
-pub fn conversion_losses(mesh: &VolumeMesh) -> Vec<String> {
-    let mut out = Vec::new();
-    let reordered = |sets: &[NamedSet]| -> Vec<String> {
-        sets.iter().filter(|s| !s.members.windows(2).all(|w| w[0] < w[1])).map(|s| s.name.clone()).collect()
-    };
-    for (what, names) in [("element sets", reordered(&mesh.element_sets)), ("node sets", reordered(&mesh.node_sets))] {
-        if !names.is_empty() {
-            out.push(format!(
-                "{what} {}: the order of their members and repeated members are not kept (sets are stored as \
-                 membership flags: members come back in increasing order, once each)",
-                names.join(", ")
-            ));
-        }
-    }
-    let wedges = mesh.kinds.iter().filter(|&&k| k == CellKind::Wedge6).count();
-    if wedges > 0 {
-        out.push(format!(
-            "{wedges} wedges are written in the node order of VTK >= 9.7 (Abaqus's): ParaView <= 6.0 (VTK <= 9.6) \
-             shows them with negative volume and meshio 5.3.5 reads them mirrored, so a meshio conversion to .inp \
-             or .msh inverts them; calcmesh reads them correctly"
-        ));
-    }
-    out
-}
-
-/// Reads a whole file, refusing an empty one./// Reads a whole file, refusing an empty one.
-/// Refuses a file with nothing but white space in it.
-pub(crate) fn check_nonempty(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
-    if bytes.iter().all(|b| b.is_ascii_whitespace()) {
-        return Err(IoError::parse(path, None, "the file is empty"));
-    }
-    Ok(())
-}
-
-/// 1-based line number of a byte offset.
-pub(crate) fn line_of(bytes: &[u8], pos: usize) -> usize {
-    1 + bytes[..pos.min(bytes.len())].iter().filter(|&&b| b == b'\n').count()
-}
-
-// ---------------------------------------------------------------------------------------
-// Typed numeric arrays decoded from a file.
-// ---------------------------------------------------------------------------------------
-
-/// VTK scalar types.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum DType {
-    I8,
-    U8,
-    I16,
-    U16,
-    I32,
-    U32,
-    I64,
-    U64,
-    F32,
-    F64,
-}
-
-impl DType {
-    pub(crate) fn size(self) -> usize {
-        match self {
-            DType::I8 | DType::U8 => 1,
-            DType::I16 | DType::U16 => 2,
-            DType::I32 | DType::U32 | DType::F32 => 4,
-            DType::I64 | DType::U64 | DType::F64 => 8,
-        }
-    }
-    pub(crate) fn is_float(self) -> bool {
-        matches!(self, DType::F32 | DType::F64)
-    }
-    fn from_xml(s: &str) -> Option<DType> {
-        Some(match s {
-            "Int8" | "Char" => DType::I8,
-            "UInt8" | "UChar" => DType::U8,
-            "Int16" => DType::I16,
-            "UInt16" => DType::U16,
-            "Int32" => DType::I32,
-            "UInt32" => DType::U32,
-            "Int64" => DType::I64,
-            "UInt64" => DType::U64,
-            "Float32" => DType::F32,
-            "Float64" => DType::F64,
-            _ => return None,
-        })
-    }
-}
-
-/// Values of one array: binary bytes in the file's byte order, or parsed text.
-pub(crate) enum Values<'a> {
-    Bin { ty: DType, big_endian: bool, bytes: Cow<'a, [u8]> },
-    F64(Vec<f64>),
-    I64(Vec<i64>),
-}
-
-macro_rules! each_value {
-    ($bytes:expr, $big:expr, $t:ty, $f:expr) => {{
-        const N: usize = std::mem::size_of::<$t>();
-        let mut f = $f;
-        for (k, c) in $bytes.chunks_exact(N).enumerate() {
-            let a: [u8; N] = c.try_into().unwrap();
-            let v = if $big { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) };
-            f(k, v)?;
-        }
-    }};
-}
-
-impl Values<'_> {
-    /// Number of scalar values.
-    pub(crate) fn len(&self) -> usize {
-        match self {
-            Values::Bin { ty, bytes, .. } => bytes.len() / ty.size(),
-            Values::F64(v) => v.len(),
-            Values::I64(v) => v.len(),
-        }
-    }
-
-    /// All values as f64.
-    pub(crate) fn to_f64(&self) -> Vec<f64> {
-        let mut out = Vec::with_capacity(self.len());
-        let r: Result<(), ()> = (|| {
-            match self {
-                Values::F64(v) => out.extend_from_slice(v),
-                Values::I64(v) => out.extend(v.iter().map(|&x| x as f64)),
-                Values::Bin { ty, big_endian, bytes } => {
-                    let big = *big_endian;
-                    let mut push = |_: usize, x: f64| -> Result<(), ()> {
-                        out.push(x);
-                        Ok(())
-                    };
-                    match ty {
-                        DType::F64 => each_value!(bytes, big, f64, |k, v: f64| push(k, v)),
-                        DType::F32 => each_value!(bytes, big, f32, |k, v: f32| push(k, v as f64)),
-                        DType::I8 => each_value!(bytes, big, i8, |k, v: i8| push(k, v as f64)),
-                        DType::U8 => each_value!(bytes, big, u8, |k, v: u8| push(k, v as f64)),
-                        DType::I16 => each_value!(bytes, big, i16, |k, v: i16| push(k, v as f64)),
-                        DType::U16 => each_value!(bytes, big, u16, |k, v: u16| push(k, v as f64)),
-                        DType::I32 => each_value!(bytes, big, i32, |k, v: i32| push(k, v as f64)),
-                        DType::U32 => each_value!(bytes, big, u32, |k, v: u32| push(k, v as f64)),
-                        DType::I64 => each_value!(bytes, big, i64, |k, v: i64| push(k, v as f64)),
-                        DType::U64 => each_value!(bytes, big, u64, |k, v: u64| push(k, v as f64)),
-                    }
-                }
-            }
-            Ok(())
-        })();
-        debug_assert!(r.is_ok());
-        out
-    }
-
-    /// Maps every value, as an integer, through `f`. A float that is not an integer, or an
-    /// unsigned value above `i64::MAX`, is an error naming its position.
-    pub(crate) fn map_i64<T, E>(
-        &self,
-        bad: impl Fn(String) -> E,
-        mut f: impl FnMut(usize, i64) -> Result<T, E>,
-    ) -> Result<Vec<T>, E> {
-        let mut out = Vec::with_capacity(self.len());
-        let mut put = |k: usize, v: i64| -> Result<(), E> {
-            out.push(f(k, v)?);
-            Ok(())
-        };
-        let from_f = |k: usize, x: f64| -> Result<i64, E> {
-            if x.fract() == 0.0 && x.abs() < 9.0e18 {
-                Ok(x as i64)
-            } else {
-                Err(bad(format!("value {k} ({x}) is not an integer")))
-            }
-        };
-        let from_u = |k: usize, x: u64| -> Result<i64, E> {
-            i64::try_from(x).map_err(|_| bad(format!("value {k} ({x}) is too large")))
-        };
-        match self {
-            Values::I64(v) => {
-                for (k, &x) in v.iter().enumerate() {
-                    put(k, x)?;
-                }
-            }
-            Values::F64(v) => {
-                for (k, &x) in v.iter().enumerate() {
-                    put(k, from_f(k, x)?)?;
-                }
-            }
-            Values::Bin { ty, big_endian, bytes } => {
-                let big = *big_endian;
-                match ty {
-                    DType::I8 => each_value!(bytes, big, i8, |k, v: i8| put(k, v as i64)),
-                    DType::U8 => each_value!(bytes, big, u8, |k, v: u8| put(k, v as i64)),
-                    DType::I16 => each_value!(bytes, big, i16, |k, v: i16| put(k, v as i64)),
-                    DType::U16 => each_value!(bytes, big, u16, |k, v: u16| put(k, v as i64)),
-                    DType::I32 => each_value!(bytes, big, i32, |k, v: i32| put(k, v as i64)),
-                    DType::U32 => each_value!(bytes, big, u32, |k, v: u32| put(k, v as i64)),
-                    DType::I64 => each_value!(bytes, big, i64, |k, v: i64| put(k, v)),
-                    DType::U64 => each_value!(bytes, big, u64, |k, v: u64| put(k, from_u(k, v)?)),
-                    DType::F32 => each_value!(bytes, big, f32, |k, v: f32| put(k, from_f(k, v as f64)?)),
-                    DType::F64 => each_value!(bytes, big, f64, |k, v: f64| put(k, from_f(k, v)?)),
-                }
-            }
-        }
-        Ok(out)
-    }
-}
-
-/// Parses whitespace-separated numbers of type `ty`; `what` names the array in messages.
-pub(crate) fn parse_ascii_values(text: &[u8], ty: DType, expect: Option<usize>) -> Result<Values<'static>, String> {
-    let cap = expect.unwrap_or(0).min(text.len() / 2 + 1);
-    let tokens = text.split(|c| c.is_ascii_whitespace()).filter(|t| !t.is_empty());
-    if ty.is_float() {
-        let mut v = Vec::with_capacity(cap);
-        for (k, t) in tokens.enumerate() {
-            let s = std::str::from_utf8(t).map_err(|_| format!("value {k} is not a number"))?;
-            v.push(s.parse::<f64>().map_err(|_| format!("value {k} ({s:?}) is not a number"))?);
-        }
-        Ok(Values::F64(v))
-    } else {
-        let mut v = Vec::with_capacity(cap);
-        for (k, t) in tokens.enumerate() {
-            let x = match std::str::from_utf8(t).ok().and_then(|s| s.parse::<i64>().ok()) {
-                Some(x) => x,
-                None => return Err(format!("value {k} ({:?}) is not an integer", String::from_utf8_lossy(t))),
-            };
-            v.push(x);
-        }
-        Ok(Values::I64(v))
-    }
-}
 
 // ---------------------------------------------------------------------------------------
 // A small XML reader: elements, attributes, the first text segment of each element.
@@ -956,6 +140,69 @@ fn is_name_char(c: u8) -> bool {
     c.is_ascii_alphanumeric() || matches!(c, b'_' | b'-' | b'.' | b':') || c >= 0x80
 }
 
+/// The start tag `<name key="value" ...>` or `<name .../>` at `b[i]`: the element, whether
+/// it closes itself, and the offset just after the tag.
+fn parse_start_tag(b: &[u8], i: usize) -> Result<(Elem, bool, usize), (usize, String)> {
+    let n = b.len();
+    let start = i;
+    let mut j = i + 1;
+    while j < n && is_name_char(b[j]) {
+        j += 1;
+    }
+    if j == i + 1 {
+        return Err((i, "'<' not followed by a tag name".into()));
+    }
+    let mut e = Elem { name: String::from_utf8_lossy(&b[i + 1..j]).into_owned(), pos: start, ..Elem::default() };
+    let self_closing;
+    loop {
+        while j < n && b[j].is_ascii_whitespace() {
+            j += 1;
+        }
+        if j >= n {
+            return Err((start, format!("unterminated start tag <{}", e.name)));
+        }
+        if b[j] == b'>' {
+            self_closing = false;
+            j += 1;
+            break;
+        }
+        if b[j..].starts_with(b"/>") {
+            self_closing = true;
+            j += 2;
+            break;
+        }
+        let k0 = j;
+        while j < n && is_name_char(b[j]) {
+            j += 1;
+        }
+        if j == k0 {
+            return Err((j, format!("bad character in start tag <{}", e.name)));
+        }
+        let key = String::from_utf8_lossy(&b[k0..j]).into_owned();
+        while j < n && b[j].is_ascii_whitespace() {
+            j += 1;
+        }
+        if j >= n || b[j] != b'=' {
+            return Err((k0, format!("attribute {key} of <{}> has no value", e.name)));
+        }
+        j += 1;
+        while j < n && b[j].is_ascii_whitespace() {
+            j += 1;
+        }
+        let q = *b.get(j).ok_or((k0, format!("attribute {key} of <{}> has no value", e.name)))?;
+        if q != b'"' && q != b'\'' {
+            return Err((j, format!("attribute {key} of <{}> is not quoted", e.name)));
+        }
+        let v0 = j + 1;
+        let v1 = b[v0..].iter().position(|&c| c == q).map(|p| p + v0);
+        let v1 = v1.ok_or((k0, format!("unterminated value of attribute {key}")))?;
+        let value = decode_entities(&b[v0..v1]).map_err(|m| (k0, m))?;
+        e.attrs.push((key, value));
+        j = v1 + 1;
+    }
+    Ok((e, self_closing, j))
+}
+
 /// Parses the XML part of a VTK file, stopping at `<AppendedData>`.
 fn parse_xml(b: &[u8]) -> Result<Xml, (usize, String)> {
     let n = b.len();
@@ -1011,63 +258,8 @@ fn parse_xml(b: &[u8]) -> Result<Xml, (usize, String)> {
             }
         } else {
             let start = i;
-            let mut j = i + 1;
-            while j < n && is_name_char(b[j]) {
-                j += 1;
-            }
-            if j == i + 1 {
-                return Err((i, "'<' not followed by a tag name".into()));
-            }
-            let mut e =
-                Elem { name: String::from_utf8_lossy(&b[i + 1..j]).into_owned(), pos: start, ..Elem::default() };
-            let self_closing;
-            loop {
-                while j < n && b[j].is_ascii_whitespace() {
-                    j += 1;
-                }
-                if j >= n {
-                    return Err((start, format!("unterminated start tag <{}", e.name)));
-                }
-                if b[j] == b'>' {
-                    self_closing = false;
-                    j += 1;
-                    break;
-                }
-                if b[j..].starts_with(b"/>") {
-                    self_closing = true;
-                    j += 2;
-                    break;
-                }
-                let k0 = j;
-                while j < n && is_name_char(b[j]) {
-                    j += 1;
-                }
-                if j == k0 {
-                    return Err((j, format!("bad character in start tag <{}", e.name)));
-                }
-                let key = String::from_utf8_lossy(&b[k0..j]).into_owned();
-                while j < n && b[j].is_ascii_whitespace() {
-                    j += 1;
-                }
-                if j >= n || b[j] != b'=' {
-                    return Err((k0, format!("attribute {key} of <{}> has no value", e.name)));
-                }
-                j += 1;
-                while j < n && b[j].is_ascii_whitespace() {
-                    j += 1;
-                }
-                let q = *b.get(j).ok_or((k0, format!("attribute {key} of <{}> has no value", e.name)))?;
-                if q != b'"' && q != b'\'' {
-                    return Err((j, format!("attribute {key} of <{}> is not quoted", e.name)));
-                }
-                let v0 = j + 1;
-                let v1 = b[v0..].iter().position(|&c| c == q).map(|p| p + v0);
-                let v1 = v1.ok_or((k0, format!("unterminated value of attribute {key}")))?;
-                let value = decode_entities(&b[v0..v1]).map_err(|m| (k0, m))?;
-                e.attrs.push((key, value));
-                j = v1 + 1;
-            }
-            i = j;
+            let (e, self_closing, end) = parse_start_tag(b, i)?;
+            i = end;
             let is_appended = e.name == "AppendedData" && !self_closing;
             stack.push(e);
             if is_appended {
@@ -1097,13 +289,6 @@ fn parse_xml(b: &[u8]) -> Result<Xml, (usize, String)> {
 // VTU reading
 // ---------------------------------------------------------------------------------------
 
-/// Memory a reader holds per point: coordinates and node id (checked against the budget
-/// before a point is read; shared with the legacy reader).
-pub(crate) const BYTES_PER_POINT: u64 = 32;
-/// Memory per cell: kind, element id, part, CSR offset (connectivity counted apart).
-pub(crate) const BYTES_PER_CELL: u64 = 17;
-/// Memory per connectivity entry while it is decoded: the file's integer and the index.
-pub(crate) const BYTES_PER_CONNECTIVITY_ENTRY: u64 = 12;
 /// Memory per XML tag of the parsed tree (an element with its name, attributes, links).
 const XML_BYTES_PER_TAG: u64 = 256;
 
@@ -1365,6 +550,40 @@ fn parse_vtu(path: &Path, b: &[u8], limits: &Limits) -> Result<RawGrid, IoError>
     let tags = b[..xml_end].iter().filter(|&&c| c == b'<').count() as u64;
     limits.check_items(path, &format!("the XML tree ({tags} tags)"), tags, XML_BYTES_PER_TAG)?;
     let xml = parse_xml(b).map_err(|(pos, m)| IoError::parse(path, Some(line_of(b, pos)), format!("XML: {m}")))?;
+    let (ctx, ug) = file_context(path, b, limits, &xml)?;
+    let mut g = RawGrid { offsets: vec![0], ..RawGrid::default() };
+    read_field_data(&ctx, ug, &mut g)?;
+    let mut names: Option<(Vec<String>, Vec<String>)> = None;
+    let mut npieces = 0;
+    for (pi, piece) in ug.children_named("Piece").enumerate() {
+        npieces += 1;
+        let (pnames, cnames) = read_piece(&ctx, pi, piece, &mut g)?;
+        match &names {
+            None => names = Some((pnames, cnames)),
+            Some((p0, c0)) => {
+                if *p0 != pnames || *c0 != cnames {
+                    return Err(IoError::unsupported(
+                        path,
+                        format!("piece {pi} has other data arrays than piece 0; calcmesh merges pieces only when they carry the same arrays"),
+                    ));
+                }
+            }
+        }
+    }
+    if npieces == 0 {
+        return Err(ctx.err(ug, "<UnstructuredGrid> has no <Piece>"));
+    }
+    Ok(g)
+}
+
+/// The file-wide settings of the `<VTKFile>` root (byte order, header type, compressor,
+/// appended data) and its `<UnstructuredGrid>`.
+fn file_context<'a, 'x>(
+    path: &'a Path,
+    b: &'a [u8],
+    limits: &'a Limits,
+    xml: &'x Xml,
+) -> Result<(Ctx<'a>, &'x Elem), IoError> {
     let root = &xml.root;
     let at = |e: &Elem, m: String| IoError::parse(path, Some(line_of(b, e.pos)), m);
     if root.name != "VTKFile" {
@@ -1428,8 +647,11 @@ fn parse_vtu(path: &Path, b: &[u8], limits: &Limits) -> Result<RawGrid, IoError>
         appended_end,
         offsets,
     };
+    Ok((ctx, ug))
+}
 
-    let mut g = RawGrid { offsets: vec![0], ..RawGrid::default() };
+/// The wanted `<FieldData>` arrays: part names and surfaces.
+fn read_field_data(ctx: &Ctx<'_>, ug: &Elem, g: &mut RawGrid) -> Result<(), IoError> {
     for fd in ug.children_named("FieldData") {
         for da in fd.children_named("DataArray") {
             let name = da.attr("Name").unwrap_or("");
@@ -1451,149 +673,167 @@ fn parse_vtu(path: &Path, b: &[u8], limits: &Limits) -> Result<RawGrid, IoError>
             }
         }
     }
-    let mut names: Option<(Vec<String>, Vec<String>)> = None;
-    let mut npieces = 0;
-    for (pi, piece) in ug.children_named("Piece").enumerate() {
-        npieces += 1;
-        let count = |key: &str| -> Result<usize, IoError> {
-            let s = piece.attr(key).ok_or_else(|| at(piece, format!("<Piece> {pi} has no {key}")))?;
-            s.trim().parse::<usize>().map_err(|_| at(piece, format!("<Piece> {pi}: bad {key} {s:?}")))
-        };
-        let np = count("NumberOfPoints")?;
-        let nc = count("NumberOfCells")?;
-        limits.check_items(
-            path,
-            &format!("the point table of piece {pi} ({np} points)"),
-            np as u64,
-            BYTES_PER_POINT,
-        )?;
-        limits.check_items(path, &format!("the cell table of piece {pi} ({nc} cells)"), nc as u64, BYTES_PER_CELL)?;
-        let base_point = g.points.len();
-        if base_point as u64 + np as u64 >= u32::MAX as u64 {
-            return Err(IoError::unsupported(path, "more than 2^32 - 1 points"));
+    Ok(())
+}
+
+/// Appends piece `pi` to `g`; returns the names of its wanted point and cell arrays.
+fn read_piece(ctx: &Ctx<'_>, pi: usize, piece: &Elem, g: &mut RawGrid) -> Result<(Vec<String>, Vec<String>), IoError> {
+    let (path, limits) = (ctx.path, ctx.limits);
+    let count = |key: &str| -> Result<usize, IoError> {
+        let s = piece.attr(key).ok_or_else(|| ctx.err(piece, format!("<Piece> {pi} has no {key}")))?;
+        s.trim().parse::<usize>().map_err(|_| ctx.err(piece, format!("<Piece> {pi}: bad {key} {s:?}")))
+    };
+    let np = count("NumberOfPoints")?;
+    let nc = count("NumberOfCells")?;
+    limits.check_items(path, &format!("the point table of piece {pi} ({np} points)"), np as u64, BYTES_PER_POINT)?;
+    limits.check_items(path, &format!("the cell table of piece {pi} ({nc} cells)"), nc as u64, BYTES_PER_CELL)?;
+    let base_point = g.points.len();
+    if base_point as u64 + np as u64 >= u32::MAX as u64 {
+        return Err(IoError::unsupported(path, "more than 2^32 - 1 points"));
+    }
+    if np > 0 {
+        read_points(ctx, pi, piece, np, g)?;
+    }
+    if nc > 0 {
+        read_cells(ctx, pi, piece, np, nc, base_point, g)?;
+    }
+    read_piece_arrays(ctx, pi, piece, np, nc, g)
+}
+
+/// The `<Points>` of a piece with `np > 0` points.
+fn read_points(ctx: &Ctx<'_>, pi: usize, piece: &Elem, np: usize, g: &mut RawGrid) -> Result<(), IoError> {
+    let pe = piece.child("Points").and_then(|p| p.child("DataArray"));
+    let pe = pe.ok_or_else(|| ctx.err(piece, format!("<Piece> {pi} has no <Points><DataArray>")))?;
+    let a = ctx.decode(pe, Some(np))?;
+    if a.ncomp != 3 {
+        return Err(ctx.err(pe, format!("{}: points need 3 components, found {}", Ctx::what(pe), a.ncomp)));
+    }
+    let f = a.values.to_f64();
+    g.points.extend(f.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
+    Ok(())
+}
+
+/// The `<Cells>` of a piece with `nc > 0` cells, its point indices shifted by `base_point`
+/// (the points of the pieces before it).
+fn read_cells(
+    ctx: &Ctx<'_>,
+    pi: usize,
+    piece: &Elem,
+    np: usize,
+    nc: usize,
+    base_point: usize,
+    g: &mut RawGrid,
+) -> Result<(), IoError> {
+    let (path, limits, b) = (ctx.path, ctx.limits, ctx.bytes);
+    let cells = piece.child("Cells").ok_or_else(|| ctx.err(piece, format!("<Piece> {pi} has no <Cells>")))?;
+    let get = |name: &str| {
+        cells
+            .children_named("DataArray")
+            .find(|d| d.attr("Name") == Some(name))
+            .ok_or_else(|| ctx.err(cells, format!("<Cells> of piece {pi} has no DataArray {name:?}")))
+    };
+    let (te, oe, ce) = (get("types")?, get("offsets")?, get("connectivity")?);
+    let types = ctx.int_array(te, nc)?;
+    let mut cell_types = Vec::with_capacity(nc);
+    for (c, &t) in types.iter().enumerate() {
+        if kind_of_vtk_type(t).is_none() {
+            return Err(IoError::unsupported(
+                path,
+                format!(
+                    "cell {} has VTK type {t} ({}); calcmesh reads only tetra (10), hexahedron (12), wedge (13), \
+                         pyramid (14), triangle (5) and quad (9) cells — remove or convert the others",
+                    g.types.len() + c,
+                    vtk_type_name(t)
+                ),
+            ));
         }
-        if np > 0 {
-            let pe = piece.child("Points").and_then(|p| p.child("DataArray"));
-            let pe = pe.ok_or_else(|| at(piece, format!("<Piece> {pi} has no <Points><DataArray>")))?;
-            let a = ctx.decode(pe, Some(np))?;
-            if a.ncomp != 3 {
-                return Err(ctx.err(pe, format!("{}: points need 3 components, found {}", Ctx::what(pe), a.ncomp)));
+        cell_types.push(t as u8);
+    }
+    let ends = ctx.int_array(oe, nc)?;
+    let mut local = Vec::with_capacity(nc + 1);
+    local.push(0u32);
+    let mut prev = 0i64;
+    for (c, &o) in ends.iter().enumerate() {
+        if o < prev || o > u32::MAX as i64 {
+            return Err(ctx.err(
+                oe,
+                format!(
+                    "{}: offset of cell {c} ({o}) is smaller than the one before ({prev}) or too large",
+                    Ctx::what(oe)
+                ),
+            ));
+        }
+        prev = o;
+        local.push(o as u32);
+    }
+    let nconn = prev as usize;
+    let what = format!("the connectivity of piece {pi} ({nconn} entries)");
+    limits.check_items(path, &what, nconn as u64, BYTES_PER_CONNECTIVITY_ENTRY)?;
+    let ca = ctx.decode(ce, Some(nconn))?;
+    let conn_base = g.connectivity.len() as u64;
+    if conn_base + nconn as u64 > u32::MAX as u64 {
+        return Err(IoError::unsupported(path, "more than 2^32 - 1 connectivity entries"));
+    }
+    let line = Some(line_of(b, ce.pos));
+    let conn = ca.values.map_i64(
+        |m| IoError::parse(path, line, format!("<DataArray Name=\"connectivity\">: {m}")),
+        |k, v| {
+            if (v as u64) < np as u64 {
+                return Ok(v as u32 + base_point as u32);
             }
-            let f = a.values.to_f64();
-            g.points.extend(f.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
-        }
-        if nc > 0 {
-            let cells = piece.child("Cells").ok_or_else(|| at(piece, format!("<Piece> {pi} has no <Cells>")))?;
-            let get = |name: &str| {
-                cells
-                    .children_named("DataArray")
-                    .find(|d| d.attr("Name") == Some(name))
-                    .ok_or_else(|| at(cells, format!("<Cells> of piece {pi} has no DataArray {name:?}")))
-            };
-            let (te, oe, ce) = (get("types")?, get("offsets")?, get("connectivity")?);
-            let types = ctx.int_array(te, nc)?;
-            let mut cell_types = Vec::with_capacity(nc);
-            for (c, &t) in types.iter().enumerate() {
-                if kind_of_vtk_type(t).is_none() {
-                    return Err(IoError::unsupported(
-                        path,
-                        format!(
-                            "cell {} has VTK type {t} ({}); calcmesh reads only tetra (10), hexahedron (12), wedge (13), \
-                             pyramid (14), triangle (5) and quad (9) cells — remove or convert the others",
-                            g.types.len() + c,
-                            vtk_type_name(t)
-                        ),
-                    ));
+            check_point_index(path, line, "<DataArray Name=\"connectivity\">", v, k, np, &local, &cell_types)
+        },
+    )?;
+    g.connectivity.extend_from_slice(&conn);
+    g.offsets.extend(local[1..].iter().map(|&o| o + conn_base as u32));
+    g.types.extend_from_slice(&cell_types);
+    Ok(())
+}
+
+/// The wanted `<PointData>` and `<CellData>` arrays of piece `pi`, appended to those of
+/// the pieces before it (which must carry the same ones); returns their names.
+fn read_piece_arrays(
+    ctx: &Ctx<'_>,
+    pi: usize,
+    piece: &Elem,
+    np: usize,
+    nc: usize,
+    g: &mut RawGrid,
+) -> Result<(Vec<String>, Vec<String>), IoError> {
+    let path = ctx.path;
+    let mut pnames = Vec::new();
+    let mut cnames = Vec::new();
+    for (section, n, wanted, out, nm) in [
+        ("PointData", np, wanted_point_array as fn(&str) -> bool, &mut g.point_arrays, &mut pnames),
+        ("CellData", nc, wanted_cell_array as fn(&str) -> bool, &mut g.cell_arrays, &mut cnames),
+    ] {
+        let mut k = 0;
+        for sec in piece.children_named(section) {
+            for da in sec.children_named("DataArray") {
+                let name = da.attr("Name").unwrap_or("");
+                if !wanted(name) {
+                    continue;
                 }
-                cell_types.push(t as u8);
-            }
-            let ends = ctx.int_array(oe, nc)?;
-            let mut local = Vec::with_capacity(nc + 1);
-            local.push(0u32);
-            let mut prev = 0i64;
-            for (c, &o) in ends.iter().enumerate() {
-                if o < prev || o > u32::MAX as i64 {
-                    return Err(ctx.err(
-                        oe,
-                        format!(
-                            "{}: offset of cell {c} ({o}) is smaller than the one before ({prev}) or too large",
-                            Ctx::what(oe)
-                        ),
-                    ));
-                }
-                prev = o;
-                local.push(o as u32);
-            }
-            let nconn = prev as usize;
-            let what = format!("the connectivity of piece {pi} ({nconn} entries)");
-            limits.check_items(path, &what, nconn as u64, BYTES_PER_CONNECTIVITY_ENTRY)?;
-            let ca = ctx.decode(ce, Some(nconn))?;
-            let conn_base = g.connectivity.len() as u64;
-            if conn_base + nconn as u64 > u32::MAX as u64 {
-                return Err(IoError::unsupported(path, "more than 2^32 - 1 connectivity entries"));
-            }
-            let line = Some(line_of(b, ce.pos));
-            let conn = ca.values.map_i64(
-                |m| IoError::parse(path, line, format!("<DataArray Name=\"connectivity\">: {m}")),
-                |k, v| {
-                    if (v as u64) < np as u64 {
-                        return Ok(v as u32 + base_point as u32);
-                    }
-                    check_point_index(path, line, "<DataArray Name=\"connectivity\">", v, k, np, &local, &cell_types)
-                },
-            )?;
-            g.connectivity.extend_from_slice(&conn);
-            g.offsets.extend(local[1..].iter().map(|&o| o + conn_base as u32));
-            g.types.extend_from_slice(&cell_types);
-        }
-        let mut pnames = Vec::new();
-        let mut cnames = Vec::new();
-        for (section, n, wanted, out, nm) in [
-            ("PointData", np, wanted_point_array as fn(&str) -> bool, &mut g.point_arrays, &mut pnames),
-            ("CellData", nc, wanted_cell_array as fn(&str) -> bool, &mut g.cell_arrays, &mut cnames),
-        ] {
-            let mut k = 0;
-            for sec in piece.children_named(section) {
-                for da in sec.children_named("DataArray") {
-                    let name = da.attr("Name").unwrap_or("");
-                    if !wanted(name) {
-                        continue;
-                    }
-                    let v = ctx.int_array(da, n)?;
-                    nm.push(name.to_string());
-                    if pi == 0 {
-                        out.push((name.to_string(), v));
-                    } else {
-                        match out.get_mut(k) {
-                            Some((n0, v0)) if n0 == name => v0.extend_from_slice(&v),
-                            _ => {
-                                return Err(IoError::unsupported(
-                                    path,
-                                    format!("piece {pi} has other {section} arrays than piece 0; calcmesh merges pieces only when they carry the same arrays"),
-                                ))
-                            }
+                let v = ctx.int_array(da, n)?;
+                nm.push(name.to_string());
+                if pi == 0 {
+                    out.push((name.to_string(), v));
+                } else {
+                    match out.get_mut(k) {
+                        Some((n0, v0)) if n0 == name => v0.extend_from_slice(&v),
+                        _ => {
+                            return Err(IoError::unsupported(
+                                path,
+                                format!("piece {pi} has other {section} arrays than piece 0; calcmesh merges pieces only when they carry the same arrays"),
+                            ))
                         }
                     }
-                    k += 1;
                 }
-            }
-        }
-        match &names {
-            None => names = Some((pnames, cnames)),
-            Some((p0, c0)) => {
-                if *p0 != pnames || *c0 != cnames {
-                    return Err(IoError::unsupported(
-                        path,
-                        format!("piece {pi} has other data arrays than piece 0; calcmesh merges pieces only when they carry the same arrays"),
-                    ));
-                }
+                k += 1;
             }
         }
     }
-    if npieces == 0 {
-        return Err(at(ug, "<UnstructuredGrid> has no <Piece>".into()));
-    }
-    Ok(g)
+    Ok((pnames, cnames))
 }
 
 fn collect_offsets(e: &Elem, out: &mut Vec<usize>) {
@@ -1623,24 +863,6 @@ fn xml_escape(s: &str) -> String {
         }
     }
     o
-}
-
-/// Streams `n` fixed-size values through a buffer.
-pub(crate) fn put_all<const N: usize>(
-    w: &mut dyn Write,
-    n: usize,
-    mut f: impl FnMut(usize) -> [u8; N],
-) -> io::Result<()> {
-    const CHUNK: usize = 1 << 16;
-    let mut buf = Vec::with_capacity(CHUNK + N);
-    for i in 0..n {
-        buf.extend_from_slice(&f(i));
-        if buf.len() >= CHUNK {
-            w.write_all(&buf)?;
-            buf.clear();
-        }
-    }
-    w.write_all(&buf)
 }
 
 /// Uncompressed size of one zlib block (VTK's default).
@@ -1860,36 +1082,5 @@ mod tests {
         assert_eq!(&doc[x.appended.unwrap()..x.appended.unwrap() + 2], b"\x00\x01");
         assert!(parse_xml(b"<A><B></A>").is_err());
         assert!(parse_xml(b"<A><B>").is_err());
-    }
-
-    #[test]
-    fn first_duplicate_matches_a_sequential_scan() {
-        assert_eq!(first_duplicate(&[1, 2, 3]), None);
-        assert_eq!(first_duplicate(&[5, 9, 7, 9, 5]), Some((9, 1, 3)));
-        assert_eq!(first_duplicate(&[4, 4, 4, 1]), Some((4, 0, 1)));
-        // against validate_structure on the model
-        let mut m = VolumeMesh::new();
-        for (i, id) in [8u64, 3, 6, 3, 8, 6].iter().enumerate() {
-            m.push_node(*id, [i as f64, 0.0, 0.0]);
-        }
-        assert_eq!(check_structure(&m), m.validate_structure());
-        assert!(check_structure(&m).is_err());
-    }
-
-    #[test]
-    fn wedge_permutation_is_an_involution() {
-        for (i, &j) in WEDGE_PERMUTATION.iter().enumerate() {
-            assert_eq!(WEDGE_PERMUTATION[j], i);
-        }
-    }
-
-    #[test]
-    fn foreign_part_arrays_become_parts_by_value() {
-        let cells = vec![("gmsh:physical".to_string(), vec![7, 3, 7])];
-        let (cp, names) = parts_from(Path::new("x.vtu"), 3, &cells, &[]).unwrap();
-        assert_eq!(names, ["PART_3", "PART_7"]);
-        assert_eq!(cp, [1, 0, 1]);
-        let (cp, names) = parts_from(Path::new("x.vtu"), 2, &[], &[]).unwrap();
-        assert_eq!((cp, names), (vec![0, 0], vec![DEFAULT_PART.to_string()]));
     }
 }
