@@ -285,34 +285,13 @@ pub fn postprocess(
     crate::parts::check_calcium_fraction(y0, heart, &roles).map_err(PostprocessError::NotASegmentation)?;
     let mut t = Instant::now();
 
-    // ---- heart geometry
+    // ---- heart geometry, working box
     let tissue = HeartGeometry::new(heart, &roles);
     let s_mean = y0.spacing().iter().sum::<f64>() / 3.0;
     let offset_mm = params.offset_voxels * s_mean;
     let margin = offset_mm + params.margin_voxels * s_mean;
-    let (hmin, hmax) = tissue.valve_box;
-    let (lo, hi) = y0.index_box(hmin, hmax, margin);
-    if (0..3).any(|a| lo[a] >= hi[a]) {
-        let g1 = y0.voxel_to_world(y0.dims.map(|d| d as f64 - 1.0));
-        let g0 = y0.voxel_to_world([0.0; 3]);
-        return Err(PostprocessError::HeartOutsideImage {
-            heart_min: hmin,
-            heart_max: hmax,
-            grid_min: [0, 1, 2].map(|a| g0[a].min(g1[a])),
-            grid_max: [0, 1, 2].map(|a| g0[a].max(g1[a])),
-        });
-    }
-    report.coarse_box = IndexBox { lo, hi };
-    let yc = y0.crop(lo, hi).map(|v| (v != 0) as u8);
-    report.input_voxels = y0.data.par_iter().filter(|&&v| v != 0).count();
-    let inside_count = yc.data.iter().filter(|&&v| v != 0).count();
-    report.outside_box_voxels = report.input_voxels - inside_count;
-    if report.outside_box_voxels > 0 {
-        report.warnings.push(format!(
-            "{} segmentation voxels lie outside the working box (farther than {:.1} mm from the valve's bounding box) and were dropped",
-            report.outside_box_voxels, margin
-        ));
-    }
+    let (lo, hi) = working_box(y0, tissue.valve_box, margin)?;
+    let (yc, inside_count) = crop_input(y0, lo, hi, margin, &mut report);
     let k = params.upsample;
     let fine_dims = yc.dims.map(|d| d * k);
     let fine_affine = yc.affine().refined(k);
@@ -333,9 +312,102 @@ pub fn postprocess(
     step(&mut report, "voxelize_coarse", &mut t);
 
     // ---- GroupSegByLeaflets
-    let comps = label_components(&yc);
+    let groups = group_seg_by_leaflets(&yc, &tissue, params, &mut report);
+    step(&mut report, "group", &mut t);
+
+    // ---- FilterHeartSeg + AdaptiveClose, per group, until satisfied
+    let (label, contact) = close_groups(&yc, &groups, &coarse, &tissue, params, s_mean, &mut report);
+    step(&mut report, "close", &mut t);
+
+    // ---- SubtractAndFilterSeg on the fine grid
+    let fine_tissue = tissue.voxelize_fine(heart, &roles, fine_dims, fine_affine);
+    step(&mut report, "voxelize_fine", &mut t);
+    let mut flabel = upsample(&label, k, fine_affine);
+    report.tissue_voxels_removed = subtract_tissue(&mut flabel, &fine_tissue.all);
+    let fill = contact_fill(
+        &flabel,
+        &upsample(&contact, k, fine_affine),
+        &fine_tissue.all,
+        params.contact_fill_voxels * k as f64,
+    );
+    report.contact_fill_voxels = fill.len();
+    for (n, g) in fill {
+        flabel.data[n] = g;
+    }
+    let mut y = flabel.map(|v| (v != 0) as u8);
+    step(&mut report, "subtract", &mut t);
+    let dist = edt(&fine_tissue.valve, fine_affine.spacing());
+    step(&mut report, "distance", &mut t);
+    report.outside_offset_voxels = remove_beyond(&mut y, &dist, offset_mm);
+    filter_components(&mut y, &dist, fine_affine.determinant().abs(), params, &mut report);
+    step(&mut report, "filter", &mut t);
+    report.seconds = t0.elapsed().as_secs_f64();
+    tracing::info!(
+        input = report.input_voxels,
+        output = report.output_voxels,
+        components = report.output_components,
+        seconds = report.seconds,
+        "post-processed the segmentation"
+    );
+    Ok(PostprocessOutput { y_ca2: y, report })
+}
+
+/// The working box on `y0`'s grid: the valve's bounding box `valve_box` grown by
+/// `margin` mm; an error when the heart does not overlap the grid.
+fn working_box(
+    y0: &Volume<u8>,
+    valve_box: ([f64; 3], [f64; 3]),
+    margin: f64,
+) -> Result<([usize; 3], [usize; 3]), PostprocessError> {
+    let (hmin, hmax) = valve_box;
+    let (lo, hi) = y0.index_box(hmin, hmax, margin);
+    if (0..3).any(|a| lo[a] >= hi[a]) {
+        let g1 = y0.voxel_to_world(y0.dims.map(|d| d as f64 - 1.0));
+        let g0 = y0.voxel_to_world([0.0; 3]);
+        return Err(PostprocessError::HeartOutsideImage {
+            heart_min: hmin,
+            heart_max: hmax,
+            grid_min: [0, 1, 2].map(|a| g0[a].min(g1[a])),
+            grid_max: [0, 1, 2].map(|a| g0[a].max(g1[a])),
+        });
+    }
+    Ok((lo, hi))
+}
+
+/// `y0` cropped to the working box as a 0/1 mask, and its foreground voxel count; the
+/// box, the input count and the voxels dropped outside the box go to `report`.
+fn crop_input(
+    y0: &Volume<u8>,
+    lo: [usize; 3],
+    hi: [usize; 3],
+    margin: f64,
+    report: &mut PostprocessReport,
+) -> (Volume<u8>, usize) {
+    report.coarse_box = IndexBox { lo, hi };
+    let yc = y0.crop(lo, hi).map(|v| (v != 0) as u8);
+    report.input_voxels = y0.data.par_iter().filter(|&&v| v != 0).count();
+    let inside_count = yc.data.iter().filter(|&&v| v != 0).count();
+    report.outside_box_voxels = report.input_voxels - inside_count;
+    if report.outside_box_voxels > 0 {
+        report.warnings.push(format!(
+            "{} segmentation voxels lie outside the working box (farther than {:.1} mm from the valve's bounding box) and were dropped",
+            report.outside_box_voxels, margin
+        ));
+    }
+    (yc, inside_count)
+}
+
+/// GroupSegByLeaflets: the input mask of each group (wall, leaflets 1–3), with the
+/// component counts in `report`.
+fn group_seg_by_leaflets(
+    yc: &Volume<u8>,
+    tissue: &HeartGeometry,
+    params: &PostprocessParams,
+    report: &mut PostprocessReport,
+) -> Vec<Volume<u8>> {
+    let comps = label_components(yc);
     report.input_components = comps.count();
-    let group_of = group_components(&yc, &comps, &tissue, params);
+    let group_of = group_components(yc, &comps, tissue, params);
     let mut groups: Vec<Volume<u8>> = (0..4).map(|_| Volume::filled(yc.dims, *yc.affine(), 0u8)).collect();
     for (n, &l) in comps.labels.iter().enumerate() {
         if l != 0 {
@@ -345,9 +417,20 @@ pub fn postprocess(
     for g in &group_of {
         report.groups[*g].components += 1;
     }
-    step(&mut report, "group", &mut t);
+    groups
+}
 
-    // ---- FilterHeartSeg + AdaptiveClose, per group, until satisfied
+/// FilterHeartSeg + AdaptiveClose for every non-empty group: the coarse label map (group
+/// + 1 per voxel, 0 for none) and the contact candidates' group bits outside it.
+fn close_groups(
+    yc: &Volume<u8>,
+    groups: &[Volume<u8>],
+    coarse: &PartMasks,
+    tissue: &HeartGeometry,
+    params: &PostprocessParams,
+    s_mean: f64,
+    report: &mut PostprocessReport,
+) -> (Volume<u8>, Volume<u8>) {
     let lin = yc.affine().linear();
     let kernels = AdaptiveKernels::new(
         params.kernel_directions,
@@ -367,7 +450,7 @@ pub fn postprocess(
             continue;
         }
         let heart_g = coarse.group_heart(g);
-        let dirs = NormalField::new(&tissue, g, &kernels, &yc);
+        let dirs = NormalField::new(tissue, g, &kernels, yc);
         let out = close_group(&groups[g], &heart_g, &dirs, &kernels, &ball, params, s_mean);
         report.groups[g].iterations = out.iterations;
         report.groups[g].stop_reason = out.stop.to_string();
@@ -377,15 +460,32 @@ pub fn postprocess(
         }
         closed[g] = Some(out.calc);
     }
-    // Groups never merge: a voxel the closing added to group g is dropped when it is, or
-    // is 26-adjacent to, a voxel of another group (both sides of a conflict yield, so at
-    // least one empty voxel stays between different groups).
+    let label = separate_groups(yc, &closed, groups, &owners, report);
+    for n in 0..contact.len() {
+        if label.data[n] != 0 {
+            contact.data[n] = 0;
+        }
+    }
+    (label, contact)
+}
+
+/// The label map of the closed groups, which never merge: a voxel the closing added to
+/// group g is dropped when it is, or is 26-adjacent to, a voxel of another group (both
+/// sides of a conflict yield, so at least one empty voxel stays between different
+/// groups). Counts the voxels the closings added in `report`.
+fn separate_groups(
+    yc: &Volume<u8>,
+    closed: &[Option<Volume<u8>>],
+    groups: &[Volume<u8>],
+    owners: &Volume<u8>,
+    report: &mut PostprocessReport,
+) -> Volume<u8> {
     let mut label = Volume::filled(yc.dims, *yc.affine(), 0u8);
     for (g, c) in closed.iter().enumerate() {
         let Some(c) = c else { continue };
         let dropped: Vec<bool> = (0..c.len())
             .into_par_iter()
-            .map(|n| c.data[n] != 0 && groups[g].data[n] == 0 && other_group_near(&owners, n, g, 1))
+            .map(|n| c.data[n] != 0 && groups[g].data[n] == 0 && other_group_near(owners, n, g, 1))
             .collect();
         for n in 0..c.len() {
             if c.data[n] != 0 && !dropped[n] {
@@ -396,21 +496,15 @@ pub fn postprocess(
             }
         }
     }
-    for n in 0..contact.len() {
-        if label.data[n] != 0 {
-            contact.data[n] = 0;
-        }
-    }
-    step(&mut report, "close", &mut t);
+    label
+}
 
-    // ---- SubtractAndFilterSeg on the fine grid
-    let fine_tissue = tissue.voxelize_fine(heart, &roles, fine_dims, fine_affine);
-    step(&mut report, "voxelize_fine", &mut t);
-    let mut flabel = upsample(&label, k, fine_affine);
-    let removed_tissue: usize = flabel
+/// Clears the tissue voxels of the fine label map; returns how many were labelled.
+fn subtract_tissue(flabel: &mut Volume<u8>, tissue: &Volume<u8>) -> usize {
+    flabel
         .data
         .par_iter_mut()
-        .zip(fine_tissue.all.data.par_iter())
+        .zip(tissue.data.par_iter())
         .map(|(v, &h)| {
             let r = (*v != 0 && h != 0) as usize;
             if h != 0 {
@@ -418,32 +512,33 @@ pub fn postprocess(
             }
             r
         })
-        .sum();
-    report.tissue_voxels_removed = removed_tissue;
-    let fill = contact_fill(
-        &flabel,
-        &upsample(&contact, k, fine_affine),
-        &fine_tissue.all,
-        params.contact_fill_voxels * k as f64,
-    );
-    report.contact_fill_voxels = fill.len();
-    for (n, g) in fill {
-        flabel.data[n] = g;
-    }
-    let mut y = flabel.map(|v| (v != 0) as u8);
-    step(&mut report, "subtract", &mut t);
-    let dist = edt(&fine_tissue.valve, fine_affine.spacing());
-    step(&mut report, "distance", &mut t);
+        .sum()
+}
+
+/// Clears the voxels of `y` farther than `offset_mm` from the valve tissue (`dist`);
+/// returns how many.
+fn remove_beyond(y: &mut Volume<u8>, dist: &[f64], offset_mm: f64) -> usize {
     let mut outside = 0usize;
-    for (v, &d) in y.data.iter_mut().zip(&dist) {
+    for (v, &d) in y.data.iter_mut().zip(dist) {
         if *v != 0 && d > offset_mm {
             *v = 0;
             outside += 1;
         }
     }
-    report.outside_offset_voxels = outside;
-    let fine_voxel_mm3 = fine_affine.determinant().abs();
-    let fc = label_components(&y);
+    outside
+}
+
+/// Removes the islands below `min_island_mm3` and the components with no voxel within
+/// `max_heart_distance_mm` of the valve tissue (`dist`) from `y`; the removals and what
+/// is left go to `report`.
+fn filter_components(
+    y: &mut Volume<u8>,
+    dist: &[f64],
+    fine_voxel_mm3: f64,
+    params: &PostprocessParams,
+    report: &mut PostprocessReport,
+) {
+    let fc = label_components(y);
     let mut min_dist = vec![f64::INFINITY; fc.count()];
     for (n, &l) in fc.labels.iter().enumerate() {
         if l != 0 {
@@ -471,16 +566,6 @@ pub fn postprocess(
     }
     report.output_voxels = y.data.iter().filter(|&&v| v != 0).count();
     report.output_components = drop.iter().filter(|d| !**d).count();
-    step(&mut report, "filter", &mut t);
-    report.seconds = t0.elapsed().as_secs_f64();
-    tracing::info!(
-        input = report.input_voxels,
-        output = report.output_voxels,
-        components = report.output_components,
-        seconds = report.seconds,
-        "post-processed the segmentation"
-    );
-    Ok(PostprocessOutput { y_ca2: y, report })
 }
 
 fn step(report: &mut PostprocessReport, name: &str, t: &mut Instant) {
