@@ -41,7 +41,7 @@
 //! than `refine_clearance` spacings, inside tissue or outside the offset are dropped).
 //! The lattice gives well-shaped tetrahedra exactly where DMTet needs resolution and puts
 //! interior nodes into leaflet–wall gaps and commissures wider than about one lattice
-//! spacing; narrower gaps are handled by the boundary rule of [`crate::dmtet`]. The far
+//! spacing; narrower gaps are handled by the boundary rule of the `dmtet` stage. The far
 //! field stays coarse, which keeps the mesh small (TetGen's own grading).
 //!
 //! Hollowing does not trust the hole points alone: the tetrahedra are grouped into regions
@@ -54,14 +54,8 @@
 //! with no interior node where `y > ½` (and no heart node whose probe exceeds ½) yields no
 //! surface, or a sliver shell hugging the heart that holds no voxel. The lattice above
 //! (0.83 mm for a 1.25 mm image) with its clearance (0.29 mm off the heart) misses most
-//! components below about 20 y_ca2 voxels and thin caps 0.2–0.8 mm above the tissue. On
-//! the 30-phantom cohort (`calcmesh eval-mesh --phantoms 30`) that was the only failure
-//! (severe-6: a 13-voxel cap, 0.41 mm thick, lost in every trial) and it dominated HD95
-//! and CD: the 1–15-voxel pieces of the mild phantoms were lost while a piece elsewhere
-//! was kept, so the target-to-mesh distances of the lost pieces (up to 26 mm on mild-0,
-//! whose three pieces have 4, 1 and 5 voxels outside the tissue) were the HD95.
-//! A lattice twice as fine with no clearance everywhere recovers them but multiplies the
-//! background's size (130 s per case instead of 3 s).
+//! components below about 20 y_ca2 voxels and thin caps 0.2–0.8 mm above the tissue,
+//! and a finer lattice everywhere would multiply the background's size.
 //!
 //! So every 26-connected component of the mask with at most
 //! [`BackgroundParams::small_component_voxels`] voxels (default 64, a 4 × 4 × 4 block,
@@ -77,15 +71,8 @@
 //! is kept at stitching. Components above the threshold are resolved by the lattice; a
 //! thin cap that is part of a large component is not treated here.
 //!
-//! Measured on the 30-phantom cohort (`calcmesh eval-mesh --phantoms 30 --trials 1
-//! --jobs 1 --threads 1`, opt → remesh, the same build with `small_component_voxels = 0`
-//! vs the defaults): success 96.7 → 100 %, Dice 0.860 → 0.919, HD95 2.67 → 0.75 mm, CD
-//! 0.57 → 0.20 mm, mean |J| 0.547 → 0.577, time per case 2.51 → 2.45 s (noise: a few
-//! hundred nodes are added at most). Without the shell the tiny components came out up to
-//! 3.5 times their volume (vertices half-way to lattice nodes 0.8 mm away; Dice 0.876,
-//! HD95 0.81 mm). The price: the tetrahedra of components of a few voxels are poorly
-//! shaped (worst minimum dihedral over the cohort 0.40° → 0.19°, mean of the per-case
-//! minima 2.7° → 1.6°).
+//! The price is poorly shaped tetrahedra in components of a few voxels; the failures
+//! this fixes and what it costs are measured in `docs/evaluation-stages.md`.
 //!
 //! # Fake elements
 //! One fake node `F` (placed at the heart's centroid; it is never used geometrically) and
@@ -333,113 +320,12 @@ impl BackgroundMesh {
         if nh > n || nh + offset_surface.num_vertices() > n {
             return Err(BackgroundError::Inconsistent("fewer nodes than surface vertices".into()));
         }
-        for t in domain_tets.iter_mut() {
-            if t.iter().any(|&v| v as usize >= n) {
-                return Err(BackgroundError::Inconsistent(format!("tetrahedron {t:?} refers to a missing node")));
-            }
-            let o = orient(nodes[t[0] as usize], nodes[t[1] as usize], nodes[t[2] as usize], nodes[t[3] as usize]);
-            if o == 0.0 {
-                return Err(BackgroundError::Inconsistent(format!("tetrahedron {t:?} is flat")));
-            }
-            if o < 0.0 {
-                t.swap(1, 2);
-            }
-        }
-        // faces appearing once are the boundary; outward orientation from TET_FACES
-        let mut faces: Vec<([u32; 3], u32)> = Vec::with_capacity(domain_tets.len() * 4);
-        for (ti, t) in domain_tets.iter().enumerate() {
-            for (f, lf) in TET_FACES.iter().enumerate() {
-                let mut k = [t[lf[0]], t[lf[1]], t[lf[2]]];
-                k.sort_unstable();
-                faces.push((k, (ti * 4 + f) as u32));
-            }
-        }
-        faces.par_sort_unstable();
-        let mut boundary_faces: Vec<[u32; 3]> = Vec::new();
-        let mut i = 0;
-        while i < faces.len() {
-            let mut j = i + 1;
-            while j < faces.len() && faces[j].0 == faces[i].0 {
-                j += 1;
-            }
-            match j - i {
-                1 => {
-                    let code = faces[i].1 as usize;
-                    let (t, f) = (code / 4, code % 4);
-                    let lf = TET_FACES[f];
-                    let tet = domain_tets[t];
-                    boundary_faces.push([tet[lf[0]], tet[lf[1]], tet[lf[2]]]);
-                }
-                2 => {}
-                m => {
-                    return Err(BackgroundError::Inconsistent(format!(
-                        "face {:?} is shared by {m} tetrahedra",
-                        faces[i].0
-                    )))
-                }
-            }
-            i = j;
-        }
-        drop(faces);
-        // match boundary faces to heart triangles
-        let mut heart_keys: Vec<([u32; 3], u32)> = heart_surface
-            .triangles
-            .iter()
-            .enumerate()
-            .map(|(t, tri)| {
-                let mut k = *tri;
-                k.sort_unstable();
-                (k, t as u32)
-            })
-            .collect();
-        heart_keys.sort_unstable();
-        let mut heart_used = vec![0u32; heart_surface.num_triangles()];
-        let mut boundary_heart_triangle = Vec::with_capacity(boundary_faces.len());
-        for f in &boundary_faces {
-            if f.iter().any(|&v| matches!(roles[v as usize], NodeRole::Interior | NodeRole::Fake)) {
-                return Err(BackgroundError::Inconsistent(format!(
-                    "boundary face {f:?} has an interior node: the domain has a hole that is not the heart or the outside"
-                )));
-            }
-            let mut k = *f;
-            k.sort_unstable();
-            if f.iter().all(|&v| roles[v as usize] == NodeRole::HeartBoundary) {
-                match heart_keys.binary_search_by(|e| e.0.cmp(&k)) {
-                    Ok(p) => {
-                        let t = heart_keys[p].1;
-                        heart_used[t as usize] += 1;
-                        boundary_heart_triangle.push(t);
-                    }
-                    Err(_) => {
-                        return Err(BackgroundError::Inconsistent(format!(
-                            "boundary face {f:?} joins three heart nodes but is not a heart triangle"
-                        )))
-                    }
-                }
-            } else {
-                boundary_heart_triangle.push(NO_TRIANGLE);
-            }
-        }
-        if let Some(t) = heart_used.iter().position(|&c| c != 1) {
-            return Err(BackgroundError::Inconsistent(format!(
-                "heart triangle {t} {:?} borders the domain {} times (expected once)",
-                heart_surface.triangles[t], heart_used[t]
-            )));
-        }
+        orient_positively(&nodes, &mut domain_tets)?;
+        let boundary_faces = boundary_faces(&domain_tets)?;
+        let boundary_heart_triangle = match_heart_triangles(&boundary_faces, &roles, &heart_surface)?;
         // the fake node and the fake tetrahedra
         let fake_node = n as u32;
-        let centroid = if nh > 0 {
-            let mut c = [0.0; 3];
-            for p in &heart_surface.vertices {
-                for a in 0..3 {
-                    c[a] += p[a] / nh as f64;
-                }
-            }
-            c
-        } else {
-            [0.0; 3]
-        };
-        nodes.push(centroid);
+        nodes.push(vertex_centroid(&heart_surface));
         roles.push(NodeRole::Fake);
         heart_node.push(NO_NODE);
         let num_domain_tets = domain_tets.len();
@@ -462,6 +348,132 @@ impl BackgroundMesh {
             offset_surface,
             report,
         })
+    }
+}
+
+/// Swaps two corners of every negatively oriented tetrahedron (exact `orient3d`); an
+/// error for a flat one or one that refers to a missing node.
+fn orient_positively(nodes: &[[f64; 3]], tets: &mut [[u32; 4]]) -> Result<(), BackgroundError> {
+    for t in tets.iter_mut() {
+        if t.iter().any(|&v| v as usize >= nodes.len()) {
+            return Err(BackgroundError::Inconsistent(format!("tetrahedron {t:?} refers to a missing node")));
+        }
+        let o = orient(nodes[t[0] as usize], nodes[t[1] as usize], nodes[t[2] as usize], nodes[t[3] as usize]);
+        if o == 0.0 {
+            return Err(BackgroundError::Inconsistent(format!("tetrahedron {t:?} is flat")));
+        }
+        if o < 0.0 {
+            t.swap(1, 2);
+        }
+    }
+    Ok(())
+}
+
+/// The faces of `tets` that appear once, oriented outward ([`TET_FACES`]), in the order
+/// of their sorted node triples; an error for a face shared by more than two.
+fn boundary_faces(tets: &[[u32; 4]]) -> Result<Vec<[u32; 3]>, BackgroundError> {
+    let mut faces: Vec<([u32; 3], u32)> = Vec::with_capacity(tets.len() * 4);
+    for (ti, t) in tets.iter().enumerate() {
+        for (f, lf) in TET_FACES.iter().enumerate() {
+            let mut k = [t[lf[0]], t[lf[1]], t[lf[2]]];
+            k.sort_unstable();
+            faces.push((k, (ti * 4 + f) as u32));
+        }
+    }
+    faces.par_sort_unstable();
+    let mut boundary_faces: Vec<[u32; 3]> = Vec::new();
+    let mut i = 0;
+    while i < faces.len() {
+        let mut j = i + 1;
+        while j < faces.len() && faces[j].0 == faces[i].0 {
+            j += 1;
+        }
+        match j - i {
+            1 => {
+                let code = faces[i].1 as usize;
+                let (t, f) = (code / 4, code % 4);
+                let lf = TET_FACES[f];
+                let tet = tets[t];
+                boundary_faces.push([tet[lf[0]], tet[lf[1]], tet[lf[2]]]);
+            }
+            2 => {}
+            m => {
+                return Err(BackgroundError::Inconsistent(format!("face {:?} is shared by {m} tetrahedra", faces[i].0)))
+            }
+        }
+        i = j;
+    }
+    Ok(boundary_faces)
+}
+
+/// Per boundary face: the heart triangle it is, or [`NO_TRIANGLE`]. An error when a
+/// face has an interior or fake node, when a face of three heart nodes is no heart
+/// triangle, or when a heart triangle is not exactly one boundary face.
+fn match_heart_triangles(
+    boundary_faces: &[[u32; 3]],
+    roles: &[NodeRole],
+    heart_surface: &TriSurface,
+) -> Result<Vec<u32>, BackgroundError> {
+    let mut heart_keys: Vec<([u32; 3], u32)> = heart_surface
+        .triangles
+        .iter()
+        .enumerate()
+        .map(|(t, tri)| {
+            let mut k = *tri;
+            k.sort_unstable();
+            (k, t as u32)
+        })
+        .collect();
+    heart_keys.sort_unstable();
+    let mut heart_used = vec![0u32; heart_surface.num_triangles()];
+    let mut boundary_heart_triangle = Vec::with_capacity(boundary_faces.len());
+    for f in boundary_faces {
+        if f.iter().any(|&v| matches!(roles[v as usize], NodeRole::Interior | NodeRole::Fake)) {
+            return Err(BackgroundError::Inconsistent(format!(
+                "boundary face {f:?} has an interior node: the domain has a hole that is not the heart or the outside"
+            )));
+        }
+        let mut k = *f;
+        k.sort_unstable();
+        if f.iter().all(|&v| roles[v as usize] == NodeRole::HeartBoundary) {
+            match heart_keys.binary_search_by(|e| e.0.cmp(&k)) {
+                Ok(p) => {
+                    let t = heart_keys[p].1;
+                    heart_used[t as usize] += 1;
+                    boundary_heart_triangle.push(t);
+                }
+                Err(_) => {
+                    return Err(BackgroundError::Inconsistent(format!(
+                        "boundary face {f:?} joins three heart nodes but is not a heart triangle"
+                    )))
+                }
+            }
+        } else {
+            boundary_heart_triangle.push(NO_TRIANGLE);
+        }
+    }
+    if let Some(t) = heart_used.iter().position(|&c| c != 1) {
+        return Err(BackgroundError::Inconsistent(format!(
+            "heart triangle {t} {:?} borders the domain {} times (expected once)",
+            heart_surface.triangles[t], heart_used[t]
+        )));
+    }
+    Ok(boundary_heart_triangle)
+}
+
+/// The mean of a surface's vertices (the origin for none): where the fake node sits.
+fn vertex_centroid(s: &TriSurface) -> [f64; 3] {
+    let nh = s.num_vertices();
+    if nh > 0 {
+        let mut c = [0.0; 3];
+        for p in &s.vertices {
+            for a in 0..3 {
+                c[a] += p[a] / nh as f64;
+            }
+        }
+        c
+    } else {
+        [0.0; 3]
     }
 }
 
@@ -881,19 +893,7 @@ pub fn background(
 ) -> Result<BackgroundMesh, BackgroundError> {
     let _span = tracing::info_span!("background").entered();
     let t0 = Instant::now();
-    if !(image_spacing > 0.0 && fine_spacing > 0.0) {
-        return Err(BackgroundError::BadParams(format!(
-            "image spacing {image_spacing} and fine spacing {fine_spacing} must be positive"
-        )));
-    }
-    if !(params.offset_voxels > 0.0
-        && params.offset_grid_fraction > 0.0
-        && params.quality_ratio.is_none_or(|q| q >= 1.0))
-    {
-        return Err(BackgroundError::BadParams(
-            "offset_voxels and offset_grid_fraction must be positive, quality_ratio ≥ 1".into(),
-        ));
-    }
+    check_spacings(image_spacing, fine_spacing, params)?;
     let mut report = StageReport::new("background");
     let t = Instant::now();
     let hs = heart_surface(heart, roles, params.check_self_intersections)?;
@@ -918,96 +918,17 @@ pub fn background(
 
     // refinement lattice
     let t = Instant::now();
-    let mut extra: Vec<[f64; 3]> = Vec::new();
-    if let Some(mask) = refine {
-        let s = params.refine_spacing * fine_spacing;
-        let cand = lattice_points_near(mask, s, params.refine_margin * s);
-        let clearance = params.refine_clearance * s;
-        extra = cand
-            .into_par_iter()
-            .filter(|&p| {
-                let d = bvh.closest_point_within(p, offset).map(|c| c.0);
-                match d {
-                    None => false, // farther than the offset
-                    Some(d) => d >= clearance && bvh.crossing_number(p) == Some(0),
-                }
-            })
-            .collect();
-        if params.small_component_voxels > 0 {
-            let (small, keys) = small_component_points(
-                mask,
-                &bvh,
-                offset,
-                params.small_component_voxels,
-                params.small_component_clearance * fine_spacing,
-                params.small_component_shell,
-            );
-            // lattice points within ¾ of a voxel of a voxel-centre node would make slivers
-            let h = fine_spacing;
-            let near = |p: [f64; 3]| {
-                let v = mask.world_to_voxel(p).map(|x| x.round() as i64);
-                (-1..=1).any(|dz| {
-                    (-1..=1).any(|dy| {
-                        (-1..=1).any(|dx| {
-                            let k = [v[0] + dx, v[1] + dy, v[2] + dz];
-                            keys.binary_search(&k).is_ok() && {
-                                let c = mask.voxel_to_world(k.map(|x| x as f64));
-                                norm(sub(p, c)) < 0.75 * h
-                            }
-                        })
-                    })
-                })
-            };
-            extra.retain(|&p| !near(p));
-            report.count("small_component_points", small.len());
-            extra.extend(small);
-        }
-    }
+    let extra = match refine {
+        Some(mask) => refinement_points(mask, &bvh, offset, fine_spacing, params, &mut report),
+        None => Vec::new(),
+    };
     report.count("refine_points", extra.len());
     report.step("refine_points", t);
 
     // TetGen
     let t = Instant::now();
-    let nh = hs.num_vertices();
-    let no = off.surface.num_vertices();
-    let mut plc = calcmesh_tetgen::Plc::default();
-    plc.points.extend_from_slice(&hs.vertices);
-    plc.points.extend_from_slice(&off.surface.vertices);
-    plc.triangles.extend_from_slice(&hs.triangles);
-    plc.triangles.extend(off.surface.triangles.iter().map(|t| t.map(|v| v + nh as u32)));
-    plc.triangle_markers = vec![HEART_MARKER; hs.num_triangles()];
-    plc.triangle_markers.resize(hs.num_triangles() + off.surface.num_triangles(), OFFSET_MARKER);
-    plc.holes = all_holes;
-    let mut switches = "pYn".to_string();
-    if let Some(q) = params.quality_ratio {
-        switches.push_str(&format!("q{q}"));
-        if params.min_dihedral_deg > 0.0 {
-            switches.push_str(&format!("/{}", params.min_dihedral_deg));
-        }
-    }
-    if let Some(a) = params.max_volume_mm3 {
-        switches.push_str(&format!("a{a}"));
-    }
-    let opts = calcmesh_tetgen::Options::new(switches.clone())
-        .with_timeout(Duration::from_secs_f64(params.tetgen_timeout_s.max(1.0)));
-    // The refinement points go in as isolated PLC vertices (inserted by TetGen's robust
-    // Delaunay step; its `-i` insertion asserts on lattice-regular points). If TetGen
-    // still fails, the background is made without them.
-    let surface_plc = plc.clone();
-    plc.points.extend_from_slice(&extra);
-    let out = match calcmesh_tetgen::tetrahedralize(&plc, &opts) {
-        Ok(o) => o,
-        Err(e) if !extra.is_empty() => {
-            report.warn(
-                "refinement_dropped",
-                format!("TetGen failed with the {} refinement points ({e}); meshing without them", extra.len()),
-            );
-            plc = surface_plc;
-            calcmesh_tetgen::tetrahedralize(&plc, &opts)
-                .map_err(|source| BackgroundError::Tetgen { switches: switches.clone(), source })?
-        }
-        Err(source) => return Err(BackgroundError::Tetgen { switches: switches.clone(), source }),
-    };
+    let (nh, no) = (hs.num_vertices(), off.surface.num_vertices());
+    let (out, plc) = run_tetgen(surface_plc(&hs, &off.surface, all_holes), &extra, params, &mut report)?;
     report.step("tetgen", t);
     report.count("tetgen_tets", out.tets.len());
     report.count("tetgen_points", out.points.len());
@@ -1019,22 +940,7 @@ pub fn background(
     let t = Instant::now();
     let keep = hollow(&out, &plc, &bvh, &off_bvh)?;
     report.step("hollow", t);
-    let domain: Vec<[u32; 4]> = out.tets.iter().zip(&keep).filter(|(_, &k)| k).map(|(t, _)| *t).collect();
-    // compact: surface vertices keep their indices, used interior points follow
-    let mut map = vec![u32::MAX; out.points.len()];
-    for (i, m) in map.iter_mut().enumerate().take(nh + no) {
-        *m = i as u32;
-    }
-    let mut nodes: Vec<[f64; 3]> = out.points[..nh + no].to_vec();
-    for t in &domain {
-        for &v in t {
-            if map[v as usize] == u32::MAX {
-                map[v as usize] = nodes.len() as u32;
-                nodes.push(out.points[v as usize]);
-            }
-        }
-    }
-    let domain: Vec<[u32; 4]> = domain.iter().map(|t| t.map(|v| map[v as usize])).collect();
+    let (nodes, domain) = compact(&out, &keep, nh + no);
     let mut roles_n = vec![NodeRole::HeartBoundary; nh];
     roles_n.resize(nh + no, NodeRole::OffsetBoundary);
     roles_n.resize(nodes.len(), NodeRole::Interior);
@@ -1056,6 +962,165 @@ pub fn background(
     report.finish(t0);
     bg.report = report;
     Ok(bg)
+}
+
+/// The spacings must be positive, the offset parameters positive and the quality ratio
+/// at least 1.
+fn check_spacings(image_spacing: f64, fine_spacing: f64, params: &BackgroundParams) -> Result<(), BackgroundError> {
+    if !(image_spacing > 0.0 && fine_spacing > 0.0) {
+        return Err(BackgroundError::BadParams(format!(
+            "image spacing {image_spacing} and fine spacing {fine_spacing} must be positive"
+        )));
+    }
+    if !(params.offset_voxels > 0.0
+        && params.offset_grid_fraction > 0.0
+        && params.quality_ratio.is_none_or(|q| q >= 1.0))
+    {
+        return Err(BackgroundError::BadParams(
+            "offset_voxels and offset_grid_fraction must be positive, quality_ratio ≥ 1".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// The extra nodes around the calcification `mask` (y_ca2 grid of spacing
+/// `fine_spacing`): the refinement lattice within the offset, outside the tissue and
+/// `refine_clearance` off it, and the small-component nodes, which replace the lattice
+/// points within ¾ voxel of them.
+fn refinement_points(
+    mask: &Volume<u8>,
+    bvh: &TriangleBvh,
+    offset: f64,
+    fine_spacing: f64,
+    params: &BackgroundParams,
+    report: &mut StageReport,
+) -> Vec<[f64; 3]> {
+    let s = params.refine_spacing * fine_spacing;
+    let cand = lattice_points_near(mask, s, params.refine_margin * s);
+    let clearance = params.refine_clearance * s;
+    let mut extra: Vec<[f64; 3]> = cand
+        .into_par_iter()
+        .filter(|&p| {
+            let d = bvh.closest_point_within(p, offset).map(|c| c.0);
+            match d {
+                None => false, // farther than the offset
+                Some(d) => d >= clearance && bvh.crossing_number(p) == Some(0),
+            }
+        })
+        .collect();
+    if params.small_component_voxels > 0 {
+        let (small, keys) = small_component_points(
+            mask,
+            bvh,
+            offset,
+            params.small_component_voxels,
+            params.small_component_clearance * fine_spacing,
+            params.small_component_shell,
+        );
+        // lattice points within ¾ of a voxel of a voxel-centre node would make slivers
+        extra.retain(|&p| !near_voxel_node(mask, &keys, p, fine_spacing));
+        report.count("small_component_points", small.len());
+        extra.extend(small);
+    }
+    extra
+}
+
+/// True when `p` lies within ¾·`h` of the centre of one of the voxels `keys` (sorted)
+/// among the 27 around it.
+fn near_voxel_node(mask: &Volume<u8>, keys: &[[i64; 3]], p: [f64; 3], h: f64) -> bool {
+    let v = mask.world_to_voxel(p).map(|x| x.round() as i64);
+    (-1..=1).any(|dz| {
+        (-1..=1).any(|dy| {
+            (-1..=1).any(|dx| {
+                let k = [v[0] + dx, v[1] + dy, v[2] + dz];
+                keys.binary_search(&k).is_ok() && {
+                    let c = mask.voxel_to_world(k.map(|x| x as f64));
+                    norm(sub(p, c)) < 0.75 * h
+                }
+            })
+        })
+    })
+}
+
+/// The PLC of the heart and offset surfaces (heart vertices first, markers
+/// [`HEART_MARKER`] and [`OFFSET_MARKER`]) with the hole points.
+fn surface_plc(hs: &TriSurface, off: &TriSurface, holes: Vec<[f64; 3]>) -> calcmesh_tetgen::Plc {
+    let nh = hs.num_vertices();
+    let mut plc = calcmesh_tetgen::Plc::default();
+    plc.points.extend_from_slice(&hs.vertices);
+    plc.points.extend_from_slice(&off.vertices);
+    plc.triangles.extend_from_slice(&hs.triangles);
+    plc.triangles.extend(off.triangles.iter().map(|t| t.map(|v| v + nh as u32)));
+    plc.triangle_markers = vec![HEART_MARKER; hs.num_triangles()];
+    plc.triangle_markers.resize(hs.num_triangles() + off.num_triangles(), OFFSET_MARKER);
+    plc.holes = holes;
+    plc
+}
+
+/// TetGen's switches: `pYn`, the quality bound and the volume bound.
+fn tetgen_switches(params: &BackgroundParams) -> String {
+    let mut switches = "pYn".to_string();
+    if let Some(q) = params.quality_ratio {
+        switches.push_str(&format!("q{q}"));
+        if params.min_dihedral_deg > 0.0 {
+            switches.push_str(&format!("/{}", params.min_dihedral_deg));
+        }
+    }
+    if let Some(a) = params.max_volume_mm3 {
+        switches.push_str(&format!("a{a}"));
+    }
+    switches
+}
+
+/// TetGen on the surface PLC with the `extra` points as isolated vertices (inserted by
+/// TetGen's robust Delaunay step; its `-i` insertion asserts on lattice-regular points),
+/// and without them when that fails (a warning). Returns the output and the PLC used.
+fn run_tetgen(
+    surface_plc: calcmesh_tetgen::Plc,
+    extra: &[[f64; 3]],
+    params: &BackgroundParams,
+    report: &mut StageReport,
+) -> Result<(calcmesh_tetgen::TetOutput, calcmesh_tetgen::Plc), BackgroundError> {
+    let switches = tetgen_switches(params);
+    let opts = calcmesh_tetgen::Options::new(switches.clone())
+        .with_timeout(Duration::from_secs_f64(params.tetgen_timeout_s.max(1.0)));
+    let mut plc = surface_plc.clone();
+    plc.points.extend_from_slice(extra);
+    let out = match calcmesh_tetgen::tetrahedralize(&plc, &opts) {
+        Ok(o) => o,
+        Err(e) if !extra.is_empty() => {
+            report.warn(
+                "refinement_dropped",
+                format!("TetGen failed with the {} refinement points ({e}); meshing without them", extra.len()),
+            );
+            plc = surface_plc;
+            calcmesh_tetgen::tetrahedralize(&plc, &opts)
+                .map_err(|source| BackgroundError::Tetgen { switches: switches.clone(), source })?
+        }
+        Err(source) => return Err(BackgroundError::Tetgen { switches: switches.clone(), source }),
+    };
+    Ok((out, plc))
+}
+
+/// The kept tetrahedra over compacted nodes: the first `surface_points` points keep their
+/// indices, the interior points the kept tetrahedra use follow in order of first use.
+fn compact(out: &calcmesh_tetgen::TetOutput, keep: &[bool], surface_points: usize) -> (Vec<[f64; 3]>, Vec<[u32; 4]>) {
+    let domain: Vec<[u32; 4]> = out.tets.iter().zip(keep).filter(|(_, &k)| k).map(|(t, _)| *t).collect();
+    let mut map = vec![u32::MAX; out.points.len()];
+    for (i, m) in map.iter_mut().enumerate().take(surface_points) {
+        *m = i as u32;
+    }
+    let mut nodes: Vec<[f64; 3]> = out.points[..surface_points].to_vec();
+    for t in &domain {
+        for &v in t {
+            if map[v as usize] == u32::MAX {
+                map[v as usize] = nodes.len() as u32;
+                nodes.push(out.points[v as usize]);
+            }
+        }
+    }
+    let domain: Vec<[u32; 4]> = domain.iter().map(|t| t.map(|v| map[v as usize])).collect();
+    (nodes, domain)
 }
 
 /// One hole point per connected component of the wall + leaflet cells (a centroid of a
