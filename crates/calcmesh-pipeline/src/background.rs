@@ -106,6 +106,19 @@ pub const OFFSET_MARKER: i32 = 2;
 /// Sentinel for "no triangle" in [`BackgroundMesh::boundary_heart_triangle`].
 pub const NO_TRIANGLE: u32 = u32::MAX;
 
+/// A background node: an index into [`BackgroundMesh::nodes`]. Typed where background
+/// nodes meet another index space in a signature (DMTet's merge key `VertexKey`, indexed
+/// by output vertex); the mesh's own buffers keep raw `u32`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct BgNode(pub u32);
+
+impl BgNode {
+    /// The index into the node buffers.
+    pub fn index(self) -> usize {
+        self.0 as usize
+    }
+}
+
 /// What a background node is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum NodeRole {

@@ -75,7 +75,7 @@
 //! only arise as the same node (merged by key) thanks to the SDF push, and the only
 //! degenerate triangles are those with a repeated vertex.
 
-use crate::background::{BackgroundMesh, NodeRole};
+use crate::background::{BackgroundMesh, BgNode, NodeRole};
 use crate::report::StageReport;
 use calcmesh_mesh::isosurface::TET_CASES;
 use calcmesh_mesh::surface::NO_NODE;
@@ -168,20 +168,23 @@ pub enum DmtetError {
 }
 
 /// What an output vertex is: a background node (bit-identical coordinates) or a point
-/// interpolated on a background edge.
+/// interpolated on a background edge. The merge key of the marching (vertices with equal
+/// keys are one vertex), indexed by output vertex; its nodes are typed so that an output
+/// vertex index cannot stand in for one.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum VertexKey {
     /// The node itself.
-    Node(u32),
+    Node(BgNode),
     /// On the edge between two nodes (smaller index first).
-    Edge(u32, u32),
+    Edge(BgNode, BgNode),
 }
 
 impl VertexKey {
+    /// The key packed in a `u64` (an edge `(a, a)` would be the node `a`: never made).
     fn code(self) -> u64 {
         match self {
-            VertexKey::Node(n) => ((n as u64) << 32) | n as u64,
-            VertexKey::Edge(a, b) => ((a as u64) << 32) | b as u64,
+            VertexKey::Node(n) => ((n.0 as u64) << 32) | n.0 as u64,
+            VertexKey::Edge(a, b) => ((a.0 as u64) << 32) | b.0 as u64,
         }
     }
 }
@@ -315,15 +318,15 @@ pub fn march_tets(nodes: &[[f64; 3]], tets: &[[u32; 4]], sdf: &[f64]) -> Marched
     let mut map: HashMap<u64, u32> = HashMap::new();
     let mut vertex = |o: u32, i: u32, out: &mut Marched| -> u32 {
         let key = if sdf[o as usize] == 0.0 {
-            VertexKey::Node(o)
+            VertexKey::Node(BgNode(o))
         } else if sdf[o as usize] <= FAKE_SDF {
-            VertexKey::Node(i)
+            VertexKey::Node(BgNode(i))
         } else {
-            VertexKey::Edge(o.min(i), o.max(i))
+            VertexKey::Edge(BgNode(o.min(i)), BgNode(o.max(i)))
         };
         *map.entry(key.code()).or_insert_with(|| {
             let p = match key {
-                VertexKey::Node(n) => nodes[n as usize],
+                VertexKey::Node(n) => nodes[n.index()],
                 VertexKey::Edge(..) => {
                     let (po, pi) = (nodes[o as usize], nodes[i as usize]);
                     let (so, si) = (sdf[o as usize], sdf[i as usize]);
@@ -691,7 +694,7 @@ pub(crate) fn dmtet_keyed<T: Scalar>(
         let mut flip = Vec::new();
         let mut zero_node = |v: u32| {
             if let VertexKey::Node(n) = marched.keys[v as usize] {
-                if sdf[n as usize] == 0.0 {
+                if sdf[n.index()] == 0.0 {
                     flip.push(n);
                 }
             }
@@ -716,7 +719,7 @@ pub(crate) fn dmtet_keyed<T: Scalar>(
         }
         rounds += 1;
         for n in flip {
-            forced[n as usize] = true;
+            forced[n.index()] = true;
         }
     };
     report.step("march", t);
@@ -745,7 +748,7 @@ pub(crate) fn dmtet_keyed<T: Scalar>(
         let mut k = [0u32; 3];
         for (a, &v) in t.iter().enumerate() {
             match marched.keys[v as usize] {
-                VertexKey::Node(n) if bg.roles[n as usize] == NodeRole::HeartBoundary => k[a] = n,
+                VertexKey::Node(n) if bg.roles[n.index()] == NodeRole::HeartBoundary => k[a] = n.0,
                 _ => return false,
             }
         }
@@ -771,7 +774,7 @@ pub(crate) fn dmtet_keyed<T: Scalar>(
             if id == next {
                 cs.surface.vertices.push(marched.vertices[v as usize]);
                 let (bgn, hn) = match marched.keys[v as usize] {
-                    VertexKey::Node(n) => (n, bg.heart_node[n as usize]),
+                    VertexKey::Node(n) => (n.0, bg.heart_node[n.index()]),
                     VertexKey::Edge(..) => (NO_NODE, NO_NODE),
                 };
                 cs.bg_node.push(bgn);
@@ -858,11 +861,11 @@ mod tests {
         let sdf = [0.7, 0.0, FAKE_SDF, -0.3];
         let m = march_tets(&nodes, &[[0, 1, 2, 3]], &sdf);
         assert_eq!(m.triangles.len(), 1);
-        assert!(m.keys.contains(&VertexKey::Node(1)));
-        assert!(m.keys.contains(&VertexKey::Node(0)));
+        assert!(m.keys.contains(&VertexKey::Node(BgNode(1))));
+        assert!(m.keys.contains(&VertexKey::Node(BgNode(0))));
         for (k, p) in m.keys.iter().zip(&m.vertices) {
             if let VertexKey::Node(n) = k {
-                assert_eq!(p, &nodes[*n as usize], "bit-identical coordinates");
+                assert_eq!(p, &nodes[n.index()], "bit-identical coordinates");
             }
         }
     }

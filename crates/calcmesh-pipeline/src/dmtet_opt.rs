@@ -130,7 +130,7 @@
 //! order (no atomics, no order-dependent float reductions), so the result is bit-identical
 //! for any thread count.
 
-use crate::background::{BackgroundMesh, NodeRole};
+use crate::background::{BackgroundMesh, BgNode, NodeRole};
 use crate::dmtet::{dmtet_keyed, DmtetError, DmtetOutput, DmtetParams, VertexKey};
 use crate::rng::SplitMix64;
 use calcmesh_mesh::tet::{orient, volume as signed_volume};
@@ -670,7 +670,7 @@ impl<'a, T: Scalar> OptProblem<'a, T> {
             let off = verts.len();
             for (v, k) in keys[c].iter().enumerate() {
                 match *k {
-                    VertexKey::Edge(a, b) => {
+                    VertexKey::Edge(BgNode(a), BgNode(b)) => {
                         let (sa, sb) = (sdf[a as usize], sdf[b as usize]);
                         let (o, i) = if sa < 0.0 && sb > 0.0 {
                             (a, b)
