@@ -109,9 +109,9 @@ pub struct DmtetParams {
     pub boundary_rule: BoundaryRule,
     /// Probe distance off the heart surface in y-grid spacings. Default 0.75.
     pub probe_voxels: f64,
-    /// Interior nodes' `|SDF|` is at least this. Default 0.5 (an interpolated vertex
-    /// between two interior nodes lies at least a third of its edge from either node;
-    /// measured on phantoms: better-shaped triangles at a Dice cost below 0.01).
+    /// Interior nodes' `|SDF|` is at least this. Default 0.5: an interpolated vertex
+    /// between two interior nodes lies at least a third of its edge from either node,
+    /// which keeps the triangles well shaped (`docs/evaluation-stages.md`).
     pub min_abs_sdf: f64,
     /// Inside heart nodes' SDF is at least this. Default 0.5.
     pub min_boundary_sdf: f64,
@@ -449,8 +449,29 @@ pub struct Components {
 /// an edge's directed uses do not balance.
 pub fn split_components(vertices: &[[f64; 3]], triangles: &[[u32; 3]]) -> Result<Components, DmtetError> {
     let nt = triangles.len();
-    // (edge key, triangle, forward)
-    let mut edges: Vec<([u32; 2], u32, bool)> = Vec::with_capacity(nt * 3);
+    let edges = directed_edges(triangles);
+    let pairs = pair_across_edges(vertices, triangles, &edges)?;
+    let mut sets = UnionFind::new(nt);
+    for p in &pairs {
+        sets.union_min(p.1, p.2);
+    }
+    let (count, of_triangle) = number_components(&mut sets, nt);
+    let non_manifold_edges = non_manifold_edges(&pairs, &of_triangle);
+    let pinched_vertices = pinched_vertices(triangles, &pairs, &of_triangle);
+    debug_assert!(pinched_vertices.iter().all(|&v| (v as usize) < vertices.len()));
+    Ok(Components { count, of_triangle, non_manifold_edges, pinched_vertices })
+}
+
+/// One use of an edge by a triangle: `(edge as its sorted vertex pair, triangle, used
+/// from the smaller vertex to the larger)`.
+type EdgeUse = ([u32; 2], u32, bool);
+
+/// Two triangles joined across an edge: `(edge, triangle, triangle)`.
+type Pair = ([u32; 2], u32, u32);
+
+/// Every directed edge use of `triangles`, sorted (so the uses of one edge are adjacent).
+fn directed_edges(triangles: &[[u32; 3]]) -> Vec<EdgeUse> {
+    let mut edges: Vec<EdgeUse> = Vec::with_capacity(triangles.len() * 3);
     for (t, tri) in triangles.iter().enumerate() {
         for k in 0..3 {
             let (a, b) = (tri[k], tri[(k + 1) % 3]);
@@ -458,9 +479,19 @@ pub fn split_components(vertices: &[[f64; 3]], triangles: &[[u32; 3]]) -> Result
         }
     }
     edges.sort_unstable();
-    let mut sets = UnionFind::new(nt);
-    // pairs across each edge
-    let mut pairs: Vec<([u32; 2], u32, u32)> = Vec::with_capacity(nt * 3 / 2);
+    edges
+}
+
+/// The pairs of triangles across each edge: the two of a manifold edge, and around an
+/// edge of more than two the pairs across its calcified sectors ([`pair_by_angle`], by
+/// order of use where the angles are inconsistent). Fails on an edge used more often in
+/// one direction than in the other.
+fn pair_across_edges(
+    vertices: &[[f64; 3]],
+    triangles: &[[u32; 3]],
+    edges: &[EdgeUse],
+) -> Result<Vec<Pair>, DmtetError> {
+    let mut pairs: Vec<Pair> = Vec::with_capacity(triangles.len() * 3 / 2);
     let mut i = 0;
     while i < edges.len() {
         let mut j = i + 1;
@@ -474,62 +505,69 @@ pub fn split_components(vertices: &[[f64; 3]], triangles: &[[u32; 3]]) -> Result
         }
         if g.len() == 2 {
             pairs.push((g[0].0, g[0].1, g[1].1));
+        } else if let Some(by_angle) = pair_by_angle(vertices, triangles, g) {
+            pairs.extend(by_angle);
         } else {
-            let [u, v] = g[0].0;
-            let (pu, pv) = (vertices[u as usize], vertices[v as usize]);
-            let e = sub(pv, pu);
-            let el = norm(e);
-            let e = e.map(|x| x / el);
-            let third = |t: u32| -> [f64; 3] {
-                let tri = triangles[t as usize];
-                let w = tri.iter().copied().find(|&x| x != u && x != v).unwrap();
-                let d = sub(vertices[w as usize], pu);
-                let s = dot(d, e);
-                [d[0] - s * e[0], d[1] - s * e[1], d[2] - s * e[2]]
-            };
-            let r = third(g[0].1);
-            let rl = norm(r);
-            let r = r.map(|x| x / rl);
-            let s = cross(e, r);
-            let mut ang: Vec<(f64, u32, bool)> = g
-                .iter()
-                .map(|x| {
-                    let w = third(x.1);
-                    (dot(w, s).atan2(dot(w, r)), x.1, x.2)
-                })
-                .collect();
-            ang.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            // a triangle using v→u (backward) has the inside at increasing angle: pair it
-            // with the next triangle counter-clockwise, which must be forward.
-            let m = ang.len();
-            let start = (0..m).find(|&k| !ang[k].2).unwrap_or(0);
-            let mut k = 0;
-            let mut ok = true;
-            while k < m {
-                let a = ang[(start + k) % m];
-                let b = ang[(start + k + 1) % m];
-                if a.2 || !b.2 {
-                    ok = false;
-                    break;
-                }
-                pairs.push((g[0].0, a.1, b.1));
-                k += 2;
-            }
-            if !ok {
-                // inconsistent angular order (near-degenerate geometry): pair by order
-                pairs.retain(|p| p.0 != g[0].0);
-                let f: Vec<u32> = g.iter().filter(|x| x.2).map(|x| x.1).collect();
-                let b: Vec<u32> = g.iter().filter(|x| !x.2).map(|x| x.1).collect();
-                for (x, y) in f.iter().zip(&b) {
-                    pairs.push((g[0].0, *x, *y));
-                }
+            // inconsistent angular order (near-degenerate geometry): pair by order
+            let f: Vec<u32> = g.iter().filter(|x| x.2).map(|x| x.1).collect();
+            let b: Vec<u32> = g.iter().filter(|x| !x.2).map(|x| x.1).collect();
+            for (x, y) in f.iter().zip(&b) {
+                pairs.push((g[0].0, *x, *y));
             }
         }
         i = j;
     }
-    for p in &pairs {
-        sets.union_min(p.1, p.2);
+    Ok(pairs)
+}
+
+/// The uses `g` of one edge carried by more than two triangles, sorted by angle about the
+/// edge and paired across the calcified sectors: a triangle using the edge backwards has
+/// the inside at increasing angle and pairs with the next triangle counter-clockwise,
+/// which must use it forwards. `None` when one does not.
+fn pair_by_angle(vertices: &[[f64; 3]], triangles: &[[u32; 3]], g: &[EdgeUse]) -> Option<Vec<Pair>> {
+    let [u, v] = g[0].0;
+    let (pu, pv) = (vertices[u as usize], vertices[v as usize]);
+    let e = sub(pv, pu);
+    let el = norm(e);
+    let e = e.map(|x| x / el);
+    let third = |t: u32| -> [f64; 3] {
+        let tri = triangles[t as usize];
+        let w = tri.iter().copied().find(|&x| x != u && x != v).unwrap();
+        let d = sub(vertices[w as usize], pu);
+        let s = dot(d, e);
+        [d[0] - s * e[0], d[1] - s * e[1], d[2] - s * e[2]]
+    };
+    let r = third(g[0].1);
+    let rl = norm(r);
+    let r = r.map(|x| x / rl);
+    let s = cross(e, r);
+    let mut ang: Vec<(f64, u32, bool)> = g
+        .iter()
+        .map(|x| {
+            let w = third(x.1);
+            (dot(w, s).atan2(dot(w, r)), x.1, x.2)
+        })
+        .collect();
+    ang.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let m = ang.len();
+    let start = (0..m).find(|&k| !ang[k].2).unwrap_or(0);
+    let mut pairs = Vec::with_capacity(m / 2);
+    let mut k = 0;
+    while k < m {
+        let a = ang[(start + k) % m];
+        let b = ang[(start + k + 1) % m];
+        if a.2 || !b.2 {
+            return None;
+        }
+        pairs.push((g[0].0, a.1, b.1));
+        k += 2;
     }
+    Some(pairs)
+}
+
+/// Components numbered in order of their first triangle: `(count, component per
+/// triangle)`.
+fn number_components(sets: &mut UnionFind, nt: usize) -> (usize, Vec<u32>) {
     let mut comp_id = vec![u32::MAX; nt];
     let mut of_triangle = vec![0u32; nt];
     let mut count = 0u32;
@@ -541,7 +579,11 @@ pub fn split_components(vertices: &[[f64; 3]], triangles: &[[u32; 3]]) -> Result
         }
         of_triangle[t] = comp_id[r];
     }
-    // non-manifold edges within a component: an edge key with two pairs in one component
+    (count as usize, of_triangle)
+}
+
+/// The edges with two pairs in one component, sorted.
+fn non_manifold_edges(pairs: &[Pair], of_triangle: &[u32]) -> Vec<[u32; 2]> {
     let mut non_manifold_edges = Vec::new();
     let mut seen: Vec<([u32; 2], u32)> = pairs.iter().map(|p| (p.0, of_triangle[p.1 as usize])).collect();
     seen.sort_unstable();
@@ -550,9 +592,13 @@ pub fn split_components(vertices: &[[f64; 3]], triangles: &[[u32; 3]]) -> Result
             non_manifold_edges.push(w[0].0);
         }
     }
-    // pinched vertices: fans around a vertex within one component, joined by pairs
-    let nv = vertices.len();
-    let mut vt: Vec<(u32, u32)> = Vec::with_capacity(nt * 3);
+    non_manifold_edges
+}
+
+/// The vertices where one component's triangles form more than one fan (fans: the
+/// triangles around a vertex joined by pairs), sorted.
+fn pinched_vertices(triangles: &[[u32; 3]], pairs: &[Pair], of_triangle: &[u32]) -> Vec<u32> {
+    let mut vt: Vec<(u32, u32)> = Vec::with_capacity(triangles.len() * 3);
     for (t, tri) in triangles.iter().enumerate() {
         for &v in tri {
             vt.push((v, t as u32));
@@ -561,7 +607,7 @@ pub fn split_components(vertices: &[[f64; 3]], triangles: &[[u32; 3]]) -> Result
     vt.sort_unstable();
     let mut fans_of = UnionFind::new(vt.len());
     let slot = |v: u32, t: u32, vt: &[(u32, u32)]| vt.binary_search(&(v, t)).unwrap() as u32;
-    for p in &pairs {
+    for p in pairs {
         for &v in &p.0 {
             let (a, b) = (slot(v, p.1, &vt), slot(v, p.2, &vt));
             fans_of.union_min(a, b);
@@ -583,8 +629,7 @@ pub fn split_components(vertices: &[[f64; 3]], triangles: &[[u32; 3]]) -> Result
         }
         i = j;
     }
-    debug_assert!(pinched_vertices.iter().all(|&v| (v as usize) < nv));
-    Ok(Components { count: count as usize, of_triangle, non_manifold_edges, pinched_vertices })
+    pinched_vertices
 }
 
 /// All components in one surface (a heart node shared by two components appears once per
@@ -657,7 +702,7 @@ pub fn dmtet<T: Scalar>(bg: &BackgroundMesh, y: &Volume<T>, params: &DmtetParams
 }
 
 /// Where [`dmtet`]'s output comes from, per component: each vertex's [`VertexKey`] and
-/// each triangle's background tetrahedron ([`crate::dmtet_opt`] moves the edge vertices
+/// each triangle's background tetrahedron (`dmtet_opt`, the next stage, moves the edge vertices
 /// and re-splits quads).
 #[derive(Clone, Debug, Default)]
 pub(crate) struct Provenance {
@@ -681,33 +726,70 @@ pub(crate) fn dmtet_keyed<T: Scalar>(
     let raw = sample_sdf(bg, y);
     let probe = boundary_probe(bg, y, params.probe_voxels);
     report.step("sample", t);
+    let t = Instant::now();
+    let ex = extract_with_repair(bg, &raw, &probe, params, &mut report)?;
+    report.step("march", t);
+    report.count("repair_rounds", ex.rounds);
+    report.count("repaired_nodes", ex.forced.iter().filter(|&&f| f).count());
+    report.count(
+        "inside_heart_nodes",
+        (0..bg.num_nodes()).filter(|&i| bg.roles[i] == NodeRole::HeartBoundary && ex.sdf[i] > 0.0).count(),
+    );
+    report.count("non_manifold_edges_kept", ex.comps.non_manifold_edges.len());
+    report.count("pinched_vertices", ex.comps.pinched_vertices.len());
+    let heart = HeartTriangles::new(bg);
+    let (mut components, provenance) = gather_components(bg, &ex.marched, &ex.keep, &ex.comps, &heart);
+    let orphans = assign_solids(&mut components);
+    if orphans > 0 {
+        report.warn(
+            "orphan_cavity",
+            format!("{orphans} component(s) enclose a negative volume but lie in no other component"),
+        );
+    }
+    report.count("cavities", components.iter().enumerate().filter(|(i, c)| c.solid as usize != *i).count());
+    report.count("components", components.len());
+    report.count("triangles", components.iter().map(|c| c.surface.num_triangles()).sum());
+    report.count("vertices", components.iter().map(|c| c.surface.num_vertices()).sum());
+    report.count("contact_triangles", components.iter().map(|c| c.contact.iter().filter(|&&x| x).count()).sum());
+    report.count("heart_vertices", components.iter().map(|c| c.num_heart_vertices()).sum());
+    report.finish(t0);
+    Ok((DmtetOutput { components, sdf: ex.sdf, report }, provenance))
+}
+
+/// The marching's final round (see "Components" in the [module docs](self)).
+struct Extraction {
+    /// The SDF marched (Eq. 4 applied, repaired nodes inside).
+    sdf: Vec<f64>,
+    marched: Marched,
+    /// The triangles of `marched` kept by [`cancel_coincident`].
+    keep: Vec<usize>,
+    /// The components of the kept triangles.
+    comps: Components,
+    /// Nodes the repair turned inside.
+    forced: Vec<bool>,
+    /// Repair rounds run.
+    rounds: usize,
+}
+
+/// Marching, clean-up and components, repeated with the zero-valued nodes where a
+/// component touches itself turned inside, until there are none or
+/// `max_repair_rounds` is reached (a warning in `report`).
+fn extract_with_repair(
+    bg: &BackgroundMesh,
+    raw: &[f64],
+    probe: &[f64],
+    params: &DmtetParams,
+    report: &mut StageReport,
+) -> Result<Extraction, DmtetError> {
     let mut forced = vec![false; bg.num_nodes()];
     let mut rounds = 0usize;
-    let t = Instant::now();
-    let (sdf, marched, keep, comps) = loop {
-        let sdf = modify_edge_cases(bg, &raw, &probe, &forced, params);
+    loop {
+        let sdf = modify_edge_cases(bg, raw, probe, &forced, params);
         let marched = march_tets(&bg.nodes, &bg.tets, &sdf);
         let keep = cancel_coincident(&marched.triangles)?;
         let tris: Vec<[u32; 3]> = keep.iter().map(|&i| marched.triangles[i]).collect();
         let comps = split_components(&marched.vertices, &tris)?;
-        // zero-valued nodes where a component touches itself: turn them inside
-        let mut flip = Vec::new();
-        let mut zero_node = |v: u32| {
-            if let VertexKey::Node(n) = marched.keys[v as usize] {
-                if sdf[n.index()] == 0.0 {
-                    flip.push(n);
-                }
-            }
-        };
-        for e in &comps.non_manifold_edges {
-            zero_node(e[0]);
-            zero_node(e[1]);
-        }
-        for &v in &comps.pinched_vertices {
-            zero_node(v);
-        }
-        flip.sort_unstable();
-        flip.dedup();
+        let flip = self_touching_zero_nodes(&marched.keys, &sdf, &comps);
         if flip.is_empty() || rounds >= params.max_repair_rounds {
             if !flip.is_empty() {
                 report.warn(
@@ -715,53 +797,90 @@ pub(crate) fn dmtet_keyed<T: Scalar>(
                     format!("{} node(s) still join a calcification to itself after {rounds} repair rounds", flip.len()),
                 );
             }
-            break (sdf, marched, keep, comps);
+            return Ok(Extraction { sdf, marched, keep, comps, forced, rounds });
         }
         rounds += 1;
         for n in flip {
             forced[n.index()] = true;
         }
-    };
-    report.step("march", t);
-    report.count("repair_rounds", rounds);
-    report.count("repaired_nodes", forced.iter().filter(|&&f| f).count());
-    report.count(
-        "inside_heart_nodes",
-        (0..bg.num_nodes()).filter(|&i| bg.roles[i] == NodeRole::HeartBoundary && sdf[i] > 0.0).count(),
-    );
-    report.count("non_manifold_edges_kept", comps.non_manifold_edges.len());
-    report.count("pinched_vertices", comps.pinched_vertices.len());
+    }
+}
 
-    // heart triangle lookup by sorted background node triple
-    let mut heart_keys: Vec<[u32; 3]> = bg
-        .heart_surface
-        .triangles
-        .iter()
-        .map(|t| {
-            let mut k = *t;
-            k.sort_unstable();
-            k
-        })
-        .collect();
-    heart_keys.sort_unstable();
-    let is_heart_triangle = |t: [u32; 3]| -> bool {
+/// The zero-valued nodes at the ends of the non-manifold edges and at the pinched
+/// vertices of `comps` (`keys`: per output vertex), sorted and unique.
+fn self_touching_zero_nodes(keys: &[VertexKey], sdf: &[f64], comps: &Components) -> Vec<BgNode> {
+    let mut flip = Vec::new();
+    let mut zero_node = |v: u32| {
+        if let VertexKey::Node(n) = keys[v as usize] {
+            if sdf[n.index()] == 0.0 {
+                flip.push(n);
+            }
+        }
+    };
+    for e in &comps.non_manifold_edges {
+        zero_node(e[0]);
+        zero_node(e[1]);
+    }
+    for &v in &comps.pinched_vertices {
+        zero_node(v);
+    }
+    flip.sort_unstable();
+    flip.dedup();
+    flip
+}
+
+/// The heart triangles of a background mesh, by sorted node triple.
+struct HeartTriangles {
+    sorted: Vec<[u32; 3]>,
+}
+
+impl HeartTriangles {
+    fn new(bg: &BackgroundMesh) -> HeartTriangles {
+        let mut sorted: Vec<[u32; 3]> = bg
+            .heart_surface
+            .triangles
+            .iter()
+            .map(|t| {
+                let mut k = *t;
+                k.sort_unstable();
+                k
+            })
+            .collect();
+        sorted.sort_unstable();
+        HeartTriangles { sorted }
+    }
+
+    /// True when the output triangle `t` (vertices keyed by `keys`) is a heart triangle:
+    /// its vertices are heart nodes that make one.
+    fn contains(&self, bg: &BackgroundMesh, keys: &[VertexKey], t: [u32; 3]) -> bool {
         let mut k = [0u32; 3];
         for (a, &v) in t.iter().enumerate() {
-            match marched.keys[v as usize] {
+            match keys[v as usize] {
                 VertexKey::Node(n) if bg.roles[n.index()] == NodeRole::HeartBoundary => k[a] = n.0,
                 _ => return false,
             }
         }
         k.sort_unstable();
-        heart_keys.binary_search(&k).is_ok()
-    };
+        self.sorted.binary_search(&k).is_ok()
+    }
+}
+
+/// The kept triangles of `marched` gathered per component, each component's vertices
+/// numbered in order of first use, with their background and heart nodes, the contact
+/// flags and the [`Provenance`].
+fn gather_components(
+    bg: &BackgroundMesh,
+    marched: &Marched,
+    keep: &[usize],
+    comps: &Components,
+    heart: &HeartTriangles,
+) -> (Vec<CalcSurface>, Provenance) {
     let mut components: Vec<CalcSurface> = vec![CalcSurface::default(); comps.count];
     let mut local: Vec<HashMap<u32, u32>> = vec![HashMap::new(); comps.count];
     let mut keys: Vec<Vec<VertexKey>> = vec![Vec::new(); comps.count];
     let mut source_tet: Vec<Vec<u32>> = vec![Vec::new(); comps.count];
-    for (c, cs) in components.iter_mut().enumerate() {
+    for cs in components.iter_mut() {
         cs.surface.vertex_node = Some(Vec::new());
-        let _ = c;
     }
     for (k, &ti) in keep.iter().enumerate() {
         let c = comps.of_triangle[k] as usize;
@@ -784,24 +903,10 @@ pub(crate) fn dmtet_keyed<T: Scalar>(
             lt[a] = id;
         }
         cs.surface.triangles.push(lt);
-        cs.contact.push(is_heart_triangle(tri));
+        cs.contact.push(heart.contains(bg, &marched.keys, tri));
         source_tet[c].push(marched.source_tet[ti]);
     }
-    let orphans = assign_solids(&mut components);
-    if orphans > 0 {
-        report.warn(
-            "orphan_cavity",
-            format!("{orphans} component(s) enclose a negative volume but lie in no other component"),
-        );
-    }
-    report.count("cavities", components.iter().enumerate().filter(|(i, c)| c.solid as usize != *i).count());
-    report.count("components", components.len());
-    report.count("triangles", components.iter().map(|c| c.surface.num_triangles()).sum());
-    report.count("vertices", components.iter().map(|c| c.surface.num_vertices()).sum());
-    report.count("contact_triangles", components.iter().map(|c| c.contact.iter().filter(|&&x| x).count()).sum());
-    report.count("heart_vertices", components.iter().map(|c| c.num_heart_vertices()).sum());
-    report.finish(t0);
-    Ok((DmtetOutput { components, sdf, report }, Provenance { keys, source_tet }))
+    (components, Provenance { keys, source_tet })
 }
 
 /// Sets [`CalcSurface::solid`]: outer components (positive volume) are their own solid;
