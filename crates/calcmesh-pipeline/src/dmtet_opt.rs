@@ -57,12 +57,9 @@
 //! loss):
 //! * **fidelity** `w_f · mean_v (2·y(v) − 1)²` over the interpolated vertices, `y`
 //!   trilinear at the vertex ([`OptParams::fidelity_weight`], default 10): the vertices are
-//!   pulled onto the ½-isosurface of the segmentation. Measured on 6 phantoms (mild,
-//!   moderate, severe): Eq. 6 alone lost 0.05 Dice (0.786 → 0.738) — ΔSDF slides vertices
-//!   along their edges at no cost, so the Laplacian shrinks small nodules; with the
-//!   fidelity term Dice rose to 0.835 at the same triangle quality;
-//! * a ΔSDF penalty `w_q · mean ‖ΔSDF‖_δ` ([`OptParams::sdf_penalty`], default 0; it
-//!   helped Dice less than the fidelity term).
+//!   pulled onto the ½-isosurface of the segmentation, because ΔSDF slides vertices along
+//!   their edges at no cost and the Laplacian alone shrinks small nodules;
+//! * a ΔSDF penalty `w_q · mean ‖ΔSDF‖_δ` ([`OptParams::sdf_penalty`], default 0).
 //!
 //! Gradients are derived by hand (chain rule through the loss terms, Eq. 1, the sign clamp
 //! and the trilinear sampler) and checked term by term and end to end against central
@@ -102,28 +99,16 @@
 //! new diagonal joins two crossed edges without a common node, so it is no other
 //! triangle's edge: closure, orientation and embedding are unaffected.
 //!
-//! # Defaults (measured with `examples/bench_opt.rs --sweep`)
-//! `ε = 1 h`: the DMTet edges on the phantoms have a median length of 0.9–1.1 h (10 % / 90 %
-//! quantiles ≈ 0.6 h / 1.7–3 h; the background lattice spacing is 2 h and Eq. 1 cuts edges
-//! at ⅓–⅔), so ε = 1 h asks for uniform edges of the size the marching already makes
-//! (ε = 1.5 h and 2 h changed Dice and |J| by < 0.01). Learning rate 0.05 h/step for ΔV
-//! (Adam moves every variable by about the learning rate per step whatever its gradient's
-//! size: at most ~5 h over 100 steps, the scale of one background cell) and 0.05/step for
-//! ΔSDF (magnitudes live in [0.5, 3]); 0.01 gave worse Dice and no better |J|.
-//!
-//! # What it does and does not buy (measured, see the README)
-//! It removes the worst surface triangles (minimum triangle angle 1.3° → 4–7°, mean
-//! minimum angle +2–3°, crease angles between neighbouring triangles halved) but, with
-//! the tetrahedraliser's current settings, it does **not** raise the mean scaled Jacobian
-//! or the minimum dihedral of the TetGen mesh: 80–90 % of the tetrahedra with a scaled
-//! Jacobian below 0.1 touch a heart node (thin wedges where the free surface meets the
-//! fixed contact faces), which the loss of Eq. 6 does not see, and the tetrahedra with a
-//! face on the smoothed surface come out slightly worse (mean scaled Jacobian −0.01 to
-//! −0.04 per solid). What it buys is fidelity: on 12 phantoms (`examples/diag_quality.rs`
-//! with `DIAG_OPT=0/1`; truth on the 3× grid, remeshing on, TetGen `O2`) Dice 0.841 →
-//! 0.880, CD 0.311 → 0.301 mm, per-case mean |J| 0.496 → 0.503, at the cost of HD95
-//! 1.127 → 1.139 mm and the per-case minimum dihedral (mean 1.83° → 1.53°), same success.
-//! It is on by default, as in the paper's C-MAC row and the issue; `--no-opt` turns it off.
+//! # Defaults
+//! `ε = 1 h` asks for uniform edges of the size the marching already makes (the
+//! background lattice spacing is 2 h and Eq. 1 cuts edges at ⅓–⅔). Learning rate
+//! 0.05 h/step for ΔV (Adam moves every variable by about the learning rate per step
+//! whatever its gradient's size: at most ~5 h over 100 steps, the scale of one background
+//! cell) and 0.05/step for ΔSDF (magnitudes live in [0.5, 3]). The optimisation is on by
+//! default, as in the paper's C-MAC row; `--no-opt` turns it off. It buys fidelity to the
+//! segmentation and better surface triangles, not better tetrahedra (the worst ones touch
+//! the fixed contact faces, which the loss does not see). The sweeps behind these
+//! defaults and what the optimisation buys are in `docs/evaluation-stages.md`.
 //!
 //! Deterministic: the random initialisation comes from a seeded SplitMix64 in variable
 //! order; every parallel loop computes per element and gathers per vertex/node in a fixed
@@ -131,7 +116,7 @@
 //! for any thread count.
 
 use crate::background::{BackgroundMesh, BgNode, NodeRole};
-use crate::dmtet::{dmtet_keyed, DmtetError, DmtetOutput, DmtetParams, VertexKey};
+use crate::dmtet::{dmtet_keyed, DmtetError, DmtetOutput, DmtetParams, Provenance, VertexKey};
 use crate::rng::SplitMix64;
 use calcmesh_mesh::tet::{orient, volume as signed_volume};
 use calcmesh_mesh::vec3::{add, cross, dot, norm, scale, sub};
@@ -567,6 +552,159 @@ enum Vert {
     Edge(u32, u32),
 }
 
+/// An output vertex before the variables are numbered: a fixed node or a point on a
+/// crossed edge `(outside node, inside node)`.
+#[derive(Clone, Copy, Debug)]
+enum NodeVert {
+    Fixed([f64; 3]),
+    Edge(BgNode, BgNode),
+}
+
+impl NodeVert {
+    /// The vertex over variable indices (`var_of`: background node → variable).
+    fn in_variables(self, var_of: &[u32]) -> Vert {
+        match self {
+            NodeVert::Fixed(p) => Vert::Fixed(p),
+            NodeVert::Edge(o, i) => Vert::Edge(var_of[o.index()], var_of[i.index()]),
+        }
+    }
+}
+
+/// What DMTet's output fixes for the optimisation: every component's vertices in one
+/// list, its triangles over that list, and the quads.
+struct FixedTopology {
+    verts: Vec<NodeVert>,
+    /// Start of each component's vertices in `verts` (one more entry than components).
+    comp_offset: Vec<usize>,
+    /// All triangles over `verts`.
+    tris: Vec<[u32; 3]>,
+    /// Start of each component's triangles in `tris`.
+    tri_offset: Vec<usize>,
+    /// Pairs of free triangles cut from one domain tetrahedron.
+    quads: Vec<[u32; 2]>,
+}
+
+impl FixedTopology {
+    fn of(bg: &BackgroundMesh, base: &DmtetOutput, prov: &Provenance) -> FixedTopology {
+        let sdf = &base.sdf;
+        let mut verts = Vec::new();
+        let mut comp_offset = vec![0usize];
+        let mut tris: Vec<[u32; 3]> = Vec::new();
+        let mut quads: Vec<[u32; 2]> = Vec::new();
+        let mut tri_offset = vec![0usize];
+        for (c, cs) in base.components.iter().enumerate() {
+            let off = verts.len();
+            for (v, k) in prov.keys[c].iter().enumerate() {
+                let fixed = NodeVert::Fixed(cs.surface.vertices[v]);
+                verts.push(match *k {
+                    VertexKey::Edge(a, b) => crossing(sdf, a, b).map_or(fixed, |(o, i)| NodeVert::Edge(o, i)),
+                    VertexKey::Node(_) => fixed,
+                });
+            }
+            // quads: two free triangles of one domain tetrahedron
+            let mut by_tet: Vec<(u32, u32)> = (0..cs.surface.triangles.len())
+                .filter(|&t| !cs.contact[t] && (prov.source_tet[c][t] as usize) < bg.num_domain_tets)
+                .map(|t| (prov.source_tet[c][t], (tris.len() + t) as u32))
+                .collect();
+            by_tet.sort_unstable();
+            for w in by_tet.windows(2) {
+                if w[0].0 == w[1].0 {
+                    quads.push([w[0].1, w[1].1]);
+                }
+            }
+            tris.extend(cs.surface.triangles.iter().map(|t| t.map(|x| x + off as u32)));
+            comp_offset.push(verts.len());
+            tri_offset.push(tris.len());
+        }
+        FixedTopology { verts, comp_offset, tris, tri_offset, quads }
+    }
+}
+
+/// The ends `(outside, inside)` of the edge `a–b` when it is a proper crossing
+/// (`SDF < 0 < SDF`); `None` otherwise (cannot happen with DMTet's rules; the vertex then
+/// stays fixed).
+fn crossing(sdf: &[f64], a: BgNode, b: BgNode) -> Option<(BgNode, BgNode)> {
+    let (sa, sb) = (sdf[a.index()], sdf[b.index()]);
+    if sa < 0.0 && sb > 0.0 {
+        Some((a, b))
+    } else if sb < 0.0 && sa > 0.0 {
+        Some((b, a))
+    } else {
+        None
+    }
+}
+
+/// The variables: the nodes at the ends of the crossed edges of `verts`, numbered in node
+/// order. Returns the node of each variable and the variable of each of the `num_nodes`
+/// nodes (`u32::MAX` for none).
+fn number_variables(num_nodes: usize, verts: &[NodeVert]) -> (Vec<u32>, Vec<u32>) {
+    let mut var_of = vec![u32::MAX; num_nodes];
+    for v in verts {
+        if let NodeVert::Edge(o, i) = *v {
+            var_of[o.index()] = 0;
+            var_of[i.index()] = 0;
+        }
+    }
+    let mut var_node = Vec::new();
+    for (n, slot) in var_of.iter_mut().enumerate() {
+        if *slot == 0 {
+            *slot = var_node.len() as u32;
+            var_node.push(n as u32);
+        }
+    }
+    (var_node, var_of)
+}
+
+/// The index of each movable variable among the movable ones, `u32::MAX` for the others.
+fn movable_index(var_movable: &[bool]) -> Vec<u32> {
+    let mut movable = vec![u32::MAX; var_movable.len()];
+    let mut nm = 0u32;
+    for v in 0..var_movable.len() {
+        if var_movable[v] {
+            movable[v] = nm;
+            nm += 1;
+        }
+    }
+    movable
+}
+
+/// Variable → `2·vertex + (0 outside end, 1 inside end)` over the edge vertices.
+fn variable_vertices(num_vars: usize, verts: &[Vert]) -> Csr {
+    let mut vv = Vec::new();
+    for (k, v) in verts.iter().enumerate() {
+        if let Vert::Edge(o, i) = *v {
+            vv.push((o, 2 * k as u32));
+            vv.push((i, 2 * k as u32 + 1));
+        }
+    }
+    Csr::from_pairs(num_vars, vv)
+}
+
+/// The domain tetrahedra incident to a movable node, their original volumes, and
+/// movable variable → indices into them.
+fn movable_tets(bg: &BackgroundMesh, var_of: &[u32], var_movable: &[bool]) -> (Vec<[u32; 4]>, Vec<f64>, Csr) {
+    let is_mov = |n: u32| var_of[n as usize] != u32::MAX && var_movable[var_of[n as usize] as usize];
+    let tet_ids: Vec<usize> =
+        (0..bg.num_domain_tets).into_par_iter().filter(|&t| bg.tets[t].iter().any(|&n| is_mov(n))).collect();
+    let tets: Vec<[u32; 4]> = tet_ids.iter().map(|&t| bg.tets[t]).collect();
+    let tet_vol0: Vec<f64> = tets
+        .iter()
+        .map(|t| {
+            let p = t.map(|n| bg.nodes[n as usize]);
+            signed_volume(p[0], p[1], p[2], p[3])
+        })
+        .collect();
+    let mut vt = Vec::new();
+    for (k, t) in tets.iter().enumerate() {
+        for &n in t {
+            if is_mov(n) {
+                vt.push((var_of[n as usize], k as u32));
+            }
+        }
+    }
+    (tets, tet_vol0, Csr::from_pairs(var_movable.len(), vt))
+}
+
 /// Optimisation variables: ΔV (voxels; zero and unused for nodes that do not move) and
 /// ΔSDF, one entry per variable node (see [`OptProblem::var_nodes`]).
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -648,7 +786,6 @@ impl<'a, T: Scalar> OptProblem<'a, T> {
     ) -> Result<OptProblem<'a, T>, DmtetError> {
         opt.validate(params)?;
         let (base, prov) = dmtet_keyed(bg, y, params)?;
-        let keys = &prov.keys;
         let sp = y.spacing();
         let h = sp[0].min(sp[1]).min(sp[2]);
         let inv = y
@@ -656,68 +793,11 @@ impl<'a, T: Scalar> OptProblem<'a, T> {
             .inverse()
             .map(|a| a.linear())
             .ok_or_else(|| DmtetError::BadParams("the segmentation's affine is singular".into()))?;
-        let sdf = &base.sdf;
-        // variables: nodes with nonzero SDF on crossed edges, in node order
-        let mut var_of = vec![u32::MAX; bg.num_nodes()];
-        let mut ends: Vec<(u32, u32)> = Vec::new(); // per edge vertex: (outside, inside) node
-        let mut verts = Vec::new();
-        let mut comp_offset = vec![0usize];
-        let mut tris: Vec<[u32; 3]> = Vec::new();
-        let mut edge_vertex: Vec<usize> = Vec::new();
-        let mut quads: Vec<[u32; 2]> = Vec::new();
-        let mut tri_offset = vec![0usize];
-        for (c, cs) in base.components.iter().enumerate() {
-            let off = verts.len();
-            for (v, k) in keys[c].iter().enumerate() {
-                match *k {
-                    VertexKey::Edge(BgNode(a), BgNode(b)) => {
-                        let (sa, sb) = (sdf[a as usize], sdf[b as usize]);
-                        let (o, i) = if sa < 0.0 && sb > 0.0 {
-                            (a, b)
-                        } else if sb < 0.0 && sa > 0.0 {
-                            (b, a)
-                        } else {
-                            // not a proper crossing (cannot happen with DMTet's rules): keep fixed
-                            verts.push(Vert::Fixed(cs.surface.vertices[v]));
-                            continue;
-                        };
-                        var_of[o as usize] = 0;
-                        var_of[i as usize] = 0;
-                        ends.push((o, i));
-                        edge_vertex.push(verts.len());
-                        verts.push(Vert::Edge(o, i)); // node ids for now
-                    }
-                    VertexKey::Node(_) => verts.push(Vert::Fixed(cs.surface.vertices[v])),
-                }
-            }
-            // quads: two free triangles of one domain tetrahedron
-            let mut by_tet: Vec<(u32, u32)> = (0..cs.surface.triangles.len())
-                .filter(|&t| !cs.contact[t] && (prov.source_tet[c][t] as usize) < bg.num_domain_tets)
-                .map(|t| (prov.source_tet[c][t], (tris.len() + t) as u32))
-                .collect();
-            by_tet.sort_unstable();
-            for w in by_tet.windows(2) {
-                if w[0].0 == w[1].0 {
-                    quads.push([w[0].1, w[1].1]);
-                }
-            }
-            tris.extend(cs.surface.triangles.iter().map(|t| t.map(|x| x + off as u32)));
-            comp_offset.push(verts.len());
-            tri_offset.push(tris.len());
-        }
-        let mut var_node = Vec::new();
-        for (n, slot) in var_of.iter_mut().enumerate() {
-            if *slot == 0 {
-                *slot = var_node.len() as u32;
-                var_node.push(n as u32);
-            }
-        }
-        for &vi in &edge_vertex {
-            if let Vert::Edge(o, i) = verts[vi] {
-                verts[vi] = Vert::Edge(var_of[o as usize], var_of[i as usize]);
-            }
-        }
+        let topo = FixedTopology::of(bg, &base, &prov);
+        let (var_node, var_of) = number_variables(bg.num_nodes(), &topo.verts);
+        let verts: Vec<Vert> = topo.verts.iter().map(|v| v.in_variables(&var_of)).collect();
         let nv = var_node.len();
+        let sdf = &base.sdf;
         let var_movable: Vec<bool> = var_node.iter().map(|&n| bg.roles[n as usize] == NodeRole::Interior).collect();
         let var_sign: Vec<f64> = var_node.iter().map(|&n| if sdf[n as usize] > 0.0 { 1.0 } else { -1.0 }).collect();
         let var_min: Vec<f64> =
@@ -732,44 +812,10 @@ impl<'a, T: Scalar> OptProblem<'a, T> {
                 })
                 .collect();
         let var_base: Vec<f64> = var_node.iter().map(|&n| sdf[n as usize]).collect();
-        let mut movable = vec![u32::MAX; nv];
-        let mut nm = 0u32;
-        for v in 0..nv {
-            if var_movable[v] {
-                movable[v] = nm;
-                nm += 1;
-            }
-        }
-        let mut vv = Vec::with_capacity(edge_vertex.len() * 2);
-        for &k in &edge_vertex {
-            if let Vert::Edge(o, i) = verts[k] {
-                vv.push((o, 2 * k as u32));
-                vv.push((i, 2 * k as u32 + 1));
-            }
-        }
-        let var_verts = Csr::from_pairs(nv, vv);
-        // domain tets incident to movable nodes
-        let is_mov = |n: u32| var_of[n as usize] != u32::MAX && var_movable[var_of[n as usize] as usize];
-        let tet_ids: Vec<usize> =
-            (0..bg.num_domain_tets).into_par_iter().filter(|&t| bg.tets[t].iter().any(|&n| is_mov(n))).collect();
-        let tets: Vec<[u32; 4]> = tet_ids.iter().map(|&t| bg.tets[t]).collect();
-        let tet_vol0: Vec<f64> = tets
-            .iter()
-            .map(|t| {
-                let p = t.map(|n| bg.nodes[n as usize]);
-                signed_volume(p[0], p[1], p[2], p[3])
-            })
-            .collect();
-        let mut vt = Vec::new();
-        for (k, t) in tets.iter().enumerate() {
-            for &n in t {
-                if is_mov(n) {
-                    vt.push((var_of[n as usize], k as u32));
-                }
-            }
-        }
-        let var_tets = Csr::from_pairs(nv, vt);
-        let graph = SurfaceGraph::new(verts.len(), tris);
+        let movable = movable_index(&var_movable);
+        let var_verts = variable_vertices(nv, &verts);
+        let (tets, tet_vol0, var_tets) = movable_tets(bg, &var_of, &var_movable);
+        let graph = SurfaceGraph::new(verts.len(), topo.tris);
         Ok(OptProblem {
             bg,
             y,
@@ -784,9 +830,9 @@ impl<'a, T: Scalar> OptProblem<'a, T> {
             var_base,
             movable,
             verts,
-            comp_offset,
-            tri_offset,
-            quads,
+            comp_offset: topo.comp_offset,
+            tri_offset: topo.tri_offset,
+            quads: topo.quads,
             graph,
             var_verts,
             tets,

@@ -7,8 +7,8 @@
 mod common;
 
 use calcmesh_mesh::surface::NO_NODE;
-use calcmesh_mesh::Volume;
 use calcmesh_mesh::tet::orient;
+use calcmesh_mesh::Volume;
 use calcmesh_pipeline::background::NodeRole;
 use calcmesh_pipeline::dmtet::{dmtet, DmtetOutput, DmtetParams, FAKE_SDF};
 use calcmesh_pipeline::dmtet_opt::{dmtet_opt, OptParams, OptProblem, OptState};
