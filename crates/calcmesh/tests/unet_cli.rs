@@ -136,10 +136,11 @@ fn run_config_selects_the_unet() {
     let o = run(&out);
     assert!(o.status.success(), "{}", text(&o));
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
-    let unet = &report["segment_unet"];
-    assert!(unet["model"].as_str().is_some_and(|m| m.contains("built in")), "{report}");
-    assert!(unet["voxels"].as_u64().is_some_and(|v| v > 0) && unet["components"].as_u64().is_some_and(|c| c > 0));
-    assert!(report["segment"].is_null(), "no threshold report for a U-Net run: {report}");
+    let seg = &report["segment"];
+    let segmenter = seg["segmenter"].as_str().unwrap_or_default();
+    assert!(segmenter.starts_with("U-Net") && segmenter.contains("built in"), "{report}");
+    assert!(seg["voxels"].as_u64().is_some_and(|v| v > 0) && seg["components"].as_u64().is_some_and(|c| c > 0));
+    assert!(seg["threshold"].is_null(), "no threshold report for a U-Net run: {report}");
     assert!(report["inputs"]["segmenter"].as_str().is_some_and(|m| m.starts_with("U-Net")), "{report}");
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("segmented here (U-Net") && !html.contains("adaptive threshold"), "report.html");
