@@ -21,10 +21,11 @@ use calcmesh_phantom::{generate_model, PhantomParams, Preset};
 use calcmesh_pipeline::background::{background, BackgroundMesh, BackgroundParams};
 use calcmesh_pipeline::dmtet::{dmtet, DmtetOutput, DmtetParams};
 use calcmesh_pipeline::dmtet_opt::{dmtet_opt, OptParams};
+use calcmesh_pipeline::improve::ImproveParams;
 use calcmesh_pipeline::mesh_stage::{mesh, prepare_segmentation, MeshParams, MeshReport};
 use calcmesh_pipeline::metrics::{check_calc_surface, dice, surface_distances, tet_quality, HeartIndex};
 use calcmesh_pipeline::parts::{CellRoles, PartMap};
-use calcmesh_pipeline::tetrahedralize::{tetrahedralize, TetParams};
+use calcmesh_pipeline::tetrahedralize::{tetrahedralize, TetgenParams};
 use std::time::Instant;
 
 struct Case {
@@ -91,7 +92,8 @@ fn run_direct(c: &Case, opt: Option<&OptParams>) -> Row {
     let secs = t.elapsed().as_secs_f64();
     let idx = HeartIndex::new(&c.heart, &c.bg.heart_surface);
     let surf_ok = dm.components.iter().all(|s| check_calc_surface(&s.surface, &idx, 1e-9).ok());
-    let calc = tetrahedralize(&dm.components, &c.heart, &c.roles, &TetParams::default()).unwrap();
+    let calc = tetrahedralize(&dm.components, &c.heart, &c.roles, &TetgenParams::default(), &ImproveParams::default())
+        .unwrap();
     let q = tet_quality(&calc.nodes, &calc.tets);
     let comb = dm.combined();
     let vox = voxelize::voxelize_surface(&comb, c.y.dims, *c.y.affine());
@@ -156,7 +158,8 @@ fn diag(c: &Case, label: &str, opt: Option<&OptParams>) {
             tmin.push(triangle_min_angle(p[0], p[1], p[2]));
         }
     }
-    let calc = tetrahedralize(&dm.components, &c.heart, &c.roles, &TetParams::default()).unwrap();
+    let calc = tetrahedralize(&dm.components, &c.heart, &c.roles, &TetgenParams::default(), &ImproveParams::default())
+        .unwrap();
     let sj: Vec<f64> = calc.tets.iter().map(|t| tet_scaled_jacobian(t.map(|v| calc.nodes[v as usize]))).collect();
     // surface nodes of the TetGen mesh: nodes at surface vertex positions
     let mut surf_pts: Vec<[u64; 3]> =

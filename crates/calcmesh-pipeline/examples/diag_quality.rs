@@ -9,7 +9,7 @@
 //! (defaults: 6 cases from seed 1, presets mild / moderate / severe in turn — `DIAG_PRESET`
 //! gives one for all — `truth_fine` as y_ca2). Environment overrides of the defaults, for ablations: `DIAG_OPT` and
 //! `DIAG_REMESH` (0/1), `DIAG_Q` (TetGen radius–edge bound), `DIAG_DIH` (TetGen minimum
-//! dihedral), `DIAG_O` (TetGen optimisation level), `DIAG_IMP` (rounds of `tet_improve`, 0: off), `DIAG_PEEL` / `DIAG_PEELV` (`peel_below_deg` / `peel_max_volume_fraction`), `DIAG_NUDGE` / `DIAG_NUDGEF` (`nudge_below_deg` / `nudge_max_move_fraction`), `DIAG_FLIP` (`flip_below_deg`), `DIAG_SMOOTH` (`smooth_sweeps`), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
+//! dihedral), `DIAG_O` (TetGen optimisation level), `DIAG_IMP` (rounds of `improve::interior`, 0: off), `DIAG_PEEL` / `DIAG_PEELV` (`[mesh.improve]` `peel_below_deg` / `peel_max_volume_fraction`), `DIAG_NUDGE` / `DIAG_NUDGEF` (`nudge_below_deg` / `nudge_max_move_fraction`), `DIAG_FLIP` (`flip_below_deg`), `DIAG_SMOOTH` (`smooth_sweeps`), `DIAG_VOL` (TetGen volume bound, mm³), `DIAG_RS` / `DIAG_RC` (background
 //! `refine_spacing` / `refine_clearance`). Per case, `by corners` gives the count and mean
 //! scaled Jacobian of the tetrahedra with a heart-node corner, with surface corners only
 //! and with an interior corner. The last line per corner pattern gives the
@@ -59,25 +59,25 @@ fn main() {
             params.tetrahedralize.optimize_level = v as u8;
         }
         if let Some(v) = env("DIAG_IMP") {
-            params.tetrahedralize.improve_passes = v as usize;
+            params.improve.interior_passes = v as usize;
         }
         if let Some(v) = env("DIAG_PEEL") {
-            params.tetrahedralize.peel_below_deg = v;
+            params.improve.peel_below_deg = v;
         }
         if let Some(v) = env("DIAG_PEELV") {
-            params.tetrahedralize.peel_max_volume_fraction = v;
+            params.improve.peel_max_volume_fraction = v;
         }
         if let Some(v) = env("DIAG_NUDGE") {
-            params.tetrahedralize.nudge_below_deg = v;
+            params.improve.nudge_below_deg = v;
         }
         if let Some(v) = env("DIAG_NUDGEF") {
-            params.tetrahedralize.nudge_max_move_fraction = v;
+            params.improve.nudge_max_move_fraction = v;
         }
         if let Some(v) = env("DIAG_FLIP") {
-            params.tetrahedralize.flip_below_deg = v;
+            params.improve.flip_below_deg = v;
         }
         if let Some(v) = env("DIAG_SMOOTH") {
-            params.tetrahedralize.smooth_sweeps = v as usize;
+            params.improve.smooth_sweeps = v as usize;
         }
         if let Some(v) = env("DIAG_VOL") {
             params.tetrahedralize.max_volume_mm3 = Some(v);
@@ -298,7 +298,7 @@ fn main() {
             .sum::<f64>()
             / out.report.components.iter().filter(|c| !c.dropped).map(|c| c.tets as f64).sum::<f64>().max(1.0);
         println!(
-            "seed {seed}: tet_improve {imp:.3} s, |J| {imp_before:.3} before it (tet-weighted), total {secs:.2} s; \
+            "seed {seed}: improve::interior {imp:.3} s, |J| {imp_before:.3} before it (tet-weighted), total {secs:.2} s; \
              dice {:.4} hd95 {:.4} cd {:.4}; failure {:?}",
             mm.dice.unwrap_or(f64::NAN),
             mm.hd95_mm.unwrap_or(f64::NAN),

@@ -9,9 +9,7 @@
 //! | [`dmtet_opt`] | DMTetOpt (Alg. 4, Eq. 6) | done |
 //! | [`remesh`] | ConstrainedRemesh (Alg. 5) | done |
 //! | [`tetrahedralize`] | TetGen + stitching | done |
-//! | [`tet_improve`] | flips and smoothing of TetGen's interior | done |
-//! | [`peel`] | boundary slivers taken off each solid | done |
-//! | [`nudge`] | the remaining slivers' free and interior corners moved off them | done |
+//! | [`improve`] | each solid's tetrahedra improved: interior, peel, nudge, sliver flips, surface smoothing | done |
 //! | [`assemble`] | — | done |
 //! | [`metrics`] | Tables 1–2 | done |
 //! | [`mesh_stage`] | segmentation + heart mesh → calcified heart mesh | done |
@@ -23,18 +21,16 @@ pub mod assemble;
 pub mod background;
 pub mod dmtet;
 pub mod dmtet_opt;
+pub mod improve;
 pub mod mesh_stage;
 pub mod metrics;
 pub mod morphology;
-pub mod nudge;
 mod params;
 pub mod parts;
-pub mod peel;
 pub mod postprocess;
 pub mod remesh;
 pub mod report;
 mod rng;
 pub mod seg_metrics;
 pub mod segment;
-pub mod tet_improve;
 pub mod tetrahedralize;

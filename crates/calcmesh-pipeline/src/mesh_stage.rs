@@ -17,13 +17,14 @@ use crate::assemble::{assemble, AssembleError, AssembleParams, AssembleSummary};
 use crate::background::{background, BackgroundError, BackgroundParams};
 use crate::dmtet::{combine, dmtet, CalcSurface, DmtetError, DmtetParams};
 use crate::dmtet_opt::{dmtet_opt, OptParams};
+use crate::improve::ImproveParams;
 use crate::metrics::{
     check_calc_surface, dice, slivers, surface_distances, tet_quality, HeartIndex, Slivers, SurfaceCheck, TetQuality,
 };
 use crate::parts::{PartMap, PartsError};
 use crate::remesh::{remesh_and_tetrahedralize, RemeshError, RemeshParams};
 use crate::report::{StageReport, Warning};
-use crate::tetrahedralize::{tetrahedralize, ComponentInfo, TetError, TetParams};
+use crate::tetrahedralize::{tetrahedralize, ComponentInfo, TetError, TetgenParams};
 use calcmesh_mesh::isosurface::grid_isosurface;
 use calcmesh_mesh::volume::Scalar;
 use calcmesh_mesh::{voxelize, MeshError, TriSurface, Volume, VolumeMesh};
@@ -48,7 +49,9 @@ pub struct MeshParams {
     /// ConstrainedRemesh (`[mesh.remesh]`).
     pub remesh: RemeshParams,
     /// TetGen + stitching.
-    pub tetrahedralize: TetParams,
+    pub tetrahedralize: TetgenParams,
+    /// Quality improvement of each solid's tetrahedra (`[mesh.improve]`).
+    pub improve: ImproveParams,
     /// Output names.
     pub assemble: AssembleParams,
     /// Skip the metrics against the segmentation (Dice, HD95, CD). Default false.
@@ -84,6 +87,7 @@ impl MeshParams {
             self.remesh.validate()?;
         }
         self.tetrahedralize.validate()?;
+        self.improve.validate().map_err(TetError::from)?;
         Ok(())
     }
 }
@@ -97,7 +101,8 @@ impl Default for MeshParams {
             dmtet: DmtetParams::default(),
             opt: OptParams::default(),
             remesh: RemeshParams::default(),
-            tetrahedralize: TetParams::default(),
+            tetrahedralize: TetgenParams::default(),
+            improve: ImproveParams::default(),
             assemble: AssembleParams::default(),
             skip_metrics: false,
             image_spacing_mm: None,
@@ -370,13 +375,21 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     };
     report.stages.push(dm.report.clone());
     let (components, calc) = if params.remesh.enabled {
-        let r = remesh_and_tetrahedralize(&dm.components, fine, heart, &roles, &params.tetrahedralize, &params.remesh)?;
+        let r = remesh_and_tetrahedralize(
+            &dm.components,
+            fine,
+            heart,
+            &roles,
+            &params.tetrahedralize,
+            &params.improve,
+            &params.remesh,
+        )?;
         report.stages.push(r.report);
         (r.components, r.calc)
     } else {
-        (dm.components.clone(), tetrahedralize(&dm.components, heart, &roles, &params.tetrahedralize)?)
+        (dm.components.clone(), tetrahedralize(&dm.components, heart, &roles, &params.tetrahedralize, &params.improve)?)
     };
-    // the surfaces the tetrahedra bound: peeled solids (crate::peel) have new ones
+    // the surfaces the tetrahedra bound: improved solids (crate::improve) have new ones
     let components = calc.final_components(&components);
     report.stages.push(calc.report.clone());
     report.components = calc.components.clone();

@@ -89,7 +89,7 @@
 //! 41°; ACVD rounds keep it (about 42°, 44° with [`RemeshParams::smoothing`]) while
 //! coarsening, and the TetGen quality of the coarser candidates is mostly *lower* than the
 //! input's, so round 0 or an early round usually wins. Most of the quality comes from the
-//! TetGen settings ([`TetParams`]).
+//! TetGen settings ([`TetgenParams`]).
 //!
 //! # Determinism
 //! The seed of each round is derived from [`RemeshParams::seed`], the solid's first
@@ -97,12 +97,13 @@
 //! maps collect in order, so the output does not depend on the thread count.
 
 use crate::dmtet::CalcSurface;
+use crate::improve::ImproveParams;
 use crate::metrics::{tet_quality, TetQuality};
 use crate::parts::CellRoles;
 use crate::report::StageReport;
 use crate::rng::SplitMix64;
 use crate::tetrahedralize::{
-    run_tetgen, solid_plc, solids, tetrahedralize_with, CalcMesh, TetError, TetParams, TetRun,
+    run_tetgen, solid_plc, solids, tetrahedralize_with, CalcMesh, TetError, TetRun, TetgenParams,
 };
 use calcmesh_mesh::quality::{cross, dot, norm, sub};
 use calcmesh_mesh::spatial::TriangleBvh;
@@ -292,7 +293,7 @@ pub struct SolidRemesh {
 #[derive(Clone, Debug, Default)]
 pub struct RemeshOutput {
     /// The chosen surfaces (same order and `solid` structure as the input components).
-    /// Solids that [`crate::peel`] took slivers off are bounded by
+    /// Solids that [`crate::improve`] changed are bounded by
     /// [`CalcMesh::final_components`] instead.
     pub components: Vec<CalcSurface>,
     /// Their tetrahedralisation, stitched to the heart.
@@ -1518,7 +1519,7 @@ fn chains(
     spacing_mm: f64,
     heart_surface: &TriSurface,
     params: &RemeshParams,
-    tet: Option<&TetParams>,
+    tet: Option<&TetgenParams>,
 ) -> Result<Vec<Chain>, RemeshError> {
     params.validate()?;
     if !(spacing_mm > 0.0 && spacing_mm.is_finite()) {
@@ -1664,7 +1665,8 @@ pub fn remesh_and_tetrahedralize(
     spacing_mm: f64,
     heart: &VolumeMesh,
     roles: &CellRoles,
-    tet: &TetParams,
+    tet: &TetgenParams,
+    improve: &ImproveParams,
     params: &RemeshParams,
 ) -> Result<RemeshOutput, RemeshError> {
     let _span = tracing::info_span!("remesh").entered();
@@ -1746,7 +1748,7 @@ pub fn remesh_and_tetrahedralize(
     }
     // the stitching is the tetrahedralize stage's (its own report, timed there), not this one's
     let t_stitch = Instant::now();
-    let calc = tetrahedralize_with(&out_components, heart, roles, tet, Some(chosen_runs))?;
+    let calc = tetrahedralize_with(&out_components, heart, roles, tet, improve, Some(chosen_runs))?;
     let stitch_s = t_stitch.elapsed().as_secs_f64();
     // report
     let n_solids = solid_info.len();

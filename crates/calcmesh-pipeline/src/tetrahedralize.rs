@@ -16,28 +16,18 @@
 //! between PLC faces, exact crossing-number test).
 //!
 //! # After TetGen
-//! Each solid's tetrahedra are improved ([`crate::tet_improve`]: flips and smoothing of
-//! the interior, the surface fixed), then boundary slivers are peeled off
-//! ([`crate::peel`]). Peeling changes the solid's surface: the new one is
-//! in [`CalcMesh::peeled_surfaces`], and [`CalcMesh::final_components`] gives the
-//! surfaces the tetrahedra bound (what the metrics measure and what is written out).
-//! Where a contact face was peeled, its heart nodes stay shared through the faces and
-//! elements they are still on; the report counts the contact faces peeled. Last, the free
-//! and interior corners of the slivers left are nudged off them ([`crate::nudge`]: free
-//! surface vertices by at most a tenth of their edge length per step, never towards the heart
-//! surface far enough to reach it, every move undone when the moved surface would
-//! intersect itself); heart nodes and contact faces stay bit for bit, and a nudged solid's
-//! surface goes to [`CalcMesh::peeled_surfaces`] too. Then the slivers still left get
-//! 2–3 flips and edge removals that raise their smallest dihedral angle
-//! ([`crate::tet_improve::flip_slivers`]: interior faces and edges only, so the surface and
-//! every vertex stay as they are); when a flip was taken, nudging and the flips run again
-//! (up to [`NUDGE_FLIP_ROUNDS`] rounds), since a flip leaves new corners to move. A solid
-//! with cavities is peeled and nudged as one surface (all its members), which is then
-//! split back into its members by where each triangle came from, a face that peeling added
-//! going with the faces it is joined to; were an added face ever joined to two members,
-//! the solid is kept as it was before peeling (warning `cavity_solid_unpeeled`; it did not
-//! happen on the eval-mesh cohort). Before, these solids were neither peeled nor nudged,
-//! and they held the cohort's worst tetrahedra (0.96° and 1.71°).
+//! Each solid's tetrahedra are improved ([`crate::improve`]: flips and smoothing of the
+//! interior, peeling of boundary slivers, nudging of the slivers' free corners, sliver
+//! flips, smoothing of the surface for the scaled Jacobian). Peeling and the moves change
+//! the solid's surface: the new one is in [`CalcMesh::peeled_surfaces`], and
+//! [`CalcMesh::final_components`] gives the surfaces the tetrahedra bound (what the
+//! metrics measure and what is written out). Where a contact face was peeled, its heart
+//! nodes stay shared through the faces and elements they are still on; the report counts
+//! the contact faces peeled. A solid with cavities is improved as one surface (all its
+//! members), which is then split back into its members by where each triangle came from,
+//! a face that peeling added going with the faces it is joined to; were an added face ever
+//! joined to two members, the solid is kept as it was before peeling (warning
+//! `cavity_solid_unpeeled`).
 //!
 //! # Stitching
 //! * Each component is assigned to the leaflet with the lowest mean symmetric chamfer
@@ -53,6 +43,10 @@
 //! * Components with no merged node float free of the heart; they are dropped and counted.
 
 use crate::dmtet::CalcSurface;
+use crate::improve::{
+    self, ImproveError, ImproveParams, ImproveReport, InteriorStats, NudgeStats, PeelStats, SliverFlipStats,
+    SmoothStats, TissueGuard,
+};
 use crate::metrics::{sample_count, sample_surface};
 use crate::parts::{CellRoles, Role};
 use crate::report::StageReport;
@@ -64,22 +58,21 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::time::{Duration, Instant};
 
-/// Parameters of [`tetrahedralize`].
+/// Parameters of [`tetrahedralize`]'s TetGen runs and stitching; the
+/// `[mesh.tetrahedralize]` table of a config file (the improvement after TetGen is
+/// [`ImproveParams`], `[mesh.improve]`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
-pub struct TetParams {
-    /// TetGen radius–edge ratio bound (`q`). Default 1.1 (measured on phantoms: mean
-    /// scaled Jacobian 0.40 with 1.6, 0.55 with 1.1 and the two settings below).
+pub struct TetgenParams {
+    /// TetGen radius–edge ratio bound (`q`). Default 1.1: looser bounds leave markedly
+    /// flatter tetrahedra.
     pub quality_ratio: f64,
     /// TetGen minimum dihedral angle bound, degrees (`q<ratio>/<angle>`); `None`: TetGen's
     /// own. Default 15.
     pub min_dihedral_deg: Option<f64>,
     /// TetGen mesh optimisation level 0–9 (`O<level>/7`: flips, smoothing, vertex
-    /// insertion and deletion). Default 2, TetGen's own: on 12 phantoms
-    /// (`examples/diag_quality.rs`, `DIAG_O=2/9`) level 9 gave the same mean scaled
-    /// Jacobian (0.496 / 0.496 without DMTetOpt, 0.503 / 0.502 with it), and on an
-    /// optimised severe phantom one remeshing candidate ran into the 60 s time limit with
-    /// it (5× the cohort's time per case).
+    /// insertion and deletion). Default 2, TetGen's own: higher levels gave the same
+    /// quality and can run into the time limit.
     pub optimize_level: u8,
     /// Optional upper bound on tetrahedron volume, mm³ (`a`). Default none.
     pub max_volume_mm3: Option<f64>,
@@ -87,54 +80,78 @@ pub struct TetParams {
     pub merge_tolerance_mm: f64,
     /// Time limit per TetGen call, seconds. Default 60.
     pub timeout_s: f64,
-    /// Rounds of flips and smoothing of TetGen's interior ([`crate::tet_improve`]) on
-    /// each solid's mesh (the remeshing's chosen candidate, not every candidate: on every
-    /// candidate it cost 1.8 s per case); 0 turns it off. Default 2 (on 6 phantoms, mean
-    /// scaled Jacobian per case 0.496 without, 0.543 with 1 round, 0.547 with 2, the same
-    /// with 4 or 8).
-    pub improve_passes: usize,
-    /// Boundary slivers whose smallest dihedral angle is below this, degrees, are peeled
-    /// off each solid ([`crate::peel`]); 0 turns it off. Default 5 (on 12
-    /// phantoms, `examples/diag_quality.rs` with `DIAG_PEEL`: the per-case minimum
-    /// dihedral angle averaged 1.42° without, 3.08° with it; with a 2 % budget, 10 gave the same as 5).
-    pub peel_below_deg: f64,
-    /// The most volume peeling may take from a solid, as a fraction of it. Default 0.05
-    /// (0.02 left four of the 12 phantoms above with a worse minimum: 2.52° on average).
-    pub peel_max_volume_fraction: f64,
-    /// The free-surface and interior corners of tetrahedra whose smallest dihedral angle is
-    /// still below this after peeling, degrees, are nudged off them ([`crate::nudge`]); 0
-    /// turns it off. Default 10. On 12 phantoms (`examples/diag_quality.rs` with
-    /// `DIAG_NUDGE`), the per-case minimum dihedral angle averaged 3.08° without nudging,
-    /// 4.52° with 5 (the cases then stop at about 5°), 5.60° with 7, 6.71° with 10, 7.28°
-    /// with 12 and 7.71° with 15, while the mean Dice went 0.927, 0.927, 0.926, 0.925, 0.924,
-    /// 0.922 and the mean |J| 0.581, 0.581, 0.581, 0.579, 0.578, 0.577; HD95 and CD within
-    /// 0.004 mm.
-    pub nudge_below_deg: f64,
-    /// The farthest a nudged surface vertex moves in one step ([`crate::nudge::PASSES`]
-    /// sweeps at most), as a fraction of the mean length of its surface edges. Default 0.1
-    /// (with a 5° bound, before [`crate::nudge::J_KEEP`] and the axis directions: 4.27° on
-    /// the phantoms above, 0.15 gave 4.39° with the vertices drifting farther in all; with
-    /// them, 4.52° and 4.58°; in a version with
-    /// three sweeps and no tangential directions, 0.2 gave 3.85° against 4.13° with 0.1;
-    /// nudging before peeling kept films that peeling takes and raised HD95 by 0.04 mm).
-    pub nudge_max_move_fraction: f64,
-    /// After nudging, the tetrahedra whose smallest dihedral angle is still below this,
-    /// degrees, get 2–3 flips and edge removals that raise it
-    /// ([`crate::tet_improve::flip_slivers`]); 0 turns it off. Default 10.
-    pub flip_below_deg: f64,
-    /// Sweeps of the smoothing for the scaled Jacobian at the end ([`crate::nudge::smooth`]:
-    /// free-surface vertices slide on the surface by at most `nudge_max_move_fraction` of
-    /// their mean surface edge per step, interior points move along the axes); 0 turns it
-    /// off. Default 4: on 12 phantoms (`examples/diag_quality.rs` with `DIAG_SMOOTH`) the
-    /// mean |J| per case was 0.579 off, 0.597 with 1 sweep, 0.604 with 2, 0.608 with 4 and
-    /// 0.610 with 8; Dice 0.925 throughout, HD95 0.621 → 0.624 mm with 4, the per-case
-    /// minimum dihedral angle 7.83° → 7.97° and minimum |J| 0.0196 → 0.0257 on average.
-    pub smooth_sweeps: usize,
+    /// The improvement keys of a configuration file written before `[mesh.improve]`
+    /// existed, until [`TetgenParams::move_legacy_keys`] moves them there; empty otherwise.
+    #[serde(flatten)]
+    pub legacy: LegacyImproveKeys,
 }
 
-impl TetParams {
+/// The keys of [`ImproveParams`] that configuration files written before
+/// `[mesh.improve]` existed have under `[mesh.tetrahedralize]`: read there, so those files
+/// keep working, and never written ([`TetgenParams::move_legacy_keys`]).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LegacyImproveKeys {
+    /// [`ImproveParams::interior_passes`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub improve_passes: Option<usize>,
+    /// [`ImproveParams::peel_below_deg`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub peel_below_deg: Option<f64>,
+    /// [`ImproveParams::peel_max_volume_fraction`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub peel_max_volume_fraction: Option<f64>,
+    /// [`ImproveParams::nudge_below_deg`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub nudge_below_deg: Option<f64>,
+    /// [`ImproveParams::nudge_max_move_fraction`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub nudge_max_move_fraction: Option<f64>,
+    /// [`ImproveParams::flip_below_deg`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub flip_below_deg: Option<f64>,
+    /// [`ImproveParams::smooth_sweeps`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub smooth_sweeps: Option<usize>,
+}
+
+impl LegacyImproveKeys {
+    /// The keys that are set.
+    fn names(&self) -> Vec<&'static str> {
+        let set = [
+            ("improve_passes", self.improve_passes.is_some()),
+            ("peel_below_deg", self.peel_below_deg.is_some()),
+            ("peel_max_volume_fraction", self.peel_max_volume_fraction.is_some()),
+            ("nudge_below_deg", self.nudge_below_deg.is_some()),
+            ("nudge_max_move_fraction", self.nudge_max_move_fraction.is_some()),
+            ("flip_below_deg", self.flip_below_deg.is_some()),
+            ("smooth_sweeps", self.smooth_sweeps.is_some()),
+        ];
+        set.into_iter().filter(|(_, s)| *s).map(|(n, _)| n).collect()
+    }
+}
+
+/// Moves one legacy key's value into its [`ImproveParams`] field; an error when the field
+/// was set to another value already (it differs from `default`).
+fn move_key<T: PartialEq + Copy + std::fmt::Display>(
+    old: (&str, Option<T>),
+    new: (&str, &mut T),
+    default: T,
+) -> Result<(), TetError> {
+    let ((old_key, Some(v)), (new_key, field)) = (old, new) else { return Ok(()) };
+    if *field != default && *field != v {
+        return Err(TetError::BadParams(format!(
+            "[mesh.tetrahedralize] {old_key} = {v} and [mesh.improve] {new_key} = {field} disagree: keep the one in \
+             [mesh.improve]"
+        )));
+    }
+    *field = v;
+    Ok(())
+}
+
+impl TetgenParams {
     /// Checks every parameter's range (what [`tetrahedralize`] checks first), so a caller
-    /// can refuse a bad configuration before any work.
+    /// can refuse a bad configuration before any work. Improvement keys not yet moved to
+    /// [`ImproveParams`] ([`TetgenParams::move_legacy_keys`]) are refused.
     pub fn validate(&self) -> Result<(), TetError> {
         if !(self.quality_ratio >= 1.0 && self.merge_tolerance_mm >= 0.0) {
             return Err(TetError::BadParams("quality_ratio must be ≥ 1 and merge_tolerance_mm ≥ 0".into()));
@@ -149,45 +166,74 @@ impl TetParams {
             in_range("quality_ratio", self.quality_ratio, 1.0, 10.0)?;
             in_range("merge_tolerance_mm", self.merge_tolerance_mm, 0.0, 1.0)?;
             at_most("optimize_level", usize::from(self.optimize_level), 10)?;
-            at_most("improve_passes", self.improve_passes, 100)?;
             if let Some(v) = self.max_volume_mm3 {
                 above("max_volume_mm3", v, 0.0, 1e9)?;
             }
             above("timeout_s", self.timeout_s, 0.0, MAX_SECONDS)
         })()
         .map_err(TetError::BadParams)?;
-        for (name, value, hi, off) in [
-            ("peel_below_deg", self.peel_below_deg, 30.0, " (0 turns peeling off)"),
-            ("peel_max_volume_fraction", self.peel_max_volume_fraction, 0.5, ""),
-            ("nudge_below_deg", self.nudge_below_deg, 30.0, " (0 turns nudging off)"),
-            ("nudge_max_move_fraction", self.nudge_max_move_fraction, 0.5, ""),
-            ("flip_below_deg", self.flip_below_deg, 30.0, " (0 turns the sliver flips off)"),
-            ("smooth_sweeps", self.smooth_sweeps as f64, 50.0, " (0 turns the smoothing off)"),
-        ] {
-            if !(0.0..=hi).contains(&value) {
-                return Err(TetError::BadParams(format!("{name} {value} must be in 0–{hi}{off}")));
-            }
+        let legacy = self.legacy.names();
+        if !legacy.is_empty() {
+            return Err(TetError::BadParams(format!(
+                "{} belong(s) in [mesh.improve] (TetgenParams::move_legacy_keys moves them there)",
+                legacy.join(", ")
+            )));
         }
         Ok(())
     }
+
+    /// Moves the improvement keys an old configuration file gave under
+    /// `[mesh.tetrahedralize]` into `improve` (`improve_passes` becomes
+    /// [`ImproveParams::interior_passes`]), leaving [`TetgenParams::legacy`] empty, so the
+    /// configuration reads as if the file had them in `[mesh.improve]`. A key also given
+    /// there with another value is an error naming both.
+    pub fn move_legacy_keys(&mut self, improve: &mut ImproveParams) -> Result<(), TetError> {
+        let l = std::mem::take(&mut self.legacy);
+        let d = ImproveParams::default();
+        move_key(
+            ("improve_passes", l.improve_passes),
+            ("interior_passes", &mut improve.interior_passes),
+            d.interior_passes,
+        )?;
+        move_key(
+            ("peel_below_deg", l.peel_below_deg),
+            ("peel_below_deg", &mut improve.peel_below_deg),
+            d.peel_below_deg,
+        )?;
+        move_key(
+            ("peel_max_volume_fraction", l.peel_max_volume_fraction),
+            ("peel_max_volume_fraction", &mut improve.peel_max_volume_fraction),
+            d.peel_max_volume_fraction,
+        )?;
+        move_key(
+            ("nudge_below_deg", l.nudge_below_deg),
+            ("nudge_below_deg", &mut improve.nudge_below_deg),
+            d.nudge_below_deg,
+        )?;
+        move_key(
+            ("nudge_max_move_fraction", l.nudge_max_move_fraction),
+            ("nudge_max_move_fraction", &mut improve.nudge_max_move_fraction),
+            d.nudge_max_move_fraction,
+        )?;
+        move_key(
+            ("flip_below_deg", l.flip_below_deg),
+            ("flip_below_deg", &mut improve.flip_below_deg),
+            d.flip_below_deg,
+        )?;
+        move_key(("smooth_sweeps", l.smooth_sweeps), ("smooth_sweeps", &mut improve.smooth_sweeps), d.smooth_sweeps)
+    }
 }
 
-impl Default for TetParams {
+impl Default for TetgenParams {
     fn default() -> Self {
-        TetParams {
+        TetgenParams {
             quality_ratio: 1.1,
             min_dihedral_deg: Some(15.0),
             optimize_level: 2,
             max_volume_mm3: None,
             merge_tolerance_mm: 1e-3,
             timeout_s: 60.0,
-            improve_passes: 2,
-            peel_below_deg: 5.0,
-            peel_max_volume_fraction: 0.05,
-            nudge_below_deg: 10.0,
-            nudge_max_move_fraction: 0.1,
-            flip_below_deg: 10.0,
-            smooth_sweeps: 4,
+            legacy: LegacyImproveKeys::default(),
         }
     }
 }
@@ -213,16 +259,16 @@ pub struct ComponentInfo {
     pub other_part_contacts: usize,
     /// Switches that worked.
     pub switches: Option<String>,
-    /// What [`crate::tet_improve`] did to TetGen's tetrahedra.
-    pub improve: crate::tet_improve::ImproveStats,
-    /// What [`crate::nudge`] moved.
-    pub nudge: crate::nudge::NudgeStats,
-    /// What [`crate::peel`] took off.
-    pub peel: crate::peel::PeelStats,
-    /// What [`crate::tet_improve::flip_slivers`] flipped.
-    pub flips: crate::tet_improve::SliverFlipStats,
-    /// What [`crate::nudge::smooth`] moved.
-    pub smooth: crate::nudge::SmoothStats,
+    /// What [`crate::improve::interior`] did to TetGen's tetrahedra.
+    pub improve: InteriorStats,
+    /// What [`crate::improve::nudge`] moved.
+    pub nudge: NudgeStats,
+    /// What [`crate::improve::peel`] took off.
+    pub peel: PeelStats,
+    /// What [`crate::improve::sliver_flips`] flipped.
+    pub flips: SliverFlipStats,
+    /// What [`crate::improve::surface_smooth`] moved.
+    pub smooth: SmoothStats,
     /// A solid with cavities whose peeled or nudged surface could not be split back into
     /// its members (a face peeling added was joined to two of them): kept as it was before
     /// peeling.
@@ -231,6 +277,17 @@ pub struct ComponentInfo {
     pub tetgen_error: Option<String>,
     /// Left out: no merged node, or TetGen failed.
     pub dropped: bool,
+}
+
+impl ComponentInfo {
+    /// Records what the improvement passes did.
+    fn set_improve(&mut self, r: &ImproveReport) {
+        self.improve = r.interior;
+        self.peel = r.peel;
+        self.nudge = r.nudge;
+        self.flips = r.flips;
+        self.smooth = r.smooth;
+    }
 }
 
 /// Calcification tetrahedra ready to be appended to the heart mesh.
@@ -252,8 +309,8 @@ pub struct CalcMesh {
     pub components: Vec<ComponentInfo>,
     /// Timings, counts, warnings.
     pub report: StageReport,
-    /// `(component index, its surface)` for every component whose solid was peeled
-    /// ([`crate::peel`]): the boundary of its tetrahedra, which replaces the input surface
+    /// `(component index, its surface)` for every component whose solid was peeled or
+    /// whose free vertices moved ([`crate::improve`]): the boundary of its tetrahedra, which replaces the input surface
     /// ([`CalcMesh::final_components`]).
     pub peeled_surfaces: Vec<(usize, CalcSurface)>,
 }
@@ -295,6 +352,9 @@ pub enum TetError {
     /// Parameters out of range.
     #[error("invalid tetrahedralize parameter: {0}")]
     BadParams(String),
+    /// Improvement parameters out of range.
+    #[error(transparent)]
+    Improve(#[from] ImproveError),
 }
 
 /// Per-leaflet data for the chamfer assignment and the proximity merge.
@@ -334,65 +394,13 @@ fn chamfer(s_bvh: &TriangleBvh, s_samples: &[[f64; 3]], l_bvh: &TriangleBvh, l_s
     0.5 * (a + b)
 }
 
-/// A pass of [`crate::nudge`] (`pass(points, surface, movable, clear)`, returning its
-/// statistics) on one solid. It works on the solid's current
-/// surface (`current`: what peeling or an earlier pass left, else its `whole` surface),
-/// whose vertices come first in the points: the free vertices (no heart node) may move, a
-/// move towards the heart surface (`tissue()`, built on first use) must stay short of it,
-/// and when the moved surface intersects itself every point goes back to where it was.
-/// The surface, with the moved vertices, becomes `current` when anything moved or it was
-/// `current` already. Returns the statistics, marked reverted when the moves were undone.
-fn surface_pass<'t, S: crate::nudge::PassStats>(
-    points: &mut [[f64; 3]],
-    current: &mut Option<CalcSurface>,
-    whole: &CalcSurface,
-    tissue: &(dyn Fn() -> &'t TriangleBvh + Sync),
-    params: &TetParams,
-    pass: impl FnOnce(&mut [[f64; 3]], &TriSurface, &[bool], &dyn Fn([f64; 3], [f64; 3]) -> bool) -> S,
-) -> S {
-    let had = current.is_some();
-    let mut c = current.take().unwrap_or_else(|| whole.clone());
-    let vn = c.surface.vertex_node.as_deref().unwrap_or(&[]);
-    let movable: Vec<bool> = (0..c.surface.num_vertices()).map(|v| vn.get(v).is_none_or(|&h| h == NO_NODE)).collect();
-    let clear = |from: [f64; 3], to: [f64; 3]| {
-        let tissue = tissue();
-        let d0 = tissue.distance(from);
-        let step = calcmesh_mesh::quality::norm(calcmesh_mesh::quality::sub(to, from));
-        tissue.distance(to) >= d0 || step < d0 - 10.0 * params.merge_tolerance_mm
-    };
-    let before: Vec<[f64; 3]> = points.to_vec();
-    let mut st = pass(points, &c.surface, &movable, &clear);
-    let moves = st.moves();
-    let nv = c.surface.num_vertices();
-    let mut undone = false;
-    if moves > 0 {
-        c.surface.vertices.copy_from_slice(&points[..nv]);
-        if !calcmesh_mesh::intersect::self_intersections(&c.surface).is_empty() {
-            points.copy_from_slice(&before);
-            c.surface.vertices.copy_from_slice(&before[..nv]);
-            undone = true;
-            st.revert();
-        }
-    }
-    if (moves > 0 && !undone) || had {
-        *current = Some(c);
-    }
-    st
-}
-
-/// Rounds of nudging and flips ([`TetParams::flip_below_deg`]): another one runs only
-/// when the last one's flips changed something. On `examples/diag_quality.rs -- 12 1`
-/// the mean per-case minimum dihedral angle was 7.28° without the flips, 7.80° with two
-/// rounds and 7.83° with four.
-const NUDGE_FLIP_ROUNDS: usize = 4;
-
 /// The TetGen outcome for one solid: the mesh with the switches that worked, or the error
 /// of the last try.
 pub(crate) type TetRun = Result<(calcmesh_tetgen::TetOutput, String), String>;
 
 /// TetGen on one solid's PLC (see the [module docs](self)); `cavities`: the PLC holds
 /// cavity surfaces, whose tetrahedra are removed.
-pub(crate) fn run_tetgen(s: &TriSurface, params: &TetParams, cavities: bool) -> TetRun {
+pub(crate) fn run_tetgen(s: &TriSurface, params: &TetgenParams, cavities: bool) -> TetRun {
     let plc = calcmesh_tetgen::Plc { points: s.vertices.clone(), triangles: s.triangles.clone(), ..Default::default() };
     let n = if cavities { "n" } else { "" };
     let a = params.max_volume_mm3.map(|a| format!("a{a}")).unwrap_or_default();
@@ -474,7 +482,7 @@ pub(crate) fn solid_plc(comps: &[CalcSurface], members: &[usize]) -> TriSurface 
 }
 
 /// The members of a solid with cavities back from its peeled or nudged surface `c`
-/// ([`solid_calc_surface`], then [`crate::peel::rebuild`]): each triangle goes to the
+/// ([`solid_calc_surface`], then [`crate::improve::peel::rebuild`]): each triangle goes to the
 /// member it came from (`kept[i]`: the `i`-th input triangle is still there, in order;
 /// `members[k]` had `counts[k]` of them), a face peeling added to the member of the faces
 /// it is joined to through edges. Each member keeps its own copy of its vertices, in the
@@ -596,30 +604,81 @@ fn solid_calc_surface(comps: &[CalcSurface], members: &[usize]) -> CalcSurface {
     CalcSurface { surface: s, bg_node, contact, solid: comps[members[0]].solid }
 }
 
+/// The improvement schedule ([`crate::improve`]) on one solid's TetGen mesh `out`,
+/// recorded in `info`: the solid's surface when the schedule changed it, and the new
+/// surfaces of its members. A solid with cavities is improved as one surface and split
+/// back into its members ([`split_solid`]); when it cannot be, it is kept as it was before
+/// peeling.
+fn improve_solid(
+    out: &mut calcmesh_tetgen::TetOutput,
+    info: &mut ComponentInfo,
+    comps: &[CalcSurface],
+    members: &[usize],
+    guard: &TissueGuard<'_>,
+    params: &ImproveParams,
+) -> (Option<CalcSurface>, Vec<(usize, CalcSurface)>) {
+    // the passes work on the solid's whole surface: the component itself, or (with
+    // cavities) all its members in one
+    let whole = if members.len() == 1 {
+        std::borrow::Cow::Borrowed(&comps[members[0]])
+    } else {
+        std::borrow::Cow::Owned(solid_calc_surface(comps, members))
+    };
+    let mut imp = improve::improve_solid(&mut out.points, &mut out.tets, &whole, guard, params, members.len() > 1);
+    info.set_improve(&imp.report);
+    if let Some(c) = &imp.surface {
+        info.surface_triangles = c.surface.num_triangles();
+    }
+    let finals = match &imp.surface {
+        None => Vec::new(),
+        Some(c) if members.len() == 1 => vec![(members[0], c.clone())],
+        Some(c) => {
+            let counts: Vec<usize> = members.iter().map(|&m| comps[m].surface.num_triangles()).collect();
+            match split_solid(c, members, &counts, &imp.kept, comps) {
+                Some(f) => f,
+                None => {
+                    // an added face joins two members: the solid as it was before peeling
+                    info.set_improve(&ImproveReport { interior: imp.report.interior, ..Default::default() });
+                    info.unsplit = true;
+                    info.surface_triangles = whole.surface.num_triangles();
+                    if let Some((p, t)) = imp.before_peel.take() {
+                        (out.points, out.tets) = (p, t);
+                    }
+                    return (None, Vec::new());
+                }
+            }
+        }
+    };
+    (imp.surface, finals)
+}
+
 /// Tetrahedralises every solid (an outer component with its cavities) and stitches it to
 /// the heart (see the [module docs](self)).
 pub fn tetrahedralize(
     comps: &[CalcSurface],
     heart: &VolumeMesh,
     roles: &CellRoles,
-    params: &TetParams,
+    params: &TetgenParams,
+    improve: &ImproveParams,
 ) -> Result<CalcMesh, TetError> {
-    tetrahedralize_with(comps, heart, roles, params, None)
+    tetrahedralize_with(comps, heart, roles, params, improve, None)
 }
 
 /// [`tetrahedralize`] with the TetGen outcomes of the solids ([`solids`] order) already
 /// computed (by the remeshing, which tetrahedralises every candidate): only the leaflet
-/// assignment and the stitching run.
+/// assignment, the improvement and the stitching run.
 pub(crate) fn tetrahedralize_with(
     comps: &[CalcSurface],
     heart: &VolumeMesh,
     roles: &CellRoles,
-    params: &TetParams,
+    params: &TetgenParams,
+    improve: &ImproveParams,
     runs: Option<Vec<TetRun>>,
 ) -> Result<CalcMesh, TetError> {
     let _span = tracing::info_span!("tetrahedralize").entered();
     let t0 = Instant::now();
     params.validate()?;
+    improve.validate()?;
     let mut report = StageReport::new("tetrahedralize");
     let t = Instant::now();
     let parts = part_index(heart, roles);
@@ -631,9 +690,8 @@ pub(crate) fn tetrahedralize_with(
         Some(r) if r.len() == solids.len() => r,
         _ => surfaces.par_iter().zip(&solids).map(|(s, m)| run_tetgen(s, params, m.len() > 1)).collect(),
     };
-    // the heart's surface, for the nudging's guard: built when a move is first tested
-    let tissue_cell = std::sync::OnceLock::new();
-    let tissue = || tissue_cell.get_or_init(|| TriangleBvh::new(&topology::boundary_surface(heart, |_| true)));
+    // the heart's surface, for the guard of the moves: built when a move is first tested
+    let guard = TissueGuard::new(heart, params.merge_tolerance_mm);
     type SolidResult =
         (ComponentInfo, Option<calcmesh_tetgen::TetOutput>, Option<CalcSurface>, Vec<(usize, CalcSurface)>);
     let results: Vec<SolidResult> = surfaces
@@ -662,148 +720,8 @@ pub(crate) fn tetrahedralize_with(
                 Ok((mut out, sw)) => {
                     info.switches = Some(sw);
                     out.neighbors = None;
-                    info.improve = crate::tet_improve::improve(
-                        &mut out.points,
-                        &mut out.tets,
-                        &surface.triangles,
-                        surface.num_vertices(),
-                        params.improve_passes,
-                    );
-                    // peeling and nudging work on the solid's whole surface: the component
-                    // itself, or (with cavities) all its members in one
-                    let whole = if members.len() == 1 {
-                        std::borrow::Cow::Borrowed(&comps[members[0]])
-                    } else {
-                        std::borrow::Cow::Owned(solid_calc_surface(comps, members))
-                    };
-                    let mut peeled_surface: Option<CalcSurface> = None;
-                    let mut kept: Vec<bool> = Vec::new();
-                    let mut backup = (members.len() > 1).then(|| (out.points.clone(), out.tets.clone()));
-                    if params.peel_below_deg > 0.0 {
-                        let p = crate::peel::peel(
-                            &out.points,
-                            &mut out.tets,
-                            &surface.triangles,
-                            params.peel_below_deg,
-                            params.peel_max_volume_fraction,
-                        );
-                        info.peel = p.stats;
-                        info.peel.contact_faces_removed =
-                            whole.contact.iter().zip(&p.kept).filter(|(&c, &k)| c && !k).count();
-                        if p.stats.peeled > 0 {
-                            let c = crate::peel::rebuild(&whole, &mut out.points, &mut out.tets, &p);
-                            info.surface_triangles = c.surface.num_triangles();
-                            peeled_surface = Some(c);
-                        }
-                        kept = p.kept;
-                    }
-                    // nudging, then flips; when the flips changed something, once more (a
-                    // flip leaves new corners to nudge)
-                    let start: Vec<[f64; 3]> = out.points.clone();
-                    for round in 0..NUDGE_FLIP_ROUNDS {
-                        if params.nudge_below_deg > 0.0 {
-                            // on what peeling left
-                            let tets = &out.tets;
-                            let st = surface_pass(
-                                &mut out.points,
-                                &mut peeled_surface,
-                                &whole,
-                                &tissue,
-                                params,
-                                |points, s, movable, clear| {
-                                    crate::nudge::nudge(
-                                        points,
-                                        tets,
-                                        &s.triangles,
-                                        movable,
-                                        params.nudge_below_deg,
-                                        params.nudge_max_move_fraction,
-                                        clear,
-                                    )
-                                },
-                            );
-                            if round == 0 {
-                                info.nudge = st;
-                            } else {
-                                info.nudge.moves += st.moves;
-                                info.nudge.min_dihedral_after_deg = st.min_dihedral_after_deg;
-                                info.nudge.reverted |= st.reverted;
-                            }
-                            let nv = peeled_surface.as_ref().unwrap_or(&whole).surface.num_vertices();
-                            info.nudge.max_move_mm = (0..nv)
-                                .map(|v| {
-                                    calcmesh_mesh::quality::norm(calcmesh_mesh::quality::sub(out.points[v], start[v]))
-                                })
-                                .fold(0.0, f64::max);
-                        }
-                        if params.flip_below_deg <= 0.0 {
-                            break;
-                        }
-                        let f = crate::tet_improve::flip_slivers(&mut out.points, &mut out.tets, params.flip_below_deg);
-                        if round == 0 {
-                            info.flips = f;
-                        } else {
-                            info.flips.flips23 += f.flips23;
-                            info.flips.edge_removals += f.edge_removals;
-                            info.flips.below_after = f.below_after;
-                            info.flips.min_dihedral_after_deg = f.min_dihedral_after_deg;
-                        }
-                        if f.flips23 + f.edge_removals == 0 || params.nudge_below_deg <= 0.0 {
-                            break;
-                        }
-                    }
-                    if params.smooth_sweeps > 0 {
-                        // never below the sliver bound of nudging and the flips
-                        let keep_deg = params.nudge_below_deg.max(params.flip_below_deg);
-                        let tets = &out.tets;
-                        info.smooth = surface_pass(
-                            &mut out.points,
-                            &mut peeled_surface,
-                            &whole,
-                            &tissue,
-                            params,
-                            |points, s, movable, clear| {
-                                crate::nudge::smooth(
-                                    points,
-                                    tets,
-                                    &s.triangles,
-                                    movable,
-                                    params.smooth_sweeps,
-                                    params.nudge_max_move_fraction,
-                                    keep_deg,
-                                    clear,
-                                )
-                            },
-                        );
-                    }
-                    // the components' new surfaces
-                    let finals = match &peeled_surface {
-                        None => Vec::new(),
-                        Some(c) if members.len() == 1 => vec![(members[0], c.clone())],
-                        Some(c) => {
-                            let counts: Vec<usize> =
-                                members.iter().map(|&m| comps[m].surface.num_triangles()).collect();
-                            match split_solid(c, members, &counts, &kept, comps) {
-                                Some(f) => f,
-                                None => {
-                                    // an added face joins two members: the solid as it was
-                                    // before peeling
-                                    info.peel = Default::default();
-                                    info.nudge = Default::default();
-                                    info.flips = Default::default();
-                                    info.smooth = Default::default();
-                                    info.unsplit = true;
-                                    info.surface_triangles = surface.num_triangles();
-                                    peeled_surface = None;
-                                    if let Some((p, t)) = backup.take() {
-                                        (out.points, out.tets) = (p, t);
-                                    }
-                                    Vec::new()
-                                }
-                            }
-                        }
-                    };
-                    (info, Some(out), peeled_surface, finals)
+                    let (surface, finals) = improve_solid(&mut out, &mut info, comps, members, &guard, improve);
+                    (info, Some(out), surface, finals)
                 }
                 Err(e) => {
                     info.tetgen_error = Some(e);
@@ -987,21 +905,60 @@ mod tests {
     #[test]
     fn bad_peel_and_nudge_parameters_are_named() {
         let roles = CellRoles { roles: Vec::new(), matched: Vec::new(), conflicts: 0 };
+        let tet = TetgenParams::default();
         for (p, field) in [
-            (TetParams { peel_below_deg: 45.0, ..Default::default() }, "peel_below_deg"),
-            (TetParams { peel_below_deg: f64::NAN, ..Default::default() }, "peel_below_deg"),
-            (TetParams { peel_max_volume_fraction: 0.9, ..Default::default() }, "peel_max_volume_fraction"),
-            (TetParams { peel_max_volume_fraction: -0.1, ..Default::default() }, "peel_max_volume_fraction"),
-            (TetParams { nudge_below_deg: 31.0, ..Default::default() }, "nudge_below_deg"),
-            (TetParams { nudge_below_deg: f64::NAN, ..Default::default() }, "nudge_below_deg"),
-            (TetParams { nudge_max_move_fraction: 0.6, ..Default::default() }, "nudge_max_move_fraction"),
-            (TetParams { flip_below_deg: 31.0, ..Default::default() }, "flip_below_deg"),
-            (TetParams { flip_below_deg: f64::NAN, ..Default::default() }, "flip_below_deg"),
-            (TetParams { smooth_sweeps: 51, ..Default::default() }, "smooth_sweeps"),
+            (ImproveParams { peel_below_deg: 45.0, ..Default::default() }, "peel_below_deg"),
+            (ImproveParams { peel_below_deg: f64::NAN, ..Default::default() }, "peel_below_deg"),
+            (ImproveParams { peel_max_volume_fraction: 0.9, ..Default::default() }, "peel_max_volume_fraction"),
+            (ImproveParams { peel_max_volume_fraction: -0.1, ..Default::default() }, "peel_max_volume_fraction"),
+            (ImproveParams { nudge_below_deg: 31.0, ..Default::default() }, "nudge_below_deg"),
+            (ImproveParams { nudge_below_deg: f64::NAN, ..Default::default() }, "nudge_below_deg"),
+            (ImproveParams { nudge_max_move_fraction: 0.6, ..Default::default() }, "nudge_max_move_fraction"),
+            (ImproveParams { flip_below_deg: 31.0, ..Default::default() }, "flip_below_deg"),
+            (ImproveParams { flip_below_deg: f64::NAN, ..Default::default() }, "flip_below_deg"),
+            (ImproveParams { smooth_sweeps: 51, ..Default::default() }, "smooth_sweeps"),
         ] {
-            let e = tetrahedralize(&[], &VolumeMesh::default(), &roles, &p).unwrap_err();
+            let e = tetrahedralize(&[], &VolumeMesh::default(), &roles, &tet, &p).unwrap_err();
             assert!(e.to_string().contains(field), "{e}");
         }
-        assert!(tetrahedralize(&[], &VolumeMesh::default(), &roles, &TetParams::default()).is_ok());
+        assert!(tetrahedralize(&[], &VolumeMesh::default(), &roles, &tet, &ImproveParams::default()).is_ok());
+    }
+
+    #[test]
+    fn legacy_improvement_keys_move_to_the_improve_parameters() {
+        let legacy = LegacyImproveKeys {
+            improve_passes: Some(3),
+            peel_below_deg: Some(4.0),
+            peel_max_volume_fraction: Some(0.02),
+            nudge_below_deg: Some(8.0),
+            nudge_max_move_fraction: Some(0.2),
+            flip_below_deg: Some(0.0),
+            smooth_sweeps: Some(1),
+        };
+        let mut tet = TetgenParams { quality_ratio: 1.3, legacy, ..Default::default() };
+        let e = tet.validate().unwrap_err().to_string();
+        assert!(e.contains("improve_passes") && e.contains("smooth_sweeps") && e.contains("[mesh.improve]"), "{e}");
+        let mut improve = ImproveParams::default();
+        tet.move_legacy_keys(&mut improve).unwrap();
+        assert_eq!(tet, TetgenParams { quality_ratio: 1.3, ..Default::default() });
+        assert!(tet.validate().is_ok());
+        let want = ImproveParams {
+            interior_passes: 3,
+            peel_below_deg: 4.0,
+            peel_max_volume_fraction: 0.02,
+            nudge_below_deg: 8.0,
+            nudge_max_move_fraction: 0.2,
+            flip_below_deg: 0.0,
+            smooth_sweeps: 1,
+        };
+        assert_eq!(improve, want);
+        // the same key in both places: the same value is fine, another one is refused
+        let mut tet =
+            TetgenParams { legacy: LegacyImproveKeys { smooth_sweeps: Some(2), ..Default::default() }, ..tet };
+        let mut improve = ImproveParams { smooth_sweeps: 2, ..Default::default() };
+        assert!(tet.clone().move_legacy_keys(&mut improve.clone()).is_ok());
+        improve.smooth_sweeps = 3;
+        let e = tet.move_legacy_keys(&mut improve).unwrap_err().to_string();
+        assert!(e.contains("smooth_sweeps = 2") && e.contains("smooth_sweeps = 3"), "{e}");
     }
 }

@@ -8,11 +8,12 @@ use calcmesh_mesh::{intersect, topology, VolumeMesh};
 use calcmesh_phantom::{generate_model, PhantomModel, PhantomParams, Preset};
 use calcmesh_pipeline::background::{background, BackgroundMesh, BackgroundParams};
 use calcmesh_pipeline::dmtet::{dmtet, CalcSurface, DmtetParams};
+use calcmesh_pipeline::improve::ImproveParams;
 use calcmesh_pipeline::mesh_stage::{mesh, prepare_segmentation, MeshParams};
 use calcmesh_pipeline::metrics::{check_calc_surface, HeartIndex};
 use calcmesh_pipeline::parts::{CellRoles, PartMap};
 use calcmesh_pipeline::remesh::{remesh_and_tetrahedralize, RemeshOutput, RemeshParams};
-use calcmesh_pipeline::tetrahedralize::TetParams;
+use calcmesh_pipeline::tetrahedralize::TetgenParams;
 
 const IMAGE_SPACING: f64 = 1.25;
 const FINE: f64 = IMAGE_SPACING / 3.0;
@@ -35,7 +36,16 @@ fn case(seed: u64, preset: Preset) -> Case {
 }
 
 fn run(c: &Case, p: &RemeshParams) -> RemeshOutput {
-    remesh_and_tetrahedralize(&c.comps, FINE, &c.ph.heart, &c.roles, &TetParams::default(), p).unwrap()
+    remesh_and_tetrahedralize(
+        &c.comps,
+        FINE,
+        &c.ph.heart,
+        &c.roles,
+        &TetgenParams::default(),
+        &ImproveParams::default(),
+        p,
+    )
+    .unwrap()
 }
 
 fn on() -> RemeshParams {
@@ -153,9 +163,14 @@ fn when_every_round_is_rejected_the_input_is_kept_and_the_report_says_so() {
     assert!(out.report.counts["rejected_distance"] > 0);
     assert_eq!(out.report.counts["solids_fallback"] as usize, out.solids.iter().filter(|s| s.rounds_tried > 0).count());
     // the same tetrahedra as without remeshing
-    let plain =
-        calcmesh_pipeline::tetrahedralize::tetrahedralize(&c.comps, &c.ph.heart, &c.roles, &TetParams::default())
-            .unwrap();
+    let plain = calcmesh_pipeline::tetrahedralize::tetrahedralize(
+        &c.comps,
+        &c.ph.heart,
+        &c.roles,
+        &TetgenParams::default(),
+        &ImproveParams::default(),
+    )
+    .unwrap();
     assert_eq!(plain.tets, out.calc.tets);
     assert_eq!(plain.nodes, out.calc.nodes);
 }

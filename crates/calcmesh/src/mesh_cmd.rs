@@ -158,7 +158,7 @@ impl Config {
     /// Parses a TOML configuration (see [`Config::load`]).
     pub fn parse(text: &str) -> Result<Config> {
         let raw: toml::Value = toml::from_str(text)?;
-        let cfg: Config = toml::from_str(text)?;
+        let mut cfg: Config = toml::from_str(text)?;
         let effective = toml::Value::try_from(&cfg).context("serialising the configuration")?;
         let mut unknown = Vec::new();
         unknown_keys(&raw, &effective, "", &mut unknown);
@@ -170,6 +170,9 @@ impl Config {
                 unknown.join(", ")
             );
         }
+        // files written before [mesh.improve] existed have its keys under
+        // [mesh.tetrahedralize] (read there, so not unknown): they move to where they are now
+        cfg.mesh.tetrahedralize.move_legacy_keys(&mut cfg.mesh.improve).context("[mesh.tetrahedralize]")?;
         Ok(cfg)
     }
 
@@ -343,6 +346,42 @@ mod tests {
         assert_eq!(c.mesh.background.offset_voxels, 8.0);
         assert!(!c.mesh.opt.enabled, "the file turns the (default-on) optimisation off");
         assert_eq!(c.mesh.dmtet, Config::default().mesh.dmtet, "untouched tables keep their defaults");
+    }
+
+    #[test]
+    fn an_old_file_with_the_improvement_under_tetrahedralize_gives_the_new_layout() {
+        let old = Config::parse(
+            "[mesh.tetrahedralize]\nquality_ratio = 1.2\nimprove_passes = 3\npeel_below_deg = 4.0\n\
+             peel_max_volume_fraction = 0.02\nnudge_below_deg = 8\nnudge_max_move_fraction = 0.2\nflip_below_deg = 0\n\
+             smooth_sweeps = 1\n",
+        )
+        .unwrap();
+        let new = Config::parse(
+            "[mesh.tetrahedralize]\nquality_ratio = 1.2\n[mesh.improve]\ninterior_passes = 3\npeel_below_deg = 4.0\n\
+             peel_max_volume_fraction = 0.02\nnudge_below_deg = 8.0\nnudge_max_move_fraction = 0.2\nflip_below_deg = 0.0\n\
+             smooth_sweeps = 1\n",
+        )
+        .unwrap();
+        assert_eq!(old, new);
+        assert_eq!(new.mesh.improve.interior_passes, 3);
+        assert_eq!(new.mesh.tetrahedralize.quality_ratio, 1.2);
+        old.validate().unwrap();
+        // the effective configuration (config.toml) is the new layout, and reads back the same
+        let text = old.to_toml("run").unwrap();
+        assert_eq!(text, new.to_toml("run").unwrap());
+        assert!(text.contains("[mesh.improve]") && text.contains("interior_passes = 3"), "{text}");
+        assert!(!text.contains("improve_passes"), "{text}");
+        assert_eq!(Config::parse(&text).unwrap(), old);
+        // a key given in both places with two values is refused, naming it
+        let e = format!(
+            "{:#}",
+            Config::parse("[mesh.tetrahedralize]\nsmooth_sweeps = 1\n[mesh.improve]\nsmooth_sweeps = 2\n").unwrap_err()
+        );
+        assert!(e.contains("smooth_sweeps") && e.contains("[mesh.improve]"), "{e}");
+        // an out-of-range old key is refused like the new one
+        let c = Config::parse("[mesh.tetrahedralize]\nflip_below_deg = 31.0\n").unwrap();
+        let e = format!("{:#}", c.validate().unwrap_err());
+        assert!(e.contains("[mesh]") && e.contains("flip_below_deg"), "{e}");
     }
 
     #[test]

@@ -1,15 +1,12 @@
-//! Peeling of boundary slivers from one solid's tetrahedral mesh, after TetGen and
-//! [`crate::tet_improve`] (issue 5: minimum dihedral angle, mean scaled Jacobian).
+//! Peeling of boundary slivers from one solid's tetrahedral mesh, after
+//! [`super::interior`] (issue 5: minimum dihedral angle, mean scaled Jacobian).
 //!
 //! Where the calcification thins out over the heart, the DMTet surface can run along a
 //! heart face for a whole face width at a few hundredths of a millimetre: a free face
 //! folded back over a contact face, or a free triangle of three heart nodes lying on a
 //! heart face. The surface's interior angle at the edge between the two is then below a
 //! degree, and no tetrahedralisation that keeps the surface can do better there: one of
-//! the tetrahedra around that edge has a dihedral angle no larger than it. On 12
-//! phantoms, 11 had such edges (`examples/diag_quality.rs` prints the bound), and every
-//! edge below 2° had a contact face on one side and a face lying within 0.071 mm of it on
-//! the other.
+//! the tetrahedra around that edge has a dihedral angle no larger than it.
 //!
 //! The fix removes the film instead of meshing it: a tetrahedron whose smallest dihedral
 //! angle is below a bound and which has boundary faces is taken out of the solid (the
