@@ -1744,7 +1744,9 @@ pub fn remesh_and_tetrahedralize(
         info.triangles = cand.iter().map(|s| s.surface.num_triangles()).sum();
     }
     for (s, info) in solid_info.iter().enumerate() {
-        chosen_runs.push(runs[s][info.round_chosen].take().unwrap_or_else(|| Err("no TetGen run".into())));
+        // every candidate was tetrahedralised (`chains` with TetGen parameters), and each
+        // solid's chosen one is taken once
+        chosen_runs.push(runs[s][info.round_chosen].take().expect("the chosen candidate's TetGen run"));
     }
     // the stitching is the tetrahedralize stage's (its own report, timed there), not this one's
     let t_stitch = Instant::now();
