@@ -1,7 +1,7 @@
 //! What the passes share: the scaled-Jacobian guard of the angle passes and the
 //! statistics of a pass its caller may undo.
 
-/// A move ([`super::nudge`]) or a flip ([`super::sliver_flips`]) may lower the smallest
+/// A move (`nudge`) or a flip (`sliver_flips`) may lower the smallest
 /// scaled Jacobian of the tetrahedra it changes to this fraction of what it was, no
 /// further: both measure how flat the worst tetrahedron is, and a trade of a little of one
 /// for more of the other gets more slivers out.

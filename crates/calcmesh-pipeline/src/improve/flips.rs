@@ -1,4 +1,4 @@
-//! The flip machinery of [`super::interior`] and [`super::sliver_flips`]: a working mesh
+//! The flip machinery of `interior` and `sliver_flips`: a working mesh
 //! with a dead flag per tetrahedron and vertex → tetrahedra lists, 2–3 flips and edge
 //! removal (3–2 flips are edge removals on rings of three).
 //!
@@ -25,8 +25,8 @@ pub(super) struct Work<'a> {
     /// PLC triangles (sorted corners) and PLC edges (sorted pair).
     plc_faces: HashSet<[u32; 3]>,
     plc_edges: HashSet<[u32; 2]>,
-    /// What the flips raise: the scaled Jacobian ([`super::interior`]) or the smallest
-    /// dihedral angle ([`super::sliver_flips`]); `qual` holds it.
+    /// What the flips raise: the scaled Jacobian (`interior`) or the smallest dihedral
+    /// angle (`sliver_flips`); `qual` holds it.
     measure: fn(&[[f64; 3]], [u32; 4]) -> f64,
     /// Flips are tried around tetrahedra whose `measure` is below this.
     below: f64,

@@ -1,4 +1,4 @@
-//! What the vertex moves of [`super::nudge`] and [`super::surface_smooth`] share: the
+//! What the vertex moves of `nudge` and `surface_smooth` share: the
 //! sweeps over a solid's points, where a vertex may go (its frame, the tangent and axis
 //! directions), and the surface guards (no surface triangle turned too far or halved, no
 //! surface intersection).
@@ -18,8 +18,8 @@ pub(super) fn tri_normal(points: &[[f64; 3]], f: [u32; 3]) -> [f64; 3] {
     cross(sub(p[1], p[0]), sub(p[2], p[0]))
 }
 
-/// What the sweeps of [`super::nudge`] and [`super::surface_smooth`] share: the tetrahedra at each point, the
-/// surface triangles at each surface vertex (the first `ns` points), the starting
+/// What the sweeps of `nudge` and `surface_smooth` share: the tetrahedra at each point,
+/// the surface triangles at each surface vertex (the first `ns` points), the starting
 /// positions, and the surface for the intersection test of every move: its BVH is built
 /// once, and a query box is widened by the farthest any surface vertex has moved since.
 pub(super) struct Sweeps<'a> {

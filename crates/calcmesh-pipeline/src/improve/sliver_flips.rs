@@ -44,7 +44,7 @@ impl SliverFlipStats {
 
 /// Flips away what nudging left: around every tetrahedron whose smallest dihedral angle is
 /// below `below_deg`, 2–3 flips at its interior faces and edge removals at its interior
-/// edges ([`Work::remove_edge`]), each taken when it raises the cavity's smallest
+/// edges (rings of up to seven tetrahedra), each taken when it raises the cavity's smallest
 /// dihedral angle and keeps its smallest scaled Jacobian within [`J_KEEP`]
 /// of what it was. Only interior faces and edges change: the boundary triangles (faces of
 /// one tetrahedron) and every vertex stay as they are. Deterministic (index order).

@@ -42,7 +42,7 @@ pub struct ComponentInfo {
     /// its members (a face peeling added was joined to two of them): kept as it was before
     /// peeling.
     pub unsplit: bool,
-    /// TetGen's error when every try failed (the last try's; [`super::TetgenFailure`]).
+    /// TetGen's error when every try failed (the last try's, as `TetgenFailure` displays it).
     pub tetgen_error: Option<String>,
     /// Left out: no merged node, or TetGen failed.
     pub dropped: bool,

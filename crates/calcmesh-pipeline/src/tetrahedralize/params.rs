@@ -4,7 +4,7 @@
 use crate::improve::{ImproveError, ImproveParams};
 use serde::{Deserialize, Serialize};
 
-/// Parameters of [`super::tetrahedralize`]'s TetGen runs and stitching; the
+/// Parameters of `tetrahedralize`'s TetGen runs and stitching; the
 /// `[mesh.tetrahedralize]` table of a config file (the improvement after TetGen is
 /// [`ImproveParams`], `[mesh.improve]`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -95,7 +95,7 @@ fn move_key<T: PartialEq + Copy + std::fmt::Display>(
 }
 
 impl TetgenParams {
-    /// Checks every parameter's range (what [`super::tetrahedralize`] checks first), so a caller
+    /// Checks every parameter's range (what `tetrahedralize` checks first), so a caller
     /// can refuse a bad configuration before any work. Improvement keys not yet moved to
     /// [`ImproveParams`] ([`TetgenParams::move_legacy_keys`]) are refused.
     pub fn validate(&self) -> Result<(), TetError> {
@@ -184,7 +184,7 @@ impl Default for TetgenParams {
     }
 }
 
-/// Errors of [`super::tetrahedralize`].
+/// Errors of `tetrahedralize`.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum TetError {

@@ -1,6 +1,6 @@
 //! Stitching one solid's tetrahedra to the heart: the leaflet assignment (lowest mean
 //! symmetric chamfer distance) and the node merge (DMTet's heart-node tags, then DESIGN.md's
-//! proximity rule on untagged nodes; see the [stage docs](super)).
+//! proximity rule on untagged nodes; see the module docs of `tetrahedralize`).
 
 use super::output::{CalcMesh, ComponentInfo};
 use crate::metrics::{sample_count, sample_surface};

@@ -1,6 +1,6 @@
 //! TetGen on one solid's PLC: the boundary kept (`-pY`), the quality switches, two
 //! looser fallbacks, and the tetrahedra of cavities removed (see the
-//! [stage docs](super)).
+//! module docs of `tetrahedralize`).
 
 use super::params::TetgenParams;
 use calcmesh_mesh::spatial::TriangleBvh;
@@ -53,8 +53,8 @@ impl std::error::Error for TetgenFailure {
     }
 }
 
-/// TetGen on one solid's PLC (see the [stage docs](super)); `cavities`: the PLC holds
-/// cavity surfaces, whose tetrahedra are removed.
+/// TetGen on one solid's PLC (see the module docs of `tetrahedralize`); `cavities`: the
+/// PLC holds cavity surfaces, whose tetrahedra are removed.
 pub(crate) fn run_tetgen(s: &TriSurface, params: &TetgenParams, cavities: bool) -> TetRun {
     let plc = calcmesh_tetgen::Plc { points: s.vertices.clone(), triangles: s.triangles.clone(), ..Default::default() };
     let n = if cavities { "n" } else { "" };
