@@ -18,7 +18,7 @@
 //! | [`dmtet_opt`] | DMTetOpt (Alg. 4, Eq. 6) | its optimisation |
 //! | [`remesh`] | ConstrainedRemesh (Alg. 5) | remeshing, every candidate tetrahedralised |
 //! | [`tetrahedralize`] | TetGen + stitching | calcification tetrahedra on the heart's nodes |
-//! | [`tet_improve`], [`peel`], [`nudge`] | — | improvement passes after TetGen |
+//! | [`improve`] | — | each solid's tetrahedra improved: interior, peel, nudge, sliver flips, surface smoothing |
 //! | [`assemble`] | — | heart + calcification → one mesh |
 //! | [`metrics`] | Tables 1–2 | quality and agreement with y_ca2 |
 //! | [`mesh_stage`] | — | segmentation + heart mesh → calcified heart mesh (the meshing core) |
@@ -32,18 +32,16 @@ pub mod calcify;
 pub mod config;
 pub mod dmtet;
 pub mod dmtet_opt;
+pub mod improve;
 pub mod mesh_stage;
 pub mod metrics;
 pub mod morphology;
-pub mod nudge;
 mod params;
 pub mod parts;
-pub mod peel;
 pub mod postprocess;
 pub mod remesh;
 pub mod report;
 mod rng;
 pub mod seg_metrics;
 pub mod segment;
-pub mod tet_improve;
 pub mod tetrahedralize;
