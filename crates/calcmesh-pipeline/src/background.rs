@@ -72,7 +72,7 @@
 //! thin cap that is part of a large component is not treated here.
 //!
 //! The price is poorly shaped tetrahedra in components of a few voxels; the failures
-//! this fixes and what it costs are measured in `docs/evaluation-stages.md`.
+//! this fixes and what it costs are measured in `docs/evaluation.md (stage notes)`.
 //!
 //! # Fake elements
 //! One fake node `F` (placed at the heart's centroid; it is never used geometrically) and
@@ -144,8 +144,8 @@ pub struct BackgroundParams {
     pub offset_smoothing_iterations: usize,
     /// TetGen radius–edge ratio bound (`q`), or none. With `Y`, TetGen's quality
     /// refinement is slow (it may not split boundary faces) and the refinement lattice
-    /// already shapes the tetrahedra where calcification is; see the README for the
-    /// measured trade-off. Default none.
+    /// already shapes the tetrahedra where calcification is (docs/evaluation.md has the
+    /// measured trade-off). Default none.
     pub quality_ratio: Option<f64>,
     /// TetGen minimum dihedral angle bound in degrees (`q ratio/angle`, only with
     /// `quality_ratio`); 0 leaves TetGen's default. Default 0.
@@ -924,7 +924,7 @@ pub fn background(
     report.count("offset_triangles", off.surface.num_triangles());
 
     // hole points: one cell centroid per connected component of the tissue cells
-    let holes = tissue_hole_points(heart, roles, &hs);
+    let holes = tissue_hole_points(heart, roles);
     let off_bvh = TriangleBvh::new(&off.surface);
     let mut all_holes = holes.clone();
     all_holes.extend(off.cavity_points.iter().copied().filter(|&p| off_bvh.crossing_number(p) == Some(0)));
@@ -1138,7 +1138,7 @@ fn compact(out: &calcmesh_tetgen::TetOutput, keep: &[bool], surface_points: usiz
 
 /// One hole point per connected component of the wall + leaflet cells (a centroid of a
 /// cell of the component), components found over shared nodes.
-fn tissue_hole_points(heart: &VolumeMesh, roles: &CellRoles, _hs: &TriSurface) -> Vec<[f64; 3]> {
+fn tissue_hole_points(heart: &VolumeMesh, roles: &CellRoles) -> Vec<[f64; 3]> {
     let nn = heart.num_nodes();
     let mut sets = UnionFind::new(nn);
     let sel: Vec<usize> = (0..heart.num_cells())

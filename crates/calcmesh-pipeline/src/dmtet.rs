@@ -111,7 +111,7 @@ pub struct DmtetParams {
     pub probe_voxels: f64,
     /// Interior nodes' `|SDF|` is at least this. Default 0.5: an interpolated vertex
     /// between two interior nodes lies at least a third of its edge from either node,
-    /// which keeps the triangles well shaped (`docs/evaluation-stages.md`).
+    /// which keeps the triangles well shaped (`docs/evaluation.md (stage notes)`).
     pub min_abs_sdf: f64,
     /// Inside heart nodes' SDF is at least this. Default 0.5.
     pub min_boundary_sdf: f64,

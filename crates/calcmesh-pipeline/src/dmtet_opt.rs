@@ -108,7 +108,7 @@
 //! default, as in the paper's C-MAC row; `--no-opt` turns it off. It buys fidelity to the
 //! segmentation and better surface triangles, not better tetrahedra (the worst ones touch
 //! the fixed contact faces, which the loss does not see). The sweeps behind these
-//! defaults and what the optimisation buys are in `docs/evaluation-stages.md`.
+//! defaults and what the optimisation buys are in `docs/evaluation.md (stage notes)`.
 //!
 //! Deterministic: the random initialisation comes from a seeded SplitMix64 in variable
 //! order; every parallel loop computes per element and gathers per vertex/node in a fixed

@@ -4,7 +4,7 @@
 
 use super::build::{Tri, Work};
 use super::context::SolidCtx;
-use super::surface::{bg_node_of, merge_key, merged_vertex, one_ring, tri_normal, vertex_node_of, vertex_triangles};
+use super::surface::{merge_key, merged_vertex, one_ring, tri_normal, vertex_triangles, MergeKey};
 use calcmesh_mesh::quality::{dot, norm, sub};
 use calcmesh_mesh::surface::NO_NODE;
 use calcmesh_mesh::topology::EdgeMap;
@@ -143,7 +143,7 @@ impl Work {
 /// alone: they were there before).
 pub(super) fn intersection_flags(work: &[Work], tris: &mut [Tri], ctx: &SolidCtx) {
     let mut s = TriSurface::default();
-    let mut keys: HashMap<u64, u32> = HashMap::new();
+    let mut keys: HashMap<MergeKey, u32> = HashMap::new();
     // owner of each combined triangle: (member, triangle) or heart (member = MAX)
     let mut owner: Vec<(u32, u32)> = Vec::new();
     for (m, (w, t)) in work.iter().zip(tris.iter()).enumerate() {
@@ -151,7 +151,7 @@ pub(super) fn intersection_flags(work: &[Work], tris: &mut [Tri], ctx: &SolidCtx
             .map(|c| {
                 let key = if t.rep[c] != u32::MAX {
                     let v = t.rep[c] as usize;
-                    merge_key(vertex_node_of(&w.prev, v), bg_node_of(&w.prev, v))
+                    merge_key(&w.prev, v)
                 } else {
                     None
                 };
@@ -170,7 +170,7 @@ pub(super) fn intersection_flags(work: &[Work], tris: &mut [Tri], ctx: &SolidCtx
     let hmap: Vec<u32> = (0..ctx.heart_patch.num_vertices())
         .map(|v| {
             let n = hvn.map_or(NO_NODE, |n| n[v]);
-            match merge_key(n, NO_NODE).and_then(|k| keys.get(&k).copied()) {
+            match MergeKey::heart(n).and_then(|k| keys.get(&k).copied()) {
                 Some(i) => i,
                 None => {
                     s.vertices.push(ctx.heart_patch.vertices[v]);

@@ -1,7 +1,7 @@
 //! The choice among a solid's candidates (see the module docs of `remesh`, "Keeping the
 //! best"), and the solids whose chosen surfaces cross.
 
-use super::surface::{bg_node_of, merge_key, merged_vertex, vertex_node_of};
+use super::surface::{merge_key, merged_vertex, MergeKey};
 use crate::dmtet::CalcSurface;
 use crate::metrics::{tet_quality, TetQuality};
 use crate::tetrahedralize::TetRun;
@@ -48,13 +48,13 @@ pub(super) fn choose(quality: &[Option<TetQuality>], guard_deg: f64) -> Option<u
 /// nodes), as solid indices.
 pub(super) fn crossing_solids(chosen: &[&[CalcSurface]]) -> Vec<[usize; 2]> {
     let mut s = TriSurface::default();
-    let mut keys: HashMap<u64, u32> = HashMap::new();
+    let mut keys: HashMap<MergeKey, u32> = HashMap::new();
     let mut owner = Vec::new();
     for (si, members) in chosen.iter().enumerate() {
         for c in members.iter() {
             let map: Vec<u32> = (0..c.surface.num_vertices())
                 .map(|v| {
-                    let key = merge_key(vertex_node_of(c, v), bg_node_of(c, v));
+                    let key = merge_key(c, v);
                     merged_vertex(&mut s, &mut keys, key, c.surface.vertices[v])
                 })
                 .collect();

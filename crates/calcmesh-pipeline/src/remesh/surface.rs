@@ -1,6 +1,7 @@
 //! Surface helpers of the remeshing: one-rings, dual areas, topology counts, and vertex
 //! keys that merge the members of a solid and the heart surface.
 
+use crate::background::BgNode;
 use crate::dmtet::CalcSurface;
 use calcmesh_mesh::quality::{cross, norm, sub};
 use calcmesh_mesh::surface::NO_NODE;
@@ -161,21 +162,38 @@ pub(super) fn combine_plain<'a>(parts: impl Iterator<Item = &'a TriSurface>) -> 
     s
 }
 
-/// Key that identifies a vertex across surfaces: its heart node, else its background
-/// node, else nothing (a vertex of its own).
-pub(super) fn merge_key(vertex_node: u32, bg_node: u32) -> Option<u64> {
-    if vertex_node != NO_NODE {
-        Some(vertex_node as u64)
-    } else if bg_node != NO_NODE {
-        Some((1u64 << 32) | bg_node as u64)
-    } else {
-        None
+/// What identifies a calcification-surface vertex across surfaces: its heart node, else
+/// its background node. Typed so that the two index spaces cannot be swapped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub(super) enum MergeKey {
+    /// A heart mesh node.
+    Heart(u32),
+    /// A background node (a vertex DMTet put on a background node).
+    Background(BgNode),
+}
+
+impl MergeKey {
+    /// The key of heart node `n`, or none for [`NO_NODE`].
+    pub(super) fn heart(n: u32) -> Option<MergeKey> {
+        (n != NO_NODE).then_some(MergeKey::Heart(n))
     }
+}
+
+/// The merge key of vertex `v` of `c`: its heart node, else its background node, else
+/// none (a vertex of its own).
+pub(super) fn merge_key(c: &CalcSurface, v: usize) -> Option<MergeKey> {
+    let b = bg_node_of(c, v);
+    MergeKey::heart(vertex_node_of(c, v)).or((b != NO_NODE).then_some(MergeKey::Background(BgNode(b))))
 }
 
 /// The index in `s` of a vertex at `p` with merge key `key` ([`merge_key`]): the vertex
 /// already added under that key, else a new one (always new without a key).
-pub(super) fn merged_vertex(s: &mut TriSurface, keys: &mut HashMap<u64, u32>, key: Option<u64>, p: [f64; 3]) -> u32 {
+pub(super) fn merged_vertex(
+    s: &mut TriSurface,
+    keys: &mut HashMap<MergeKey, u32>,
+    key: Option<MergeKey>,
+    p: [f64; 3],
+) -> u32 {
     let mut push = || {
         s.vertices.push(p);
         (s.vertices.len() - 1) as u32

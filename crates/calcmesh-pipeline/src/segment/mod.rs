@@ -100,7 +100,7 @@
 //!    boundary shell; a lower flood follows streaks out of it). Why: blur moves the half
 //!    maximum of a convex nodule inside its boundary and puts that of a nodule no bigger
 //!    than the blur outside it. The law is calibrated on phantoms, not derived; the
-//!    calibration and what it buys are in `docs/evaluation-stages.md`.
+//!    calibration and what it buys are in `docs/evaluation.md (stage notes)`.
 //! 5. **Region and size.** Components with no voxel within
 //!    [`ThresholdParams::root_distance_mm`] of the wall or a leaflet are removed (stents,
 //!    contrast in other vessels, bone, mitral calcium: everything away from the aortic
@@ -180,7 +180,7 @@ pub struct ThresholdParams {
     /// step 4), instead of at `delineation_fraction` for every lesion: blur moves the
     /// half maximum of a convex nodule inside it, and that of a nodule smaller than the
     /// blur outside it. Off by default: it helps on artefact-free images and costs a
-    /// little with streaks and motion (measured in `docs/evaluation-stages.md`).
+    /// little with streaks and motion (measured in `docs/evaluation.md (stage notes)`).
     pub size_adaptive: bool,
     /// Size-adaptive cut of the lesions up to `small_lesion_mm3` (at the half maximum).
     pub small_fraction: f64,
