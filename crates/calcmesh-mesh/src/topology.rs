@@ -109,6 +109,9 @@ struct CellFaces<'a> {
     mesh: &'a VolumeMesh,
     cell: Vec<u32>,
     local: Vec<u8>,
+    /// The cells with negative volume (mirror images of their kind's node order): their
+    /// faces are reversed, so that a mirrored cell on the boundary faces outwards too.
+    mirrored: Vec<u32>,
 }
 
 impl<'a> CellFaces<'a> {
@@ -119,6 +122,7 @@ impl<'a> CellFaces<'a> {
         let nc = mesh.num_cells().min(mesh.offsets.len().saturating_sub(1));
         let mut cell: Vec<u32> = Vec::new();
         let mut local: Vec<u8> = Vec::new();
+        let mut mirrored: Vec<u32> = Vec::new();
         for c in 0..nc {
             let kind = mesh.kinds[c];
             if !kind.is_volume() || !select(c) {
@@ -131,13 +135,16 @@ impl<'a> CellFaces<'a> {
             if mesh.connectivity[s..e].iter().any(|&n| n as usize >= nn) {
                 continue;
             }
+            if crate::quality::cell_volume_of(mesh, c) < 0.0 {
+                mirrored.push(c as u32);
+            }
             for l in 0..kind.faces().len() {
                 cell.push(c as u32);
                 local.push(l as u8);
             }
         }
         assert!(cell.len() < u32::MAX as usize, "more than 2^32 faces");
-        CellFaces { mesh, cell, local }
+        CellFaces { mesh, cell, local, mirrored }
     }
 
     fn len(&self) -> usize {
@@ -153,6 +160,9 @@ impl<'a> CellFaces<'a> {
         let mut k = [u32::MAX; 4];
         for (i, &l) in lf.iter().enumerate() {
             k[i] = cell[l];
+        }
+        if self.mirrored.binary_search(&(c as u32)).is_ok() {
+            k[..lf.len()].reverse();
         }
         (k, lf.len())
     }

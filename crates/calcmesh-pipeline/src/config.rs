@@ -9,6 +9,10 @@
 //! the same configuration.
 //!
 //! ```toml
+//! [heart]
+//! frame = "ras"        # or "lps" (3D Slicer models): x and y negated in and out
+//! strict_heart = false # true: refuse elements the check only warns about
+//!
 //! [segment]            # how y0 is made
 //! method = "threshold" # or "unet" (the CLI built with `--features unet`)
 //! k_sd = 5.0           # ... every field of segment::ThresholdParams
@@ -24,6 +28,9 @@
 //! enabled = true
 //! [mesh.remesh]
 //! enabled = true
+//! [mesh.tetrahedralize]  # TetGen's switches and the stitching (TetgenParams)
+//! [mesh.improve]       # the passes after TetGen (improve::ImproveParams)
+//! interior_passes = 2  # (files with these keys under [mesh.tetrahedralize] still read)
 //!
 //! [limits]
 //! max_memory = "4 GiB" # the budget of each file read (the CLI's readers)
@@ -40,6 +47,7 @@
 //! assert!(e.contains("[mesh]") && e.contains("iterations"));
 //! ```
 
+use crate::heart_check::HeartParams;
 use crate::mesh_stage::MeshParams;
 use crate::postprocess::PostprocessParams;
 use crate::segment::ThresholdParams;
@@ -75,6 +83,8 @@ pub enum ConfigError {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
+    /// `[heart]`: the heart mesh's frame and how strictly it is checked.
+    pub heart: HeartParams,
     /// `[segment]`: the segmenter (run and demo).
     pub segment: SegmentConfig,
     /// `[postprocess]`: PostProcessCa2Seg.

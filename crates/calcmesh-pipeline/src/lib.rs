@@ -11,6 +11,7 @@
 //! |---|---|---|
 //! | [`calcify`] | Algorithm 1 | the entry point: input, configuration, one report |
 //! | [`config`] | — | the configuration schema: one table per stage, ranges checked |
+//! | [`heart_check`] | — | the heart mesh's check: what is refused, what is reported; its frame |
 //! | [`segment`] | DLCa2Seg | luminal-attenuation-adaptive threshold (the U-Net is the `calcmesh-unet` crate, a [`calcify::Segmenter`]) |
 //! | [`postprocess`] | PostProcessCa2Seg (Alg. 2) | y0 → y_ca2 on the 3× grid |
 //! | [`background`] | GenerateBackgroundMesh (Alg. 3) | the background tetrahedra around the heart surface |
@@ -32,6 +33,7 @@ pub mod calcify;
 pub mod config;
 pub mod dmtet;
 pub mod dmtet_opt;
+pub mod heart_check;
 pub mod improve;
 pub mod mesh_stage;
 pub mod metrics;

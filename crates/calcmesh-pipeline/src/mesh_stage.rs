@@ -17,6 +17,7 @@ use crate::assemble::{assemble, AssembleError, AssembleParams, AssembleSummary};
 use crate::background::{background, BackgroundError, BackgroundParams};
 use crate::dmtet::{combine, dmtet, CalcSurface, DmtetError, DmtetParams};
 use crate::dmtet_opt::{dmtet_opt, OptParams};
+use crate::heart_check::{check_heart, HeartCheck, HeartError, HeartParams};
 use crate::improve::ImproveParams;
 use crate::metrics::{
     check_calc_surface, dice, slivers, surface_distances, tet_quality, HeartIndex, Slivers, SurfaceCheck, TetQuality,
@@ -24,7 +25,7 @@ use crate::metrics::{
 use crate::parts::{PartMap, PartsError};
 use crate::remesh::{remesh_and_tetrahedralize, RemeshError, RemeshParams};
 use crate::report::{StageReport, Warning};
-use crate::tetrahedralize::{tetrahedralize, ComponentInfo, TetError, TetgenParams};
+use crate::tetrahedralize::{tetrahedralize, CalcMesh, ComponentInfo, TetError, TetgenParams};
 use calcmesh_mesh::isosurface::grid_isosurface;
 use calcmesh_mesh::volume::Scalar;
 use calcmesh_mesh::{voxelize, MeshError, TriSurface, Volume, VolumeMesh};
@@ -120,6 +121,9 @@ pub enum MeshStageError {
     /// Wall or leaflets not found.
     #[error(transparent)]
     Parts(#[from] PartsError),
+    /// Heart elements that cannot be used (named).
+    #[error(transparent)]
+    HeartElements(#[from] HeartError),
     /// Background mesh.
     #[error(transparent)]
     Background(#[from] BackgroundError),
@@ -148,7 +152,7 @@ impl MeshStageError {
     /// `background`, `dmtet`, `remesh`, `tetrahedralize` or `assemble`.
     pub fn stage(&self) -> &'static str {
         match self {
-            MeshStageError::Heart(_) | MeshStageError::Parts(_) => "check_inputs",
+            MeshStageError::Heart(_) | MeshStageError::Parts(_) | MeshStageError::HeartElements(_) => "check_inputs",
             MeshStageError::Segmentation(_) | MeshStageError::BadParams(_) => "prepare",
             MeshStageError::Background(_) => "background",
             MeshStageError::Dmtet(_) => "dmtet",
@@ -334,53 +338,30 @@ pub fn upsample_mask(m: &Volume<u8>, k: usize) -> Volume<u8> {
     out
 }
 
-/// Segmentation + heart mesh → calcified heart mesh (see the [module docs](self)).
+/// Segmentation + heart mesh → calcified heart mesh (see the [module docs](self)). The
+/// heart is checked first ([`check_heart`], not strict).
 pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams) -> Result<MeshOutput, MeshStageError> {
+    params.validate()?;
+    let check = check_heart(heart, &params.parts, &HeartParams::default())?;
+    mesh_checked(seg, heart, check, params)
+}
+
+/// [`mesh`] on a heart [`check_heart`] has passed (the caller validated `params`).
+pub fn mesh_checked<T: Scalar>(
+    seg: &Volume<T>,
+    heart: &VolumeMesh,
+    mut check: HeartCheck,
+    params: &MeshParams,
+) -> Result<MeshOutput, MeshStageError> {
     let _span = tracing::info_span!("mesh").entered();
     let t0 = Instant::now();
-    params.validate()?;
     let mut report = MeshReport::default();
-    let mut prep = StageReport::new("prepare");
-    let t = Instant::now();
-    heart.validate()?;
-    let roles = params.parts.classify(heart)?;
-    prep.count("wall_cells", roles.histogram()[0]);
-    prep.count("leaflet_cells", roles.histogram()[1..4].iter().sum());
-    if roles.conflicts > 0 {
-        prep.warn("part_conflicts", format!("{} cell(s) are in sets of two roles", roles.conflicts));
+    let prep = prepare(seg, heart, &mut check, params, &mut report)?;
+    if prep.calcified == 0 {
+        return Ok(empty_output(heart, prep.y, report, params, t0));
     }
-    let sp = seg.spacing();
-    let seg_spacing = sp[0].min(sp[1]).min(sp[2]);
-    let image_spacing = match params.image_spacing_mm {
-        Some(s) if s > 0.0 && s.is_finite() => s,
-        Some(s) => return Err(MeshStageError::BadParams(format!("image_spacing_mm {s} must be positive"))),
-        None => 3.0 * seg_spacing / params.resample_factor as f64,
-    };
-    let offset = params.background.offset_voxels * image_spacing;
-    let y = prepare_segmentation(seg, heart, offset + 3.0 * image_spacing, params.resample_factor)?;
-    let calcified = y.data.iter().filter(|&&v| v != 0).count();
-    crate::parts::check_calcium_fraction(&y, heart, &roles.roles).map_err(MeshStageError::Segmentation)?;
-    report.grid_dims = y.dims;
-    report.grid_spacing_mm = y.spacing();
-    report.calcified_voxels = calcified;
-    prep.count("calcified_voxels", calcified);
-    prep.step("resample", t);
-    prep.finish(t);
-    report.stages.push(prep);
-    if calcified == 0 {
-        report.empty_segmentation = true;
-        report.metrics.success = true;
-        report.metrics.slivers.below_deg = params.assemble.sliver_below_deg;
-        let mut w = StageReport::new("mesh");
-        w.warn(
-            "empty_segmentation",
-            "the segmentation has no calcification near the heart; the heart mesh is unchanged",
-        );
-        report.warnings = w.warnings.clone();
-        report.stages.push(w);
-        report.seconds = t0.elapsed().as_secs_f64();
-        return Ok(MeshOutput { mesh: heart.clone(), calc_surface: TriSurface::default(), y_ca2: Some(y), report });
-    }
+    let Prepared { y, image_spacing, .. } = prep;
+    let roles = check.roles;
     let fine = report.grid_spacing_mm.iter().cloned().fold(f64::INFINITY, f64::min);
     let bg = background(heart, &roles, image_spacing, fine, Some(&y), &params.background)?;
     report.stages.push(bg.report.clone());
@@ -409,9 +390,125 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     let components = calc.final_components(&components);
     report.stages.push(calc.report.clone());
     report.components = calc.components.clone();
-    let t = Instant::now();
     let index = HeartIndex::new(heart, &bg.heart_surface);
-    let (out_mesh, summary) = assemble(heart, &calc, &index, &params.assemble)?;
+    let out_mesh = assemble_stage(heart, &calc, &index, params, &mut report)?;
+    let calc_surface = metrics_stage(&components, &calc, &index, &bg.heart_surface, &y, params, &mut report);
+    report.warnings = report.stages.iter().flat_map(|s| s.warnings.clone()).collect();
+    report.seconds = t0.elapsed().as_secs_f64();
+    Ok(MeshOutput { mesh: out_mesh, calc_surface, y_ca2: Some(y), report })
+}
+
+/// What [`prepare`] made: y_ca2 on the meshing grid and the image spacing the offsets
+/// count in.
+struct Prepared {
+    y: Volume<u8>,
+    image_spacing: f64,
+    calcified: usize,
+}
+
+/// The `prepare` stage: the heart's roles reported, y_ca2 resampled and cropped, the
+/// calcium fraction checked, the inverted heart elements next to the calcification
+/// refused.
+fn prepare<T: Scalar>(
+    seg: &Volume<T>,
+    heart: &VolumeMesh,
+    check: &mut HeartCheck,
+    params: &MeshParams,
+    report: &mut MeshReport,
+) -> Result<Prepared, MeshStageError> {
+    let mut prep = StageReport::new("prepare");
+    let t = Instant::now();
+    let roles = &check.roles;
+    prep.count("wall_cells", roles.histogram()[0]);
+    prep.count("leaflet_cells", roles.histogram()[1..4].iter().sum());
+    if roles.conflicts > 0 {
+        prep.warn("part_conflicts", format!("{} cell(s) are in sets of two roles", roles.conflicts));
+    }
+    let sp = seg.spacing();
+    let seg_spacing = sp[0].min(sp[1]).min(sp[2]);
+    let image_spacing = match params.image_spacing_mm {
+        Some(s) if s > 0.0 && s.is_finite() => s,
+        Some(s) => return Err(MeshStageError::BadParams(format!("image_spacing_mm {s} must be positive"))),
+        None => 3.0 * seg_spacing / params.resample_factor as f64,
+    };
+    let offset = params.background.offset_voxels * image_spacing;
+    let margin = offset + 3.0 * image_spacing;
+    let y = prepare_segmentation(seg, heart, margin, params.resample_factor)?;
+    let calcified = y.data.iter().filter(|&&v| v != 0).count();
+    crate::parts::check_calcium_fraction(&y, heart, &roles.roles).map_err(MeshStageError::Segmentation)?;
+    check.refuse_inverted_within(heart, foreground_box(&y, margin))?;
+    for w in check.warnings.drain(..) {
+        prep.warnings.push(w);
+    }
+    prep.count("heart_corner_negative_elements", check.corner_negative.len());
+    prep.count("heart_inverted_elements", check.inverted.len());
+    report.grid_dims = y.dims;
+    report.grid_spacing_mm = y.spacing();
+    report.calcified_voxels = calcified;
+    prep.count("calcified_voxels", calcified);
+    prep.step("resample", t);
+    prep.finish(t);
+    report.stages.push(prep);
+    Ok(Prepared { y, image_spacing, calcified })
+}
+
+/// The world box of `y`'s foreground voxels grown by `margin` mm (`None` when empty):
+/// the region where heart defects can touch the calcification.
+fn foreground_box(y: &Volume<u8>, margin: f64) -> Option<([f64; 3], [f64; 3])> {
+    let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+    for (i, &v) in y.data.iter().enumerate() {
+        if v != 0 {
+            let ijk = y.ijk(i);
+            for d in 0..3 {
+                lo[d] = lo[d].min(ijk[d]);
+                hi[d] = hi[d].max(ijk[d]);
+            }
+        }
+    }
+    if lo[0] == usize::MAX {
+        return None;
+    }
+    let (mut a, mut b) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for corner in 0..8 {
+        let pick = |d: usize| if corner >> d & 1 == 0 { lo[d] as f64 - 0.5 } else { hi[d] as f64 + 0.5 };
+        let p = y.voxel_to_world([pick(0), pick(1), pick(2)]);
+        for d in 0..3 {
+            a[d] = a[d].min(p[d] - margin);
+            b[d] = b[d].max(p[d] + margin);
+        }
+    }
+    Some((a, b))
+}
+
+/// The output when y_ca2 has no calcification near the heart: the heart unchanged.
+fn empty_output(
+    heart: &VolumeMesh,
+    y: Volume<u8>,
+    mut report: MeshReport,
+    params: &MeshParams,
+    t0: Instant,
+) -> MeshOutput {
+    report.empty_segmentation = true;
+    report.metrics.success = true;
+    report.metrics.slivers.below_deg = params.assemble.sliver_below_deg;
+    let mut w = StageReport::new("mesh");
+    w.warn("empty_segmentation", "the segmentation has no calcification near the heart; the heart mesh is unchanged");
+    report.stages.push(w);
+    report.warnings = report.stages.iter().flat_map(|s| s.warnings.clone()).collect();
+    report.seconds = t0.elapsed().as_secs_f64();
+    MeshOutput { mesh: heart.clone(), calc_surface: TriSurface::default(), y_ca2: Some(y), report }
+}
+
+/// The `assemble` stage: heart + calcification tetrahedra → one mesh.
+fn assemble_stage(
+    heart: &VolumeMesh,
+    calc: &CalcMesh,
+    index: &HeartIndex,
+    params: &MeshParams,
+    report: &mut MeshReport,
+) -> Result<VolumeMesh, MeshStageError> {
+    let t = Instant::now();
+    let (out_mesh, summary) = assemble(heart, calc, index, &params.assemble)?;
     let mut asm = StageReport::new("assemble");
     asm.count("new_nodes", summary.new_nodes);
     asm.count("new_elements", summary.new_elements);
@@ -421,16 +518,27 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
     asm.finish(t);
     report.stages.push(asm);
     report.assembled = summary;
+    Ok(out_mesh)
+}
 
-    // metrics
+/// The `metrics` stage: quality, surface checks and agreement with y_ca2 of what the mesh
+/// holds (components dropped at stitching or by TetGen are left out); returns the output
+/// calcification surface.
+fn metrics_stage(
+    components: &[CalcSurface],
+    calc: &CalcMesh,
+    index: &HeartIndex,
+    heart_surface: &TriSurface,
+    y: &Volume<u8>,
+    params: &MeshParams,
+    report: &mut MeshReport,
+) -> TriSurface {
     let t = Instant::now();
     let mut mstage = StageReport::new("metrics");
-    // the output surface and the metrics against the segmentation are those of what the
-    // mesh holds: components dropped at stitching (no heart contact) or by TetGen are left out
-    let calc_surface = combine(&kept_components(&components, &calc));
+    let calc_surface = combine(&kept_components(components, calc));
     let mut m = MeshMetrics::default();
     for (i, c) in components.iter().enumerate() {
-        let mut chk = check_calc_surface(&c.surface, &index, 1e-9);
+        let mut chk = check_calc_surface(&c.surface, index, 1e-9);
         chk.cavity = c.solid as usize != i;
         m.surface_checks.push(chk);
     }
@@ -444,9 +552,9 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
         params.assemble.sliver_below_deg,
         Some(params.assemble.sliver_set.clone()),
     );
-    let tissue = voxelize::voxelize_surface(&bg.heart_surface, y.dims, *y.affine());
+    let tissue = voxelize::voxelize_surface(heart_surface, y.dims, *y.affine());
     let vox = voxelize::voxelize_surface(&calc_surface, y.dims, *y.affine());
-    let lost = input_retention(&y, &tissue, &vox, &calc, &mut m);
+    let lost = input_retention(y, &tissue, &vox, calc, &mut m);
     if !params.skip_metrics {
         // against the part of y_ca2 outside the valve tissue: the paper's y_ca2 has the heart
         // subtracted (SubtractAndFilterSeg), and calcification inside the tissue is not
@@ -465,6 +573,16 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
             m.cd_mm = Some(cd);
         }
     }
+    record_failures(&mut m, calc, &lost);
+    m.success = m.failure.is_empty();
+    mstage.finish(t);
+    report.stages.push(mstage);
+    report.metrics = m;
+    calc_surface
+}
+
+/// The checks a calcified mesh must pass, as failures of `m`.
+fn record_failures(m: &mut MeshMetrics, calc: &CalcMesh, lost: &[String]) {
     for (i, c) in m.surface_checks.iter().enumerate() {
         if !c.ok() {
             m.failure.push(format!("surface component {i}: {}", c.problems()));
@@ -494,13 +612,6 @@ pub fn mesh<T: Scalar>(seg: &Volume<T>, heart: &VolumeMesh, params: &MeshParams)
             lost.join("; ")
         ));
     }
-    m.success = m.failure.is_empty();
-    mstage.finish(t);
-    report.stages.push(mstage);
-    report.metrics = m;
-    report.warnings = report.stages.iter().flat_map(|s| s.warnings.clone()).collect();
-    report.seconds = t0.elapsed().as_secs_f64();
-    Ok(MeshOutput { mesh: out_mesh, calc_surface, y_ca2: Some(y), report })
 }
 
 /// Fills the input-retention metrics of `m` (see [`MeshMetrics::volume_retained`] and

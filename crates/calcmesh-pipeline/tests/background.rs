@@ -5,7 +5,7 @@ mod common;
 
 use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::surface::NO_NODE;
-use calcmesh_mesh::{intersect, topology, CellKind};
+use calcmesh_mesh::{intersect, topology};
 use calcmesh_pipeline::background::{background, heart_surface, BackgroundError, BackgroundParams, NodeRole};
 use calcmesh_pipeline::parts::PartMap;
 use common::*;
@@ -69,12 +69,15 @@ fn background_keeps_the_heart_surface_and_is_hollow_and_faked() {
 fn an_open_heart_surface_is_refused_with_the_elements_named() {
     let lat = LatticeHeart::standard();
     let mut heart = lat.mesh();
-    // turn one wall hex into a wedge-less hole: drop it from the wall set and make it a
-    // shell so its faces are no longer closed... simpler: invert one cell's orientation
+    // one wall hex torn off at a corner: its node replaced by a new one 0.3 mm away, so its
+    // faces there no longer meet its neighbours'
     let c = heart.element_sets.iter().find(|s| s.name == "AORTA").unwrap().members[5] as usize;
     let s = heart.offsets[c] as usize;
-    heart.connectivity[s..s + 8].rotate_left(4); // top and bottom swapped: inverted hex
-    assert_eq!(heart.kinds[c], CellKind::Hex8);
+    let old = heart.connectivity[s + 6] as usize;
+    let p = heart.nodes[old];
+    let id = heart.node_ids.iter().max().unwrap() + 1;
+    let new = heart.push_node(id, [p[0] + 0.3, p[1] + 0.2, p[2] + 0.1]);
+    heart.connectivity[s + 6] = new;
     let roles = PartMap::default().classify(&heart).unwrap();
     let err = heart_surface(&heart, &roles, true).unwrap_err();
     match &err {
@@ -85,6 +88,23 @@ fn an_open_heart_surface_is_refused_with_the_elements_named() {
     }
     let msg = err.to_string();
     assert!(msg.contains(&format!("element {}", heart.cell_ids[c])), "{msg}");
+}
+
+#[test]
+fn a_mirrored_hex_faces_outwards_and_the_heart_surface_stays_closed() {
+    let lat = LatticeHeart::standard();
+    let clean = lat.mesh();
+    let mut heart = clean.clone();
+    let c = heart.element_sets.iter().find(|s| s.name == "AORTA").unwrap().members[5] as usize;
+    let s = heart.offsets[c] as usize;
+    heart.connectivity[s..s + 8].rotate_left(4); // top and bottom swapped: a mirrored hex
+    assert!(calcmesh_mesh::quality::cell_volume_of(&heart, c) < 0.0);
+    let roles = PartMap::default().classify(&heart).unwrap();
+    let surface = heart_surface(&heart, &roles, true).unwrap();
+    let rep = topology::check_surface(&surface);
+    assert!(rep.is_closed_oriented(), "{rep}");
+    let clean_rep = topology::check_surface(&heart_surface(&clean, &roles, true).unwrap());
+    assert!((rep.enclosed_volume - clean_rep.enclosed_volume).abs() < 1e-9 * clean_rep.enclosed_volume);
 }
 
 #[test]

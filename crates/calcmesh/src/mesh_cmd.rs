@@ -72,6 +72,15 @@ pub struct StageFlags {
     /// mesh.background.offset_voxels).
     #[arg(long, value_name = "VOXELS")]
     pub offset_voxels: Option<f64>,
+    /// The frame of the heart mesh's coordinates: `ras` (the image's world frame) or `lps`
+    /// (3D Slicer models, ITK): x and y are negated on the way in and back on the way out
+    /// (sets heart.frame).
+    #[arg(long, value_name = "FRAME", value_parser = ["ras", "lps"])]
+    pub heart_frame: Option<String>,
+    /// Refuse heart elements the check only warns about: negative corner Jacobians,
+    /// inverted elements away from the calcification (sets heart.strict_heart).
+    #[arg(long)]
+    pub strict_heart: bool,
 }
 
 impl StageFlags {
@@ -94,6 +103,14 @@ impl StageFlags {
         }
         if let Some(v) = pick(self.postprocess, self.no_postprocess) {
             cfg.postprocess.enabled = v;
+        }
+        match self.heart_frame.as_deref() {
+            Some("lps") => cfg.heart.frame = calcmesh_pipeline::heart_check::HeartFrame::Lps,
+            Some(_) => cfg.heart.frame = calcmesh_pipeline::heart_check::HeartFrame::Ras,
+            None => {}
+        }
+        if self.strict_heart {
+            cfg.heart.strict_heart = true;
         }
         if let Some(v) = self.offset_voxels {
             cfg.mesh.background.offset_voxels = v;

@@ -166,10 +166,10 @@ fn mesh_failure_names_the_stage_and_writes_no_mesh() {
         "--no-postprocess",
     ]);
     assert!(!o.status.success(), "{}", text(&o));
-    assert!(text(&o).contains("prepare"), "{}", text(&o));
+    assert!(text(&o).contains("check_inputs") && text(&o).contains("does not overlap"), "{}", text(&o));
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["success"], serde_json::Value::Bool(false));
-    assert_eq!(report["failed_stage"], "prepare");
+    assert_eq!(report["failed_stage"], "check_inputs");
     for f in ["calcified.inp", "calcified.vtu", "calcified.msh"] {
         assert!(!out.join(f).exists(), "{f} must not be written on failure");
     }

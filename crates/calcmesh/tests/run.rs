@@ -208,7 +208,7 @@ fn an_unreadable_image_fails_in_read_inputs_naming_the_file() {
 }
 
 #[test]
-fn a_segmentation_away_from_the_heart_fails_in_postprocess_or_prepare() {
+fn a_segmentation_away_from_the_heart_fails_in_check_inputs_before_any_work() {
     let f = fixture();
     let d = tempfile::tempdir().unwrap();
     let seg = calcmesh_io::image::read_image(&f.phantom.join("calcification_truth.nii.gz")).unwrap().volume;
@@ -218,12 +218,13 @@ fn a_segmentation_away_from_the_heart_fails_in_postprocess_or_prepare() {
     let far = d.path().join("far.nii.gz");
     calcmesh_io::nifti::write_nifti(&far, &moved, calcmesh_io::nifti::NiftiKind::Label).unwrap();
     let heart = f.phantom.join("heart.inp");
-    for (flags, stage) in [(&[][..], "postprocess"), (&["--no-postprocess"][..], "prepare")] {
-        let out = d.path().join(stage);
+    for (flags, name) in [(&[][..], "post"), (&["--no-postprocess"][..], "nopost")] {
+        let out = d.path().join(name);
         let mut args = vec!["mesh", "--seg", s(&far), "--heart", s(&heart), "--out", s(&out)];
         args.extend_from_slice(flags);
         let o = calcmesh(&args);
-        assert_failed(&o, &out, stage, "frame");
+        let r = assert_failed(&o, &out, "check_inputs", "does not overlap");
+        assert!(r["error"].as_str().unwrap().contains("bounding box"), "{r}");
     }
 }
 

@@ -41,6 +41,7 @@ pub use summary::{
 };
 
 use crate::config::{Config, ConfigError, SegmentMethod};
+use crate::heart_check::{check_heart, overlap_problem, HeartCheck, HeartError, HeartFrame};
 use crate::mesh_stage::{self, MeshOutput, MeshReport, MeshStageError};
 use crate::parts::{PartsError, Role};
 use crate::postprocess::{self, PostprocessError};
@@ -92,6 +93,13 @@ impl Mask<'_> {
         match self {
             Mask::F32(v) => v.map(|x| u8::from(x >= 0.5)),
             Mask::U8(v) => v.map(|x| u8::from(x >= 1)),
+        }
+    }
+
+    fn grid(self) -> ([usize; 3], calcmesh_mesh::Affine) {
+        match self {
+            Mask::F32(v) => (v.dims, *v.affine()),
+            Mask::U8(v) => (v.dims, *v.affine()),
         }
     }
 
@@ -183,6 +191,10 @@ pub enum StageError {
     /// The meshing core failed.
     #[error(transparent)]
     Mesh(#[from] MeshStageError),
+    /// The heart mesh does not overlap the input's grid (the message gives both boxes and
+    /// whether the LPS↔RAS flip would help).
+    #[error("{0}")]
+    Frame(String),
 }
 
 /// What was computed before a stage failed (for a caller that writes it out for
@@ -223,8 +235,35 @@ pub fn calcify_with(
     config: &Config,
     hooks: Hooks<'_>,
 ) -> Result<Calcified, CalcifyError> {
+    // a heart in LPS is meshed in the image's frame and given back in its own
+    let frame = config.heart.frame;
+    let flipped;
+    let heart = if frame == HeartFrame::Ras {
+        heart
+    } else {
+        let mut h = heart.clone();
+        h.nodes.iter_mut().for_each(|p| *p = frame.to_ras(*p));
+        flipped = h;
+        &flipped
+    };
+    let mut out = calcify_in_image_frame(input, heart, config, hooks)?;
+    if frame != HeartFrame::Ras {
+        out.mesh.nodes.iter_mut().for_each(|p| *p = frame.to_ras(*p));
+        out.calc_surface.vertices.iter_mut().for_each(|p| *p = frame.to_ras(*p));
+    }
+    Ok(out)
+}
+
+/// [`calcify_with`] on a heart in the image's frame.
+fn calcify_in_image_frame(
+    input: Input<'_>,
+    heart: &VolumeMesh,
+    config: &Config,
+    hooks: Hooks<'_>,
+) -> Result<Calcified, CalcifyError> {
     let mut run = Run { partial: Partial::default() };
-    let roles = run.stage("check_inputs", || check_inputs(heart, config))?;
+    let check = run.stage("check_inputs", || check_inputs(input, heart, config))?;
+    let roles = check.roles.roles.clone();
     // ---- y0
     let y0 = match input {
         Input::Image(img) => Some(run.segment(img, heart, config, hooks)?),
@@ -246,7 +285,7 @@ pub fn calcify_with(
         run.partial.y_ca2 = Some(post.y_ca2);
     }
     // ---- the meshing core
-    let out = run.mesh(input, y0.as_ref(), heart, config)?;
+    let out = run.mesh(input, y0.as_ref(), heart, check, config)?;
     let mut report = run.partial.report;
     report.warnings.extend(out.report.warnings.iter().cloned());
     report.failed_checks = out.report.metrics.failure.clone();
@@ -262,13 +301,34 @@ pub fn calcify_with(
     Ok(Calcified { mesh: out.mesh, calc_surface: out.calc_surface, y0, y_ca2: meshed, report })
 }
 
-/// The heart mesh is valid and its sets name the tissue; the configuration is in range.
-/// Returns the role of each cell.
-fn check_inputs(heart: &VolumeMesh, config: &Config) -> Result<Vec<Role>, StageError> {
+/// The configuration is in range, the heart mesh is sound where it matters and its sets
+/// name the tissue ([`check_heart`]), and it overlaps the input's grid (else the error
+/// gives both boxes and whether the LPS↔RAS flip would help).
+fn check_inputs(input: Input<'_>, heart: &VolumeMesh, config: &Config) -> Result<HeartCheck, StageError> {
     let _span = tracing::info_span!("check_inputs").entered();
     config.validate()?;
-    heart.validate()?;
-    Ok(config.mesh.parts.classify(heart)?.roles)
+    let check = check_heart(heart, &config.mesh.parts, &config.heart).map_err(|e| match e {
+        HeartError::Structure(m) => StageError::Heart(m),
+        HeartError::Parts(p) => StageError::Parts(p),
+        e => StageError::Mesh(e.into()),
+    })?;
+    let (dims, affine) = match input {
+        Input::Image(v) => (v.dims, *v.affine()),
+        Input::Segmentation(m) | Input::Fine(m) => m.grid(),
+    };
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for corner in 0..8 {
+        let pick = |d: usize| if corner >> d & 1 == 0 { -0.5 } else { dims[d] as f64 - 0.5 };
+        let p = affine.apply([pick(0), pick(1), pick(2)]);
+        for d in 0..3 {
+            lo[d] = lo[d].min(p[d]);
+            hi[d] = hi[d].max(p[d]);
+        }
+    }
+    if let Some(problem) = overlap_problem(heart, (lo, hi), config.heart.frame) {
+        return Err(StageError::Frame(problem));
+    }
+    Ok(check)
 }
 
 /// One calcify run's bookkeeping: timings and what was computed so far.
@@ -331,6 +391,7 @@ impl Run {
         input: Input<'_>,
         y0: Option<&Volume<u8>>,
         heart: &VolumeMesh,
+        check: HeartCheck,
         config: &Config,
     ) -> Result<MeshOutput, CalcifyError> {
         let mut params = config.mesh.clone();
@@ -343,16 +404,16 @@ impl Run {
                     let sp = y0.map_or([1.0; 3], |v| v.spacing());
                     params.image_spacing_mm = Some(sp[0].min(sp[1]).min(sp[2]));
                 }
-                mesh_stage::mesh(y, heart, &params)
+                mesh_stage::mesh_checked(y, heart, check, &params)
             }
             (None, Input::Fine(f)) => {
                 params.resample_factor = 1;
                 match f {
-                    Mask::F32(v) => mesh_stage::mesh(v, heart, &params),
-                    Mask::U8(v) => mesh_stage::mesh(v, heart, &params),
+                    Mask::F32(v) => mesh_stage::mesh_checked(v, heart, check, &params),
+                    Mask::U8(v) => mesh_stage::mesh_checked(v, heart, check, &params),
                 }
             }
-            (None, _) => mesh_stage::mesh(y0.expect("y0 without a fine input"), heart, &params),
+            (None, _) => mesh_stage::mesh_checked(y0.expect("y0 without a fine input"), heart, check, &params),
         };
         match result {
             Ok(out) => {
@@ -384,6 +445,39 @@ mod tests {
         let e = calcify(Input::Image(&p.image), &p.heart, &c).unwrap_err();
         assert_eq!(e.stage, "segment");
         assert!(e.to_string().contains("calcify_with"), "{e}");
+    }
+
+    #[test]
+    fn an_lps_heart_gives_the_ras_result_in_lps_and_without_the_flag_is_told_to_flip() {
+        let p =
+            calcmesh_phantom::generate(&calcmesh_phantom::PhantomParams { size: 48, ..Default::default() }).unwrap();
+        // the case moved away from the origin, as scanners place images: the flip then misses
+        let shift = [120.0, 90.0, 0.0];
+        let mut heart = p.heart.clone();
+        heart.nodes.iter_mut().for_each(|q| *q = [q[0] + shift[0], q[1] + shift[1], q[2]]);
+        let a = p.truth_fine.affine();
+        let t = a.translation();
+        let moved = calcmesh_mesh::Affine::from_parts(a.linear(), [t[0] + shift[0], t[1] + shift[1], t[2]]);
+        let fine = Volume::from_data(p.truth_fine.dims, moved, p.truth_fine.data.clone()).unwrap();
+        let mut lps = heart.clone();
+        lps.nodes.iter_mut().for_each(|q| *q = HeartFrame::Lps.to_ras(*q));
+        let input = Input::Fine(Mask::U8(&fine));
+        let ras = calcify(input, &heart, &Config::default()).unwrap();
+        let mut c = Config::default();
+        c.heart.frame = HeartFrame::Lps;
+        let out = calcify(input, &lps, &c).unwrap();
+        // the heart's nodes come back bit for bit, and the calcification is the RAS run's, flipped
+        assert_eq!(out.mesh.nodes[..lps.num_nodes()], lps.nodes[..]);
+        assert_eq!(out.mesh.num_nodes(), ras.mesh.num_nodes());
+        for (a, b) in out.mesh.nodes.iter().zip(&ras.mesh.nodes) {
+            assert_eq!(*a, HeartFrame::Lps.to_ras(*b));
+        }
+        assert_eq!(out.mesh.connectivity, ras.mesh.connectivity);
+        // the same heart without the flag: the error gives the boxes and the fix
+        let e = calcify(input, &lps, &Config::default()).unwrap_err();
+        assert_eq!(e.stage, "check_inputs");
+        let t = e.to_string();
+        assert!(t.contains("--heart-frame lps") && t.contains("bounding box"), "{t}");
     }
 
     #[test]
