@@ -120,8 +120,9 @@ impl HeartLayout {
     }
 }
 
-/// Leaflet rows over which the thickness direction turns from the attachment strip's to
-/// the sheet normal.
+/// Leaflet rows, of the default 10, over which the thickness direction turns from the
+/// attachment strip's to the sheet normal: a fixed fraction of the sheet (3/10), so that a
+/// finer sheet turns over the same length and its first rows are not sheared.
 const BLEND_ROWS: f64 = 3.0;
 
 /// How far towards the fully open position `open_fraction = 1` moves the free edge: the
@@ -129,6 +130,15 @@ const BLEND_ROWS: f64 = 3.0;
 /// phantom's most open state is "partly open" (the phantom issue asks for closed or
 /// partly open).
 pub const OPEN_REACH: f64 = 0.5;
+
+/// Most wall columns per leaflet [`MeshResolution::scaled_to`] gives (unless the base
+/// resolution has more): 28 keeps every leaflet element's scaled Jacobian above 0.2 over
+/// 40 seeds, 32 does not.
+pub const MAX_SCALED_COLUMNS: usize = 28;
+
+/// Most leaflet rows [`MeshResolution::scaled_to`] gives (unless the base resolution has
+/// more): beyond 20 a partly open leaflet folds near the commissures.
+pub const MAX_SCALED_LEAFLET_ROWS: usize = 20;
 
 /// Element-set names in part order.
 pub const PART_NAMES: [&str; 5] = ["AORTA", "LEAFLET1", "LEAFLET2", "LEAFLET3", "LV"];
@@ -140,6 +150,9 @@ pub enum HeartError {
     /// A resolution field is out of its range.
     #[error("mesh resolution: {0}")]
     Resolution(String),
+    /// A heart defect cannot be written into this heart (see [`crate::defects`]).
+    #[error("heart defect: {0}")]
+    Defect(String),
 }
 
 fn lerp(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
@@ -199,6 +212,58 @@ pub fn build_heart(
     let mut mesh = assemble_cells(&layout, res, frame);
     add_node_sets(&mut mesh, &layout, with_lv);
     Ok((mesh, layout))
+}
+
+impl MeshResolution {
+    /// Number of hexahedra this resolution gives (`with_lv`: the LV ring included), the
+    /// count [`build_heart`] makes.
+    pub fn element_count(&self, with_lv: bool) -> usize {
+        let n_theta = 3 * self.columns_per_leaflet;
+        let wall = n_theta * (self.rows_below + self.leaflet_layers + self.rows_above) * self.wall_layers;
+        let leaflets = 3 * self.columns_per_leaflet.saturating_sub(2) * self.leaflet_rows * self.leaflet_layers;
+        let lv = if with_lv { n_theta * self.lv_rows * self.wall_layers } else { 0 };
+        wall + leaflets + lv
+    }
+
+    /// This resolution refined (or coarsened) by one factor in every direction, the
+    /// factor chosen so that the element count comes closest to `target`.
+    ///
+    /// The rule: every count is multiplied by the same factor `s` (columns kept even,
+    /// layers clamped to their ranges) and `s` is searched in steps of 0.005, because one
+    /// factor keeps the elements' shapes, so the refined heart is as good as the default
+    /// one. Factor 1 is a candidate, so the default count gives the default resolution.
+    /// Exceptions: the columns grow to at most [`MAX_SCALED_COLUMNS`] per leaflet and the
+    /// leaflet rows to [`MAX_SCALED_LEAFLET_ROWS`] (the other counts make up the rest),
+    /// because the leaflet's thickness offset folds where the sheet bends sharply (the
+    /// free edge's kink at the valve's centre, the partly open free edge near the
+    /// commissures) once the elements there are smaller than the leaflet is thick. Refused when no candidate is within 25 % of
+    /// `target` (far outside ≈ 600 to 2·10⁶).
+    pub fn scaled_to(&self, target: usize, with_lv: bool) -> Result<MeshResolution, HeartError> {
+        let max_columns = MAX_SCALED_COLUMNS.max(self.columns_per_leaflet);
+        let max_rows = MAX_SCALED_LEAFLET_ROWS.max(self.leaflet_rows);
+        let scaled = |s: f64| {
+            let r = |n: usize, lo: usize, hi: usize| ((n as f64 * s).round() as usize).clamp(lo, hi);
+            MeshResolution {
+                columns_per_leaflet: 2 * r(self.columns_per_leaflet, 8, max_columns).div_ceil(2),
+                wall_layers: r(self.wall_layers, 2, 8),
+                leaflet_layers: r(self.leaflet_layers, 1, 4),
+                leaflet_rows: r(self.leaflet_rows, 2, max_rows),
+                rows_below: r(self.rows_below, 2, 200),
+                rows_above: r(self.rows_above, 2, 200),
+                lv_rows: r(self.lv_rows, 1, 100),
+            }
+        };
+        let best = (1..=3000)
+            .map(|i| scaled(i as f64 * 0.005))
+            .filter(|r| r.check(with_lv).is_ok())
+            .min_by_key(|r| r.element_count(with_lv).abs_diff(target));
+        match best {
+            Some(r) if r.element_count(with_lv).abs_diff(target) as f64 <= 0.25 * target as f64 => Ok(r),
+            _ => {
+                Err(HeartError::Resolution(format!("no resolution gives about {target} elements; use 1000..=2000000")))
+            }
+        }
+    }
 }
 
 impl MeshResolution {
@@ -453,7 +518,7 @@ fn leaflet_sheet(
                     let lo = layout.local_nodes[layout.wall_node(i, row_attach, 0) as usize];
                     let hi = layout.local_nodes[layout.wall_node(i, row_strip_top, 0) as usize];
                     let strip = sub(hi, lo);
-                    let blend = crate::shape::smoothstep(kk as f64 / BLEND_ROWS);
+                    let blend = crate::shape::smoothstep(kk as f64 / (BLEND_ROWS * nv as f64 / 10.0));
                     let dir = lerp(strip, scale(normals[kk * (nu + 1) + j], shape.leaflet_thickness), blend);
                     let p = add(at(j, kk), scale(dir, w as f64 / nt as f64 - 0.5));
                     grid.nodes[slot] = layout.local_nodes.len() as u32;

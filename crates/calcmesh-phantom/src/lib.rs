@@ -24,9 +24,11 @@
 //!
 //! Module map: [`shape`] (the parametric root), [`heart`] (the hex mesh), [`nodules`]
 //! (calcification), [`raster`] (fine labels and truth), [`march`] (truth surface),
-//! [`cta`] (the image), [`preview`] (PNG pictures).
+//! [`cta`] (the image), [`preview`] (PNG pictures), [`defects`] (real-world mesh defects
+//! written into the heart on request).
 
 pub mod cta;
+pub mod defects;
 pub mod heart;
 pub mod march;
 pub mod nodules;
@@ -36,6 +38,7 @@ pub mod shape;
 
 use calcmesh_mesh::{quality, Affine, TriSurface, Volume, VolumeMesh};
 use cta::{Anatomy, Densities, Imaging};
+use defects::{DefectRecord, HeartDefect};
 use heart::{build_heart, HeartError, MeshResolution};
 use nodules::{Nodule, PresetRule, Site};
 use rand::{Rng, SeedableRng};
@@ -143,6 +146,15 @@ pub struct PhantomParams {
     pub noise_sigma: Option<f64>,
     /// Element counts of the heart mesh.
     pub mesh: MeshResolution,
+    /// Approximate element count of the heart mesh: when set, every count of `mesh` is
+    /// scaled by one factor to come closest ([`MeshResolution::scaled_to`]); 1000 to
+    /// 2·10⁶. Absent: `mesh` as given (8016 elements by default).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heart_elements: Option<usize>,
+    /// Defects of real-world meshes written into the heart ([`defects`]); empty: a clean
+    /// heart. The image and truth are those of the clean heart either way.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub heart_defects: Vec<HeartDefect>,
 }
 
 impl Default for PhantomParams {
@@ -159,6 +171,8 @@ impl Default for PhantomParams {
             blur_sigma: None,
             noise_sigma: None,
             mesh: MeshResolution::default(),
+            heart_elements: None,
+            heart_defects: Vec::new(),
         }
     }
 }
@@ -204,6 +218,17 @@ impl PhantomParams {
         if let Some(n) = self.noise_sigma {
             if !(n.is_finite() && (0.0..=500.0).contains(&n)) {
                 return bad("noise_sigma", format!("{n} HU; use 0..=500"));
+            }
+        }
+        if let Some(n) = self.heart_elements {
+            if !(1000..=2_000_000).contains(&n) {
+                return bad("heart_elements", format!("{n}; use 1000..=2000000"));
+            }
+        }
+        for (k, d) in self.heart_defects.iter().enumerate() {
+            d.check().or_else(|m| bad("heart_defects", m))?;
+            if self.heart_defects[..k].iter().any(|e| e.name() == d.name()) {
+                return bad("heart_defects", format!("{} given twice", d.name()));
             }
         }
         Ok(())
@@ -284,6 +309,9 @@ pub struct MeshInfo {
     pub min_scaled_jacobian: f64,
     /// Mean scaled Jacobian.
     pub mean_scaled_jacobian: f64,
+    /// The element counts used, when [`PhantomParams::heart_elements`] chose them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resolution: Option<MeshResolution>,
 }
 
 /// One nodule as placed.
@@ -349,6 +377,10 @@ pub struct PhantomInfo {
     pub nodules_dropped: usize,
     /// Truth size.
     pub truth: TruthInfo,
+    /// The defects written into the heart and the elements each changed (absent for a
+    /// clean heart).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub heart_defects: Vec<DefectRecord>,
 }
 
 /// A phantom without its CTA (see [`generate_model`]).
@@ -527,7 +559,11 @@ pub fn generate_model(params: &PhantomParams) -> Result<PhantomModel, PhantomErr
     let imaging = draw_imaging(&mut rng, params);
     let noise_seed = rng.gen::<u64>();
 
-    let (heart, layout) = build_heart(&shape, &params.mesh, params.with_lv, &frame)?;
+    let resolution = match params.heart_elements {
+        Some(n) => Some(params.mesh.scaled_to(n, params.with_lv)?),
+        None => None,
+    };
+    let (mut heart, layout) = build_heart(&shape, resolution.as_ref().unwrap_or(&params.mesh), params.with_lv, &frame)?;
     let (dims, affine) = image_grid(params, &frame, &shape);
     let (fine_dims, fine_affine) = (dims.map(|d| 3 * d), affine.refined(3));
 
@@ -544,6 +580,8 @@ pub fn generate_model(params: &PhantomParams) -> Result<PhantomModel, PhantomErr
         Some((field, fdims, faff)) => march::march(&field, fdims, &faff),
         None => TriSurface::default(),
     };
+    // after the image's labels and the truth, so that those stay the clean heart's
+    let heart_defects = defects::apply_defects(&mut heart, &layout, &params.heart_defects)?;
 
     let derived = derived_dimensions(&shape, &anatomy);
     let info = PhantomInfo {
@@ -562,10 +600,11 @@ pub fn generate_model(params: &PhantomParams) -> Result<PhantomModel, PhantomErr
         derived,
         densities: anatomy.hu.clone(),
         imaging,
-        mesh: mesh_info(&heart),
+        mesh: MeshInfo { resolution, ..mesh_info(&heart) },
         nodules: nodule_info(&nodules, stats, &frame),
         nodules_dropped: dropped,
         truth: truth_info(&truth, &truth_fine, &fine_affine, &truth_surface),
+        heart_defects,
     };
     Ok(PhantomModel {
         heart,
@@ -626,6 +665,7 @@ fn mesh_info(heart: &VolumeMesh) -> MeshInfo {
         sets: heart.element_sets.iter().map(|s| (s.name.clone(), s.members.len())).collect(),
         min_scaled_jacobian: sj.iter().cloned().fold(f64::INFINITY, f64::min),
         mean_scaled_jacobian: sj.iter().sum::<f64>() / sj.len().max(1) as f64,
+        resolution: None,
     }
 }
 

@@ -80,6 +80,25 @@ pub struct PhantomArgs {
     /// Also write preview PNGs (slices with the truth outlined, 3-D render of the mesh).
     #[arg(long)]
     pub preview: bool,
+    /// Defects of real-world meshes written into heart.inp/.vtu (the image stays the clean
+    /// heart's): comma-separated `cut[:MM]`, `commissure[:COLUMNS]`, `wedges[:N]`,
+    /// `corner[:JACOBIAN]`, `lps`, `inverted[:N]`, or `all` (every class, default amounts);
+    /// see docs/phantom.md.
+    #[arg(long, value_name = "LIST", value_parser = parse_heart_defects)]
+    pub heart_defects: Option<HeartDefects>,
+    /// Approximate element count of the heart mesh (default 8016; e.g. 100000).
+    #[arg(long, value_name = "N")]
+    pub heart_elements: Option<usize>,
+}
+
+/// The value of `--heart-defects`: one list (a newtype, so that clap takes the whole
+/// comma-separated value as one argument rather than a repeated flag).
+#[derive(Clone, Debug)]
+pub struct HeartDefects(pub Vec<calcmesh_phantom::defects::HeartDefect>);
+
+/// `--heart-defects`: the list of [`calcmesh_phantom::defects::HeartDefect::parse_list`].
+fn parse_heart_defects(s: &str) -> Result<HeartDefects, String> {
+    calcmesh_phantom::defects::HeartDefect::parse_list(s).map(HeartDefects)
 }
 
 /// `calcmesh segment`: y0 of a CTA, written as a NIfTI mask.
@@ -153,7 +172,8 @@ pub fn postprocess(a: PostprocessArgs, max_memory: Option<&str>) -> Result<()> {
 
 /// `calcmesh phantom`: a synthetic aortic root written to a folder.
 pub fn phantom(a: PhantomArgs, quiet: bool) -> Result<()> {
-    let PhantomArgs { out, seed, preset, size, spacing, open, streaks, motion, preview } = a;
+    let PhantomArgs { out, seed, preset, size, spacing, open, streaks, motion, preview, heart_defects, heart_elements } =
+        a;
     let params = calcmesh_phantom::PhantomParams {
         seed,
         preset,
@@ -162,6 +182,8 @@ pub fn phantom(a: PhantomArgs, quiet: bool) -> Result<()> {
         open_fraction: open,
         streaks,
         motion,
+        heart_elements,
+        heart_defects: heart_defects.map(|d| d.0).unwrap_or_default(),
         ..Default::default()
     };
     let t = std::time::Instant::now();
