@@ -261,3 +261,32 @@ fn keys_of(s: &calcmesh_mesh::TriSurface, t: usize) -> [u32; 3] {
     k.sort_unstable();
     k
 }
+
+#[test]
+fn phantom_writes_defect_hearts_and_refuses_bad_lists() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("defects");
+    let o = calcmesh(&[
+        "phantom",
+        "--out",
+        out.to_str().unwrap(),
+        "--size",
+        "64",
+        "--spacing",
+        "2.5",
+        "--heart-elements",
+        "12000",
+        "--heart-defects",
+        "cut:0.5,corner:-0.3,wedges,lps,inverted:3",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("phantom.json")).unwrap()).unwrap();
+    let kinds: Vec<&str> =
+        info["heart_defects"].as_array().unwrap().iter().map(|r| r["defect"]["kind"].as_str().unwrap()).collect();
+    assert_eq!(kinds, ["cut", "corner", "inverted", "wedges", "lps"]);
+    assert_eq!(info["params"]["heart_elements"], 12000);
+    let inp = std::fs::read_to_string(out.join("heart.inp")).unwrap();
+    assert!(inp.contains("C3D6") && inp.contains("C3D8"), "wedges and hexahedra written");
+    let o = calcmesh(&["phantom", "--out", d.path().join("bad").to_str().unwrap(), "--heart-defects", "cut:5"]);
+    assert!(!o.status.success() && text(&o).contains("0.01..=1.2"), "{}", text(&o));
+}
