@@ -150,7 +150,7 @@ pub enum HeartError {
     /// A resolution field is out of its range.
     #[error("mesh resolution: {0}")]
     Resolution(String),
-    /// A heart defect cannot be written into this heart (see [`crate::defects`]).
+    /// A heart defect cannot be written into this heart (the `defects` module).
     #[error("heart defect: {0}")]
     Defect(String),
 }
