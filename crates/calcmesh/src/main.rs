@@ -9,8 +9,7 @@ use std::process::ExitCode;
 
 mod convert;
 mod demo;
-mod eval_mesh;
-mod eval_seg;
+mod eval_cmds;
 mod inspect;
 mod job;
 mod logging;
@@ -118,10 +117,17 @@ enum Command {
     },
     /// The ablation of the paper's Table 2 (no opt / remesh / opt / opt → remesh) over a
     /// cohort of cases or phantoms: success, Dice, HD95, CD, merged nodes, quality, time.
-    EvalMesh(eval_mesh::EvalMeshArgs),
+    EvalMesh(calcmesh_eval::eval_mesh::EvalMeshArgs),
     /// The paper's Table 1 columns (Dice, HD95, CD, CD_heart, false positives) for the
     /// segmenters, with and without post-processing, over a phantom cohort.
-    EvalSeg(eval_seg::EvalSegArgs),
+    EvalSeg(eval_cmds::EvalSegArgs),
+    /// Studies of the segmentation stages over phantoms: PostProcessCa2Seg on a degraded
+    /// truth (`post`), the threshold segmenter per preset with its error breakdown and
+    /// ceilings (`threshold`), one case voxel by voxel (`probe`).
+    EvalSegStudy(calcmesh_eval::seg_study::SegStudyArgs),
+    /// Where the bad calcification tetrahedra are, over phantoms: corner patterns, the
+    /// surface's own dihedral bound, quality per case; an ablation is a --config file.
+    EvalQuality(calcmesh_eval::quality::QualityArgs),
     /// Train the 3-D U-Net (DLCa2Seg) on an nnU-Net-style folder or on phantoms; writes the
     /// model, its loss curve (CSV, PNG) and checkpoints (resume with --resume).
     #[cfg(feature = "unet")]
@@ -226,8 +232,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let outcome = demo::run(&out, preset, seed, &flags, quiet)?;
             return Ok(outcome_code(&outcome));
         }
-        Command::EvalMesh(args) => eval_mesh::run(&args, quiet)?,
-        Command::EvalSeg(args) => eval_seg::run(&args, quiet)?,
+        Command::EvalMesh(args) => eval_cmds::eval_mesh(&args, quiet)?,
+        Command::EvalSeg(args) => eval_cmds::eval_seg(&args, quiet)?,
+        Command::EvalSegStudy(args) => eval_cmds::eval_seg_study(&args)?,
+        Command::EvalQuality(args) => eval_cmds::eval_quality(&args)?,
         #[cfg(feature = "unet")]
         Command::Train(args) => unet_cmd::train(&args, quiet)?,
         #[cfg(not(feature = "unet"))]

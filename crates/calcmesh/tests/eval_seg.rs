@@ -1,6 +1,7 @@
 //! `calcmesh eval-seg` (issue 7 item 6) on three tiny phantoms: the Markdown table has
 //! the paper's Table 1 columns and one row per segmenter and post-processing setting, and
-//! the CSV/JSON files hold the same cohort.
+//! the CSV/JSON files hold the same cohort; `eval-seg-study` and `eval-quality` read their
+//! `--config` as `run` does.
 
 mod common;
 use common::{calcmesh, text};
@@ -85,4 +86,37 @@ fn eval_seg_refuses_an_empty_cohort() {
     let o = calcmesh(&["-q", "eval-seg", "--phantoms", "0"]);
     assert!(!o.status.success());
     assert!(text(&o).contains("--phantoms"), "{}", text(&o));
+}
+
+#[test]
+fn eval_seg_reads_the_threshold_and_postprocess_tables_of_its_config() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = d.path().join("c.toml");
+    std::fs::write(&cfg, "[segment]\nno_such_key = 1\n").unwrap();
+    let o = calcmesh(&["-q", "eval-seg", "--phantoms", "1", "--config", cfg.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("c.toml"), "{}", text(&o));
+}
+
+#[test]
+fn eval_seg_study_refuses_a_variant_that_is_not_threshold_params() {
+    let o = calcmesh(&["-q", "eval-seg-study", "probe", "--variant", "{not json"]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("--variant"), "{}", text(&o));
+}
+
+#[test]
+fn eval_quality_meshes_a_tiny_phantom_with_the_mesh_table_of_its_config() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = d.path().join("c.toml");
+    std::fs::write(&cfg, "[mesh.opt]\nenabled = false\n[mesh.remesh]\nenabled = false\n").unwrap();
+    let args = ["-q", "eval-quality", "--phantoms", "1", "--size", "48", "--presets", "severe"];
+    let o = calcmesh(&[&args[..], &["--config", cfg.to_str().unwrap()]].concat());
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("SUMMARY 1 cases"), "{t}");
+    assert!(t.contains("by corners"), "{t}");
+    std::fs::write(&cfg, "[mesh.opt]\niterations = -1\n").unwrap();
+    let o = calcmesh(&[&args[..], &["--config", cfg.to_str().unwrap()]].concat());
+    assert!(!o.status.success(), "{}", text(&o));
 }

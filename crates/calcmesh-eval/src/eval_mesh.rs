@@ -60,7 +60,7 @@
 use anyhow::{bail, Context, Result};
 use calcmesh_io::{image, mesh_io};
 use calcmesh_phantom::{PhantomParams, Preset};
-use calcmesh_pipeline::calcify::{calcify, Input, Mask};
+use calcmesh_pipeline::calcify::{calcify, Calcified, Input, Mask};
 use calcmesh_pipeline::config::{Config, PostprocessConfig};
 use calcmesh_pipeline::mesh_stage::{MeshParams, MeshReport};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -472,35 +472,89 @@ pub struct Evaluation {
     pub success_by_preset: Vec<(String, Vec<[usize; 2]>)>,
 }
 
-/// Runs the evaluation (or, with the hidden `--one-case`, one run).
-pub fn run(args: &EvalMeshArgs, quiet: bool) -> Result<()> {
-    if let Some(spec) = &args.one_case {
-        return one_case(spec);
+/// The program a run is a child process of: `exe -q --threads N <subcommand…> --one-case
+/// SPEC` must call [`one_case`] with SPEC. The CLI passes its own executable, so every run
+/// is isolated from the evaluation (a crash or a timeout costs that run only).
+#[derive(Clone, Debug)]
+pub struct Worker {
+    /// The executable (the CLI's `current_exe`).
+    pub exe: PathBuf,
+    /// The subcommand that takes `--one-case` (`["eval-mesh"]`).
+    pub subcommand: Vec<String>,
+}
+
+/// A planned run: the case index, what the child runs and the trials it stands for.
+struct Planned {
+    case: usize,
+    spec: RunSpec,
+    weight: usize,
+}
+
+/// Runs the evaluation over the cohort of `args` with `config` (`--config`, read by the
+/// caller) as the base configuration; every run is a child process of `worker`.
+pub fn run(args: &EvalMeshArgs, config: &Config, worker: &Worker, quiet: bool) -> Result<()> {
+    let base = checked_base(args, config)?;
+    let (cases, cohort) = cohort(args)?;
+    if let Some(out) = &args.out {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     }
+    let plan = plan(&cases, &base, args.trials);
+    let results = run_all(&plan, worker, args, quiet);
+    let runs: Vec<Run> = plan
+        .iter()
+        .zip(results)
+        .map(|(p, r)| Run {
+            case: p.case,
+            ablation: p.spec.ablation,
+            trial: p.spec.trial,
+            weight: p.weight,
+            result: r.unwrap_or_else(|| RunResult::failed(Outcome::Crash, "the run did not report".into())),
+        })
+        .collect();
+    let eval = Evaluation {
+        version: env!("CARGO_PKG_VERSION").to_string(),
+        cohort,
+        cases: cases.iter().map(Case::name).collect(),
+        trials: args.trials,
+        rows: Ablation::ALL
+            .iter()
+            .map(|&ab| row(ab, &runs.iter().filter(|r| r.ablation == ab).collect::<Vec<_>>()))
+            .collect(),
+        success_by_preset: success_by_preset(&cases, &runs),
+        base,
+    };
+    report(&eval, &cases, &runs, args.out.as_deref())
+}
+
+/// The base `[mesh]` table, checked with DMTetOpt and remeshing on: the ablation turns
+/// them on in some rows, so a bad value there must stop the command before any run.
+fn checked_base(args: &EvalMeshArgs, config: &Config) -> Result<MeshParams> {
     if args.trials == 0 {
         bail!("--trials must be at least 1");
     }
     if !(args.timeout.is_finite() && args.timeout > 0.0) {
         bail!("--timeout {} must be a positive number of seconds", args.timeout);
     }
-    let base = crate::mesh_cmd::load_config(args.config.as_deref())?.mesh;
-    {
-        // the ablation turns DMTetOpt and remeshing on in some variants: check them too
-        let mut all = base.clone();
-        all.opt.enabled = true;
-        all.remesh.enabled = true;
-        all.validate().map_err(anyhow::Error::from).context("[mesh]").with_context(|| {
-            format!(
-                "{}: invalid configuration",
-                args.config.as_deref().map_or("defaults".into(), |p| p.display().to_string())
-            )
-        })?;
-    }
-    let (cases, cohort) = match (&args.cases, args.phantoms) {
+    let base = config.mesh.clone();
+    let mut all = base.clone();
+    all.opt.enabled = true;
+    all.remesh.enabled = true;
+    all.validate().map_err(anyhow::Error::from).context("[mesh]").with_context(|| {
+        format!(
+            "{}: invalid configuration",
+            args.config.as_deref().map_or("defaults".into(), |p| p.display().to_string())
+        )
+    })?;
+    Ok(base)
+}
+
+/// The cases of `--cases` or `--phantoms` and the cohort's description.
+fn cohort(args: &EvalMeshArgs) -> Result<(Vec<Case>, String)> {
+    match (&args.cases, args.phantoms) {
         (Some(dir), None) => {
             let c = discover_cases(dir)?;
             let d = format!("{} case(s) from {}", c.len(), dir.display());
-            (c, d)
+            Ok((c, d))
         }
         (None, Some(n)) => {
             if n == 0 {
@@ -527,42 +581,46 @@ pub fn run(args: &EvalMeshArgs, quiet: bool) -> Result<()> {
                 presets.join(", "),
                 args.size
             );
-            (c, d)
+            Ok((c, d))
         }
         (None, None) => bail!("give --cases DIR or --phantoms N"),
         (Some(_), Some(_)) => bail!("give either --cases or --phantoms, not both"),
-    };
-    if let Some(out) = &args.out {
-        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     }
+}
 
-    // the runs, in case, configuration, trial order
-    let mut specs: Vec<(usize, RunSpec, usize)> = Vec::new();
+/// The runs, in case, configuration, trial order (see the module docs' *Trials*).
+fn plan(cases: &[Case], base: &MeshParams, trials: usize) -> Vec<Planned> {
+    let mut plan = Vec::new();
     for (ci, case) in cases.iter().enumerate() {
         for ab in Ablation::ALL {
-            let (n, weight) = if ab.randomised() { (args.trials, 1) } else { (1, args.trials) };
+            let (n, weight) = if ab.randomised() { (trials, 1) } else { (1, trials) };
             for trial in 0..n {
-                let mut params = ab.params(&base, trial);
-                if let Case::Files { fine, .. } = case {
-                    if *fine {
-                        params.resample_factor = 1;
-                    }
-                } else {
+                let mut params = ab.params(base, trial);
+                // phantoms and y_ca2.* files are on the 3× grid already
+                if !matches!(case, Case::Files { fine: false, .. }) {
                     params.resample_factor = 1;
                 }
-                specs.push((ci, RunSpec { case: case.clone(), ablation: ab, trial, params }, weight));
+                plan.push(Planned {
+                    case: ci,
+                    spec: RunSpec { case: case.clone(), ablation: ab, trial, params },
+                    weight,
+                });
             }
         }
     }
+    plan
+}
+
+/// Runs every planned run, `--jobs` child processes at once, with a progress bar (a line
+/// every tenth of the runs off a terminal); the results in plan order.
+fn run_all(plan: &[Planned], worker: &Worker, args: &EvalMeshArgs, quiet: bool) -> Vec<Option<RunResult>> {
     // the thread budget: --threads, RAYON_NUM_THREADS or one per core
     let cores = rayon::current_num_threads().max(1);
-    let jobs = args.jobs.unwrap_or(cores).clamp(1, specs.len().max(1));
+    let jobs = args.jobs.unwrap_or(cores).clamp(1, plan.len().max(1));
     let threads = (cores / jobs).max(1);
-    let exe = std::env::current_exe().context("locating the calcmesh executable")?;
     let timeout = Duration::from_secs_f64(args.timeout);
-
     let target = if quiet { ProgressDrawTarget::hidden() } else { ProgressDrawTarget::stderr() };
-    let bar = ProgressBar::with_draw_target(Some(specs.len() as u64), target);
+    let bar = ProgressBar::with_draw_target(Some(plan.len() as u64), target);
     bar.set_style(
         ProgressStyle::with_template("{spinner} eval-mesh [{bar:30}] {pos}/{len} runs ({elapsed}, eta {eta}) {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar())
@@ -577,9 +635,8 @@ pub fn run(args: &EvalMeshArgs, quiet: bool) -> Result<()> {
             bar.println(line);
         }
     };
-
     let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<RunResult>>> = Mutex::new(vec![None; specs.len()]);
+    let results: Mutex<Vec<Option<RunResult>>> = Mutex::new(vec![None; plan.len()]);
     let failed = AtomicUsize::new(0);
     let finished = AtomicUsize::new(0);
     let t_start = Instant::now();
@@ -587,8 +644,8 @@ pub fn run(args: &EvalMeshArgs, quiet: bool) -> Result<()> {
         for _ in 0..jobs {
             s.spawn(|| loop {
                 let i = next.fetch_add(1, Ordering::SeqCst);
-                let Some((_, spec, _)) = specs.get(i) else { break };
-                let r = run_child(&exe, spec, timeout, threads);
+                let Some(Planned { spec, .. }) = plan.get(i) else { break };
+                let r = run_child(worker, spec, timeout, threads);
                 if r.outcome != Outcome::Success {
                     let nf = failed.fetch_add(1, Ordering::SeqCst) + 1;
                     bar.set_message(format!("{nf} failed"));
@@ -605,13 +662,12 @@ pub fn run(args: &EvalMeshArgs, quiet: bool) -> Result<()> {
                     v[i] = Some(r);
                 }
                 bar.inc(1);
-                // off a terminal: a line every tenth of the runs
                 let done = finished.fetch_add(1, Ordering::SeqCst) + 1;
-                let step = specs.len().div_ceil(10);
-                if bar.is_hidden() && !quiet && (done.is_multiple_of(step) || done == specs.len()) {
+                let step = plan.len().div_ceil(10);
+                if bar.is_hidden() && !quiet && (done.is_multiple_of(step) || done == plan.len()) {
                     eprintln!(
                         "eval-mesh: {done}/{} runs done ({} failed), {:.0} s",
-                        specs.len(),
+                        plan.len(),
                         failed.load(Ordering::SeqCst),
                         t_start.elapsed().as_secs_f64()
                     );
@@ -620,47 +676,32 @@ pub fn run(args: &EvalMeshArgs, quiet: bool) -> Result<()> {
         }
     });
     bar.finish_and_clear();
-    let results = results.into_inner().unwrap_or_else(|e| e.into_inner());
-    let runs: Vec<Run> = specs
-        .iter()
-        .zip(results)
-        .map(|((ci, spec, weight), r)| Run {
-            case: *ci,
-            ablation: spec.ablation,
-            trial: spec.trial,
-            weight: *weight,
-            result: r.unwrap_or_else(|| RunResult::failed(Outcome::Crash, "the run did not report".into())),
-        })
-        .collect();
-    let rows: Vec<Row> = Ablation::ALL
-        .iter()
-        .map(|&ab| row(ab, &runs.iter().filter(|r| r.ablation == ab).collect::<Vec<_>>()))
-        .collect();
-    let mut success_by_preset: Vec<(String, Vec<[usize; 2]>)> = Vec::new();
-    for r in &runs {
+    results.into_inner().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Phantom cohorts: per preset (first-seen order), per configuration, `[successes, runs]`.
+fn success_by_preset(cases: &[Case], runs: &[Run]) -> Vec<(String, Vec<[usize; 2]>)> {
+    let mut by: Vec<(String, Vec<[usize; 2]>)> = Vec::new();
+    for r in runs {
         let Case::Phantom { preset, .. } = &cases[r.case] else { continue };
-        let k = match success_by_preset.iter().position(|(p, _)| p == preset.name()) {
+        let k = match by.iter().position(|(p, _)| p == preset.name()) {
             Some(k) => k,
             None => {
-                success_by_preset.push((preset.name().to_string(), vec![[0, 0]; Ablation::ALL.len()]));
-                success_by_preset.len() - 1
+                by.push((preset.name().to_string(), vec![[0, 0]; Ablation::ALL.len()]));
+                by.len() - 1
             }
         };
         let a = Ablation::ALL.iter().position(|&a| a == r.ablation).unwrap_or(0);
-        let cell = &mut success_by_preset[k].1[a];
+        let cell = &mut by[k].1[a];
         cell[0] += r.weight * (r.result.outcome == Outcome::Success) as usize;
         cell[1] += r.weight;
     }
-    let eval = Evaluation {
-        version: env!("CARGO_PKG_VERSION").to_string(),
-        cohort,
-        cases: cases.iter().map(Case::name).collect(),
-        trials: args.trials,
-        base,
-        rows,
-        success_by_preset,
-    };
-    let md = markdown(&eval);
+    by
+}
+
+/// Prints the table and the failed runs; writes the four tables into `out`.
+fn report(eval: &Evaluation, cases: &[Case], runs: &[Run], out: Option<&Path>) -> Result<()> {
+    let md = markdown(eval);
     print!("{md}");
     let nfail = runs.iter().filter(|r| r.result.outcome != Outcome::Success).count();
     if nfail > 0 {
@@ -676,11 +717,11 @@ pub fn run(args: &EvalMeshArgs, quiet: bool) -> Result<()> {
             );
         }
     }
-    if let Some(out) = &args.out {
+    if let Some(out) = out {
         write_text(&out.join("table.md"), &md)?;
-        write_text(&out.join("table.csv"), &table_csv(&eval))?;
-        write_text(&out.join("table.json"), &serde_json::to_string_pretty(&eval)?)?;
-        write_text(&out.join("results.csv"), &results_csv(&eval, &cases, &runs))?;
+        write_text(&out.join("table.csv"), &table_csv(eval))?;
+        write_text(&out.join("table.json"), &serde_json::to_string_pretty(eval)?)?;
+        write_text(&out.join("results.csv"), &results_csv(eval, cases, runs))?;
         println!("\ntables in {}", out.display());
     }
     Ok(())
@@ -746,14 +787,17 @@ pub fn discover_cases(dir: &Path) -> Result<Vec<Case>> {
 
 /// Runs one spec in a child process with a time limit; never fails (a problem is a
 /// failed [`RunResult`]).
-fn run_child(exe: &Path, spec: &RunSpec, timeout: Duration, threads: usize) -> RunResult {
+fn run_child(worker: &Worker, spec: &RunSpec, timeout: Duration, threads: usize) -> RunResult {
     let t0 = Instant::now();
     let json = match serde_json::to_string(spec) {
         Ok(j) => j,
         Err(e) => return RunResult::failed(Outcome::Error, format!("serialising the run: {e}")),
     };
+    let exe = &worker.exe;
     let mut cmd = Command::new(exe);
-    cmd.args(["-q", "--threads", &threads.to_string(), "eval-mesh", "--one-case", &json])
+    cmd.args(["-q", "--threads", &threads.to_string()])
+        .args(&worker.subcommand)
+        .args(["--one-case", &json])
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
@@ -857,8 +901,9 @@ fn tail(stderr: &[u8]) -> String {
     t
 }
 
-/// The child: runs one spec and prints its [`RunResult`] as JSON on stdout.
-fn one_case(spec: &str) -> Result<()> {
+/// The child (`--one-case SPEC`): runs one spec and prints its [`RunResult`] as JSON on
+/// stdout; a meshing error is a result, not an error, so the parent can count it.
+pub fn one_case(spec: &str) -> Result<()> {
     let spec: RunSpec = serde_json::from_str(spec).context("--one-case: not a run specification")?;
     let r = match mesh_case(&spec) {
         Ok(report) => RunResult::from_report(&report),
@@ -872,16 +917,7 @@ fn one_case(spec: &str) -> Result<()> {
 /// run's resample factor is 1 (the phantoms' 3× truth, `y_ca2.*` files), else it is
 /// resampled that many times (`seg.*` files); it is not post-processed.
 fn mesh_case(spec: &RunSpec) -> Result<MeshReport> {
-    let config = Config {
-        mesh: spec.params.clone(),
-        postprocess: PostprocessConfig { enabled: false, ..Default::default() },
-        ..Default::default()
-    };
-    let run = |seg: Mask<'_>, heart: &calcmesh_mesh::VolumeMesh| -> Result<MeshReport> {
-        let input = if spec.params.resample_factor == 1 { Input::Fine(seg) } else { Input::Segmentation(seg) };
-        let out = calcify(input, heart, &config).map_err(|e| anyhow::anyhow!("stage {}: {e}", e.stage))?;
-        out.report.mesh.context("no mesh report")
-    };
+    let report = |out: Calcified| out.report.mesh.context("no mesh report");
     match &spec.case {
         Case::Phantom { seed, preset, size } => {
             let ph = calcmesh_phantom::generate_model(&PhantomParams {
@@ -891,14 +927,27 @@ fn mesh_case(spec: &RunSpec) -> Result<MeshReport> {
                 ..Default::default()
             })
             .context("generating the phantom")?;
-            run(Mask::U8(&ph.truth_fine), &ph.heart)
+            report(calcify_case(Mask::U8(&ph.truth_fine), &ph.heart, &spec.params)?)
         }
         Case::Files { seg, heart, .. } => {
             let s = image::read_image(seg)?.volume;
             let h = mesh_io::read_mesh(heart)?;
-            run(Mask::F32(&s), &h)
+            report(calcify_case(Mask::F32(&s), &h, &spec.params)?)
         }
     }
+}
+
+/// A segmentation meshed with `params` through [`calcify`], without post-processing: as
+/// y_ca2 when `params.resample_factor` is 1, else resampled that many times. The one way
+/// the evaluations mesh, so they measure what `calcmesh mesh --no-postprocess` does.
+pub fn calcify_case(seg: Mask<'_>, heart: &calcmesh_mesh::VolumeMesh, params: &MeshParams) -> Result<Calcified> {
+    let config = Config {
+        mesh: params.clone(),
+        postprocess: PostprocessConfig { enabled: false, ..Default::default() },
+        ..Default::default()
+    };
+    let input = if params.resample_factor == 1 { Input::Fine(seg) } else { Input::Segmentation(seg) };
+    calcify(input, heart, &config).map_err(|e| anyhow::anyhow!("stage {}: {e}", e.stage))
 }
 
 fn write_text(path: &Path, text: &str) -> Result<()> {

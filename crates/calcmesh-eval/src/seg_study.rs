@@ -1,41 +1,46 @@
-//! Evaluation of the segmentation stages over a phantom cohort (issues 6 and 7):
+//! `calcmesh eval-seg-study`: studies of the segmentation stages over a phantom cohort
+//! (issues 6 and 7), beyond the paper's Table 1 of `calcmesh eval-seg`:
 //!
-//! 1. **Post-processing** (PostProcessCa2Seg, issue 6's numbers) on the phantom truth
-//!    degraded the way a real segmenter errs (see `degrade`: eroded by 1–2 voxels next to
-//!    tissue but never below half a component, 1-voxel shifts of whole nodules, small
-//!    false-positive islands in the lumen and outside the aorta), reporting CD_heart of
-//!    input and output, the Dice of the degraded input vs the truth and of the output vs
+//! 1. **`post`: post-processing** (PostProcessCa2Seg, issue 6's numbers) on the phantom
+//!    truth degraded the way a real segmenter errs (see `degrade`: eroded by 1–2 voxels
+//!    next to tissue but never below half a component, 1-voxel shifts of whole nodules,
+//!    small false-positive islands in the lumen and outside the aorta), reporting CD_heart
+//!    of input and output, the Dice of the degraded input vs the truth and of the output vs
 //!    the 3× truth, the *Dice loss* on one grid (the input upsampled to the 3× grid vs the
 //!    output, both against the 3× truth), the outside islands left, and time per case.
-//! 2. **Threshold segmenter** over every preset, artefacts off and on: Dice on non-empty
-//!    targets and false-positive voxels on empty ones, per preset (`-v`: per case;
-//!    `--variant=JSON` evaluates `ThresholdParams` variants on the same cohort; `--diag`:
-//!    where the errors lie against the truth's partial volume — lost lesions, FN voxels
-//!    just over ½ calcium, FP voxels with some calcium or none, in heart tissue, per
-//!    truth-component size — and the Dice a pointwise rule reaches on the noise-free
-//!    calcium fraction blurred like the calcium, and the per-lesion ceiling: that field
-//!    with each lesion cut at the fraction of its peak that the truth says is best.
-//!    `ORACLE_DUMP=1` prints each such lesion (peak, voxels at ½, truth voxels, best cut:
-//!    the data the size-adaptive cut of `segment` was calibrated on); `ORACLE_CONST=F`
+//! 2. **`threshold`: the threshold segmenter** over every preset, artefacts off and on:
+//!    Dice on non-empty targets and false-positive voxels on empty ones, per preset
+//!    (`--per-case`: a line per case; `--variant JSON` evaluates `ThresholdParams` variants
+//!    on the same cohort; `--diag`: where the errors lie against the truth's partial volume
+//!    — lost lesions, FN voxels just over ½ calcium, FP voxels with some calcium or none, in
+//!    heart tissue, per truth-component size — and the Dice a pointwise rule reaches on the
+//!    noise-free calcium fraction blurred like the calcium, and the per-lesion ceiling: that
+//!    field with each lesion cut at the fraction of its peak that the truth says is best.
+//!    `--oracle-dump` prints each such lesion (peak, voxels at ½, truth voxels, best cut:
+//!    the data the size-adaptive cut of `segment` was calibrated on); `--oracle-const F`
 //!    cuts every lesion at F instead of its best). `--oracle-real`: the same per-lesion
 //!    ceiling on the *real* images — the segmenter run at fractions 0.15–0.85, each lesion
 //!    (a component of its mask at ½, with the voxels of the other masks it reaches) taking
 //!    the fraction the truth says is best: the most any rule that only chooses each
-//!    lesion's cut can reach (≈ 15× the run time).
-//!    `--noise=HU` gives every phantom that noise σ instead of its own (the geometry, blur
-//!    and artefacts stay the same): `--noise=0` separates what noise costs from what the
-//!    background model and the cut cost.
-//! 3. `probe SEED`: one threshold-cohort case (artefacts off): its nodules and every
-//!    truth, predicted or ≥ ¼-calcium voxel with its HU and calcium fraction.
+//!    lesion's cut can reach (≈ 15× the run time). `--noise HU` gives every phantom that
+//!    noise σ instead of its own (the geometry, blur and artefacts stay the same):
+//!    `--noise 0` separates what noise costs from what the background model and the cut
+//!    cost.
+//! 3. **`probe`**: one threshold-cohort case (seed `--seed-base`, artefacts off): its
+//!    nodules and every truth, predicted or ≥ ¼-calcium voxel with its HU and calcium
+//!    fraction.
 //!
 //! ```text
-//! cargo run --release -p calcmesh-pipeline --example eval_seg -- [post|threshold|all] [CASES] [FIRST_SEED] [-v] [--diag] [--oracle-real] [--noise=HU] [--variant=JSON ...]
-//! cargo run --release -p calcmesh-pipeline --example eval_seg -- probe 0 SEED [--variant=JSON]
+//! calcmesh eval-seg-study [post|threshold|all] [--phantoms 30] [--seed-base 1] [--per-case]
+//!     [--diag] [--oracle-real] [--noise HU] [--variant JSON ...] [--config FILE]
+//! calcmesh eval-seg-study probe --seed-base SEED [--variant JSON]
 //! ```
-//! (defaults: all, 30 cases, seed 1; the threshold cohort uses seeds FIRST_SEED + 1000 …).
-//! Prints per-case lines and Markdown tables. The paper's Table 1 over a cohort, with and
-//! without post-processing, is `calcmesh eval-seg`.
+//! (default: all; the threshold cohort uses seeds seed-base + 1000 …). The threshold
+//! segmenter's parameters are the `[segment]` table of `--config` (the `default` variant
+//! when no `--variant` is given), the post-processing's the `[postprocess]` table. Prints
+//! per-case lines and Markdown tables.
 
+use anyhow::{Context, Result};
 use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::topology::boundary_surface;
 use calcmesh_mesh::voxelize::voxelize_cells;
@@ -43,6 +48,7 @@ use calcmesh_mesh::Volume;
 use calcmesh_phantom::cta::gaussian_blur;
 use calcmesh_phantom::raster::coarse_fraction;
 use calcmesh_phantom::{generate, Phantom, PhantomParams, Preset};
+use calcmesh_pipeline::config::Config;
 use calcmesh_pipeline::morphology::{dilate, edt, label_components, neighbours, StructuringElement};
 use calcmesh_pipeline::parts::{PartMap, Role};
 use calcmesh_pipeline::postprocess::{postprocess, PostprocessParams};
@@ -50,36 +56,92 @@ use calcmesh_pipeline::seg_metrics::{cd_heart, dice};
 use calcmesh_pipeline::segment::{threshold, ThresholdParams};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::time::Instant;
 
-fn main() {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let mode = args.first().cloned().unwrap_or_else(|| "all".into());
-    let cases: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(30);
-    let first: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(1);
-    let verbose = args.iter().any(|a| a == "-v");
-    let diag = args.iter().any(|a| a == "--diag");
-    let oracle_real_on = args.iter().any(|a| a == "--oracle-real");
-    let noise = args.iter().find_map(|a| a.strip_prefix("--noise=")).map(|v| v.parse::<f64>().expect("--noise=HU"));
-    let mut variants: Vec<(String, ThresholdParams)> = args
-        .iter()
-        .filter_map(|a| a.strip_prefix("--variant="))
-        .map(|j| (j.to_string(), serde_json::from_str(j).expect("--variant=JSON of ThresholdParams")))
-        .collect();
+/// Which study `calcmesh eval-seg-study` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Study {
+    /// PostProcessCa2Seg on a degraded truth.
+    Post,
+    /// The threshold segmenter per preset, artefacts off and on.
+    Threshold,
+    /// `post`, then `threshold`.
+    All,
+    /// One threshold-cohort case, voxel by voxel.
+    Probe,
+}
+
+/// Arguments of `calcmesh eval-seg-study`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct SegStudyArgs {
+    /// The study.
+    #[arg(value_enum, default_value = "all")]
+    pub study: Study,
+    /// Phantoms per cohort (the threshold cohort has them with artefacts off and on).
+    #[arg(long, default_value_t = 30)]
+    pub phantoms: usize,
+    /// First seed of the post-processing cohort; the threshold cohort starts 1000 later;
+    /// `probe`: the seed of the case.
+    #[arg(long, default_value_t = 1)]
+    pub seed_base: u64,
+    /// A line per case of the threshold cohort.
+    #[arg(long)]
+    pub per_case: bool,
+    /// The threshold segmenter's error breakdown and its noise-free ceilings.
+    #[arg(long)]
+    pub diag: bool,
+    /// The per-lesion ceiling on the real images (about 15 times the run time).
+    #[arg(long)]
+    pub oracle_real: bool,
+    /// Every phantom of the threshold cohort with this noise σ (HU) instead of its own.
+    #[arg(long, value_name = "HU")]
+    pub noise: Option<f64>,
+    /// A `ThresholdParams` variant as JSON (repeatable); default: the `[segment]` table.
+    #[arg(long, value_name = "JSON")]
+    pub variant: Vec<String>,
+    /// Cut every lesion of the per-lesion ceiling at this fraction of its peak.
+    #[arg(long, value_name = "F")]
+    pub oracle_const: Option<f64>,
+    /// A line per lesion of the per-lesion ceiling.
+    #[arg(long)]
+    pub oracle_dump: bool,
+    /// Configuration (TOML, as for `calcmesh run --config`): `[segment]` and `[postprocess]`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+/// Runs the study of `args` with `config`'s `[segment]` and `[postprocess]` tables.
+pub fn run(args: &SegStudyArgs, config: &Config) -> Result<()> {
+    let mut variants: Vec<(String, ThresholdParams)> = Vec::new();
+    for j in &args.variant {
+        let tp = serde_json::from_str(j).with_context(|| format!("--variant {j}: not ThresholdParams JSON"))?;
+        variants.push((j.clone(), tp));
+    }
     if variants.is_empty() {
-        variants.push(("default".into(), ThresholdParams::default()));
+        variants.push(("default".into(), config.segment.threshold.clone()));
     }
     println!("threads: {}", rayon::current_num_threads());
-    if mode == "probe" {
-        probe(first, &variants[0].1);
-        return;
+    if args.study == Study::Probe {
+        probe(args.seed_base, &variants[0].1)?;
+        return Ok(());
     }
-    if mode == "post" || mode == "all" {
-        eval_postprocess(cases, first);
+    if matches!(args.study, Study::Post | Study::All) {
+        eval_postprocess(args.phantoms, args.seed_base, &config.postprocess.params);
     }
-    if mode == "threshold" || mode == "all" {
-        eval_threshold(cases, first + 1000, &variants, Flags { verbose, diag, oracle_real: oracle_real_on, noise });
+    if matches!(args.study, Study::Threshold | Study::All) {
+        let flags = Flags {
+            verbose: args.per_case,
+            diag: args.diag,
+            oracle_real: args.oracle_real,
+            noise: args.noise,
+            oracle_const: args.oracle_const,
+            oracle_dump: args.oracle_dump,
+        };
+        eval_threshold(args.phantoms, args.seed_base + 1000, &variants, flags);
     }
+    Ok(())
 }
 
 /// Per-case result of the post-processing evaluation.
@@ -220,82 +282,89 @@ fn degrade(p: &Phantom, tissue: &Volume<u8>, seed: u64) -> Degraded {
     Degraded { y0: y, outside, components: members.len(), would_vanish }
 }
 
-fn eval_postprocess(cases: usize, first: u64) {
+fn eval_postprocess(cases: usize, first: u64, pp: &PostprocessParams) {
     let presets = [Preset::Mild, Preset::Moderate, Preset::Severe, Preset::Default];
-    let mut rows = Vec::new();
     println!("\n## PostProcessCa2Seg on degraded truth\n");
-    for c in 0..cases {
-        let seed = first + c as u64;
-        let preset = presets[c % presets.len()];
-        let params = PhantomParams { seed, preset, ..Default::default() };
-        let p = match generate(&params) {
-            Ok(p) => p,
-            Err(e) => {
-                println!("seed {seed} {preset}: phantom failed: {e}");
-                continue;
-            }
-        };
-        let (_, tissue) = heart_tissue(&p);
-        let deg = degrade(&p, &tissue, seed);
-        let y0 = &deg.y0;
-        let bvh = TriangleBvh::new(&boundary_surface(&p.heart, |_| true));
-        let t = Instant::now();
-        let out = match postprocess(y0, &p.heart, &PartMap::default(), &PostprocessParams::default()) {
-            Ok(o) => o,
-            Err(e) => {
-                println!("seed {seed} {preset}: postprocess failed: {e}");
-                continue;
-            }
-        };
-        let seconds = t.elapsed().as_secs_f64();
-        let y = &out.y_ca2;
-        let cd = (cd_heart(y0, &bvh).unwrap_or(f64::NAN), cd_heart(y, &bvh).unwrap_or(f64::NAN));
-        let d = (dice(y0, &p.truth).unwrap(), dice(y, &p.truth_fine).unwrap());
-        // the same comparison on the 3× grid: the degraded input and the truth, upsampled
-        let d_fine_before = dice(&y0.resample_nearest(y.dims, *y.affine()), &p.truth_fine).unwrap();
-        let d_ceiling = dice(&p.truth.resample_nearest(y.dims, *y.affine()), &p.truth_fine).unwrap();
-        // outside islands surviving: an output voxel whose centre is within 1 image voxel
-        // of an inserted outside island
-        let s = p.image.spacing()[0];
-        let fine_pts: Vec<[f64; 3]> =
-            (0..y.len()).filter(|&n| y.data[n] != 0).map(|n| y.voxel_to_world(y.ijk(n).map(|x| x as f64))).collect();
-        let survived = deg
-            .outside
-            .iter()
-            .filter(|isl| {
-                isl.iter().any(|&n| {
-                    let w = p.image.voxel_to_world(p.image.ijk(n).map(|x| x as f64));
-                    fine_pts.iter().any(|q| (0..3).map(|a| (w[a] - q[a]).powi(2)).sum::<f64>() <= s * s)
-                })
+    let rows: Vec<PostCase> =
+        (0..cases).filter_map(|c| post_case(first + c as u64, presets[c % presets.len()], pp)).collect();
+    post_table(&rows);
+}
+
+/// One phantom: its truth degraded, post-processed with `pp`, measured; a line printed.
+/// `None` (with a line saying why) when the phantom or the post-processing failed.
+fn post_case(seed: u64, preset: Preset, pp: &PostprocessParams) -> Option<PostCase> {
+    let params = PhantomParams { seed, preset, ..Default::default() };
+    let p = match generate(&params) {
+        Ok(p) => p,
+        Err(e) => {
+            println!("seed {seed} {preset}: phantom failed: {e}");
+            return None;
+        }
+    };
+    let (_, tissue) = heart_tissue(&p);
+    let deg = degrade(&p, &tissue, seed);
+    let y0 = &deg.y0;
+    let bvh = TriangleBvh::new(&boundary_surface(&p.heart, |_| true));
+    let t = Instant::now();
+    let out = match postprocess(y0, &p.heart, &PartMap::default(), pp) {
+        Ok(o) => o,
+        Err(e) => {
+            println!("seed {seed} {preset}: postprocess failed: {e}");
+            return None;
+        }
+    };
+    let seconds = t.elapsed().as_secs_f64();
+    let y = &out.y_ca2;
+    let cd = (cd_heart(y0, &bvh).unwrap_or(f64::NAN), cd_heart(y, &bvh).unwrap_or(f64::NAN));
+    let d = (dice(y0, &p.truth).unwrap(), dice(y, &p.truth_fine).unwrap());
+    // the same comparison on the 3× grid: the degraded input and the truth, upsampled
+    let d_fine_before = dice(&y0.resample_nearest(y.dims, *y.affine()), &p.truth_fine).unwrap();
+    let d_ceiling = dice(&p.truth.resample_nearest(y.dims, *y.affine()), &p.truth_fine).unwrap();
+    // outside islands surviving: an output voxel whose centre is within 1 image voxel
+    // of an inserted outside island
+    let s = p.image.spacing()[0];
+    let fine_pts: Vec<[f64; 3]> =
+        (0..y.len()).filter(|&n| y.data[n] != 0).map(|n| y.voxel_to_world(y.ijk(n).map(|x| x as f64))).collect();
+    let survived = deg
+        .outside
+        .iter()
+        .filter(|isl| {
+            isl.iter().any(|&n| {
+                let w = p.image.voxel_to_world(p.image.ijk(n).map(|x| x as f64));
+                fine_pts.iter().any(|q| (0..3).map(|a| (w[a] - q[a]).powi(2)).sum::<f64>() <= s * s)
             })
-            .count();
-        println!(
-            "seed {seed:3} {:8} CD_heart {:.3} -> {:.3} mm  Dice {:.3} (input vs truth) -> {:.3} (output vs 3x truth); 3x grid: input {:.3}, truth {:.3}  outside FP islands {} -> {}  components {} ({} capped from vanishing)  {:.2} s  (iterations {:?}, {:?})",
-            preset.name(),
-            cd.0,
-            cd.1,
-            d.0,
-            d.1,
-            d_fine_before,
-            d_ceiling,
-            deg.outside.len(),
-            survived,
-            deg.components,
-            deg.would_vanish,
-            seconds,
-            out.report.groups.iter().map(|g| g.iterations).collect::<Vec<_>>(),
-            out.report.groups.iter().map(|g| g.stop_reason.as_str()).collect::<Vec<_>>()
-        );
-        rows.push(PostCase {
-            preset,
-            cd_heart: cd,
-            dice: d,
-            dice_fine: (d_fine_before, d_ceiling),
-            fp_outside: (deg.outside.len(), survived),
-            components: (deg.components, deg.would_vanish),
-            seconds,
-        });
-    }
+        })
+        .count();
+    println!(
+        "seed {seed:3} {:8} CD_heart {:.3} -> {:.3} mm  Dice {:.3} (input vs truth) -> {:.3} (output vs 3x truth); 3x grid: input {:.3}, truth {:.3}  outside FP islands {} -> {}  components {} ({} capped from vanishing)  {:.2} s  (iterations {:?}, {:?})",
+        preset.name(),
+        cd.0,
+        cd.1,
+        d.0,
+        d.1,
+        d_fine_before,
+        d_ceiling,
+        deg.outside.len(),
+        survived,
+        deg.components,
+        deg.would_vanish,
+        seconds,
+        out.report.groups.iter().map(|g| g.iterations).collect::<Vec<_>>(),
+        out.report.groups.iter().map(|g| g.stop_reason.as_str()).collect::<Vec<_>>()
+    );
+    Some(PostCase {
+        preset,
+        cd_heart: cd,
+        dice: d,
+        dice_fine: (d_fine_before, d_ceiling),
+        fp_outside: (deg.outside.len(), survived),
+        components: (deg.components, deg.would_vanish),
+        seconds,
+    })
+}
+
+/// The means over the cases, the table and the verdicts on issue 6's targets.
+fn post_table(rows: &[PostCase]) {
     // means over the cases where the value is defined (CD_heart is undefined for an empty
     // mask; Dice is left out where the truth on the image grid is empty: sub-voxel calcium)
     let mean = |f: &dyn Fn(&PostCase) -> f64| {
@@ -386,7 +455,7 @@ struct Case {
 /// The per-lesion oracle: components of `bl ≥ 0.05` (26-connected), each cut at the
 /// fraction of its peak that maximises the case's Dice against `truth` (coordinate
 /// ascent over the components, fractions 0.10–0.90 in steps of 0.025).
-fn oracle_per_lesion(bl: &[f32], truth: &Volume<u8>) -> f64 {
+fn oracle_per_lesion(bl: &[f32], truth: &Volume<u8>, flags: Flags) -> f64 {
     let mask = Volume::from_data(truth.dims, *truth.affine(), bl.iter().map(|&v| (v >= 0.05) as u8).collect()).unwrap();
     let comps = label_components(&mask);
     let k = comps.count();
@@ -420,10 +489,10 @@ fn oracle_per_lesion(bl: &[f32], truth: &Volume<u8>) -> f64 {
         })
         .collect();
     let (mut choice, _) = best_choice(&counts, truth_total, 16);
-    if let Some(f) = std::env::var("ORACLE_CONST").ok().and_then(|v| v.parse::<f64>().ok()) {
+    if let Some(f) = flags.oracle_const {
         choice.iter_mut().for_each(|c| *c = ((f - 0.10) / 0.025).round().clamp(0.0, 32.0) as usize);
     }
-    if std::env::var_os("ORACLE_DUMP").is_some() {
+    if flags.oracle_dump {
         for c in 0..k {
             let tv = members[c].iter().filter(|&&n| truth.data[n] != 0).count();
             if tv == 0 {
@@ -442,19 +511,35 @@ fn oracle_per_lesion(bl: &[f32], truth: &Volume<u8>) -> f64 {
 /// What `eval_threshold` prints beyond its tables.
 #[derive(Clone, Copy)]
 struct Flags {
-    /// A line per case (`-v`).
+    /// A line per case (`--per-case`).
     verbose: bool,
     /// Error breakdown and the noise-free ceilings (`--diag`).
     diag: bool,
     /// The real-image per-lesion ceiling (`--oracle-real`).
     oracle_real: bool,
-    /// The images' noise σ, HU, instead of the phantoms' own (`--noise=HU`).
+    /// The images' noise σ, HU, instead of the phantoms' own (`--noise HU`).
     noise: Option<f64>,
+    /// Every lesion of the per-lesion oracle cut at this fraction of its peak instead of
+    /// its best (`--oracle-const F`).
+    oracle_const: Option<f64>,
+    /// A line per lesion of the per-lesion oracle (`--oracle-dump`).
+    oracle_dump: bool,
 }
 
 fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams)], flags: Flags) {
-    let Flags { verbose, diag, oracle_real: oracle_real_on, noise } = flags;
     println!("\n## Threshold segmenter\n");
+    let cohort = threshold_cohort(cases, first, flags);
+    for (name, tp) in variants {
+        println!("\n### variant {name}: {}\n", serde_json::to_string(tp).unwrap_or_default());
+        print_scores(&score_variant(&cohort, tp, flags));
+    }
+}
+
+/// The threshold cohort: `cases` phantoms from seed `first`, presets cycled, artefacts off
+/// then on, each with its noise-free ceilings (kept so every variant is scored on the
+/// same images).
+fn threshold_cohort(cases: usize, first: u64, flags: Flags) -> Vec<Case> {
+    let noise = flags.noise;
     let mut cohort = Vec::new();
     for artefacts in [false, true] {
         for c in 0..cases {
@@ -483,8 +568,11 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
                             .unwrap();
                     let oracle =
                         if p.truth.data.iter().any(|&v| v != 0) { dice(&half, &p.truth).unwrap() } else { f64::NAN };
-                    let oracle_lesion =
-                        if p.truth.data.iter().any(|&v| v != 0) { oracle_per_lesion(&bl, &p.truth) } else { f64::NAN };
+                    let oracle_lesion = if p.truth.data.iter().any(|&v| v != 0) {
+                        oracle_per_lesion(&bl, &p.truth, flags)
+                    } else {
+                        f64::NAN
+                    };
                     let (_, tissue) = heart_tissue(&p);
                     cohort.push(Case {
                         seed,
@@ -503,143 +591,162 @@ fn eval_threshold(cases: usize, first: u64, variants: &[(String, ThresholdParams
             }
         }
     }
-    for (name, tp) in variants {
-        println!("\n### variant {name}: {}\n", serde_json::to_string(tp).unwrap());
-        // (artefacts, preset) -> (dice values, fp values)
-        let mut acc: std::collections::BTreeMap<(bool, usize), (Vec<f64>, Vec<usize>)> = Default::default();
-        // (artefacts) -> (dice, truth voxels) of every non-empty target
-        let mut sized: std::collections::BTreeMap<bool, Vec<(f64, usize)>> = Default::default();
-        let mut times = Vec::new();
-        // (artefacts) -> error breakdown summed over the cohort
-        let mut diags: std::collections::BTreeMap<bool, Diag> = Default::default();
-        let mut oracles: std::collections::BTreeMap<bool, Vec<f64>> = Default::default();
-        let mut oracles_lesion: std::collections::BTreeMap<bool, Vec<f64>> = Default::default();
-        let mut oracles_real: std::collections::BTreeMap<bool, Vec<f64>> = Default::default();
-        for case in &cohort {
-            let t = Instant::now();
-            let out = match threshold(&case.image, &case.heart, &PartMap::default(), tp) {
-                Ok(o) => o,
-                Err(e) => {
-                    println!("seed {} {}: threshold failed: {e}", case.seed, case.preset);
-                    continue;
-                }
-            };
-            times.push(t.elapsed().as_secs_f64());
-            let pi = Preset::ALL.iter().position(|&p| p == case.preset).unwrap();
-            let e = acc.entry((case.artefacts, pi)).or_default();
-            let truth_voxels = case.truth.data.iter().filter(|&&v| v != 0).count();
-            let r = &out.report;
-            let inter = out.y0.data.iter().zip(&case.truth.data).filter(|(&a, &b)| a != 0 && b != 0).count();
-            if truth_voxels == 0 {
-                e.1.push(r.voxels);
-            } else {
-                let d = dice(&out.y0, &case.truth).unwrap();
-                e.0.push(d);
-                sized.entry(case.artefacts).or_default().push((d, truth_voxels));
+    cohort
+}
+
+/// One variant's scores over the cohort.
+#[derive(Default)]
+struct Scores {
+    /// (artefacts, preset) → (Dice of the non-empty targets, false-positive voxels of the empty ones).
+    acc: BTreeMap<(bool, usize), (Vec<f64>, Vec<usize>)>,
+    /// artefacts → (Dice, truth voxels) of every non-empty target.
+    sized: BTreeMap<bool, Vec<(f64, usize)>>,
+    /// Seconds per case.
+    times: Vec<f64>,
+    /// artefacts → error breakdown summed over the cohort (`--diag`).
+    diags: BTreeMap<bool, Diag>,
+    /// artefacts → the blur, per-lesion and real-image ceilings of the non-empty targets.
+    oracles: BTreeMap<bool, Vec<f64>>,
+    oracles_lesion: BTreeMap<bool, Vec<f64>>,
+    oracles_real: BTreeMap<bool, Vec<f64>>,
+}
+
+/// Runs the threshold segmenter with `tp` on every case (a line per case with
+/// `--per-case`).
+fn score_variant(cohort: &[Case], tp: &ThresholdParams, flags: Flags) -> Scores {
+    let Flags { verbose, diag, oracle_real: oracle_real_on, .. } = flags;
+    let mut scores = Scores::default();
+    let Scores { acc, sized, times, diags, oracles, oracles_lesion, oracles_real } = &mut scores;
+    for case in cohort {
+        let t = Instant::now();
+        let out = match threshold(&case.image, &case.heart, &PartMap::default(), tp) {
+            Ok(o) => o,
+            Err(e) => {
+                println!("seed {} {}: threshold failed: {e}", case.seed, case.preset);
+                continue;
             }
+        };
+        times.push(t.elapsed().as_secs_f64());
+        let pi = Preset::ALL.iter().position(|&p| p == case.preset).unwrap();
+        let e = acc.entry((case.artefacts, pi)).or_default();
+        let truth_voxels = case.truth.data.iter().filter(|&&v| v != 0).count();
+        let r = &out.report;
+        let inter = out.y0.data.iter().zip(&case.truth.data).filter(|(&a, &b)| a != 0 && b != 0).count();
+        if truth_voxels == 0 {
+            e.1.push(r.voxels);
+        } else {
+            let d = dice(&out.y0, &case.truth).unwrap();
+            e.0.push(d);
+            sized.entry(case.artefacts).or_default().push((d, truth_voxels));
+        }
+        if verbose {
+            println!(
+                "seed {:4} {:8} art {} pred {:5} truth {:5} tp {:5} dice {:.3} (LA {:.0} SD {:.1} tissue {:.0} blur {:.2} SD_E {:.1} T {:.0}, kept {} far {} small {}) {:.2} s",
+                case.seed,
+                case.preset.name(),
+                case.artefacts as u8,
+                r.voxels,
+                truth_voxels,
+                inter,
+                if truth_voxels > 0 { 2.0 * inter as f64 / (r.voxels + truth_voxels) as f64 } else { f64::NAN },
+                r.lumen_mean_hu,
+                r.lumen_sd_hu,
+                r.tissue_hu,
+                r.blur_mm,
+                r.excess_sd_hu,
+                r.threshold_hu,
+                r.components_kept,
+                r.components_removed_far,
+                r.components_removed_small,
+                r.seconds
+            );
+        }
+        if oracle_real_on && truth_voxels > 0 {
+            oracles_real.entry(case.artefacts).or_default().push(oracle_real(case, tp));
+        }
+        if diag {
+            if truth_voxels > 0 {
+                oracles.entry(case.artefacts).or_default().push(case.oracle);
+                oracles_lesion.entry(case.artefacts).or_default().push(case.oracle_lesion);
+            }
+            let dg = diagnose(&out.y0, case);
             if verbose {
-                println!(
-                    "seed {:4} {:8} art {} pred {:5} truth {:5} tp {:5} dice {:.3} (LA {:.0} SD {:.1} tissue {:.0} blur {:.2} SD_E {:.1} T {:.0}, kept {} far {} small {}) {:.2} s",
-                    case.seed,
-                    case.preset.name(),
-                    case.artefacts as u8,
-                    r.voxels,
-                    truth_voxels,
-                    inter,
-                    if truth_voxels > 0 { 2.0 * inter as f64 / (r.voxels + truth_voxels) as f64 } else { f64::NAN },
-                    r.lumen_mean_hu,
-                    r.lumen_sd_hu,
-                    r.tissue_hu,
-                    r.blur_mm,
-                    r.excess_sd_hu,
-                    r.threshold_hu,
-                    r.components_kept,
-                    r.components_removed_far,
-                    r.components_removed_small,
-                    r.seconds
-                );
+                println!("    {}", dg.line());
             }
-            if oracle_real_on && truth_voxels > 0 {
-                oracles_real.entry(case.artefacts).or_default().push(oracle_real(case, tp));
-            }
-            if diag {
-                if truth_voxels > 0 {
-                    oracles.entry(case.artefacts).or_default().push(case.oracle);
-                    oracles_lesion.entry(case.artefacts).or_default().push(case.oracle_lesion);
-                }
-                let dg = diagnose(&out.y0, case);
-                if verbose {
-                    println!("    {}", dg.line());
-                }
-                diags.entry(case.artefacts).or_default().add(&dg);
-            }
+            diags.entry(case.artefacts).or_default().add(&dg);
         }
-        let ceilings = [
-            ("blur ceiling (noise-free fraction blurred like the calcium, at ½)", &oracles),
-            (
-                "per-lesion ceiling (the same field, each lesion cut at its best fraction of its peak, chosen with the truth)",
-                &oracles_lesion,
-            ),
-            ("real-image per-lesion ceiling (the segmenter's cut at 0.15–0.85 of the peak, chosen per lesion with the truth)", &oracles_real),
-        ];
-        for (what, per_art) in ceilings {
-            for (art, o) in per_art {
-                println!(
-                    "artefacts {}: {what} Dice {:.3} over {} non-empty targets; per case {:.2?}",
-                    if *art { "on" } else { "off" },
-                    o.iter().sum::<f64>() / o.len().max(1) as f64,
-                    o.len(),
-                    o
-                );
-            }
-        }
-        for (art, dg) in &diags {
-            println!("error breakdown, artefacts {}: {}", if *art { "on" } else { "off" }, dg.line());
-            dg.table();
-        }
-        println!("| artefacts | preset | cases | Dice mean | Dice min | FP voxels mean | FP max |");
-        println!("|---|---|---|---|---|---|---|");
-        for art in [false, true] {
-            let mut all_d = Vec::new();
-            let mut all_fp = Vec::new();
-            for (pi, p) in Preset::ALL.iter().enumerate() {
-                let Some((d, fp)) = acc.get(&(art, pi)) else { continue };
-                all_d.extend_from_slice(d);
-                all_fp.extend_from_slice(fp);
-                println!(
-                    "| {} | {} | {} | {} |",
-                    if art { "on" } else { "off" },
-                    p.name(),
-                    d.len() + fp.len(),
-                    stats(d, fp)
-                );
-            }
+    }
+    scores
+}
+
+/// The ceilings, the error breakdown and the per-preset table of one variant.
+fn print_scores(scores: &Scores) {
+    let Scores { acc, sized, times, diags, oracles, oracles_lesion, oracles_real } = scores;
+    let ceilings = [
+        ("blur ceiling (noise-free fraction blurred like the calcium, at ½)", oracles),
+        (
+            "per-lesion ceiling (the same field, each lesion cut at its best fraction of its peak, chosen with the truth)",
+            oracles_lesion,
+        ),
+        ("real-image per-lesion ceiling (the segmenter's cut at 0.15–0.85 of the peak, chosen per lesion with the truth)", oracles_real),
+    ];
+    for (what, per_art) in ceilings {
+        for (art, o) in per_art {
             println!(
-                "| {} | **all** | {} | {} |",
+                "artefacts {}: {what} Dice {:.3} over {} non-empty targets; per case {:.2?}",
+                if *art { "on" } else { "off" },
+                o.iter().sum::<f64>() / o.len().max(1) as f64,
+                o.len(),
+                o
+            );
+        }
+    }
+    for (art, dg) in diags {
+        println!("error breakdown, artefacts {}: {}", if *art { "on" } else { "off" }, dg.line());
+        dg.table();
+    }
+    println!("| artefacts | preset | cases | Dice mean | Dice min | FP voxels mean | FP max |");
+    println!("|---|---|---|---|---|---|---|");
+    for art in [false, true] {
+        let mut all_d = Vec::new();
+        let mut all_fp = Vec::new();
+        for (pi, p) in Preset::ALL.iter().enumerate() {
+            let Some((d, fp)) = acc.get(&(art, pi)) else { continue };
+            all_d.extend_from_slice(d);
+            all_fp.extend_from_slice(fp);
+            println!(
+                "| {} | {} | {} | {} |",
                 if art { "on" } else { "off" },
-                all_d.len() + all_fp.len(),
-                stats(&all_d, &all_fp)
+                p.name(),
+                d.len() + fp.len(),
+                stats(d, fp)
             );
         }
-        println!("time per case mean {:.2} s", times.iter().sum::<f64>() / times.len().max(1) as f64);
-        // the headline is every non-empty target (image-grid truth with at least one voxel);
-        // targets of 1–2 image voxels are calcium at or below the resolution and noise
-        // floor, so the mean without them is shown beside it, labelled, never instead
-        for art in [false, true] {
-            let v = sized.get(&art).cloned().unwrap_or_default();
-            let mean = |f: &dyn Fn(usize) -> bool| {
-                let d: Vec<f64> = v.iter().filter(|x| f(x.1)).map(|x| x.0).collect();
-                (d.iter().sum::<f64>() / d.len().max(1) as f64, d.len())
-            };
-            let (all, n_all) = mean(&|_| true);
-            let (big, n_big) = mean(&|t| t >= MIN_SCORABLE_VOXELS);
-            println!(
-                "artefacts {}: Dice over all {n_all} non-empty targets {all:.3}; over the {n_big} with ≥ {MIN_SCORABLE_VOXELS} truth voxels {big:.3} (the other {} have 1–{} voxels)",
-                if art { "on " } else { "off" },
-                n_all - n_big,
-                MIN_SCORABLE_VOXELS - 1
-            );
-        }
+        println!(
+            "| {} | **all** | {} | {} |",
+            if art { "on" } else { "off" },
+            all_d.len() + all_fp.len(),
+            stats(&all_d, &all_fp)
+        );
+    }
+    println!("time per case mean {:.2} s", times.iter().sum::<f64>() / times.len().max(1) as f64);
+    // the headline is every non-empty target (image-grid truth with at least one voxel);
+    // targets of 1–2 image voxels are calcium at or below the resolution and noise
+    // floor, so the mean without them is shown beside it, labelled, never instead
+    for art in [false, true] {
+        let v = sized.get(&art).cloned().unwrap_or_default();
+        let mean = |f: &dyn Fn(usize) -> bool| {
+            let d: Vec<f64> = v.iter().filter(|x| f(x.1)).map(|x| x.0).collect();
+            (d.iter().sum::<f64>() / d.len().max(1) as f64, d.len())
+        };
+        let (all, n_all) = mean(&|_| true);
+        let (big, n_big) = mean(&|t| t >= MIN_SCORABLE_VOXELS);
+        println!(
+            "artefacts {}: Dice over all {n_all} non-empty targets {all:.3}; over the {n_big} with ≥ {MIN_SCORABLE_VOXELS} truth voxels {big:.3} (the other {} have 1–{} voxels)",
+            if art { "on " } else { "off" },
+            n_all - n_big,
+            MIN_SCORABLE_VOXELS - 1
+        );
     }
 }
 
@@ -828,10 +935,10 @@ fn diagnose(y0: &Volume<u8>, case: &Case) -> Diag {
 
 /// `probe SEED`: one case (preset by the cohort's rule, artefacts off), its nodules and
 /// every truth or predicted voxel (HU, calcium fraction, tissue, predicted, truth).
-fn probe(seed: u64, tp: &ThresholdParams) {
+fn probe(seed: u64, tp: &ThresholdParams) -> Result<()> {
     let preset = Preset::ALL[(seed.saturating_sub(1001) % 5) as usize];
-    let p = generate(&PhantomParams { seed, preset, ..Default::default() }).expect("phantom");
-    let out = threshold(&p.image, &p.heart, &PartMap::default(), tp).expect("threshold");
+    let p = generate(&PhantomParams { seed, preset, ..Default::default() }).context("the phantom")?;
+    let out = threshold(&p.image, &p.heart, &PartMap::default(), tp).context("the threshold segmenter")?;
     println!("seed {seed} {preset}: {:?}", out.report);
     for n in &p.info.nodules {
         println!(
@@ -861,6 +968,7 @@ fn probe(seed: u64, tp: &ThresholdParams) {
             );
         }
     }
+    Ok(())
 }
 
 /// The per-lesion ceiling of the real segmenter on the real image (`--oracle-real`): the

@@ -17,15 +17,18 @@
 //! a phantom with only sub-voxel calcium (small `mild` nodules) is in neither mean, and
 //! the tables count such cases. The same split holds for both rows of a segmenter.
 //!
-//! A segmenter is one entry of [`segmenters`]: a name and a function from a phantom to a
-//! mask on its image grid: the adaptive threshold, and in a build with the `unet` feature the
-//! U-Net (`--model`, default the built-in phantom model) run inside the heart mesh's box.
+//! A segmenter is a [`Segmenter`]: a name and a function from a phantom to a mask on its
+//! image grid: the adaptive threshold ([`threshold_segmenter`], the `[segment]` table of
+//! `--config`), and in a CLI built with the `unet` feature the U-Net (`--model`, default the
+//! built-in phantom model) run inside the heart mesh's box. Post-processing uses the
+//! `[postprocess]` table of `--config`.
 
 use anyhow::{Context, Result};
 use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::topology::boundary_surface;
 use calcmesh_mesh::Volume;
 use calcmesh_phantom::{generate, Phantom, PhantomParams, Preset};
+use calcmesh_pipeline::config::Config;
 use calcmesh_pipeline::parts::PartMap;
 use calcmesh_pipeline::postprocess::{postprocess, PostprocessParams};
 use calcmesh_pipeline::seg_metrics::{dice, evaluate, SegMetrics};
@@ -34,7 +37,7 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
 
-/// Arguments of `calcmesh eval-seg`.
+/// Arguments of `calcmesh eval-seg` (a build with the U-Net adds `--model`).
 #[derive(Clone, Debug, clap::Args)]
 pub struct EvalSegArgs {
     /// Number of generated phantoms (presets none, mild, moderate, severe, default cycled;
@@ -50,10 +53,10 @@ pub struct EvalSegArgs {
     /// Output folder for cases.csv, summary.csv and summary.json.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// U-Net model (.safetensors) of the `unet` rows; default: the built-in phantom model.
-    #[cfg(feature = "unet")]
+    /// Configuration (TOML, as for `calcmesh run --config`): the threshold segmenter's
+    /// `[segment]` fields and `[postprocess]`; defaults otherwise.
     #[arg(long)]
-    pub model: Option<PathBuf>,
+    pub config: Option<PathBuf>,
 }
 
 /// The segmentation function of a [`Segmenter`].
@@ -67,25 +70,13 @@ pub struct Segmenter {
     pub run: SegmentFn,
 }
 
-/// The segmenters evaluated, in table order: `threshold`, then `unet` in a build with the
-/// `unet` feature (the model is loaded once, here; an unreadable model is an error).
-pub fn segmenters(args: &EvalSegArgs) -> Result<Vec<Segmenter>> {
-    let _ = args;
-    #[allow(unused_mut)]
-    let mut list = vec![Segmenter { name: "threshold", run: Box::new(threshold_segmenter) }];
-    #[cfg(feature = "unet")]
-    {
-        let seg = crate::unet_cmd::load_segmenter(args.model.as_deref())?;
-        list.push(Segmenter {
-            name: "unet",
-            run: Box::new(move |p: &Phantom| seg.segment_heart(&p.image, &p.heart).context("the U-Net")),
-        });
+/// The adaptive threshold with `params` (the `[segment]` table), named `threshold`: the
+/// first row of every table, so other segmenters are read against it.
+pub fn threshold_segmenter(params: ThresholdParams) -> Segmenter {
+    Segmenter {
+        name: "threshold",
+        run: Box::new(move |p: &Phantom| Ok(threshold(&p.image, &p.heart, &PartMap::default(), &params)?.y0)),
     }
-    Ok(list)
-}
-
-fn threshold_segmenter(p: &Phantom) -> Result<Volume<u8>> {
-    Ok(threshold(&p.image, &p.heart, &PartMap::default(), &ThresholdParams::default())?.y0)
 }
 
 /// One row of cases.csv.
@@ -215,12 +206,15 @@ pub fn cohort(args: &EvalSegArgs) -> Vec<PhantomParams> {
         .collect()
 }
 
-/// Runs the evaluation.
-pub fn run(args: &EvalSegArgs, quiet: bool) -> Result<()> {
-    anyhow::ensure!(args.phantoms > 0, "--phantoms must be at least 1");
-    let segs = segmenters(args)?;
+/// Segments and post-processes every phantom of the cohort with every segmenter: two
+/// rows per case and segmenter (without, with post-processing), in cohort order.
+fn case_rows(
+    args: &EvalSegArgs,
+    post_params: &PostprocessParams,
+    segs: &[Segmenter],
+    quiet: bool,
+) -> Result<Vec<CaseRow>> {
     let mut cases: Vec<CaseRow> = Vec::new();
-    let t0 = Instant::now();
     for params in cohort(args) {
         let label =
             format!("seed {} {} artefacts {}", params.seed, params.preset, if params.streaks { "on" } else { "off" });
@@ -233,13 +227,13 @@ pub fn run(args: &EvalSegArgs, quiet: bool) -> Result<()> {
         } else {
             "subvoxel"
         };
-        for s in &segs {
+        for s in segs {
             let t = Instant::now();
             let y0 = (s.run)(&p).with_context(|| format!("{} on phantom {label}", s.name))?;
             let t_seg = t.elapsed().as_secs_f64();
             let m0 = evaluate(&y0, &p.truth, Some(&bvh))?;
             let t = Instant::now();
-            let post = postprocess(&y0, &p.heart, &PartMap::default(), &PostprocessParams::default())
+            let post = postprocess(&y0, &p.heart, &PartMap::default(), post_params)
                 .with_context(|| format!("post-processing the {} segmentation of phantom {label}", s.name))?;
             let t_post = t.elapsed().as_secs_f64();
             let m1 = evaluate(&post.y_ca2, &p.truth_fine, Some(&bvh))?;
@@ -269,8 +263,16 @@ pub fn run(args: &EvalSegArgs, quiet: bool) -> Result<()> {
             }
         }
     }
+    Ok(cases)
+}
+
+/// Runs the evaluation of `segs` (in table order) with `config`'s `[postprocess]`.
+pub fn run(args: &EvalSegArgs, config: &Config, segs: &[Segmenter], quiet: bool) -> Result<()> {
+    anyhow::ensure!(args.phantoms > 0, "--phantoms must be at least 1");
+    let t0 = Instant::now();
+    let cases = case_rows(args, &config.postprocess.params, segs, quiet)?;
     let mut summary = Vec::new();
-    for s in &segs {
+    for s in segs {
         for post in [false, true] {
             let rows: Vec<&CaseRow> = cases.iter().filter(|r| r.segmenter == s.name && r.post == post).collect();
             summary.push(summarise(&rows, s.name, post, "all"));
