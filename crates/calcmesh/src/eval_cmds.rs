@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 /// Arguments of `calcmesh eval-seg`: the evaluation's, and the U-Net model in a build with it.
 #[derive(Clone, Debug, clap::Args)]
-pub struct EvalSegArgs {
+pub struct EvalSegCmd {
     /// The evaluation's arguments.
     #[command(flatten)]
     pub eval: eval_seg::EvalSegArgs,
@@ -36,7 +36,7 @@ pub fn eval_mesh(args: &eval_mesh::EvalMeshArgs, quiet: bool) -> Result<()> {
 
 /// `calcmesh eval-seg`: the threshold segmenter of `[segment]`, and the U-Net in a build
 /// with it (the model loaded once, here; an unreadable model is an error).
-pub fn eval_seg(args: &EvalSegArgs, quiet: bool) -> Result<()> {
+pub fn eval_seg(args: &EvalSegCmd, quiet: bool) -> Result<()> {
     let config = checked_config(args.eval.config.as_deref(), None, None)?;
     #[allow(unused_mut)]
     let mut segs = vec![eval_seg::threshold_segmenter(config.segment.threshold.clone())];

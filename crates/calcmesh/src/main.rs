@@ -120,7 +120,7 @@ enum Command {
     EvalMesh(calcmesh_eval::eval_mesh::EvalMeshArgs),
     /// The paper's Table 1 columns (Dice, HD95, CD, CD_heart, false positives) for the
     /// segmenters, with and without post-processing, over a phantom cohort.
-    EvalSeg(eval_cmds::EvalSegArgs),
+    EvalSeg(eval_cmds::EvalSegCmd),
     /// Studies of the segmentation stages over phantoms: PostProcessCa2Seg on a degraded
     /// truth (`post`), the threshold segmenter per preset with its error breakdown and
     /// ceilings (`threshold`), one case voxel by voxel (`probe`).
