@@ -59,9 +59,11 @@
 
 use anyhow::{bail, Context, Result};
 use calcmesh_io::{image, mesh_io};
+use calcmesh_phantom::defects::HeartDefect;
 use calcmesh_phantom::{PhantomParams, Preset};
 use calcmesh_pipeline::calcify::{calcify, Calcified, Input, Mask};
 use calcmesh_pipeline::config::{Config, PostprocessConfig};
+use calcmesh_pipeline::heart_check::{HeartFrame, HeartParams};
 use calcmesh_pipeline::mesh_stage::{MeshParams, MeshReport};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::{Deserialize, Serialize};
@@ -92,6 +94,11 @@ pub struct EvalMeshArgs {
     /// Phantom image voxels per axis (the 3x truth grid is 3 times finer).
     #[arg(long, default_value_t = 128)]
     pub size: usize,
+    /// Heart defects of real meshes, one per phantom, cycled (with --phantoms): the
+    /// classes of `calcmesh phantom --heart-defects`, e.g.
+    /// `cut:0.5,commissure,wedges,corner:-0.5,lps,inverted:3`.
+    #[arg(long, value_name = "LIST")]
+    pub heart_defects: Option<String>,
     /// Random initialisations per case (seeds of DMTetOpt and ConstrainedRemesh).
     #[arg(long, default_value_t = 1)]
     pub trials: usize,
@@ -189,6 +196,9 @@ pub enum Case {
         preset: Preset,
         /// Image voxels per axis.
         size: usize,
+        /// Defects written into the phantom's heart (`--heart-defects`).
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        defects: Vec<HeartDefect>,
     },
     /// Files of a `--cases` folder.
     Files {
@@ -207,6 +217,10 @@ impl Case {
     /// The name in tables: `<preset>-<seed>` or the folder name.
     pub fn name(&self) -> String {
         match self {
+            Case::Phantom { seed, preset, defects, .. } if !defects.is_empty() => {
+                let d: Vec<String> = defects.iter().map(|d| d.to_string()).collect();
+                format!("{preset}-{seed}-{}", d.join("+"))
+            }
             Case::Phantom { seed, preset, .. } => format!("{preset}-{seed}"),
             Case::Files { name, .. } => name.clone(),
         }
@@ -566,21 +580,30 @@ fn cohort(args: &EvalMeshArgs) -> Result<(Vec<Case>, String)> {
             PhantomParams { size: args.size, ..Default::default() }
                 .validate()
                 .context("--size: the phantom cannot be generated")?;
+            let defects = match &args.heart_defects {
+                Some(list) => HeartDefect::parse_list(list).map_err(anyhow::Error::msg).context("--heart-defects")?,
+                None => Vec::new(),
+            };
             let c: Vec<Case> = (0..n)
                 .map(|i| Case::Phantom {
                     seed: args.seed_base + i as u64,
                     preset: args.presets[i % args.presets.len()],
                     size: args.size,
+                    defects: defects.get(i % defects.len().max(1)).cloned().into_iter().collect(),
                 })
                 .collect();
             let presets: Vec<&str> = args.presets.iter().map(|p| p.name()).collect();
-            let d = format!(
+            let mut d = format!(
                 "{n} phantom(s), seeds {}–{}, presets {} (cycled), size {}, truth segmentation on the 3× grid",
                 args.seed_base,
                 args.seed_base + n as u64 - 1,
                 presets.join(", "),
                 args.size
             );
+            if !defects.is_empty() {
+                let names: Vec<String> = defects.iter().map(|x| x.to_string()).collect();
+                d.push_str(&format!(", heart defects {} (one per case, cycled)", names.join(", ")));
+            }
             Ok((c, d))
         }
         (None, None) => bail!("give --cases DIR or --phantoms N"),
@@ -919,15 +942,19 @@ pub fn one_case(spec: &str) -> Result<()> {
 fn mesh_case(spec: &RunSpec) -> Result<MeshReport> {
     let report = |out: Calcified| out.report.mesh.context("no mesh report");
     match &spec.case {
-        Case::Phantom { seed, preset, size } => {
+        Case::Phantom { seed, preset, size, defects } => {
             let ph = calcmesh_phantom::generate_model(&PhantomParams {
                 seed: *seed,
                 preset: *preset,
                 size: *size,
+                heart_defects: defects.clone(),
                 ..Default::default()
             })
             .context("generating the phantom")?;
-            report(calcify_case(Mask::U8(&ph.truth_fine), &ph.heart, &spec.params)?)
+            // an LPS export is meshed as a user would: with its frame named
+            let frame = if defects.contains(&HeartDefect::Lps) { HeartFrame::Lps } else { HeartFrame::Ras };
+            let heart = HeartParams { frame, ..Default::default() };
+            report(calcify_case_in(Mask::U8(&ph.truth_fine), &ph.heart, &spec.params, heart)?)
         }
         Case::Files { seg, heart, .. } => {
             let s = image::read_image(seg)?.volume;
@@ -941,7 +968,18 @@ fn mesh_case(spec: &RunSpec) -> Result<MeshReport> {
 /// y_ca2 when `params.resample_factor` is 1, else resampled that many times. The one way
 /// the evaluations mesh, so they measure what `calcmesh mesh --no-postprocess` does.
 pub fn calcify_case(seg: Mask<'_>, heart: &calcmesh_mesh::VolumeMesh, params: &MeshParams) -> Result<Calcified> {
+    calcify_case_in(seg, heart, params, HeartParams::default())
+}
+
+/// [`calcify_case`] with the heart's frame and strictness.
+fn calcify_case_in(
+    seg: Mask<'_>,
+    heart: &calcmesh_mesh::VolumeMesh,
+    params: &MeshParams,
+    heart_params: HeartParams,
+) -> Result<Calcified> {
     let config = Config {
+        heart: heart_params,
         mesh: params.clone(),
         postprocess: PostprocessConfig { enabled: false, ..Default::default() },
         ..Default::default()

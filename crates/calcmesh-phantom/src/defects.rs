@@ -151,6 +151,20 @@ impl HeartDefect {
     }
 }
 
+impl std::fmt::Display for HeartDefect {
+    /// The command-line form `class:amount` (`lps` alone), which [`str::parse`] reads back.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            HeartDefect::Cut { depth } => write!(f, "cut:{depth}"),
+            HeartDefect::Commissure { columns } => write!(f, "commissure:{columns}"),
+            HeartDefect::Wedges { count } => write!(f, "wedges:{count}"),
+            HeartDefect::Corner { min_jacobian } => write!(f, "corner:{min_jacobian}"),
+            HeartDefect::Lps => write!(f, "lps"),
+            HeartDefect::Inverted { count } => write!(f, "inverted:{count}"),
+        }
+    }
+}
+
 impl std::str::FromStr for HeartDefect {
     type Err = String;
     /// `class` or `class:amount` (see [`HeartDefect::parse_list`]).

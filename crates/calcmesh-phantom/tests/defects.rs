@@ -321,6 +321,10 @@ fn defect_lists_parse_with_defaults_and_refuse_bad_amounts() {
     assert!(p.validate().unwrap_err().to_string().contains("heart_defects"));
     let json = serde_json::to_string(&HeartDefect::all()).unwrap();
     assert_eq!(serde_json::from_str::<Vec<HeartDefect>>(&json).unwrap(), HeartDefect::all());
+    // the displayed form reads back as the same defect
+    for d in HeartDefect::all().into_iter().chain([HeartDefect::Corner { min_jacobian: -0.45 }]) {
+        assert_eq!(d.to_string().parse::<HeartDefect>().unwrap(), d, "{d}");
+    }
 }
 
 #[test]

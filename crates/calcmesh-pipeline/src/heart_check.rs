@@ -4,8 +4,9 @@
 //!
 //! - Refused: a structurally broken mesh (ids, node counts, non-finite coordinates),
 //!   element sets that do not name wall and leaflets, and an element inverted (volume ≤ 0
-//!   or scaled Jacobian ≤ 0 at its parametric centre) within the working region: the
-//!   calcification there would be meshed against tissue that is not there.
+//!   or scaled Jacobian ≤ 0 at its parametric centre) within the working region (the
+//!   background offset of any calcification voxel): the calcification there would be
+//!   meshed against tissue that is not there.
 //! - Warned: elements with a negative scaled Jacobian at a corner but positive volume and
 //!   centre Jacobian (usual in template-fitted and pre-processed meshes, and usable by
 //!   the solvers), and inverted elements outside the working region.
@@ -194,28 +195,49 @@ fn check_elements(heart: &VolumeMesh, roles: CellRoles, params: &HeartParams) ->
 }
 
 impl HeartCheck {
-    /// Refuses the inverted elements whose nodes' box meets `region` (min, max corners,
-    /// mm; the working region of the calcification), and warns about the others (an
-    /// error for all under `strict_heart`). `None` (no calcification): all are far.
-    pub fn refuse_inverted_within(
+    /// Refuses the inverted elements within `reach` mm of a calcification point (the
+    /// voxel centres of y_ca2's foreground: each component's offset band is where the
+    /// meshing works), and warns about the others (an error for all under
+    /// `strict_heart`). No points (no calcification): all are far.
+    pub fn refuse_inverted_near(
         &mut self,
         heart: &VolumeMesh,
-        region: Option<([f64; 3], [f64; 3])>,
+        calcification: &[[f64; 3]],
+        reach: f64,
     ) -> Result<(), HeartError> {
         if self.inverted.is_empty() {
             return Ok(());
         }
+        // the points bucketed by cells of side `reach`: an element looks at the cells its
+        // grown box meets, not at every point
+        let cell = reach.max(1e-3);
+        let key = |p: [f64; 3]| p.map(|x| (x / cell).floor() as i64);
+        let mut buckets: std::collections::HashMap<[i64; 3], Vec<[f64; 3]>> = Default::default();
+        for &p in calcification {
+            buckets.entry(key(p)).or_default().push(p);
+        }
         let meets = |e: &FlaggedElement| {
-            region.is_some_and(|(lo, hi)| {
-                let (mut a, mut b) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-                for &n in heart.cell(e.cell) {
-                    let p = heart.nodes[n as usize];
-                    for d in 0..3 {
-                        a[d] = a[d].min(p[d]);
-                        b[d] = b[d].max(p[d]);
-                    }
+            let (mut a, mut b) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+            for &n in heart.cell(e.cell) {
+                let p = heart.nodes[n as usize];
+                for d in 0..3 {
+                    a[d] = a[d].min(p[d] - reach);
+                    b[d] = b[d].max(p[d] + reach);
                 }
-                (0..3).all(|d| a[d] <= hi[d] && b[d] >= lo[d])
+            }
+            let (ka, kb) = (key(a), key(b));
+            if (0..3).any(|d| kb[d] - ka[d] > 64) {
+                // a huge element: every point
+                return calcification.iter().any(|p| (0..3).all(|d| p[d] >= a[d] && p[d] <= b[d]));
+            }
+            (ka[0]..=kb[0]).any(|i| {
+                (ka[1]..=kb[1]).any(|j| {
+                    (ka[2]..=kb[2]).any(|k| {
+                        buckets
+                            .get(&[i, j, k])
+                            .is_some_and(|v| v.iter().any(|p| (0..3).all(|d| p[d] >= a[d] && p[d] <= b[d])))
+                    })
+                })
             })
         };
         let (near, far): (Vec<FlaggedElement>, Vec<FlaggedElement>) = self.inverted.iter().partition(|e| meets(e));
@@ -343,12 +365,15 @@ mod tests {
         let mut c = check_cells(&m, roles.clone(), false).unwrap();
         assert_eq!(c.inverted.len(), 1);
         assert!(c.inverted[0].volume < 0.0);
-        let near = c.clone().refuse_inverted_within(&m, Some(([1.5, 0.0, 0.0], [3.0, 1.0, 1.0]))).unwrap_err();
+        // calcification 1 mm beyond element 2's far face: near within 1.5 mm, far within 0.5
+        let calc = [[3.0, 0.5, 0.5]];
+        let near = c.clone().refuse_inverted_near(&m, &calc, 1.5).unwrap_err();
         assert!(near.to_string().contains("element 2") && near.to_string().contains("next to"), "{near}");
-        c.refuse_inverted_within(&m, Some(([10.0, 10.0, 10.0], [11.0, 11.0, 11.0]))).unwrap();
+        c.refuse_inverted_near(&m, &calc, 0.5).unwrap();
         assert_eq!(c.warnings.last().unwrap().code, "inverted_far_elements");
+        assert!(c.warnings.last().unwrap().message.contains("element 2"));
         let mut strict = check_cells(&m, roles, true).unwrap();
-        assert!(strict.refuse_inverted_within(&m, None).is_err());
+        assert!(strict.refuse_inverted_near(&m, &[], 1.0).is_err());
     }
 
     fn wall_and_leaflet() -> CellRoles {

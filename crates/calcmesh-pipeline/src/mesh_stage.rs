@@ -436,7 +436,7 @@ fn prepare<T: Scalar>(
     let y = prepare_segmentation(seg, heart, margin, params.resample_factor)?;
     let calcified = y.data.iter().filter(|&&v| v != 0).count();
     crate::parts::check_calcium_fraction(&y, heart, &roles.roles).map_err(MeshStageError::Segmentation)?;
-    check.refuse_inverted_within(heart, foreground_box(&y, margin))?;
+    check.refuse_inverted_near(heart, &foreground_points(&y), offset)?;
     for w in check.warnings.drain(..) {
         prep.warnings.push(w);
     }
@@ -452,32 +452,13 @@ fn prepare<T: Scalar>(
     Ok(Prepared { y, image_spacing, calcified })
 }
 
-/// The world box of `y`'s foreground voxels grown by `margin` mm (`None` when empty):
-/// the region where heart defects can touch the calcification.
-fn foreground_box(y: &Volume<u8>, margin: f64) -> Option<([f64; 3], [f64; 3])> {
-    let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
-    for (i, &v) in y.data.iter().enumerate() {
-        if v != 0 {
-            let ijk = y.ijk(i);
-            for d in 0..3 {
-                lo[d] = lo[d].min(ijk[d]);
-                hi[d] = hi[d].max(ijk[d]);
-            }
-        }
-    }
-    if lo[0] == usize::MAX {
-        return None;
-    }
-    let (mut a, mut b) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for corner in 0..8 {
-        let pick = |d: usize| if corner >> d & 1 == 0 { lo[d] as f64 - 0.5 } else { hi[d] as f64 + 0.5 };
-        let p = y.voxel_to_world([pick(0), pick(1), pick(2)]);
-        for d in 0..3 {
-            a[d] = a[d].min(p[d] - margin);
-            b[d] = b[d].max(p[d] + margin);
-        }
-    }
-    Some((a, b))
+/// The world positions of `y`'s foreground voxel centres.
+fn foreground_points(y: &Volume<u8>) -> Vec<[f64; 3]> {
+    let at = |i: usize| {
+        let [a, b, c] = y.ijk(i);
+        y.voxel_to_world([a as f64, b as f64, c as f64])
+    };
+    y.data.iter().enumerate().filter(|(_, &v)| v != 0).map(|(i, _)| at(i)).collect()
 }
 
 /// The output when y_ca2 has no calcification near the heart: the heart unchanged.

@@ -352,3 +352,46 @@ fn the_sliver_set_keeps_clear_of_heart_sets_and_can_be_turned_off() {
         other => panic!("expected BadParams, got {:?}", other.map(|o| o.report.metrics.slivers)),
     }
 }
+
+/// Issue 22: hearts with the defects of real meshes that cannot hurt the result are meshed,
+/// with the heart untouched and the defect reported: negative corner Jacobians (down to
+/// −0.5), collapsed hexes written as wedges, inverted elements away from the valve, and an
+/// LPS export given with its frame.
+#[test]
+fn hearts_with_harmless_defects_are_meshed_and_the_defects_reported() {
+    use calcmesh_phantom::defects::HeartDefect;
+    use calcmesh_phantom::{generate, PhantomParams};
+    use calcmesh_pipeline::calcify::{calcify, Input, Mask};
+    use calcmesh_pipeline::config::Config;
+    use calcmesh_pipeline::heart_check::HeartFrame;
+    let cases: [(HeartDefect, Option<&str>); 5] = [
+        (HeartDefect::Corner { min_jacobian: -0.5 }, Some("negative_corner_jacobian")),
+        (HeartDefect::Corner { min_jacobian: -0.2 }, Some("negative_corner_jacobian")),
+        (HeartDefect::Wedges { count: 9 }, None),
+        (HeartDefect::Inverted { count: 3 }, Some("inverted_far_elements")),
+        (HeartDefect::Lps, None),
+    ];
+    for (defect, warning) in cases {
+        let p =
+            generate(&PhantomParams { size: 96, heart_defects: vec![defect.clone()], ..Default::default() }).unwrap();
+        let mut cfg = Config::default();
+        if defect == HeartDefect::Lps {
+            cfg.heart.frame = HeartFrame::Lps;
+        }
+        let out =
+            calcify(Input::Fine(Mask::U8(&p.truth_fine)), &p.heart, &cfg).unwrap_or_else(|e| panic!("{defect:?}: {e}"));
+        assert!(out.report.success, "{defect:?}: {:?}", out.report.failed_checks);
+        assert_heart_untouched(&p.heart, &out.mesh);
+        let codes: Vec<&str> = out.report.warnings.iter().map(|w| w.code.as_str()).collect();
+        if let Some(w) = warning {
+            assert!(codes.contains(&w), "{defect:?}: warnings {codes:?}");
+        }
+        // under strict_heart every warned defect is refused, naming an element
+        if warning.is_some() {
+            cfg.heart.strict_heart = true;
+            let e = calcify(Input::Fine(Mask::U8(&p.truth_fine)), &p.heart, &cfg).unwrap_err();
+            assert_eq!(e.stage, "check_inputs", "{defect:?}");
+            assert!(e.to_string().contains("element "), "{defect:?}: {e}");
+        }
+    }
+}
