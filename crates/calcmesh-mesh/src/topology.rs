@@ -99,10 +99,121 @@ pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> boo
     let (start, bucket) = bucket_by_smallest_node(&faces);
     let mut on_boundary = unmatched_faces(&faces, &start, &bucket);
     let (halves, covered) = cancel_covered_quads(&mut on_boundary, &|f| faces.nodes(f));
-    let (triangles, face_source) = boundary_triangles(&faces, &on_boundary, &halves);
+    let weld = cancel_coincident_faces(&faces, &mut on_boundary, &halves);
+    let (mut triangles, face_source) = boundary_triangles(&faces, &on_boundary, &halves);
+    if !weld.is_empty() {
+        for t in &mut triangles {
+            *t = t.map(|v| weld.get(&v).copied().unwrap_or(v));
+        }
+    }
     (surface_of_node_triangles(mesh, triangles, face_source), covered)
 }
 
+/// The faces of the selected solid cells that [`boundary_surface`] leaves out as contact
+/// between parts (two faces with nodes of their own lying on each other, opposite ways
+/// round), as `(cell, local face)` in face order.
+pub fn contact_faces(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> Vec<(u32, u8)> {
+    let faces = CellFaces::of_selected_cells(mesh, select);
+    let (start, bucket) = bucket_by_smallest_node(&faces);
+    let mut on_boundary = unmatched_faces(&faces, &start, &bucket);
+    let (halves, _) = cancel_covered_quads(&mut on_boundary, &|f| faces.nodes(f));
+    let before = on_boundary.clone();
+    cancel_coincident_faces(&faces, &mut on_boundary, &halves);
+    (0..faces.len()).filter(|&f| before[f] && !on_boundary[f]).map(|f| (faces.cell[f], faces.local[f])).collect()
+}
+
+/// Boundary faces of different nodes that lie on each other, with opposite orientation,
+/// are contact between two parts of the tissue (cusps touching along a commissure, parts
+/// meshed apart with nodes of their own), not boundary: both leave `on_boundary` (quads as
+/// quads, so the two sides may split along different diagonals). Returns, for the nodes
+/// of those faces, the node each is welded to: the smallest node at its exact position,
+/// so the surface closes around the contact patch. Nothing changes (an empty map) where
+/// no two boundary nodes share a position.
+fn cancel_coincident_faces(
+    faces: &CellFaces,
+    on_boundary: &mut [bool],
+    halves: &QuadHalves,
+) -> std::collections::HashMap<u32, u32> {
+    use std::collections::HashMap;
+    let mesh = faces.mesh;
+    let whole: Vec<usize> = (0..faces.len()).filter(|&f| on_boundary[f] && !halves.contains_key(&(f as u32))).collect();
+    // the smallest boundary node at each exact position (-0.0 and 0.0 alike)
+    let pos_key = |n: u32| mesh.nodes[n as usize].map(|x| (x + 0.0).to_bits());
+    let mut first: HashMap<[u64; 3], u32> = HashMap::new();
+    let mut twin = false;
+    for &f in &whole {
+        let (k, n) = faces.nodes(f);
+        for &v in &k[..n] {
+            let e = first.entry(pos_key(v)).or_insert(v);
+            if *e != v {
+                twin = true;
+                *e = (*e).min(v);
+            }
+        }
+    }
+    let mut weld = HashMap::new();
+    if !twin {
+        return weld;
+    }
+    let welded = |f: usize| {
+        let (k, n) = faces.nodes(f);
+        let mut w = [u32::MAX; 4];
+        for i in 0..n {
+            w[i] = first[&pos_key(k[i])];
+        }
+        (w, n)
+    };
+    // a face's welded nodes rotated to start at the smallest; the face lying on it the
+    // other way round has the same first node and the rest reversed
+    let canon = |w: [u32; 4], n: usize| {
+        let r = (0..n).min_by_key(|&i| w[i]).unwrap();
+        let mut c = [u32::MAX; 4];
+        for i in 0..n {
+            c[i] = w[(r + i) % n];
+        }
+        c
+    };
+    let reversed = |c: [u32; 4], n: usize| {
+        let mut r = c;
+        r[1..n].reverse();
+        r
+    };
+    let mut by_key: HashMap<[u32; 4], Vec<usize>> = HashMap::new();
+    for &f in &whole {
+        let (w, n) = welded(f);
+        let mut sorted = w[..n].to_vec();
+        sorted.sort_unstable();
+        sorted.dedup();
+        if sorted.len() == n {
+            by_key.entry(canon(w, n)).or_default().push(f);
+        }
+    }
+    let mut gone = vec![false; faces.len()];
+    for &f in &whole {
+        if gone[f] {
+            continue;
+        }
+        let (w, n) = welded(f);
+        let Some(partners) = by_key.get(&reversed(canon(w, n), n)) else { continue };
+        // two distinct cells: a cell's own faces never lie on each other
+        if let Some(&g) = partners.iter().find(|&&g| !gone[g] && faces.cell[g] != faces.cell[f]) {
+            gone[f] = true;
+            gone[g] = true;
+            for h in [f, g] {
+                let (k, n) = faces.nodes(h);
+                for &v in &k[..n] {
+                    weld.insert(v, first[&pos_key(v)]);
+                }
+            }
+        }
+    }
+    for (b, g) in on_boundary.iter_mut().zip(&gone) {
+        if *g {
+            *b = false;
+        }
+    }
+    weld
+}
 /// The faces of the selected, structurally sound solid cells of a mesh, in (cell, local
 /// face) order.
 struct CellFaces<'a> {

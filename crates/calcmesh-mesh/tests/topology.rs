@@ -114,6 +114,42 @@ fn two_hexes_sharing_a_face_give_20_triangles() {
     assert!(one.face_source.unwrap().iter().all(|&(c, _)| c == 1));
 }
 
+/// Issue 22: two parts meshed apart that touch face to face (cusps at a commissure, nodes
+/// of their own at the same positions) are in contact there: the touching faces are not
+/// boundary, and the surface closes around them through the welded nodes.
+#[test]
+fn two_hexes_touching_with_nodes_of_their_own_are_one_closed_box() {
+    let shared = hex_grid(2, 1, 1, 1.0);
+    let mut m = VolumeMesh::new();
+    let part = m.part_index("P");
+    for (c, x0) in [(0usize, 0.0), (1, 1.0)] {
+        let base = m.num_nodes() as u32;
+        for k in 0..8u32 {
+            let p = [x0 + (k.div_ceil(2) % 2) as f64, ((k / 2) % 2) as f64, (k / 4) as f64];
+            m.push_node((base + k + 1) as u64, p);
+        }
+        let ids: Vec<u32> = (0..8).map(|k| base + k).collect();
+        m.push_cell(CellKind::Hex8, c as u64 + 1, &ids, part);
+    }
+    m.validate().unwrap();
+    let s = topology::boundary_surface(&m, |_| true);
+    let r = check_surface(&s);
+    assert!(r.is_closed_manifold(), "{r}");
+    assert_eq!(s.num_triangles(), 20, "the touching faces are contact, not boundary");
+    assert_eq!(s.num_vertices(), 12, "the four touching nodes of one cube are welded to the other's");
+    assert!((topology::enclosed_volume(&s) - 2.0).abs() < 1e-14);
+    assert!(s.triangles.iter().all(|t| !t.iter().all(|&v| s.vertices[v as usize][0] == 1.0)));
+    // the same box as the mesh whose cubes share their nodes
+    let reference = topology::boundary_surface(&shared, |_| true);
+    assert!((topology::enclosed_volume(&reference) - topology::enclosed_volume(&s)).abs() < 1e-14);
+    // cubes a hair apart keep all their faces: only exact contact is contact
+    let mut apart = m.clone();
+    for p in apart.nodes.iter_mut().skip(8) {
+        p[0] += 1e-9;
+    }
+    assert_eq!(topology::boundary_surface(&apart, |_| true).num_triangles(), 24);
+}
+
 #[test]
 fn grid_boundary_is_deterministic_and_ordered() {
     let m = hex_grid(4, 3, 2, 0.5);

@@ -141,7 +141,44 @@ fn worst(v: &[FlaggedElement], n: usize, key: impl Fn(&FlaggedElement) -> f64) -
 pub fn check_heart(heart: &VolumeMesh, parts: &PartMap, params: &HeartParams) -> Result<HeartCheck, HeartError> {
     heart.validate_structure()?;
     let roles = parts.classify(heart)?;
-    check_elements(heart, roles, params)
+    let contact =
+        calcmesh_mesh::topology::contact_faces(heart, |c| roles.roles.get(c).is_some_and(|r| r.is_valve_tissue()));
+    let mut check = check_elements(heart, roles, params)?;
+    if !contact.is_empty() {
+        let list = || -> String {
+            let ids: Vec<String> = contact
+                .iter()
+                .take(6)
+                .map(|&(c, f)| format!("element {} face {}", heart.cell_ids[c as usize], f + 1))
+                .collect();
+            ids.join(", ") + if contact.len() > 6 { ", ..." } else { "" }
+        };
+        if params.strict_heart {
+            return Err(HeartError::Elements {
+                count: contact.len(),
+                why: "have a face lying on a face of another element with nodes of their own".into(),
+                list: list(),
+                hint: "; or set [heart] strict_heart = false to take them as contact between the tissues".into(),
+            });
+        }
+        let ids: Vec<String> = contact
+            .iter()
+            .take(6)
+            .map(|&(c, f)| format!("element {} face {}", heart.cell_ids[c as usize], f + 1))
+            .collect();
+        check.warnings.push(Warning {
+            stage: "check_inputs".into(),
+            code: "tissue_contact_faces".into(),
+            message: format!(
+                "{} heart face(s) lie on a face of another element with nodes of their own (e.g. cusps touching at a \
+                 commissure): taken as contact between the tissues, not as boundary ({}{})",
+                contact.len(),
+                ids.join(", "),
+                if contact.len() > 6 { ", ..." } else { "" }
+            ),
+        });
+    }
+    Ok(check)
 }
 
 /// The element part of [`check_heart`], on cells already classified.

@@ -298,7 +298,7 @@ fn a_calcification_shell_around_a_void_is_one_solid_without_tets_in_the_void() {
     }
 }
 
-/// Phantoms of every preset (one seed each; `tests/evaluate.rs` runs 20): success, the
+/// Phantoms of every preset (one seed each; calcmesh-eval's `tests/studies.rs` runs 20): success, the
 /// heart kept exactly, positive calcification tetrahedra outside the tissue, contact
 /// faces on heart faces, every DMTet surface passing every check.
 #[test]
@@ -355,8 +355,8 @@ fn the_sliver_set_keeps_clear_of_heart_sets_and_can_be_turned_off() {
 
 /// Issue 22: hearts with the defects of real meshes that cannot hurt the result are meshed,
 /// with the heart untouched and the defect reported: negative corner Jacobians (down to
-/// −0.5), collapsed hexes written as wedges, inverted elements away from the valve, and an
-/// LPS export given with its frame.
+/// −0.5), cusps touching at the commissures with nodes of their own, collapsed hexes written
+/// as wedges, inverted elements away from the valve, and an LPS export given with its frame.
 #[test]
 fn hearts_with_harmless_defects_are_meshed_and_the_defects_reported() {
     use calcmesh_phantom::defects::HeartDefect;
@@ -364,7 +364,8 @@ fn hearts_with_harmless_defects_are_meshed_and_the_defects_reported() {
     use calcmesh_pipeline::calcify::{calcify, Input, Mask};
     use calcmesh_pipeline::config::Config;
     use calcmesh_pipeline::heart_check::HeartFrame;
-    let cases: [(HeartDefect, Option<&str>); 5] = [
+    let cases: [(HeartDefect, Option<&str>); 6] = [
+        (HeartDefect::Commissure { columns: 2 }, Some("tissue_contact_faces")),
         (HeartDefect::Corner { min_jacobian: -0.5 }, Some("negative_corner_jacobian")),
         (HeartDefect::Corner { min_jacobian: -0.2 }, Some("negative_corner_jacobian")),
         (HeartDefect::Wedges { count: 9 }, None),

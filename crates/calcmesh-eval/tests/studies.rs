@@ -1,9 +1,26 @@
-//! Evaluation on phantoms (issue 4's numbers). Ignored by default: run with
-//! `cargo test -p calcmesh-pipeline --release --test evaluate -- --ignored --nocapture`.
+//! Timings and parameter studies on phantoms (issue 4's numbers), kept as ignored tests
+//! because they print rather than assert. Run with
+//! `cargo test -p calcmesh-eval --release --test studies -- --ignored --nocapture`.
+//! Every mesh goes through `calcify`, as the `eval-*` commands do.
 
+use calcmesh_eval::eval_mesh::calcify_case;
+use calcmesh_mesh::{Volume, VolumeMesh};
 use calcmesh_phantom::{generate_model, PhantomParams, Preset};
-use calcmesh_pipeline::mesh_stage::{mesh, MeshParams};
+use calcmesh_pipeline::calcify::Mask;
+use calcmesh_pipeline::mesh_stage::{MeshParams, MeshReport};
 use std::time::Instant;
+
+/// What a study reads of a run.
+struct Meshed {
+    report: MeshReport,
+}
+
+/// `seg` meshed with `p` through `calcify` (no post-processing; y_ca2 when the resample
+/// factor is 1).
+fn mesh(seg: &Volume<u8>, heart: &VolumeMesh, p: &MeshParams) -> anyhow::Result<Meshed> {
+    let c = calcify_case(Mask::U8(seg), heart, p)?;
+    Ok(Meshed { report: c.report.mesh.ok_or_else(|| anyhow::anyhow!("no mesh report"))? })
+}
 
 fn print_report(r: &calcmesh_pipeline::mesh_stage::MeshReport) {
     for s in &r.stages {
