@@ -153,6 +153,17 @@ pub fn centre_scaled_jacobian(kind: CellKind, p: &[[f64; 3]]) -> f64 {
     (det3(j[0], j[1], j[2]) / l).clamp(-1.0, 1.0)
 }
 
+/// Cell `c` is the mirror image of a valid element: every corner of its reflection (x
+/// negated) has a positive scaled Jacobian, so every corner of the cell itself is negative
+/// (a node order of the wrong handedness, not a fold).
+pub fn cell_is_mirror_image(mesh: &VolumeMesh, c: usize) -> bool {
+    let (mut p, n) = cell_points(mesh, c);
+    for q in p.iter_mut().take(n) {
+        q[0] = -q[0];
+    }
+    scaled_jacobian(mesh.kinds[c], &p[..n]) > 0.0
+}
+
 /// [`cell_volume`] of cell `c` of a mesh.
 pub fn cell_volume_of(mesh: &VolumeMesh, c: usize) -> f64 {
     let (p, n) = cell_points(mesh, c);
@@ -356,6 +367,17 @@ mod tests {
         let m: Vec<_> = unit_cube().into_iter().map(|q| [-q[0], q[1], q[2]]).collect();
         assert!(cell_volume(CellKind::Hex8, &m) < 0.0 && centre_scaled_jacobian(CellKind::Hex8, &m) < 0.0);
         assert!((centre_scaled_jacobian(CellKind::Hex8, &unit_cube()) - 1.0).abs() < 1e-12);
+        // a mirror image is told from a fold: only the former has every corner negative
+        let mesh_of = |p: &[[f64; 3]]| {
+            let mut mesh = VolumeMesh::new();
+            let ids: Vec<u32> = p.iter().enumerate().map(|(i, &q)| mesh.push_node(i as u64 + 1, q)).collect();
+            let part = mesh.part_index("P");
+            mesh.push_cell(CellKind::Hex8, 1, &ids, part);
+            mesh
+        };
+        assert!(cell_is_mirror_image(&mesh_of(&m), 0));
+        assert!(!cell_is_mirror_image(&mesh_of(&p), 0), "a corner dent is no mirror image");
+        assert!(!cell_is_mirror_image(&mesh_of(&unit_cube()), 0));
         let h = 3f64.sqrt() / 2.0;
         let wedge = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, h, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.5, h, 1.0]];
         assert!(centre_scaled_jacobian(CellKind::Wedge6, &wedge) > 0.8);

@@ -100,11 +100,17 @@ pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> boo
     let mut on_boundary = unmatched_faces(&faces, &start, &bucket);
     let (halves, covered) = cancel_covered_quads(&mut on_boundary, &|f| faces.nodes(f));
     let weld = cancel_coincident_faces(&faces, &mut on_boundary, &halves);
-    let (mut triangles, face_source) = boundary_triangles(&faces, &on_boundary, &halves);
+    let (mut triangles, mut face_source) = boundary_triangles(&faces, &on_boundary, &halves);
     if !weld.is_empty() {
+        let mut keep = Vec::with_capacity(triangles.len());
         for t in &mut triangles {
             *t = t.map(|v| weld.get(&v).copied().unwrap_or(v));
+            keep.push(t[0] != t[1] && t[1] != t[2] && t[0] != t[2]);
         }
+        let mut k = keep.iter();
+        triangles.retain(|_| *k.next().unwrap());
+        let mut k = keep.iter();
+        face_source.retain(|_| *k.next().unwrap());
     }
     (surface_of_node_triangles(mesh, triangles, face_source), covered)
 }
@@ -199,12 +205,22 @@ fn cancel_coincident_faces(
         if let Some(&g) = partners.iter().find(|&&g| !gone[g] && faces.cell[g] != faces.cell[f]) {
             gone[f] = true;
             gone[g] = true;
-            for h in [f, g] {
-                let (k, n) = faces.nodes(h);
-                for &v in &k[..n] {
-                    weld.insert(v, first[&pos_key(v)]);
-                }
-            }
+        }
+    }
+    // each node of a cancelled face goes to the smallest node of a cancelled face at its
+    // position: parts that touch only at a point elsewhere are not joined
+    let mut target: HashMap<[u64; 3], u32> = HashMap::new();
+    for f in (0..faces.len()).filter(|&f| gone[f]) {
+        let (k, n) = faces.nodes(f);
+        for &v in &k[..n] {
+            let e = target.entry(pos_key(v)).or_insert(v);
+            *e = (*e).min(v);
+        }
+    }
+    for f in (0..faces.len()).filter(|&f| gone[f]) {
+        let (k, n) = faces.nodes(f);
+        for &v in &k[..n] {
+            weld.insert(v, target[&pos_key(v)]);
         }
     }
     for (b, g) in on_boundary.iter_mut().zip(&gone) {
@@ -220,8 +236,9 @@ struct CellFaces<'a> {
     mesh: &'a VolumeMesh,
     cell: Vec<u32>,
     local: Vec<u8>,
-    /// The cells with negative volume (mirror images of their kind's node order): their
-    /// faces are reversed, so that a mirrored cell on the boundary faces outwards too.
+    /// The cells that are mirror images of a valid element (every corner negative: a node
+    /// order of the wrong handedness): their faces are reversed, so that such a cell on the
+    /// boundary faces outwards too. A folded cell (corners of both signs) is left alone.
     mirrored: Vec<u32>,
 }
 
@@ -246,7 +263,7 @@ impl<'a> CellFaces<'a> {
             if mesh.connectivity[s..e].iter().any(|&n| n as usize >= nn) {
                 continue;
             }
-            if crate::quality::cell_volume_of(mesh, c) < 0.0 {
+            if crate::quality::cell_is_mirror_image(mesh, c) {
                 mirrored.push(c as u32);
             }
             for l in 0..kind.faces().len() {

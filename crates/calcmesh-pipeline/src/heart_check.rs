@@ -245,6 +245,8 @@ impl HeartCheck {
         if self.inverted.is_empty() {
             return Ok(());
         }
+        // a reach that is not a finite distance counts every element as near
+        let reach = if reach.is_finite() { reach.max(0.0) } else { f64::MAX / 4.0 };
         // the points bucketed by cells of side `reach`: an element looks at the cells its
         // grown box meets, not at every point
         let cell = reach.max(1e-3);
@@ -263,7 +265,7 @@ impl HeartCheck {
                 }
             }
             let (ka, kb) = (key(a), key(b));
-            if (0..3).any(|d| kb[d] - ka[d] > 64) {
+            if (0..3).any(|d| kb[d].saturating_sub(ka[d]) > 64) {
                 // a huge element: every point
                 return calcification.iter().any(|p| (0..3).all(|d| p[d] >= a[d] && p[d] <= b[d]));
             }

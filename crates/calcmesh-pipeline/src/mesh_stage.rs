@@ -656,7 +656,10 @@ fn input_retention(
         .take(5)
         .map(|&c| {
             let centre = y.voxel_to_world(sum[c].map(|s| s / cnt[c] as f64));
-            format!("{} voxels outside the tissue at ({:.1}, {:.1}, {:.1}) mm", cnt[c], centre[0], centre[1], centre[2])
+            format!(
+                "{} voxels outside the tissue at ({:.1}, {:.1}, {:.1}) mm in the image frame",
+                cnt[c], centre[0], centre[1], centre[2]
+            )
         })
         .collect()
 }

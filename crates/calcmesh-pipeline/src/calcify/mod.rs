@@ -250,6 +250,11 @@ pub fn calcify_with(
     if frame != HeartFrame::Ras {
         out.mesh.nodes.iter_mut().for_each(|p| *p = frame.to_ras(*p));
         out.calc_surface.vertices.iter_mut().for_each(|p| *p = frame.to_ras(*p));
+        // the report's positions are in the heart's frame too (message texts stay in the
+        // image's, which they name)
+        if let Some(m) = out.report.mesh.as_mut() {
+            m.metrics.slivers.worst.iter_mut().for_each(|t| t.centroid_mm = frame.to_ras(t.centroid_mm));
+        }
     }
     Ok(out)
 }
