@@ -95,10 +95,7 @@ pub fn boundary_surface(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> Tr
 /// [`boundary_surface`], and how many quad faces triangle faces of other cells covered:
 /// `(wholly, by half)`.
 pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> (TriSurface, (usize, usize)) {
-    let faces = CellFaces::of_selected_cells(mesh, select);
-    let (start, bucket) = bucket_by_smallest_node(&faces);
-    let mut on_boundary = unmatched_faces(&faces, &start, &bucket);
-    let (halves, covered) = cancel_covered_quads(&mut on_boundary, &|f| faces.nodes(f));
+    let (faces, mut on_boundary, halves, covered) = unmatched_uncovered_faces(mesh, select);
     let weld = cancel_coincident_faces(&faces, &mut on_boundary, &halves);
     let (mut triangles, mut face_source) = boundary_triangles(&faces, &on_boundary, &halves);
     if !weld.is_empty() {
@@ -119,13 +116,24 @@ pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> boo
 /// between parts (two faces with nodes of their own lying on each other, opposite ways
 /// round), as `(cell, local face)` in face order.
 pub fn contact_faces(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> Vec<(u32, u8)> {
-    let faces = CellFaces::of_selected_cells(mesh, select);
-    let (start, bucket) = bucket_by_smallest_node(&faces);
-    let mut on_boundary = unmatched_faces(&faces, &start, &bucket);
-    let (halves, _) = cancel_covered_quads(&mut on_boundary, &|f| faces.nodes(f));
+    let (faces, mut on_boundary, halves, _) = unmatched_uncovered_faces(mesh, select);
     let before = on_boundary.clone();
     cancel_coincident_faces(&faces, &mut on_boundary, &halves);
     (0..faces.len()).filter(|&f| before[f] && !on_boundary[f]).map(|f| (faces.cell[f], faces.local[f])).collect()
+}
+
+/// The faces of the selected solid cells, which of them no other face matches and no
+/// triangles cover (the boundary before coincident faces cancel), the half-covered quads,
+/// and the covered-quad counts `(wholly, by half)`.
+fn unmatched_uncovered_faces(
+    mesh: &VolumeMesh,
+    select: impl Fn(usize) -> bool,
+) -> (CellFaces<'_>, Vec<bool>, QuadHalves, (usize, usize)) {
+    let faces = CellFaces::of_selected_cells(mesh, select);
+    let (start, bucket) = bucket_by_smallest_node(&faces);
+    let mut on_boundary = unmatched_faces(&faces, &start, &bucket);
+    let (halves, covered) = cancel_covered_quads(&mut on_boundary, &|f| faces.nodes(f));
+    (faces, on_boundary, halves, covered)
 }
 
 /// Boundary faces of different nodes that lie on each other, with opposite orientation,

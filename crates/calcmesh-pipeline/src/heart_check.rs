@@ -312,18 +312,6 @@ impl HeartCheck {
     }
 }
 
-/// The bounding box of points.
-fn bbox(points: impl Iterator<Item = [f64; 3]>) -> ([f64; 3], [f64; 3]) {
-    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for p in points {
-        for d in 0..3 {
-            lo[d] = lo[d].min(p[d]);
-            hi[d] = hi[d].max(p[d]);
-        }
-    }
-    (lo, hi)
-}
-
 fn overlaps(a: ([f64; 3], [f64; 3]), b: ([f64; 3], [f64; 3])) -> bool {
     (0..3).all(|d| a.0[d] <= b.1[d] && a.1[d] >= b.0[d])
 }
@@ -332,15 +320,17 @@ fn fmt_box(b: ([f64; 3], [f64; 3])) -> String {
     format!("[{:.1}, {:.1}, {:.1}]–[{:.1}, {:.1}, {:.1}] mm", b.0[0], b.0[1], b.0[2], b.1[0], b.1[1], b.1[2])
 }
 
-/// `None` when the heart (already in the image frame) overlaps `grid_box`, else the
+/// `None` when the heart (already in the image frame) overlaps `grid_box` (or has no
+/// nodes, which [`check_heart`] refuses), else the
 /// error text: both boxes, and the frame flip to try when the flipped heart would
 /// overlap. `frame` is the frame the user said the heart is in.
 pub fn overlap_problem(heart: &VolumeMesh, grid_box: ([f64; 3], [f64; 3]), frame: HeartFrame) -> Option<String> {
-    let h = bbox(heart.nodes.iter().copied());
+    let h = heart.bounding_box()?;
     if overlaps(h, grid_box) {
         return None;
     }
-    let flipped = bbox(heart.nodes.iter().map(|&p| HeartFrame::Lps.to_ras(p)));
+    // x and y negated: the box's x and y bounds swap and change sign
+    let flipped = ([-h.1[0], -h.1[1], h.0[2]], [-h.0[0], -h.0[1], h.1[2]]);
     let (other, flag) = match frame {
         HeartFrame::Ras => ("LPS", "lps"),
         HeartFrame::Lps => ("RAS", "ras"),
