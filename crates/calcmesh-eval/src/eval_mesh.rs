@@ -59,7 +59,7 @@
 
 use anyhow::{bail, Context, Result};
 use calcmesh_io::{image, mesh_io};
-use calcmesh_phantom::defects::HeartDefect;
+use calcmesh_phantom::defects::{DefectRecord, HeartDefect};
 use calcmesh_phantom::{PhantomParams, Preset};
 use calcmesh_pipeline::calcify::{calcify, Calcified, Input, Mask};
 use calcmesh_pipeline::config::{Config, PostprocessConfig};
@@ -96,7 +96,8 @@ pub struct EvalMeshArgs {
     pub size: usize,
     /// Heart defects of real meshes, one per phantom, cycled (with --phantoms): the
     /// classes of `calcmesh phantom --heart-defects`, e.g.
-    /// `cut:0.5,commissure,wedges,corner:-0.5,lps,inverted:3`.
+    /// `cut:0.5,commissure,wedges,corner:-0.5,lps,inverted:3`; a class may repeat with
+    /// other amounts (`cut:0.1,cut:1`).
     #[arg(long, value_name = "LIST")]
     pub heart_defects: Option<String>,
     /// Random initialisations per case (seeds of DMTetOpt and ConstrainedRemesh).
@@ -306,6 +307,14 @@ pub struct RunResult {
     pub stage_seconds: BTreeMap<String, f64>,
     /// Warning codes of every stage, sorted, deduplicated.
     pub warnings: Vec<String>,
+    /// Calcification tetrahedra with a probe point inside a heart element, by this
+    /// crate's own point-in-element test ([`crate::checks`]).
+    #[serde(default)]
+    pub calc_tets_in_tissue: usize,
+    /// Heart element groups left out of the tissue surface for crossing faces (each a
+    /// `heart_defects` entry of the report).
+    #[serde(default)]
+    pub defect_regions: usize,
     /// Wall time of the child process, s (set by the parent).
     pub wall_seconds: f64,
 }
@@ -338,6 +347,8 @@ impl RunResult {
             seconds: Some(r.seconds),
             stage_seconds: r.stages.iter().map(|s| (s.stage.clone(), s.seconds)).collect(),
             warnings,
+            calc_tets_in_tissue: 0,
+            defect_regions: r.heart_defects.len(),
             wall_seconds: 0.0,
         }
     }
@@ -581,7 +592,15 @@ fn cohort(args: &EvalMeshArgs) -> Result<(Vec<Case>, String)> {
                 .validate()
                 .context("--size: the phantom cannot be generated")?;
             let defects = match &args.heart_defects {
-                Some(list) => HeartDefect::parse_list(list).map_err(anyhow::Error::msg).context("--heart-defects")?,
+                // one class per phantom: a class may come back with another amount
+                Some(list) => list
+                    .split(',')
+                    .map(|item| HeartDefect::parse_list(item.trim()).map_err(anyhow::Error::msg))
+                    .collect::<Result<Vec<Vec<HeartDefect>>>>()
+                    .context("--heart-defects")?
+                    .into_iter()
+                    .flatten()
+                    .collect(),
                 None => Vec::new(),
             };
             let c: Vec<Case> = (0..n)
@@ -929,7 +948,7 @@ fn tail(stderr: &[u8]) -> String {
 pub fn one_case(spec: &str) -> Result<()> {
     let spec: RunSpec = serde_json::from_str(spec).context("--one-case: not a run specification")?;
     let r = match mesh_case(&spec) {
-        Ok(report) => RunResult::from_report(&report),
+        Ok(r) => r,
         Err(e) => RunResult::failed(Outcome::Error, format!("{e:#}")),
     };
     println!("{}", serde_json::to_string(&r)?);
@@ -939,29 +958,81 @@ pub fn one_case(spec: &str) -> Result<()> {
 /// The meshing core on one case through [`calcify`]: the segmentation is y_ca2 when the
 /// run's resample factor is 1 (the phantoms' 3× truth, `y_ca2.*` files), else it is
 /// resampled that many times (`seg.*` files); it is not post-processed.
-fn mesh_case(spec: &RunSpec) -> Result<MeshReport> {
-    let report = |out: Calcified| out.report.mesh.context("no mesh report");
-    match &spec.case {
-        Case::Phantom { seed, preset, size, defects } => {
-            let ph = calcmesh_phantom::generate_model(&PhantomParams {
-                seed: *seed,
-                preset: *preset,
-                size: *size,
-                heart_defects: defects.clone(),
-                ..Default::default()
-            })
-            .context("generating the phantom")?;
-            // an LPS export is meshed as a user would: with its frame named
-            let frame = if defects.contains(&HeartDefect::Lps) { HeartFrame::Lps } else { HeartFrame::Ras };
-            let heart = HeartParams { frame, ..Default::default() };
-            report(calcify_case_in(Mask::U8(&ph.truth_fine), &ph.heart, &spec.params, heart)?)
-        }
-        Case::Files { seg, heart, .. } => {
-            let s = image::read_image(seg)?.volume;
-            let h = mesh_io::read_mesh(heart)?;
-            report(calcify_case(Mask::F32(&s), &h, &spec.params)?)
+fn mesh_case(spec: &RunSpec) -> Result<RunResult> {
+    let report = |out: &Calcified| out.report.mesh.clone().context("no mesh report");
+    let Case::Phantom { seed, preset, size, defects } = &spec.case else {
+        let Case::Files { seg, heart, .. } = &spec.case else { unreachable!("two kinds of case") };
+        let s = image::read_image(seg)?.volume;
+        let h = mesh_io::read_mesh(heart)?;
+        let out = calcify_case(Mask::F32(&s), &h, &spec.params)?;
+        return Ok(checked(&h, &out, &[], report(&out)?));
+    };
+    let ph = calcmesh_phantom::generate_model(&PhantomParams {
+        seed: *seed,
+        preset: *preset,
+        size: *size,
+        heart_defects: defects.clone(),
+        ..Default::default()
+    })
+    .context("generating the phantom")?;
+    // an LPS export is meshed as a user would: with its frame named
+    let frame = if defects.contains(&HeartDefect::Lps) { HeartFrame::Lps } else { HeartFrame::Ras };
+    let heart = HeartParams { frame, ..Default::default() };
+    let out = calcify_case_in(Mask::U8(&ph.truth_fine), &ph.heart, &spec.params, heart)?;
+    Ok(checked(&ph.heart, &out, &ph.info.heart_defects, report(&out)?))
+}
+
+/// The report's result with this crate's own checks of the output ([`crate::checks`]):
+/// the heart unchanged, no calcification tetrahedron in tissue, and every injected
+/// `defects` record with elements in the working region named in the report. Each
+/// failing check is a failure of the run.
+fn checked(heart: &calcmesh_mesh::VolumeMesh, out: &Calcified, defects: &[DefectRecord], r: MeshReport) -> RunResult {
+    let mut res = RunResult::from_report(&r);
+    if let Some(why) = crate::checks::heart_changed(heart, &out.mesh) {
+        res.failure.push(format!("the heart changed: {why}"));
+    }
+    let (inside, hosts, depth) = crate::checks::calc_tets_in_tissue(&out.mesh, heart.num_cells());
+    res.calc_tets_in_tissue = inside.len();
+    if !inside.is_empty() {
+        res.failure.push(format!(
+            "{} calcification tetrahedra lie inside heart elements, up to {depth:.4} mm deep (e.g. {:?} in {:?}; heart nodes of each: {:?})",
+            inside.len(),
+            &inside[..inside.len().min(5)],
+            &hosts[..hosts.len().min(5)],
+            inside
+                .iter()
+                .take(5)
+                .map(|id| {
+                    let c = out.mesh.cell_ids.iter().position(|x| x == id).unwrap_or(0);
+                    out.mesh.cell(c).iter().filter(|&&n| (n as usize) < heart.num_nodes()).count()
+                })
+                .collect::<Vec<_>>()
+        ));
+    }
+    let named = crate::checks::numbers_in(&serde_json::to_string(&(&r.warnings, &r.heart_defects)).unwrap_or_default());
+    let reach = r
+        .stages
+        .iter()
+        .find(|s| s.stage == "background")
+        .and_then(|s| s.values.get("region_margin_mm").copied())
+        .unwrap_or(0.0);
+    let points = out.y_ca2.as_ref().map(calcmesh_pipeline::background::region::foreground_points).unwrap_or_default();
+    let region = crate::checks::cells_within(&out.mesh, &points, reach);
+    for d in defects {
+        let inside: Vec<u64> = d.elements.iter().copied().filter(|e| region.contains(e)).collect();
+        if !inside.is_empty() && !inside.iter().any(|e| named.contains(e)) {
+            res.failure.push(format!(
+                "the report names none of the {} elements of the {} defect in the working region (e.g. {})",
+                inside.len(),
+                d.defect.name(),
+                inside[0]
+            ));
         }
     }
+    if res.outcome == Outcome::Success && !res.failure.is_empty() {
+        res.outcome = Outcome::Failed;
+    }
+    res
 }
 
 /// A segmentation meshed with `params` through [`calcify`], without post-processing: as

@@ -733,6 +733,49 @@ impl TriangleBvh {
     }
 }
 
+/// Points bucketed on a uniform grid of cells of side `cell`, for "is there a point in
+/// this box" queries over many boxes (heart elements against calcification voxels).
+#[derive(Clone, Debug)]
+pub struct PointBuckets {
+    cell: f64,
+    buckets: std::collections::HashMap<[i64; 3], Vec<[f64; 3]>>,
+    points: Vec<[f64; 3]>,
+}
+
+impl PointBuckets {
+    /// Buckets `points` in cells of side `cell` (a non-positive or non-finite side is
+    /// taken as 1 mm).
+    pub fn new(points: &[[f64; 3]], cell: f64) -> PointBuckets {
+        let cell = if cell > 0.0 && cell.is_finite() { cell } else { 1.0 };
+        let mut b = PointBuckets { cell, buckets: Default::default(), points: points.to_vec() };
+        for &p in points {
+            b.buckets.entry(b.key(p)).or_default().push(p);
+        }
+        b
+    }
+
+    fn key(&self, p: [f64; 3]) -> [i64; 3] {
+        p.map(|x| (x / self.cell).floor() as i64)
+    }
+
+    /// True when some point lies in the closed box `[lo, hi]`. A box spanning more than
+    /// 64 cells along an axis scans every point instead of its cells.
+    pub fn any_in_box(&self, lo: [f64; 3], hi: [f64; 3]) -> bool {
+        let inside = |p: &[f64; 3]| (0..3).all(|d| p[d] >= lo[d] && p[d] <= hi[d]);
+        if (0..3).any(|d| lo[d].partial_cmp(&hi[d]).is_none_or(|o| o.is_gt())) {
+            return false;
+        }
+        let (ka, kb) = (self.key(lo), self.key(hi));
+        if (0..3).any(|d| kb[d].saturating_sub(ka[d]) > 64) {
+            return self.points.iter().any(inside);
+        }
+        (ka[0]..=kb[0]).any(|i| {
+            (ka[1]..=kb[1])
+                .any(|j| (ka[2]..=kb[2]).any(|k| self.buckets.get(&[i, j, k]).is_some_and(|v| v.iter().any(inside))))
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -95,7 +95,9 @@ pub fn boundary_surface(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> Tr
 /// [`boundary_surface`], and how many quad faces triangle faces of other cells covered:
 /// `(wholly, by half)`.
 pub fn boundary_surface_counted(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> (TriSurface, (usize, usize)) {
-    let (faces, mut on_boundary, halves, covered) = unmatched_uncovered_faces(mesh, select);
+    let (faces, mut on_boundary, halves, covered_quads) = unmatched_uncovered_faces(mesh, select);
+    let wholly = covered_quads.iter().filter(|(_, t)| t.iter().all(Option::is_some)).count();
+    let covered = (wholly, covered_quads.len() - wholly);
     let weld = cancel_coincident_faces(&faces, &mut on_boundary, &halves);
     let (mut triangles, mut face_source) = boundary_triangles(&faces, &on_boundary, &halves);
     if !weld.is_empty() {
@@ -122,13 +124,29 @@ pub fn contact_faces(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> Vec<(
     (0..faces.len()).filter(|&f| before[f] && !on_boundary[f]).map(|f| (faces.cell[f], faces.local[f])).collect()
 }
 
+/// The quad faces of the selected solid cells that triangle faces of other cells cover,
+/// wholly or by half (a hexahedron next to a neighbour collapsed into wedges or split into
+/// tetrahedra): per quad, `(cell, local face)` and the `(cell, local face)` of each
+/// covering triangle, in face order.
+pub fn covered_quad_faces(mesh: &VolumeMesh, select: impl Fn(usize) -> bool) -> Vec<CoveredQuadFace> {
+    let (faces, _, _, covered) = unmatched_uncovered_faces(mesh, select);
+    let at = |f: u32| (faces.cell[f as usize], faces.local[f as usize]);
+    covered.iter().map(|(q, tris)| (at(*q), tris.iter().flatten().map(|&t| at(t)).collect())).collect()
+}
+
+/// A quad face `(cell, local face)` and the triangle faces covering it.
+pub type CoveredQuadFace = ((u32, u8), Vec<(u32, u8)>);
+
+/// A quad face triangles cover, and the (one or two) covering triangle faces.
+type CoveredQuad = (u32, [Option<u32>; 2]);
+
 /// The faces of the selected solid cells, which of them no other face matches and no
 /// triangles cover (the boundary before coincident faces cancel), the half-covered quads,
-/// and the covered-quad counts `(wholly, by half)`.
+/// and the covered quads.
 fn unmatched_uncovered_faces(
     mesh: &VolumeMesh,
     select: impl Fn(usize) -> bool,
-) -> (CellFaces<'_>, Vec<bool>, QuadHalves, (usize, usize)) {
+) -> (CellFaces<'_>, Vec<bool>, QuadHalves, Vec<CoveredQuad>) {
     let faces = CellFaces::of_selected_cells(mesh, select);
     let (start, bucket) = bucket_by_smallest_node(&faces);
     let mut on_boundary = unmatched_faces(&faces, &start, &bucket);
@@ -494,11 +512,11 @@ type QuadHalves = std::collections::HashMap<u32, (u8, [bool; 2])>;
 /// boundary, and so does the quad when both halves are covered; a half-covered quad keeps
 /// its other half (returned in the map, with the diagonal used). Faces are visited in
 /// order and each triangle face pairs once, so the result is deterministic. Returns the
-/// map and `(quads wholly covered, quads half covered)`.
+/// map and each covered quad with its covering triangle faces.
 fn cancel_covered_quads(
     on_boundary: &mut [bool],
     face_nodes: &impl Fn(usize) -> ([u32; 4], usize),
-) -> (QuadHalves, (usize, usize)) {
+) -> (QuadHalves, Vec<CoveredQuad>) {
     let key = |t: [u32; 3]| {
         let mut k = t;
         k.sort_unstable();
@@ -518,9 +536,9 @@ fn cancel_covered_quads(
         }
     }
     let mut halves = QuadHalves::new();
-    let (mut whole, mut half) = (0, 0);
+    let mut covered = Vec::new();
     if tris.is_empty() {
-        return (halves, (whole, half));
+        return (halves, covered);
     }
     for q in quads {
         let (k, _) = face_nodes(q);
@@ -539,15 +557,14 @@ fn cancel_covered_quads(
             }
             if a.is_some() && b.is_some() {
                 on_boundary[q] = false;
-                whole += 1;
             } else {
                 halves.insert(q as u32, (diag, [a.is_none(), b.is_none()]));
-                half += 1;
             }
+            covered.push((q as u32, [a, b]));
             break;
         }
     }
-    (halves, (whole, half))
+    (halves, covered)
 }
 
 // ---------------------------------------------------------------------------------------

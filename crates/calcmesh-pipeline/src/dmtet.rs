@@ -279,7 +279,7 @@ pub fn modify_edge_cases(
     forced_inside: &[bool],
     params: &DmtetParams,
 ) -> Vec<f64> {
-    (0..bg.num_nodes())
+    let mut sdf: Vec<f64> = (0..bg.num_nodes())
         .into_par_iter()
         .map(|i| match bg.roles[i] {
             NodeRole::Fake => FAKE_SDF,
@@ -291,6 +291,9 @@ pub fn modify_edge_cases(
                     s.min(-params.min_abs_sdf)
                 }
             }
+            // next to heart cells left out for crossing faces: strictly outside, so that
+            // no surface vertex snaps onto them (background::region)
+            NodeRole::HeartBoundary if bg.defect_nodes.binary_search(&(i as u32)).is_ok() => -1.0,
             NodeRole::HeartBoundary | NodeRole::OffsetBoundary => {
                 let sampled_inside = params.boundary_rule == BoundaryRule::Sampled
                     && bg.roles[i] == NodeRole::HeartBoundary
@@ -303,7 +306,47 @@ pub fn modify_edge_cases(
                 }
             }
         })
-        .collect()
+        .collect();
+    if !bg.defect_nodes.is_empty() {
+        keep_off_defect_nodes(bg, &mut sdf, forced_inside);
+    }
+    sdf
+}
+
+/// An inside heart node next to a defect node (`bg.defect_nodes`, at −1) would put a
+/// vertex on the heart surface between them, so it goes on the level (0: Eq. 5 ends edges
+/// there). One the repair forced inside (it joined a component to itself at the level)
+/// goes strictly outside instead, and then its own inside neighbours go on the level too:
+/// repeated until nothing changes (each node goes outside at most once).
+fn keep_off_defect_nodes(bg: &BackgroundMesh, sdf: &mut [f64], forced_inside: &[bool]) {
+    let mut outside = vec![false; bg.num_nodes()];
+    for &v in &bg.defect_nodes {
+        outside[v as usize] = true;
+    }
+    loop {
+        let mut changed = false;
+        for t in bg.domain_tets() {
+            if !t.iter().any(|&v| outside[v as usize]) {
+                continue;
+            }
+            for &v in t {
+                let v = v as usize;
+                if bg.roles[v] != NodeRole::HeartBoundary || outside[v] {
+                    continue;
+                }
+                if forced_inside[v] {
+                    sdf[v] = -1.0;
+                    outside[v] = true;
+                    changed = true;
+                } else if sdf[v] > 0.0 {
+                    sdf[v] = 0.0;
+                }
+            }
+        }
+        if !changed {
+            return;
+        }
+    }
 }
 
 /// Marching tetrahedra (Eq. 1 with the exact edge cases of Eq. 5) over `tets` with node

@@ -21,6 +21,7 @@
 use crate::parts::{CellRoles, PartMap, PartsError};
 use crate::report::Warning;
 use calcmesh_mesh::quality::{cell_centre_scaled_jacobian, cell_min_scaled_jacobian, cell_volume_of};
+use calcmesh_mesh::spatial::PointBuckets;
 use calcmesh_mesh::{MeshError, VolumeMesh};
 use serde::{Deserialize, Serialize};
 
@@ -125,6 +126,21 @@ pub struct HeartCheck {
 }
 
 /// The `n` worst of `v` (by `key`, smallest first), described, with "and N more".
+/// True when the box of heart cell `cell`, grown by `reach` on every side, holds one of
+/// the bucketed points: the cell comes within `reach` of them (in the max norm, so a
+/// little farther in the Euclidean one: a superset of the cells within `reach`).
+pub fn cell_meets(heart: &VolumeMesh, cell: usize, points: &PointBuckets, reach: f64) -> bool {
+    let (mut a, mut b) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for &n in heart.cell(cell) {
+        let p = heart.nodes[n as usize];
+        for d in 0..3 {
+            a[d] = a[d].min(p[d] - reach);
+            b[d] = b[d].max(p[d] + reach);
+        }
+    }
+    points.any_in_box(a, b)
+}
+
 fn worst(v: &[FlaggedElement], n: usize, key: impl Fn(&FlaggedElement) -> f64) -> String {
     let mut s: Vec<&FlaggedElement> = v.iter().collect();
     s.sort_by(|a, b| key(a).total_cmp(&key(b)).then(a.element_id.cmp(&b.element_id)));
@@ -178,7 +194,45 @@ pub fn check_heart(heart: &VolumeMesh, parts: &PartMap, params: &HeartParams) ->
             ),
         });
     }
+    if let Some(w) = covered_quads_warning(heart, &check.roles, params.strict_heart)? {
+        check.warnings.push(w);
+    }
     Ok(check)
+}
+
+/// The warning (an error under `strict`) for quad faces of wall and leaflet cells that
+/// triangle faces of neighbours cover (hexahedra next to collapsed or split neighbours):
+/// handled as interior faces, named with the elements on both sides.
+fn covered_quads_warning(heart: &VolumeMesh, roles: &CellRoles, strict: bool) -> Result<Option<Warning>, HeartError> {
+    let covered =
+        calcmesh_mesh::topology::covered_quad_faces(heart, |c| roles.roles.get(c).is_some_and(|r| r.is_valve_tissue()));
+    if covered.is_empty() {
+        return Ok(None);
+    }
+    let name = |(c, f): (u32, u8)| format!("element {} face {}", heart.cell_ids[c as usize], f + 1);
+    let shown: Vec<String> = covered
+        .iter()
+        .take(6)
+        .map(|(q, tris)| format!("{} by {}", name(*q), tris.iter().map(|&t| name(t)).collect::<Vec<_>>().join(" and ")))
+        .collect();
+    let list = shown.join("; ") + if covered.len() > 6 { "; ..." } else { "" };
+    if strict {
+        return Err(HeartError::Elements {
+            count: covered.len(),
+            why: "have a quad face covered by triangle faces of a neighbour (a non-conforming face)".into(),
+            list,
+            hint: "; or set [heart] strict_heart = false to take them as interior faces".into(),
+        });
+    }
+    Ok(Some(Warning {
+        stage: "check_inputs".into(),
+        code: "non_conforming_faces".into(),
+        message: format!(
+            "{} quad face(s) are covered by triangle faces of a neighbour (collapsed or split elements): \
+             taken as interior faces ({list})",
+            covered.len()
+        ),
+    }))
 }
 
 /// The element part of [`check_heart`], on cells already classified.
@@ -247,38 +301,8 @@ impl HeartCheck {
         }
         // a reach that is not a finite distance counts every element as near
         let reach = if reach.is_finite() { reach.max(0.0) } else { f64::MAX / 4.0 };
-        // the points bucketed by cells of side `reach`: an element looks at the cells its
-        // grown box meets, not at every point
-        let cell = reach.max(1e-3);
-        let key = |p: [f64; 3]| p.map(|x| (x / cell).floor() as i64);
-        let mut buckets: std::collections::HashMap<[i64; 3], Vec<[f64; 3]>> = Default::default();
-        for &p in calcification {
-            buckets.entry(key(p)).or_default().push(p);
-        }
-        let meets = |e: &FlaggedElement| {
-            let (mut a, mut b) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-            for &n in heart.cell(e.cell) {
-                let p = heart.nodes[n as usize];
-                for d in 0..3 {
-                    a[d] = a[d].min(p[d] - reach);
-                    b[d] = b[d].max(p[d] + reach);
-                }
-            }
-            let (ka, kb) = (key(a), key(b));
-            if (0..3).any(|d| kb[d].saturating_sub(ka[d]) > 64) {
-                // a huge element: every point
-                return calcification.iter().any(|p| (0..3).all(|d| p[d] >= a[d] && p[d] <= b[d]));
-            }
-            (ka[0]..=kb[0]).any(|i| {
-                (ka[1]..=kb[1]).any(|j| {
-                    (ka[2]..=kb[2]).any(|k| {
-                        buckets
-                            .get(&[i, j, k])
-                            .is_some_and(|v| v.iter().any(|p| (0..3).all(|d| p[d] >= a[d] && p[d] <= b[d])))
-                    })
-                })
-            })
-        };
+        let buckets = PointBuckets::new(calcification, reach.max(1e-3));
+        let meets = |e: &FlaggedElement| cell_meets(heart, e.cell, &buckets, reach);
         let (near, far): (Vec<FlaggedElement>, Vec<FlaggedElement>) = self.inverted.iter().partition(|e| meets(e));
         let key = |e: &FlaggedElement| e.volume.min(e.centre_jacobian);
         if !near.is_empty() {

@@ -14,7 +14,7 @@
 //! and a report saying so; that is not an error.
 
 use crate::assemble::{assemble, AssembleError, AssembleParams, AssembleSummary};
-use crate::background::{background, BackgroundError, BackgroundParams};
+use crate::background::{background, region, BackgroundError, BackgroundParams, DefectRegion, Region};
 use crate::dmtet::{combine, dmtet, CalcSurface, DmtetError, DmtetParams};
 use crate::dmtet_opt::{dmtet_opt, OptParams};
 use crate::heart_check::{check_heart, HeartCheck, HeartError, HeartParams};
@@ -245,6 +245,10 @@ pub struct MeshReport {
     pub assembled: AssembleSummary,
     /// Metrics and success.
     pub metrics: MeshMetrics,
+    /// Heart cells left out of the tissue surface because their faces cross other
+    /// tissue in the working region, by region (see `background::region`): the
+    /// calcification keeps a clearance from them instead of contact.
+    pub heart_defects: Vec<DefectRegion>,
     /// All stages' warnings.
     pub warnings: Vec<Warning>,
 }
@@ -360,10 +364,13 @@ pub fn mesh_checked<T: Scalar>(
     if prep.calcified == 0 {
         return Ok(empty_output(heart, prep.y, report, params, t0));
     }
-    let Prepared { y, image_spacing, .. } = prep;
+    let Prepared { mut y, image_spacing, .. } = prep;
     let roles = check.roles;
-    let fine = report.grid_spacing_mm.iter().cloned().fold(f64::INFINITY, f64::min);
-    let bg = background(heart, &roles, image_spacing, fine, Some(&y), &params.background)?;
+    let fine = fine_spacing(&y);
+    let mut bg = background(heart, &roles, image_spacing, fine, Some(&y), &params.background)?;
+    let clearance = params.background.defect_clearance_voxels * fine;
+    let small = params.background.small_component_voxels;
+    report.heart_defects = region::apply_defect_clearance(&mut y, heart, &mut bg, clearance, small)?;
     report.stages.push(bg.report.clone());
     let dm = if params.opt.enabled {
         dmtet_opt(&bg, &y, &params.dmtet, &params.opt)?
@@ -436,7 +443,13 @@ fn prepare<T: Scalar>(
     let y = prepare_segmentation(seg, heart, margin, params.resample_factor)?;
     let calcified = y.data.iter().filter(|&&v| v != 0).count();
     crate::parts::check_calcium_fraction(&y, heart, &roles.roles).map_err(MeshStageError::Segmentation)?;
-    check.refuse_inverted_near(heart, &foreground_points(&y), offset)?;
+    // inverted elements matter where the background is built: the working region, or the
+    // offset band of the whole heart
+    let reach = match params.background.region {
+        Region::Calcification => region::region_margin(image_spacing, fine_spacing(&y), &params.background),
+        Region::WholeHeart => offset,
+    };
+    check.refuse_inverted_near(heart, &region::foreground_points(&y), reach)?;
     for w in check.warnings.drain(..) {
         prep.warnings.push(w);
     }
@@ -452,13 +465,9 @@ fn prepare<T: Scalar>(
     Ok(Prepared { y, image_spacing, calcified })
 }
 
-/// The world positions of `y`'s foreground voxel centres.
-fn foreground_points(y: &Volume<u8>) -> Vec<[f64; 3]> {
-    let at = |i: usize| {
-        let [a, b, c] = y.ijk(i);
-        y.voxel_to_world([a as f64, b as f64, c as f64])
-    };
-    y.data.iter().enumerate().filter(|(_, &v)| v != 0).map(|(i, _)| at(i)).collect()
+/// The smallest spacing of `y`'s grid, mm.
+fn fine_spacing(y: &Volume<u8>) -> f64 {
+    y.spacing().iter().cloned().fold(f64::INFINITY, f64::min)
 }
 
 /// The output when y_ca2 has no calcification near the heart: the heart unchanged.

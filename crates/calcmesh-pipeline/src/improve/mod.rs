@@ -162,9 +162,11 @@ pub struct Improved {
 /// flips changed something).
 pub const NUDGE_FLIP_ROUNDS: usize = 4;
 
-/// The heart surface a moved free-surface vertex must not reach: a move towards it must
-/// end at least ten stitching tolerances short of it (a vertex that close would be
-/// merged with a heart node). Its BVH is built when a move is first tested.
+/// The heart surface a moved free-surface vertex must not reach: a move must stay within
+/// the ball around the vertex that is clear of it, ending at least ten stitching
+/// tolerances short of it (a vertex that close would be merged with a heart node), or go
+/// away from it without crossing it (a step that only gains distance could jump through
+/// the surface into the tissue). Its BVH is built when a move is first tested.
 pub struct TissueGuard<'h> {
     heart: &'h VolumeMesh,
     surface: OnceLock<TriangleBvh>,
@@ -182,7 +184,7 @@ impl<'h> TissueGuard<'h> {
         let tissue = self.surface.get_or_init(|| TriangleBvh::new(&topology::boundary_surface(self.heart, |_| true)));
         let d0 = tissue.distance(from);
         let step = calcmesh_mesh::quality::norm(calcmesh_mesh::quality::sub(to, from));
-        tissue.distance(to) >= d0 || step < d0 - 10.0 * self.merge_tolerance_mm
+        step < d0 - 10.0 * self.merge_tolerance_mm || tissue.distance(to) >= d0 && !tissue.intersects_segment(from, to)
     }
 }
 

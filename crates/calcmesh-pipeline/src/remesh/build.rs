@@ -171,7 +171,6 @@ impl Work {
     ) -> Vec<[f64; 3]> {
         let s = &self.prev.surface;
         let (size, mass, moment) = (&sums.size, &sums.mass, &sums.moment);
-        let tol = 1e-6 * ctx.spacing;
         (0..self.num_clusters)
             .map(|c| {
                 if rep[c] != u32::MAX {
@@ -186,12 +185,12 @@ impl Work {
                     if let Some((_, t, q)) = ctx.free_bvh[member].closest_point(g) {
                         let inp = &ctx.inputs[member].surface;
                         let corner = inp.corners(ctx.free_tris[member][t as usize] as usize).contains(&q);
-                        if !corner && ctx.heart_bvh.distance(q) > tol {
+                        if !corner && !ctx.on_or_in_tissue(q) {
                             p = q;
                         }
                     }
                 }
-                if ctx.heart_bvh.distance(p) <= tol {
+                if ctx.on_or_in_tissue(p) {
                     bad[c] = true;
                     why[0] += 1;
                 }
@@ -253,7 +252,6 @@ pub(super) fn relax(t: &mut Tri, ctx: &SolidCtx, member: usize, steps: usize) {
         l.sort_unstable();
         l.dedup();
     }
-    let tol = 1e-6 * ctx.spacing;
     for _ in 0..steps {
         let next: Vec<[f64; 3]> = (0..nc)
             .map(|c| {
@@ -268,7 +266,7 @@ pub(super) fn relax(t: &mut Tri, ctx: &SolidCtx, member: usize, steps: usize) {
                 }
                 let g = g.map(|x| x / nb[c].len() as f64);
                 match ctx.free_bvh[member].closest_point(g) {
-                    Some((_, _, q)) if ctx.heart_bvh.distance(q) > tol => q,
+                    Some((_, _, q)) if !ctx.on_or_in_tissue(q) => q,
                     _ => t.pos[c],
                 }
             })

@@ -9,7 +9,7 @@ use calcmesh_mesh::{topology, TriSurface};
 use std::collections::HashMap;
 
 /// What a round needs to know about the solid's input (round 0) and its surroundings.
-pub(super) struct SolidCtx {
+pub(super) struct SolidCtx<'a> {
     /// Index of the solid (for the seeds).
     pub(super) index: usize,
     /// The input surfaces of the members.
@@ -32,20 +32,23 @@ pub(super) struct SolidCtx {
     pub(super) heart_patch: TriSurface,
     /// Its BVH.
     pub(super) heart_bvh: TriangleBvh,
+    /// The whole (closed) heart surface's BVH, for inside tests.
+    pub(super) tissue: &'a TriangleBvh,
     /// The y_ca2 spacing, mm.
     pub(super) spacing: f64,
 }
 
-impl SolidCtx {
+impl<'a> SolidCtx<'a> {
     /// The context of the solid `index` (its first component) whose members' input
-    /// surfaces are `inputs`: `heart_surface` with its BVH, `spacing` the y_ca2 spacing, mm.
+    /// surfaces are `inputs`: `heart_surface` with its BVH `tissue`, `spacing` the y_ca2
+    /// spacing, mm.
     pub(super) fn new(
         index: usize,
         inputs: Vec<CalcSurface>,
         heart_surface: &TriSurface,
-        heart_bvh: &TriangleBvh,
+        tissue: &'a TriangleBvh,
         spacing: f64,
-    ) -> SolidCtx {
+    ) -> SolidCtx<'a> {
         let free_tris: Vec<Vec<u32>> = inputs
             .iter()
             .map(|c| {
@@ -83,7 +86,7 @@ impl SolidCtx {
             lo[k] -= 2.0 * spacing;
             hi[k] += 2.0 * spacing;
         }
-        let ids = heart_bvh.triangles_overlapping_box(lo, hi);
+        let ids = tissue.triangles_overlapping_box(lo, hi);
         let mut heart_patch = TriSurface { vertex_node: Some(Vec::new()), ..Default::default() };
         let hvn = heart_surface.vertex_node.as_ref();
         let mut local: HashMap<u32, u32> = HashMap::new();
@@ -110,8 +113,18 @@ impl SolidCtx {
             shared_bg,
             heart_patch,
             heart_bvh,
+            tissue,
             spacing,
         }
+    }
+
+    /// True when `p` may not be a calcification vertex: on the heart surface (within
+    /// `1e-6` spacings) or inside the tissue (exact crossing number of the whole heart
+    /// surface, tested within 4 spacings of the heart, where a vertex can be inside; an
+    /// undecidable test counts as inside).
+    pub(super) fn on_or_in_tissue(&self, p: [f64; 3]) -> bool {
+        let d = self.heart_bvh.distance(p);
+        d <= 1e-6 * self.spacing || d <= 4.0 * self.spacing && self.tissue.crossing_number(p).is_none_or(|n| n != 0)
     }
 
     /// Which vertices of `c` are fixed (see the module docs of `remesh`, step 1;

@@ -120,7 +120,8 @@ mod tests {
     #[test]
     fn subdivision_keeps_the_surface_and_the_contact_triangles() {
         let c = capped_sphere(2, 1.2);
-        let ctx = SolidCtx::new(0, vec![c.clone()], &TriSurface::default(), &TriangleBvh::default(), 0.4);
+        let tissue = TriangleBvh::default();
+        let ctx = SolidCtx::new(0, vec![c.clone()], &TriSurface::default(), &tissue, 0.4);
         let fixed = ctx.fixed_vertices(&c);
         let home: Vec<[u32; 3]> = (0..c.surface.num_vertices() as u32).map(|v| [v, u32::MAX, u32::MAX]).collect();
         let (d, h) = subdivide(&ctx, &c, &fixed, &home);

@@ -86,6 +86,10 @@
 //! offset-surface vertices; then the interior (TetGen Steiner, lattice and small-component)
 //! nodes; the fake node last.
 
+pub mod region;
+
+pub use region::{DefectRegion, Region};
+
 use crate::parts::{CellRoles, Role};
 use crate::report::StageReport;
 use calcmesh_mesh::isosurface::{grid_isosurface, KUHN_NEIGHBOURS};
@@ -175,6 +179,16 @@ pub struct BackgroundParams {
     pub check_self_intersections: bool,
     /// Time limit of the TetGen call, seconds. Default 120.
     pub tetgen_timeout_s: f64,
+    /// The tissue the background is built around: `"calcification"`, the wall and
+    /// leaflet cells within `region_margin_voxels` of it, or `"whole_heart"` (the paper's;
+    /// see [`region`]). Default `"calcification"`.
+    pub region: Region,
+    /// The working region's margin around the calcification, in image voxel spacings (at
+    /// least the refinement lattice's reach). Default 3.
+    pub region_margin_voxels: f64,
+    /// Clearance the calcification keeps from heart cells left out for crossing faces,
+    /// in y_ca2 voxels (see [`region`]). Default 1.5.
+    pub defect_clearance_voxels: f64,
 }
 
 impl BackgroundParams {
@@ -197,6 +211,8 @@ impl BackgroundParams {
             if let Some(v) = self.max_volume_mm3 {
                 above("max_volume_mm3", v, 0.0, 1e9)?;
             }
+            in_range("region_margin_voxels", self.region_margin_voxels, 0.0, 100.0)?;
+            in_range("defect_clearance_voxels", self.defect_clearance_voxels, 0.0, 20.0)?;
             above("tetgen_timeout_s", self.tetgen_timeout_s, 0.0, MAX_SECONDS)
         })()
         .map_err(BackgroundError::BadParams)
@@ -220,6 +236,9 @@ impl Default for BackgroundParams {
             max_volume_mm3: None,
             check_self_intersections: true,
             tetgen_timeout_s: 120.0,
+            region: Region::Calcification,
+            region_margin_voxels: 3.0,
+            defect_clearance_voxels: 1.5,
         }
     }
 }
@@ -256,6 +275,24 @@ pub enum BackgroundError {
     /// Parameters out of range.
     #[error("invalid background parameter: {0}")]
     BadParams(String),
+    /// Heart cells whose faces cross other tissue lie inside a calcification component:
+    /// its contact with the tissue cannot be made.
+    #[error(
+        "heart elements {elements:?} cross other tissue inside calcification component {component}: \
+         {given_up} of its {voxels} voxels lie within the clearance of these elements, so it cannot \
+         be meshed against the tissue. Fix the crossing faces of these elements (a leaflet cutting \
+         into the wall, or cusps crossing at a commissure) in the heart mesh"
+    )]
+    DefectInCalcification {
+        /// The calcification component (1-based, raster order of its first voxel).
+        component: usize,
+        /// Element ids of the crossing cells (first few).
+        elements: Vec<u64>,
+        /// The component's voxels within the clearance.
+        given_up: usize,
+        /// The component's voxels.
+        voxels: usize,
+    },
 }
 
 /// The hollowed, faked background mesh (see the [module docs](self)).
@@ -289,6 +326,13 @@ pub struct BackgroundMesh {
     /// The offset surface, outward from the domain; its vertex `i` is background node
     /// `heart_surface.num_vertices() + i`.
     pub offset_surface: TriSurface,
+    /// Heart cells left out of `heart_surface` because their faces cross other tissue,
+    /// by defect region (see [`region`]): cell indices, crossing pairs.
+    pub defects: Vec<(Vec<u32>, usize)>,
+    /// Heart-boundary nodes of the faces next to those cells (sorted): DMTet takes them as
+    /// strictly outside, so no calcification surface ends on them (set by
+    /// [`region::apply_defect_clearance`]).
+    pub defect_nodes: Vec<u32>,
     /// Timings, counts and warnings.
     pub report: StageReport,
 }
@@ -359,6 +403,8 @@ impl BackgroundMesh {
             boundary_heart_triangle,
             heart_surface,
             offset_surface,
+            defects: Vec::new(),
+            defect_nodes: Vec::new(),
             report,
         })
     }
@@ -496,17 +542,58 @@ pub fn heart_surface(
     roles: &CellRoles,
     check_self_intersections: bool,
 ) -> Result<TriSurface, BackgroundError> {
-    let s = topology::boundary_surface(heart, |c| roles.roles.get(c).is_some_and(|r| r.is_valve_tissue()));
-    let face_name = |t: u32| -> (u64, String) {
-        match &s.face_source {
-            Some(fs) => {
-                let (c, f) = fs[t as usize];
-                let id = heart.cell_ids[c as usize];
-                (id, format!("element {id} face {}", f + 1))
-            }
-            None => (0, format!("triangle {t}")),
+    let select: Vec<bool> =
+        (0..heart.num_cells()).map(|c| roles.roles.get(c).is_some_and(|r| r.is_valve_tissue())).collect();
+    let s = topology::boundary_surface(heart, |c| select[c]);
+    check_heart_topology(heart, &s)?;
+    if check_self_intersections {
+        let pairs = intersect::self_intersections(&s);
+        if !pairs.is_empty() {
+            return Err(intersection_error(heart, &s, &pairs));
         }
-    };
+    }
+    Ok(s)
+}
+
+/// `element <id> face <k>` of surface triangle `t` (and the element id), or
+/// `triangle <t>` for a surface without face sources.
+fn face_name(heart: &VolumeMesh, s: &TriSurface, t: u32) -> (u64, String) {
+    match &s.face_source {
+        Some(fs) => {
+            let (c, f) = fs[t as usize];
+            let id = heart.cell_ids[c as usize];
+            (id, format!("element {id} face {}", f + 1))
+        }
+        None => (0, format!("triangle {t}")),
+    }
+}
+
+/// The error naming the first few intersecting triangle `pairs` of heart surface `s`.
+pub(crate) fn intersection_error(heart: &VolumeMesh, s: &TriSurface, pairs: &[[u32; 2]]) -> BackgroundError {
+    let mut ids = Vec::new();
+    let d: Vec<String> = pairs
+        .iter()
+        .take(8)
+        .map(|p| {
+            let (ia, a) = face_name(heart, s, p[0]);
+            let (ib, b) = face_name(heart, s, p[1]);
+            ids.push(ia);
+            ids.push(ib);
+            format!("{a} × {b}")
+        })
+        .collect();
+    ids.sort_unstable();
+    ids.dedup();
+    BackgroundError::BadHeartSurface {
+        problem: "self-intersecting",
+        details: format!("{} intersecting triangle pair(s): {}", pairs.len(), d.join("; ")),
+        elements: ids,
+    }
+}
+
+/// Refuses a heart surface `s` (the boundary of some of `heart`'s cells) that is empty,
+/// open, inconsistently oriented or inside out, naming the elements.
+pub(crate) fn check_heart_topology(heart: &VolumeMesh, s: &TriSurface) -> Result<(), BackgroundError> {
     let node_id = |v: u32| -> u64 {
         match &s.vertex_node {
             Some(vn) => heart.node_ids[vn[v as usize] as usize],
@@ -520,7 +607,7 @@ pub fn heart_surface(
             elements: vec![],
         });
     }
-    let rep = topology::check_surface(&s);
+    let rep = topology::check_surface(s);
     let describe = |edges: &[topology::EdgeIssue]| -> (String, Vec<u64>) {
         let mut parts = Vec::new();
         let mut ids = Vec::new();
@@ -529,7 +616,7 @@ pub fn heart_surface(
                 .triangles
                 .iter()
                 .map(|&t| {
-                    let (id, n) = face_name(t);
+                    let (id, n) = face_name(heart, s, t);
                     ids.push(id);
                     n
                 })
@@ -571,31 +658,7 @@ pub fn heart_surface(
             elements: vec![],
         });
     }
-    if check_self_intersections {
-        let pairs = intersect::self_intersections(&s);
-        if !pairs.is_empty() {
-            let mut ids = Vec::new();
-            let d: Vec<String> = pairs
-                .iter()
-                .take(8)
-                .map(|p| {
-                    let (ia, a) = face_name(p[0]);
-                    let (ib, b) = face_name(p[1]);
-                    ids.push(ia);
-                    ids.push(ib);
-                    format!("{a} × {b}")
-                })
-                .collect();
-            ids.sort_unstable();
-            ids.dedup();
-            return Err(BackgroundError::BadHeartSurface {
-                problem: "self-intersecting",
-                details: format!("{} intersecting triangle pair(s): {}", pairs.len(), d.join("; ")),
-                elements: ids,
-            });
-        }
-    }
-    Ok(s)
+    Ok(())
 }
 
 /// The offset surface and what was measured while making it.
@@ -909,7 +972,15 @@ pub fn background(
     check_spacings(image_spacing, fine_spacing, params)?;
     let mut report = StageReport::new("background");
     let t = Instant::now();
-    let hs = heart_surface(heart, roles, params.check_self_intersections)?;
+    let points = refine.map(region::foreground_points);
+    let margin = region::region_margin(image_spacing, fine_spacing, params);
+    let cells = region::region_cells(heart, roles, params.region, points.as_deref(), margin);
+    let sel = region::select_surface(heart, roles, cells, params.check_self_intersections)?;
+    let hs = sel.surface;
+    report.count("tissue_cells", sel.tissue_cells);
+    report.count("region_cells", sel.cells.iter().filter(|&&c| c).count());
+    report.value("region_margin_mm", margin);
+    report.count("defect_cells", sel.defects.iter().map(|d| d.0.len()).sum());
     report.step("heart_surface", t);
     let t = Instant::now();
     let bvh = TriangleBvh::new(&hs);
@@ -924,7 +995,7 @@ pub fn background(
     report.count("offset_triangles", off.surface.num_triangles());
 
     // hole points: one cell centroid per connected component of the tissue cells
-    let holes = tissue_hole_points(heart, roles);
+    let holes = tissue_hole_points(heart, &sel.cells);
     let off_bvh = TriangleBvh::new(&off.surface);
     let mut all_holes = holes.clone();
     all_holes.extend(off.cavity_points.iter().copied().filter(|&p| off_bvh.crossing_number(p) == Some(0)));
@@ -961,6 +1032,7 @@ pub fn background(
     let mut heart_node = vn;
     heart_node.resize(nodes.len(), NO_NODE);
     let mut bg = BackgroundMesh::from_tets(nodes, roles_n, heart_node, domain, hs, off.surface)?;
+    bg.defects = sel.defects;
     let counts = std::mem::take(&mut bg.report.counts);
     report.counts.extend(counts);
     report.count("interior_nodes", bg.roles.iter().filter(|r| **r == NodeRole::Interior).count());
@@ -1138,12 +1210,10 @@ fn compact(out: &calcmesh_tetgen::TetOutput, keep: &[bool], surface_points: usiz
 
 /// One hole point per connected component of the wall + leaflet cells (a centroid of a
 /// cell of the component), components found over shared nodes.
-fn tissue_hole_points(heart: &VolumeMesh, roles: &CellRoles) -> Vec<[f64; 3]> {
+fn tissue_hole_points(heart: &VolumeMesh, cells: &[bool]) -> Vec<[f64; 3]> {
     let nn = heart.num_nodes();
     let mut sets = UnionFind::new(nn);
-    let sel: Vec<usize> = (0..heart.num_cells())
-        .filter(|&c| heart.kinds[c].is_volume() && roles.roles.get(c).is_some_and(|r| r.is_valve_tissue()))
-        .collect();
+    let sel: Vec<usize> = (0..heart.num_cells()).filter(|&c| heart.kinds[c].is_volume() && cells[c]).collect();
     for &c in &sel {
         let cell = heart.cell(c);
         if cell.iter().any(|&v| v as usize >= nn) {
