@@ -1018,8 +1018,15 @@ fn checked(heart: &calcmesh_mesh::VolumeMesh, out: &Calcified, defects: &[Defect
         .unwrap_or(0.0);
     let points = out.y_ca2.as_ref().map(calcmesh_pipeline::background::region::foreground_points).unwrap_or_default();
     let region = crate::checks::cells_within(&out.mesh, &points, reach);
+    // a commissure defect moves many elements; the defective ones own a face lying on
+    // another element's face (found here by the data model's face matching)
+    let touching: std::collections::BTreeSet<u64> = calcmesh_mesh::topology::contact_faces(heart, |_| true)
+        .iter()
+        .map(|&(c, _)| heart.cell_ids[c as usize])
+        .collect();
     for d in defects {
-        let inside: Vec<u64> = d.elements.iter().copied().filter(|e| region.contains(e)).collect();
+        let defective = |e: &u64| !matches!(d.defect, HeartDefect::Commissure { .. }) || touching.contains(e);
+        let inside: Vec<u64> = d.elements.iter().copied().filter(|e| region.contains(e) && defective(e)).collect();
         if !inside.is_empty() && !inside.iter().any(|e| named.contains(e)) {
             res.failure.push(format!(
                 "the report names none of the {} elements of the {} defect in the working region (e.g. {})",

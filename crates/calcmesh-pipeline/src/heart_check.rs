@@ -177,20 +177,20 @@ pub fn check_heart(heart: &VolumeMesh, parts: &PartMap, params: &HeartParams) ->
                 hint: "; or set [heart] strict_heart = false to take them as contact between the tissues".into(),
             });
         }
-        let ids: Vec<String> = contact
-            .iter()
-            .take(6)
-            .map(|&(c, f)| format!("element {} face {}", heart.cell_ids[c as usize], f + 1))
-            .collect();
+        let mut elements: Vec<u64> = contact.iter().map(|&(c, _)| heart.cell_ids[c as usize]).collect();
+        elements.sort_unstable();
+        elements.dedup();
+        let shown: Vec<String> = elements.iter().take(200).map(|e| e.to_string()).collect();
         check.warnings.push(Warning {
             stage: "check_inputs".into(),
             code: "tissue_contact_faces".into(),
             message: format!(
                 "{} heart face(s) lie on a face of another element with nodes of their own (e.g. cusps touching at a \
-                 commissure): taken as contact between the tissues, not as boundary ({}{})",
+                 commissure): taken as contact between the tissues, not as boundary ({}); elements {}{}",
                 contact.len(),
-                ids.join(", "),
-                if contact.len() > 6 { ", ..." } else { "" }
+                list(),
+                shown.join(", "),
+                if elements.len() > 200 { ", ..." } else { "" }
             ),
         });
     }

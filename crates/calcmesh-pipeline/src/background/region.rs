@@ -212,7 +212,7 @@ fn group_defects(heart: &VolumeMesh, mut left_out: Vec<(u32, usize)>) -> Vec<(Ve
 /// [`clear_defects`] for the background's defect regions: y is cleared near them, the
 /// heart nodes of the faces next to them become [`super::BackgroundMesh::defect_nodes`],
 /// and each region is a warning. A component of more than `small_voxels` voxels that loses
-/// more than half of them to one region has the defect inside it and is refused
+/// more than nine tenths of them to one region has the defect inside it and is refused
 /// ([`BackgroundError::DefectInCalcification`]); a smaller one is given up with the
 /// region (its voxels are counted there).
 pub fn apply_defect_clearance(
@@ -222,12 +222,28 @@ pub fn apply_defect_clearance(
     clearance: f64,
     small_voxels: usize,
 ) -> Result<Vec<DefectRegion>, BackgroundError> {
-    let sizes = if bg.defects.is_empty() { Vec::new() } else { crate::morphology::label_components(y).sizes };
-    let (regions, nodes) = clear_defects(y, heart, &bg.heart_surface, &bg.defects, clearance);
+    if bg.defects.is_empty() {
+        return Ok(Vec::new());
+    }
+    let sizes = crate::morphology::label_components(y).sizes;
+    let (mut regions, nodes) = clear_defects(y, heart, &bg.heart_surface, &bg.defects, clearance);
     bg.defect_nodes = nodes;
+    let stranded = give_up_stranded(y, &bg.heart_surface, &bg.defect_nodes, clearance);
+    if let Some(r) = regions.first_mut() {
+        r.given_up_voxels += stranded;
+    }
+    if stranded > 0 {
+        bg.report.warn(
+            "defect_stranded_calcification",
+            format!(
+                "{stranded} voxel(s) of calcification whose only contact with the tissue was on faces next to \
+                 crossing heart elements are given up: they would float free of the heart"
+            ),
+        );
+    }
     for r in &regions {
         for (k, (&lost, &size)) in r.component_given_up_voxels.iter().zip(&sizes).enumerate() {
-            if 2 * lost > size as usize && size as usize > small_voxels {
+            if 10 * lost > 9 * size as usize && size as usize > small_voxels {
                 return Err(BackgroundError::DefectInCalcification {
                     component: k + 1,
                     elements: r.elements.iter().take(12).copied().collect(),
@@ -264,10 +280,48 @@ pub fn apply_defect_clearance(
     Ok(regions)
 }
 
-/// The triangles of the `tissue` surface that come within `clearance` of the left-out
-/// cells (`cells`, their boundary's BVH): the defective faces, which may not be contact.
-/// A triangle is taken when its centroid is within `clearance` plus its farthest corner's
-/// distance from the centroid (a superset).
+/// Clears the components of `y` (after [`clear_defects`]) that no longer reach the
+/// tissue: no voxel within two voxels (the largest spacing) of a `tissue` triangle that is
+/// not a defective face (one with every corner among `defect_nodes`), while some voxel is
+/// within the clearance plus two voxels of a defective face, so the defect took their
+/// contact. Returns the voxels cleared.
+fn give_up_stranded(y: &mut Volume<u8>, tissue: &TriSurface, defect_nodes: &[u32], clearance: f64) -> usize {
+    let is_defect = |v: u32| defect_nodes.binary_search(&v).is_ok();
+    let (good, bad): (Vec<[u32; 3]>, Vec<[u32; 3]>) =
+        tissue.triangles.iter().partition(|t| !t.iter().all(|&v| is_defect(v)));
+    let bvh_of = |tris: Vec<[u32; 3]>| TriangleBvh::from_slices(&tissue.vertices, &tris);
+    let (good, bad) = (bvh_of(good), bvh_of(bad));
+    let reach = 2.0 * y.spacing().iter().cloned().fold(0.0, f64::max);
+    let labels = crate::morphology::label_components(y);
+    let mut touches = vec![false; labels.count()];
+    let mut by_defect = vec![false; labels.count()];
+    let centre = |i: usize| {
+        let [a, b, c] = y.ijk(i);
+        y.voxel_to_world([a as f64, b as f64, c as f64])
+    };
+    for (i, &l) in labels.labels.iter().enumerate() {
+        if l == 0 || touches[l as usize - 1] {
+            continue;
+        }
+        let p = centre(i);
+        let k = l as usize - 1;
+        touches[k] = good.closest_point_within(p, reach).is_some();
+        by_defect[k] |= bad.closest_point_within(p, clearance + reach).is_some();
+    }
+    let mut cleared = 0;
+    for (i, &l) in labels.labels.iter().enumerate() {
+        if l != 0 && !touches[l as usize - 1] && by_defect[l as usize - 1] {
+            y.data[i] = 0;
+            cleared += 1;
+        }
+    }
+    cleared
+}
+
+/// The triangles of the `tissue` surface that touch or cross the left-out cells (`cells`,
+/// their boundary's BVH): the defective faces, which may not be contact. A triangle is
+/// taken when its centroid is within its farthest corner's distance from the centroid of
+/// them, plus a thousandth of the clearance (a superset of the touching ones).
 fn defective_faces(tissue: &TriSurface, cells: &TriangleBvh, clearance: f64) -> TriSurface {
     let mut out = TriSurface { vertices: tissue.vertices.clone(), ..Default::default() };
     out.triangles = tissue
@@ -277,7 +331,7 @@ fn defective_faces(tissue: &TriSurface, cells: &TriangleBvh, clearance: f64) -> 
             let p = t.map(|v| tissue.vertices[v as usize]);
             let c = [0, 1, 2].map(|a| (p[0][a] + p[1][a] + p[2][a]) / 3.0);
             let r = p.iter().map(|q| calcmesh_mesh::vec3::norm(calcmesh_mesh::vec3::sub(*q, c))).fold(0.0, f64::max);
-            cells.closest_point_within(c, clearance + r).is_some()
+            cells.closest_point_within(c, 1e-3 * clearance + r).is_some()
         })
         .copied()
         .collect();
