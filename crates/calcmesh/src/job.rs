@@ -8,33 +8,9 @@ use calcmesh_mesh::{TriSurface, Volume, VolumeMesh};
 use calcmesh_pipeline::parts::Role;
 use std::path::PathBuf;
 
-/// The calcified mesh files.
-pub const MESH_FILES: [&str; 3] = ["calcified.inp", "calcified.vtu", "calcified.msh"];
-/// The calcification surface.
-pub const SURFACE_FILE: &str = "calcification_surface.ply";
-/// y0, the segmentation at image resolution.
-pub const Y0_FILE: &str = "y0.nii.gz";
-/// y_ca2, the post-processed segmentation on the fine grid.
-pub const YCA2_FILE: &str = "y_ca2.nii.gz";
-/// The effective configuration.
-pub const CONFIG_FILE: &str = "config.toml";
-/// The machine-readable report.
-pub const REPORT_JSON: &str = "report.json";
-/// The report for people.
-pub const REPORT_HTML: &str = "report.html";
-
-/// Every file a run may write into its output folder.
-pub const OUTPUT_FILES: [&str; 9] = [
-    MESH_FILES[0],
-    MESH_FILES[1],
-    MESH_FILES[2],
-    SURFACE_FILE,
-    Y0_FILE,
-    YCA2_FILE,
-    CONFIG_FILE,
-    REPORT_JSON,
-    REPORT_HTML,
-];
+pub use calcmesh_pipeline::calcify::run_report::{
+    CONFIG_FILE, MESH_FILES, OUTPUT_FILES, REPORT_HTML, REPORT_JSON, SURFACE_FILE, Y0_FILE, YCA2_FILE,
+};
 
 /// One run: inputs, configuration, output folder.
 #[derive(Clone, Debug)]

@@ -31,6 +31,7 @@
 //! assert!(out.report.success, "{:?}", out.report.failed_checks);
 //! ```
 
+pub mod run_report;
 mod segmenter;
 mod summary;
 
