@@ -1,0 +1,87 @@
+"""calcify and run against the command line: the same mesh, the same files."""
+
+import logging
+
+import numpy as np
+import pytest
+
+import calcmesh
+
+
+def _same_mesh(a: calcmesh.Mesh, b: calcmesh.Mesh):
+    assert np.array_equal(a.points, b.points), "points differ"
+    assert np.array_equal(a.node_ids, b.node_ids)
+    assert list(a.cells) == list(b.cells)
+    for kind in a.cells:
+        assert np.array_equal(a.cells[kind].nodes, b.cells[kind].nodes), kind
+        assert np.array_equal(a.cells[kind].ids, b.cells[kind].ids), kind
+
+
+def test_phantom_is_a_mapping_of_exactly_image_affine_heart(phantom):
+    assert set(phantom) == {"image", "affine", "heart"} and len(phantom) == 3
+    assert phantom["image"].shape == (128, 128, 128) and phantom["image"].dtype == np.float32
+    assert phantom["affine"].shape == (4, 4)
+    assert isinstance(phantom["heart"], calcmesh.Mesh)
+    assert phantom.truth.array.shape == phantom["image"].shape and phantom.truth.array.max() == 1
+    assert phantom.truth_fine.array.shape == (384, 384, 384)
+    assert np.allclose(phantom.truth_fine.affine[:3, :3], phantom["affine"][:3, :3] / 3)
+
+
+def test_calcify_on_a_phantom_gives_the_mesh_of_calcmesh_run_on_its_files(phantom, cli_run):
+    r = calcmesh.calcify(**phantom, progress=False)
+    assert r.report["success"], r.report["failed_checks"]
+    _same_mesh(r.mesh, calcmesh.read_mesh(cli_run / "calcified.vtu"))
+
+
+def test_nibabel_arrays_in_give_the_mesh_of_calcmesh_run(phantom_files, cli_run):
+    nib = pytest.importorskip("nibabel")
+    img = nib.load(phantom_files / "image.nii.gz")
+    r = calcmesh.calcify(img.get_fdata(), img.affine, heart=phantom_files / "heart.inp", progress=False)
+    _same_mesh(r.mesh, calcmesh.read_mesh(cli_run / "calcified.vtu"))
+    y0 = nib.load(cli_run / "y0.nii.gz")
+    assert np.array_equal(r.y0.array, np.asarray(y0.dataobj))
+    assert np.allclose(r.y0.affine, y0.affine)
+
+
+def test_run_writes_the_files_of_calcmesh_run_byte_for_byte(phantom_files, cli_run, tmp_path):
+    r = calcmesh.run(phantom_files / "image.nii.gz", phantom_files / "heart.inp", tmp_path, progress=False)
+    assert r.report["success"]
+    for name in ["calcified.inp", "calcified.vtu", "calcified.msh", "calcification_surface.ply",
+                 "y0.nii.gz", "y_ca2.nii.gz", "config.toml"]:
+        assert (tmp_path / name).read_bytes() == (cli_run / name).read_bytes(), name
+    import json
+    ours, theirs = (json.loads((d / "report.json").read_text()) for d in (tmp_path, cli_run))
+    assert ours["schema_version"] == theirs["schema_version"]
+    assert ours["mesh"]["metrics"] == theirs["mesh"]["metrics"]
+
+
+def test_run_refuses_an_output_that_is_an_input(phantom_files, tmp_path):
+    heart = tmp_path / "calcified.inp"
+    heart.write_bytes((phantom_files / "heart.inp").read_bytes())
+    with pytest.raises(calcmesh.InputError, match="never overwrites"):
+        calcmesh.run(phantom_files / "image.nii.gz", heart, tmp_path, progress=False)
+    assert heart.read_bytes() == (phantom_files / "heart.inp").read_bytes()
+
+
+def test_progress_reports_the_stages_in_order_and_ends_at_one(phantom):
+    seen = []
+    calcmesh.calcify(**phantom, progress=lambda stage, f: seen.append((stage, f)))
+    stages = [s for s, _ in seen]
+    assert stages[0] == "check_inputs" and stages[-1] == "done", stages
+    assert {"segment", "postprocess", "background", "dmtet", "tetrahedralize"} <= set(stages)
+    fractions = [f for _, f in seen]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+
+
+def test_threads_is_honoured_and_the_mesh_does_not_depend_on_it(phantom):
+    one = calcmesh.calcify(**phantom, threads=1, progress=False)
+    two = calcmesh.calcify(**phantom, threads=2, progress=False)
+    assert (one.threads, two.threads) == (1, 2)
+    _same_mesh(one.mesh, two.mesh)
+
+
+def test_log_records_go_to_the_calcmesh_logger(phantom, caplog):
+    with caplog.at_level(logging.INFO, logger="calcmesh"):
+        calcmesh.calcify(**phantom, progress=False)
+    messages = [r.getMessage() for r in caplog.records if r.name == "calcmesh"]
+    assert any("post-processed the segmentation" in m for m in messages), messages
