@@ -28,7 +28,9 @@ thread_local! {
 pub fn install() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
-        let _ = tracing_subscriber::registry().with(PyLayer).try_init();
+        // below info nothing is forwarded: those callsites stay disabled (no cost in loops)
+        let layer = PyLayer.with_filter(tracing_subscriber::filter::LevelFilter::INFO);
+        let _ = tracing_subscriber::registry().with(layer).try_init();
     });
 }
 

@@ -85,3 +85,42 @@ def test_log_records_go_to_the_calcmesh_logger(phantom, caplog):
         calcmesh.calcify(**phantom, progress=False)
     messages = [r.getMessage() for r in caplog.records if r.name == "calcmesh"]
     assert any("post-processed the segmentation" in m for m in messages), messages
+
+
+def test_without_a_callback_progress_shows_as_a_tqdm_bar_when_tqdm_is_installed(phantom, monkeypatch):
+    import sys
+    import types
+
+    bars = []
+
+    class FakeBar:
+        def __init__(self, total, **kw):
+            self.total, self.n, self.descriptions, self.closed = total, 0, [], False
+            bars.append(self)
+
+        def set_description(self, d):
+            self.descriptions.append(d)
+
+        def update(self, k):
+            self.n += k
+
+        def close(self):
+            self.closed = True
+
+    auto = types.ModuleType("tqdm.auto")
+    auto.tqdm = FakeBar
+    monkeypatch.setitem(sys.modules, "tqdm", types.ModuleType("tqdm"))
+    monkeypatch.setitem(sys.modules, "tqdm.auto", auto)
+    calcmesh.calcify(**phantom)
+    (bar,) = bars
+    assert bar.closed and bar.n == bar.total == 100
+    assert bar.descriptions[0] == "calcmesh check_inputs" and bar.descriptions[-1] == "calcmesh done"
+
+
+def test_a_failed_call_reports_no_done_to_the_callback(phantom):
+    seen = []
+    affine = phantom["affine"].copy()
+    affine[:3, 3] += 1000.0
+    with pytest.raises(calcmesh.InputError):
+        calcmesh.calcify(phantom["image"], affine, heart=phantom["heart"], progress=lambda s, f: seen.append(s))
+    assert seen == ["check_inputs"]

@@ -434,25 +434,26 @@ def _config_json(config: Optional[Mapping]) -> Optional[str]:
 
 
 def _progress(progress: Progress) -> tuple:
-    """The native callback and a closer for a progress argument: a callable gets
-    ``(stage, fraction)``; ``None`` shows a tqdm bar when tqdm is installed; ``False``
+    """The native callback and a closer (called with whether the work succeeded) for a
+    progress argument: a callable gets ``(stage, fraction)``; ``None`` shows a tqdm bar when tqdm is installed; ``False``
     nothing."""
     if callable(progress):
-        return progress, lambda: progress("done", 1.0)
+        return progress, lambda ok: ok and progress("done", 1.0)
     if progress is False:
-        return None, lambda: None
+        return None, lambda ok: None
     try:
         from tqdm.auto import tqdm
     except ImportError:
-        return None, lambda: None
+        return None, lambda ok: None
     bar = tqdm(total=100, desc="calcmesh", unit="%", leave=False)
 
     def update(stage: str, fraction: float) -> None:
         bar.set_description(f"calcmesh {stage}")
         bar.update(round(fraction * 100) - bar.n)
 
-    def close() -> None:
-        update("done", 1.0)
+    def close(ok: bool) -> None:
+        if ok:
+            update("done", 1.0)
         bar.close()
 
     return update, close
@@ -506,8 +507,12 @@ def calcify(
     if threads is not None and (not isinstance(threads, int) or threads < 1):
         raise ConfigError(f"threads must be a positive integer, got {threads!r}")
     callback, close = _progress(progress)
-    native = _native.calcify_arrays(kind, *args, mesh._native, cfg, threads, callback)
-    close()
+    ok = False
+    try:
+        native = _native.calcify_arrays(kind, *args, mesh._native, cfg, threads, callback)
+        ok = True
+    finally:
+        close(ok)
     return Result(native)
 
 
@@ -534,11 +539,14 @@ def run(
     if threads is not None and (not isinstance(threads, int) or threads < 1):
         raise ConfigError(f"threads must be a positive integer, got {threads!r}")
     path = lambda p: None if p is None else os.fspath(p)  # noqa: E731
+    cfg = _config_json(config)
     callback, close = _progress(progress)
-    native = _native.calcify_files(
-        path(image), os.fspath(heart), path(seg), fine, _config_json(config), threads, callback, os.fspath(out)
-    )
-    close()
+    ok = False
+    try:
+        native = _native.calcify_files(path(image), os.fspath(heart), path(seg), fine, cfg, threads, callback, os.fspath(out))
+        ok = True
+    finally:
+        close(ok)
     result = Result(native)
     result.write(out)
     return result
