@@ -34,6 +34,13 @@
 //!
 //! [limits]
 //! max_memory = "4 GiB" # the budget of each file read (the CLI's readers)
+//!
+//! [deck]               # the simulation deck (deck::DeckParams; the CLI's --deck)
+//! format = "none"      # or "calculix", "abaqus"
+//! pressure_mpa = 0.0107
+//! [deck.calcification] # one linear elastic material per part
+//! youngs_modulus_mpa = 12.6
+//! poisson_ratio = 0.3
 //! ```
 //!
 //! ```
@@ -47,6 +54,7 @@
 //! assert!(e.contains("[mesh]") && e.contains("iterations"));
 //! ```
 
+use crate::deck::DeckParams;
 use crate::heart_check::HeartParams;
 use crate::mesh_stage::MeshParams;
 use crate::postprocess::PostprocessParams;
@@ -93,6 +101,8 @@ pub struct Config {
     pub mesh: MeshParams,
     /// `[limits]`: the memory budget of every read.
     pub limits: LimitsConfig,
+    /// `[deck]`: the simulation deck written next to the mesh (none by default).
+    pub deck: DeckParams,
 }
 
 /// `[limits]`.
@@ -228,6 +238,7 @@ impl Config {
         }
         self.mesh.validate().map_err(|e| bad("mesh")(&e))?;
         self.limits.max_bytes(None).map_err(|e| bad("limits")(&e))?;
+        self.deck.validate().map_err(|e| bad("deck")(&e))?;
         Ok(())
     }
 

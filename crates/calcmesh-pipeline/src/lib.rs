@@ -31,6 +31,7 @@ pub mod assemble;
 pub mod background;
 pub mod calcify;
 pub mod config;
+pub mod deck;
 pub mod dmtet;
 pub mod dmtet_opt;
 pub mod heart_check;

@@ -22,9 +22,11 @@ pub const CONFIG_FILE: &str = "config.toml";
 pub const REPORT_JSON: &str = "report.json";
 /// The report for people.
 pub const REPORT_HTML: &str = "report.html";
+/// The simulation deck (`--deck`), which `*INCLUDE`s `calcified.inp`.
+pub const DECK_FILE: &str = "simulation.inp";
 
 /// Every file a run may write into its output folder.
-pub const OUTPUT_FILES: [&str; 9] = [
+pub const OUTPUT_FILES: [&str; 10] = [
     MESH_FILES[0],
     MESH_FILES[1],
     MESH_FILES[2],
@@ -34,6 +36,7 @@ pub const OUTPUT_FILES: [&str; 9] = [
     CONFIG_FILE,
     REPORT_JSON,
     REPORT_HTML,
+    DECK_FILE,
 ];
 
 /// One run: inputs, configuration, output folder.

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 mod convert;
+mod deck_cmd;
 mod demo;
 mod eval_cmds;
 mod inspect;
@@ -99,6 +100,10 @@ enum Command {
     /// Generate a synthetic aortic-root phantom: CTA (HU), hexahedral heart mesh with sets
     /// AORTA, LEAFLET1-3, LV, calcification truth on the image and 3x grids, truth surface.
     Phantom(stage_cmds::PhantomArgs),
+    /// A simulation deck (CalculiX or Abaqus) for a calcified mesh: materials and one
+    /// section per element from [deck], the inlet/outlet rings fixed, a pressure surface
+    /// and a quasi-static pressure step; writes simulation.inp, which *INCLUDEs the mesh.
+    Deck(deck_cmd::DeckArgs),
     /// Generate the built-in phantom, write it to OUT/phantom, and run `calcmesh run` on it;
     /// prints where the outputs and report.html are.
     Demo {
@@ -147,6 +152,7 @@ const CONFIG_HELP: &str = "Configuration (--config FILE, TOML; defaults < file <
   [mesh]         the meshing core: resample_factor, [mesh.parts], [mesh.background] (offset_voxels),
                  [mesh.dmtet], [mesh.opt] (enabled, iterations, ...), [mesh.remesh] (enabled, ...),
                  [mesh.tetrahedralize], [mesh.assemble]
+  [deck]         the simulation deck (--deck): format, pressure_mpa, materials [deck.wall], [deck.leaflet], ...
 Every run writes its effective configuration, every key with its value, to OUT/config.toml;
 `--config OUT/config.toml` reruns the same case.";
 
@@ -228,6 +234,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Segment(a) => stage_cmds::segment(a, max_memory)?,
         Command::Postprocess(a) => stage_cmds::postprocess(a, max_memory)?,
         Command::Phantom(a) => stage_cmds::phantom(a, quiet)?,
+        Command::Deck(a) => deck_cmd::run(&a, max_memory, quiet)?,
         Command::Demo { out, preset, seed, flags } => {
             let outcome = demo::run(&out, preset, seed, &flags, quiet)?;
             return Ok(outcome_code(&outcome));

@@ -81,6 +81,21 @@ pub struct StageFlags {
     /// inverted elements away from the calcification (sets heart.strict_heart).
     #[arg(long)]
     pub strict_heart: bool,
+    /// Also write simulation.inp, a deck for this solver that *INCLUDEs calcified.inp:
+    /// materials, sections, the inlet/outlet rings fixed, a pressure step (sets
+    /// deck.format; docs/simulation.md).
+    #[arg(long, value_name = "SOLVER", value_parser = ["calculix", "abaqus", "none"])]
+    pub deck: Option<String>,
+}
+
+/// The deck format named by `--deck` (`calculix`, `abaqus`, `none`).
+pub fn deck_format(name: &str) -> calcmesh_pipeline::deck::DeckFormat {
+    use calcmesh_pipeline::deck::DeckFormat;
+    match name {
+        "calculix" => DeckFormat::Calculix,
+        "abaqus" => DeckFormat::Abaqus,
+        _ => DeckFormat::None,
+    }
 }
 
 impl StageFlags {
@@ -114,6 +129,9 @@ impl StageFlags {
         }
         if let Some(v) = self.offset_voxels {
             cfg.mesh.background.offset_voxels = v;
+        }
+        if let Some(d) = &self.deck {
+            cfg.deck.format = deck_format(d);
         }
     }
 }

@@ -23,7 +23,8 @@
 //! in the folder (`.NAME.tmp-PID` of a process that no longer runs) are removed.
 
 use crate::job::{
-    Job, State, CONFIG_FILE, MESH_FILES, OUTPUT_FILES, REPORT_HTML, REPORT_JSON, SURFACE_FILE, Y0_FILE, YCA2_FILE,
+    Job, State, CONFIG_FILE, DECK_FILE, MESH_FILES, OUTPUT_FILES, REPORT_HTML, REPORT_JSON, SURFACE_FILE, Y0_FILE,
+    YCA2_FILE,
 };
 use crate::mesh_cmd::{SegmentMethod, StageFlags};
 use crate::progress::Stages;
@@ -150,7 +151,7 @@ pub fn peak_memory_mib() -> Option<f64> {
 /// mesh that looks like its own) and the temporary files of an interrupted write. Only
 /// after [`Job::check_outputs`]: none of these names is an input.
 fn remove_stale_outputs(out: &Path) -> Vec<PathBuf> {
-    let names = MESH_FILES.iter().chain(&[SURFACE_FILE, Y0_FILE, YCA2_FILE, REPORT_JSON, REPORT_HTML]);
+    let names = MESH_FILES.iter().chain(&[SURFACE_FILE, Y0_FILE, YCA2_FILE, REPORT_JSON, REPORT_HTML, DECK_FILE]);
     for n in names {
         let p = out.join(n);
         if p.is_file() {
@@ -243,6 +244,7 @@ pub fn run(job: &Job) -> Result<Outcome> {
             stages.start("write_outputs");
             let t = Instant::now();
             let r = write_outputs(out, &state, &mut outputs)
+                .and_then(|()| write_deck(job, &state, &stages, &mut outputs))
                 .map_err(|error| Failed { stage: "write_outputs".into(), error });
             report.result.timings.push(StageTime { stage: "write_outputs".into(), seconds: t.elapsed().as_secs_f64() });
             r
@@ -433,6 +435,22 @@ fn write_outputs(out: &Path, st: &State, outputs: &mut Outputs) -> Result<()> {
     }
     outputs.write(out.join(SURFACE_FILE), |p| surface_io::write_ply(p, surface))?;
     write_masks(out, st, outputs)
+}
+
+/// `simulation.inp` when the configuration asks for a deck (`--deck`).
+fn write_deck(job: &Job, st: &State, stages: &Stages, outputs: &mut Outputs) -> Result<()> {
+    let format = job.config.deck.format;
+    if format == calcmesh_pipeline::deck::DeckFormat::None {
+        return Ok(());
+    }
+    let (mesh, _) = st.calcified.as_ref().expect("meshed");
+    let deck = crate::deck_cmd::deck_for(mesh, MESH_FILES[0], format, &job.config)?;
+    let path = job.out.join(DECK_FILE);
+    calcmesh_io::atomic::write_atomic(&path, |w| w.write_all(deck.text.as_bytes()))
+        .with_context(|| format!("writing {}", path.display()))?;
+    outputs.written.push(path);
+    stages.println(crate::deck_cmd::summary_line(&deck.summary));
+    Ok(())
 }
 
 fn write_json(path: &Path, v: &impl Serialize) -> Result<()> {

@@ -355,6 +355,7 @@ const PIPELINE_STAGES: &[&str] = &[
     "remesh",
     "assemble",
     "mesh_stage",
+    "deck",
     "config",
     "calcify",
 ];
