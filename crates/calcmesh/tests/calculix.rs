@@ -4,24 +4,39 @@
 //! which it only does when every calcification component shares nodes with the heart
 //! (a floating component makes the stiffness matrix singular).
 //!
+//! The demo's simulation deck (`demo --deck calculix`) runs too: the pressure step
+//! converges, displacements are finite, and the most calcified leaflet moves less than the
+//! same leaflet of the same phantom without calcification (`--preset none`): the sign that
+//! the shared contact nodes carry load.
+//!
 //! Skipped (with a message) when `ccx` is not installed, unless `CALCMESH_REQUIRE_CCX=1`
 //! (set by `.ci/run`, which installs it).
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::process::Command;
 
 mod common;
-use common::calcmesh_ok;
+use common::{calcmesh_ok, s};
 
 fn have_ccx() -> bool {
     Command::new("ccx").arg("-v").output().is_ok()
 }
 
-#[test]
-fn calculix_reads_and_solves_the_calcified_mesh() {
+/// False (after a message) when the test should be skipped; panics when `ccx` is
+/// required (`CALCMESH_REQUIRE_CCX=1`) and missing.
+fn ccx_or_skip() -> bool {
     if !have_ccx() {
         assert!(std::env::var("CALCMESH_REQUIRE_CCX").as_deref() != Ok("1"), "ccx is required but not installed");
         eprintln!("skipped: ccx (calculix-ccx) is not installed");
+        return false;
+    }
+    true
+}
+
+#[test]
+fn calculix_reads_and_solves_the_calcified_mesh() {
+    if !ccx_or_skip() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
@@ -64,4 +79,83 @@ fn write_deck(dir: &Path, heart: &calcmesh_mesh::VolumeMesh) {
     deck += "*STEP\n*STATIC\n*BOUNDARY\nHEART_NODES, 1, 3\n";
     deck += "*DLOAD\nCALCIFICATION, GRAV, 9810., 0., 0., -1.\n*NODE FILE\nU\n*END STEP\n";
     std::fs::write(dir.join("check.inp"), deck).unwrap();
+}
+
+/// Runs `ccx job` in `dir`; returns the log after checking that the job finished without
+/// an error.
+fn run_ccx(dir: &Path, job: &str) -> String {
+    let o = Command::new("ccx").arg(job).current_dir(dir).output().unwrap();
+    let log = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(!log.contains("*ERROR"), "CalculiX reported errors:\n{log}");
+    assert!(log.contains("Job finished") && o.status.success(), "CalculiX did not finish:\n{log}");
+    log
+}
+
+/// The last `*NODE PRINT` block of `job.dat`: its step time and node id → displacement.
+fn last_displacements(path: &Path) -> (f64, BTreeMap<u64, [f64; 3]>) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let block = text.rsplit(" displacements (vx,vy,vz)").next().unwrap();
+    let mut lines = block.lines();
+    let time: f64 = lines.next().unwrap().split_whitespace().last().unwrap().parse().unwrap();
+    let mut u = BTreeMap::new();
+    for l in lines {
+        let v: Vec<&str> = l.split_whitespace().collect();
+        if v.len() == 4 {
+            u.insert(v[0].parse().unwrap(), [v[1], v[2], v[3]].map(|x| x.parse::<f64>().unwrap()));
+        }
+    }
+    (time, u)
+}
+
+/// The deck of `demo --deck calculix` in `dir`, with a one-increment step (for the
+/// test's time), run in CalculiX: its leaflet displacements.
+fn demo_deck_displacements(dir: &Path, preset: &str) -> BTreeMap<u64, [f64; 3]> {
+    calcmesh_ok(&["demo", "-q", "--out", dir.to_str().unwrap(), "--preset", preset, "--deck", "calculix"]);
+    let deck = std::fs::read_to_string(dir.join("simulation.inp")).unwrap();
+    assert!(deck.contains("*INCLUDE, INPUT=calcified.inp\n"), "the deck includes the mesh");
+    std::fs::write(dir.join("coarse.toml"), "[deck]\ninitial_increment = 1.0\n").unwrap();
+    let (mesh, cfg) = (dir.join("calcified.inp"), dir.join("coarse.toml"));
+    let out = dir.join("coarse.inp");
+    calcmesh_ok(&["deck", "-q", "--mesh", s(&mesh), "--config", s(&cfg), "--out", s(&out)]);
+    let coarse = std::fs::read_to_string(&out).unwrap();
+    let static_line = |t: &str| t.lines().skip_while(|l| *l != "*STATIC").nth(1).unwrap().to_string();
+    assert_eq!(
+        coarse.replace(&static_line(&coarse), ""),
+        deck.replace(&static_line(&deck), ""),
+        "only the step differs"
+    );
+    run_ccx(dir, "coarse");
+    let (time, u) = last_displacements(&dir.join("coarse.dat"));
+    assert_eq!(time, 1.0, "the step reached its end: it converged");
+    assert!(!u.is_empty() && u.values().flatten().all(|x| x.is_finite()), "finite displacements");
+    u
+}
+
+#[test]
+fn the_demo_deck_converges_and_calcification_stiffens_its_leaflet() {
+    if !ccx_or_skip() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let (calcified, plain) = (d.path().join("calcified"), d.path().join("none"));
+    let u_calc = demo_deck_displacements(&calcified, "default");
+    let u_none = demo_deck_displacements(&plain, "none");
+    let mesh = calcmesh_io::mesh_io::read_mesh(&calcified.join("calcified.inp")).unwrap();
+    let contact: BTreeSet<u32> = mesh.node_set("CALC_CONTACT_NODES").unwrap().members.iter().copied().collect();
+    // the leaflet with the most contact nodes, and its nodes' ids
+    let leaflet_nodes = |k: usize| -> BTreeSet<u32> {
+        let set = mesh.element_set(&format!("LEAFLET{k}")).unwrap();
+        set.members.iter().flat_map(|&c| mesh.cell(c as usize).to_vec()).collect()
+    };
+    let k = (1..=3).max_by_key(|&k| leaflet_nodes(k).intersection(&contact).count()).unwrap();
+    let ids: Vec<u64> = leaflet_nodes(k).iter().map(|&n| mesh.node_ids[n as usize]).collect();
+    let mean = |u: &BTreeMap<u64, [f64; 3]>| {
+        ids.iter().map(|id| u[id].iter().map(|x| x * x).sum::<f64>().sqrt()).sum::<f64>() / ids.len() as f64
+    };
+    let (with, without) = (mean(&u_calc), mean(&u_none));
+    eprintln!("leaflet {k}: mean displacement {with:.4} mm calcified, {without:.4} mm without calcification");
+    assert!(
+        with > 0.0 && with < 0.95 * without,
+        "the calcified leaflet moves {with} mm, without calcification {without}"
+    );
 }
