@@ -45,6 +45,19 @@ pub enum DeckFormat {
     Abaqus,
 }
 
+/// How a heart quad face meets the two calcification triangles that cover it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Interface {
+    /// Shared nodes only: the hex face is bilinear, the two triangles linear, so the
+    /// fields may open a gap along the quad's diagonal (largest at its centre).
+    Shared,
+    /// Also `*EQUATION`s `u_a − u_b + u_c − u_d = 0` per quad and direction: the quad's
+    /// bilinear twist vanishes and both sides interpolate the same linear field.
+    #[default]
+    Equations,
+}
+
 /// A linear elastic material.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -69,6 +82,8 @@ pub struct DeckParams {
     pub max_increments: u32,
     /// How far from the axis' end a ring face may lie, mm. Default 0.5.
     pub ring_tolerance_mm: f64,
+    /// The hex–tet interface: `"equations"` (default) or `"shared"` (nodes only).
+    pub interface: Interface,
     /// Aortic wall. Default E 2 MPa, ν 0.45.
     pub wall: Elastic,
     /// Leaflets. Default E 2 MPa, ν 0.45.
@@ -90,6 +105,7 @@ impl Default for DeckParams {
             initial_increment: 0.1,
             max_increments: 100,
             ring_tolerance_mm: 0.5,
+            interface: Interface::Equations,
             wall: soft,
             leaflet: soft,
             lv: Elastic { youngs_modulus_mpa: 0.5, poisson_ratio: 0.45 },
@@ -180,6 +196,12 @@ pub struct DeckSummary {
     pub half_covered_quads: usize,
     /// Unit axis from inlet to outlet.
     pub axis: [f64; 3],
+    /// Heart quads covered by two calcification triangles, as node ids `[a, b, c, d]`
+    /// with the triangles' diagonal `a–c`.
+    pub covered_quads: Vec<[u64; 4]>,
+    /// How many covered quads got `*EQUATION`s (none with `interface = "shared"`; a quad
+    /// whose four nodes are all taken, or fixed, gets none).
+    pub constrained_quads: usize,
 }
 
 /// A deck: its text and what it holds.
@@ -216,7 +238,9 @@ pub fn write_deck(
     if pressure_faces.is_empty() {
         return Err(DeckError::NoPressureFaces);
     }
-    let mut summary = DeckSummary { inlet, outlet, pressure_faces, half_covered_quads, axis, ..Default::default() };
+    let covered_quads = covered_quads(mesh, &groups);
+    let mut summary =
+        DeckSummary { inlet, outlet, pressure_faces, half_covered_quads, axis, covered_quads, ..Default::default() };
     let text = deck_text(mesh, mesh_file, format, params, &groups, &mut summary);
     Ok(Deck { text, summary })
 }
@@ -349,6 +373,63 @@ fn pressure_faces(mesh: &VolumeMesh, groups: &[u8], axis: [f64; 3]) -> (Vec<(u64
     (faces, half)
 }
 
+/// Heart quad faces covered by two faces of calcification tetrahedra, as node ids
+/// rotated so that the triangles' diagonal is `a–c`; sorted.
+fn covered_quads(mesh: &VolumeMesh, groups: &[u8]) -> Vec<[u64; 4]> {
+    let mut triangles = std::collections::HashSet::new();
+    for c in (0..mesh.num_cells()).filter(|&c| groups[c] == 4) {
+        for f in mesh.kinds[c].faces() {
+            let mut t: Vec<u32> = f.iter().map(|&i| mesh.cell(c)[i]).collect();
+            t.sort_unstable();
+            triangles.insert(t);
+        }
+    }
+    let has = |a: u32, b: u32, c: u32| {
+        let mut t = vec![a, b, c];
+        t.sort_unstable();
+        triangles.contains(&t)
+    };
+    let mut out = BTreeMap::new();
+    for c in (0..mesh.num_cells()).filter(|&c| groups[c] < 4) {
+        for f in mesh.kinds[c].faces().iter().filter(|f| f.len() == 4) {
+            let q: Vec<u32> = f.iter().map(|&i| mesh.cell(c)[i]).collect();
+            for r in 0..2 {
+                let [a, b, c2, d] = [q[r], q[r + 1], q[(r + 2) % 4], q[(r + 3) % 4]];
+                if has(a, b, c2) && has(a, c2, d) {
+                    let mut key = q.clone();
+                    key.sort_unstable();
+                    out.insert(key, [a, b, c2, d].map(|n| mesh.node_ids[n as usize]));
+                }
+            }
+        }
+    }
+    out.into_values().collect()
+}
+
+/// `*EQUATION`s `u_a − u_b + u_c − u_d = 0` (each direction) for the covered quads.
+/// The dependent (first) node of each is one that no earlier equation uses and no
+/// boundary condition fixes, so substituting earlier dependents never cancels it
+/// (CalculiX's cascade refuses a zero dependent coefficient); a quad whose four nodes
+/// are all taken gets none. Returns how many quads got them.
+fn interface_equations(d: &mut String, summary: &DeckSummary) -> usize {
+    let mut used: std::collections::HashSet<u64> = summary.inlet.iter().chain(&summary.outlet).copied().collect();
+    let mut n = 0;
+    for q in &summary.covered_quads {
+        let Some(k) = (0..4).find(|&k| !used.contains(&q[k])) else { continue };
+        used.extend(q);
+        n += 1;
+        let order = [k, (k + 1) % 4, (k + 2) % 4, (k + 3) % 4];
+        for dof in 1..=3 {
+            let terms: Vec<String> = order
+                .iter()
+                .map(|&i| format!("{}, {dof}, {}", q[i], if i % 2 == k % 2 { "1." } else { "-1." }))
+                .collect();
+            let _ = writeln!(d, "*EQUATION\n4\n{}", terms.join(", "));
+        }
+    }
+    n
+}
+
 /// The deck's text.
 fn deck_text(
     mesh: &VolumeMesh,
@@ -391,16 +472,25 @@ fn deck_text(
     let leaflet_nodes: Vec<u64> =
         nodes_of(mesh, groups, |g| g == 1).iter().map(|&n| mesh.node_ids[n as usize]).collect();
     id_list(&mut d, "*NSET, NSET=DECK_LEAFLET_NODES", &leaflet_nodes);
+    let mut quad_nodes: Vec<u64> = summary.covered_quads.iter().flatten().copied().collect();
+    quad_nodes.sort_unstable();
+    quad_nodes.dedup();
+    if !quad_nodes.is_empty() {
+        id_list(&mut d, "*NSET, NSET=DECK_INTERFACE_NODES", &quad_nodes);
+    }
+    if params.interface == Interface::Equations {
+        summary.constrained_quads = interface_equations(&mut d, summary);
+    }
     d += "*SURFACE, NAME=DECK_PRESSURE, TYPE=ELEMENT\n";
     for (e, s) in &summary.pressure_faces {
         let _ = writeln!(d, "{e}, S{s}");
     }
-    step_text(&mut d, format, params);
+    step_text(&mut d, format, params, !quad_nodes.is_empty());
     d
 }
 
 /// The quasi-static pressure step with nonlinear geometry, and its output requests.
-fn step_text(d: &mut String, format: DeckFormat, params: &DeckParams) {
+fn step_text(d: &mut String, format: DeckFormat, params: &DeckParams, interface_nodes: bool) {
     let _ = writeln!(d, "*STEP, NLGEOM, INC={}", params.max_increments);
     let min = (params.initial_increment * 1e-4).min(1e-5);
     let _ = writeln!(d, "*STATIC\n{}, 1.0, {min:e}, {}", params.initial_increment, params.initial_increment.max(0.25));
@@ -411,7 +501,11 @@ fn step_text(d: &mut String, format: DeckFormat, params: &DeckParams) {
     } else {
         d.push_str("*NODE FILE\nU, RF\n*EL FILE\nS, E\n");
     }
-    d.push_str("*NODE PRINT, NSET=DECK_LEAFLET_NODES\nU\n*END STEP\n");
+    d.push_str("*NODE PRINT, NSET=DECK_LEAFLET_NODES\nU\n");
+    if interface_nodes {
+        d.push_str("*NODE PRINT, NSET=DECK_INTERFACE_NODES\nU\n");
+    }
+    d.push_str("*END STEP\n");
 }
 
 /// `header` and then `ids`, 16 per line.

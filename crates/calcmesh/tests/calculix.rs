@@ -91,10 +91,12 @@ fn run_ccx(dir: &Path, job: &str) -> String {
     log
 }
 
-/// The last `*NODE PRINT` block of `job.dat`: its step time and node id → displacement.
-fn last_displacements(path: &Path) -> (f64, BTreeMap<u64, [f64; 3]>) {
+/// The last `*NODE PRINT` block of node set `set` in `job.dat`: its step time and node
+/// id → displacement.
+fn last_displacements(path: &Path, set: &str) -> (f64, BTreeMap<u64, [f64; 3]>) {
     let text = std::fs::read_to_string(path).unwrap();
-    let block = text.rsplit(" displacements (vx,vy,vz)").next().unwrap();
+    let head = format!(" displacements (vx,vy,vz) for set {set} ");
+    let block = text.rsplit(&head).next().filter(|b| b.len() < text.len()).expect("a block of the set");
     let mut lines = block.lines();
     let time: f64 = lines.next().unwrap().split_whitespace().last().unwrap().parse().unwrap();
     let mut u = BTreeMap::new();
@@ -110,25 +112,73 @@ fn last_displacements(path: &Path) -> (f64, BTreeMap<u64, [f64; 3]>) {
 /// The deck of `demo --deck calculix` in `dir`, with a one-increment step (for the
 /// test's time), run in CalculiX: its leaflet displacements.
 fn demo_deck_displacements(dir: &Path, preset: &str) -> BTreeMap<u64, [f64; 3]> {
+    demo_deck_run(dir, preset, "");
+    last_displacements(&dir.join("coarse.dat"), "DECK_LEAFLET_NODES").1
+}
+
+/// [`demo_deck_displacements`]'s run, with `extra` lines in the `[deck]` table.
+fn demo_deck_run(dir: &Path, preset: &str, extra: &str) {
     calcmesh_ok(&["demo", "-q", "--out", dir.to_str().unwrap(), "--preset", preset, "--deck", "calculix"]);
     let deck = std::fs::read_to_string(dir.join("simulation.inp")).unwrap();
     assert!(deck.contains("*INCLUDE, INPUT=calcified.inp\n"), "the deck includes the mesh");
-    std::fs::write(dir.join("coarse.toml"), "[deck]\ninitial_increment = 1.0\n").unwrap();
+    std::fs::write(dir.join("coarse.toml"), format!("[deck]\ninitial_increment = 1.0\n{extra}")).unwrap();
     let (mesh, cfg) = (dir.join("calcified.inp"), dir.join("coarse.toml"));
     let out = dir.join("coarse.inp");
     calcmesh_ok(&["deck", "-q", "--mesh", s(&mesh), "--config", s(&cfg), "--out", s(&out)]);
     let coarse = std::fs::read_to_string(&out).unwrap();
-    let static_line = |t: &str| t.lines().skip_while(|l| *l != "*STATIC").nth(1).unwrap().to_string();
-    assert_eq!(
-        coarse.replace(&static_line(&coarse), ""),
-        deck.replace(&static_line(&deck), ""),
-        "only the step differs"
-    );
+    if extra.is_empty() {
+        let static_line = |t: &str| t.lines().skip_while(|l| *l != "*STATIC").nth(1).unwrap().to_string();
+        let same = coarse.replace(&static_line(&coarse), "") == deck.replace(&static_line(&deck), "");
+        assert!(same, "`calcmesh deck` writes the demo's deck, but for the step's increments");
+    }
     run_ccx(dir, "coarse");
-    let (time, u) = last_displacements(&dir.join("coarse.dat"));
+    let (time, u) = last_displacements(&dir.join("coarse.dat"), "DECK_LEAFLET_NODES");
     assert_eq!(time, 1.0, "the step reached its end: it converged");
     assert!(!u.is_empty() && u.values().flatten().all(|x| x.is_finite()), "finite displacements");
-    u
+}
+
+/// The covered quads of a deck with interface equations, as `(node ids, signs)` from
+/// their x equations: the quad's twist `(u_a − u_b + u_c − u_d) / 4` is the gap between
+/// the bilinear hex face and the two triangles at the quad's centre.
+fn covered_quads(deck: &str) -> Vec<[(u64, f64); 4]> {
+    let eqs: Vec<&str> = deck.split("*EQUATION\n4\n").skip(1).map(|e| e.lines().next().unwrap()).collect();
+    eqs.iter()
+        .filter(|e| e.split(", ").nth(1) == Some("1"))
+        .map(|e| {
+            let f: Vec<&str> = e.split(", ").collect();
+            [0, 1, 2, 3].map(|i| (f[3 * i].parse().unwrap(), f[3 * i + 2].parse().unwrap()))
+        })
+        .collect()
+}
+
+/// The largest gap over the quads, mm.
+fn largest_gap(quads: &[[(u64, f64); 4]], u: &BTreeMap<u64, [f64; 3]>) -> f64 {
+    let gap = |q: &[(u64, f64); 4]| {
+        let g = [0, 1, 2].map(|k| q.iter().map(|(n, s)| s * u[n][k]).sum::<f64>() / 4.0);
+        g.iter().map(|x| x * x).sum::<f64>().sqrt()
+    };
+    quads.iter().map(gap).fold(0.0, f64::max)
+}
+
+#[test]
+fn the_interface_equations_close_the_hex_tet_gap() {
+    if !ccx_or_skip() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let (eq, shared) = (d.path().join("equations"), d.path().join("shared"));
+    demo_deck_run(&eq, "default", "");
+    demo_deck_run(&shared, "default", "interface = \"shared\"\n");
+    let quads = covered_quads(&std::fs::read_to_string(eq.join("coarse.inp")).unwrap());
+    assert!(quads.len() > 50, "the demo has quads covered by two calcification triangles: {}", quads.len());
+    let set = "DECK_INTERFACE_NODES";
+    let gap_eq = largest_gap(&quads, &last_displacements(&eq.join("coarse.dat"), set).1);
+    let gap_shared = largest_gap(&quads, &last_displacements(&shared.join("coarse.dat"), set).1);
+    eprintln!(
+        "{} covered quads: largest gap {gap_shared:.3e} mm shared nodes only, {gap_eq:.3e} mm with equations",
+        quads.len()
+    );
+    assert!(gap_eq < 1e-6 && gap_shared > 1e3 * gap_eq, "gap {gap_eq} mm with equations, {gap_shared} mm without");
 }
 
 #[test]
