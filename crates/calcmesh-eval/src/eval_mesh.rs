@@ -57,6 +57,7 @@
 //! `results.csv` (one row per run, in case, configuration, trial order). Every output is
 //! in a deterministic order; only the timings vary between identical runs.
 
+use crate::child::{describe_status, run_limited, tail};
 use anyhow::{bail, Context, Result};
 use calcmesh_io::{image, mesh_io};
 use calcmesh_phantom::defects::HeartDefect;
@@ -68,9 +69,8 @@ use calcmesh_pipeline::mesh_stage::{MeshParams, MeshReport};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -811,117 +811,29 @@ pub fn discover_cases(dir: &Path) -> Result<Vec<Case>> {
 /// Runs one spec in a child process with a time limit; never fails (a problem is a
 /// failed [`RunResult`]).
 fn run_child(worker: &Worker, spec: &RunSpec, timeout: Duration, threads: usize) -> RunResult {
-    let t0 = Instant::now();
     let json = match serde_json::to_string(spec) {
         Ok(j) => j,
         Err(e) => return RunResult::failed(Outcome::Error, format!("serialising the run: {e}")),
     };
     let exe = &worker.exe;
     let mut cmd = Command::new(exe);
-    cmd.args(["-q", "--threads", &threads.to_string()])
-        .args(&worker.subcommand)
-        .args(["--one-case", &json])
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped());
-    #[cfg(unix)]
-    {
-        use std::os::unix::process::CommandExt;
-        cmd.process_group(0);
-    }
-    let mut child = match cmd.spawn() {
-        Ok(c) => c,
-        Err(e) => return RunResult::failed(Outcome::Crash, format!("starting {}: {e}", exe.display())),
+    cmd.args(["-q", "--threads", &threads.to_string()]).args(&worker.subcommand).args(["--one-case", &json]);
+    let f = match run_limited(&mut cmd, timeout, None) {
+        Ok(f) => f,
+        Err(e) => return RunResult::failed(Outcome::Crash, format!("running {}: {e}", exe.display())),
     };
-    let drain = |r: Option<Box<dyn Read + Send>>| {
-        std::thread::spawn(move || {
-            let mut buf = Vec::new();
-            if let Some(mut r) = r {
-                let _ = r.read_to_end(&mut buf);
-            }
-            buf
-        })
-    };
-    let out = drain(child.stdout.take().map(|s| Box::new(s) as Box<dyn Read + Send>));
-    let err = drain(child.stderr.take().map(|s| Box::new(s) as Box<dyn Read + Send>));
-    let status = loop {
-        match child.try_wait() {
-            Ok(Some(s)) => break Some(s),
-            Ok(None) if t0.elapsed() > timeout => {
-                kill_group(&mut child);
-                let _ = child.wait();
-                break None;
-            }
-            Ok(None) => std::thread::sleep(Duration::from_millis(50)),
-            Err(e) => {
-                kill_group(&mut child);
-                let _ = child.wait();
-                let mut r = RunResult::failed(Outcome::Crash, format!("waiting for the run: {e}"));
-                r.wall_seconds = t0.elapsed().as_secs_f64();
-                return r;
-            }
-        }
-    };
-    let stdout = out.join().unwrap_or_default();
-    let stderr = err.join().unwrap_or_default();
-    let wall = t0.elapsed().as_secs_f64();
-    let mut r = match status {
+    let mut r = match f.status {
         None => {
             RunResult::failed(Outcome::Timeout, format!("killed after the {:.0} s time limit", timeout.as_secs_f64()))
         }
-        Some(s) if s.success() => match serde_json::from_slice::<RunResult>(&stdout) {
+        Some(s) if s.success() => match serde_json::from_slice::<RunResult>(&f.stdout) {
             Ok(r) => r,
-            Err(e) => RunResult::failed(Outcome::Crash, format!("unreadable result ({e}): {}", tail(&stderr))),
+            Err(e) => RunResult::failed(Outcome::Crash, format!("unreadable result ({e}): {}", tail(&f.stderr))),
         },
-        Some(s) => RunResult::failed(Outcome::Crash, format!("{}: {}", describe_status(s), tail(&stderr))),
+        Some(s) => RunResult::failed(Outcome::Crash, format!("{}: {}", describe_status(s), tail(&f.stderr))),
     };
-    r.wall_seconds = wall;
+    r.wall_seconds = f.seconds;
     r
-}
-
-#[cfg(unix)]
-fn kill_group(child: &mut std::process::Child) {
-    // the child leads its own process group (TetGen runs in forked grandchildren)
-    let pid = child.id() as libc::pid_t;
-    // SAFETY: kill(2) with a negative pid signals that process group; no memory involved.
-    unsafe {
-        libc::kill(-pid, libc::SIGKILL);
-    }
-    let _ = child.kill();
-}
-
-#[cfg(not(unix))]
-fn kill_group(child: &mut std::process::Child) {
-    let _ = child.kill();
-}
-
-fn describe_status(s: std::process::ExitStatus) -> String {
-    #[cfg(unix)]
-    {
-        use std::os::unix::process::ExitStatusExt;
-        if let Some(sig) = s.signal() {
-            return format!("killed by signal {sig}");
-        }
-    }
-    match s.code() {
-        Some(c) => format!("exit status {c}"),
-        None => "abnormal exit".into(),
-    }
-}
-
-/// The last non-empty lines of a child's stderr (its panic message), at most 400 chars.
-fn tail(stderr: &[u8]) -> String {
-    let text = String::from_utf8_lossy(stderr);
-    let lines: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
-    let t = lines[lines.len().saturating_sub(3)..].join(" | ");
-    if t.is_empty() {
-        return "no message".into();
-    }
-    if t.chars().count() > 400 {
-        let s: String = t.chars().rev().take(400).collect::<Vec<_>>().into_iter().rev().collect();
-        return format!("…{s}");
-    }
-    t
 }
 
 /// The child (`--one-case SPEC`): runs one spec and prints its [`RunResult`] as JSON on

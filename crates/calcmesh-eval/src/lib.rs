@@ -14,6 +14,8 @@
 //! door to Algorithm 1), so no evaluation re-implements a stage sequence. This crate does
 //! not depend on the U-Net: a build with it passes its segmenter to [`eval_seg::run`].
 
+pub mod batch;
+pub mod child;
 pub mod eval_mesh;
 pub mod eval_seg;
 pub mod quality;

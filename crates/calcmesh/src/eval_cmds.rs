@@ -62,3 +62,43 @@ pub fn eval_seg_study(args: &seg_study::SegStudyArgs) -> Result<()> {
 pub fn eval_quality(args: &quality::QualityArgs) -> Result<()> {
     quality::run(args, &checked_config(args.config.as_deref(), None, None)?)
 }
+
+/// `calcmesh batch`: the cohort from a CSV or a folder, one child per case; true when
+/// every case succeeded.
+pub fn batch(args: &calcmesh_eval::batch::BatchArgs, quiet: bool) -> Result<bool> {
+    use calcmesh_eval::batch;
+    let config = checked_config(args.config.as_deref(), None, None)?;
+    let cases = match (&args.csv, &args.cases) {
+        (Some(csv), _) => batch::read_csv(csv)?,
+        (None, Some(dir)) => batch::discover(dir)?,
+        (None, None) => anyhow::bail!("give --csv FILE or --cases DIR"),
+    };
+    anyhow::ensure!(
+        args.timeout.is_finite() && args.timeout > 0.0,
+        "--timeout {} must be a positive number of seconds",
+        args.timeout
+    );
+    let max_bytes =
+        calcmesh_pipeline::config::parse_size(&args.case_memory).map_err(|e| anyhow::anyhow!("--case-memory: {e}"))?;
+    let cores = rayon::current_num_threads().max(1);
+    let jobs = args.jobs.unwrap_or(cores).max(1);
+    let runner = batch::Runner {
+        exe: std::env::current_exe().context("locating the calcmesh executable")?,
+        timeout: std::time::Duration::from_secs_f64(args.timeout),
+        max_bytes,
+        threads: (cores / jobs).max(1),
+    };
+    let s = batch::run(&cases, &config, &runner, jobs, &args.out, quiet)?;
+    let ok = s.rows.iter().filter(|r| r.status == "success").count();
+    if !quiet {
+        println!(
+            "batch: {ok}/{} cases succeeded ({} skipped as unchanged) in {:.2} s; {} and {}",
+            s.rows.len(),
+            s.skipped,
+            s.seconds,
+            args.out.join("cohort.csv").display(),
+            args.out.join("cohort.html").display()
+        );
+    }
+    Ok(ok == s.rows.len())
+}

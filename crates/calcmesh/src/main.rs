@@ -120,6 +120,12 @@ enum Command {
         #[command(flatten)]
         flags: mesh_cmd::StageFlags,
     },
+    /// A cohort: every case of a CSV (case, heart, image and/or seg, configuration keys)
+    /// or of a folder of case folders through `run`, one child process per case with a
+    /// time and memory limit, --jobs at once; resumable (unchanged successful cases are
+    /// skipped); writes OUT/<case>/, OUT/cohort.csv and OUT/cohort.html. Exit status 2 when
+    /// a case failed (its row says where and why).
+    Batch(calcmesh_eval::batch::BatchArgs),
     /// The ablation of the paper's Table 2 (no opt / remesh / opt / opt → remesh) over a
     /// cohort of cases or phantoms: success, Dice, HD95, CD, merged nodes, quality, time.
     EvalMesh(calcmesh_eval::eval_mesh::EvalMeshArgs),
@@ -238,6 +244,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Demo { out, preset, seed, flags } => {
             let outcome = demo::run(&out, preset, seed, &flags, quiet)?;
             return Ok(outcome_code(&outcome));
+        }
+        Command::Batch(args) => {
+            if !eval_cmds::batch(&args, quiet)? {
+                return Ok(ExitCode::from(2));
+            }
         }
         Command::EvalMesh(args) => eval_cmds::eval_mesh(&args, quiet)?,
         Command::EvalSeg(args) => eval_cmds::eval_seg(&args, quiet)?,
