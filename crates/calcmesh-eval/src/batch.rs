@@ -66,6 +66,24 @@ pub struct BatchArgs {
     /// The configuration every case starts from (CSV columns override it per case).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Run this case of the cohort only and write no summary (one job of a workflow).
+    #[arg(long, value_name = "CASE", conflicts_with = "summary_only")]
+    pub only: Option<String>,
+    /// Run nothing: write cohort.csv and cohort.html from the rows the cases' runs stored
+    /// (a case without a row for its current inputs is `not_run`).
+    #[arg(long)]
+    pub summary_only: bool,
+}
+
+/// What [`run`] does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// Run what is not done, then write the summary.
+    All,
+    /// Run the given cases, write no summary.
+    NoSummary,
+    /// Run nothing, write the summary from the stored rows.
+    SummaryOnly,
 }
 
 /// One case of the cohort.
@@ -274,11 +292,12 @@ fn prepare(case: &Case, base: &Config, out: &Path) -> Prepared {
     Prepared { config, key }
 }
 
-/// The stored row of a case that succeeded with this key before.
-fn stored_success(out: &Path, case: &Case, key: &str) -> Option<Row> {
+/// The stored row of a case run with this key before (a successful one only, unless
+/// `any`).
+fn stored_row(out: &Path, case: &Case, key: &str, any: bool) -> Option<Row> {
     let text = std::fs::read_to_string(out.join(&case.name).join("batch.json")).ok()?;
     let s: Stored = serde_json::from_str(&text).ok()?;
-    (s.key == key && s.row.status == "success").then_some(s.row)
+    (s.key == key && (any || s.row.status == "success")).then_some(s.row)
 }
 
 /// Limits and the executable the children run.
@@ -291,6 +310,8 @@ pub struct Runner {
     pub max_bytes: u64,
     /// `--threads` of each child.
     pub threads: usize,
+    /// No progress bar.
+    pub quiet: bool,
 }
 
 /// Runs one case as a child (`calcmesh run`, or `mesh` without an image); its row.
@@ -368,8 +389,8 @@ pub struct Summary {
 }
 
 /// Runs the cohort into `out` with `jobs` children at once; writes cohort.csv and
-/// cohort.html.
-pub fn run(cases: &[Case], base: &Config, runner: &Runner, jobs: usize, out: &Path, quiet: bool) -> Result<Summary> {
+/// cohort.html (not with [`Mode::NoSummary`]).
+pub fn run(cases: &[Case], base: &Config, runner: &Runner, jobs: usize, out: &Path, mode: Mode) -> Result<Summary> {
     let t0 = Instant::now();
     std::fs::create_dir_all(out.join("configs")).with_context(|| format!("creating {}", out.display()))?;
     let prepared: Vec<Prepared> = cases.iter().map(|c| prepare(c, base, out)).collect();
@@ -380,14 +401,18 @@ pub fn run(cases: &[Case], base: &Config, runner: &Runner, jobs: usize, out: &Pa
             Err((stage, why)) => {
                 rows[i] = Some(failed(Row { case: c.name.clone(), ..Row::default() }, "failed", stage, why.clone()))
             }
-            Ok(key) => match stored_success(out, c, key) {
-                Some(r) => rows[i] = Some(r),
-                None => todo.push(i),
+            Ok(key) => match (stored_row(out, c, key, mode == Mode::SummaryOnly), mode) {
+                (Some(r), _) => rows[i] = Some(r),
+                (None, Mode::SummaryOnly) => {
+                    let why = "no row for its current inputs: run the case first".to_string();
+                    rows[i] = Some(failed(Row { case: c.name.clone(), ..Row::default() }, "not_run", "", why))
+                }
+                (None, _) => todo.push(i),
             },
         }
     }
     let skipped = rows.iter().filter(|r| r.as_ref().is_some_and(|r| r.status == "success")).count();
-    let bar = progress(todo.len(), quiet);
+    let bar = progress(todo.len(), mode == Mode::SummaryOnly || runner.quiet);
     let next = AtomicUsize::new(0);
     let done = Mutex::new(&mut rows);
     std::thread::scope(|s| {
@@ -414,6 +439,9 @@ pub fn run(cases: &[Case], base: &Config, runner: &Runner, jobs: usize, out: &Pa
     bar.finish_and_clear();
     let rows: Vec<Row> = rows.into_iter().map(|r| r.expect("every case has a row")).collect();
     let seconds = t0.elapsed().as_secs_f64();
+    if mode == Mode::NoSummary {
+        return Ok(Summary { rows, skipped, seconds });
+    }
     write_csv(&out.join("cohort.csv"), &rows)?;
     let html = cohort_html(&rows, skipped, seconds);
     calcmesh_io::atomic::write_atomic(&out.join("cohort.html"), |w| w.write_all(html.as_bytes()))

@@ -68,10 +68,19 @@ pub fn eval_quality(args: &quality::QualityArgs) -> Result<()> {
 pub fn batch(args: &calcmesh_eval::batch::BatchArgs, quiet: bool) -> Result<bool> {
     use calcmesh_eval::batch;
     let config = checked_config(args.config.as_deref(), None, None)?;
-    let cases = match (&args.csv, &args.cases) {
+    let mut cases = match (&args.csv, &args.cases) {
         (Some(csv), _) => batch::read_csv(csv)?,
         (None, Some(dir)) => batch::discover(dir)?,
         (None, None) => anyhow::bail!("give --csv FILE or --cases DIR"),
+    };
+    let mode = match (&args.only, args.summary_only) {
+        (Some(name), _) => {
+            cases.retain(|c| &c.name == name);
+            anyhow::ensure!(!cases.is_empty(), "--only {name}: no such case in the cohort");
+            batch::Mode::NoSummary
+        }
+        (None, true) => batch::Mode::SummaryOnly,
+        (None, false) => batch::Mode::All,
     };
     anyhow::ensure!(
         args.timeout.is_finite() && args.timeout > 0.0,
@@ -87,10 +96,11 @@ pub fn batch(args: &calcmesh_eval::batch::BatchArgs, quiet: bool) -> Result<bool
         timeout: std::time::Duration::from_secs_f64(args.timeout),
         max_bytes,
         threads: (cores / jobs).max(1),
+        quiet,
     };
-    let s = batch::run(&cases, &config, &runner, jobs, &args.out, quiet)?;
+    let s = batch::run(&cases, &config, &runner, jobs, &args.out, mode)?;
     let ok = s.rows.iter().filter(|r| r.status == "success").count();
-    if !quiet {
+    if !quiet && mode != batch::Mode::NoSummary {
         println!(
             "batch: {ok}/{} cases succeeded ({} skipped as unchanged) in {:.2} s; {} and {}",
             s.rows.len(),
