@@ -16,6 +16,9 @@
 //!   that are leaflet faces facing downstream (the aortic side: outward normal · axis > 0)
 //!   or calcification faces; faces in contact with other elements are interior and never
 //!   in it;
+//! * **the hex–tet interface is compatible** (with [`Interface::Equations`], the default):
+//!   a heart quad covered by two calcification triangles gets `*EQUATION`s that remove
+//!   its bilinear twist, so the quad and the triangles interpolate one field;
 //! * one quasi-static step with nonlinear geometry: both rings fixed, the transvalvular
 //!   pressure ramped on `DECK_PRESSURE`; displacements, stresses and strains written.
 //!
@@ -678,6 +681,46 @@ mod tests {
         for t in [&c, &a] {
             assert!(t.contains("*INCLUDE, INPUT=calcified.inp\n") && t.contains("*STEP, NLGEOM"));
             assert!(t.contains("*DSLOAD\nDECK_PRESSURE, P, 1.07e-2\n"), "{}", &t[t.len() - 300..]);
+        }
+    }
+
+    #[test]
+    fn a_quad_covered_by_two_triangles_gets_equations_that_vanish_on_linear_fields() {
+        let mut m = VolumeMesh::new();
+        let cube = [
+            [0., 0., 0.],
+            [1., 0., 0.],
+            [1., 1., 0.],
+            [0., 1., 0.],
+            [0., 0., 1.],
+            [1., 0., 1.],
+            [1., 1., 1.],
+            [0., 1., 1.],
+        ];
+        for (i, p) in cube.iter().chain(&[[0.5, 0.5, -1.0]]).enumerate() {
+            m.push_node(i as u64 + 1, *p);
+        }
+        let (wall, calc) = (m.part_index("AORTA"), m.part_index("CALCIFICATION"));
+        m.push_cell(CellKind::Hex8, 1, &[0, 1, 2, 3, 4, 5, 6, 7], wall);
+        m.push_cell(CellKind::Tet4, 2, &[0, 2, 1, 8], calc);
+        m.push_cell(CellKind::Tet4, 3, &[0, 3, 2, 8], calc);
+        let groups = [0, 4, 4];
+        let quads = covered_quads(&m, &groups);
+        assert_eq!(quads.len(), 1, "the hex's bottom face is covered: {quads:?}");
+        let q = quads[0];
+        assert!(q[0] == 1 && q[2] == 3 || q[0] == 3 && q[2] == 1, "the diagonal is nodes 1-3: {q:?}");
+        let summary = DeckSummary { covered_quads: quads, ..Default::default() };
+        let mut text = String::new();
+        assert_eq!(interface_equations(&mut text, &summary), 1);
+        assert_eq!(text.matches("*EQUATION\n4\n").count(), 3, "{text}");
+        // each equation is zero on a linear field and not on the twist x·y
+        for line in text.lines().filter(|l| l.split(", ").nth(1) == Some("1")) {
+            let f: Vec<&str> = line.split(", ").collect();
+            let terms: Vec<(usize, f64)> =
+                (0..4).map(|i| (f[3 * i].parse::<usize>().unwrap() - 1, f[3 * i + 2].parse().unwrap())).collect();
+            let apply = |u: &dyn Fn([f64; 3]) -> f64| terms.iter().map(|&(n, c)| c * u(m.nodes[n])).sum::<f64>();
+            assert_eq!(apply(&|p| 2.0 * p[0] - 3.0 * p[1] + 0.5), 0.0);
+            assert_ne!(apply(&|p| p[0] * p[1]), 0.0);
         }
     }
 
