@@ -9,7 +9,7 @@ use calcmesh_pipeline::parts::Role;
 use std::path::PathBuf;
 
 pub use calcmesh_pipeline::calcify::run_report::{
-    CONFIG_FILE, MESH_FILES, OUTPUT_FILES, REPORT_HTML, REPORT_JSON, SURFACE_FILE, Y0_FILE, YCA2_FILE,
+    CONFIG_FILE, DECK_FILE, MESH_FILES, OUTPUT_FILES, REPORT_HTML, REPORT_JSON, SURFACE_FILE, Y0_FILE, YCA2_FILE,
 };
 
 /// One run: inputs, configuration, output folder.
