@@ -1,8 +1,8 @@
 # %% [markdown]
 # # A calcified heart mesh from a NIfTI, in a notebook
 #
-# Load a CTA with nibabel, calcify it with a heart mesh, and look at the result with
-# PyVista off-screen (a PNG). Run it as a script or cell by cell (the `# %%` markers are
+# Load a CTA with nibabel, calcify it with a heart mesh, write a CalculiX deck beside the
+# mesh, and look at the result with PyVista off-screen (a PNG). Run it as a script or cell by cell (the `# %%` markers are
 # Jupyter/VS Code cells):
 #
 #     pip install ./crates/calcmesh-py nibabel pyvista
@@ -43,14 +43,15 @@ print("image:", image_path, " heart:", heart_path)
 img = nib.load(image_path)
 heart = calcmesh.read_mesh(heart_path)
 print(f"CTA {img.shape}, voxel {img.header.get_zooms()} mm; heart: {heart}")
-result = calcmesh.calcify(img.get_fdata(dtype=np.float32), img.affine, heart=heart)
+# `deck.format` asks `write` for the CalculiX deck `calcmesh run --deck calculix` writes
+result = calcmesh.calcify(img.get_fdata(dtype=np.float32), img.affine, heart=heart, config={"deck": {"format": "calculix"}})
 report = result.report
 print("success:", report["success"], report["failed_checks"] or "")
 calc = result.mesh.cell_sets["CALCIFICATION"]
 print(f"{len(calc)} calcification elements, {len(result.mesh.node_sets['CALC_CONTACT_NODES'])} shared nodes")
 for t in report["timings"]:
     print(f"  {t['stage']:<22} {t['seconds']:7.3f} s")
-print("written:", result.write(out))
+print("written:", result.write(out))  # simulation.inp among them: `cd OUT && ccx simulation`
 
 # %% [markdown]
 # ## Look at it: PyVista off-screen

@@ -6,8 +6,8 @@ use crate::{chain, input_error, Error, InputError, OwnedInput};
 use calcmesh_io::{image, mesh_io, nifti, surface_io};
 use calcmesh_mesh::VolumeMesh;
 use calcmesh_pipeline::calcify::run_report::{
-    Inputs, RunReport, CONFIG_FILE, MESH_FILES, OUTPUT_FILES, REPORT_JSON, REPORT_SCHEMA_VERSION, SURFACE_FILE,
-    Y0_FILE, YCA2_FILE,
+    Inputs, RunReport, CONFIG_FILE, DECK_FILE, MESH_FILES, OUTPUT_FILES, REPORT_JSON, REPORT_SCHEMA_VERSION,
+    SURFACE_FILE, Y0_FILE, YCA2_FILE,
 };
 use calcmesh_pipeline::calcify::{Calcified, StageTime};
 use calcmesh_pipeline::config::Config;
@@ -121,6 +121,20 @@ pub fn write_all(
             nifti::write_nifti(&out.join(name), v, nifti::NiftiKind::Label).map_err(io)?;
             written.push(name.into());
         }
+    }
+    // the deck, as `calcmesh run --deck` writes it, when the configuration asks for one
+    if config.deck.format != calcmesh_pipeline::deck::DeckFormat::None {
+        let d = calcmesh_pipeline::deck::write_deck(
+            &c.mesh,
+            MESH_FILES[0],
+            config.deck.format,
+            &config.deck,
+            &config.mesh.parts,
+            &config.mesh.assemble,
+        )
+        .map_err(|e| crate::MeshingError::new_err(format!("writing the simulation deck: {e}")))?;
+        write_text(&out.join(DECK_FILE), &d.text).map_err(io)?;
+        written.push(DECK_FILE.into());
     }
     written.push(REPORT_JSON.into());
     let mut result = c.report.clone();

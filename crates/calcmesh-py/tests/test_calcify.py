@@ -124,3 +124,17 @@ def test_a_failed_call_reports_no_done_to_the_callback(phantom):
     with pytest.raises(calcmesh.InputError):
         calcmesh.calcify(phantom["image"], affine, heart=phantom["heart"], progress=lambda s, f: seen.append(s))
     assert seen == ["check_inputs"]
+
+
+def test_write_with_a_deck_config_writes_the_deck_of_calcmesh_run_deck(cli, phantom_files, tmp_path):
+    import subprocess
+    cli_out = tmp_path / "cli"
+    subprocess.run([str(cli), "-q", "run", "--image", str(phantom_files / "image.nii.gz"), "--heart",
+                    str(phantom_files / "heart.inp"), "--out", str(cli_out), "--deck", "calculix"],
+                   check=True, capture_output=True, text=True)
+    r = calcmesh.run(phantom_files / "image.nii.gz", phantom_files / "heart.inp", tmp_path / "py",
+                     config={"deck": {"format": "calculix"}}, progress=False)
+    deck = (tmp_path / "py" / "simulation.inp").read_text()
+    assert "*INCLUDE, INPUT=calcified.inp" in deck
+    assert deck == (cli_out / "simulation.inp").read_text()
+    assert r.report["success"]

@@ -52,15 +52,27 @@ def test_a_vtu_written_by_meshio_reads_back_with_sets_intact(result, tmp_path):
         assert np.array_equal(np.sort(eids[member]), np.sort(ids)), name
 
 
+def _cells_by_id(mesh):
+    return {kind: dict(zip(c.ids.tolist(), map(tuple, c.nodes.tolist()))) for kind, c in mesh.cells.items()}
+
+
 def test_mesh_write_then_read_is_the_same_mesh(result, tmp_path):
     for ext in ("inp", "vtu", "msh"):
         p = tmp_path / f"m.{ext}"
         result.mesh.write(p)
         back = calcmesh.read_mesh(p)
         assert np.array_equal(back.points, result.mesh.points), ext
-        assert {k: v.tolist() for k, v in back.cell_sets.items()} == {
-            k: v.tolist() for k, v in result.mesh.cell_sets.items()
-        }, ext
+        assert _cells_by_id(back) == _cells_by_id(result.mesh), ext
+        if ext == "msh":
+            # Gmsh stores elements by entity (one per combination of physical groups), so an
+            # element in more sets than its neighbours (CALC_SLIVERS) can come back elsewhere in
+            # its type's order: same elements, ids, nodes and set members, another order
+            same = {k: sorted(v.tolist()) for k, v in back.cell_sets.items()}
+            assert same == {k: sorted(v.tolist()) for k, v in result.mesh.cell_sets.items()}, ext
+        else:
+            assert {k: v.tolist() for k, v in back.cell_sets.items()} == {
+                k: v.tolist() for k, v in result.mesh.cell_sets.items()
+            }, ext
 
 
 def test_to_pyvista_keeps_cells_points_and_sets(result):

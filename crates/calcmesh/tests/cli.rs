@@ -231,14 +231,31 @@ fn surfaces_of_a_calcified_mesh_have_no_duplicate_contact_and_shells_export() {
     let o = calcmesh(&["inspect", calcified.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("outer boundary of the solid elements"), "{}", text(&o));
-    // per part: every part's own surface is a closed manifold
+    // per part: every part's own surface is a closed manifold; the calcification's may be
+    // pinched at a heart node that two of its solids both touch (they meet in that node
+    // only), never elsewhere
     let pp = d.path().join("part.stl");
     let o = calcmesh(&["convert", "--per-part", calcified.to_str().unwrap(), pp.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o));
+    let contact_nodes: Vec<[f32; 3]> = m
+        .node_sets
+        .iter()
+        .find(|s| s.name == "CALC_CONTACT_NODES")
+        .map(|s| s.members.iter().map(|&n| m.nodes[n as usize].map(|x| x as f32)).collect())
+        .unwrap_or_default();
     for part in &m.part_names {
         let f = d.path().join(format!("part_{part}.stl"));
         let ps = calcmesh_io::surface_io::read_surface(&f).unwrap_or_else(|e| panic!("{part}: {e}"));
-        assert!(check_surface(&ps).is_closed_manifold(), "{part}: {}", check_surface(&ps));
+        let r = check_surface(&ps);
+        if part == "CALCIFICATION" {
+            assert!(r.is_closed_oriented() && r.edge_manifold, "{part}: {r}");
+            for &v in &r.non_manifold_vertices {
+                let p = ps.vertices[v as usize].map(|x| x as f32);
+                assert!(contact_nodes.contains(&p), "{part}: pinched at {p:?}, not a contact node: {r}");
+            }
+        } else {
+            assert!(r.is_closed_manifold(), "{part}: {r}");
+        }
     }
     // a shell mesh
     let shell = d.path().join("shell.inp");

@@ -8,11 +8,13 @@
 //! ```
 //!
 //! # Heart surface
-//! [`topology::boundary_surface`] of the cells whose [`Role`] is wall or leaflet (quads
-//! split by the one `split_quad` rule). It must be closed and consistently oriented
-//! (edges carried by 4 or 6 triangles, where a leaflet meets the wall along a line of
-//! shared nodes, are accepted: TetGen takes such a PLC) and free of self-intersections;
-//! otherwise [`BackgroundError::BadHeartSurface`] names the offending elements and faces.
+//! [`topology::boundary_surface`] of the wall and leaflet cells ([`Role`]) in the working
+//! region ([`region`]: those within the region margin of the calcification, or all of them
+//! with [`Region::WholeHeart`]), quads split by the one `split_quad` rule. It must be closed
+//! and consistently oriented (edges carried by 4 or 6 triangles, where a leaflet meets the
+//! wall along a line of shared nodes, are accepted: TetGen takes such a PLC); otherwise
+//! [`BackgroundError::BadHeartSurface`] names the offending elements and faces. Cells whose
+//! faces cross other tissue are left out of it, and kept at a clearance ([`region`]).
 //!
 //! # Offset surface
 //! The level set `{ D = L }` of the distance `D` to the heart surface, sampled exactly

@@ -414,8 +414,10 @@ class Result:
     def write(self, out: PathLike) -> list:
         """Writes the command line's output set into the folder ``out``:
         ``calcified.inp/.vtu/.msh``, ``calcification_surface.ply``, ``y0.nii.gz``,
-        ``y_ca2.nii.gz``, ``config.toml`` and ``report.json`` (``report.html`` and its
-        pictures are the command line's only). Returns the names written."""
+        ``y_ca2.nii.gz``, ``config.toml``, ``report.json``, and ``simulation.inp`` when the
+        configuration's ``deck.format`` is ``"calculix"`` or ``"abaqus"`` (as ``calcmesh run
+        --deck``; ``report.html`` and its pictures are the command line's only). Returns the
+        names written."""
         return list(self._native.write(os.fspath(out)))
 
     def __repr__(self) -> str:
