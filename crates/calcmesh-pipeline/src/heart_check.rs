@@ -115,7 +115,7 @@ pub struct HeartCheck {
     /// The part of every cell.
     pub roles: CellRoles,
     /// Elements inverted at their centre or with volume ≤ 0; whether they are refused
-    /// depends on where they lie ([`HeartCheck::refuse_inverted_within`]).
+    /// depends on where they lie ([`HeartCheck::refuse_inverted_near`]).
     pub inverted: Vec<FlaggedElement>,
     /// Elements negative at a corner only.
     pub corner_negative: Vec<FlaggedElement>,

@@ -29,11 +29,15 @@
 //! the surface: of a leaflet face crossing a wall face, the leaflet cell (the wall stays
 //! closed); otherwise both. That repeats (the cells behind may cross too) until the
 //! surface is clean, at most [`MAX_DEFECT_ROUNDS`] times. The left-out cells are still
-//! tissue: the calcification keeps a clearance `c` from them (y_ca2 is cleared within
-//! `c` of them, [`clear_defects`]) and so never overlaps them and never meets the faces
-//! next to them. Every other heart face keeps exact node-to-node contact. Each connected
-//! group of left-out cells is a [`DefectRegion`] in the report, with its elements, its
-//! distance to each calcification component and the voxels given up.
+//! tissue: the calcification keeps a clearance `c` from them and from the tissue faces
+//! touching them, the defective faces (y_ca2 is cleared within `c` of both,
+//! [`clear_defects`]), and DMTet takes the defective faces' nodes as strictly outside and
+//! their inside neighbours as on the level (`dmtet::modify_edge_cases`), so that no
+//! surface vertex snaps onto them. So the calcification never overlaps a left-out cell and
+//! never makes contact on a defective face; every other heart face keeps exact
+//! node-to-node contact. Each connected group of left-out cells is a [`DefectRegion`] in
+//! the report, with its elements, its distance to each calcification component and the
+//! voxels given up.
 
 use super::BackgroundError;
 use crate::heart_check::cell_meets;
@@ -140,7 +144,8 @@ pub fn select_surface(
     let tissue_cells =
         (0..heart.num_cells()).filter(|&c| roles.roles.get(c).is_some_and(|r| r.is_valve_tissue())).count();
     let mut left_out: Vec<(u32, usize)> = Vec::new();
-    for round in 0.. {
+    let mut round = 0;
+    loop {
         let s = topology::boundary_surface(heart, |c| cells[c]);
         super::check_heart_topology(heart, &s)?;
         let pairs = if check_crossings { intersect::self_intersections(&s) } else { Vec::new() };
@@ -165,8 +170,8 @@ pub fn select_surface(
                 }
             }
         }
+        round += 1;
     }
-    unreachable!("the loop returns")
 }
 
 /// Of two cells whose faces cross: the leaflet one when the other is wall, else both.
@@ -211,10 +216,11 @@ fn group_defects(heart: &VolumeMesh, mut left_out: Vec<(u32, usize)>) -> Vec<(Ve
 
 /// [`clear_defects`] for the background's defect regions: y is cleared near them, the
 /// heart nodes of the faces next to them become [`super::BackgroundMesh::defect_nodes`],
-/// and each region is a warning. A component of more than `small_voxels` voxels that loses
-/// more than nine tenths of them to one region has the defect inside it and is refused
-/// ([`BackgroundError::DefectInCalcification`]); a smaller one is given up with the
-/// region (its voxels are counted there).
+/// and each region is a warning. A component left with contact only on defective faces is
+/// given up (`give_up_stranded`: it would float free; its voxels are counted with the
+/// first region). A component of more than `small_voxels` voxels that loses more than nine
+/// tenths of them to one region has the defect inside it and is refused
+/// ([`BackgroundError::DefectInCalcification`]).
 pub fn apply_defect_clearance(
     y: &mut Volume<u8>,
     heart: &VolumeMesh,
@@ -339,7 +345,7 @@ fn defective_faces(tissue: &TriSurface, cells: &TriangleBvh, clearance: f64) -> 
 }
 
 /// Clears `y` within `clearance` mm of each defect group's cells (and inside them) and of
-/// the `tissue` faces next to them ([`defective_faces`]: no contact is made there), and
+/// the `tissue` faces next to them (`defective_faces`: no contact is made there), and
 /// describes each group: its elements, distance to each component of `y` (as given) and
 /// the voxels cleared; also returns the heart-surface vertices (background nodes) of the
 /// defective faces.
