@@ -397,12 +397,46 @@ pub fn mesh_checked<T: Scalar>(
     let components = calc.final_components(&components);
     report.stages.push(calc.report.clone());
     report.components = calc.components.clone();
+    give_up_unattached(&mut y, &components, &calc, &bg, clearance, &mut report);
     let index = HeartIndex::new(heart, &bg.heart_surface);
     let out_mesh = assemble_stage(heart, &calc, &index, params, &mut report)?;
     let calc_surface = metrics_stage(&components, &calc, &index, &bg.heart_surface, &y, params, &mut report);
     report.warnings = report.stages.iter().flat_map(|s| s.warnings.clone()).collect();
     report.seconds = t0.elapsed().as_secs_f64();
     Ok(MeshOutput { mesh: out_mesh, calc_surface, y_ca2: Some(y), report })
+}
+
+/// [`region::give_up_unattached`] on the kept solids, counted with the first defect region
+/// and warned about in the background stage's report.
+fn give_up_unattached(
+    y: &mut Volume<u8>,
+    components: &[CalcSurface],
+    calc: &CalcMesh,
+    bg: &crate::background::BackgroundMesh,
+    clearance: f64,
+    report: &mut MeshReport,
+) {
+    if bg.defects.is_empty() {
+        return;
+    }
+    let kept = combine(&kept_components(components, calc));
+    let meshed = voxelize::voxelize_surface(&kept, y.dims, *y.affine());
+    let n = region::give_up_unattached(y, &meshed, bg, clearance);
+    if n == 0 {
+        return;
+    }
+    if let Some(r) = report.heart_defects.first_mut() {
+        r.given_up_voxels += n;
+    }
+    if let Some(s) = report.stages.iter_mut().find(|s| s.stage == "background") {
+        s.warn(
+            "defect_unattached_calcification",
+            format!(
+                "{n} voxel(s) of calcification next to crossing heart elements could not reach the tissue past \
+                 them and are given up (not in the mesh)"
+            ),
+        );
+    }
 }
 
 /// What [`prepare`] made: y_ca2 on the meshing grid and the image spacing the offsets

@@ -292,11 +292,7 @@ pub fn apply_defect_clearance(
 /// within the clearance plus two voxels of a defective face, so the defect took their
 /// contact. Returns the voxels cleared.
 fn give_up_stranded(y: &mut Volume<u8>, tissue: &TriSurface, defect_nodes: &[u32], clearance: f64) -> usize {
-    let is_defect = |v: u32| defect_nodes.binary_search(&v).is_ok();
-    let (good, bad): (Vec<[u32; 3]>, Vec<[u32; 3]>) =
-        tissue.triangles.iter().partition(|t| !t.iter().all(|&v| is_defect(v)));
-    let bvh_of = |tris: Vec<[u32; 3]>| TriangleBvh::from_slices(&tissue.vertices, &tris);
-    let (good, bad) = (bvh_of(good), bvh_of(bad));
+    let (good, bad) = split_defective(tissue, defect_nodes);
     let reach = 2.0 * y.spacing().iter().cloned().fold(0.0, f64::max);
     let labels = crate::morphology::label_components(y);
     let mut touches = vec![false; labels.count()];
@@ -314,14 +310,67 @@ fn give_up_stranded(y: &mut Volume<u8>, tissue: &TriSurface, defect_nodes: &[u32
         touches[k] = good.closest_point_within(p, reach).is_some();
         by_defect[k] |= bad.closest_point_within(p, clearance + reach).is_some();
     }
+    clear_components(y, &labels, |k| !touches[k] && by_defect[k])
+}
+
+/// Clears the voxels of `y` in the components `k` (0-based, of `labels`) with `clear(k)`;
+/// returns how many.
+fn clear_components(
+    y: &mut Volume<u8>,
+    labels: &crate::morphology::Components,
+    clear: impl Fn(usize) -> bool,
+) -> usize {
     let mut cleared = 0;
     for (i, &l) in labels.labels.iter().enumerate() {
-        if l != 0 && !touches[l as usize - 1] && by_defect[l as usize - 1] {
+        if l != 0 && clear(l as usize - 1) {
             y.data[i] = 0;
             cleared += 1;
         }
     }
     cleared
+}
+
+/// BVHs of the `tissue` triangles that are not defective faces and of those that are (every
+/// corner among `defect_nodes`).
+fn split_defective(tissue: &TriSurface, defect_nodes: &[u32]) -> (TriangleBvh, TriangleBvh) {
+    let is_defect = |v: u32| defect_nodes.binary_search(&v).is_ok();
+    let (good, bad): (Vec<[u32; 3]>, Vec<[u32; 3]>) =
+        tissue.triangles.iter().partition(|t| !t.iter().all(|&v| is_defect(v)));
+    let bvh_of = |tris: Vec<[u32; 3]>| TriangleBvh::from_slices(&tissue.vertices, &tris);
+    (bvh_of(good), bvh_of(bad))
+}
+
+/// After meshing: clears the components of `y` that have no voxel in the mesh (`meshed`,
+/// its voxelization on `y`'s grid) and lie within the clearance plus two voxels of a
+/// defective face of the background's tissue surface: the stitching dropped them as free
+/// (they could not reach the tissue past the defect), so they are calcification given up
+/// at the defect, not lost. Returns the voxels cleared.
+pub fn give_up_unattached(
+    y: &mut Volume<u8>,
+    meshed: &Volume<u8>,
+    bg: &super::BackgroundMesh,
+    clearance: f64,
+) -> usize {
+    if bg.defects.is_empty() {
+        return 0;
+    }
+    let (_, bad) = split_defective(&bg.heart_surface, &bg.defect_nodes);
+    let reach = 2.0 * y.spacing().iter().cloned().fold(0.0, f64::max);
+    let labels = crate::morphology::label_components(y);
+    let (mut in_mesh, mut near) = (vec![false; labels.count()], vec![false; labels.count()]);
+    for (i, &l) in labels.labels.iter().enumerate() {
+        if l == 0 {
+            continue;
+        }
+        let k = l as usize - 1;
+        in_mesh[k] |= meshed.data[i] != 0;
+        if !near[k] {
+            let [a, b, c] = y.ijk(i);
+            let p = y.voxel_to_world([a as f64, b as f64, c as f64]);
+            near[k] = bad.closest_point_within(p, clearance + reach).is_some();
+        }
+    }
+    clear_components(y, &labels, |k| !in_mesh[k] && near[k])
 }
 
 /// The triangles of the `tissue` surface that touch or cross the left-out cells (`cells`,
