@@ -16,6 +16,7 @@
 //! all strictly inside it, so none is on a shared face, and a tetrahedron that overlaps
 //! tissue by more than a sliver of its corner shows.
 
+use calcmesh_mesh::vec3::{cross, dot, norm, sub};
 use calcmesh_mesh::{CellKind, VolumeMesh};
 use std::collections::{BTreeSet, HashMap};
 
@@ -42,11 +43,7 @@ fn mean(points: impl Iterator<Item = [f64; 3]>) -> [f64; 3] {
 }
 
 fn det3(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
-    a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+    dot(a, cross(b, c))
 }
 
 /// True when `p` is strictly inside tetrahedron `t` (either orientation).
@@ -156,10 +153,7 @@ pub fn calc_tets_in_tissue(out: &VolumeMesh, heart_cells: usize) -> (Vec<u64>, V
 fn depth_in_cell(mesh: &VolumeMesh, c: usize, p: [f64; 3]) -> f64 {
     cell_tets(mesh, c)
         .iter()
-        .map(|t| {
-            let q = calcmesh_mesh::spatial::closest_point_on_triangle(p, t[0], t[1], t[2]);
-            (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f64>().sqrt()
-        })
+        .map(|t| norm(sub(p, calcmesh_mesh::spatial::closest_point_on_triangle(p, t[0], t[1], t[2]))))
         .fold(f64::INFINITY, f64::min)
 }
 

@@ -872,26 +872,29 @@ pub fn one_case(spec: &str) -> Result<()> {
 /// resampled that many times (`seg.*` files); it is not post-processed.
 fn mesh_case(spec: &RunSpec) -> Result<RunResult> {
     let report = |out: &Calcified| out.report.mesh.clone().context("no mesh report");
-    let Case::Phantom { seed, preset, size, defects } = &spec.case else {
-        let Case::Files { seg, heart, .. } = &spec.case else { unreachable!("two kinds of case") };
-        let s = image::read_image(seg)?.volume;
-        let h = mesh_io::read_mesh(heart)?;
-        let out = calcify_case(Mask::F32(&s), &h, &spec.params)?;
-        return Ok(checked(&h, &out, &[], report(&out)?));
-    };
-    let ph = calcmesh_phantom::generate_model(&PhantomParams {
-        seed: *seed,
-        preset: *preset,
-        size: *size,
-        heart_defects: defects.clone(),
-        ..Default::default()
-    })
-    .context("generating the phantom")?;
-    // an LPS export is meshed as a user would: with its frame named
-    let frame = if defects.contains(&HeartDefect::Lps) { HeartFrame::Lps } else { HeartFrame::Ras };
-    let heart = HeartParams { frame, ..Default::default() };
-    let out = calcify_case_in(Mask::U8(&ph.truth_fine), &ph.heart, &spec.params, heart)?;
-    Ok(checked(&ph.heart, &out, &ph.info.heart_defects, report(&out)?))
+    match &spec.case {
+        Case::Phantom { seed, preset, size, defects } => {
+            let ph = calcmesh_phantom::generate_model(&PhantomParams {
+                seed: *seed,
+                preset: *preset,
+                size: *size,
+                heart_defects: defects.clone(),
+                ..Default::default()
+            })
+            .context("generating the phantom")?;
+            // an LPS export is meshed as a user would: with its frame named
+            let frame = if defects.contains(&HeartDefect::Lps) { HeartFrame::Lps } else { HeartFrame::Ras };
+            let heart = HeartParams { frame, ..Default::default() };
+            let out = calcify_case_in(Mask::U8(&ph.truth_fine), &ph.heart, &spec.params, heart)?;
+            Ok(checked(&ph.heart, &out, &ph.info.heart_defects, report(&out)?))
+        }
+        Case::Files { seg, heart, .. } => {
+            let s = image::read_image(seg)?.volume;
+            let h = mesh_io::read_mesh(heart)?;
+            let out = calcify_case(Mask::F32(&s), &h, &spec.params)?;
+            Ok(checked(&h, &out, &[], report(&out)?))
+        }
+    }
 }
 
 /// The report's result with this crate's own checks of the output ([`crate::checks`]):

@@ -60,18 +60,7 @@ fn default_phantom_timing() {
     );
     let out = mesh(&ph.truth, &ph.heart, &MeshParams::default()).unwrap();
     let r = &out.report;
-    for s in &r.stages {
-        println!("{:16} {:7.3} s  {:?}", s.stage, s.seconds, s.steps);
-        println!("                 {:?}", s.counts);
-        if !s.warnings.is_empty() {
-            println!("                 warnings {:?}", s.warnings);
-        }
-    }
-    println!("total {:.3} s success {} {:?}", r.seconds, r.metrics.success, r.metrics.failure);
-    println!(
-        "dice {:?} hd95 {:?} cd {:?} merged {} quality {:?}",
-        r.metrics.dice, r.metrics.hd95_mm, r.metrics.cd_mm, r.metrics.merged_nodes, r.metrics.quality
-    );
+    print_report(r);
     let _ = Preset::Mild;
 }
 

@@ -231,8 +231,9 @@ pub fn apply_defect_clearance(
     if bg.defects.is_empty() {
         return Ok(Vec::new());
     }
-    let sizes = crate::morphology::label_components(y).sizes;
-    let (mut regions, nodes) = clear_defects(y, heart, &bg.heart_surface, &bg.defects, clearance);
+    let labels = crate::morphology::label_components(y);
+    let (mut regions, nodes) = clear_defects(y, &labels, heart, &bg.heart_surface, &bg.defects, clearance);
+    let sizes = labels.sizes;
     bg.defect_nodes = nodes;
     let stranded = give_up_stranded(y, &bg.heart_surface, &bg.defect_nodes, clearance);
     if let Some(r) = regions.first_mut() {
@@ -394,12 +395,14 @@ fn defective_faces(tissue: &TriSurface, cells: &TriangleBvh, clearance: f64) -> 
 }
 
 /// Clears `y` within `clearance` mm of each defect group's cells (and inside them) and of
-/// the `tissue` faces next to them (`defective_faces`: no contact is made there), and
+/// the `tissue` faces next to them (`defective_faces`: no contact is made there; `labels`
+/// are `y`'s components as given), and
 /// describes each group: its elements, distance to each component of `y` (as given) and
 /// the voxels cleared; also returns the heart-surface vertices (background nodes) of the
 /// defective faces.
 pub fn clear_defects(
     y: &mut Volume<u8>,
+    labels: &crate::morphology::Components,
     heart: &VolumeMesh,
     tissue: &TriSurface,
     defects: &[(Vec<u32>, usize)],
@@ -409,7 +412,6 @@ pub fn clear_defects(
         return (Vec::new(), Vec::new());
     }
     let mut nodes: Vec<u32> = Vec::new();
-    let labels = crate::morphology::label_components(y);
     let mut out = Vec::new();
     let mut cleared: Vec<usize> = Vec::new();
     for (cells, pairs) in defects {
