@@ -67,6 +67,124 @@ pub struct Imaging {
     pub motion: bool,
     /// Motion blur displacement (world, mm), when `motion`.
     pub motion_vector: [f64; 3],
+    /// A coronary stent, when the phantom has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stent: Option<Stent>,
+}
+
+/// A coronary stent: struts of metal (not calcium: the truth never holds them) expanded
+/// against the lumen of one coronary artery, drawn as `crowns` pairs of counter-wound
+/// helices of pitch `pitch_mm` (the diamond cells of a slotted-tube stent) between arc
+/// lengths `start_mm` and `start_mm + length_mm` of the artery's centreline from its
+/// ostium. Its appearance model: each strut adds `peak_hu · exp(−d² / 2w²)` to the blurred
+/// image, `d` the distance to the strut's centre line and `w = √(blur² + 0.2²)` mm (a
+/// 0.1 mm steel strut's blooming, as a cardiac CT shows it: a bright line ~1 mm wide).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Stent {
+    /// Artery: 0 LAD, 1 LCx, 2 RCA.
+    pub artery: usize,
+    /// Arc length of the stent's proximal end from the ostium, mm.
+    pub start_mm: f64,
+    /// Stent length, mm.
+    pub length_mm: f64,
+    /// Helix pairs around the circumference.
+    pub crowns: usize,
+    /// Pitch of each helix, mm.
+    pub pitch_mm: f64,
+    /// Peak HU a strut adds.
+    pub peak_hu: f64,
+}
+
+impl Stent {
+    /// Draws a stent in one of `anatomy`'s coronaries, 10–30 mm from the ostium.
+    pub fn draw(rng: &mut impl Rng) -> Stent {
+        let length_mm = rng.gen_range(12.0..20.0);
+        Stent {
+            artery: rng.gen_range(0..3),
+            start_mm: rng.gen_range(10.0..(30.0 - 0.5 * length_mm)),
+            length_mm,
+            crowns: rng.gen_range(5..9),
+            pitch_mm: rng.gen_range(6.0..10.0),
+            peak_hu: rng.gen_range(800.0..2000.0),
+        }
+    }
+
+    /// Sample points of the struts' centre lines (world, mm), every ≤ 0.15 mm along them.
+    fn strut_points(&self, tube: &Tube) -> Vec<[f64; 3]> {
+        let mut out = Vec::new();
+        let r = 0.95 * tube.radius;
+        let mut walked = 0.0;
+        for w in tube.points.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            let seg = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+            let len = dot(seg, seg).sqrt();
+            if len <= 0.0 {
+                continue;
+            }
+            let t = scale(seg, 1.0 / len);
+            let helper = if t[2].abs() < 0.9 { [0.0, 0.0, 1.0] } else { [1.0, 0.0, 0.0] };
+            let n = normalize(cross(t, helper));
+            let bn = cross(t, n);
+            let (u0, u1) = ((self.start_mm - walked).max(0.0), (self.start_mm + self.length_mm - walked).min(len));
+            // the helices' step: 0.15 mm along the wire, whose slope is 2πr per pitch
+            let wire_per_mm = (1.0 + (std::f64::consts::TAU * r / self.pitch_mm).powi(2)).sqrt();
+            let steps = (((u1 - u0) * wire_per_mm) / 0.15).ceil().max(0.0) as usize;
+            for s in 0..=steps.max(1) {
+                if u1 <= u0 {
+                    break;
+                }
+                let u = u0 + (u1 - u0) * s as f64 / steps.max(1) as f64;
+                let along = walked + u - self.start_mm;
+                let c = add(a, scale(t, u));
+                for k in 0..self.crowns {
+                    let phase = std::f64::consts::TAU * k as f64 / self.crowns as f64;
+                    for sign in [1.0, -1.0] {
+                        let th = phase + sign * std::f64::consts::TAU * along / self.pitch_mm;
+                        out.push(add(c, add(scale(n, r * th.cos()), scale(bn, r * th.sin()))));
+                    }
+                }
+            }
+            walked += len;
+        }
+        out
+    }
+
+    /// Adds the struts to `img` (after the blur, before the noise).
+    fn render(&self, img: &mut Volume<f32>, anatomy: &Anatomy, blur_sigma: f64) {
+        let Some(tube) = anatomy.coronaries.get(self.artery) else { return };
+        let pts = self.strut_points(tube);
+        if pts.is_empty() {
+            return;
+        }
+        let w = (blur_sigma * blur_sigma + 0.04).sqrt();
+        let reach = 3.5 * w;
+        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for p in &pts {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let (vlo, vhi) = img.index_box(lo, hi, reach);
+        let dims = img.dims;
+        let affine = *img.affine();
+        for k in vlo[2]..vhi[2] {
+            for j in vlo[1]..vhi[1] {
+                for i in vlo[0]..vhi[0] {
+                    let c = affine.apply([i as f64, j as f64, k as f64]);
+                    let mut d2 = reach * reach;
+                    for p in &pts {
+                        let e = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+                        d2 = d2.min(dot(e, e));
+                    }
+                    if d2 < reach * reach {
+                        img.data[i + dims[0] * (j + dims[1] * k)] +=
+                            (self.peak_hu * (-0.5 * d2 / (w * w)).exp()) as f32;
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// An ellipsoid `((p − c)ᵀ A)ᵢ / sᵢ`.
@@ -940,6 +1058,9 @@ pub(crate) fn synthesize(input: &CtaInput) -> Volume<f32> {
     if imaging.streaks {
         add_streaks(&mut img, nodules, frame, noise_seed);
     }
+    if let Some(stent) = &imaging.stent {
+        stent.render(&mut img, anatomy, imaging.blur_sigma);
+    }
     tracing::debug!(seconds = t0.elapsed().as_secs_f64(), "cta blur, motion, streaks");
     let t0 = std::time::Instant::now();
     add_noise(&mut img, imaging, noise_seed);
@@ -1191,6 +1312,7 @@ mod tests {
             streaks: false,
             motion: false,
             motion_vector: [0.0; 3],
+            stent: None,
         };
         let mut a = Volume::filled([64, 64, 8], affine, 0f32);
         add_noise(&mut a, &imaging, 42);

@@ -151,6 +151,13 @@ pub struct PhantomParams {
     pub blur_sigma: Option<f64>,
     /// Noise σ in HU; drawn in 10–40 when absent.
     pub noise_sigma: Option<f64>,
+    /// Contrast: the aortic blood's density at the annulus, HU; drawn in 300–500 when absent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub blood_hu: Option<f64>,
+    /// A coronary stent (metal struts, not calcium) in the proximal segment of one coronary
+    /// artery, 10–30 mm from its ostium ([`cta::Stent`]).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub stent: bool,
     /// Element counts of the heart mesh.
     pub mesh: MeshResolution,
     /// Approximate element count of the heart mesh: when set, every count of `mesh` is
@@ -179,6 +186,8 @@ impl Default for PhantomParams {
             motion: false,
             blur_sigma: None,
             noise_sigma: None,
+            blood_hu: None,
+            stent: false,
             mesh: MeshResolution::default(),
             heart_elements: None,
             heart_defects: Vec::new(),
@@ -237,6 +246,11 @@ impl PhantomParams {
         if let Some(b) = self.blur_sigma {
             if !(b.is_finite() && (0.0..=5.0).contains(&b)) {
                 return bad("blur_sigma", format!("{b} mm; use 0..=5"));
+            }
+        }
+        if let Some(b) = self.blood_hu {
+            if !(b.is_finite() && (100.0..=1000.0).contains(&b)) {
+                return bad("blood_hu", format!("{b} HU; use 100..=1000"));
             }
         }
         if let Some(n) = self.noise_sigma {
@@ -581,9 +595,18 @@ pub fn generate_model(params: &PhantomParams) -> Result<PhantomModel, PhantomErr
     rng.set_stream(0);
     let shape = RootShape::draw(&mut rng, params.open_fraction);
     let frame = draw_frame(&mut rng);
-    let anatomy = Anatomy::draw(&mut rng, &shape, &frame);
-    let imaging = draw_imaging(&mut rng, params);
+    let mut anatomy = Anatomy::draw(&mut rng, &shape, &frame);
+    if let Some(b) = params.blood_hu {
+        anatomy.hu.blood = b;
+    }
+    let mut imaging = draw_imaging(&mut rng, params);
     let noise_seed = rng.gen::<u64>();
+    if params.stent {
+        // its own stream, so that a stent leaves every other draw as it was
+        let mut srng = ChaCha8Rng::seed_from_u64(params.seed);
+        srng.set_stream(97);
+        imaging.stent = Some(cta::Stent::draw(&mut srng));
+    }
 
     let resolution = match params.heart_elements {
         Some(n) => Some(params.mesh.scaled_to(n, params.with_lv)?),
@@ -667,6 +690,7 @@ fn draw_imaging(rng: &mut impl Rng, params: &PhantomParams) -> Imaging {
             let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-6);
             d.map(|x: f64| l * x / n)
         },
+        stent: None,
     };
     if let Some(b) = params.blur_sigma {
         imaging.blur_sigma = b;

@@ -146,3 +146,40 @@ fn an_empty_target_still_writes_every_file() {
     let w = ph.write(d.path(), false).unwrap();
     assert_eq!(w.len(), 7);
 }
+
+#[test]
+fn a_stent_adds_bright_struts_far_from_the_valve_and_leaves_the_truth() {
+    let base = PhantomParams { seed: 3, preset: Preset::Moderate, ..Default::default() };
+    let a = generate(&base).unwrap();
+    let b = generate(&PhantomParams { stent: true, ..base.clone() }).unwrap();
+    assert_eq!(a.truth.data, b.truth.data);
+    assert_eq!(a.heart, b.heart);
+    let stent = b.info.imaging.stent.clone().expect("the info records the stent");
+    assert!(a.info.imaging.stent.is_none());
+    // the voxels the struts brightened: several, by hundreds of HU, and none near the annulus
+    let annulus = b.info.root_frame.origin;
+    let mut bright = 0;
+    for (n, (x, y)) in a.image.data.iter().zip(&b.image.data).enumerate() {
+        if y - x > 200.0 {
+            bright += 1;
+            let w = b.image.voxel_to_world(b.image.ijk(n).map(|v| v as f64));
+            let d = (0..3).map(|k| (w[k] - annulus[k]).powi(2)).sum::<f64>().sqrt();
+            assert!(d > 10.0, "a strut voxel {d:.1} mm from the annulus ({stent:?})");
+        }
+    }
+    assert!(bright >= 20, "{bright} voxels brightened by the stent {stent:?}");
+}
+
+#[test]
+fn the_blood_density_can_be_set_and_moves_the_lumen() {
+    let base = small(6, Preset::None);
+    let a = generate(&PhantomParams { blood_hu: Some(250.0), ..base.clone() }).unwrap();
+    let b = generate(&PhantomParams { blood_hu: Some(550.0), ..base.clone() }).unwrap();
+    assert_eq!(a.info.densities.blood, 250.0);
+    assert_eq!(b.info.densities.blood, 550.0);
+    let sum = |img: &Volume<f32>| img.data.iter().map(|&v| v as f64).sum::<f64>();
+    assert!(sum(&b.image) - sum(&a.image) > 1e5, "the lumen did not brighten");
+    let bad = PhantomParams { blood_hu: Some(5000.0), ..base };
+    let e = generate(&bad).unwrap_err().to_string();
+    assert!(e.contains("blood_hu"), "{e}");
+}

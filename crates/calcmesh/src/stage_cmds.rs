@@ -82,6 +82,12 @@ pub struct PhantomArgs {
     /// Motion blur.
     #[arg(long)]
     pub motion: bool,
+    /// A coronary stent: bright metal struts (not calcium) 10–30 mm along one coronary.
+    #[arg(long)]
+    pub stent: bool,
+    /// Contrast: the aortic blood's density at the annulus, HU (default: drawn in 300–500).
+    #[arg(long, value_name = "HU")]
+    pub blood_hu: Option<f64>,
     /// Also write preview PNGs (slices with the truth outlined, 3-D render of the mesh).
     #[arg(long)]
     pub preview: bool,
@@ -202,8 +208,21 @@ pub fn postprocess(a: PostprocessArgs, max_memory: Option<&str>) -> Result<()> {
 
 /// `calcmesh phantom`: a synthetic aortic root written to a folder.
 pub fn phantom(a: PhantomArgs, quiet: bool) -> Result<()> {
-    let PhantomArgs { out, seed, preset, size, spacing, open, streaks, motion, preview, heart_defects, heart_elements } =
-        a;
+    let PhantomArgs {
+        out,
+        seed,
+        preset,
+        size,
+        spacing,
+        open,
+        streaks,
+        motion,
+        stent,
+        blood_hu,
+        preview,
+        heart_defects,
+        heart_elements,
+    } = a;
     let (size, dims) = match size {
         Triple::One(n) => (n, None),
         Triple::Each(d) => (d[0], Some(d)),
@@ -222,6 +241,8 @@ pub fn phantom(a: PhantomArgs, quiet: bool) -> Result<()> {
         open_fraction: open,
         streaks,
         motion,
+        stent,
+        blood_hu,
         heart_elements,
         heart_defects: heart_defects.map(|d| d.0).unwrap_or_default(),
         ..Default::default()
