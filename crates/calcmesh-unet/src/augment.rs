@@ -31,6 +31,12 @@ pub struct AugmentConfig {
     pub intensity_scale: f64,
     /// Intensity shift jitter, HU (uniform in `±shift`).
     pub intensity_shift_hu: f64,
+    /// Extra white noise: σ uniform in `0..noise_hu` HU per crop (0: none).
+    pub noise_hu: f64,
+    /// Probability that a crop is blurred further.
+    pub blur_prob: f64,
+    /// Largest σ of that blur, voxels (σ uniform in `0.3..blur_sigma_vox`).
+    pub blur_sigma_vox: f64,
 }
 
 impl Default for AugmentConfig {
@@ -42,6 +48,9 @@ impl Default for AugmentConfig {
             control: 5,
             intensity_scale: 0.05,
             intensity_shift_hu: 30.0,
+            noise_hu: 0.0,
+            blur_prob: 0.0,
+            blur_sigma_vox: 0.0,
         }
     }
 }
@@ -56,6 +65,40 @@ impl AugmentConfig {
             control: 5,
             intensity_scale: 0.0,
             intensity_shift_hu: 0.0,
+            noise_hu: 0.0,
+            blur_prob: 0.0,
+            blur_sigma_vox: 0.0,
+        }
+    }
+
+    /// The domain randomisation of issue 26 on top of the default deformation: HU scale
+    /// ±15 % and offset ±80 HU (scanners, kernels, calibration), extra noise up to σ 25 HU,
+    /// and an extra blur (σ 0.3–1 voxel) on a third of the crops.
+    pub fn domain() -> AugmentConfig {
+        AugmentConfig {
+            intensity_scale: 0.15,
+            intensity_shift_hu: 80.0,
+            noise_hu: 25.0,
+            blur_prob: 1.0 / 3.0,
+            blur_sigma_vox: 1.0,
+            ..AugmentConfig::default()
+        }
+    }
+
+    /// Applies the extra blur and noise (in that order) to a crop of edge `c`, in HU; draws
+    /// nothing when both are off, so that the other draws stay as they were.
+    pub fn blur_and_noise(&self, img: &mut [f32], c: usize, rng: &mut ChaCha8Rng) {
+        if self.blur_prob > 0.0 && self.blur_sigma_vox > 0.3 && rng.gen_bool(self.blur_prob.clamp(0.0, 1.0)) {
+            let s = rng.gen_range(0.3..self.blur_sigma_vox);
+            calcmesh_phantom::cta::gaussian_blur(img, [c, c, c], [s; 3]);
+        }
+        if self.noise_hu > 0.0 {
+            let sigma = rng.gen_range(0.0..self.noise_hu);
+            for v in img.iter_mut() {
+                // Box–Muller: one normal draw from two uniforms
+                let (u1, u2): (f64, f64) = (rng.gen_range(f64::MIN_POSITIVE..1.0), rng.gen());
+                *v += (sigma * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32;
+            }
         }
     }
 }

@@ -17,7 +17,7 @@ use crate::augment::{random_displacement, sample_crop, AugmentConfig};
 use crate::UnetError;
 use calcmesh_mesh::Volume;
 use calcmesh_phantom::{PhantomParams, Preset};
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::path::{Path, PathBuf};
 
@@ -130,7 +130,8 @@ pub fn make_crop(
     } else {
         None
     };
-    let (img, y) = sample_crop(&case.image, &case.label, corner, c, disp.as_deref());
+    let (mut img, y) = sample_crop(&case.image, &case.label, corner, c, disp.as_deref());
+    aug.blur_and_noise(&mut img, c, rng);
     let scale =
         if aug.intensity_scale > 0.0 { 1.0 + rng.gen_range(-aug.intensity_scale..=aug.intensity_scale) } else { 1.0 };
     let shift = if aug.intensity_shift_hu > 0.0 {
@@ -140,6 +141,51 @@ pub fn make_crop(
     };
     let x = img.iter().map(|&h| normalise((h as f64 * scale + shift) as f32, window)).collect();
     Crop { x, y }
+}
+
+/// Refuses a folder that exists with anything in it (where [`write_folder`] would write).
+pub fn ensure_new_folder(dir: &Path) -> Result<(), UnetError> {
+    if dir.exists() {
+        let mut entries = std::fs::read_dir(dir).map_err(|e| calcmesh_io::IoError::os(dir, e))?;
+        if entries.next().is_some() {
+            return Err(UnetError::Data {
+                path: dir.to_path_buf(),
+                message: "the folder is not empty; give a new or empty folder for the training data".into(),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Writes `cases` as the nnU-Net-style folder [`load_folder`] reads: the image (HU, float32)
+/// and label NIfTI of each case and its ROI as `roisTr/<case>.json` (the world box of the ROI's
+/// voxel centres, grown by 1e-4 mm so that reading it back selects the same voxels). `dir`
+/// must be new or empty: nothing in it is overwritten.
+pub fn write_folder(dir: &Path, cases: &[Case]) -> Result<(), UnetError> {
+    use calcmesh_io::nifti::{write_nifti, NiftiKind};
+    ensure_new_folder(dir)?;
+    for sub in ["imagesTr", "labelsTr", "roisTr"] {
+        let d = dir.join(sub);
+        std::fs::create_dir_all(&d).map_err(|e| calcmesh_io::IoError::os(&d, e))?;
+    }
+    for c in cases {
+        write_nifti(&dir.join("imagesTr").join(format!("{}_0000.nii.gz", c.name)), &c.image, NiftiKind::Image)?;
+        write_nifti(&dir.join("labelsTr").join(format!("{}.nii.gz", c.name)), &c.label, NiftiKind::Label)?;
+        let (lo, hi) = c.roi;
+        let (mut min, mut max) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for corner in 0..8 {
+            let v = [0, 1, 2].map(|a| if corner >> a & 1 == 0 { lo[a] } else { hi[a].max(lo[a] + 1) - 1 } as f64);
+            let w = c.image.voxel_to_world(v);
+            for a in 0..3 {
+                min[a] = min[a].min(w[a] - 1e-4);
+                max[a] = max[a].max(w[a] + 1e-4);
+            }
+        }
+        let path = dir.join("roisTr").join(format!("{}.json", c.name));
+        let text = serde_json::json!({ "min": min, "max": max }).to_string();
+        calcmesh_io::atomic::write_atomic(&path, |w| w.write_all(text.as_bytes()))?;
+    }
+    Ok(())
 }
 
 /// Reads an nnU-Net-style folder (module docs).
@@ -214,6 +260,71 @@ pub fn phantom_params(seed: u64, i: usize, size: usize) -> PhantomParams {
         open_fraction: if i % 4 == 3 { 0.5 } else { 0.0 },
         ..Default::default()
     }
+}
+
+/// Field of view of a [`randomised_params`] phantom, mm: it holds the heart mesh's box plus
+/// [`HEART_MARGIN_MM`] and most of a crop's context at every spacing drawn, and keeps a
+/// 0.4 mm phantom at 300³ voxels.
+pub const RANDOMISED_FOV_MM: f64 = 120.0;
+
+/// Margin (mm) around the heart mesh's box that a [`randomised_case`] keeps: the ROI's
+/// margin plus the half-width of a 64³ crop at 1.25 mm, so that crops see tissue, not padding.
+pub const CONTEXT_MARGIN_MM: f64 = HEART_MARGIN_MM + 40.0;
+
+/// The `i`-th phantom of a domain-randomised training cohort starting at `seed` (issue 26):
+/// presets cycled as in [`phantom_params`]; every other draw from a stream of its own:
+///
+/// | what | drawn |
+/// |---|---|
+/// | acquisition spacing | uniform 0.4–1.25 mm, isotropic, over [`RANDOMISED_FOV_MM`] |
+/// | blur σ | 0.3–1.1 mm |
+/// | noise σ | 5–60 HU |
+/// | contrast: aortic blood | 200–650 HU |
+/// | streaks, motion | probability ½, ⅓ |
+/// | leaflets partly open | probability ¼, opening 0.2–0.8 |
+/// | coronary stent | probability 0.3 |
+///
+/// HU scale and offset are drawn per crop ([`AugmentConfig::domain`]). The case is then
+/// resampled to the model's spacing by [`randomised_case`], as inference resamples a scan.
+pub fn randomised_params(seed: u64, i: usize) -> PhantomParams {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xd0_4a17_0005);
+    rng.set_stream(i as u64);
+    let spacing: f64 = rng.gen_range(0.4..=1.25);
+    let size = (RANDOMISED_FOV_MM / spacing).round() as usize;
+    PhantomParams {
+        seed: seed + i as u64,
+        preset: Preset::ALL[i % Preset::ALL.len()],
+        size,
+        spacing,
+        blur_sigma: Some(rng.gen_range(0.3..1.1)),
+        noise_sigma: Some(rng.gen_range(5.0..60.0)),
+        blood_hu: Some(rng.gen_range(200.0..650.0)),
+        streaks: rng.gen_bool(0.5),
+        motion: rng.gen_bool(1.0 / 3.0),
+        open_fraction: if rng.gen_bool(0.25) { rng.gen_range(0.2..0.8) } else { 0.0 },
+        stent: rng.gen_bool(0.3),
+        ..Default::default()
+    }
+}
+
+/// The phantom of `params` as a case on the model's isotropic grid of `spacing` mm, over the
+/// heart mesh's box plus [`CONTEXT_MARGIN_MM`] (within the image): the image by
+/// [`crate::grid::to_spacing`], the label as that resampling of its indicator, ≥ ½.
+pub fn randomised_case(params: &PhantomParams, spacing: f64) -> Result<Case, UnetError> {
+    let ph = calcmesh_phantom::generate(params)
+        .map_err(|e| UnetError::Input(format!("phantom seed {}: {e}", params.seed)))?;
+    let (lo, hi) = mesh_box(&ph.heart);
+    let region = ph.image.index_box(lo, hi, CONTEXT_MARGIN_MM);
+    let image = crate::grid::to_spacing(&ph.image, region, spacing, crate::augment::OUTSIDE_HU);
+    let label = crate::grid::to_spacing(&ph.truth.map(|v| v as f32), region, spacing, 0.0).map(|v| u8::from(v >= 0.5));
+    let name = format!("phantom-{}-{}-{:.2}mm", params.seed, params.preset, params.spacing);
+    Case::new(name, image, label, Some((lo, hi, HEART_MARGIN_MM))).map_err(UnetError::Input)
+}
+
+/// Cases `0..n` of [`randomised_params`] at the model's `spacing`, generated in parallel.
+pub fn randomised_cases(seed: u64, n: usize, spacing: f64) -> Result<Vec<Case>, UnetError> {
+    use rayon::prelude::*;
+    (0..n).into_par_iter().map(|i| randomised_case(&randomised_params(seed, i), spacing)).collect()
 }
 
 /// Margin (mm) around the heart mesh's bounding box for phantom ROIs and inference.
@@ -299,6 +410,60 @@ mod tests {
         assert_eq!((t.len(), v.len()), (8, 2));
         let (t, v) = split((0..1).map(mk).collect(), 0.5);
         assert_eq!((t.len(), v.len()), (1, 0));
+    }
+
+    #[test]
+    fn randomised_params_are_deterministic_in_range_and_varied() {
+        let all: Vec<PhantomParams> = (0..60).map(|i| randomised_params(7, i)).collect();
+        assert_eq!(all, (0..60).map(|i| randomised_params(7, i)).collect::<Vec<_>>());
+        for (i, p) in all.iter().enumerate() {
+            p.validate().unwrap();
+            assert_eq!(p.seed, 7 + i as u64);
+            assert!((0.4..=1.25).contains(&p.spacing), "{}", p.spacing);
+            let fov = p.size as f64 * p.spacing;
+            assert!((fov - RANDOMISED_FOV_MM).abs() <= p.spacing, "{fov} mm");
+            assert!((200.0..650.0).contains(&p.blood_hu.unwrap()));
+        }
+        let count = |f: &dyn Fn(&PhantomParams) -> bool| all.iter().filter(|p| f(p)).count();
+        for (what, n) in [
+            ("stents", count(&|p| p.stent)),
+            ("streaks", count(&|p| p.streaks)),
+            ("motion", count(&|p| p.motion)),
+            ("open", count(&|p| p.open_fraction > 0.0)),
+            ("fine", count(&|p| p.spacing < 0.7)),
+            ("coarse", count(&|p| p.spacing > 1.0)),
+        ] {
+            assert!((5..=55).contains(&n), "{what}: {n} of 60");
+        }
+    }
+
+    #[test]
+    fn a_randomised_case_lies_on_the_model_grid_with_its_calcium() {
+        let p = PhantomParams { size: 96, spacing: 0.8, ..randomised_params(11, 3) };
+        let c = randomised_case(&p, 1.25).unwrap();
+        assert_eq!(c.image.spacing(), [1.25; 3]);
+        let truth = calcmesh_phantom::generate(&p).unwrap().truth;
+        let mm3 = |n: usize, s: f64| n as f64 * s.powi(3);
+        let (v_src, v_new) = (mm3(truth.data.iter().filter(|&&v| v != 0).count(), 0.8), mm3(c.foreground.len(), 1.25));
+        assert!(v_src > 20.0, "the severe phantom has calcium: {v_src} mm³");
+        assert!((v_new / v_src - 1.0).abs() < 0.35, "{v_src:.1} mm³ became {v_new:.1} mm³");
+    }
+
+    #[test]
+    fn a_written_folder_reads_back_as_the_same_cases_and_is_never_written_over() {
+        let p = PhantomParams { size: 72, spacing: 1.0, ..randomised_params(5, 3) };
+        let case = randomised_case(&p, 1.25).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("data");
+        write_folder(&out, std::slice::from_ref(&case)).unwrap();
+        let back = load_folder(&out).unwrap();
+        assert_eq!(back.len(), 1);
+        let b = &back[0];
+        assert_eq!((&b.name, b.roi, &b.foreground), (&case.name, case.roi, &case.foreground));
+        assert_eq!(b.image.data, case.image.data);
+        assert_eq!(b.label.data, case.label.data);
+        let e = write_folder(&out, std::slice::from_ref(&case)).unwrap_err().to_string();
+        assert!(e.contains("not empty") && e.contains("data"), "{e}");
     }
 
     #[test]

@@ -21,6 +21,7 @@ pub mod augment;
 pub mod calcify;
 pub mod chamfer;
 pub mod data;
+pub mod grid;
 pub mod infer;
 pub mod loss;
 pub mod model;
@@ -159,16 +160,24 @@ impl Segmenter {
     }
 
     /// Binary mask of `image` inside the heart mesh's box plus [`data::HEART_MARGIN_MM`].
+    /// An image whose spacing differs from the model's by more than 25 % on some axis (a
+    /// clinical 0.4 mm scan, say) is segmented on that region resampled to the model's
+    /// spacing ([`grid::to_spacing`]), and the probabilities are mapped back onto the
+    /// image's grid ([`grid::back_to`]) before the threshold.
     pub fn segment_heart(&self, image: &Volume<f32>, heart: &VolumeMesh) -> Result<Volume<u8>, UnetError> {
-        let sp = image.spacing();
-        let ratio = sp.iter().map(|s| s / self.info.config.spacing_mm).fold(1.0f64, |a, r| a.max(r).max(1.0 / r));
-        if ratio > 1.25 {
-            tracing::warn!(
-                "image spacing {sp:.2?} mm differs from the model's training spacing {} mm by more than 25 %",
-                self.info.config.spacing_mm
-            );
-        }
         let region = heart_region(image, heart, data::HEART_MARGIN_MM)?;
-        self.segment(image, Some(region))
+        let t = self.info.config.spacing_mm;
+        let sp = image.spacing();
+        let ratio = sp.iter().map(|s| s / t).fold(1.0f64, |a, r| a.max(r).max(1.0 / r));
+        if ratio <= 1.25 {
+            return self.segment(image, Some(region));
+        }
+        // a finer (or coarser) scan: the network sees the region at its own spacing
+        tracing::info!("image spacing {sp:.2?} mm: the U-Net runs on the heart's region resampled to {t} mm");
+        let model_image = grid::to_spacing(image, region, t, augment::OUTSIDE_HU);
+        let p = self.probability(&model_image, None)?;
+        let back = grid::back_to(&p, image.dims, *image.affine(), region);
+        let th = self.options.threshold as f32;
+        Ok(back.map(|v| u8::from(v >= th)))
     }
 }

@@ -354,6 +354,46 @@ fn shipped_model_finds_phantom_calcium_and_nothing_on_an_empty_phantom() {
     }
 }
 
+#[test]
+fn a_finer_scan_is_segmented_on_the_model_grid_and_mapped_back() {
+    use calcmesh_phantom::{generate, PhantomParams, Preset};
+    let seg = calcmesh_unet::Segmenter::load(&calcmesh_unet::shipped_model_path()).unwrap();
+    // a 0.625 mm scan: twice the model's resolution, where the network alone sees calcium
+    // twice as large as it was trained on
+    let p = generate(&PhantomParams {
+        seed: 300_003,
+        preset: Preset::Severe,
+        size: 160,
+        spacing: 0.625,
+        ..Default::default()
+    })
+    .unwrap();
+    let y = seg.segment_heart(&p.image, &p.heart).unwrap();
+    assert_eq!((y.dims, y.affine()), (p.image.dims, p.image.affine()));
+    let pred = y.data.iter().filter(|&&v| v != 0).count();
+    let truth = p.truth.data.iter().filter(|&&v| v != 0).count();
+    let inter = y.data.iter().zip(&p.truth.data).filter(|(&a, &b)| a != 0 && b != 0).count();
+    let dice = 2.0 * inter as f64 / (pred + truth) as f64;
+    assert!(dice > 0.5, "Dice {dice:.3} (pred {pred}, truth {truth})");
+    // and better than the network run at the scan's own spacing (0.745 against 0.685 with
+    // the model shipped on 2026-12-25)
+    let (lo0, hi0) = calcmesh_unet::data::mesh_box(&p.heart);
+    let native =
+        seg.segment(&p.image, Some(p.image.index_box(lo0, hi0, calcmesh_unet::data::HEART_MARGIN_MM))).unwrap();
+    let np = native.data.iter().filter(|&&v| v != 0).count();
+    let ni = native.data.iter().zip(&p.truth.data).filter(|(&a, &b)| a != 0 && b != 0).count();
+    let native_dice = 2.0 * ni as f64 / (np + truth) as f64;
+    assert!(dice > native_dice, "resampled Dice {dice:.3}, at the scan's spacing {native_dice:.3}");
+    // nothing outside the heart's region
+    let (a, b) = p.image.index_box(lo0, hi0, calcmesh_unet::data::HEART_MARGIN_MM);
+    for (n, &v) in y.data.iter().enumerate() {
+        let v3 = y.ijk(n);
+        if v != 0 {
+            assert!((0..3).all(|k| v3[k] >= a[k] && v3[k] < b[k]), "calcium at {v3:?} outside the region");
+        }
+    }
+}
+
 // ---- GDL + chamfer (issue 7, the paper's L_Gch)
 
 /// Values of a smooth "ball" `sigmoid((r − |x − c|)/s)` on a grid (x fastest).

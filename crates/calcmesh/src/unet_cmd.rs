@@ -4,6 +4,7 @@
 //! calcmesh-unet's `train` example can compile this very file.
 
 use anyhow::Context as _;
+use calcmesh_unet::augment::AugmentConfig;
 use calcmesh_unet::data;
 use calcmesh_unet::loss::LossKind;
 use calcmesh_unet::train::{self, Event, TrainConfig, Trainer};
@@ -22,6 +23,23 @@ pub struct TrainArgs {
     /// open-leaflet variants on part of them).
     #[arg(long)]
     pub phantoms: Option<usize>,
+    /// With --phantoms: domain-randomised phantoms (acquired at 0.4–1.25 mm and resampled
+    /// to the model's 1.25 mm, blur, noise, contrast, streaks, motion, open leaflets and
+    /// coronary stents drawn per phantom; HU scale and offset, noise and blur per crop; see
+    /// `calcmesh_unet::data::randomised_params`). --phantom-size is then unused.
+    #[arg(long, requires = "phantoms")]
+    pub randomise: bool,
+    /// Per-crop augmentation: `default` (translation, B-spline deformation, ±5 % / ±30 HU),
+    /// `domain` (that, plus HU scale ±15 %, offset ±80 HU, extra noise and blur; the default
+    /// with --randomise, and what a run on a --save-data folder of such phantoms wants) or
+    /// `none`.
+    #[arg(long, value_parser = ["default", "domain", "none"])]
+    pub augment: Option<String>,
+    /// Also write the generated phantoms, as trained on, to this new (or empty) folder in the
+    /// nnU-Net layout that --data reads (imagesTr, labelsTr, roisTr): later runs on the same
+    /// cases skip the generation, and the cases can be looked at in a viewer.
+    #[arg(long, value_name = "DIR", requires = "phantoms")]
+    pub save_data: Option<PathBuf>,
     /// Image size of the generated phantoms (voxels per axis, 1.25 mm spacing).
     #[arg(long, default_value_t = 128)]
     pub phantom_size: usize,
@@ -101,7 +119,13 @@ pub fn train(args: &TrainArgs, quiet: bool) -> anyhow::Result<()> {
             batch: args.batch,
             fg_fraction: args.fg_fraction,
             seed: args.seed,
-            ..TrainConfig::default()
+            augment: match args.augment.as_deref() {
+                Some("domain") => AugmentConfig::domain(),
+                Some("none") => AugmentConfig::none(),
+                Some(_) => AugmentConfig::default(),
+                None if args.randomise => AugmentConfig::domain(),
+                None => AugmentConfig::default(),
+            },
         };
         match &args.init {
             Some(p) => {
@@ -112,17 +136,36 @@ pub fn train(args: &TrainArgs, quiet: bool) -> anyhow::Result<()> {
         }
     };
     let cfg = trainer.config.clone();
+    if let Some(dir) = &args.save_data {
+        data::ensure_new_folder(dir).with_context(|| format!("--save-data {}", dir.display()))?;
+    }
     let cases = match (&args.data, args.phantoms) {
         (Some(dir), _) => data::load_folder(dir)?,
         (None, Some(n)) => {
             anyhow::ensure!(n >= 1, "--phantoms {n}: use at least 1");
-            if !quiet {
-                eprintln!("generating {n} phantoms ({}³ at 1.25 mm) …", args.phantom_size);
+            if args.randomise {
+                if !quiet {
+                    eprintln!(
+                        "generating {n} domain-randomised phantoms (0.4–1.25 mm, resampled to {} mm) …",
+                        cfg.model.spacing_mm
+                    );
+                }
+                data::randomised_cases(cfg.seed, n, cfg.model.spacing_mm)?
+            } else {
+                if !quiet {
+                    eprintln!("generating {n} phantoms ({}³ at 1.25 mm) …", args.phantom_size);
+                }
+                data::phantom_cases(cfg.seed, n, args.phantom_size)?
             }
-            data::phantom_cases(cfg.seed, n, args.phantom_size)?
         }
         (None, None) => anyhow::bail!("give --data DIR or --phantoms N"),
     };
+    if let Some(dir) = &args.save_data {
+        data::write_folder(dir, &cases).with_context(|| format!("--save-data {}", dir.display()))?;
+        if !quiet {
+            eprintln!("wrote the {} cases to {} (--data reads them)", cases.len(), dir.display());
+        }
+    }
     let (train_cases, val_cases) = data::split(cases, args.val_fraction);
     let hidden = quiet || !std::io::IsTerminal::is_terminal(&std::io::stderr());
     let bar = ProgressBar::with_draw_target(

@@ -96,6 +96,47 @@ fn train_writes_model_and_curve_resumes_and_the_model_segments() {
 
 #[cfg(feature = "unet")]
 #[test]
+fn randomised_phantoms_are_saved_once_and_trained_on_again_from_the_folder() {
+    let d = tempfile::tempdir().unwrap();
+    let data = d.path().join("cases");
+    let tiny = ["-q", "train", "--steps", "1", "--epochs", "1", "--crop", "16", "--base", "2", "--val-fraction", "0.5"];
+    let run = |extra: &[&str]| {
+        let mut args = tiny.to_vec();
+        args.extend_from_slice(extra);
+        calcmesh(&args)
+    };
+    // seed 138: both phantoms drawn at ≈ 1.2 mm (fast), the first with a stent
+    let first = ["--phantoms", "2", "--randomise", "--seed", "138", "--save-data", s(&data)];
+    let o = run(&[&first[..], &["--out", s(&d.path().join("a.safetensors"))]].concat());
+    assert!(o.status.success(), "{}", text(&o));
+    let listing = |sub: &str| {
+        let mut v: Vec<String> = std::fs::read_dir(data.join(sub))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into())
+            .collect();
+        v.sort();
+        v
+    };
+    let images = listing("imagesTr");
+    assert_eq!(images.len(), 2, "{images:?}");
+    assert_eq!((listing("labelsTr").len(), listing("roisTr").len()), (2, 2));
+    let before = std::fs::read(data.join("imagesTr").join(&images[0])).unwrap();
+    // the folder is never written over: refused, naming it, and left as it was
+    let o = run(&[&first[..], &["--out", s(&d.path().join("b.safetensors"))]].concat());
+    assert!(!o.status.success());
+    assert!(text(&o).contains("not empty") && text(&o).contains(s(&data)), "{}", text(&o));
+    assert_eq!(std::fs::read(data.join("imagesTr").join(&images[0])).unwrap(), before);
+    assert!(!d.path().join("b.safetensors").exists());
+    // a later run reads the same cases back, with the domain augmentation per crop
+    let out = d.path().join("c.safetensors");
+    let o = run(&["--data", s(&data), "--augment", "domain", "--out", s(&out)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let info = std::fs::read_to_string(out.with_extension("json")).unwrap();
+    assert!(info.contains("\"steps\": 1"), "{info}");
+}
+
+#[cfg(feature = "unet")]
+#[test]
 fn missing_or_corrupt_model_is_an_error_naming_the_file() {
     let d = tempfile::tempdir().unwrap();
     write_phantom(d.path(), "32");
