@@ -4,11 +4,11 @@
 //!
 //! ```text
 //! cargo run -p calcmesh-unet --release --example eval -- [--model M.safetensors] [--cases 10]
-//!     [--first-seed 100000] [--skip-timing] [--verbose]
+//!     [--first-seed 200000] [--skip-timing] [--verbose]
 //! ```
 //!
-//! The cohort: seeds `first-seed..first-seed+cases` (far from the training seeds, which start
-//! at 0), presets cycled over none, mild, moderate, severe, default, every phantom with streak
+//! The cohort: seeds `first-seed..first-seed+cases` (far from the shipped model's training
+//! seeds, 0–29 and 100000–100239), presets cycled over none, mild, moderate, severe, default, every phantom with streak
 //! artefacts and motion blur, 128³ at 1.25 mm.
 
 use calcmesh_phantom::{generate, PhantomParams, Preset};
@@ -62,7 +62,7 @@ fn main() {
     let get = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
     let model = get("--model").map(std::path::PathBuf::from).unwrap_or_else(calcmesh_unet::shipped_model_path);
     let cases: usize = get("--cases").map(|v| v.parse().expect("--cases N")).unwrap_or(10);
-    let first: u64 = get("--first-seed").map(|v| v.parse().expect("--first-seed N")).unwrap_or(100_000);
+    let first: u64 = get("--first-seed").map(|v| v.parse().expect("--first-seed N")).unwrap_or(200_000);
     let verbose = args.iter().any(|a| a == "--verbose");
     let seg = Segmenter::load(&model).unwrap_or_else(|e| panic!("{e}"));
     println!(
