@@ -3,7 +3,7 @@
 //!
 //! Clinical CTA comes at 0.3–0.8 mm; the shipped model sees calcium at 1.25 mm (the paper
 //! resamples every scan to 128³ first). [`to_spacing`] is what both the training data
-//! (phantoms acquired at 0.4–1.25 mm, see [`crate::data::randomised_params`]) and the
+//! (phantoms acquired at 0.4–1.25 mm, see the data module's `randomised_params`) and the
 //! inference of a finer image go through, so the network sees the same resampling in both.
 //!
 //! Resampling keeps the image's axis directions and the region's extent: the new grid's

@@ -90,18 +90,11 @@ pub struct TrainArgs {
     pub init: Option<PathBuf>,
 }
 
-/// Runs `calcmesh train`.
-pub fn train(args: &TrainArgs, quiet: bool) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        args.out.extension().is_some_and(|e| e == "safetensors"),
-        "--out {}: the model is written as .safetensors (e.g. --out model.safetensors)",
-        args.out.display()
-    );
-    if let Some(dir) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+/// The trainer of `train` on the CPU: resumed from the checkpoint, or new (from `--init`
+/// or seeded).
+fn new_trainer(args: &TrainArgs) -> anyhow::Result<Trainer> {
     let device = calcmesh_unet::cpu_device();
-    let mut trainer = if args.resume {
+    let trainer = if args.resume {
         Trainer::resume(&args.out, Some(args.epochs), &device)
             .with_context(|| format!("resuming from the checkpoint of {}", args.out.display()))?
     } else {
@@ -135,7 +128,11 @@ pub fn train(args: &TrainArgs, quiet: bool) -> anyhow::Result<()> {
             None => Trainer::new(config, &device)?,
         }
     };
-    let cfg = trainer.config.clone();
+    Ok(trainer)
+}
+
+/// The cases of `train`: `--data`, or generated phantoms (written to `--save-data`).
+fn load_cases(args: &TrainArgs, cfg: &TrainConfig, quiet: bool) -> anyhow::Result<Vec<data::Case>> {
     if let Some(dir) = &args.save_data {
         data::ensure_new_folder(dir).with_context(|| format!("--save-data {}", dir.display()))?;
     }
@@ -166,6 +163,22 @@ pub fn train(args: &TrainArgs, quiet: bool) -> anyhow::Result<()> {
             eprintln!("wrote the {} cases to {} (--data reads them)", cases.len(), dir.display());
         }
     }
+    Ok(cases)
+}
+
+/// Runs `calcmesh train`.
+pub fn train(args: &TrainArgs, quiet: bool) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.out.extension().is_some_and(|e| e == "safetensors"),
+        "--out {}: the model is written as .safetensors (e.g. --out model.safetensors)",
+        args.out.display()
+    );
+    if let Some(dir) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let mut trainer = new_trainer(args)?;
+    let cfg = trainer.config.clone();
+    let cases = load_cases(args, &cfg, quiet)?;
     let (train_cases, val_cases) = data::split(cases, args.val_fraction);
     let hidden = quiet || !std::io::IsTerminal::is_terminal(&std::io::stderr());
     let bar = ProgressBar::with_draw_target(
