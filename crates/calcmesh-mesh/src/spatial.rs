@@ -574,6 +574,36 @@ impl TriangleBvh {
         hit
     }
 
+    /// Number of triangles the segment `pq` crosses, through their interiors, with both
+    /// ends off their planes (exact predicates); `None` when it meets some triangle in any
+    /// other way (through an edge or a vertex, or with an end on it), where a count could
+    /// be off by one. For a closed surface its parity says whether `p` and `q` lie on the
+    /// same side.
+    pub fn segment_crossings(&self, p: [f64; 3], q: [f64; 3]) -> Option<usize> {
+        let mut count = 0usize;
+        let mut degenerate = false;
+        self.walk_segment(p, q, |t, _| {
+            let [a, b, c] = *t;
+            let (sp, sq) = (o3(a, b, c, p), o3(a, b, c, q));
+            if (sp > 0.0 && sq > 0.0) || (sp < 0.0 && sq < 0.0) {
+                return true;
+            }
+            if sp == 0.0 || sq == 0.0 {
+                degenerate = segment_intersects_triangle(p, q, *t);
+                return !degenerate;
+            }
+            let s = [o3(p, q, a, b), o3(p, q, b, c), o3(p, q, c, a)];
+            if s.iter().all(|&x| x > 0.0) || s.iter().all(|&x| x < 0.0) {
+                count += 1;
+            } else if s.iter().all(|&x| x >= 0.0) || s.iter().all(|&x| x <= 0.0) {
+                degenerate = true;
+                return false;
+            }
+            true
+        });
+        (!degenerate).then_some(count)
+    }
+
     /// Visits leaf triangles whose node boxes the segment may cross; `f` returns false to
     /// stop. The box test is conservative (boxes are widened by a relative 1e-9).
     fn walk_segment(&self, p: [f64; 3], q: [f64; 3], mut f: impl FnMut(&[[f64; 3]; 3], u32) -> bool) {
@@ -792,6 +822,33 @@ impl PointBuckets {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn segment_crossings_count_the_faces_a_segment_passes_and_flag_grazes() {
+        // a unit cube of 12 triangles
+        let v = vec![
+            [0., 0., 0.],
+            [1., 0., 0.],
+            [1., 1., 0.],
+            [0., 1., 0.],
+            [0., 0., 1.],
+            [1., 0., 1.],
+            [1., 1., 1.],
+            [0., 1., 1.],
+        ];
+        let quads = [[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [2, 3, 7, 6], [1, 2, 6, 5], [0, 4, 7, 3]];
+        let t: Vec<[u32; 3]> = quads.iter().flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]).collect();
+        let bvh = TriangleBvh::from_slices(&v, &t);
+        let inside = [0.3, 0.4, 0.45];
+        assert_eq!(bvh.segment_crossings(inside, [0.6, 0.7, 0.55]), Some(0));
+        assert_eq!(bvh.segment_crossings(inside, [2.1, 0.35, 0.6]), Some(1));
+        assert_eq!(bvh.segment_crossings([-1.0, 0.3, 0.4], [2.1, 0.35, 0.6]), Some(2));
+        assert_eq!(bvh.segment_crossings([-1.0, 0.3, 0.4], [-0.5, 3.0, 0.6]), Some(0));
+        // through the diagonal edge the two triangles of a face share: not counted twice
+        assert_eq!(bvh.segment_crossings([0.5, 0.5, -1.0], [0.5, 0.5, 0.5]), None);
+        // an end on a face
+        assert_eq!(bvh.segment_crossings([0.25, 0.5, 0.0], inside), None);
+    }
 
     #[test]
     fn any_in_box_agrees_with_testing_every_point() {

@@ -25,7 +25,15 @@
 //!    processed exactly like a leaflet group, with the wall (and LV) as its heart, so
 //!    wall plaques are attached to the wall and never pulled towards a cusp. Anything
 //!    not clearly on the wall goes to a leaflet, as in the paper; no component is
-//!    dropped by grouping.
+//!    dropped by grouping. Before it, a component whose centroid lies **outside the
+//!    root** is removed (it is not aortic-valve calcification, and closing it towards
+//!    the tissue would only grow it: [`PostprocessReport::outside_root_removed`]). Outside
+//!    means: the segment from the centroid to its foot on the root's axis (through the
+//!    leaflet nodes' centroid, along their direction of least variance) crosses the
+//!    boundaries of the wall and the LV an even, non-zero number of times (exact
+//!    crossings, [`TriangleBvh::segment_crossings`]; a face the two parts share is
+//!    crossed in both and keeps the parity). No crossing is the lumen, an odd number the
+//!    tissue itself; a segment that grazes an edge keeps its component.
 //! 2. **FilterHeartSeg**, per component `c` of a group that does not touch the group's
 //!    heart `H_g` (its leaflet ∪ wall ∪ LV; the wall group: wall ∪ LV; the other leaflets
 //!    are left out so that calcification on neighbouring cusps is never bridged),
@@ -87,6 +95,7 @@ use crate::morphology::{
 use crate::parts::{valve_box, PartMap, PartsError, Role};
 use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::topology::{boundary_surface, vertex_normals};
+use calcmesh_mesh::vec3::{dot, principal_axes, sub};
 use calcmesh_mesh::voxelize::voxelize_cells;
 use calcmesh_mesh::{Affine, TriSurface, Volume, VolumeMesh};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
@@ -140,6 +149,10 @@ pub struct PostprocessParams {
     /// Components with no voxel within this distance (mm) of the valve tissue are
     /// removed.
     pub max_heart_distance_mm: f64,
+    /// Remove the components of `y0` whose centroid lies outside the root before the
+    /// grouping (step 1 of the module docs); `false` keeps them (to study calcium beyond
+    /// the root's wall, such as the mitral annulus's).
+    pub remove_outside_root: bool,
 }
 
 impl Default for PostprocessParams {
@@ -158,6 +171,7 @@ impl Default for PostprocessParams {
             contact_fill_voxels: 0.67,
             min_island_mm3: 2.0,
             max_heart_distance_mm: 3.0,
+            remove_outside_root: true,
         }
     }
 }
@@ -253,6 +267,10 @@ pub struct PostprocessReport {
     pub small_islands_removed: Removed,
     /// Components removed for their distance to the heart.
     pub far_components_removed: Removed,
+    /// Components of `y0` removed before the grouping because they lie outside the root
+    /// (their voxels counted on the fine grid: `upsample³` per image voxel).
+    #[serde(default)]
+    pub outside_root_removed: Removed,
     /// Foreground voxels of `y_ca2`.
     pub output_voxels: usize,
     /// 26-connected components of `y_ca2`.
@@ -429,15 +447,36 @@ fn group_seg_by_leaflets(
 ) -> Vec<Volume<u8>> {
     let comps = label_components(yc);
     report.input_components = comps.count();
+    let mut sums = vec![([0.0f64; 3], 0usize); comps.count()];
+    for (n, &l) in comps.labels.iter().enumerate() {
+        if l != 0 {
+            let w = yc.voxel_to_world(yc.ijk(n).map(|x| x as f64));
+            let (c, k) = &mut sums[l as usize - 1];
+            for a in 0..3 {
+                c[a] += w[a];
+            }
+            *k += 1;
+        }
+    }
+    let outside: Vec<bool> = sums
+        .par_iter()
+        .map(|(c, k)| params.remove_outside_root && tissue.outside_root(c.map(|v| v / (*k).max(1) as f64)))
+        .collect();
     let group_of = group_components(yc, &comps, tissue, params);
     let mut groups: Vec<Volume<u8>> = (0..4).map(|_| Volume::filled(yc.dims, *yc.affine(), 0u8)).collect();
     for (n, &l) in comps.labels.iter().enumerate() {
-        if l != 0 {
+        if l != 0 && !outside[l as usize - 1] {
             groups[group_of[l as usize - 1]].data[n] = 1;
         }
     }
-    for g in &group_of {
-        report.groups[*g].components += 1;
+    let fine_per_voxel = params.upsample.pow(3);
+    for (c, g) in group_of.iter().enumerate() {
+        if outside[c] {
+            report.outside_root_removed.components += 1;
+            report.outside_root_removed.voxels += sums[c].1 * fine_per_voxel;
+        } else {
+            report.groups[*g].components += 1;
+        }
     }
     groups
 }
@@ -650,6 +689,34 @@ struct HeartGeometry {
     bvh: Vec<TriangleBvh>,
     /// Bounding box of the wall + leaflet nodes.
     valve_box: ([f64; 3], [f64; 3]),
+    /// The root's axis, from the leaflets; `None` without leaflet nodes.
+    axis: Option<RootAxis>,
+}
+
+/// The root's long axis: a point and a unit direction.
+#[derive(Clone, Copy, Debug)]
+struct RootAxis {
+    centre: [f64; 3],
+    dir: [f64; 3],
+}
+
+impl RootAxis {
+    /// Through the centroid of `points` (the leaflets' nodes), along their direction of
+    /// least variance (a valve's cusps spread over its plane); `None` for fewer than 4.
+    fn of_leaflets(points: &[[f64; 3]]) -> Option<RootAxis> {
+        if points.len() < 4 {
+            return None;
+        }
+        let (centre, vecs) = principal_axes(points);
+        let dir = vecs[0];
+        (dot(dir, dir) > 0.5 && dir.iter().all(|v| v.is_finite())).then_some(RootAxis { centre, dir })
+    }
+
+    /// The point of the axis nearest `p`.
+    fn foot(&self, p: [f64; 3]) -> [f64; 3] {
+        let t = dot(sub(p, self.centre), self.dir);
+        [0, 1, 2].map(|a| self.centre[a] + t * self.dir[a])
+    }
 }
 
 /// Part slot of a role: 0 wall, 1–3 leaflets, 4 LV.
@@ -695,7 +762,19 @@ impl HeartGeometry {
         let surfaces: [TriSurface; 5] =
             std::array::from_fn(|s| boundary_surface(heart, |c| roles.get(c).and_then(|&r| slot(r)) == Some(s)));
         let bvh = surfaces.par_iter().map(TriangleBvh::new).collect();
-        HeartGeometry { surfaces, bvh, valve_box: valve_box(heart, roles) }
+        let leaflet_nodes: Vec<[f64; 3]> = surfaces[1..4].iter().flat_map(used_vertices).collect();
+        let axis = RootAxis::of_leaflets(&leaflet_nodes);
+        HeartGeometry { surfaces, bvh, valve_box: valve_box(heart, roles), axis }
+    }
+
+    /// Whether `p` lies outside the root (module docs, step 1).
+    fn outside_root(&self, p: [f64; 3]) -> bool {
+        let Some(axis) = self.axis else { return false };
+        let a = axis.foot(p);
+        match (self.bvh[0].segment_crossings(p, a), self.bvh[4].segment_crossings(p, a)) {
+            (Some(w), Some(l)) => w + l > 0 && (w + l) % 2 == 0,
+            _ => false,
+        }
     }
 
     fn voxelize(&self, heart: &VolumeMesh, roles: &[Role], dims: [usize; 3], affine: Affine) -> PartMasks {

@@ -211,7 +211,8 @@ fn a_bright_blob_outside_the_aorta_far_from_the_heart_is_removed() {
         &[(cyl(5.0, 180.0, 1.9), 1.5), (cyl(R_OUT + 6.0 + 1.5, 45.0, 5.0), 1.5), (cyl(R_OUT + 14.0, 250.0, 5.0), 1.5)],
     );
     assert_eq!(label_components(&y0).count(), 3);
-    let out = run(&y0, &heart, &PostprocessParams::default());
+    // (the outside-the-root rule would remove both blobs first)
+    let out = run(&y0, &heart, &PostprocessParams { remove_outside_root: false, ..Default::default() });
     assert_eq!(out.report.output_components, 1);
     let kept = label_components(&out.y_ca2);
     assert_eq!(kept.count(), 1);
@@ -220,6 +221,31 @@ fn a_bright_blob_outside_the_aorta_far_from_the_heart_is_removed() {
     let p = out.y_ca2.voxel_to_world(out.y_ca2.ijk(n).map(|x| x as f64));
     assert!(in_lumen(p), "{p:?}");
     assert!(out.report.far_components_removed.components >= 1, "{:?}", out.report);
+}
+
+#[test]
+fn a_blob_just_outside_the_root_wall_is_removed_and_calcium_in_the_lumen_is_kept() {
+    let (dims, a) = grid();
+    let heart = heart(true);
+    // a nodule on leaflet 2, a plaque in the lumen on the wall's inner face, and a blob
+    // 1 mm outside the wall's outer face (within the 3 mm of the distance rule)
+    let outside = cyl(R_OUT + 2.5, 45.0, 6.0);
+    let y0 = ball(dims, a, &[(cyl(5.0, 180.0, 1.9), 1.5), (cyl(R_IN - 1.5, 300.0, 7.0), 1.5), (outside, 1.5)]);
+    assert_eq!(label_components(&y0).count(), 3);
+    let near = |out: &PostprocessOutput| {
+        (0..out.y_ca2.len()).filter(|&n| out.y_ca2.data[n] != 0).any(|n| {
+            let p = out.y_ca2.voxel_to_world(out.y_ca2.ijk(n).map(|x| x as f64));
+            (0..3).map(|k| (p[k] - outside[k]).powi(2)).sum::<f64>() < 9.0
+        })
+    };
+    let out = run(&y0, &heart, &PostprocessParams::default());
+    assert_eq!(out.report.outside_root_removed.components, 1, "{:?}", out.report);
+    assert_eq!(out.report.output_components, 2, "{:?}", out.report);
+    assert!(!near(&out), "the blob outside the root survived");
+    // the rule is what removed it: without it the blob stays (and is attached to the wall)
+    let kept = run(&y0, &heart, &PostprocessParams { remove_outside_root: false, ..Default::default() });
+    assert_eq!(kept.report.outside_root_removed.components, 0);
+    assert!(near(&kept), "the blob outside the root is gone even without the rule");
 }
 
 #[test]

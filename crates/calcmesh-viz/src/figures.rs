@@ -91,48 +91,7 @@ fn neg(a: [f64; 3]) -> [f64; 3] {
     a.map(|x| -x)
 }
 
-/// Eigenvectors of a symmetric 3×3 matrix (cyclic Jacobi), sorted by ascending eigenvalue.
-pub fn symmetric_eigen3(m: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
-    let mut a = m;
-    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    for _ in 0..50 {
-        let off = a[0][1].abs() + a[0][2].abs() + a[1][2].abs();
-        if off < 1e-15 * (a[0][0].abs() + a[1][1].abs() + a[2][2].abs()).max(1e-300) {
-            break;
-        }
-        for (p, q) in [(0, 1), (0, 2), (1, 2)] {
-            if a[p][q].abs() < 1e-300 {
-                continue;
-            }
-            let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-            let sign = if theta >= 0.0 { 1.0 } else { -1.0 };
-            let t = sign / (theta.abs() + (theta * theta + 1.0).sqrt());
-            let c = 1.0 / (t * t + 1.0).sqrt();
-            let s = t * c;
-            // A' = Jᵀ A J with the rotation J in the (p, q) plane
-            for k in 0..3 {
-                let (akp, akq) = (a[k][p], a[k][q]);
-                a[k][p] = c * akp - s * akq;
-                a[k][q] = s * akp + c * akq;
-            }
-            for k in 0..3 {
-                let (apk, aqk) = (a[p][k], a[q][k]);
-                a[p][k] = c * apk - s * aqk;
-                a[q][k] = s * apk + c * aqk;
-            }
-            for row in v.iter_mut() {
-                let (vp, vq) = (row[p], row[q]);
-                row[p] = c * vp - s * vq;
-                row[q] = s * vp + c * vq;
-            }
-        }
-    }
-    let mut order = [0usize, 1, 2];
-    order.sort_by(|&i, &j| a[i][i].total_cmp(&a[j][j]));
-    let vals = order.map(|i| a[i][i]);
-    let vecs = order.map(|i| [v[0][i], v[1][i], v[2][i]]);
-    (vals, vecs)
-}
+pub use calcmesh_mesh::vec3::symmetric_eigen3;
 
 /// Estimates the [`RootFrame`] from the heart mesh: the leaflets of a closed (or partly
 /// open) valve spread over the valve plane, so their nodes' direction of least variance
@@ -163,17 +122,7 @@ pub fn root_frame(heart: &VolumeMesh, tissue: &[Tissue]) -> Option<RootFrame> {
         let n = p.len() as f64;
         p.iter().fold([0.0; 3], |acc, q| [acc[0] + q[0] / n, acc[1] + q[1] / n, acc[2] + q[2] / n])
     };
-    let centre = centroid(pts);
-    let mut cov = [[0.0; 3]; 3];
-    for p in pts {
-        let d = sub(*p, centre);
-        for i in 0..3 {
-            for j in 0..3 {
-                cov[i][j] += d[i] * d[j];
-            }
-        }
-    }
-    let (_, vecs) = symmetric_eigen3(cov);
+    let (centre, vecs) = calcmesh_mesh::vec3::principal_axes(pts);
     // leaflets: least variance; wall only (a tube): most variance
     let mut axis = if leaflets.len() >= 4 { vecs[0] } else { vecs[2] };
     let towards_wall = if wall.is_empty() { 0.0 } else { dot(sub(centroid(&wall), centre), axis) };
