@@ -25,15 +25,19 @@
 //!    processed exactly like a leaflet group, with the wall (and LV) as its heart, so
 //!    wall plaques are attached to the wall and never pulled towards a cusp. Anything
 //!    not clearly on the wall goes to a leaflet, as in the paper; no component is
-//!    dropped by grouping. Before it, a component whose centroid lies **outside the
-//!    root** is removed (it is not aortic-valve calcification, and closing it towards
-//!    the tissue would only grow it: [`PostprocessReport::outside_root_removed`]). Outside
-//!    means: the segment from the centroid to its foot on the root's axis (through the
+//!    dropped by grouping. Before it, a component **every voxel of which lies outside
+//!    the root** is removed (calcium beyond the root's wall and the LV ring is not the
+//!    valve's, and closing it towards the tissue would only grow it; reported as
+//!    [`PostprocessReport::outside_root_removed`] and a warning). A voxel centre is
+//!    outside when the segment from it to its foot on the root's axis (through the
 //!    leaflet nodes' centroid, along their direction of least variance) crosses the
-//!    boundaries of the wall and the LV an even, non-zero number of times (exact
-//!    crossings, [`TriangleBvh::segment_crossings`]; a face the two parts share is
-//!    crossed in both and keeps the parity). No crossing is the lumen, an odd number the
-//!    tissue itself; a segment that grazes an edge keeps its component.
+//!    boundaries of the wall and the LV an even, non-zero number of times, and the axis
+//!    itself runs from the centroid to that foot without crossing them (exact crossings,
+//!    [`TriangleBvh::segment_crossings`]; a face the two parts share is crossed in both
+//!    and keeps the parity). No crossing is the lumen, an odd number the tissue itself; a
+//!    segment that grazes an edge, or an axis that leaves the lumen (a curved aorta),
+//!    keeps the voxel's component. The test assumes the lumen's cross-section is
+//!    star-shaped about the axis at the voxel's level, as a root's is.
 //! 2. **FilterHeartSeg**, per component `c` of a group that does not touch the group's
 //!    heart `H_g` (its leaflet ∪ wall ∪ LV; the wall group: wall ∪ LV; the other leaflets
 //!    are left out so that calcification on neighbouring cusps is never bridged),
@@ -149,7 +153,7 @@ pub struct PostprocessParams {
     /// Components with no voxel within this distance (mm) of the valve tissue are
     /// removed.
     pub max_heart_distance_mm: f64,
-    /// Remove the components of `y0` whose centroid lies outside the root before the
+    /// Remove the components of `y0` that lie wholly outside the root before the
     /// grouping (step 1 of the module docs); `false` keeps them (to study calcium beyond
     /// the root's wall, such as the mitral annulus's).
     pub remove_outside_root: bool,
@@ -267,8 +271,9 @@ pub struct PostprocessReport {
     pub small_islands_removed: Removed,
     /// Components removed for their distance to the heart.
     pub far_components_removed: Removed,
-    /// Components of `y0` removed before the grouping because they lie outside the root
-    /// (their voxels counted on the fine grid: `upsample³` per image voxel).
+    /// Components of `y0` removed before the grouping because every voxel of them lies
+    /// outside the root (module docs, step 1; their voxels counted on the fine grid:
+    /// `upsample³` per image voxel).
     #[serde(default)]
     pub outside_root_removed: Removed,
     /// Foreground voxels of `y_ca2`.
@@ -447,20 +452,15 @@ fn group_seg_by_leaflets(
 ) -> Vec<Volume<u8>> {
     let comps = label_components(yc);
     report.input_components = comps.count();
-    let mut sums = vec![([0.0f64; 3], 0usize); comps.count()];
+    let mut members: Vec<Vec<[f64; 3]>> = vec![Vec::new(); comps.count()];
     for (n, &l) in comps.labels.iter().enumerate() {
         if l != 0 {
-            let w = yc.voxel_to_world(yc.ijk(n).map(|x| x as f64));
-            let (c, k) = &mut sums[l as usize - 1];
-            for a in 0..3 {
-                c[a] += w[a];
-            }
-            *k += 1;
+            members[l as usize - 1].push(yc.voxel_to_world(yc.ijk(n).map(|x| x as f64)));
         }
     }
-    let outside: Vec<bool> = sums
+    let outside: Vec<bool> = members
         .par_iter()
-        .map(|(c, k)| params.remove_outside_root && tissue.outside_root(c.map(|v| v / (*k).max(1) as f64)))
+        .map(|pts| params.remove_outside_root && pts.iter().all(|&p| tissue.outside_root(p)))
         .collect();
     let group_of = group_components(yc, &comps, tissue, params);
     let mut groups: Vec<Volume<u8>> = (0..4).map(|_| Volume::filled(yc.dims, *yc.affine(), 0u8)).collect();
@@ -473,10 +473,23 @@ fn group_seg_by_leaflets(
     for (c, g) in group_of.iter().enumerate() {
         if outside[c] {
             report.outside_root_removed.components += 1;
-            report.outside_root_removed.voxels += sums[c].1 * fine_per_voxel;
+            report.outside_root_removed.voxels += members[c].len() * fine_per_voxel;
         } else {
             report.groups[*g].components += 1;
         }
+    }
+    let removed = report.outside_root_removed;
+    if removed.components > 0 {
+        report.warnings.push(crate::report::Warning {
+            stage: "postprocess".into(),
+            code: "outside_root".into(),
+            message: format!(
+                "{} segmentation component(s) ({} image voxels) lie wholly outside the aortic root's wall and \
+                 the LV ring and were removed; set [postprocess] remove_outside_root = false to keep them",
+                removed.components,
+                removed.voxels / fine_per_voxel
+            ),
+        });
     }
     groups
 }
@@ -767,14 +780,19 @@ impl HeartGeometry {
         HeartGeometry { surfaces, bvh, valve_box: valve_box(heart, roles), axis }
     }
 
-    /// Whether `p` lies outside the root (module docs, step 1).
+    /// Crossings of the segment `pq` with the wall's and the LV's boundaries together;
+    /// `None` when it grazes either.
+    fn crossings(&self, p: [f64; 3], q: [f64; 3]) -> Option<usize> {
+        Some(self.bvh[0].segment_crossings(p, q)? + self.bvh[4].segment_crossings(p, q)?)
+    }
+
+    /// Whether `p` lies outside the root (module docs, step 1): the axis runs in the
+    /// lumen from the leaflets' centroid to `p`'s foot (no crossing), and the segment from
+    /// `p` to that foot crosses the wall and LV boundaries an even, non-zero number of times.
     fn outside_root(&self, p: [f64; 3]) -> bool {
         let Some(axis) = self.axis else { return false };
         let a = axis.foot(p);
-        match (self.bvh[0].segment_crossings(p, a), self.bvh[4].segment_crossings(p, a)) {
-            (Some(w), Some(l)) => w + l > 0 && (w + l) % 2 == 0,
-            _ => false,
-        }
+        self.crossings(axis.centre, a) == Some(0) && self.crossings(p, a).is_some_and(|n| n > 0 && n % 2 == 0)
     }
 
     fn voxelize(&self, heart: &VolumeMesh, roles: &[Role], dims: [usize; 3], affine: Affine) -> PartMasks {
