@@ -96,7 +96,8 @@ pub struct Stent {
 }
 
 impl Stent {
-    /// Draws a stent in one of `anatomy`'s coronaries, 10–30 mm from the ostium.
+    /// Draws a stent: which coronary (LAD, LCx or RCA), its start 10–24 mm along the
+    /// artery's centreline and its length 12–20 mm, crowns, pitch and brightness.
     pub fn draw(rng: &mut impl Rng) -> Stent {
         let length_mm = rng.gen_range(12.0..20.0);
         Stent {

@@ -155,7 +155,7 @@ pub struct PhantomParams {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub blood_hu: Option<f64>,
     /// A coronary stent (metal struts, not calcium) in the proximal segment of one coronary
-    /// artery, 10–30 mm from its ostium ([`cta::Stent`]).
+    /// artery, starting 10–24 mm along it ([`cta::Stent`]).
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub stent: bool,
     /// Element counts of the heart mesh.

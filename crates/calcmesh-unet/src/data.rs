@@ -310,21 +310,22 @@ pub fn randomised_params(seed: u64, i: usize) -> PhantomParams {
 /// The phantom of `params` as a case on the model's isotropic grid of `spacing` mm, over the
 /// heart mesh's box plus [`CONTEXT_MARGIN_MM`] (within the image): the image by
 /// [`crate::grid::to_spacing`], the label as that resampling of its indicator, ≥ ½.
-pub fn randomised_case(params: &PhantomParams, spacing: f64) -> Result<Case, UnetError> {
+pub fn randomised_case(i: usize, params: &PhantomParams, spacing: f64) -> Result<Case, UnetError> {
     let ph = calcmesh_phantom::generate(params)
         .map_err(|e| UnetError::Input(format!("phantom seed {}: {e}", params.seed)))?;
     let (lo, hi) = mesh_box(&ph.heart);
     let region = ph.image.index_box(lo, hi, CONTEXT_MARGIN_MM);
     let image = crate::grid::to_spacing(&ph.image, region, spacing, crate::augment::OUTSIDE_HU);
     let label = crate::grid::to_spacing(&ph.truth.map(|v| v as f32), region, spacing, 0.0).map(|v| u8::from(v >= 0.5));
-    let name = format!("phantom-{}-{}-{:.2}mm", params.seed, params.preset, params.spacing);
+    // the cohort index first, zero-padded: a saved folder sorts back into this order
+    let name = format!("phantom-{i:05}-{}-{}-{:.2}mm", params.seed, params.preset, params.spacing);
     Case::new(name, image, label, Some((lo, hi, HEART_MARGIN_MM))).map_err(UnetError::Input)
 }
 
 /// Cases `0..n` of [`randomised_params`] at the model's `spacing`, generated in parallel.
 pub fn randomised_cases(seed: u64, n: usize, spacing: f64) -> Result<Vec<Case>, UnetError> {
     use rayon::prelude::*;
-    (0..n).into_par_iter().map(|i| randomised_case(&randomised_params(seed, i), spacing)).collect()
+    (0..n).into_par_iter().map(|i| randomised_case(i, &randomised_params(seed, i), spacing)).collect()
 }
 
 /// Margin (mm) around the heart mesh's bounding box for phantom ROIs and inference.
@@ -353,7 +354,7 @@ pub fn phantom_cases(seed: u64, n: usize, size: usize) -> Result<Vec<Case>, Unet
             let params = phantom_params(seed, i, size);
             let ph = calcmesh_phantom::generate(&params).map_err(|e| UnetError::Input(format!("phantom {i}: {e}")))?;
             let (lo, hi) = mesh_box(&ph.heart);
-            let name = format!("phantom-{}-{}", params.seed, params.preset);
+            let name = format!("phantom-{i:05}-{}-{}", params.seed, params.preset);
             Case::new(name, ph.image, ph.truth, Some((lo, hi, HEART_MARGIN_MM))).map_err(UnetError::Input)
         })
         .collect()
@@ -440,7 +441,7 @@ mod tests {
     #[test]
     fn a_randomised_case_lies_on_the_model_grid_with_its_calcium() {
         let p = PhantomParams { size: 96, spacing: 0.8, ..randomised_params(11, 3) };
-        let c = randomised_case(&p, 1.25).unwrap();
+        let c = randomised_case(3, &p, 1.25).unwrap();
         assert_eq!(c.image.spacing(), [1.25; 3]);
         let truth = calcmesh_phantom::generate(&p).unwrap().truth;
         let mm3 = |n: usize, s: f64| n as f64 * s.powi(3);
@@ -452,7 +453,7 @@ mod tests {
     #[test]
     fn a_written_folder_reads_back_as_the_same_cases_and_is_never_written_over() {
         let p = PhantomParams { size: 72, spacing: 1.0, ..randomised_params(5, 3) };
-        let case = randomised_case(&p, 1.25).unwrap();
+        let case = randomised_case(3, &p, 1.25).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("data");
         write_folder(&out, std::slice::from_ref(&case)).unwrap();

@@ -45,7 +45,7 @@ pub fn model_grid(affine: &Affine, region: ([usize; 3], [usize; 3]), s: [f64; 3]
 }
 
 /// `values` (on any grid) sampled trilinearly at the voxel centres `[lo, hi)` of the grid
-/// `(dims, affine)`; 0 elsewhere and where a sample falls outside `values`.
+/// `(dims, affine)`, positions clamped to `values`' outer voxel centres; 0 outside `[lo, hi)`.
 pub fn back_to(
     values: &Volume<f32>,
     dims: [usize; 3],
@@ -59,7 +59,11 @@ pub fn back_to(
             return 0.0;
         }
         let w = affine.apply([i as f64, j as f64, k as f64]);
-        values.sample_voxel_trilinear(values.world_to_voxel(w), 0.0) as f32
+        // clamped to the outer voxel centres: a region's first and last voxels lie up to
+        // half a model voxel beyond them
+        let v = values.world_to_voxel(w);
+        let c = [0, 1, 2].map(|a| v[a].clamp(0.0, (values.dims[a] - 1) as f64));
+        values.sample_voxel_trilinear(c, 0.0) as f32
     })
 }
 

@@ -82,7 +82,8 @@ pub struct PhantomArgs {
     /// Motion blur.
     #[arg(long)]
     pub motion: bool,
-    /// A coronary stent: bright metal struts (not calcium) 10–30 mm along one coronary.
+    /// A coronary stent: bright metal struts (not calcium) starting 10–24 mm along one
+    /// coronary.
     #[arg(long)]
     pub stent: bool,
     /// Contrast: the aortic blood's density at the annulus, HU (default: drawn in 300–500).
