@@ -462,7 +462,7 @@ fn group_seg_by_leaflets(
         .par_iter()
         .map(|pts| params.remove_outside_root && pts.iter().all(|&p| tissue.outside_root(p)))
         .collect();
-    let group_of = group_components(yc, &comps, tissue, params);
+    let group_of = group_components(&members, tissue, params);
     let mut groups: Vec<Volume<u8>> = (0..4).map(|_| Volume::filled(yc.dims, *yc.affine(), 0u8)).collect();
     for (n, &l) in comps.labels.iter().enumerate() {
         if l != 0 && !outside[l as usize - 1] {
@@ -814,20 +814,9 @@ impl HeartGeometry {
     }
 }
 
-/// GroupSegByLeaflets: the group (0 wall, 1–3 leaflets) of each component.
-fn group_components(
-    yc: &Volume<u8>,
-    comps: &crate::morphology::Components,
-    tissue: &HeartGeometry,
-    params: &PostprocessParams,
-) -> Vec<usize> {
-    let mut members: Vec<Vec<[f64; 3]>> = vec![Vec::new(); comps.count()];
-    for (n, &l) in comps.labels.iter().enumerate() {
-        if l != 0 {
-            let v = yc.ijk(n).map(|x| x as f64);
-            members[l as usize - 1].push(yc.voxel_to_world(v));
-        }
-    }
+/// GroupSegByLeaflets: the group (0 wall, 1–3 leaflets) of each component, given its
+/// voxel centres (world mm).
+fn group_components(members: &[Vec<[f64; 3]>], tissue: &HeartGeometry, params: &PostprocessParams) -> Vec<usize> {
     members
         .par_iter()
         .map(|pts| {
