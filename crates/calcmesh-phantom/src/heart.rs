@@ -236,12 +236,43 @@ impl MeshResolution {
     /// leaflet rows to [`MAX_SCALED_LEAFLET_ROWS`] (the other counts make up the rest),
     /// because the leaflet's thickness offset folds where the sheet bends sharply (the
     /// free edge's kink at the valve's centre, the partly open free edge near the
-    /// commissures) once the elements there are smaller than the leaflet is thick. Refused when no candidate is within 25 % of
-    /// `target` (far outside ≈ 600 to 2·10⁶).
+    /// commissures) once the elements there are smaller than the leaflet is thick. Refused
+    /// when no candidate is within 25 % of `target`: outside [`Self::target_range`].
     pub fn scaled_to(&self, target: usize, with_lv: bool) -> Result<MeshResolution, HeartError> {
+        let best = self.scaled_candidates(with_lv).min_by_key(|r| r.element_count(with_lv).abs_diff(target));
+        match best {
+            Some(r) if r.element_count(with_lv).abs_diff(target) as f64 <= 0.25 * target as f64 => Ok(r),
+            _ => {
+                let (lo, hi) = self.target_range(with_lv);
+                Err(HeartError::Resolution(format!(
+                    "no resolution gives about {target} elements; use {lo}..={hi} (the wall and LV rows and \
+                     layers stop at their largest counts, the columns at {MAX_SCALED_COLUMNS} per leaflet and the \
+                     leaflet rows at {MAX_SCALED_LEAFLET_ROWS})"
+                )))
+            }
+        }
+    }
+
+    /// The element-count targets [`Self::scaled_to`] accepts, as `(lo, hi)`, inclusive:
+    /// those within 25 % of the smallest and the largest count a scaled resolution has
+    /// (260 to 365 824 for the default resolution with the LV, whose largest scaled heart
+    /// has 274 368 elements).
+    pub fn target_range(&self, with_lv: bool) -> (usize, usize) {
+        let counts = self.scaled_candidates(with_lv).map(|r| r.element_count(with_lv));
+        let (lo, hi) = counts.fold((usize::MAX, 0), |(lo, hi), n| (lo.min(n), hi.max(n)));
+        if hi == 0 {
+            return (0, 0);
+        }
+        // |n - t| <= t / 4  <=>  4n / 5 <= t <= 4n / 3
+        ((4 * lo).div_ceil(5), 4 * hi / 3)
+    }
+
+    /// Every resolution [`Self::scaled_to`] chooses from: this one scaled by 0.005,
+    /// 0.010, …, 15, clamped, and valid.
+    fn scaled_candidates(&self, with_lv: bool) -> impl Iterator<Item = MeshResolution> + '_ {
         let max_columns = MAX_SCALED_COLUMNS.max(self.columns_per_leaflet);
         let max_rows = MAX_SCALED_LEAFLET_ROWS.max(self.leaflet_rows);
-        let scaled = |s: f64| {
+        let scaled = move |s: f64| {
             let r = |n: usize, lo: usize, hi: usize| ((n as f64 * s).round() as usize).clamp(lo, hi);
             MeshResolution {
                 columns_per_leaflet: 2 * r(self.columns_per_leaflet, 8, max_columns).div_ceil(2),
@@ -253,16 +284,7 @@ impl MeshResolution {
                 lv_rows: r(self.lv_rows, 1, 100),
             }
         };
-        let best = (1..=3000)
-            .map(|i| scaled(i as f64 * 0.005))
-            .filter(|r| r.check(with_lv).is_ok())
-            .min_by_key(|r| r.element_count(with_lv).abs_diff(target));
-        match best {
-            Some(r) if r.element_count(with_lv).abs_diff(target) as f64 <= 0.25 * target as f64 => Ok(r),
-            _ => {
-                Err(HeartError::Resolution(format!("no resolution gives about {target} elements; use 1000..=2000000")))
-            }
-        }
+        (1..=3000).map(move |i| scaled(i as f64 * 0.005)).filter(move |r| r.check(with_lv).is_ok())
     }
 }
 

@@ -161,8 +161,9 @@ pub struct PhantomParams {
     /// Element counts of the heart mesh.
     pub mesh: MeshResolution,
     /// Approximate element count of the heart mesh: when set, every count of `mesh` is
-    /// scaled by one factor to come closest ([`MeshResolution::scaled_to`]); 1000 to
-    /// 2·10⁶. Absent: `mesh` as given (8016 elements by default).
+    /// scaled by one factor to come closest ([`MeshResolution::scaled_to`]), within
+    /// [`MeshResolution::target_range`] (260 to 365 824 by default). Absent: `mesh` as
+    /// given (8016 elements by default).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub heart_elements: Option<usize>,
     /// Defects of real-world meshes written into the heart ([`defects`]); empty: a clean
@@ -259,8 +260,9 @@ impl PhantomParams {
             }
         }
         if let Some(n) = self.heart_elements {
-            if !(1000..=2_000_000).contains(&n) {
-                return bad("heart_elements", format!("{n}; use 1000..=2000000"));
+            let (lo, hi) = self.mesh.target_range(self.with_lv);
+            if !(lo..=hi).contains(&n) {
+                return bad("heart_elements", format!("{n}; use {lo}..={hi}"));
             }
         }
         for (k, d) in self.heart_defects.iter().enumerate() {

@@ -263,6 +263,29 @@ fn resolution_reaches_100k_elements_and_the_heart_stays_valid() {
 }
 
 #[test]
+fn every_target_in_the_stated_range_is_met_and_the_rest_refused_with_the_range() {
+    for with_lv in [true, false] {
+        let mesh = PhantomParams::default().mesh;
+        let (lo, hi) = mesh.target_range(with_lv);
+        assert!(lo > 0 && lo < 8016 && hi > 100_000, "range {lo}..={hi}");
+        // the ends and points between them: a resolution within 25 %
+        let inside = [lo, lo + 1, 8016, 100_000, (hi / 4) * 3, hi - 1, hi];
+        for t in inside {
+            let r = mesh.scaled_to(t, with_lv).unwrap_or_else(|e| panic!("{t} in {lo}..={hi}: {e}"));
+            let n = r.element_count(with_lv);
+            assert!(n.abs_diff(t) * 4 <= t, "{t}: {n} elements");
+        }
+        for t in [lo - 1, hi + 1, 2 * hi] {
+            let e = mesh.scaled_to(t, with_lv).expect_err("outside the range").to_string();
+            assert!(e.contains(&format!("use {lo}..={hi}")), "{t}: {e}");
+            let p = PhantomParams { heart_elements: Some(t), with_lv, ..PhantomParams::default() };
+            let e = generate_model(&p).expect_err("refused").to_string();
+            assert!(e.contains("heart_elements") && e.contains(&format!("use {lo}..={hi}")), "{t}: {e}");
+        }
+    }
+}
+
+#[test]
 fn all_writes_every_class_and_keeps_image_truth_and_sets() {
     let clean = model(0, vec![]);
     let m = model(0, HeartDefect::parse_list("all").unwrap());
