@@ -74,9 +74,10 @@ pub struct TrainArgs {
     /// Fraction of the cases held out for validation.
     #[arg(long, default_value_t = 0.2)]
     pub val_fraction: f64,
-    /// Continue from OUT.ckpt.* (weights, Adam state, history, and the checkpoint's model,
-    /// loss, lr, steps and seed options); --epochs may raise the total; give the same --data
-    /// or --phantoms as the first run.
+    /// Continue from OUT.ckpt.* (weights, Adam state, history, and every training option of
+    /// the checkpoint: model, loss, lr, steps, batch, seed, foreground fraction and
+    /// augmentation; one given with another value is refused); --epochs may raise the total;
+    /// give the same --data or --phantoms as the first run.
     #[arg(long)]
     pub resume: bool,
     /// Seed of the phantoms, the initial weights, crops and augmentation.
@@ -86,7 +87,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0.67)]
     pub fg_fraction: f64,
     /// Start from these weights (fine-tuning; same architecture).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub init: Option<PathBuf>,
 }
 
@@ -95,8 +96,17 @@ pub struct TrainArgs {
 fn new_trainer(args: &TrainArgs) -> anyhow::Result<Trainer> {
     let device = calcmesh_unet::cpu_device();
     let trainer = if args.resume {
-        Trainer::resume(&args.out, Some(args.epochs), &device)
-            .with_context(|| format!("resuming from the checkpoint of {}", args.out.display()))?
+        let t = Trainer::resume(&args.out, Some(args.epochs), &device)
+            .with_context(|| format!("resuming from the checkpoint of {}", args.out.display()))?;
+        let differ = overridden_on_resume(args, &t.config);
+        anyhow::ensure!(
+            differ.is_empty(),
+            "--resume continues with the options of the checkpoint of {}, and these differ: {}. Drop them, or \
+             train a new model (another --out)",
+            args.out.display(),
+            differ.join(", ")
+        );
+        t
     } else {
         let config = TrainConfig {
             model: UNetConfig {
@@ -129,6 +139,47 @@ fn new_trainer(args: &TrainArgs) -> anyhow::Result<Trainer> {
         }
     };
     Ok(trainer)
+}
+
+/// The options of a `--resume` run that its checkpoint `kept` would override: each one
+/// unlike its default (so given; one given at its default value is not seen) and unlike
+/// the checkpoint's, as `--name value (the checkpoint's: value)`.
+fn overridden_on_resume(args: &TrainArgs, kept: &TrainConfig) -> Vec<String> {
+    #[derive(clap::Parser)]
+    struct Defaults {
+        #[command(flatten)]
+        args: TrainArgs,
+    }
+    let d = <Defaults as clap::Parser>::parse_from(["train", "--resume", "--out", "m.safetensors"]).args;
+    let mut out = Vec::new();
+    let mut check = |name: &str, given: String, default: String, kept: String| {
+        if given != default && given != kept {
+            out.push(format!("--{name} {given} (the checkpoint's: {kept})"));
+        }
+    };
+    let window = |w: &[f64]| format!("{},{}", w[0], w[1]);
+    check("lr", args.lr.to_string(), d.lr.to_string(), kept.lr.to_string());
+    check("steps", args.steps.to_string(), d.steps.to_string(), kept.steps_per_epoch.to_string());
+    check("batch", args.batch.to_string(), d.batch.to_string(), kept.batch.to_string());
+    check("seed", args.seed.to_string(), d.seed.to_string(), kept.seed.to_string());
+    check("fg-fraction", args.fg_fraction.to_string(), d.fg_fraction.to_string(), kept.fg_fraction.to_string());
+    check("base", args.base.to_string(), d.base.to_string(), kept.model.base.to_string());
+    check("crop", args.crop.to_string(), d.crop.to_string(), kept.model.crop.to_string());
+    check("window", window(&args.window), window(&d.window), window(&kept.model.window));
+    if args.loss != d.loss && LossKind::from_name(&args.loss).ok().as_ref() != Some(&kept.loss) {
+        out.push(format!("--loss {} (the checkpoint's: {:?})", args.loss, kept.loss));
+    }
+    if let Some(a) = &args.augment {
+        let given = match a.as_str() {
+            "domain" => AugmentConfig::domain(),
+            "none" => AugmentConfig::none(),
+            _ => AugmentConfig::default(),
+        };
+        if given != kept.augment {
+            out.push(format!("--augment {a} (the checkpoint trained with other augmentation)"));
+        }
+    }
+    out
 }
 
 /// The cases of `train`: `--data`, or generated phantoms (written to `--save-data`).

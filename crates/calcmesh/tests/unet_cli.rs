@@ -80,6 +80,14 @@ fn train_writes_model_and_curve_resumes_and_the_model_segments() {
     let png = d.path().join("m").join("tiny.loss.png");
     assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 2, "header + epoch 1");
     assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+    // a resumed run refuses options its checkpoint would override, and touches nothing
+    let before = std::fs::read(&model).unwrap();
+    let o = train(&["--epochs", "2", "--resume", "--lr", "0.5", "--augment", "none"]);
+    assert!(!o.status.success(), "{}", text(&o));
+    let e = text(&o);
+    assert!(e.contains("--lr 0.5 (the checkpoint's: 0.0001)") && e.contains("--augment none"), "{e}");
+    assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 2, "the curve is untouched");
+    assert_eq!(std::fs::read(&model).unwrap(), before, "the model is untouched");
     // resume to 2 epochs: the curve continues from the checkpoint
     let o = train(&["--epochs", "2", "--resume"]);
     assert!(o.status.success(), "{}", text(&o));
