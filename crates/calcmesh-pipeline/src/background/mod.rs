@@ -1004,17 +1004,32 @@ pub fn background(
 
     // refinement lattice
     let t = Instant::now();
-    let extra = match refine {
+    let refinement = match refine {
         Some(mask) => refinement_points(mask, &bvh, offset, fine_spacing, params, &mut report),
-        None => Vec::new(),
+        None => Refinement::default(),
     };
-    report.count("refine_points", extra.len());
+    report.count("refine_points", refinement.lattice.len() + refinement.small.len());
     report.step("refine_points", t);
 
     // TetGen
     let t = Instant::now();
     let (nh, no) = (hs.num_vertices(), off.surface.num_vertices());
-    let (out, plc) = run_tetgen(surface_plc(&hs, &off.surface, all_holes), &extra, params, &mut report)?;
+    let clear = |p: &[f64; 3], d: f64| [&bvh, &off_bvh].iter().all(|b| b.closest_point_within(*p, d).is_none());
+    let wide = 2.0 * refinement.clearance;
+    let fallbacks = [
+        Fallback {
+            what: "the lattice points at least twice as far from the heart surface, and as far from the offset \
+                   surface, with the small-component points",
+            points: &|| {
+                let lattice = refinement.lattice.iter().filter(|p| clear(p, wide));
+                lattice.chain(&refinement.small).copied().collect()
+            },
+        },
+        Fallback { what: "the small-component points only", points: &|| refinement.small.clone() },
+        Fallback { what: "no refinement points", points: &Vec::new },
+    ];
+    let surface = surface_plc(&hs, &off.surface, all_holes);
+    let (out, plc) = run_tetgen(surface, &refinement.all(), &fallbacks, params, &mut report)?;
     report.step("tetgen", t);
     report.count("tetgen_tets", out.tets.len());
     report.count("tetgen_points", out.points.len());
@@ -1074,6 +1089,23 @@ fn check_spacings(image_spacing: f64, fine_spacing: f64, params: &BackgroundPara
 /// `fine_spacing`): the refinement lattice within the offset, outside the tissue and
 /// `refine_clearance` off it, and the small-component nodes, which replace the lattice
 /// points within ¾ voxel of them.
+/// The points added inside the background: the lattice around the calcification and the
+/// voxel-centre points of its small components (see [`refinement_points`]).
+#[derive(Default)]
+struct Refinement {
+    lattice: Vec<[f64; 3]>,
+    small: Vec<[f64; 3]>,
+    /// The lattice's clearance from the heart surface, mm.
+    clearance: f64,
+}
+
+impl Refinement {
+    /// Lattice points, then small-component points.
+    fn all(&self) -> Vec<[f64; 3]> {
+        self.lattice.iter().chain(&self.small).copied().collect()
+    }
+}
+
 fn refinement_points(
     mask: &Volume<u8>,
     bvh: &TriangleBvh,
@@ -1081,7 +1113,7 @@ fn refinement_points(
     fine_spacing: f64,
     params: &BackgroundParams,
     report: &mut StageReport,
-) -> Vec<[f64; 3]> {
+) -> Refinement {
     let s = params.refine_spacing * fine_spacing;
     let cand = lattice_points_near(mask, s, params.refine_margin * s);
     let clearance = params.refine_clearance * s;
@@ -1107,9 +1139,9 @@ fn refinement_points(
         // lattice points within ¾ of a voxel of a voxel-centre node would make slivers
         extra.retain(|&p| !near_voxel_node(mask, &keys, p, fine_spacing));
         report.count("small_component_points", small.len());
-        extra.extend(small);
+        return Refinement { lattice: extra, small, clearance };
     }
-    extra
+    Refinement { lattice: extra, small: Vec::new(), clearance }
 }
 
 /// True when `p` lies within ¾·`h` of the centre of one of the voxels `keys` (sorted)
@@ -1159,34 +1191,68 @@ fn tetgen_switches(params: &BackgroundParams) -> String {
     switches
 }
 
-/// TetGen on the surface PLC with the `extra` points as isolated vertices (inserted by
-/// TetGen's robust Delaunay step; its `-i` insertion asserts on lattice-regular points),
-/// and without them when that fails (a warning). Returns the output and the PLC used.
+/// A smaller set of refinement points for [`run_tetgen`] to try when TetGen fails with
+/// all of them.
+#[derive(Clone, Copy)]
+struct Fallback<'a> {
+    /// What the set is, for the warning.
+    what: &'static str,
+    points: &'a dyn Fn() -> Vec<[f64; 3]>,
+}
+
+/// TetGen on the surface PLC with the refinement points `extra` added as isolated
+/// vertices (inserted by TetGen's robust Delaunay step; its `-i` insertion asserts on
+/// lattice-regular points); returns the output and the PLC used. TetGen can still fail (an assertion, seen on fine heart surfaces) on some
+/// configurations of points: then the `fallbacks` are tried in turn, each empty or
+/// unchanged set skipped, and the one used is warned about (`refinement_reduced`, or
+/// `refinement_dropped` when none is left): a background without the lattice makes a
+/// coarse, poor calcification mesh.
 fn run_tetgen(
     surface_plc: calcmesh_tetgen::Plc,
     extra: &[[f64; 3]],
+    fallbacks: &[Fallback<'_>],
     params: &BackgroundParams,
     report: &mut StageReport,
 ) -> Result<(calcmesh_tetgen::TetOutput, calcmesh_tetgen::Plc), BackgroundError> {
     let switches = tetgen_switches(params);
     let opts = calcmesh_tetgen::Options::new(switches.clone())
         .with_timeout(Duration::from_secs_f64(params.tetgen_timeout_s.max(1.0)));
-    let mut plc = surface_plc.clone();
-    plc.points.extend_from_slice(extra);
-    let out = match calcmesh_tetgen::tetrahedralize(&plc, &opts) {
-        Ok(o) => o,
-        Err(e) if !extra.is_empty() => {
-            report.warn(
-                "refinement_dropped",
-                format!("TetGen failed with the {} refinement points ({e}); meshing without them", extra.len()),
-            );
-            plc = surface_plc;
-            calcmesh_tetgen::tetrahedralize(&plc, &opts)
-                .map_err(|source| BackgroundError::Tetgen { switches: switches.clone(), source })?
-        }
-        Err(source) => return Err(BackgroundError::Tetgen { switches: switches.clone(), source }),
+    let with = |points: &[[f64; 3]]| {
+        let mut plc = surface_plc.clone();
+        plc.points.extend_from_slice(points);
+        calcmesh_tetgen::tetrahedralize(&plc, &opts).map(|out| (out, plc))
     };
-    Ok((out, plc))
+    let tetgen_error = |source| BackgroundError::Tetgen { switches: switches.clone(), source };
+    let first = match with(extra) {
+        Ok(r) => return Ok(r),
+        Err(e) if extra.is_empty() => return Err(tetgen_error(e)),
+        Err(e) => e,
+    };
+    let mut tried = extra.to_vec();
+    for f in fallbacks {
+        let points = (f.points)();
+        if points == tried {
+            continue; // the set that failed last
+        }
+        let last = points.is_empty();
+        match with(&points) {
+            Ok(r) => {
+                report.warn(
+                    if last { "refinement_dropped" } else { "refinement_reduced" },
+                    format!(
+                        "TetGen failed with the {} refinement points ({first}); meshed with {}{}",
+                        extra.len(),
+                        f.what,
+                        if last { String::new() } else { format!(" ({})", points.len()) }
+                    ),
+                );
+                return Ok(r);
+            }
+            Err(e) if last => return Err(tetgen_error(e)),
+            Err(_) => tried = points,
+        }
+    }
+    Err(tetgen_error(first))
 }
 
 /// The kept tetrahedra over compacted nodes: the first `surface_points` points keep their
@@ -1383,4 +1449,59 @@ impl BackgroundMesh {
 /// Roles used by the surface selection (re-exported for callers that build their own).
 pub fn is_surface_role(r: Role) -> bool {
     r.is_valve_tissue()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use calcmesh_mesh::shapes::icosphere;
+
+    /// A shell PLC: a "heart" sphere of radius 5 inside an "offset" sphere of radius 10,
+    /// the inner ball a hole; and refinement points in the shell between them.
+    fn shell() -> (calcmesh_tetgen::Plc, Vec<[f64; 3]>) {
+        let inner = icosphere(1, 5.0, [0.0; 3]);
+        let outer = icosphere(1, 10.0, [0.0; 3]);
+        let plc = surface_plc(&inner, &outer, vec![[0.0; 3]]);
+        let good = vec![[7.5, 0.3, 0.2], [-0.1, 7.4, 0.5], [0.4, -0.2, -7.6], [-5.1, -5.2, 0.3]];
+        (plc, good)
+    }
+
+    fn codes(r: &StageReport) -> Vec<&str> {
+        r.warnings.iter().map(|w| w.code.as_str()).collect()
+    }
+
+    #[test]
+    fn tetgen_failing_with_all_refinement_points_falls_back_to_the_next_set() {
+        let (plc, good) = shell();
+        let n = plc.points.len();
+        // a refinement point on a surface vertex: TetGen's input is refused
+        let mut bad = good.clone();
+        bad.push(plc.points[3]);
+        let params = BackgroundParams::default();
+        let fallbacks = [
+            Fallback { what: "the same points", points: &|| bad.clone() },
+            Fallback { what: "the good ones", points: &|| good.clone() },
+            Fallback { what: "none", points: &Vec::new },
+        ];
+        let mut report = StageReport::new("background");
+        let (out, used) = run_tetgen(plc.clone(), &bad, &fallbacks, &params, &mut report).unwrap();
+        assert_eq!(used.points.len(), n + good.len(), "the PLC of the set that worked");
+        assert_eq!(&used.points[n..], &good[..]);
+        assert!(out.points.len() >= n + good.len() && !out.tets.is_empty());
+        assert_eq!(codes(&report), ["refinement_reduced"]);
+        assert!(report.warnings[0].message.contains("the good ones (4)"), "{}", report.warnings[0].message);
+
+        // every smaller set failing too: meshed without refinement, and said so
+        let fallbacks = [Fallback { what: "still bad", points: &|| bad[1..].to_vec() }, fallbacks[2]];
+        let mut report = StageReport::new("background");
+        let (_, used) = run_tetgen(plc.clone(), &bad, &fallbacks, &params, &mut report).unwrap();
+        assert_eq!(used.points.len(), n);
+        assert_eq!(codes(&report), ["refinement_dropped"]);
+
+        // points TetGen takes: no fallback, no warning
+        let mut report = StageReport::new("background");
+        let (_, used) = run_tetgen(plc, &good, &fallbacks, &params, &mut report).unwrap();
+        assert_eq!(used.points.len(), n + good.len());
+        assert!(report.warnings.is_empty());
+    }
 }
