@@ -1016,12 +1016,21 @@ pub fn background(
     let (nh, no) = (hs.num_vertices(), off.surface.num_vertices());
     let clear = |p: &[f64; 3], d: f64| [&bvh, &off_bvh].iter().all(|b| b.closest_point_within(*p, d).is_none());
     let wide = 2.0 * refinement.clearance;
+    let jittered = refinement.jittered();
     let fallbacks = [
         Fallback {
-            what: "the lattice points at least twice as far from the heart surface, and as far from the offset \
-                   surface, with the small-component points",
+            what: "the lattice points moved by up to a tenth of the lattice spacing (those still clear of the \
+                   heart and offset surfaces), with the small-component points",
             points: &|| {
-                let lattice = refinement.lattice.iter().filter(|p| clear(p, wide));
+                let lattice = jittered.iter().filter(|p| clear(p, refinement.clearance));
+                lattice.chain(&refinement.small).copied().collect()
+            },
+        },
+        Fallback {
+            what: "those moved lattice points at least twice as far from the heart and offset surfaces, with the \
+                   small-component points",
+            points: &|| {
+                let lattice = jittered.iter().filter(|p| clear(p, wide));
                 lattice.chain(&refinement.small).copied().collect()
             },
         },
@@ -1095,7 +1104,8 @@ fn check_spacings(image_spacing: f64, fine_spacing: f64, params: &BackgroundPara
 struct Refinement {
     lattice: Vec<[f64; 3]>,
     small: Vec<[f64; 3]>,
-    /// The lattice's clearance from the heart surface, mm.
+    /// The lattice's spacing and its clearance from the heart surface, mm.
+    spacing: f64,
     clearance: f64,
 }
 
@@ -1103,6 +1113,15 @@ impl Refinement {
     /// Lattice points, then small-component points.
     fn all(&self) -> Vec<[f64; 3]> {
         self.lattice.iter().chain(&self.small).copied().collect()
+    }
+
+    /// The lattice points each moved by a deterministic pseudo-random offset of up to a
+    /// tenth of the spacing per axis: a regular lattice is co-spherical everywhere (the
+    /// degenerate case of Delaunay), which is what TetGen's flips are seen to fail on.
+    fn jittered(&self) -> Vec<[f64; 3]> {
+        let mut rng = crate::rng::SplitMix64(0x6a09_e667_f3bc_c908);
+        let h = 0.1 * self.spacing;
+        self.lattice.iter().map(|p| p.map(|x| x + h * (2.0 * rng.uniform() - 1.0))).collect()
     }
 }
 
@@ -1139,9 +1158,9 @@ fn refinement_points(
         // lattice points within ¾ of a voxel of a voxel-centre node would make slivers
         extra.retain(|&p| !near_voxel_node(mask, &keys, p, fine_spacing));
         report.count("small_component_points", small.len());
-        return Refinement { lattice: extra, small, clearance };
+        return Refinement { lattice: extra, small, spacing: s, clearance };
     }
-    Refinement { lattice: extra, small: Vec::new(), clearance }
+    Refinement { lattice: extra, small: Vec::new(), spacing: s, clearance }
 }
 
 /// True when `p` lies within ¾·`h` of the centre of one of the voxels `keys` (sorted)
@@ -1468,6 +1487,20 @@ mod tests {
 
     fn codes(r: &StageReport) -> Vec<&str> {
         r.warnings.iter().map(|w| w.code.as_str()).collect()
+    }
+
+    #[test]
+    fn the_jittered_lattice_moves_every_point_by_at_most_a_tenth_of_the_spacing_the_same_way_each_time() {
+        let lattice: Vec<[f64; 3]> = (0..200).map(|i| [i as f64, 2.0 * i as f64, 0.5]).collect();
+        let r = Refinement { lattice: lattice.clone(), small: vec![[9.0; 3]], spacing: 0.8, clearance: 0.28 };
+        let j = r.jittered();
+        assert_eq!(j.len(), lattice.len());
+        assert_eq!(j, r.jittered(), "deterministic");
+        let moves: Vec<f64> = j.iter().zip(&lattice).flat_map(|(a, b)| (0..3).map(move |k| a[k] - b[k])).collect();
+        assert!(moves.iter().all(|d| d.abs() <= 0.08), "at most 0.1 · spacing per axis");
+        assert!(moves.iter().all(|d| *d != 0.0), "every coordinate moves");
+        let mean = moves.iter().sum::<f64>() / moves.len() as f64;
+        assert!(mean.abs() < 0.01, "no drift: mean move {mean}");
     }
 
     #[test]
