@@ -1094,10 +1094,6 @@ fn check_spacings(image_spacing: f64, fine_spacing: f64, params: &BackgroundPara
     Ok(())
 }
 
-/// The extra nodes around the calcification `mask` (y_ca2 grid of spacing
-/// `fine_spacing`): the refinement lattice within the offset, outside the tissue and
-/// `refine_clearance` off it, and the small-component nodes, which replace the lattice
-/// points within ¾ voxel of them.
 /// The points added inside the background: the lattice around the calcification and the
 /// voxel-centre points of its small components (see [`refinement_points`]).
 #[derive(Default)]
@@ -1116,8 +1112,9 @@ impl Refinement {
     }
 
     /// The lattice points each moved by a deterministic pseudo-random offset of up to a
-    /// tenth of the spacing per axis: a regular lattice is co-spherical everywhere (the
-    /// degenerate case of Delaunay), which is what TetGen's flips are seen to fail on.
+    /// tenth of the spacing per axis. A regular lattice is co-spherical everywhere (the
+    /// degenerate case of Delaunay); moved, it let TetGen through in every large-heart case
+    /// that had aborted on it (docs/evaluation.md, "Large hearts").
     fn jittered(&self) -> Vec<[f64; 3]> {
         let mut rng = crate::rng::SplitMix64(0x6a09_e667_f3bc_c908);
         let h = 0.1 * self.spacing;
@@ -1125,6 +1122,10 @@ impl Refinement {
     }
 }
 
+/// The extra nodes around the calcification `mask` (y_ca2 grid of spacing
+/// `fine_spacing`): the refinement lattice within the offset, outside the tissue and
+/// `refine_clearance` off it, and the small-component nodes, which replace the lattice
+/// points within ¾ voxel of them.
 fn refinement_points(
     mask: &Volume<u8>,
     bvh: &TriangleBvh,
@@ -1221,11 +1222,11 @@ struct Fallback<'a> {
 
 /// TetGen on the surface PLC with the refinement points `extra` added as isolated
 /// vertices (inserted by TetGen's robust Delaunay step; its `-i` insertion asserts on
-/// lattice-regular points); returns the output and the PLC used. TetGen can still fail (an assertion, seen on fine heart surfaces) on some
-/// configurations of points: then the `fallbacks` are tried in turn, each empty or
-/// unchanged set skipped, and the one used is warned about (`refinement_reduced`, or
-/// `refinement_dropped` when none is left): a background without the lattice makes a
-/// coarse, poor calcification mesh.
+/// lattice-regular points); returns the output and the PLC used. TetGen can still fail
+/// (an assertion, seen on fine heart surfaces) on some configurations of points: then the
+/// `fallbacks` are tried in turn (a set equal to the one that failed last is skipped), and
+/// the one used is warned about (`refinement_reduced`, or `refinement_dropped` for an
+/// empty set): a background without the lattice makes a coarse, poor calcification mesh.
 fn run_tetgen(
     surface_plc: calcmesh_tetgen::Plc,
     extra: &[[f64; 3]],
