@@ -1223,7 +1223,8 @@ struct Fallback<'a> {
 /// TetGen on the surface PLC with the refinement points `extra` added as isolated
 /// vertices (inserted by TetGen's robust Delaunay step; its `-i` insertion asserts on
 /// lattice-regular points); returns the output and the PLC used. TetGen can still fail
-/// (an assertion, seen on fine heart surfaces) on some configurations of points: then the
+/// (an assertion, or a surface triangle split by a Steiner point despite `Y`; both seen on
+/// fine heart surfaces) on some configurations of points: then the
 /// `fallbacks` are tried in turn (a set equal to the one that failed last is skipped), and
 /// the one used is warned about (`refinement_reduced`, or `refinement_dropped` for an
 /// empty set): a background without the lattice makes a coarse, poor calcification mesh.
@@ -1240,12 +1241,22 @@ fn run_tetgen(
     let with = |points: &[[f64; 3]]| {
         let mut plc = surface_plc.clone();
         plc.points.extend_from_slice(points);
-        calcmesh_tetgen::tetrahedralize(&plc, &opts).map(|out| (out, plc))
+        let out = calcmesh_tetgen::tetrahedralize(&plc, &opts)
+            .map_err(|source| BackgroundError::Tetgen { switches: switches.clone(), source })?;
+        // `Y` keeps every surface triangle, but TetGen may still split one it cannot
+        // recover with a Steiner point on it: no node-to-node contact there
+        if out.boundary_triangles.len() != plc.triangles.len() {
+            return Err(BackgroundError::Inconsistent(format!(
+                "TetGen split surface triangles with Steiner points ({} boundary triangles for {} in its input)",
+                out.boundary_triangles.len(),
+                plc.triangles.len()
+            )));
+        }
+        Ok((out, plc))
     };
-    let tetgen_error = |source| BackgroundError::Tetgen { switches: switches.clone(), source };
     let first = match with(extra) {
         Ok(r) => return Ok(r),
-        Err(e) if extra.is_empty() => return Err(tetgen_error(e)),
+        Err(e) if extra.is_empty() => return Err(e),
         Err(e) => e,
     };
     let mut tried = extra.to_vec();
@@ -1268,11 +1279,11 @@ fn run_tetgen(
                 );
                 return Ok(r);
             }
-            Err(e) if last => return Err(tetgen_error(e)),
+            Err(e) if last => return Err(e),
             Err(_) => tried = points,
         }
     }
-    Err(tetgen_error(first))
+    Err(first)
 }
 
 /// The kept tetrahedra over compacted nodes: the first `surface_points` points keep their
