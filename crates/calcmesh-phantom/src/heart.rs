@@ -242,6 +242,14 @@ impl MeshResolution {
         let best = self.scaled_candidates(with_lv).min_by_key(|r| r.element_count(with_lv).abs_diff(target));
         match best {
             Some(r) if r.element_count(with_lv).abs_diff(target) as f64 <= 0.25 * target as f64 => Ok(r),
+            Some(r) if (self.target_range(with_lv).0..=self.target_range(with_lv).1).contains(&target) => {
+                // a gap between the counts of two neighbouring factors (not in the default
+                // resolution's range)
+                Err(HeartError::Resolution(format!(
+                    "no resolution gives about {target} elements; the nearest has {}",
+                    r.element_count(with_lv)
+                )))
+            }
             _ => {
                 let (lo, hi) = self.target_range(with_lv);
                 Err(HeartError::Resolution(format!(
@@ -253,10 +261,11 @@ impl MeshResolution {
         }
     }
 
-    /// The element-count targets [`Self::scaled_to`] accepts, as `(lo, hi)`, inclusive:
-    /// those within 25 % of the smallest and the largest count a scaled resolution has
-    /// (260 to 365 824 for the default resolution with the LV, whose largest scaled heart
-    /// has 274 368 elements).
+    /// The element-count targets [`Self::scaled_to`] can meet, as `(lo, hi)`, inclusive:
+    /// those within 25 % of the smallest and the largest count a scaled resolution has (260
+    /// to 365 824 for the default resolution with the LV, whose largest scaled heart has
+    /// 274 368 elements, and which has no gap inside; another resolution may have one,
+    /// where `scaled_to` refuses with the nearest count).
     pub fn target_range(&self, with_lv: bool) -> (usize, usize) {
         let counts = self.scaled_candidates(with_lv).map(|r| r.element_count(with_lv));
         let (lo, hi) = counts.fold((usize::MAX, 0), |(lo, hi), n| (lo.min(n), hi.max(n)));

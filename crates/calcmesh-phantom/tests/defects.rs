@@ -263,6 +263,23 @@ fn resolution_reaches_100k_elements_and_the_heart_stays_valid() {
 }
 
 #[test]
+fn a_target_in_a_gap_between_two_scaled_counts_is_refused_with_the_nearest_count() {
+    let mesh = MeshResolution {
+        columns_per_leaflet: 32,
+        wall_layers: 4,
+        leaflet_layers: 4,
+        leaflet_rows: 4,
+        rows_below: 4,
+        rows_above: 12,
+        lv_rows: 20,
+    };
+    let (lo, hi) = mesh.target_range(true);
+    assert!(lo < 4000 && 4000 < hi, "{lo}..={hi}");
+    let e = mesh.scaled_to(4000, true).expect_err("no count within 25 % of 4000").to_string();
+    assert!(e.contains("the nearest has") && !e.contains("use "), "{e}");
+}
+
+#[test]
 fn every_target_in_the_stated_range_is_met_and_the_rest_refused_with_the_range() {
     for with_lv in [true, false] {
         let mesh = PhantomParams::default().mesh;

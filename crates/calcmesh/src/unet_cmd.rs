@@ -76,8 +76,8 @@ pub struct TrainArgs {
     pub val_fraction: f64,
     /// Continue from OUT.ckpt.* (weights, Adam state, history, and every training option of
     /// the checkpoint: model, loss, lr, steps, batch, seed, foreground fraction and
-    /// augmentation; one given with another value is refused); --epochs may raise the total;
-    /// give the same --data or --phantoms as the first run.
+    /// augmentation; one given with another value is refused, and --init with it); --epochs
+    /// may raise the total; give the same --data or --phantoms as the first run.
     #[arg(long)]
     pub resume: bool,
     /// Seed of the phantoms, the initial weights, crops and augmentation.

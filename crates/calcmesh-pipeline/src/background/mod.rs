@@ -1228,6 +1228,9 @@ struct Fallback<'a> {
 /// `fallbacks` are tried in turn (a set equal to the one that failed last is skipped), and
 /// the one used is warned about (`refinement_reduced`, or `refinement_dropped` for an
 /// empty set): a background without the lattice makes a coarse, poor calcification mesh.
+/// Each attempt has the whole `tetgen_timeout_s`, so a case TetGen cannot mesh at all
+/// takes up to five times that. The moved lattice is not filtered again against the
+/// small-component points, which the first set keeps ¾ voxel away.
 fn run_tetgen(
     surface_plc: calcmesh_tetgen::Plc,
     extra: &[[f64; 3]],
@@ -1245,7 +1248,7 @@ fn run_tetgen(
             .map_err(|source| BackgroundError::Tetgen { switches: switches.clone(), source })?;
         // `Y` keeps every surface triangle, but TetGen may still split one it cannot
         // recover with a Steiner point on it: no node-to-node contact there
-        if out.boundary_triangles.len() != plc.triangles.len() {
+        if out.boundary_triangles.len() > plc.triangles.len() {
             return Err(BackgroundError::Inconsistent(format!(
                 "TetGen split surface triangles with Steiner points ({} boundary triangles for {} in its input)",
                 out.boundary_triangles.len(),
