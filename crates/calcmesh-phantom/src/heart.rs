@@ -240,9 +240,14 @@ impl MeshResolution {
     /// when no candidate is within 25 % of `target`: outside [`Self::target_range`].
     pub fn scaled_to(&self, target: usize, with_lv: bool) -> Result<MeshResolution, HeartError> {
         let best = self.scaled_candidates(with_lv).min_by_key(|r| r.element_count(with_lv).abs_diff(target));
+        if let Some(r) =
+            best.as_ref().filter(|r| r.element_count(with_lv).abs_diff(target) as f64 <= 0.25 * target as f64)
+        {
+            return Ok(r.clone());
+        }
+        let (lo, hi) = self.target_range(with_lv);
         match best {
-            Some(r) if r.element_count(with_lv).abs_diff(target) as f64 <= 0.25 * target as f64 => Ok(r),
-            Some(r) if (self.target_range(with_lv).0..=self.target_range(with_lv).1).contains(&target) => {
+            Some(r) if (lo..=hi).contains(&target) => {
                 // a gap between the counts of two neighbouring factors (not in the default
                 // resolution's range)
                 Err(HeartError::Resolution(format!(
@@ -250,14 +255,11 @@ impl MeshResolution {
                     r.element_count(with_lv)
                 )))
             }
-            _ => {
-                let (lo, hi) = self.target_range(with_lv);
-                Err(HeartError::Resolution(format!(
-                    "no resolution gives about {target} elements; use {lo}..={hi} (the wall and LV rows and \
+            _ => Err(HeartError::Resolution(format!(
+                "no resolution gives about {target} elements; use {lo}..={hi} (the wall and LV rows and \
                      layers stop at their largest counts, the columns at {MAX_SCALED_COLUMNS} per leaflet and the \
                      leaflet rows at {MAX_SCALED_LEAFLET_ROWS})"
-                )))
-            }
+            ))),
         }
     }
 

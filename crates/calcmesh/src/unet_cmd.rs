@@ -123,9 +123,7 @@ fn new_trainer(args: &TrainArgs) -> anyhow::Result<Trainer> {
             fg_fraction: args.fg_fraction,
             seed: args.seed,
             augment: match args.augment.as_deref() {
-                Some("domain") => AugmentConfig::domain(),
-                Some("none") => AugmentConfig::none(),
-                Some(_) => AugmentConfig::default(),
+                Some(name) => augment_config(name),
                 None if args.randomise => AugmentConfig::domain(),
                 None => AugmentConfig::default(),
             },
@@ -170,16 +168,21 @@ fn overridden_on_resume(args: &TrainArgs, kept: &TrainConfig) -> Vec<String> {
         out.push(format!("--loss {} (the checkpoint's: {:?})", args.loss, kept.loss));
     }
     if let Some(a) = &args.augment {
-        let given = match a.as_str() {
-            "domain" => AugmentConfig::domain(),
-            "none" => AugmentConfig::none(),
-            _ => AugmentConfig::default(),
-        };
-        if given != kept.augment {
+        if augment_config(a) != kept.augment {
             out.push(format!("--augment {a} (the checkpoint trained with other augmentation)"));
         }
     }
     out
+}
+
+/// The augmentation `--augment NAME` stands for (clap allows only `default`, `domain`
+/// and `none`).
+fn augment_config(name: &str) -> AugmentConfig {
+    match name {
+        "domain" => AugmentConfig::domain(),
+        "none" => AugmentConfig::none(),
+        _ => AugmentConfig::default(),
+    }
 }
 
 /// The cases of `train`: `--data`, or generated phantoms (written to `--save-data`).

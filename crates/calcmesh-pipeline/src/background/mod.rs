@@ -1014,25 +1014,24 @@ pub fn background(
     // TetGen
     let t = Instant::now();
     let (nh, no) = (hs.num_vertices(), off.surface.num_vertices());
-    let clear = |p: &[f64; 3], d: f64| [&bvh, &off_bvh].iter().all(|b| b.closest_point_within(*p, d).is_none());
-    let wide = 2.0 * refinement.clearance;
-    let jittered = refinement.jittered();
+    // the moved lattice points at least `d` from the heart and offset surfaces, with the
+    // small-component points; moved only when TetGen failed with the lattice as it is
+    let jittered = std::cell::OnceCell::new();
+    let moved = |d: f64| -> Vec<[f64; 3]> {
+        let clear = |p: &&[f64; 3]| [&bvh, &off_bvh].iter().all(|b| b.closest_point_within(**p, d).is_none());
+        let lattice = jittered.get_or_init(|| refinement.jittered()).iter().filter(clear);
+        lattice.chain(&refinement.small).copied().collect()
+    };
     let fallbacks = [
         Fallback {
             what: "the lattice points moved by up to a tenth of the lattice spacing (those still clear of the \
                    heart and offset surfaces), with the small-component points",
-            points: &|| {
-                let lattice = jittered.iter().filter(|p| clear(p, refinement.clearance));
-                lattice.chain(&refinement.small).copied().collect()
-            },
+            points: &|| moved(refinement.clearance),
         },
         Fallback {
             what: "those moved lattice points at least twice as far from the heart and offset surfaces, with the \
                    small-component points",
-            points: &|| {
-                let lattice = jittered.iter().filter(|p| clear(p, wide));
-                lattice.chain(&refinement.small).copied().collect()
-            },
+            points: &|| moved(2.0 * refinement.clearance),
         },
         Fallback { what: "the small-component points only", points: &|| refinement.small.clone() },
         Fallback { what: "no refinement points", points: &Vec::new },
