@@ -156,6 +156,9 @@ pub struct VolumeMesh {
     pub node_sets: Vec<NamedSet>,
     /// Element-face surfaces.
     pub surfaces: Vec<FaceSet>,
+    /// The face matching [`crate::topology::index_faces`] keeps with the mesh: a cache,
+    /// not part of the mesh's value (`==` ignores it), checked against the mesh at each use.
+    pub(crate) face_index: crate::topology::FaceIndexCache,
 }
 
 impl VolumeMesh {

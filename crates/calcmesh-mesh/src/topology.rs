@@ -74,7 +74,8 @@ pub const NO_EDGE: u32 = u32::MAX;
 /// triangle with a repeated node (a collapsed cell) is dropped.
 ///
 /// Cost: O(F) in the number F of faces of the selected cells, parallel over nodes
-/// (faces are bucketed by their smallest node and matched within the bucket).
+/// (faces are bucketed by their smallest node and matched within the bucket); on a mesh
+/// [`index_faces`] has matched, a pass over the cells and the selected faces.
 ///
 /// ```
 /// use calcmesh_mesh::{CellKind, VolumeMesh, topology};
@@ -158,9 +159,15 @@ fn unmatched_uncovered_faces(
     mesh: &VolumeMesh,
     select: impl Fn(usize) -> bool,
 ) -> (CellFaces<'_>, Vec<bool>, QuadHalves, Vec<CoveredQuad>) {
-    let faces = CellFaces::of_selected_cells(mesh, select);
-    let (start, bucket) = bucket_by_smallest_node(&faces);
-    let mut on_boundary = unmatched_faces(&faces, &start, &bucket);
+    let (faces, mut on_boundary) = match mesh.face_index.get(mesh) {
+        Some(index) => index.select(mesh, select),
+        None => {
+            let faces = CellFaces::of_selected_cells(mesh, select);
+            let next = match_faces(&faces);
+            let on_boundary = next.iter().enumerate().map(|(f, &g)| g as usize == f).collect();
+            (faces, on_boundary)
+        }
+    };
     let (halves, covered) = cancel_covered_quads(&mut on_boundary, &|f| faces.nodes(f));
     (faces, on_boundary, halves, covered)
 }
@@ -395,20 +402,22 @@ fn bucket_by_smallest_node(faces: &CellFaces) -> (Vec<u32>, Vec<u32>) {
     (start, bucket)
 }
 
-/// Per face, whether no other face has its node set (a boundary face), matched within the
-/// buckets of [`bucket_by_smallest_node`].
-fn unmatched_faces(faces: &CellFaces, start: &[u32], bucket: &[u32]) -> Vec<bool> {
+/// Per face, the next face with the same node set, round a ring in face order (the face
+/// itself when no other has its node set: a boundary face), matched within the buckets
+/// of [`bucket_by_smallest_node`].
+fn match_faces(faces: &CellFaces) -> Vec<u32> {
     const CHUNK: usize = 1 << 13;
+    let (start, bucket) = bucket_by_smallest_node(faces);
     let nn = faces.mesh.num_nodes();
-    let lists: Vec<Vec<u32>> = (0..nn.div_ceil(CHUNK))
+    // per chunk of nodes, (face, next) of the faces that share their node set
+    let links: Vec<Vec<(u32, u32)>> = (0..nn.div_ceil(CHUNK))
         .into_par_iter()
         .map(|ci| {
             let mut out = Vec::new();
             let mut local: Vec<([u32; 4], u32)> = Vec::new();
             for v in ci * CHUNK..nn.min((ci + 1) * CHUNK) {
                 let b = &bucket[start[v] as usize..start[v + 1] as usize];
-                if b.len() == 1 {
-                    out.push(b[0]);
+                if b.len() < 2 {
                     continue;
                 }
                 local.clear();
@@ -420,8 +429,8 @@ fn unmatched_faces(faces: &CellFaces, start: &[u32], bucket: &[u32]) -> Vec<bool
                     while j < local.len() && local[j].0 == local[i].0 {
                         j += 1;
                     }
-                    if j == i + 1 {
-                        out.push(local[i].1);
+                    for t in i..j {
+                        out.push((local[t].1, local[if t + 1 < j { t + 1 } else { i }].1));
                     }
                     i = j;
                 }
@@ -429,13 +438,164 @@ fn unmatched_faces(faces: &CellFaces, start: &[u32], bucket: &[u32]) -> Vec<bool
             out
         })
         .collect();
-    let mut on_boundary = vec![false; faces.len()];
-    for l in &lists {
-        for &f in l {
-            on_boundary[f as usize] = true;
+    let mut next: Vec<u32> = (0..faces.len() as u32).collect();
+    for l in &links {
+        for &(f, g) in l {
+            next[f as usize] = g;
         }
     }
-    on_boundary
+    next
+}
+
+/// Matches the faces of every cell of `mesh` once and keeps the matching with the mesh,
+/// so that each later [`boundary_surface`] or [`face_defects`] of a selection of its
+/// cells costs a pass over the selected faces instead of a matching of its own. For a
+/// mesh whose boundaries are taken many times: the pipeline takes a dozen of the heart's
+/// (tissue, wall, each leaflet, each part in each voxelisation).
+///
+/// The results are the same with and without the index. It is tied to the mesh's nodes
+/// and cells by a 64-bit fingerprint, checked at each use (about a millisecond for a
+/// 100k-element mesh): a mesh changed afterwards is matched afresh, as without the
+/// index, never with a stale one. A clone shares the index.
+pub fn index_faces(mesh: &VolumeMesh) {
+    if mesh.face_index.get(mesh).is_none() {
+        let faces = CellFaces::of_selected_cells(mesh, |_| true);
+        let next = match_faces(&faces);
+        let mut first = vec![0u32; mesh.num_cells() + 1];
+        for &c in &faces.cell {
+            first[c as usize + 1] += 1;
+        }
+        for c in 0..mesh.num_cells() {
+            first[c + 1] += first[c];
+        }
+        let index = FaceIndex {
+            fingerprint: fingerprint(mesh),
+            first,
+            cell: faces.cell,
+            local: faces.local,
+            mirrored: faces.mirrored,
+            next,
+        };
+        *mesh.face_index.lock() = Some(std::sync::Arc::new(index));
+    }
+}
+
+/// Where [`index_faces`] keeps a mesh's face matching (see [`VolumeMesh`]).
+#[derive(Default)]
+pub struct FaceIndexCache(std::sync::Mutex<Option<std::sync::Arc<FaceIndex>>>);
+
+impl FaceIndexCache {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Option<std::sync::Arc<FaceIndex>>> {
+        self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// The index kept, if it was made from `mesh` as it is now.
+    fn get(&self, mesh: &VolumeMesh) -> Option<std::sync::Arc<FaceIndex>> {
+        let kept = self.lock().clone()?;
+        (kept.fingerprint == fingerprint(mesh)).then_some(kept)
+    }
+}
+
+impl Clone for FaceIndexCache {
+    fn clone(&self) -> Self {
+        FaceIndexCache(std::sync::Mutex::new(self.lock().clone()))
+    }
+}
+
+impl PartialEq for FaceIndexCache {
+    /// A cache is not part of a mesh's value.
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl fmt::Debug for FaceIndexCache {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(if self.lock().is_some() { "FaceIndexCache(kept)" } else { "FaceIndexCache(none)" })
+    }
+}
+
+/// The faces of every sound volume cell of a mesh and their matching ([`match_faces`]).
+struct FaceIndex {
+    fingerprint: u64,
+    /// Cell `c`'s faces are `first[c]..first[c + 1]` (none for a shell or unsound cell).
+    first: Vec<u32>,
+    cell: Vec<u32>,
+    local: Vec<u8>,
+    mirrored: Vec<u32>,
+    next: Vec<u32>,
+}
+
+impl FaceIndex {
+    /// The faces of the cells with `select(c)`, as [`CellFaces::of_selected_cells`] gives
+    /// them, and which of them no other selected face matches.
+    fn select<'a>(&self, mesh: &'a VolumeMesh, select: impl Fn(usize) -> bool) -> (CellFaces<'a>, Vec<bool>) {
+        let nc = self.first.len() - 1;
+        let mut chosen = vec![false; nc];
+        let (mut cell, mut local, mut global) = (Vec::new(), Vec::new(), Vec::new());
+        for (c, chosen) in chosen.iter_mut().enumerate() {
+            let (a, b) = (self.first[c], self.first[c + 1]);
+            if a == b || !select(c) {
+                continue;
+            }
+            *chosen = true;
+            for f in a..b {
+                cell.push(c as u32);
+                local.push(self.local[f as usize]);
+                global.push(f);
+            }
+        }
+        let on_boundary = global
+            .par_iter()
+            .with_min_len(1 << 14)
+            .map(|&g| {
+                let mut h = self.next[g as usize];
+                while h != g {
+                    if chosen[self.cell[h as usize] as usize] {
+                        return false;
+                    }
+                    h = self.next[h as usize];
+                }
+                true
+            })
+            .collect();
+        (CellFaces { mesh, cell, local, mirrored: self.mirrored.clone() }, on_boundary)
+    }
+}
+
+/// A 64-bit fingerprint of a mesh's nodes and cells: splitmix64 chained over every
+/// coordinate's bits, kind, offset and node index, in four interleaved lanes per chunk
+/// (independent chains, so the multiplies overlap) and chunks in parallel.
+fn fingerprint(mesh: &VolumeMesh) -> u64 {
+    fn mix(mut z: u64) -> u64 {
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    fn chain<T: Copy + Sync>(items: &[T], word: impl Fn(T) -> u64 + Sync) -> u64 {
+        let lanes = |c: &[T]| {
+            let mut h = [1u64, 2, 3, 4];
+            let mut quads = c.chunks_exact(4);
+            for q in &mut quads {
+                for l in 0..4 {
+                    h[l] = mix(h[l] ^ word(q[l]));
+                }
+            }
+            for (l, &x) in quads.remainder().iter().enumerate() {
+                h[l] = mix(h[l] ^ word(x));
+            }
+            h.iter().fold(0, |a, &b| mix(a ^ b))
+        };
+        let parts: Vec<u64> = items.par_chunks(1 << 16).map(lanes).collect();
+        parts.iter().fold(mix(items.len() as u64), |h, &p| mix(h ^ p))
+    }
+    let parts = [
+        chain(mesh.nodes.as_flattened(), f64::to_bits),
+        chain(&mesh.kinds, |k| k as u64),
+        chain(&mesh.offsets, u64::from),
+        chain(&mesh.connectivity, u64::from),
+    ];
+    parts.iter().fold(0, |h, &p| mix(h ^ p))
 }
 
 /// The triangles of the boundary faces in (cell, face) order, by node index, with the

@@ -409,3 +409,85 @@ fn bench_boundary_of_a_million_hexes() {
     timed("orient_consistently of the sphere", || topology::orient_consistently(&mut b).unwrap());
     timed("split_components of the sphere", || b.split_components());
 }
+
+/// A mesh with every kind of face the boundary treats apart: interior faces, a quad
+/// covered by two triangles of tetrahedra (a collapsed neighbour), a cube with nodes of its
+/// own lying on the block (contact), a mirror-image hex and a shell cell.
+fn mesh_with_every_kind_of_face() -> VolumeMesh {
+    let mut m = hex_with_tets_on_a_face(0, true);
+    for o in [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 1.0]] {
+        add_hex(&mut m, o);
+    }
+    let part = m.part_index("P");
+    let base = m.num_nodes() as u32;
+    for k in 0..8u32 {
+        let p = [-1.0 + (k.div_ceil(2) % 2) as f64, ((k / 2) % 2) as f64, (k / 4) as f64];
+        m.push_node((base + k + 1) as u64, p);
+    }
+    // the cube at x in [-1, 0] touches the block's face x = 0, mirrored (bottom and top swapped)
+    let ids: Vec<u32> = [4, 5, 6, 7, 0, 1, 2, 3].iter().map(|&k| base + k).collect();
+    m.push_cell(CellKind::Hex8, 500, &ids, part);
+    assert!(calcmesh_mesh::quality::cell_is_mirror_image(&m, m.num_cells() - 1));
+    m.push_cell(CellKind::Tri3, 501, &[0, 1, 2], part);
+    m
+}
+
+#[test]
+fn boundaries_with_the_face_index_are_those_without_it() {
+    type Selection = Box<dyn Fn(usize) -> bool>;
+    let selections: Vec<(&str, Selection)> = vec![
+        ("all", Box::new(|_| true)),
+        ("none", Box::new(|_| false)),
+        ("even cells", Box::new(|c| c % 2 == 0)),
+        ("odd cells", Box::new(|c| c % 2 == 1)),
+        ("the first hex and the tetrahedra", Box::new(|c| c == 0 || (1..=2).contains(&c))),
+        ("the block without the tetrahedra", Box::new(|c| !(1..=2).contains(&c))),
+    ];
+    let indexed = mesh_with_every_kind_of_face();
+    topology::index_faces(&indexed);
+    let plain = mesh_with_every_kind_of_face();
+    for (what, select) in &selections {
+        let a = topology::boundary_surface_counted(&indexed, select);
+        let b = topology::boundary_surface_counted(&plain, select);
+        assert_eq!(a, b, "{what}");
+        assert_eq!(topology::face_defects(&indexed, select), topology::face_defects(&plain, select), "{what}");
+    }
+    let all = topology::face_defects(&indexed, |_| true);
+    assert!(!all.contact.is_empty() && !all.covered.is_empty(), "the mesh has contact and covered quads");
+    assert!(check_surface(&topology::boundary_surface(&indexed, |_| true)).is_closed_oriented());
+}
+
+#[test]
+fn a_mesh_changed_after_indexing_is_matched_afresh() {
+    let mut m = mesh_with_every_kind_of_face();
+    topology::index_faces(&m);
+    let before = topology::boundary_surface(&m, |_| true);
+    // the touching cube moved a hair away: its contact faces are boundary again
+    let n = m.num_nodes();
+    for p in &mut m.nodes[n - 8..] {
+        p[0] -= 1e-9;
+    }
+    let moved = topology::boundary_surface(&m, |_| true);
+    assert_eq!(moved.num_triangles(), before.num_triangles() + 4, "the two touching quads are boundary");
+    // a cell's nodes renumbered: the first hex and the tetrahedra no longer share a face
+    let mut fresh = m.clone();
+    let apex = m.cell(1)[3];
+    let far = m.push_node(900, [3.0, 3.0, 3.0]);
+    let s = m.offsets[1] as usize;
+    m.connectivity[s] = far;
+    let plain = {
+        let mut p = mesh_with_every_kind_of_face();
+        for q in &mut p.nodes[n - 8..] {
+            q[0] -= 1e-9;
+        }
+        p.push_node(900, [3.0, 3.0, 3.0]);
+        p.connectivity[s] = far;
+        p
+    };
+    assert_eq!(topology::boundary_surface(&m, |_| true), topology::boundary_surface(&plain, |_| true));
+    assert_eq!(topology::face_defects(&m, |_| true), topology::face_defects(&plain, |_| true));
+    // a clone indexed after a change of its own leaves the original's matching alone
+    fresh.nodes[apex as usize][0] += 0.25;
+    topology::index_faces(&fresh);
+    assert_eq!(topology::boundary_surface(&m, |_| true), topology::boundary_surface(&plain, |_| true));
+}

@@ -349,6 +349,8 @@ fn calcify_in_image_frame(
 fn check_inputs(input: Input<'_>, heart: &VolumeMesh, config: &Config) -> Result<HeartCheck, StageError> {
     let _span = tracing::info_span!("check_inputs").entered();
     config.validate()?;
+    // every stage takes boundaries of the heart's parts: match its faces once
+    calcmesh_mesh::topology::index_faces(heart);
     let check = check_heart(heart, &config.mesh.parts, &config.heart).map_err(|e| match e {
         HeartError::Structure(m) => StageError::Heart(m),
         HeartError::Parts(p) => StageError::Parts(p),
