@@ -84,6 +84,34 @@ pub struct Scene {
     pub point_radius: f64,
 }
 
+/// How far, in pixels, [`row_span`] reaches past the triangle: far more than the rounding
+/// of the inside test, so that skipping the pixels outside changes no pixel.
+const SPAN_SLACK: f64 = 0.01;
+
+/// The x extent of the projected triangle `p` on the row `y` (a superset: every edge
+/// within [`SPAN_SLACK`] of the row counts, an edge flatter than 10⁻⁶ pixel with both its
+/// ends), or `None` when the row misses it.
+fn row_span(p: &[[f64; 3]; 3], y: f64) -> Option<(f64, f64)> {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for (a, b) in [(p[0], p[1]), (p[1], p[2]), (p[2], p[0])] {
+        if y < a[1].min(b[1]) - SPAN_SLACK || y > a[1].max(b[1]) + SPAN_SLACK {
+            continue;
+        }
+        let dy = b[1] - a[1];
+        let xs = if dy.abs() < 1e-6 {
+            [a[0], b[0]]
+        } else {
+            let x = a[0] + ((y - a[1]) / dy).clamp(0.0, 1.0) * (b[0] - a[0]);
+            [x, x]
+        };
+        for x in xs {
+            lo = lo.min(x);
+            hi = hi.max(x);
+        }
+    }
+    (lo <= hi).then_some((lo, hi))
+}
+
 /// Renders a scene: z-buffer, two-sided Lambert shading from a light near the eye,
 /// `supersample`² samples per pixel (box-filtered), edge lines depth-tested with a
 /// small bias.
@@ -126,7 +154,15 @@ pub fn render(
             continue;
         }
         for y in ymin..=ymax as usize {
-            for x in xmin..=xmax as usize {
+            // only the pixels whose centres lie on the row's span of the triangle (and a
+            // hair either side) can pass the inside test below
+            let Some((xl, xr)) = row_span(&p, y as f64 + 0.5) else { continue };
+            let x0 = ((xl - 0.5 - SPAN_SLACK).floor() as i64).max(xmin as i64) as usize;
+            let x1 = ((xr - 0.5 + SPAN_SLACK).ceil() as i64).min(xmax);
+            if x1 < x0 as i64 {
+                continue;
+            }
+            for x in x0..=x1 as usize {
                 let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
                 let w0 = ((p[1][0] - px) * (p[2][1] - py) - (p[2][0] - px) * (p[1][1] - py)) / area;
                 let w1 = ((p[2][0] - px) * (p[0][1] - py) - (p[0][0] - px) * (p[2][1] - py)) / area;
