@@ -987,7 +987,7 @@ pub fn background(
     let t = Instant::now();
     let bvh = TriangleBvh::new(&hs);
     let offset = params.offset_voxels * image_spacing;
-    let off =
+    let mut off =
         offset_surface(&hs, &bvh, offset, params.offset_grid_fraction * offset, params.offset_smoothing_iterations)?;
     report.step("offset_surface", t);
     report.value("offset_mm", offset);
@@ -1036,8 +1036,9 @@ pub fn background(
         Fallback { what: "the small-component points only", points: &|| refinement.small.clone() },
         Fallback { what: "no refinement points", points: &Vec::new },
     ];
-    let surface = surface_plc(&hs, &off.surface, all_holes);
-    let (out, plc) = run_tetgen(surface, &refinement.all(), &fallbacks, params, &mut report)?;
+    let tries = Tries { extra: &refinement.all(), fallbacks: &fallbacks, holes: all_holes };
+    let (out, plc, offset_moved) = run_tetgen_moving_offset(&hs, &mut off.surface, tries, offset, params, &mut report)?;
+    let off_bvh = if offset_moved { TriangleBvh::new(&off.surface) } else { off_bvh };
     report.step("tetgen", t);
     report.count("tetgen_tets", out.tets.len());
     report.count("tetgen_points", out.points.len());
@@ -1228,7 +1229,7 @@ struct Fallback<'a> {
 /// the one used is warned about (`refinement_reduced`, or `refinement_dropped` for an
 /// empty set): a background without the lattice makes a coarse, poor calcification mesh.
 /// Each attempt has the whole `tetgen_timeout_s`, so a case TetGen cannot mesh at all
-/// takes up to five times that. The moved lattice is not filtered again against the
+/// takes up to five times that per pass ([`run_tetgen_moving_offset`] makes two). The moved lattice is not filtered again against the
 /// small-component points, which the first set keeps ¾ voxel away.
 fn run_tetgen(
     surface_plc: calcmesh_tetgen::Plc,
@@ -1286,6 +1287,59 @@ fn run_tetgen(
         }
     }
     Err(first)
+}
+
+/// The refinement point sets [`run_tetgen`] tries, and the PLC's hole points.
+struct Tries<'a> {
+    extra: &'a [[f64; 3]],
+    fallbacks: &'a [Fallback<'a>],
+    holes: Vec<[f64; 3]>,
+}
+
+/// How far [`run_tetgen_moving_offset`] moves the offset surface's vertices, per axis, as a
+/// fraction of the offset distance.
+const OFFSET_NUDGE: f64 = 1e-5;
+
+/// [`run_tetgen`] on the heart surface `hs` and the offset surface `off` with the
+/// refinement points of `tries` and their fallbacks. Where every set fails, all of them
+/// once more with `off`'s vertices each moved by a deterministic pseudo-random offset of up
+/// to [`OFFSET_NUDGE`] × `offset` per axis: TetGen's aborts on fine heart surfaces
+/// (`removeedgebyflips` on a 300k-element phantom heart, with the surfaces alone) come and
+/// go with such changes far from the heart, and the offset surface is ours to move (it
+/// stays a closed manifold, a ten-thousandth of a millimetre from where it was and ≥ 10 mm
+/// from the heart). A case TetGen cannot mesh at all thus takes up to ten attempts.
+/// Returns whether `off` was moved (then warned about, `offset_surface_moved`); the heart
+/// surface is never touched.
+fn run_tetgen_moving_offset(
+    hs: &TriSurface,
+    off: &mut TriSurface,
+    tries: Tries<'_>,
+    offset: f64,
+    params: &BackgroundParams,
+    report: &mut StageReport,
+) -> Result<(calcmesh_tetgen::TetOutput, calcmesh_tetgen::Plc, bool), BackgroundError> {
+    let plc = surface_plc(hs, off, tries.holes.clone());
+    let first = match run_tetgen(plc, tries.extra, tries.fallbacks, params, report) {
+        Ok((out, plc)) => return Ok((out, plc, false)),
+        Err(e) => e,
+    };
+    let mut rng = crate::rng::SplitMix64(0xbb67_ae85_84ca_a73b);
+    let h = OFFSET_NUDGE * offset;
+    let mut moved = off.clone();
+    for p in &mut moved.vertices {
+        *p = p.map(|x| x + h * (2.0 * rng.uniform() - 1.0));
+    }
+    let plc = surface_plc(hs, &moved, tries.holes);
+    let Ok((out, plc)) = run_tetgen(plc, tries.extra, tries.fallbacks, params, report) else { return Err(first) };
+    report.warn(
+        "offset_surface_moved",
+        format!(
+            "TetGen failed on the background PLC with every set of refinement points ({first}); meshed again with \
+             the offset surface's vertices moved by up to {h:.1e} mm"
+        ),
+    );
+    *off = moved;
+    Ok((out, plc, true))
 }
 
 /// The kept tetrahedra over compacted nodes: the first `surface_points` points keep their
