@@ -160,17 +160,43 @@ pub fn ensure_new_folder(dir: &Path) -> Result<(), UnetError> {
 /// Writes `cases` as the nnU-Net-style folder [`load_folder`] reads: the image (HU, float32)
 /// and label NIfTI of each case and its ROI as `roisTr/<case>.json` (the world box of the ROI's
 /// voxel centres, grown by 1e-4 mm so that reading it back selects the same voxels). `dir`
-/// must be new or empty: nothing in it is overwritten.
+/// must be new or empty: nothing in it is overwritten. On an error, what this call wrote
+/// is removed again (and `dir`, if it made it): a half-written folder would read back as a
+/// smaller training set.
 pub fn write_folder(dir: &Path, cases: &[Case]) -> Result<(), UnetError> {
-    use calcmesh_io::nifti::{write_nifti, NiftiKind};
     ensure_new_folder(dir)?;
+    let made_dir = !dir.exists();
+    let mut written = Vec::new();
+    let result = write_folder_into(dir, cases, &mut written);
+    if result.is_err() {
+        for p in written.iter().rev() {
+            // files first, then the (now empty) sub-folders; best effort
+            let _ = std::fs::remove_file(p).or_else(|_| std::fs::remove_dir(p));
+        }
+        if made_dir {
+            let _ = std::fs::remove_dir(dir);
+        }
+    }
+    result
+}
+
+/// [`write_folder`]'s writing; every folder and file made is pushed to `written` before
+/// it is made.
+fn write_folder_into(dir: &Path, cases: &[Case], written: &mut Vec<std::path::PathBuf>) -> Result<(), UnetError> {
+    use calcmesh_io::nifti::{write_nifti, NiftiKind};
+    std::fs::create_dir_all(dir).map_err(|e| calcmesh_io::IoError::os(dir, e))?;
     for sub in ["imagesTr", "labelsTr", "roisTr"] {
         let d = dir.join(sub);
+        written.push(d.clone());
         std::fs::create_dir_all(&d).map_err(|e| calcmesh_io::IoError::os(&d, e))?;
     }
     for c in cases {
-        write_nifti(&dir.join("imagesTr").join(format!("{}_0000.nii.gz", c.name)), &c.image, NiftiKind::Image)?;
-        write_nifti(&dir.join("labelsTr").join(format!("{}.nii.gz", c.name)), &c.label, NiftiKind::Label)?;
+        let image = dir.join("imagesTr").join(format!("{}_0000.nii.gz", c.name));
+        written.push(image.clone());
+        write_nifti(&image, &c.image, NiftiKind::Image)?;
+        let label = dir.join("labelsTr").join(format!("{}.nii.gz", c.name));
+        written.push(label.clone());
+        write_nifti(&label, &c.label, NiftiKind::Label)?;
         let (lo, hi) = c.roi;
         let (mut min, mut max) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
         for corner in 0..8 {
@@ -182,6 +208,7 @@ pub fn write_folder(dir: &Path, cases: &[Case]) -> Result<(), UnetError> {
             }
         }
         let path = dir.join("roisTr").join(format!("{}.json", c.name));
+        written.push(path.clone());
         let text = serde_json::json!({ "min": min, "max": max }).to_string();
         calcmesh_io::atomic::write_atomic(&path, |w| w.write_all(text.as_bytes()))?;
     }
@@ -465,6 +492,22 @@ mod tests {
         assert_eq!(b.label.data, case.label.data);
         let e = write_folder(&out, std::slice::from_ref(&case)).unwrap_err().to_string();
         assert!(e.contains("not empty") && e.contains("data"), "{e}");
+    }
+
+    #[test]
+    fn a_folder_that_fails_half_written_is_removed_again() {
+        let p = PhantomParams { size: 72, spacing: 1.0, ..randomised_params(5, 3) };
+        let good = randomised_case(3, &p, 1.25).unwrap();
+        // a name no file system takes: the second case's image cannot be written
+        let bad = Case { name: "bad\0name".into(), ..good.clone() };
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("data");
+        assert!(write_folder(&out, &[good.clone(), bad.clone()]).is_err());
+        assert!(!out.exists(), "the folder this call made is gone");
+        // into a folder that was there and empty: it stays, empty
+        std::fs::create_dir(&out).unwrap();
+        assert!(write_folder(&out, &[good, bad]).is_err());
+        assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "nothing written is left");
     }
 
     #[test]
