@@ -1605,4 +1605,40 @@ mod tests {
         assert_eq!(used.points.len(), n + good.len());
         assert!(report.warnings.is_empty());
     }
+
+    #[test]
+    fn tetgen_failing_with_every_set_is_tried_again_with_the_offset_surface_moved() {
+        let heart = icosphere(1, 5.0, [0.0; 3]);
+        let offset = icosphere(1, 10.0, [0.0; 3]);
+        let (_, good) = shell();
+        // every set holds a point on an offset vertex: TetGen refuses them all until the
+        // offset surface moves off it
+        let mut bad = good.clone();
+        bad.push(offset.vertices[2]);
+        let fallbacks = [Fallback { what: "fewer", points: &|| bad[1..].to_vec() }];
+        let params = BackgroundParams::default();
+        let tries = || Tries { extra: &bad, fallbacks: &fallbacks, holes: vec![[0.0; 3]] };
+        let mut off = offset.clone();
+        let mut report = StageReport::new("background");
+        let (out, plc, moved) =
+            run_tetgen_moving_offset(&heart, &mut off, tries(), 10.0, &params, &mut report).unwrap();
+        assert!(moved && !out.tets.is_empty());
+        assert_eq!(codes(&report), ["offset_surface_moved"]);
+        let (nh, no) = (heart.num_vertices(), offset.num_vertices());
+        assert_eq!(&plc.points[..nh], &heart.vertices[..], "the heart surface is never moved");
+        assert_eq!(&plc.points[nh..nh + no], &off.vertices[..], "off is the surface meshed");
+        assert_eq!(plc.points.len(), nh + no + bad.len(), "with the first set");
+        let h = OFFSET_NUDGE * 10.0;
+        for (a, b) in off.vertices.iter().zip(&offset.vertices) {
+            assert!((0..3).all(|k| a[k] != b[k] && (a[k] - b[k]).abs() <= h), "{a:?} from {b:?}");
+        }
+        assert_eq!(off.triangles, offset.triangles);
+
+        // a set TetGen takes: nothing moves, nothing is said
+        let mut off = offset.clone();
+        let mut report = StageReport::new("background");
+        let tries = Tries { extra: &good, fallbacks: &fallbacks, holes: vec![[0.0; 3]] };
+        let (_, _, moved) = run_tetgen_moving_offset(&heart, &mut off, tries, 10.0, &params, &mut report).unwrap();
+        assert!(!moved && off == offset && report.warnings.is_empty());
+    }
 }
