@@ -84,13 +84,24 @@ pub struct Scene {
     pub point_radius: f64,
 }
 
-/// How far, in pixels, [`row_span`] reaches past the triangle: far more than the rounding
-/// of the inside test, so that skipping the pixels outside changes no pixel.
+/// How far, in pixels, [`row_span`] reaches past the triangle. A pixel centre that far
+/// outside a well-shaped triangle ([`WELL_SHAPED`]) has an edge function of at least
+/// 10⁻⁵ px², against a rounding of the inside test below 10⁻⁸ px² on canvases up to 10⁴
+/// pixels: skipping it changes no pixel.
 const SPAN_SLACK: f64 = 0.01;
 
+/// An edge flatter than this (pixels) counts in [`row_span`] with both its ends.
+const FLAT_EDGE: f64 = 1e-3;
+
+/// Twice a triangle's area over its bounding box's squared diagonal, below which the
+/// triangle is filled over its whole bounding box, as before [`row_span`]: a nearly
+/// degenerate triangle's inside test is rounding noise (it can take pixel centres past its
+/// ends), which only the old loop reproduces.
+const WELL_SHAPED: f64 = 1e-4;
+
 /// The x extent of the projected triangle `p` on the row `y` (a superset: every edge
-/// within [`SPAN_SLACK`] of the row counts, an edge flatter than 10⁻⁶ pixel with both its
-/// ends), or `None` when the row misses it.
+/// within [`SPAN_SLACK`] of the row counts, an edge flatter than [`FLAT_EDGE`] with both
+/// its ends), or `None` when the row misses it.
 fn row_span(p: &[[f64; 3]; 3], y: f64) -> Option<(f64, f64)> {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for (a, b) in [(p[0], p[1]), (p[1], p[2]), (p[2], p[0])] {
@@ -98,7 +109,7 @@ fn row_span(p: &[[f64; 3]; 3], y: f64) -> Option<(f64, f64)> {
             continue;
         }
         let dy = b[1] - a[1];
-        let xs = if dy.abs() < 1e-6 {
+        let xs = if dy.abs() < FLAT_EDGE {
             [a[0], b[0]]
         } else {
             let x = a[0] + ((y - a[1]) / dy).clamp(0.0, 1.0) * (b[0] - a[0]);
@@ -110,6 +121,70 @@ fn row_span(p: &[[f64; 3]; 3], y: f64) -> Option<(f64, f64)> {
         }
     }
     (lo <= hi).then_some((lo, hi))
+}
+
+/// Fills the projected triangle `p` (twice its signed area `area`, not ~0) with `col`
+/// where it is nearer than `depth`, on a `w` × `h` canvas: the pixels whose centres pass
+/// the barycentric inside test, tested over its bounding box, or with `spans` over each
+/// row's [`row_span`] where the triangle is well shaped (the same pixels, fewer tests).
+#[allow(clippy::too_many_arguments)]
+fn fill_triangle(
+    p: &[[f64; 3]; 3],
+    area: f64,
+    col: Rgb,
+    pixels: &mut [Rgb],
+    depth: &mut [f64],
+    w: usize,
+    h: usize,
+    spans: bool,
+) {
+    let (fxmin, fxmax) = (
+        p.iter().map(|q| q[0]).fold(f64::INFINITY, f64::min),
+        p.iter().map(|q| q[0]).fold(f64::NEG_INFINITY, f64::max),
+    );
+    let (fymin, fymax) = (
+        p.iter().map(|q| q[1]).fold(f64::INFINITY, f64::min),
+        p.iter().map(|q| q[1]).fold(f64::NEG_INFINITY, f64::max),
+    );
+    let xmin = fxmin.floor().max(0.0) as usize;
+    let xmax = (fxmax.ceil() as i64).min(w as i64 - 1);
+    let ymin = fymin.floor().max(0.0) as usize;
+    let ymax = (fymax.ceil() as i64).min(h as i64 - 1);
+    if xmax < 0 || ymax < 0 {
+        return;
+    }
+    let spans = spans && area.abs() >= WELL_SHAPED * ((fxmax - fxmin).powi(2) + (fymax - fymin).powi(2));
+    for y in ymin..=ymax as usize {
+        let (x0, x1) = if spans {
+            // only the pixels whose centres lie on the row's span of the triangle (and a
+            // hair either side) can pass the inside test below
+            let Some((xl, xr)) = row_span(p, y as f64 + 0.5) else { continue };
+            (
+                ((xl - 0.5 - SPAN_SLACK).floor() as i64).max(xmin as i64),
+                ((xr - 0.5 + SPAN_SLACK).ceil() as i64).min(xmax),
+            )
+        } else {
+            (xmin as i64, xmax)
+        };
+        if x1 < x0 {
+            continue;
+        }
+        for x in x0 as usize..=x1 as usize {
+            let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+            let w0 = ((p[1][0] - px) * (p[2][1] - py) - (p[2][0] - px) * (p[1][1] - py)) / area;
+            let w1 = ((p[2][0] - px) * (p[0][1] - py) - (p[0][0] - px) * (p[2][1] - py)) / area;
+            let w2 = 1.0 - w0 - w1;
+            if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
+                continue;
+            }
+            let z = w0 * p[0][2] + w1 * p[1][2] + w2 * p[2][2];
+            let k = y * w + x;
+            if z < depth[k] {
+                depth[k] = z;
+                pixels[k] = col;
+            }
+        }
+    }
 }
 
 /// Renders a scene: z-buffer, two-sided Lambert shading from a light near the eye,
@@ -146,38 +221,7 @@ pub fn render(
         if area.abs() < 1e-12 {
             continue;
         }
-        let xmin = p.iter().map(|q| q[0]).fold(f64::INFINITY, f64::min).floor().max(0.0) as usize;
-        let xmax = (p.iter().map(|q| q[0]).fold(f64::NEG_INFINITY, f64::max).ceil() as i64).min(w as i64 - 1);
-        let ymin = p.iter().map(|q| q[1]).fold(f64::INFINITY, f64::min).floor().max(0.0) as usize;
-        let ymax = (p.iter().map(|q| q[1]).fold(f64::NEG_INFINITY, f64::max).ceil() as i64).min(h as i64 - 1);
-        if xmax < 0 || ymax < 0 {
-            continue;
-        }
-        for y in ymin..=ymax as usize {
-            // only the pixels whose centres lie on the row's span of the triangle (and a
-            // hair either side) can pass the inside test below
-            let Some((xl, xr)) = row_span(&p, y as f64 + 0.5) else { continue };
-            let x0 = ((xl - 0.5 - SPAN_SLACK).floor() as i64).max(xmin as i64) as usize;
-            let x1 = ((xr - 0.5 + SPAN_SLACK).ceil() as i64).min(xmax);
-            if x1 < x0 as i64 {
-                continue;
-            }
-            for x in x0..=x1 as usize {
-                let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
-                let w0 = ((p[1][0] - px) * (p[2][1] - py) - (p[2][0] - px) * (p[1][1] - py)) / area;
-                let w1 = ((p[2][0] - px) * (p[0][1] - py) - (p[0][0] - px) * (p[2][1] - py)) / area;
-                let w2 = 1.0 - w0 - w1;
-                if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
-                    continue;
-                }
-                let z = w0 * p[0][2] + w1 * p[1][2] + w2 * p[2][2];
-                let k = y * w + x;
-                if z < depth[k] {
-                    depth[k] = z;
-                    canvas.pixels[k] = col;
-                }
-            }
-        }
+        fill_triangle(&p, area, col, &mut canvas.pixels, &mut depth, w, h, true);
     }
     // edges: sample along each segment, draw where not hidden
     let bias = 0.02 * camera.half_height;
@@ -218,6 +262,61 @@ pub fn render(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Random triangles on a wide and a tall canvas (coordinates up to 4096 px, where the
+    /// inside test rounds most): well-shaped ones of every size, slivers, and nearly or
+    /// exactly collinear ones along pixel-centre lines (a face seen edge-on), filled with
+    /// row spans and over the bounding box: the same pixels and depths.
+    #[test]
+    fn row_spans_fill_exactly_the_pixels_the_bounding_box_loop_fills() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut uniform = move || {
+            state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for (w, h) in [(4096usize, 64usize), (64, 4096)] {
+            let (mut pa, mut pb) = (vec![[0u8; 3]; w * h], vec![[0u8; 3]; w * h]);
+            let (mut da, mut db) = (vec![f64::INFINITY; w * h], vec![f64::INFINITY; w * h]);
+            let mut filled = 0;
+            for t in 0..20_000 {
+                let base = [uniform() * w as f64, uniform() * h as f64];
+                let size = [0.5, 3.0, 20.0, 200.0][t % 4] * (0.2 + uniform());
+                let mut q = [[0.0; 3]; 3];
+                match t % 3 {
+                    0 => {
+                        for c in &mut q {
+                            *c = [base[0] + size * uniform(), base[1] + size * uniform(), uniform()];
+                        }
+                    }
+                    _ => {
+                        // along a diagonal, horizontal or vertical line through pixel centres
+                        let dir = [[1.0, 1.0], [1.0, 0.0], [0.0, 1.0], [1.0, 0.37]][t % 4];
+                        let o = [base[0].floor() + 0.5, base[1].floor() + 0.5];
+                        let off = if t % 3 == 1 { 0.0 } else { 1e-9 * 10f64.powf(6.0 * uniform()) };
+                        for (k, c) in q.iter_mut().enumerate() {
+                            let s = size * uniform();
+                            let side = if k == 1 { off } else { 0.0 };
+                            *c = [o[0] + s * dir[0] - side * dir[1], o[1] + s * dir[1] + side * dir[0], uniform()];
+                        }
+                    }
+                }
+                let area = (q[1][0] - q[0][0]) * (q[2][1] - q[0][1]) - (q[2][0] - q[0][0]) * (q[1][1] - q[0][1]);
+                if area.abs() < 1e-12 {
+                    continue;
+                }
+                let col = [(t % 251) as u8, (t / 251 % 251) as u8, 7];
+                fill_triangle(&q, area, col, &mut pa, &mut da, w, h, true);
+                fill_triangle(&q, area, col, &mut pb, &mut db, w, h, false);
+                filled += 1;
+            }
+            assert!(filled > 12_000, "{filled} triangles drawn");
+            assert!(pa == pb && da == db, "the row spans changed a pixel on the {w} x {h} canvas");
+            assert!(pa.iter().filter(|c| **c != [0, 0, 0]).count() > w * h / 4, "the canvas is mostly drawn on");
+        }
+    }
 
     #[test]
     fn nearer_triangle_hides_the_farther_one() {
