@@ -160,16 +160,21 @@ pub fn ensure_new_folder(dir: &Path) -> Result<(), UnetError> {
 /// Writes `cases` as the nnU-Net-style folder [`load_folder`] reads: the image (HU, float32)
 /// and label NIfTI of each case and its ROI as `roisTr/<case>.json` (the world box of the ROI's
 /// voxel centres, grown by 1e-4 mm so that reading it back selects the same voxels). `dir`
-/// must be new or empty: nothing in it is overwritten. On an error, what this call wrote
-/// is removed again (and `dir`, if it made it): a half-written folder would read back as a
-/// smaller training set.
+/// must be new or empty, and the case names distinct plain file names: nothing in it or
+/// outside it is overwritten. On an error, the folders and files this call made are removed
+/// again (and `dir`, if it made it; parent folders it made stay, empty): a half-written
+/// folder would read back as a smaller training set.
 pub fn write_folder(dir: &Path, cases: &[Case]) -> Result<(), UnetError> {
+    if dir.as_os_str().is_empty() {
+        return Err(UnetError::Data { path: dir.to_path_buf(), message: "an empty folder name".into() });
+    }
     ensure_new_folder(dir)?;
+    check_case_names(dir, cases)?;
     let made_dir = !dir.exists();
-    let mut written = Vec::new();
-    let result = write_folder_into(dir, cases, &mut written);
+    let mut made = Vec::new();
+    let result = write_folder_into(dir, cases, &mut made);
     if result.is_err() {
-        for p in written.iter().rev() {
+        for p in made.iter().rev() {
             // files first, then the (now empty) sub-folders; best effort
             let _ = std::fs::remove_file(p).or_else(|_| std::fs::remove_dir(p));
         }
@@ -180,23 +185,48 @@ pub fn write_folder(dir: &Path, cases: &[Case]) -> Result<(), UnetError> {
     result
 }
 
-/// [`write_folder`]'s writing; every folder and file made is pushed to `written` before
-/// it is made.
-fn write_folder_into(dir: &Path, cases: &[Case], written: &mut Vec<std::path::PathBuf>) -> Result<(), UnetError> {
+/// Case names must be distinct plain file names: a separator, `..` or a duplicate would
+/// write outside `dir` or over another case.
+fn check_case_names(dir: &Path, cases: &[Case]) -> Result<(), UnetError> {
+    let mut seen = std::collections::HashSet::new();
+    for c in cases {
+        let plain = !c.name.is_empty()
+            && c.name != "."
+            && c.name != ".."
+            && !c.name.contains(['/', '\\', '\0'])
+            && Path::new(&c.name).components().count() == 1;
+        let why = if !plain {
+            "is not a plain file name"
+        } else if !seen.insert(c.name.as_str()) {
+            "is there twice"
+        } else {
+            continue;
+        };
+        return Err(UnetError::Data {
+            path: dir.to_path_buf(),
+            message: format!("case name {:?} {why}; give each case a distinct name without path separators", c.name),
+        });
+    }
+    Ok(())
+}
+
+/// [`write_folder`]'s writing; every folder and file is pushed to `made` once this call
+/// has made it (a failed write makes nothing: the writes are atomic).
+fn write_folder_into(dir: &Path, cases: &[Case], made: &mut Vec<std::path::PathBuf>) -> Result<(), UnetError> {
     use calcmesh_io::nifti::{write_nifti, NiftiKind};
     std::fs::create_dir_all(dir).map_err(|e| calcmesh_io::IoError::os(dir, e))?;
     for sub in ["imagesTr", "labelsTr", "roisTr"] {
         let d = dir.join(sub);
-        written.push(d.clone());
-        std::fs::create_dir_all(&d).map_err(|e| calcmesh_io::IoError::os(&d, e))?;
+        std::fs::create_dir(&d).map_err(|e| calcmesh_io::IoError::os(&d, e))?;
+        made.push(d);
     }
     for c in cases {
         let image = dir.join("imagesTr").join(format!("{}_0000.nii.gz", c.name));
-        written.push(image.clone());
         write_nifti(&image, &c.image, NiftiKind::Image)?;
+        made.push(image);
         let label = dir.join("labelsTr").join(format!("{}.nii.gz", c.name));
-        written.push(label.clone());
         write_nifti(&label, &c.label, NiftiKind::Label)?;
+        made.push(label);
         let (lo, hi) = c.roi;
         let (mut min, mut max) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
         for corner in 0..8 {
@@ -208,9 +238,9 @@ fn write_folder_into(dir: &Path, cases: &[Case], written: &mut Vec<std::path::Pa
             }
         }
         let path = dir.join("roisTr").join(format!("{}.json", c.name));
-        written.push(path.clone());
         let text = serde_json::json!({ "min": min, "max": max }).to_string();
         calcmesh_io::atomic::write_atomic(&path, |w| w.write_all(text.as_bytes()))?;
+        made.push(path);
     }
     Ok(())
 }
@@ -498,16 +528,30 @@ mod tests {
     fn a_folder_that_fails_half_written_is_removed_again() {
         let p = PhantomParams { size: 72, spacing: 1.0, ..randomised_params(5, 3) };
         let good = randomised_case(3, &p, 1.25).unwrap();
-        // a name no file system takes: the second case's image cannot be written
-        let bad = Case { name: "bad\0name".into(), ..good.clone() };
+        // a label NIfTI-1 cannot hold (a side over 32767 voxels): the second case's label
+        // write fails after its image was written
+        let label = Volume::filled([40_000, 1, 1], Affine::scaling([1.0; 3]), 0u8);
+        let bad = Case { name: "bad".into(), label, ..good.clone() };
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("data");
-        assert!(write_folder(&out, &[good.clone(), bad.clone()]).is_err());
+        let e = write_folder(&out, &[good.clone(), bad.clone()]).unwrap_err().to_string();
+        assert!(e.contains("32767"), "{e}");
         assert!(!out.exists(), "the folder this call made is gone");
         // into a folder that was there and empty: it stays, empty
         std::fs::create_dir(&out).unwrap();
-        assert!(write_folder(&out, &[good, bad]).is_err());
+        assert!(write_folder(&out, &[good.clone(), bad]).is_err());
         assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "nothing written is left");
+        // names that would write outside the folder or over another case: refused, nothing written
+        let keep = dir.path().join("keep_0000.nii.gz");
+        std::fs::write(&keep, b"a user's file").unwrap();
+        for names in [vec!["../keep"], vec!["/tmp/x"], vec![""], vec!["a", "a"]] {
+            let cases: Vec<Case> = names.iter().map(|n| Case { name: n.to_string(), ..good.clone() }).collect();
+            let e = write_folder(&out, &cases).unwrap_err().to_string();
+            assert!(e.contains("case name"), "{names:?}: {e}");
+            assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "{names:?}");
+        }
+        assert_eq!(std::fs::read(&keep).unwrap(), b"a user's file");
+        assert!(write_folder(Path::new(""), &[good]).unwrap_err().to_string().contains("empty folder name"));
     }
 
     #[test]
