@@ -75,7 +75,8 @@ pub const NO_EDGE: u32 = u32::MAX;
 ///
 /// Cost: O(F) in the number F of faces of the selected cells, parallel over nodes
 /// (faces are bucketed by their smallest node and matched within the bucket); on a mesh
-/// [`index_faces`] has matched, a pass over the cells and the selected faces.
+/// [`index_faces`] has matched, a fingerprint of the mesh (checking the index is still
+/// its own) and a pass over the cells and the selected faces.
 ///
 /// ```
 /// use calcmesh_mesh::{CellKind, VolumeMesh, topology};
@@ -489,10 +490,19 @@ impl FaceIndexCache {
         self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
-    /// The index kept, if it was made from `mesh` as it is now.
+    /// The index kept, if it was made from `mesh` as it is now; a stale one is dropped (a
+    /// changed mesh, or a changed clone of an indexed one), so that later calls neither
+    /// fingerprint the mesh nor hold the memory for it.
     fn get(&self, mesh: &VolumeMesh) -> Option<std::sync::Arc<FaceIndex>> {
         let kept = self.lock().clone()?;
-        (kept.fingerprint == fingerprint(mesh)).then_some(kept)
+        if kept.fingerprint == fingerprint(mesh) {
+            return Some(kept);
+        }
+        let mut slot = self.lock();
+        if slot.as_ref().is_some_and(|k| std::sync::Arc::ptr_eq(k, &kept)) {
+            *slot = None;
+        }
+        None
     }
 }
 

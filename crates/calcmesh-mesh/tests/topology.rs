@@ -467,8 +467,10 @@ fn a_mesh_changed_after_indexing_is_matched_afresh() {
     for p in &mut m.nodes[n - 8..] {
         p[0] -= 1e-9;
     }
+    assert!(format!("{m:?}").contains("FaceIndexCache(kept)"));
     let moved = topology::boundary_surface(&m, |_| true);
     assert_eq!(moved.num_triangles(), before.num_triangles() + 4, "the two touching quads are boundary");
+    assert!(format!("{m:?}").contains("FaceIndexCache(none)"), "the stale index is dropped");
     // a cell's nodes renumbered: the first hex and the tetrahedra no longer share a face
     let mut fresh = m.clone();
     let apex = m.cell(1)[3];

@@ -1305,9 +1305,12 @@ const OFFSET_NUDGE: f64 = 1e-5;
 /// once more with `off`'s vertices each moved by a deterministic pseudo-random offset of up
 /// to [`OFFSET_NUDGE`] × `offset` per axis: TetGen's aborts on fine heart surfaces
 /// (`removeedgebyflips` on a 300k-element phantom heart, with the surfaces alone) come and
-/// go with such changes far from the heart, and the offset surface is ours to move (it
-/// stays a closed manifold, a ten-thousandth of a millimetre from where it was and ≥ 10 mm
-/// from the heart). A case TetGen cannot mesh at all thus takes up to ten attempts.
+/// go with such changes far from the heart, and the offset surface is ours to move (each
+/// vertex by at most √3 · 10⁻⁵ of the offset distance, which is how far the surface lies
+/// from the heart: it stays a closed manifold). The refinement points and cavity points
+/// keep the clearances they were given against the surface before it moved. A case
+/// TetGen cannot mesh at all thus takes up to ten attempts (timeouts included), and its
+/// error is the first pass's.
 /// Returns whether `off` was moved (then warned about, `offset_surface_moved`); the heart
 /// surface is never touched.
 fn run_tetgen_moving_offset(
@@ -1335,7 +1338,7 @@ fn run_tetgen_moving_offset(
         "offset_surface_moved",
         format!(
             "TetGen failed on the background PLC with every set of refinement points ({first}); meshed again with \
-             the offset surface's vertices moved by up to {h:.1e} mm"
+             the offset surface's vertices moved by up to {h:.1e} mm per axis"
         ),
     );
     *off = moved;
