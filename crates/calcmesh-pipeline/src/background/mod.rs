@@ -1229,8 +1229,9 @@ struct Fallback<'a> {
 /// the one used is warned about (`refinement_reduced`, or `refinement_dropped` for an
 /// empty set): a background without the lattice makes a coarse, poor calcification mesh.
 /// Each attempt has the whole `tetgen_timeout_s`, so a case TetGen cannot mesh at all
-/// takes up to five times that per pass ([`run_tetgen_moving_offset`] makes two). The moved lattice is not filtered again against the
-/// small-component points, which the first set keeps ¾ voxel away.
+/// takes up to five times that per pass ([`run_tetgen_moving_offset`] makes two). The
+/// moved lattice is not filtered again against the small-component points, which the
+/// first set keeps ¾ voxel away.
 fn run_tetgen(
     surface_plc: calcmesh_tetgen::Plc,
     extra: &[[f64; 3]],
@@ -1310,7 +1311,7 @@ const OFFSET_NUDGE: f64 = 1e-5;
 /// from the heart: it stays a closed manifold). The refinement points and cavity points
 /// keep the clearances they were given against the surface before it moved. A case
 /// TetGen cannot mesh at all thus takes up to ten attempts (timeouts included), and its
-/// error is the first pass's.
+/// error is the first pass's last.
 /// Returns whether `off` was moved (then warned about, `offset_surface_moved`); the heart
 /// surface is never touched.
 fn run_tetgen_moving_offset(
@@ -1322,7 +1323,8 @@ fn run_tetgen_moving_offset(
     report: &mut StageReport,
 ) -> Result<(calcmesh_tetgen::TetOutput, calcmesh_tetgen::Plc, bool), BackgroundError> {
     let plc = surface_plc(hs, off, tries.holes.clone());
-    let first = match run_tetgen(plc, tries.extra, tries.fallbacks, params, report) {
+    // the error of the last set tried
+    let failed = match run_tetgen(plc, tries.extra, tries.fallbacks, params, report) {
         Ok((out, plc)) => return Ok((out, plc, false)),
         Err(e) => e,
     };
@@ -1333,12 +1335,12 @@ fn run_tetgen_moving_offset(
         *p = p.map(|x| x + h * (2.0 * rng.uniform() - 1.0));
     }
     let plc = surface_plc(hs, &moved, tries.holes);
-    let Ok((out, plc)) = run_tetgen(plc, tries.extra, tries.fallbacks, params, report) else { return Err(first) };
+    let Ok((out, plc)) = run_tetgen(plc, tries.extra, tries.fallbacks, params, report) else { return Err(failed) };
     report.warn(
         "offset_surface_moved",
         format!(
-            "TetGen failed on the background PLC with every set of refinement points ({first}); meshed again with \
-             the offset surface's vertices moved by up to {h:.1e} mm per axis"
+            "TetGen failed on the background PLC with every set of refinement points (the last: {failed}); meshed \
+             again with the offset surface's vertices moved by up to {h:.1e} mm per axis"
         ),
     );
     *off = moved;
