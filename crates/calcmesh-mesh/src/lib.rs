@@ -19,6 +19,7 @@
 //! ```
 
 pub mod affine;
+pub(crate) mod face_index;
 pub mod intersect;
 pub mod isosurface;
 pub mod mesh;

@@ -156,9 +156,9 @@ pub struct VolumeMesh {
     pub node_sets: Vec<NamedSet>,
     /// Element-face surfaces.
     pub surfaces: Vec<FaceSet>,
-    /// The face matching [`crate::topology::index_faces`] keeps with the mesh: a cache,
+    /// The face matching `topology::index_faces` keeps with the mesh: a cache,
     /// not part of the mesh's value (`==` ignores it), checked against the mesh at each use.
-    pub(crate) face_index: crate::topology::FaceIndexCache,
+    pub(crate) face_index: crate::face_index::FaceIndexCache,
 }
 
 impl VolumeMesh {

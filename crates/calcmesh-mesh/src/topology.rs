@@ -33,6 +33,7 @@
 //! 0.36 s; `check_surface` of a 327k-triangle sphere 0.11 s. The command that prints
 //! them: `cargo test -p calcmesh-mesh --test topology -- --ignored --nocapture bench_`.
 
+use crate::face_index::{FaceIndex, FaceIndexCache};
 use crate::mesh::split_quad;
 use crate::quality::{cross, dot, norm, sub};
 use crate::union_find::UnionFind;
@@ -481,15 +482,7 @@ pub fn index_faces(mesh: &VolumeMesh) {
     }
 }
 
-/// Where [`index_faces`] keeps a mesh's face matching (see [`VolumeMesh`]).
-#[derive(Default)]
-pub struct FaceIndexCache(std::sync::Mutex<Option<std::sync::Arc<FaceIndex>>>);
-
 impl FaceIndexCache {
-    fn lock(&self) -> std::sync::MutexGuard<'_, Option<std::sync::Arc<FaceIndex>>> {
-        self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
-    }
-
     /// The index kept, if it was made from `mesh` as it is now; a stale one is dropped (a
     /// changed mesh, or a changed clone of an indexed one), so that later calls neither
     /// fingerprint the mesh nor hold the memory for it.
@@ -504,36 +497,6 @@ impl FaceIndexCache {
         }
         None
     }
-}
-
-impl Clone for FaceIndexCache {
-    fn clone(&self) -> Self {
-        FaceIndexCache(std::sync::Mutex::new(self.lock().clone()))
-    }
-}
-
-impl PartialEq for FaceIndexCache {
-    /// A cache is not part of a mesh's value.
-    fn eq(&self, _: &Self) -> bool {
-        true
-    }
-}
-
-impl fmt::Debug for FaceIndexCache {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(if self.lock().is_some() { "FaceIndexCache(kept)" } else { "FaceIndexCache(none)" })
-    }
-}
-
-/// The faces of every sound volume cell of a mesh and their matching ([`match_faces`]).
-struct FaceIndex {
-    fingerprint: u64,
-    /// Cell `c`'s faces are `first[c]..first[c + 1]` (none for a shell or unsound cell).
-    first: Vec<u32>,
-    cell: Vec<u32>,
-    local: Vec<u8>,
-    mirrored: Vec<u32>,
-    next: Vec<u32>,
 }
 
 impl FaceIndex {
