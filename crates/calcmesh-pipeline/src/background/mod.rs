@@ -1116,10 +1116,15 @@ impl Refinement {
     /// degenerate case of Delaunay); moved, it let TetGen through in every large-heart case
     /// that had aborted on it (docs/evaluation.md, "Large hearts").
     fn jittered(&self) -> Vec<[f64; 3]> {
-        let mut rng = crate::rng::SplitMix64(0x6a09_e667_f3bc_c908);
-        let h = 0.1 * self.spacing;
-        self.lattice.iter().map(|p| p.map(|x| x + h * (2.0 * rng.uniform() - 1.0))).collect()
+        jitter(&self.lattice, 0.1 * self.spacing, 0x6a09_e667_f3bc_c908)
     }
+}
+
+/// `points` each moved by a deterministic pseudo-random offset, uniform in `[-h, h)` per
+/// axis, from the generator seeded with `seed`.
+fn jitter(points: &[[f64; 3]], h: f64, seed: u64) -> Vec<[f64; 3]> {
+    let mut rng = crate::rng::SplitMix64(seed);
+    points.iter().map(|p| p.map(|x| x + h * (2.0 * rng.uniform() - 1.0))).collect()
 }
 
 /// The extra nodes around the calcification `mask` (y_ca2 grid of spacing
@@ -1328,12 +1333,8 @@ fn run_tetgen_moving_offset(
         Ok((out, plc)) => return Ok((out, plc, false)),
         Err(e) => e,
     };
-    let mut rng = crate::rng::SplitMix64(0xbb67_ae85_84ca_a73b);
     let h = OFFSET_NUDGE * offset;
-    let mut moved = off.clone();
-    for p in &mut moved.vertices {
-        *p = p.map(|x| x + h * (2.0 * rng.uniform() - 1.0));
-    }
+    let moved = TriSurface { vertices: jitter(&off.vertices, h, 0xbb67_ae85_84ca_a73b), ..off.clone() };
     let plc = surface_plc(hs, &moved, tries.holes);
     let Ok((out, plc)) = run_tetgen(plc, tries.extra, tries.fallbacks, params, report) else { return Err(failed) };
     report.warn(
