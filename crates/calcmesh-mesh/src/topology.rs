@@ -460,7 +460,8 @@ fn match_faces(faces: &CellFaces) -> Vec<u32> {
 /// 100k-element mesh): a mesh changed afterwards is matched afresh, as without the
 /// index, never with a stale one. A clone shares the index.
 pub fn index_faces(mesh: &VolumeMesh) {
-    if mesh.face_index.get(mesh).is_none() {
+    let fingerprint = fingerprint(mesh);
+    if mesh.face_index.lock().as_ref().is_none_or(|kept| kept.fingerprint != fingerprint) {
         let faces = CellFaces::of_selected_cells(mesh, |_| true);
         let next = match_faces(&faces);
         let mut first = vec![0u32; mesh.num_cells() + 1];
@@ -470,14 +471,8 @@ pub fn index_faces(mesh: &VolumeMesh) {
         for c in 0..mesh.num_cells() {
             first[c + 1] += first[c];
         }
-        let index = FaceIndex {
-            fingerprint: fingerprint(mesh),
-            first,
-            cell: faces.cell,
-            local: faces.local,
-            mirrored: faces.mirrored,
-            next,
-        };
+        let index =
+            FaceIndex { fingerprint, first, cell: faces.cell, local: faces.local, mirrored: faces.mirrored, next };
         *mesh.face_index.lock() = Some(std::sync::Arc::new(index));
     }
 }
