@@ -9,6 +9,10 @@
 //! −1000 HU. A region that fits one window is one forward pass of the region itself, so the
 //! result equals a direct forward pass of the network on it. Voxels outside the region get
 //! probability 0.
+//!
+//! Test-time mirroring ([`InferOptions::mirror_axes`], on by default): the probability is
+//! the mean of that pass and of passes on the region mirrored along the chosen axes, each
+//! mirrored back.
 
 use crate::data::normalise;
 use crate::model::{UNet, UNetConfig};
@@ -29,11 +33,21 @@ pub struct InferOptions {
     pub threshold: f64,
     /// Gaussian blending (`false`: uniform weights).
     pub gaussian: bool,
+    /// Test-time mirroring: bit `a` set mirrors voxel axis `a`; the probability is the
+    /// mean over every combination of the set axes, each a pass of the network on the
+    /// mirrored region mapped back (0: one pass; the default 0b011, axes i and j: 4
+    /// passes; 0b111: 8). The identity pass is the single pass; a mirrored one sees the
+    /// region alone, padded like the image's edges where a window overhangs it. The
+    /// shipped model was trained without mirroring; the default was chosen on calibration
+    /// phantoms (`docs/evaluation.md`, U-Net segmenter), where it gained about 0.01 of
+    /// Dice in 4 passes, within the inference budget of 5 s per 128³ scan, which 8 passes
+    /// would overrun.
+    pub mirror_axes: u8,
 }
 
 impl Default for InferOptions {
     fn default() -> Self {
-        InferOptions { overlap: 0.5, window: None, threshold: 0.5, gaussian: true }
+        InferOptions { overlap: 0.5, window: None, threshold: 0.5, gaussian: true, mirror_axes: 0b011 }
     }
 }
 
@@ -72,8 +86,8 @@ fn round_up(v: usize, m: usize) -> usize {
 }
 
 /// Probability of calcium on the grid of `image`, computed inside the voxel box `region`
-/// (`[lo, hi)`; `None` = whole image) and 0 elsewhere. `model` must be on a plain
-/// (non-autodiff) `device`.
+/// (`[lo, hi)`; `None` = whole image) and 0 elsewhere, averaged over the mirrorings of
+/// [`InferOptions::mirror_axes`]. `model` must be on a plain (non-autodiff) `device`.
 pub fn predict(
     model: &UNet,
     config: &UNetConfig,
@@ -82,6 +96,49 @@ pub fn predict(
     opts: &InferOptions,
     device: &Device,
 ) -> Result<Volume<f32>, UnetError> {
+    // the identity: exactly the single pass
+    let mut out = predict_once(model, config, image, region, opts, device)?;
+    let axes = opts.mirror_axes & 0b111;
+    if axes == 0 {
+        return Ok(out);
+    }
+    let (lo, r) = region_box(image, region, opts)?;
+    let sub = image.crop(lo, std::array::from_fn(|a| lo[a] + r[a]));
+    let mut acc: Vec<f32> = (0..sub.len())
+        .map(|k| {
+            let q = sub.ijk(k);
+            out.get(lo[0] + q[0], lo[1] + q[1], lo[2] + q[2])
+        })
+        .collect();
+    // then every other combination of the mirrored axes, summed in this order; a
+    // mirrored pass sees the region alone (mirroring is its own inverse)
+    let passes: Vec<u8> = (1..8u8).filter(|f| f & !axes == 0).collect();
+    for &f in &passes {
+        let p = predict_once(model, config, &mirror(&sub, f), None, opts, device)?;
+        acc.iter_mut().zip(&mirror(&p, f).data).for_each(|(a, b)| *a += b);
+    }
+    let n = (passes.len() + 1) as f32;
+    for (k, v) in acc.iter().enumerate() {
+        let q = sub.ijk(k);
+        out.set(lo[0] + q[0], lo[1] + q[1], lo[2] + q[2], v / n);
+    }
+    Ok(out)
+}
+
+/// `v` with the voxel axes of bitmask `axes` reversed.
+fn mirror(v: &Volume<f32>, axes: u8) -> Volume<f32> {
+    let d = v.dims;
+    let m = |i: usize, a: usize| if axes >> a & 1 == 1 { d[a] - 1 - i } else { i };
+    Volume::from_fn(d, *v.affine(), |x, y, z| v.get(m(x, 0), m(y, 1), m(z, 2)))
+}
+
+/// The region's first voxel and extent, clamped to the image, or why there is none (or
+/// the overlap is out of range).
+fn region_box(
+    image: &Volume<f32>,
+    region: Option<([usize; 3], [usize; 3])>,
+    opts: &InferOptions,
+) -> Result<([usize; 3], [usize; 3]), UnetError> {
     if image.is_empty() {
         return Err(UnetError::Input(format!("the image has no voxels ({:?})", image.dims)));
     }
@@ -96,6 +153,18 @@ pub fn predict(
             image.dims
         )));
     }
+    Ok((lo, r))
+}
+
+fn predict_once(
+    model: &UNet,
+    config: &UNetConfig,
+    image: &Volume<f32>,
+    region: Option<([usize; 3], [usize; 3])>,
+    opts: &InferOptions,
+    device: &Device,
+) -> Result<Volume<f32>, UnetError> {
+    let (lo, r) = region_box(image, region, opts)?;
     let m = config.multiple();
     let crop = opts.window.unwrap_or(config.crop);
     if crop == 0 || !crop.is_multiple_of(m) {

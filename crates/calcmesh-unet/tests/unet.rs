@@ -202,7 +202,8 @@ fn sliding_window_equals_a_direct_pass_when_the_image_fits_one_crop() {
     let cfg = tiny_config(2, 16);
     let model = cfg.init(&device);
     let case = blob_case(2, 16);
-    let p = infer::predict(&model, &cfg, &case.image, None, &InferOptions::default(), &device).unwrap();
+    let one_pass = InferOptions { mirror_axes: 0, ..InferOptions::default() };
+    let p = infer::predict(&model, &cfg, &case.image, None, &one_pass, &device).unwrap();
     let x: Vec<f32> = case.image.data.iter().map(|&h| calcmesh_unet::data::normalise(h, cfg.window)).collect();
     let direct = to_vec(model.forward_prob(Tensor::<5>::from_data(TensorData::new(x, [1, 1, 16, 16, 16]), &device)));
     let worst = p.data.iter().zip(&direct).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
@@ -216,6 +217,61 @@ fn sliding_window_equals_a_direct_pass_when_the_image_fits_one_crop() {
     assert!(p.data.iter().all(|v| (0.0..=1.0).contains(v)));
     assert_eq!(p.get(0, 0, 0), 0.0, "outside the region");
     assert!(p.get(10, 10, 10) > 0.0);
+}
+
+/// `v` with voxel axis `a` reversed.
+fn mirrored(v: &calcmesh_mesh::Volume<f32>, a: usize) -> calcmesh_mesh::Volume<f32> {
+    let d = v.dims;
+    calcmesh_mesh::Volume::from_fn(d, *v.affine(), |x, y, z| {
+        let mut q = [x, y, z];
+        q[a] = d[a] - 1 - q[a];
+        v.get(q[0], q[1], q[2])
+    })
+}
+
+#[test]
+fn mirrored_inference_is_mirror_equivariant_and_keeps_to_its_region() {
+    let device = cpu_device();
+    device.seed(5);
+    let cfg = tiny_config(2, 16);
+    let model = cfg.init(&device);
+    let case = blob_case(4, 16);
+    let tta = InferOptions::default();
+    assert_eq!(tta.mirror_axes, 0b011, "the default mirrors axes i and j");
+    let p = infer::predict(&model, &cfg, &case.image, None, &tta, &device).unwrap();
+    // averaged over the mirrorings of i and j, the probability of the image mirrored along
+    // i (or j) is the probability mirrored back: each pass meets its mirror image
+    for a in [0, 1] {
+        let q = infer::predict(&model, &cfg, &mirrored(&case.image, a), None, &tta, &device).unwrap();
+        let back = mirrored(&q, a);
+        let worst = p.data.iter().zip(&back.data).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "axis {a}: mirrored inference differs by {worst}");
+    }
+    // a single pass is not (an untrained network is no more symmetric than its weights),
+    // so the test above can fail
+    let one_pass = InferOptions { mirror_axes: 0, ..InferOptions::default() };
+    let p1 = infer::predict(&model, &cfg, &case.image, None, &one_pass, &device).unwrap();
+    let q1 = mirrored(&infer::predict(&model, &cfg, &mirrored(&case.image, 0), None, &one_pass, &device).unwrap(), 0);
+    let asym = p1.data.iter().zip(&q1.data).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(asym > 1e-4, "one pass is already mirror-symmetric ({asym}): the test proves nothing");
+    // the average lies between the passes' extremes, and in [0, 1]
+    assert!(p.data.iter().all(|v| (0.0..=1.0).contains(v)));
+    // in a region: zero outside, and inside what the region cut out gives (its extents
+    // are multiples of the network's, so no window reaches past it)
+    let (lo, hi) = ([2, 0, 3], [14, 16, 11]);
+    let r = infer::predict(&model, &cfg, &case.image, Some((lo, hi)), &tta, &device).unwrap();
+    let cut = infer::predict(&model, &cfg, &case.image.crop(lo, hi), None, &tta, &device).unwrap();
+    for (k, &v) in r.data.iter().enumerate() {
+        let [i, j, l] = r.ijk(k);
+        if (0..3).all(|a| [i, j, l][a] >= lo[a] && [i, j, l][a] < hi[a]) {
+            assert_eq!(v, cut.get(i - lo[0], j - lo[1], l - lo[2]), "voxel {:?}", [i, j, l]);
+        } else {
+            assert_eq!(v, 0.0, "voxel {:?} outside the region", [i, j, l]);
+        }
+    }
+    // and an empty region is refused as with one pass
+    let e = infer::predict(&model, &cfg, &case.image, Some(([16, 0, 0], [20, 4, 4])), &tta, &device).unwrap_err();
+    assert!(e.to_string().contains("holds no voxel"), "{e}");
 }
 
 fn target(y: Vec<f32>, dims: [usize; 5]) -> Target {
