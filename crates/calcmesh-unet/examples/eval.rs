@@ -125,7 +125,11 @@ fn main() {
     full.options.window = Some(128);
     let t = Instant::now();
     let _ = full.probability(&p.image, None).expect("inference");
-    println!("inference, whole 128³ image, one 128³ window: {:.2} s", t.elapsed().as_secs_f64());
+    println!(
+        "inference, whole 128³ image, 128³ windows, {} mirrored passes: {:.2} s",
+        1 << full.options.mirror_axes.count_ones(),
+        t.elapsed().as_secs_f64()
+    );
     let t = Instant::now();
     let _ = seg.segment_heart(&p.image, &p.heart).expect("inference");
     let region = calcmesh_unet::heart_region(&p.image, &p.heart, calcmesh_unet::data::HEART_MARGIN_MM).unwrap();

@@ -7,12 +7,13 @@
 //! probabilities are weighted by a Gaussian importance map (σ = edge/8, as nnU-Net) and the
 //! weighted sum is divided by the summed weights. Voxels outside the image (padding) read as
 //! −1000 HU. A region that fits one window is one forward pass of the region itself, so the
-//! result equals a direct forward pass of the network on it. Voxels outside the region get
-//! probability 0.
+//! single pass equals a direct forward pass of the network on it. Voxels outside the region
+//! get probability 0.
 //!
 //! Test-time mirroring ([`InferOptions::mirror_axes`], on by default): the probability is
 //! the mean of that pass and of passes on the region mirrored along the chosen axes, each
-//! mirrored back.
+//! mirrored back; a window reaching past the region reads the mirror image of what the
+//! single pass's reads, so the average is mirror-equivariant about the region's centre.
 
 use crate::data::normalise;
 use crate::model::{UNet, UNetConfig};
@@ -36,9 +37,8 @@ pub struct InferOptions {
     /// Test-time mirroring: bit `a` set mirrors voxel axis `a`; the probability is the
     /// mean over every combination of the set axes, each a pass of the network on the
     /// mirrored region mapped back (0: one pass; the default 0b011, axes i and j: 4
-    /// passes; 0b111: 8). The identity pass is the single pass; a mirrored one sees the
-    /// region alone, padded like the image's edges where a window overhangs it. The
-    /// shipped model was trained without mirroring; the default was chosen on calibration
+    /// passes; 0b111: 8; higher bits are refused). The identity pass is the single pass.
+    /// The shipped model was trained without mirroring; the default was chosen on calibration
     /// phantoms (`docs/evaluation.md`, U-Net segmenter), where it gained about 0.01 of
     /// Dice in 4 passes, within the inference budget of 5 s per 128³ scan, which 8 passes
     /// would overrun.
@@ -96,40 +96,59 @@ pub fn predict(
     opts: &InferOptions,
     device: &Device,
 ) -> Result<Volume<f32>, UnetError> {
+    if opts.mirror_axes > 0b111 {
+        return Err(UnetError::Input(format!(
+            "mirror_axes {:#b}: use bits 0-2 (voxel axes i, j, k)",
+            opts.mirror_axes
+        )));
+    }
     // the identity: exactly the single pass
     let mut out = predict_once(model, config, image, region, opts, device)?;
-    let axes = opts.mirror_axes & 0b111;
+    let axes = opts.mirror_axes;
     if axes == 0 {
         return Ok(out);
     }
     let (lo, r) = region_box(image, region, opts)?;
-    let sub = image.crop(lo, std::array::from_fn(|a| lo[a] + r[a]));
-    let mut acc: Vec<f32> = (0..sub.len())
-        .map(|k| {
-            let q = sub.ijk(k);
-            out.get(lo[0] + q[0], lo[1] + q[1], lo[2] + q[2])
-        })
-        .collect();
-    // then every other combination of the mirrored axes, summed in this order; a
-    // mirrored pass sees the region alone (mirroring is its own inverse)
+    // a region narrower than a window: the single pass's windows read `over` voxels past
+    // its far end (predict_once's window edge; the window was checked there)
+    let (m, crop) = (config.multiple(), opts.window.unwrap_or(config.crop));
+    let over: [usize; 3] = std::array::from_fn(|a| crop.min(round_up(r[a], m)).saturating_sub(r[a]));
+    let ext: [usize; 3] = std::array::from_fn(|a| r[a] + over[a]);
+    // then every other combination of the mirrored axes, added in this order. Voxel x of
+    // pass f's grid is image voxel `src(f, x)`: along a mirrored axis the region reversed,
+    // and what the windows read past it lies past the region's near end, the mirror image
+    // of the single pass's (outside the image, air, as there)
+    let src = |f: u8, x: usize, a: usize| -> i64 {
+        if (f >> a) & 1 == 1 {
+            (lo[a] + r[a]) as i64 - 1 - x as i64
+        } else {
+            (lo[a] + x) as i64
+        }
+    };
     let passes: Vec<u8> = (1..8u8).filter(|f| f & !axes == 0).collect();
     for &f in &passes {
-        let p = predict_once(model, config, &mirror(&sub, f), None, opts, device)?;
-        acc.iter_mut().zip(&mirror(&p, f).data).for_each(|(a, b)| *a += b);
+        let mirrored = Volume::from_fn(ext, *image.affine(), |x, y, z| {
+            image.get_checked(src(f, x, 0), src(f, y, 1), src(f, z, 2)).unwrap_or(crate::augment::OUTSIDE_HU as f32)
+        });
+        let p = predict_once(model, config, &mirrored, Some(([0; 3], r)), opts, device)?;
+        for z in 0..r[2] {
+            for y in 0..r[1] {
+                for x in 0..r[0] {
+                    let q = [src(f, x, 0), src(f, y, 1), src(f, z, 2)].map(|v| v as usize);
+                    out.set(q[0], q[1], q[2], out.get(q[0], q[1], q[2]) + p.get(x, y, z));
+                }
+            }
+        }
     }
     let n = (passes.len() + 1) as f32;
-    for (k, v) in acc.iter().enumerate() {
-        let q = sub.ijk(k);
-        out.set(lo[0] + q[0], lo[1] + q[1], lo[2] + q[2], v / n);
+    for z in lo[2]..lo[2] + r[2] {
+        for y in lo[1]..lo[1] + r[1] {
+            for x in lo[0]..lo[0] + r[0] {
+                out.set(x, y, z, out.get(x, y, z) / n);
+            }
+        }
     }
     Ok(out)
-}
-
-/// `v` with the voxel axes of bitmask `axes` reversed.
-fn mirror(v: &Volume<f32>, axes: u8) -> Volume<f32> {
-    let d = v.dims;
-    let m = |i: usize, a: usize| if axes >> a & 1 == 1 { d[a] - 1 - i } else { i };
-    Volume::from_fn(d, *v.affine(), |x, y, z| v.get(m(x, 0), m(y, 1), m(z, 2)))
 }
 
 /// The region's first voxel and extent, clamped to the image, or why there is none (or

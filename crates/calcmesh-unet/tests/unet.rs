@@ -254,8 +254,19 @@ fn mirrored_inference_is_mirror_equivariant_and_keeps_to_its_region() {
     let q1 = mirrored(&infer::predict(&model, &cfg, &mirrored(&case.image, 0), None, &one_pass, &device).unwrap(), 0);
     let asym = p1.data.iter().zip(&q1.data).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
     assert!(asym > 1e-4, "one pass is already mirror-symmetric ({asym}): the test proves nothing");
-    // the average lies between the passes' extremes, and in [0, 1]
-    assert!(p.data.iter().all(|v| (0.0..=1.0).contains(v)));
+    // it is the mean of the four passes, each mirrored back
+    let pass = |img: &calcmesh_mesh::Volume<f32>| infer::predict(&model, &cfg, img, None, &one_pass, &device).unwrap();
+    let i = &case.image;
+    let four = [
+        pass(i),
+        mirrored(&pass(&mirrored(i, 0)), 0),
+        mirrored(&pass(&mirrored(i, 1)), 1),
+        mirrored(&mirrored(&pass(&mirrored(&mirrored(i, 0), 1)), 1), 0),
+    ];
+    for (k, &v) in p.data.iter().enumerate() {
+        let mean = four.iter().map(|q| q.data[k]).sum::<f32>() / 4.0;
+        assert!((v - mean).abs() < 1e-6, "voxel {k}: {v} against the mean of the passes {mean}");
+    }
     // in a region: zero outside, and inside what the region cut out gives (its extents
     // are multiples of the network's, so no window reaches past it)
     let (lo, hi) = ([2, 0, 3], [14, 16, 11]);
@@ -269,9 +280,32 @@ fn mirrored_inference_is_mirror_equivariant_and_keeps_to_its_region() {
             assert_eq!(v, 0.0, "voxel {:?} outside the region", [i, j, l]);
         }
     }
-    // and an empty region is refused as with one pass
+    // a region narrower than a window (9 voxels along i: windows of 12 read 3 past it, to
+    // i = 14 in the single pass, from i = 0 in the mirrored ones): mirroring the image
+    // about the region's centre (i -> 14 - i, which maps voxels 0..15 onto each other)
+    // mirrors the result, since each mirrored pass reads the mirror image of what the
+    // single pass reads past the region
+    let region = Some(([3, 0, 0], [12, 16, 16]));
+    let r = infer::predict(&model, &cfg, &case.image, region, &tta, &device).unwrap();
+    let about = calcmesh_mesh::Volume::from_fn(case.image.dims, *case.image.affine(), |x, y, z| {
+        case.image.get_checked(14 - x as i64, y as i64, z as i64).unwrap_or(-1000.0)
+    });
+    let ra = infer::predict(&model, &cfg, &about, region, &tta, &device).unwrap();
+    let mut worst = 0.0f32;
+    for z in 0..16 {
+        for y in 0..16 {
+            for x in 3..12 {
+                worst = worst.max((r.get(x, y, z) - ra.get(14 - x, y, z)).abs());
+            }
+        }
+    }
+    assert!(worst < 1e-5, "mirrored about the region's centre, the result differs by {worst}");
+    // an empty region and unknown mirror bits are refused
     let e = infer::predict(&model, &cfg, &case.image, Some(([16, 0, 0], [20, 4, 4])), &tta, &device).unwrap_err();
     assert!(e.to_string().contains("holds no voxel"), "{e}");
+    let bad = InferOptions { mirror_axes: 0b1000, ..InferOptions::default() };
+    let e = infer::predict(&model, &cfg, &case.image, None, &bad, &device).unwrap_err();
+    assert!(e.to_string().contains("mirror_axes"), "{e}");
 }
 
 fn target(y: Vec<f32>, dims: [usize; 5]) -> Target {
@@ -432,7 +466,7 @@ fn a_finer_scan_is_segmented_on_the_model_grid_and_mapped_back() {
     let dice = 2.0 * inter as f64 / (pred + truth) as f64;
     assert!(dice > 0.5, "Dice {dice:.3} (pred {pred}, truth {truth})");
     // and better than the network run at the scan's own spacing (0.745 against 0.685 with
-    // the model shipped on 2026-12-25)
+    // one pass of the model shipped on 2026-12-25)
     let (lo0, hi0) = calcmesh_unet::data::mesh_box(&p.heart);
     let native =
         seg.segment(&p.image, Some(p.image.index_box(lo0, hi0, calcmesh_unet::data::HEART_MARGIN_MM))).unwrap();
