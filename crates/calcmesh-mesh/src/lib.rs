@@ -25,6 +25,7 @@ pub mod isosurface;
 pub mod mesh;
 mod predicates;
 pub mod quality;
+pub mod rng;
 pub mod shapes;
 pub mod spatial;
 pub mod surface;

@@ -535,11 +535,7 @@ impl FaceIndex {
 /// coordinate's bits, kind, offset and node index, in four interleaved lanes per chunk
 /// (independent chains, so the multiplies overlap) and chunks in parallel.
 fn fingerprint(mesh: &VolumeMesh) -> u64 {
-    fn mix(mut z: u64) -> u64 {
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
+    use crate::rng::mix64 as mix;
     fn chain<T: Copy + Sync>(items: &[T], word: impl Fn(T) -> u64 + Sync) -> u64 {
         let lanes = |c: &[T]| {
             let mut h = [1u64, 2, 3, 4];

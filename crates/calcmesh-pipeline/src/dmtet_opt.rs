@@ -117,7 +117,7 @@
 
 use crate::background::{BackgroundMesh, BgNode, NodeRole};
 use crate::dmtet::{dmtet_keyed, DmtetError, DmtetOutput, DmtetParams, Provenance, VertexKey};
-use crate::rng::SplitMix64;
+use calcmesh_mesh::rng::SplitMix64;
 use calcmesh_mesh::tet::{orient, volume as signed_volume};
 use calcmesh_mesh::vec3::{add, cross, dot, norm, scale, sub};
 use calcmesh_mesh::volume::Scalar;

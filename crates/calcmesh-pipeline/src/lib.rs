@@ -44,7 +44,6 @@ pub mod parts;
 pub mod postprocess;
 pub mod remesh;
 pub mod report;
-mod rng;
 pub mod seg_metrics;
 pub mod segment;
 pub mod tetrahedralize;

@@ -269,14 +269,8 @@ mod tests {
     /// row spans and over the bounding box: the same pixels and depths.
     #[test]
     fn row_spans_fill_exactly_the_pixels_the_bounding_box_loop_fills() {
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut uniform = move || {
-            state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = calcmesh_mesh::rng::SplitMix64(0x9e37_79b9_7f4a_7c15);
+        let mut uniform = move || rng.uniform();
         for (w, h) in [(4096usize, 64usize), (64, 4096)] {
             let (mut pa, mut pb) = (vec![[0u8; 3]; w * h], vec![[0u8; 3]; w * h]);
             let (mut da, mut db) = (vec![f64::INFINITY; w * h], vec![f64::INFINITY; w * h]);

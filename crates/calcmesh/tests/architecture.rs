@@ -361,8 +361,7 @@ const PIPELINE_STAGES: &[&str] = &[
 ];
 
 /// Modules below every stage: shared types and measurements, no stage logic.
-const PIPELINE_SUPPORT: &[&str] =
-    &["params", "parts", "report", "rng", "morphology", "metrics", "seg_metrics", "heart_check"];
+const PIPELINE_SUPPORT: &[&str] = &["params", "parts", "report", "morphology", "metrics", "seg_metrics", "heart_check"];
 
 /// The uses that break [`PIPELINE_STAGES`]' order: `stage -> module` for a support module
 /// that uses a stage, a stage that uses a later one, or a module in neither list.

@@ -1123,7 +1123,7 @@ impl Refinement {
 /// `points` each moved by a deterministic pseudo-random offset, uniform in `[-h, h)` per
 /// axis, from the generator seeded with `seed`.
 fn jitter(points: &[[f64; 3]], h: f64, seed: u64) -> Vec<[f64; 3]> {
-    let mut rng = crate::rng::SplitMix64(seed);
+    let mut rng = calcmesh_mesh::rng::SplitMix64(seed);
     points.iter().map(|p| p.map(|x| x + h * (2.0 * rng.uniform() - 1.0))).collect()
 }
 

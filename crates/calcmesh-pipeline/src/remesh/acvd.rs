@@ -3,8 +3,8 @@
 //! module docs of `remesh`, step 2).
 
 use super::surface::{dual_areas, Rings};
-use crate::rng::SplitMix64;
 use calcmesh_mesh::quality::{dot, sub};
+use calcmesh_mesh::rng::SplitMix64;
 use calcmesh_mesh::topology::EdgeMap;
 use calcmesh_mesh::TriSurface;
 use std::collections::{HashMap, VecDeque};
