@@ -282,7 +282,7 @@ fn mirrored_inference_is_mirror_equivariant_and_keeps_to_its_region() {
     }
     // a region narrower than a window (9 voxels along i: windows of 12 read 3 past it, to
     // i = 14 in the single pass, from i = 0 in the mirrored ones): mirroring the image
-    // about the region's centre (i -> 14 - i, which maps voxels 0..15 onto each other)
+    // about the region's centre (i -> 14 - i, which maps voxels 0 to 14 onto each other)
     // mirrors the result, since each mirrored pass reads the mirror image of what the
     // single pass reads past the region
     let region = Some(([3, 0, 0], [12, 16, 16]));
