@@ -109,11 +109,10 @@ pub fn predict(
         return Ok(out);
     }
     let (lo, r) = region_box(image, region, opts)?;
-    // a region narrower than a window: the single pass's windows read `over` voxels past
-    // its far end (predict_once's window edge; the window was checked there)
-    let (m, crop) = (config.multiple(), opts.window.unwrap_or(config.crop));
-    let over: [usize; 3] = std::array::from_fn(|a| crop.min(round_up(r[a], m)).saturating_sub(r[a]));
-    let ext: [usize; 3] = std::array::from_fn(|a| r[a] + over[a]);
+    // a region narrower than a window: the single pass's windows read past its far end,
+    // up to the window's edge
+    let w = window_edges(config, opts, r)?;
+    let ext: [usize; 3] = std::array::from_fn(|a| r[a].max(w[a]));
     // then every other combination of the mirrored axes, added in this order. Voxel x of
     // pass f's grid is image voxel `src(f, x)`: along a mirrored axis the region reversed,
     // and what the windows read past it lies past the region's near end, the mirror image
@@ -151,6 +150,18 @@ pub fn predict(
     Ok(out)
 }
 
+/// The edges of the windows over a region of extent `r`: the window (the model's crop
+/// unless `opts` gives one), or the extent rounded up to a multiple of the network's
+/// where that is smaller.
+fn window_edges(config: &UNetConfig, opts: &InferOptions, r: [usize; 3]) -> Result<[usize; 3], UnetError> {
+    let m = config.multiple();
+    let crop = opts.window.unwrap_or(config.crop);
+    if crop == 0 || !crop.is_multiple_of(m) {
+        return Err(UnetError::Input(format!("window {crop}: use a multiple of {m}")));
+    }
+    Ok(std::array::from_fn(|a| crop.min(round_up(r[a], m))))
+}
+
 /// The region's first voxel and extent, clamped to the image, or why there is none (or
 /// the overlap is out of range).
 fn region_box(
@@ -184,12 +195,7 @@ fn predict_once(
     device: &Device,
 ) -> Result<Volume<f32>, UnetError> {
     let (lo, r) = region_box(image, region, opts)?;
-    let m = config.multiple();
-    let crop = opts.window.unwrap_or(config.crop);
-    if crop == 0 || !crop.is_multiple_of(m) {
-        return Err(UnetError::Input(format!("window {crop}: use a multiple of {m}")));
-    }
-    let w: [usize; 3] = std::array::from_fn(|a| crop.min(round_up(r[a], m)));
+    let w = window_edges(config, opts, r)?;
     let g = gaussian_map(w, opts.gaussian);
     let starts: [Vec<usize>; 3] = std::array::from_fn(|a| window_starts(r[a], w[a], opts.overlap));
     let mut acc = vec![0f32; r[0] * r[1] * r[2]];
