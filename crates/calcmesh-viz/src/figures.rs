@@ -14,7 +14,7 @@
 //! ([`root_frame`]), so they work on any case, not only on phantoms.
 
 use crate::chart::{histogram, legend, Histogram, Marker, Series};
-use crate::render::{render, Camera, Scene};
+use crate::render::{Camera, Frame, Scene};
 use crate::slice::{
     direction_letters, draw_edge_letters, draw_scale_bar, draw_section, fill_mask, outline_mask, render_oblique,
     ObliqueView,
@@ -359,6 +359,74 @@ pub struct ValveFigure<'a> {
     pub panel_px: usize,
     /// Title.
     pub title: String,
+    /// The heart's part of the figure, made beforehand by [`valve_heart`] from the same
+    /// heart and tissue; made here when `None` or drawn for another frame or panel size.
+    pub heart_part: Option<&'a ValveHeart>,
+}
+
+/// The part of [`valve_figure`] drawn from the heart alone: the boundary of the heart
+/// cells each 3-D view shows (from the aorta: the leaflets and the wall below their top;
+/// from the front: the leaflets and the back half of the wall and LV) with its element
+/// edges, and those triangles filled. It needs no calcification, so it can be made while
+/// the calcification is being meshed; the figure is the same with it as without.
+#[derive(Clone, Debug)]
+pub struct ValveHeart {
+    frame: RootFrame,
+    panel_px: usize,
+    top: (Scene, Frame),
+    side: (Scene, Frame),
+}
+
+const VALVE_BACKGROUND: Rgb = [236, 236, 240];
+
+/// [`ValveHeart`] of `heart` (cell classes `tissue`) for the valve frame `fr` and panels of
+/// `panel_px` pixels.
+pub fn valve_heart(heart: &VolumeMesh, tissue: &[Tissue], fr: RootFrame, panel_px: usize) -> ValveHeart {
+    let tissue = |c: usize| tissue.get(c).copied().unwrap_or(Tissue::Other);
+    let centroid_of = |c: usize| {
+        let ns = heart.cell(c);
+        let k = ns.len().max(1) as f64;
+        ns.iter().fold([0.0; 3], |a, &n| {
+            let p = heart.nodes[n as usize];
+            [a[0] + p[0] / k, a[1] + p[1] / k, a[2] + p[2] / k]
+        })
+    };
+    let height = |p: [f64; 3]| dot(sub(p, fr.centre), fr.axis);
+    let cut = fr.leaflet_top + 1.0;
+    let shade = |c: usize| match tissue(c) {
+        Tissue::Leaflet(_) => palette::HEART_LEAFLET_3D,
+        Tissue::Lv => palette::HEART_LV_3D,
+        _ => palette::HEART_WALL_3D,
+    };
+    let near_valve = |c: usize| {
+        let p = centroid_of(c);
+        let h = height(p);
+        h <= cut && h >= -(fr.radius + 4.0)
+    };
+    let top_select = |c: usize| match tissue(c) {
+        Tissue::Leaflet(_) => true,
+        Tissue::Wall => heart.cell(c).iter().all(|&n| height(heart.nodes[n as usize]) <= cut) && near_valve(c),
+        _ => false,
+    };
+    // the back half of the wall at every height: calcification above the leaflets stays
+    // attached to the wall in the picture (the camera frames the valve)
+    let side_select = |c: usize| match tissue(c) {
+        Tissue::Leaflet(_) => true,
+        Tissue::Wall | Tissue::Lv => dot(sub(centroid_of(c), fr.centre), fr.anterior) < 0.0,
+        Tissue::Other => false,
+    };
+    let radius = fr.radius * 1.25 + 2.0;
+    let cam_top = Camera::looking_at(fr.centre, neg(fr.axis), fr.anterior, radius);
+    let cam_side = Camera::looking_at(fr.centre, neg(fr.anterior), fr.axis, radius);
+    let drawn = |select: &(dyn Fn(usize) -> bool + Sync), cam: &Camera| {
+        let mut s = Scene { edge_color: [70, 70, 76], ..Default::default() };
+        heart_scene(heart, select, shade, &mut s);
+        let mut f = Frame::new(cam, panel_px, panel_px, VALVE_BACKGROUND, 2);
+        f.fill(&s.triangles, &s.colors);
+        (s, f)
+    };
+    let (top, side) = rayon::join(|| drawn(&top_select, &cam_top), || drawn(&side_select, &cam_side));
+    ValveHeart { frame: fr, panel_px, top, side }
 }
 
 /// Triangles and quad-outline edges of the boundary of the selected heart cells.
@@ -417,77 +485,37 @@ fn label_render(c: &mut Canvas, cam: &Camera, title: &str, subtitle: &str, band:
 /// a side view with the front half of the wall removed. Heart grey, calcification
 /// orange, contact nodes red.
 pub fn valve_figure(v: &ValveFigure<'_>) -> Canvas {
-    let fr = v.frame;
-    let heart = v.heart;
-    let tissue = |c: usize| v.tissue.get(c).copied().unwrap_or(Tissue::Other);
-    let centroid_of = |c: usize| {
-        let ns = heart.cell(c);
-        let k = ns.len().max(1) as f64;
-        ns.iter().fold([0.0; 3], |a, &n| {
-            let p = heart.nodes[n as usize];
-            [a[0] + p[0] / k, a[1] + p[1] / k, a[2] + p[2] / k]
-        })
-    };
-    let height = |p: [f64; 3]| dot(sub(p, fr.centre), fr.axis);
-    let cut = fr.leaflet_top + 1.0;
-    let shade = |c: usize| match tissue(c) {
-        Tissue::Leaflet(_) => palette::HEART_LEAFLET_3D,
-        Tissue::Lv => palette::HEART_LV_3D,
-        _ => palette::HEART_WALL_3D,
-    };
-    let near_valve = |c: usize| {
-        let p = centroid_of(c);
-        let h = height(p);
-        h <= cut && h >= -(fr.radius + 4.0)
-    };
-    let top_select = |c: usize| match tissue(c) {
-        Tissue::Leaflet(_) => true,
-        Tissue::Wall => heart.cell(c).iter().all(|&n| height(heart.nodes[n as usize]) <= cut) && near_valve(c),
-        _ => false,
-    };
-    // the back half of the wall at every height: calcification above the leaflets stays
-    // attached to the wall in the picture (the camera frames the valve)
-    let side_select = |c: usize| match tissue(c) {
-        Tissue::Leaflet(_) => true,
-        Tissue::Wall | Tissue::Lv => dot(sub(centroid_of(c), fr.centre), fr.anterior) < 0.0,
-        Tissue::Other => false,
-    };
-    let calc_tris = |scene: &mut Scene| {
-        for t in 0..v.calcification.num_triangles() {
-            scene.triangles.push(v.calcification.corners(t));
-            scene.colors.push(palette::CALC);
+    let made;
+    let part = match v.heart_part {
+        Some(p) if p.frame == v.frame && p.panel_px == v.panel_px => p,
+        _ => {
+            made = valve_heart(v.heart, v.tissue, v.frame, v.panel_px);
+            &made
         }
     };
-    let px = v.panel_px;
-    let radius = fr.radius * 1.25 + 2.0;
-    let bg = [236, 236, 240];
-    // the two scenes, then the three panels, drawn in parallel
-    let ((mut top, mut side), cam_top, cam_side) = (
-        rayon::join(
-            || {
-                let mut s = Scene { edge_color: [70, 70, 76], ..Default::default() };
-                heart_scene(heart, top_select, shade, &mut s);
-                s
-            },
-            || {
-                let mut s = Scene { edge_color: [70, 70, 76], ..Default::default() };
-                heart_scene(heart, side_select, shade, &mut s);
-                s
-            },
-        ),
-        Camera::looking_at(fr.centre, neg(fr.axis), fr.anterior, radius),
-        Camera::looking_at(fr.centre, neg(fr.anterior), fr.axis, radius),
-    );
+    let ((top, top_frame), (side, side_frame)) = (&part.top, &part.side);
+    let (cam_top, cam_side) = (*top_frame.camera(), *side_frame.camera());
+    // each view's heart triangles are filled already; the calcification's come after them
+    let calc: Vec<[[f64; 3]; 3]> = (0..v.calcification.num_triangles()).map(|t| v.calcification.corners(t)).collect();
+    let calc_colors = vec![palette::CALC; calc.len()];
+    let with_calc = |frame: &Frame, scene: &Scene| {
+        let mut f = frame.clone();
+        f.fill(&calc, &calc_colors);
+        f.finish(scene)
+    };
     // 2. footprint: contact nodes on the heart, calcification hidden
-    let mut footprint = top.clone();
-    footprint.points = v.contact_nodes.clone();
-    footprint.point_color = palette::CONTACT;
-    footprint.point_radius = 1.6;
-    calc_tris(&mut top);
-    calc_tris(&mut side);
+    let footprint = Scene {
+        edges: top.edges.clone(),
+        edge_color: top.edge_color,
+        points: v.contact_nodes.clone(),
+        point_color: palette::CONTACT,
+        point_radius: 1.6,
+        ..Default::default()
+    };
+    let bg = VALVE_BACKGROUND;
     let (a, (b, c)) = rayon::join(
-        || render(&top, &cam_top, px, px, bg, 2),
-        || rayon::join(|| render(&footprint, &cam_top, px, px, bg, 2), || render(&side, &cam_side, px, px, bg, 2)),
+        || with_calc(top_frame, top),
+        || rayon::join(|| top_frame.clone().finish(&footprint), || with_calc(side_frame, side)),
     );
     let mut panels = vec![a, b, c];
     // 1. from the aorta, with calcification
@@ -707,11 +735,18 @@ mod tests {
             frame: f,
             panel_px: 160,
             title: "t".into(),
+            heart_part: None,
         };
         let c = valve_figure(&v);
         let orange = c.pixels.iter().filter(|p| p[0] > 150 && p[1] > 50 && p[1] < 140 && p[2] < 60).count();
         assert!(orange > 20, "calcification drawn: {orange}");
         assert!(c.pixels.iter().any(|p| p[0] > 150 && p[1] < 60 && p[2] > 30 && p[2] < 100), "contact node drawn");
+        // the heart's part made beforehand draws the same figure; one made for another
+        // panel size is not used
+        let part = valve_heart(&m, &tissue, f, 160);
+        assert!(valve_figure(&ValveFigure { heart_part: Some(&part), ..v.clone() }) == c, "prepared part changed it");
+        let other = valve_heart(&m, &tissue, f, 120);
+        assert!(valve_figure(&ValveFigure { heart_part: Some(&other), ..v.clone() }) == c, "wrong part used");
     }
 
     #[test]

@@ -189,7 +189,8 @@ fn fill_triangle(
 
 /// Renders a scene: z-buffer, two-sided Lambert shading from a light near the eye,
 /// `supersample`² samples per pixel (box-filtered), edge lines depth-tested with a
-/// small bias.
+/// small bias. The same as [`Frame::new`], [`Frame::fill`] with the scene's triangles and
+/// [`Frame::finish`].
 pub fn render(
     scene: &Scene,
     camera: &Camera,
@@ -198,65 +199,110 @@ pub fn render(
     background: Rgb,
     supersample: usize,
 ) -> Canvas {
-    let ss = supersample.max(1);
-    let (w, h) = (width * ss, height * ss);
-    let mut canvas = Canvas::new(w, h, background);
-    let mut depth = vec![f64::INFINITY; w * h];
-    let light = normalize([
-        -camera.forward[0] + 0.35 * camera.up[0] - 0.25 * camera.right()[0],
-        -camera.forward[1] + 0.35 * camera.up[1] - 0.25 * camera.right()[1],
-        -camera.forward[2] + 0.35 * camera.up[2] - 0.25 * camera.right()[2],
-    ]);
-    for (t, tri) in scene.triangles.iter().enumerate() {
-        let p = tri.map(|v| camera.project(v, w, h));
-        let n = normalize(cross(
-            [tri[1][0] - tri[0][0], tri[1][1] - tri[0][1], tri[1][2] - tri[0][2]],
-            [tri[2][0] - tri[0][0], tri[2][1] - tri[0][1], tri[2][2] - tri[0][2]],
-        ));
-        let lambert = dot(n, light).abs();
-        let shade = 0.22 + 0.78 * lambert;
-        let base = scene.colors.get(t).copied().unwrap_or([200, 200, 200]);
-        let col = base.map(|c| (c as f64 * shade).round().min(255.0) as u8);
-        let area = (p[1][0] - p[0][0]) * (p[2][1] - p[0][1]) - (p[2][0] - p[0][0]) * (p[1][1] - p[0][1]);
-        if area.abs() < 1e-12 {
-            continue;
+    let mut frame = Frame::new(camera, width, height, background, supersample);
+    frame.fill(&scene.triangles, &scene.colors);
+    frame.finish(scene)
+}
+
+/// A [`render`] in progress: the supersampled canvas and its depth buffer with the
+/// triangles filled so far. Triangles are filled in order (a later one wins only where it
+/// is strictly nearer), so a frame cloned after some triangles draws any scene that begins
+/// with them exactly as [`render`] would.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    canvas: Canvas,
+    depth: Vec<f64>,
+    camera: Camera,
+    supersample: usize,
+    light: [f64; 3],
+}
+
+impl Frame {
+    /// An empty frame: `background` everywhere, nothing drawn.
+    pub fn new(camera: &Camera, width: usize, height: usize, background: Rgb, supersample: usize) -> Frame {
+        let ss = supersample.max(1);
+        let (w, h) = (width * ss, height * ss);
+        let light = normalize([
+            -camera.forward[0] + 0.35 * camera.up[0] - 0.25 * camera.right()[0],
+            -camera.forward[1] + 0.35 * camera.up[1] - 0.25 * camera.right()[1],
+            -camera.forward[2] + 0.35 * camera.up[2] - 0.25 * camera.right()[2],
+        ]);
+        Frame {
+            canvas: Canvas::new(w, h, background),
+            depth: vec![f64::INFINITY; w * h],
+            camera: *camera,
+            supersample: ss,
+            light,
         }
-        fill_triangle(&p, area, col, &mut canvas.pixels, &mut depth, w, h, true);
     }
-    // edges: sample along each segment, draw where not hidden
-    let bias = 0.02 * camera.half_height;
-    for e in &scene.edges {
-        let a = camera.project(e[0], w, h);
-        let b = camera.project(e[1], w, h);
-        let len = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
-        let steps = (len * 1.5).ceil().max(1.0) as usize;
-        for s in 0..=steps {
-            let t = s as f64 / steps as f64;
-            let (x, y, z) = (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), a[2] + t * (b[2] - a[2]));
-            let (xi, yi) = (x.floor() as i64, y.floor() as i64);
-            if xi < 0 || yi < 0 || xi >= w as i64 || yi >= h as i64 {
+
+    /// The camera the frame is drawn with.
+    pub fn camera(&self) -> &Camera {
+        &self.camera
+    }
+
+    /// Fills `triangles` in order, triangle `t` shaded from `colors[t]` (light grey where
+    /// `colors` is shorter).
+    pub fn fill(&mut self, triangles: &[[[f64; 3]; 3]], colors: &[Rgb]) {
+        let (w, h) = (self.canvas.width, self.canvas.height);
+        for (t, tri) in triangles.iter().enumerate() {
+            let p = tri.map(|v| self.camera.project(v, w, h));
+            let n = normalize(cross(
+                [tri[1][0] - tri[0][0], tri[1][1] - tri[0][1], tri[1][2] - tri[0][2]],
+                [tri[2][0] - tri[0][0], tri[2][1] - tri[0][1], tri[2][2] - tri[0][2]],
+            ));
+            let lambert = dot(n, self.light).abs();
+            let shade = 0.22 + 0.78 * lambert;
+            let base = colors.get(t).copied().unwrap_or([200, 200, 200]);
+            let col = base.map(|c| (c as f64 * shade).round().min(255.0) as u8);
+            let area = (p[1][0] - p[0][0]) * (p[2][1] - p[0][1]) - (p[2][0] - p[0][0]) * (p[1][1] - p[0][1]);
+            if area.abs() < 1e-12 {
                 continue;
             }
-            let k = yi as usize * w + xi as usize;
-            if z <= depth[k] + bias {
-                let old = canvas.pixels[k];
-                canvas.pixels[k] = [0, 1, 2].map(|c| ((old[c] as u16 + 2 * scene.edge_color[c] as u16) / 3) as u8);
-            }
+            fill_triangle(&p, area, col, &mut self.canvas.pixels, &mut self.depth, w, h, true);
         }
     }
-    if scene.point_radius > 0.0 {
-        for &q in &scene.points {
-            let p = camera.project(q, w, h);
-            let (xi, yi) = (p[0].floor() as i64, p[1].floor() as i64);
-            if xi < 0 || yi < 0 || xi >= w as i64 || yi >= h as i64 {
-                continue;
-            }
-            if p[2] <= depth[yi as usize * w + xi as usize] + bias {
-                canvas.disc(p[0], p[1], scene.point_radius * ss as f64, scene.point_color);
+
+    /// Draws `scene`'s edges and points over the filled triangles (its triangles are not
+    /// drawn: [`Frame::fill`] them first) and box-filters the samples down to the picture.
+    pub fn finish(mut self, scene: &Scene) -> Canvas {
+        let (w, h, camera) = (self.canvas.width, self.canvas.height, self.camera);
+        let (canvas, depth) = (&mut self.canvas, &self.depth);
+        // edges: sample along each segment, draw where not hidden
+        let bias = 0.02 * camera.half_height;
+        for e in &scene.edges {
+            let a = camera.project(e[0], w, h);
+            let b = camera.project(e[1], w, h);
+            let len = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+            let steps = (len * 1.5).ceil().max(1.0) as usize;
+            for s in 0..=steps {
+                let t = s as f64 / steps as f64;
+                let (x, y, z) = (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), a[2] + t * (b[2] - a[2]));
+                let (xi, yi) = (x.floor() as i64, y.floor() as i64);
+                if xi < 0 || yi < 0 || xi >= w as i64 || yi >= h as i64 {
+                    continue;
+                }
+                let k = yi as usize * w + xi as usize;
+                if z <= depth[k] + bias {
+                    let old = canvas.pixels[k];
+                    canvas.pixels[k] = [0, 1, 2].map(|c| ((old[c] as u16 + 2 * scene.edge_color[c] as u16) / 3) as u8);
+                }
             }
         }
+        if scene.point_radius > 0.0 {
+            for &q in &scene.points {
+                let p = camera.project(q, w, h);
+                let (xi, yi) = (p[0].floor() as i64, p[1].floor() as i64);
+                if xi < 0 || yi < 0 || xi >= w as i64 || yi >= h as i64 {
+                    continue;
+                }
+                if p[2] <= depth[yi as usize * w + xi as usize] + bias {
+                    canvas.disc(p[0], p[1], scene.point_radius * self.supersample as f64, scene.point_color);
+                }
+            }
+        }
+        self.canvas.downsample(self.supersample)
     }
-    canvas.downsample(ss)
 }
 
 #[cfg(test)]
@@ -267,6 +313,32 @@ mod tests {
     /// inside test rounds most): well-shaped ones of every size, slivers, and nearly or
     /// exactly collinear ones along pixel-centre lines (a face seen edge-on), filled with
     /// row spans and over the bounding box: the same pixels and depths.
+    #[test]
+    fn a_frame_filled_in_two_parts_and_cloned_between_draws_what_render_draws() {
+        let mut rng = calcmesh_mesh::rng::SplitMix64(7);
+        let mut u = move || rng.uniform() * 20.0 - 10.0;
+        let mut scene =
+            Scene { edge_color: [10, 20, 30], point_color: [250, 0, 0], point_radius: 1.5, ..Default::default() };
+        for t in 0..400 {
+            let c = [u(), u(), u()];
+            scene.triangles.push(std::array::from_fn(|_| [c[0] + 0.3 * u(), c[1] + 0.3 * u(), c[2] + 0.3 * u()]));
+            scene.colors.push([(t % 200) as u8 + 40, 90, 200 - (t % 150) as u8]);
+            scene.edges.push([[u(), u(), u()], [u(), u(), u()]]);
+            scene.points.push([u(), u(), u()]);
+        }
+        let cam = Camera::looking_at([0.0; 3], [0.3, -1.0, 0.2], [0.0, 0.0, 1.0], 12.0);
+        let whole = render(&scene, &cam, 90, 70, [236, 236, 240], 2);
+        let mut frame = Frame::new(&cam, 90, 70, [236, 236, 240], 2);
+        frame.fill(&scene.triangles[..150], &scene.colors[..150]);
+        let kept = frame.clone();
+        frame.fill(&scene.triangles[150..], &scene.colors[150..]);
+        assert!(frame.finish(&scene) == whole, "two parts differ from one render");
+        let mut again = kept;
+        again.fill(&scene.triangles[150..], &scene.colors[150..]);
+        assert!(again.finish(&scene) == whole, "the clone differs");
+        assert!(whole.pixels.iter().filter(|p| **p != [236, 236, 240]).count() > 1000, "little was drawn");
+    }
+
     #[test]
     fn row_spans_fill_exactly_the_pixels_the_bounding_box_loop_fills() {
         let mut rng = calcmesh_mesh::rng::SplitMix64(0x9e37_79b9_7f4a_7c15);

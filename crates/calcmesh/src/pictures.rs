@@ -304,6 +304,7 @@ impl<'a> Scene<'a> {
             frame: f,
             panel_px: 400,
             title: "Calcified valve".into(),
+            heart_part: None,
         };
         Some(valve_figure(&fig))
     }
