@@ -46,4 +46,5 @@ pub mod remesh;
 pub mod report;
 pub mod seg_metrics;
 pub mod segment;
+pub mod side;
 pub mod tetrahedralize;

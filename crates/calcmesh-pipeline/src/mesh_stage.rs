@@ -23,9 +23,10 @@ use crate::metrics::{
     check_calc_surface, dice, slivers, surface_distances, tet_quality, HeartIndex, Slivers, SurfaceCheck, TetQuality,
 };
 use crate::parts::{PartMap, PartsError};
-use crate::remesh::{remesh_and_tetrahedralize, RemeshError, RemeshParams};
+use crate::remesh::{remesh_and_tetrahedralize_in, RemeshError, RemeshParams};
 use crate::report::{StageReport, Warning};
-use crate::tetrahedralize::{tetrahedralize, CalcMesh, ComponentInfo, TetError, TetgenParams};
+use crate::side;
+use crate::tetrahedralize::{tetrahedralize_with, CalcMesh, ComponentInfo, HeartContext, TetError, TetgenParams};
 use calcmesh_mesh::isosurface::grid_isosurface;
 use calcmesh_mesh::volume::Scalar;
 use calcmesh_mesh::{voxelize, MeshError, TriSurface, Volume, VolumeMesh};
@@ -367,23 +368,32 @@ pub fn mesh_checked<T: Scalar>(
     let Prepared { mut y, image_spacing, .. } = prep;
     let roles = check.roles;
     let fine = fine_spacing(&y);
-    let mut bg = background(heart, &roles, image_spacing, fine, Some(&y), &params.background)?;
     let clearance = params.background.defect_clearance_voxels * fine;
-    let small = params.background.small_component_voxels;
-    report.heart_defects = region::apply_defect_clearance(&mut y, heart, &mut bg, clearance, small)?;
-    report.stages.push(bg.report.clone());
-    let dm = if params.opt.enabled {
-        dmtet_opt(&bg, &y, &params.dmtet, &params.opt)?
-    } else {
-        dmtet(&bg, &y, &params.dmtet)?
-    };
-    report.stages.push(dm.report.clone());
+    // the heart's surfaces for the later stages (HeartContext) are built beside the
+    // background and DMTet: the background's TetGen run leaves cores idle (`side`)
+    let ctx = HeartContext::new(heart, &roles, params.tetrahedralize.merge_tolerance_mm);
+    let ((), early) = side::beside(
+        || ctx.prebuild(params.remesh.enabled),
+        || -> Result<_, MeshStageError> {
+            let mut bg = background(heart, &roles, image_spacing, fine, Some(&y), &params.background)?;
+            let small = params.background.small_component_voxels;
+            report.heart_defects = region::apply_defect_clearance(&mut y, heart, &mut bg, clearance, small)?;
+            report.stages.push(bg.report.clone());
+            let dm = if params.opt.enabled {
+                dmtet_opt(&bg, &y, &params.dmtet, &params.opt)?
+            } else {
+                dmtet(&bg, &y, &params.dmtet)?
+            };
+            report.stages.push(dm.report.clone());
+            Ok((bg, dm))
+        },
+    );
+    let (bg, dm) = early?;
     let (components, calc) = if params.remesh.enabled {
-        let r = remesh_and_tetrahedralize(
+        let r = remesh_and_tetrahedralize_in(
             &dm.components,
             fine,
-            heart,
-            &roles,
+            &ctx,
             &params.tetrahedralize,
             &params.improve,
             &params.remesh,
@@ -391,7 +401,10 @@ pub fn mesh_checked<T: Scalar>(
         report.stages.push(r.report);
         (r.components, r.calc)
     } else {
-        (dm.components.clone(), tetrahedralize(&dm.components, heart, &roles, &params.tetrahedralize, &params.improve)?)
+        (
+            dm.components.clone(),
+            tetrahedralize_with(&dm.components, &ctx, &params.tetrahedralize, &params.improve, None)?,
+        )
     };
     // the surfaces the tetrahedra bound: improved solids (crate::improve) have new ones
     let components = calc.final_components(&components);

@@ -772,8 +772,11 @@ struct FineTissue {
 
 impl HeartGeometry {
     fn new(heart: &VolumeMesh, roles: &[Role]) -> HeartGeometry {
-        let surfaces: [TriSurface; 5] =
-            std::array::from_fn(|s| boundary_surface(heart, |c| roles.get(c).and_then(|&r| slot(r)) == Some(s)));
+        let surfaces: Vec<TriSurface> = (0..5)
+            .into_par_iter()
+            .map(|s| boundary_surface(heart, |c| roles.get(c).and_then(|&r| slot(r)) == Some(s)))
+            .collect();
+        let surfaces: [TriSurface; 5] = surfaces.try_into().expect("one surface per slot");
         let bvh = surfaces.par_iter().map(TriangleBvh::new).collect();
         let leaflet_nodes: Vec<[f64; 3]> = surfaces[1..4].iter().flat_map(used_vertices).collect();
         let axis = RootAxis::of_leaflets(&leaflet_nodes);

@@ -396,3 +396,27 @@ fn hearts_with_harmless_defects_are_meshed_and_the_defects_reported() {
         }
     }
 }
+
+/// The post-processing's metrics, computed beside the meshing core (`side`), are in the
+/// report as when they ran in turn: the summary with CD_heart before and after, and their
+/// time listed right after the post-processing's; the heart context built beside the
+/// background leaves the mesh as it was (the same mesh with `--threads 1` and 2).
+#[test]
+fn metrics_made_beside_the_meshing_core_are_reported_in_order() {
+    use calcmesh_phantom::{generate, PhantomParams};
+    use calcmesh_pipeline::calcify::{calcify, Input, Mask};
+    use calcmesh_pipeline::config::Config;
+    let p = generate(&PhantomParams { size: 96, ..Default::default() }).unwrap();
+    let cfg = Config::default();
+    let seg = p.truth.map(f32::from);
+    let run = || calcify(Input::Segmentation(Mask::F32(&seg)), &p.heart, &cfg).expect("meshed");
+    let out = run();
+    let post = out.report.postprocess.as_ref().expect("the post-processing's summary");
+    assert!(post.before.cd_heart_mm.is_some() && post.after.cd_heart_mm.is_some(), "{post:?}");
+    let stages: Vec<&str> = out.report.timings.iter().map(|t| t.stage.as_str()).collect();
+    let at = stages.iter().position(|s| *s == "postprocess").expect("postprocess timed");
+    assert_eq!(stages.get(at + 1), Some(&"postprocess_metrics"), "{stages:?}");
+    assert!(out.y_ca2.is_some(), "y_ca2 kept");
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);
+    assert!(one.mesh.nodes == out.mesh.nodes && one.mesh.connectivity == out.mesh.connectivity, "threads changed it");
+}

@@ -89,6 +89,8 @@ pub struct State {
     pub roles: Option<Vec<Role>>,
     /// Boundary surface of the heart (valve tissue and LV), with provenance.
     pub heart_surface: Option<TriSurface>,
+    /// The valve figure's heart part, drawn while the pipeline ran.
+    pub valve_heart: Option<calcmesh_viz::figures::ValveHeart>,
     /// The segmentation read from --seg.
     pub seg_input: Option<Volume<f32>>,
     /// y0.

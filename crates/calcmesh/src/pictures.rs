@@ -4,13 +4,13 @@
 
 use crate::job::{Job, State};
 use calcmesh_mesh::topology::boundary_surface;
-use calcmesh_mesh::{TriSurface, Volume};
+use calcmesh_mesh::{TriSurface, Volume, VolumeMesh};
 use calcmesh_pipeline::calcify::StageTime;
 use calcmesh_pipeline::parts::Role;
 use calcmesh_viz::chart::{bar_chart, Bar};
 use calcmesh_viz::figures::{
-    focus_point, mask_focus, palette, quality_figure, root_frame, slice_figure, valve_figure, MaskLayer, SectionLayer,
-    SliceFigure, Tissue, ValveFigure,
+    focus_point, mask_focus, palette, quality_figure, root_frame, slice_figure, valve_figure, valve_heart, MaskLayer,
+    SectionLayer, SliceFigure, Tissue, ValveFigure, ValveHeart,
 };
 use calcmesh_viz::{Canvas, Window};
 use std::time::Instant;
@@ -92,6 +92,42 @@ pub fn timing_chart(times: &[StageTime], total: f64) -> Canvas {
     let bars: Vec<Bar> =
         times.iter().map(|t| Bar { label: t.stage.clone(), value: t.seconds, color: stage_color(&t.stage) }).collect();
     bar_chart(&format!("Stage wall time ({total:.2} s before the pictures)"), &bars, "s", 760)
+}
+
+/// Panel size of the valve figure, pixels.
+const VALVE_PANEL_PX: usize = 400;
+
+/// What the pictures need of the heart alone: the cells' roles, the tissue surface (the
+/// slices' mesh sections) and the valve figure's heart part. Made beside the pipeline
+/// (`calcmesh_pipeline::side`), it is drawn in otherwise idle time; `None` when the heart's
+/// sets do not name its tissue.
+pub struct HeartPictures {
+    roles: Vec<Role>,
+    surface: TriSurface,
+    valve: Option<ValveHeart>,
+}
+
+/// [`HeartPictures`] of the job's heart. A panic drawing the valve figure's part (a bug)
+/// leaves it out: the figure then tries again, where a panic costs the picture only.
+pub fn prepare(heart: &VolumeMesh, job: &Job) -> Option<HeartPictures> {
+    let roles = job.config.mesh.parts.classify(heart).ok()?.roles;
+    let surface = boundary_surface(heart, |c| roles.get(c).is_some_and(|r| *r != Role::Other));
+    let tissue: Vec<Tissue> = roles.iter().map(|&r| tissue_of(r)).collect();
+    let valve = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        root_frame(heart, &tissue).map(|f| valve_heart(heart, &tissue, f, VALVE_PANEL_PX))
+    }))
+    .ok()
+    .flatten();
+    Some(HeartPictures { roles, surface, valve })
+}
+
+/// Keeps `prepared` in the state for [`figures`].
+pub fn keep(st: &mut State, prepared: Option<HeartPictures>) {
+    if let Some(p) = prepared {
+        st.roles = Some(p.roles);
+        st.heart_surface = Some(p.surface);
+        st.valve_heart = p.valve;
+    }
 }
 
 /// The pictures of a run and the errors of those that could not be made.
@@ -302,9 +338,9 @@ impl<'a> Scene<'a> {
             calcification: calc,
             contact_nodes: contact,
             frame: f,
-            panel_px: 400,
+            panel_px: VALVE_PANEL_PX,
             title: "Calcified valve".into(),
-            heart_part: None,
+            heart_part: self.st.valve_heart.as_ref(),
         };
         Some(valve_figure(&fig))
     }

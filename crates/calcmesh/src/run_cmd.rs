@@ -31,9 +31,7 @@ use crate::progress::Stages;
 use crate::run_report::{Inputs, PictureInfo, RunReport, REPORT_SCHEMA_VERSION};
 use anyhow::{Context, Result};
 use calcmesh_io::{image, mesh_io, nifti, surface_io};
-use calcmesh_mesh::topology::boundary_surface;
 use calcmesh_pipeline::calcify::{calcify_with, CalcifyError, CalcifyReport, Hooks, Input, StageTime};
-use calcmesh_pipeline::parts::Role;
 use calcmesh_pipeline::report::Warning;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -402,7 +400,12 @@ fn algorithm(job: &Job, stages: &Stages, st: &mut State, report: &mut RunReport)
         ),
         _ => None,
     };
-    let hooks = Hooks { segmenter: unet.as_deref() };
+    // the pictures' heart part, drawn beside the meshing core (else after the run)
+    let prepared = std::sync::OnceLock::new();
+    let prepare = || {
+        let _ = prepared.set(crate::pictures::prepare(heart, job));
+    };
+    let hooks = Hooks { segmenter: unet.as_deref(), beside_meshing: Some(&prepare) };
     stages.start("check_inputs");
     let prior_timings = std::mem::take(&mut report.result.timings);
     let prior_warnings = std::mem::take(&mut report.result.warnings);
@@ -429,11 +432,8 @@ fn algorithm(job: &Job, stages: &Stages, st: &mut State, report: &mut RunReport)
     report.result.timings.splice(0..0, prior_timings);
     report.result.warnings.splice(0..0, prior_warnings);
     print_stage_lines(stages, &report.result, job);
-    // the tissue surface for the pictures (when the heart's sets name it)
-    if let Ok(roles) = job.config.mesh.parts.classify(heart) {
-        st.heart_surface = Some(boundary_surface(heart, |c| roles.roles.get(c).is_some_and(|r| *r != Role::Other)));
-        st.roles = Some(roles.roles);
-    }
+    let prepared = prepared.into_inner().unwrap_or_else(|| crate::pictures::prepare(heart, job));
+    crate::pictures::keep(st, prepared);
     failed.map_or(Ok(()), Err)
 }
 

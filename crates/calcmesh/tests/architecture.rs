@@ -361,7 +361,8 @@ const PIPELINE_STAGES: &[&str] = &[
 ];
 
 /// Modules below every stage: shared types and measurements, no stage logic.
-const PIPELINE_SUPPORT: &[&str] = &["params", "parts", "report", "morphology", "metrics", "seg_metrics", "heart_check"];
+const PIPELINE_SUPPORT: &[&str] =
+    &["params", "parts", "report", "morphology", "metrics", "seg_metrics", "heart_check", "side"];
 
 /// The uses that break [`PIPELINE_STAGES`]' order: `stage -> module` for a support module
 /// that uses a stage, a stage that uses a later one, or a module in neither list.

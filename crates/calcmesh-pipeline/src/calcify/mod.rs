@@ -49,6 +49,7 @@ use crate::mesh_stage::{self, MeshOutput, MeshReport, MeshStageError};
 use crate::parts::{PartsError, Role};
 use crate::postprocess::{self, PostprocessError};
 use crate::report::Warning;
+use crate::side;
 use calcmesh_mesh::spatial::TriangleBvh;
 use calcmesh_mesh::topology::boundary_surface;
 use calcmesh_mesh::{MeshError, TriSurface, Volume, VolumeMesh};
@@ -121,6 +122,11 @@ pub struct Hooks<'a> {
     /// then be the built-in adaptive threshold (`method = "unet"` needs the U-Net crate's
     /// segmenter here).
     pub segmenter: Option<&'a dyn Segmenter>,
+    /// The caller's work that needs nothing of the run (it must not wait for it), done
+    /// once beside the meshing core on the low-priority helper thread of [`crate::side`],
+    /// after the post-processing's metrics; not at all when an earlier stage failed. The
+    /// CLI draws the pictures' heart part there.
+    pub beside_meshing: Option<&'a (dyn Fn() + Sync)>,
 }
 
 /// Seconds of one stage.
@@ -313,21 +319,46 @@ fn calcify_in_image_frame(
     drop(cropped_image);
     run.partial.y0 = y0.clone();
     // ---- y_ca2
+    let mut post_report = None;
     if let (Some(y0), true) = (&y0, config.postprocess.enabled) {
         let mut params = config.postprocess.params.clone();
         params.upsample = fine_factor(y0.spacing(), params.upsample, config.postprocess.fine_spacing_mm);
         let post =
             run.stage("postprocess", || Ok(postprocess::postprocess(y0, heart, &config.mesh.parts, &params)?))?;
-        let t = Instant::now();
-        let tissue = boundary_surface(heart, |c| roles.get(c).is_some_and(|r| *r != Role::Other));
-        let summary = postprocess_summary(y0, &post.y_ca2, post.report.clone(), &TriangleBvh::new(&tissue));
-        run.time("postprocess_metrics", t);
         run.partial.report.warnings.extend(post.report.warnings.iter().cloned());
-        run.partial.report.postprocess = Some(summary);
         run.partial.y_ca2 = Some(post.y_ca2);
+        post_report = Some(post.report);
     }
-    // ---- the meshing core
-    let out = run.mesh(input, y0.as_ref(), heart, check, config)?;
+    // ---- the meshing core, and beside it the post-processing's metrics (they read only
+    // y0, y_ca2 and the heart: `side`) and the caller's work
+    let y_ca2 = run.partial.y_ca2.take();
+    let beside_meshing = || {
+        let metrics = || {
+            let (y0, y_ca2, report) = (y0.as_ref()?, y_ca2.as_ref()?, post_report?);
+            let t = Instant::now();
+            let tissue = boundary_surface(heart, |c| roles.get(c).is_some_and(|r| *r != Role::Other));
+            let summary = postprocess_summary(y0, y_ca2, report, &TriangleBvh::new(&tissue));
+            Some((summary, t.elapsed().as_secs_f64()))
+        };
+        let summary = metrics();
+        if let Some(work) = hooks.beside_meshing {
+            work();
+        }
+        summary
+    };
+    let (summary, out) =
+        side::beside(beside_meshing, || run.mesh(input, y0.as_ref(), y_ca2.as_ref(), heart, check, config));
+    let out = match out {
+        Ok(out) => {
+            add_postprocess_summary(&mut run.partial, y_ca2, summary);
+            out
+        }
+        Err(mut e) => {
+            // the failed meshing core's partial results keep y_ca2 and the metrics
+            add_postprocess_summary(&mut e.partial, y_ca2, summary);
+            return Err(e);
+        }
+    };
     let mut report = run.partial.report;
     report.warnings.extend(out.report.warnings.iter().cloned());
     report.failed_checks = out.report.metrics.failure.clone();
@@ -341,6 +372,22 @@ fn calcify_in_image_frame(
     report.y_ca2_grid = meshed.as_ref().map(|y| fine_grid(y, reference));
     report.mesh = Some(out.report);
     Ok(Calcified { mesh: out.mesh, calc_surface: out.calc_surface, y0, y_ca2: meshed, report })
+}
+
+/// `y_ca2` and the post-processing's metrics (with their time, listed after the
+/// post-processing's) into `partial`.
+fn add_postprocess_summary(
+    partial: &mut Partial,
+    y_ca2: Option<Volume<u8>>,
+    summary: Option<(PostprocessSummary, f64)>,
+) {
+    partial.y_ca2 = y_ca2;
+    if let Some((summary, seconds)) = summary {
+        let timings = &mut partial.report.timings;
+        let at = timings.iter().position(|t| t.stage == "postprocess").map_or(timings.len(), |i| i + 1);
+        timings.insert(at, StageTime { stage: "postprocess_metrics".into(), seconds });
+        partial.report.postprocess = Some(summary);
+    }
 }
 
 /// The configuration is in range, the heart mesh is sound where it matters and its sets
@@ -434,13 +481,14 @@ impl Run {
         &mut self,
         input: Input<'_>,
         y0: Option<&Volume<u8>>,
+        y_ca2: Option<&Volume<u8>>,
         heart: &VolumeMesh,
         check: HeartCheck,
         config: &Config,
     ) -> Result<MeshOutput, CalcifyError> {
         let mut params = config.mesh.clone();
         let t = Instant::now();
-        let result = match (&self.partial.y_ca2, input) {
+        let result = match (y_ca2, input) {
             (Some(y), _) => {
                 // y_ca2 is on the fine grid; the offset counts in image voxels
                 params.resample_factor = 1;

@@ -179,9 +179,14 @@ impl<'h> TissueGuard<'h> {
         TissueGuard { heart, surface: OnceLock::new(), merge_tolerance_mm }
     }
 
+    /// Builds the surface's BVH now (otherwise the first [`Self::clear`] does).
+    pub fn prepare(&self) -> &TriangleBvh {
+        self.surface.get_or_init(|| TriangleBvh::new(&topology::boundary_surface(self.heart, |_| true)))
+    }
+
     /// Whether a vertex may move from `from` to `to`.
     fn clear(&self, from: [f64; 3], to: [f64; 3]) -> bool {
-        let tissue = self.surface.get_or_init(|| TriangleBvh::new(&topology::boundary_surface(self.heart, |_| true)));
+        let tissue = self.prepare();
         let d0 = tissue.distance(from);
         let step = calcmesh_mesh::quality::norm(calcmesh_mesh::quality::sub(to, from));
         step < d0 - 10.0 * self.merge_tolerance_mm || tissue.distance(to) >= d0 && !tissue.intersects_segment(from, to)

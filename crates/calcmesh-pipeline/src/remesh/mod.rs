@@ -117,8 +117,8 @@ use crate::improve::ImproveParams;
 use crate::metrics::TetQuality;
 use crate::parts::CellRoles;
 use crate::report::StageReport;
-use crate::tetrahedralize::{tetrahedralize_with, CalcMesh, TetRun, TetgenParams};
-use calcmesh_mesh::{topology, VolumeMesh};
+use crate::tetrahedralize::{tetrahedralize_with, CalcMesh, HeartContext, TetRun, TetgenParams};
+use calcmesh_mesh::VolumeMesh;
 use rounds::chains;
 use select::{choose, crossing_solids, run_quality};
 use serde::{Deserialize, Serialize};
@@ -180,16 +180,30 @@ pub fn remesh_and_tetrahedralize(
     improve: &ImproveParams,
     params: &RemeshParams,
 ) -> Result<RemeshOutput, RemeshError> {
+    let heart = HeartContext::new(heart, roles, tet.merge_tolerance_mm);
+    remesh_and_tetrahedralize_in(components, spacing_mm, &heart, tet, improve, params)
+}
+
+/// [`remesh_and_tetrahedralize`] with the heart's surfaces in `heart` (built there when
+/// first used, or before).
+pub(crate) fn remesh_and_tetrahedralize_in(
+    components: &[CalcSurface],
+    spacing_mm: f64,
+    heart: &HeartContext<'_>,
+    tet: &TetgenParams,
+    improve: &ImproveParams,
+    params: &RemeshParams,
+) -> Result<RemeshOutput, RemeshError> {
     let _span = tracing::info_span!("remesh").entered();
     let t0 = Instant::now();
     params.validate()?;
     let mut report = StageReport::new("remesh");
     let t = Instant::now();
-    let heart_surface = topology::boundary_surface(heart, |c| roles.roles.get(c).is_some_and(|r| r.is_valve_tissue()));
+    let (heart_surface, heart_bvh) = heart.valve();
     report.step("heart_surface", t);
     let t = Instant::now();
     let (chains, mut runs): (Vec<SolidRounds>, Vec<Vec<Option<TetRun>>>) =
-        chains(components, spacing_mm, &heart_surface, params, Some(tet))?.into_iter().unzip();
+        chains(components, spacing_mm, (heart_surface, heart_bvh), params, Some(tet))?.into_iter().unzip();
     report.step("rounds_and_tetgen", t);
     let t = Instant::now();
     let mut solid_info = solid_reports(&chains, &runs, params);
@@ -199,7 +213,7 @@ pub fn remesh_and_tetrahedralize(
     let (out_components, chosen_runs) = chosen_surfaces(components, &chains, &mut solid_info, &mut runs);
     // the stitching is the tetrahedralize stage's (its own report, timed there), not this one's
     let t_stitch = Instant::now();
-    let calc = tetrahedralize_with(&out_components, heart, roles, tet, improve, Some(chosen_runs))?;
+    let calc = tetrahedralize_with(&out_components, heart, tet, improve, Some(chosen_runs))?;
     let stitch_s = t_stitch.elapsed().as_secs_f64();
     report_counts(&mut report, &solid_info, components, &out_components);
     report.steps.push(crate::report::Step {

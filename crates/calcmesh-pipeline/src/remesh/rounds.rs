@@ -146,7 +146,8 @@ pub fn remesh_candidates(
     heart_surface: &TriSurface,
     params: &RemeshParams,
 ) -> Result<Vec<SolidRounds>, RemeshError> {
-    Ok(chains(components, spacing_mm, heart_surface, params, None)?.into_iter().map(|(c, _)| c).collect())
+    let heart_bvh = TriangleBvh::new(heart_surface);
+    Ok(chains(components, spacing_mm, (heart_surface, &heart_bvh), params, None)?.into_iter().map(|(c, _)| c).collect())
 }
 
 /// A solid's rounds with the TetGen run of each candidate (when asked for).
@@ -154,10 +155,11 @@ pub(super) type Chain = (SolidRounds, Vec<Option<TetRun>>);
 
 /// The rounds of every solid; with `tet`, each candidate is tetrahedralised as soon as it
 /// exists and a solid stops after [`RemeshParams::patience`] rounds without a better one.
+/// `heart` is the wall + leaflet boundary and its BVH.
 pub(super) fn chains(
     components: &[CalcSurface],
     spacing_mm: f64,
-    heart_surface: &TriSurface,
+    (heart_surface, heart_bvh): (&TriSurface, &TriangleBvh),
     params: &RemeshParams,
     tet: Option<&TetgenParams>,
 ) -> Result<Vec<Chain>, RemeshError> {
@@ -165,7 +167,6 @@ pub(super) fn chains(
     if !(spacing_mm > 0.0 && spacing_mm.is_finite()) {
         return Err(RemeshError::BadParams(format!("spacing_mm {spacing_mm} must be positive")));
     }
-    let heart_bvh = TriangleBvh::new(heart_surface);
     let solid_list = solids(components);
     let evaluate = |cand: &[CalcSurface]| -> Option<TetRun> {
         let tet = tet?;
@@ -177,7 +178,7 @@ pub(super) fn chains(
         .map(|members| {
             let t = Instant::now();
             let inputs: Vec<CalcSurface> = members.iter().map(|&m| components[m].clone()).collect();
-            let ctx = SolidCtx::new(members[0], inputs.clone(), heart_surface, &heart_bvh, spacing_mm);
+            let ctx = SolidCtx::new(members[0], inputs.clone(), heart_surface, heart_bvh, spacing_mm);
             let mut out = SolidRounds { members: members.clone(), ..Default::default() };
             let mut runs = vec![evaluate(&inputs)];
             let mut quality = vec![runs[0].as_ref().and_then(run_quality)];

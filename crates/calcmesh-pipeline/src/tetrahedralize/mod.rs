@@ -46,8 +46,10 @@ use crate::dmtet::CalcSurface;
 use crate::improve::{ImproveParams, TissueGuard};
 use crate::parts::CellRoles;
 use crate::report::StageReport;
-use calcmesh_mesh::{TriSurface, VolumeMesh};
+use calcmesh_mesh::spatial::TriangleBvh;
+use calcmesh_mesh::{topology, TriSurface, VolumeMesh};
 use rayon::prelude::*;
+use std::sync::OnceLock;
 use std::time::Instant;
 
 mod output;
@@ -62,6 +64,55 @@ pub(crate) use solids::{solid_plc, solids};
 pub(crate) use tetgen::{run_tetgen, TetRun};
 pub use tetgen::{TetgenFailure, TryError};
 
+/// What the stages after the background need of the whole heart, each built once when
+/// first asked for: the guard of the improvement's moves (the heart's boundary), the
+/// leaflets' and the wall's surfaces for the stitching, and the wall + leaflet boundary
+/// with its BVH for the remeshing. Their cost grows with the heart mesh, not with the
+/// calcification, so `mesh` builds them ([`HeartContext::prebuild`]) beside the background
+/// and DMTet, on the helper thread of [`crate::side`]: the background's TetGen run, in a
+/// child process, leaves cores idle.
+pub(crate) struct HeartContext<'h> {
+    pub(crate) heart: &'h VolumeMesh,
+    pub(crate) roles: &'h CellRoles,
+    guard: TissueGuard<'h>,
+    parts: OnceLock<stitch::PartIndex>,
+    valve: OnceLock<(TriSurface, TriangleBvh)>,
+}
+
+impl<'h> HeartContext<'h> {
+    /// Nothing is built yet; `merge_tolerance_mm` is the stitching tolerance
+    /// ([`TetgenParams::merge_tolerance_mm`]).
+    pub(crate) fn new(heart: &'h VolumeMesh, roles: &'h CellRoles, merge_tolerance_mm: f64) -> Self {
+        HeartContext {
+            heart,
+            roles,
+            guard: TissueGuard::new(heart, merge_tolerance_mm),
+            parts: OnceLock::new(),
+            valve: OnceLock::new(),
+        }
+    }
+
+    /// Builds everything now, in parallel (the wall + leaflet boundary only `with_valve`:
+    /// only the remeshing uses it).
+    pub(crate) fn prebuild(&self, with_valve: bool) {
+        rayon::join(|| rayon::join(|| self.parts(), || self.guard.prepare()), || with_valve.then(|| self.valve()));
+    }
+
+    fn parts(&self) -> &stitch::PartIndex {
+        self.parts.get_or_init(|| stitch::part_index(self.heart, self.roles))
+    }
+
+    /// The wall + leaflet boundary surface (`vertex_node` = heart nodes) and its BVH.
+    pub(crate) fn valve(&self) -> &(TriSurface, TriangleBvh) {
+        self.valve.get_or_init(|| {
+            let roles = &self.roles.roles;
+            let s = topology::boundary_surface(self.heart, |c| roles.get(c).is_some_and(|r| r.is_valve_tissue()));
+            let bvh = TriangleBvh::new(&s);
+            (s, bvh)
+        })
+    }
+}
+
 /// Tetrahedralises every solid (an outer component with its cavities) and stitches it to
 /// the heart (see the [module docs](self)).
 pub fn tetrahedralize(
@@ -71,7 +122,8 @@ pub fn tetrahedralize(
     params: &TetgenParams,
     improve: &ImproveParams,
 ) -> Result<CalcMesh, TetError> {
-    tetrahedralize_with(comps, heart, roles, params, improve, None)
+    let heart = HeartContext::new(heart, roles, params.merge_tolerance_mm);
+    tetrahedralize_with(comps, &heart, params, improve, None)
 }
 
 /// [`tetrahedralize`] with the TetGen outcomes of the solids ([`solids`] order) already
@@ -79,8 +131,7 @@ pub fn tetrahedralize(
 /// assignment, the improvement and the stitching run.
 pub(crate) fn tetrahedralize_with(
     comps: &[CalcSurface],
-    heart: &VolumeMesh,
-    roles: &CellRoles,
+    ctx: &HeartContext<'_>,
     params: &TetgenParams,
     improve: &ImproveParams,
     runs: Option<Vec<TetRun>>,
@@ -91,7 +142,8 @@ pub(crate) fn tetrahedralize_with(
     improve.validate()?;
     let mut report = StageReport::new("tetrahedralize");
     let t = Instant::now();
-    let parts = stitch::part_index(heart, roles);
+    let heart = ctx.heart;
+    let parts = ctx.parts();
     report.step("part_index", t);
     let t = Instant::now();
     let solids = solids(comps);
@@ -101,12 +153,13 @@ pub(crate) fn tetrahedralize_with(
         _ => surfaces.par_iter().zip(&solids).map(|(s, m)| run_tetgen(s, params, m.len() > 1)).collect(),
     };
     // the heart's surface, for the guard of the moves: built when a move is first tested
-    let guard = TissueGuard::new(heart, params.merge_tolerance_mm);
+    // (or already, by HeartContext::prebuild)
+    let guard = &ctx.guard;
     let results: Vec<SolidResult> = surfaces
         .par_iter()
         .zip(&solids)
         .zip(runs.into_par_iter())
-        .map(|((surface, members), run)| solid_result(surface, members, run, comps, &parts, &guard, improve))
+        .map(|((surface, members), run)| solid_result(surface, members, run, comps, parts, guard, improve))
         .collect();
     report.step("tetgen", t);
     let t = Instant::now();
@@ -136,7 +189,7 @@ pub(crate) fn tetrahedralize_with(
             &out.points,
             &out.tets,
             &surface,
-            &parts,
+            parts,
             heart,
             params.merge_tolerance_mm,
         );
