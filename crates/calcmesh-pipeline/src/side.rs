@@ -3,32 +3,35 @@
 //! [`beside`] runs a job on a helper thread of lowered priority while the caller goes on.
 //! A run leaves cores idle: TetGen meshes the background on one core in a child process
 //! while the others wait, and every stage has serial parts. The helper runs in those
-//! gaps, so a job that needs only what is known already (the post-processing's metrics,
-//! the heart's part of the report's pictures) no longer adds its own time to the run. At a
-//! lowered priority it takes little from the stages running beside it on a busy machine.
+//! gaps, so on a machine with idle cores a job that needs only what is known already (the
+//! post-processing's metrics, the heart's part of the report's pictures) no longer adds
+//! its own time to the run; at its lowered priority it takes little from the stages
+//! running beside it.
 //!
-//! Results do not depend on it: the job computes the same value whenever it runs, and
-//! nothing else reads what it works on. The helper is a one-thread rayon pool, so the
-//! job's own parallel loops run on it, one after another, and never wait for the workers
-//! the pipeline is using (nor hold one: `--threads 1` keeps its one worker).
+//! When the caller is done first and the helper has not begun the job (it got no core:
+//! every core busy), the caller runs the job itself, as it would have without a helper.
+//! Only a job the helper has begun is waited for; on a machine whose cores are all busy
+//! with other work, that wait can be longer than the job would have taken the caller.
+//!
+//! Results do not depend on any of it: the job computes the same value wherever and
+//! whenever it runs, and nothing else reads what it works on. It must never wait for
+//! anything the caller's work holds. Each call has its own helper: a one-thread rayon
+//! pool, so the job's parallel loops run on it, one after another, and never wait for
+//! the workers the pipeline is using (nor hold one: `--threads 1` keeps its one worker).
 
-use std::sync::OnceLock;
+use std::sync::Mutex;
 
 /// Nice value of the helper thread (Linux; elsewhere it keeps the default priority).
 const HELPER_NICE: i32 = 10;
 
-fn helper() -> Option<&'static rayon::ThreadPool> {
-    static POOL: OnceLock<Option<rayon::ThreadPool>> = OnceLock::new();
-    POOL.get_or_init(|| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .thread_name(|_| "calcmesh-side".into())
-            .start_handler(|_| lower_priority())
-            .build()
-            .map_err(|e| tracing::debug!("no helper thread ({e}); side jobs run in turn"))
-            .ok()
-    })
-    .as_ref()
+fn helper() -> Option<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .thread_name(|_| "calcmesh-side".into())
+        .start_handler(|_| lower_priority())
+        .build()
+        .map_err(|e| tracing::debug!("no helper thread ({e}); the side job runs after the main work"))
+        .ok()
 }
 
 #[cfg(target_os = "linux")]
@@ -46,36 +49,51 @@ fn lower_priority() {
     let _ = HELPER_NICE;
 }
 
-/// `side()` on the helper thread while `main()` runs on this one; both values, when both
-/// are done. Without a helper (no thread could be made) `side` runs first, then `main`.
-/// A panic in either is raised here once both have ended.
+/// `side()` on a helper thread while `main()` runs on this one; both values, when both
+/// are done. When `main` ends before the helper has begun `side`, or no helper thread
+/// could be made, `side` runs here after `main`. A panic in either is raised here once
+/// both have ended.
 pub fn beside<A: Send, B>(side: impl FnOnce() -> A + Send, main: impl FnOnce() -> B) -> (A, B) {
-    let Some(pool) = helper() else {
-        let a = side();
-        return (a, main());
+    let job = Mutex::new(Some(side));
+    let value = Mutex::new(None);
+    // whoever takes the job first runs it: the helper, or this thread after `main`
+    let run = || {
+        let taken = job.lock().unwrap_or_else(|e| e.into_inner()).take();
+        if let Some(f) = taken {
+            let a = f();
+            *value.lock().unwrap_or_else(|e| e.into_inner()) = Some(a);
+        }
     };
-    let mut a = None;
-    let b = pool.in_place_scope(|s| {
-        s.spawn(|_| a = Some(side()));
-        main()
-    });
-    (a.expect("the scope waited for the side job"), b)
+    let b = match helper() {
+        Some(pool) => pool.in_place_scope(|s| {
+            s.spawn(|_| run());
+            let b = main();
+            run();
+            b
+        }),
+        None => {
+            let b = main();
+            run();
+            b
+        }
+    };
+    let a = value.into_inner().unwrap_or_else(|e| e.into_inner());
+    (a.expect("the side job ran"), b)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use rayon::prelude::*;
-    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
     #[test]
-    fn both_values_come_back_and_the_side_job_runs_on_another_thread() {
+    fn both_values_come_back_and_main_runs_on_the_callers_thread() {
         let here = std::thread::current().id();
         let (side, main) = beside(|| std::thread::current().id(), || std::thread::current().id());
         assert_eq!(main, here);
-        if helper().is_some() {
-            assert_ne!(side, here, "the side job ran on the caller's thread");
-        }
+        // the helper may not have begun before main ended: then the job ran here
+        let _ = side;
     }
 
     #[test]
@@ -92,7 +110,7 @@ mod tests {
                 started.load(Ordering::SeqCst)
             },
         );
-        assert!(waited || helper().is_none(), "the side job did not run beside main");
+        assert!(waited, "the side job did not run beside main");
     }
 
     #[test]
@@ -105,6 +123,22 @@ mod tests {
         });
         assert_eq!(s, (0..100_000u64).map(|x| x * x).sum::<u64>());
         assert_eq!(m, 499_500);
+    }
+
+    #[test]
+    fn the_side_job_runs_exactly_once_whoever_takes_it() {
+        // main returns at once: the helper or the caller takes the job, never both
+        for k in 0..200u64 {
+            let runs = AtomicUsize::new(0);
+            let (v, ()) = beside(
+                || {
+                    runs.fetch_add(1, Ordering::SeqCst);
+                    k * k
+                },
+                || (),
+            );
+            assert_eq!((runs.load(Ordering::SeqCst), v), (1, k * k));
+        }
     }
 
     #[test]

@@ -360,7 +360,8 @@ pub struct ValveFigure<'a> {
     /// Title.
     pub title: String,
     /// The heart's part of the figure, made beforehand by [`valve_heart`] from the same
-    /// heart and tissue; made here when `None` or drawn for another frame or panel size.
+    /// heart and tissue; made here when `None`, or drawn for another frame, panel size or
+    /// number of nodes, cells or tissue classes.
     pub heart_part: Option<&'a ValveHeart>,
 }
 
@@ -373,6 +374,9 @@ pub struct ValveFigure<'a> {
 pub struct ValveHeart {
     frame: RootFrame,
     panel_px: usize,
+    /// Nodes, cells and tissue classes of the heart it was drawn from (a cheap check that
+    /// it is the figure's heart).
+    sizes: [usize; 3],
     top: (Scene, Frame),
     side: (Scene, Frame),
 }
@@ -382,6 +386,7 @@ const VALVE_BACKGROUND: Rgb = [236, 236, 240];
 /// [`ValveHeart`] of `heart` (cell classes `tissue`) for the valve frame `fr` and panels of
 /// `panel_px` pixels.
 pub fn valve_heart(heart: &VolumeMesh, tissue: &[Tissue], fr: RootFrame, panel_px: usize) -> ValveHeart {
+    let tissue_len = tissue.len();
     let tissue = |c: usize| tissue.get(c).copied().unwrap_or(Tissue::Other);
     let centroid_of = |c: usize| {
         let ns = heart.cell(c);
@@ -426,7 +431,7 @@ pub fn valve_heart(heart: &VolumeMesh, tissue: &[Tissue], fr: RootFrame, panel_p
         (s, f)
     };
     let (top, side) = rayon::join(|| drawn(&top_select, &cam_top), || drawn(&side_select, &cam_side));
-    ValveHeart { frame: fr, panel_px, top, side }
+    ValveHeart { frame: fr, panel_px, sizes: [heart.num_nodes(), heart.num_cells(), tissue_len], top, side }
 }
 
 /// Triangles and quad-outline edges of the boundary of the selected heart cells.
@@ -487,7 +492,13 @@ fn label_render(c: &mut Canvas, cam: &Camera, title: &str, subtitle: &str, band:
 pub fn valve_figure(v: &ValveFigure<'_>) -> Canvas {
     let made;
     let part = match v.heart_part {
-        Some(p) if p.frame == v.frame && p.panel_px == v.panel_px => p,
+        Some(p)
+            if p.frame == v.frame
+                && p.panel_px == v.panel_px
+                && p.sizes == [v.heart.num_nodes(), v.heart.num_cells(), v.tissue.len()] =>
+        {
+            p
+        }
         _ => {
             made = valve_heart(v.heart, v.tissue, v.frame, v.panel_px);
             &made
