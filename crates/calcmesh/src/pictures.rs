@@ -107,17 +107,22 @@ pub struct HeartPictures {
     valve: Option<ValveHeart>,
 }
 
-/// [`HeartPictures`] of the job's heart. A panic drawing the valve figure's part (a bug)
-/// leaves it out: the figure then tries again, where a panic costs the picture only.
-pub fn prepare(heart: &VolumeMesh, job: &Job) -> Option<HeartPictures> {
+/// [`HeartPictures`] of the job's heart, the valve figure's part only `with_valve` (there is
+/// no valve figure without a calcified mesh). A panic drawing that part (a bug) leaves it
+/// out: the figure then tries again, where a panic costs the picture only.
+pub fn prepare(heart: &VolumeMesh, job: &Job, with_valve: bool) -> Option<HeartPictures> {
     let roles = job.config.mesh.parts.classify(heart).ok()?.roles;
     let surface = boundary_surface(heart, |c| roles.get(c).is_some_and(|r| *r != Role::Other));
     let tissue: Vec<Tissue> = roles.iter().map(|&r| tissue_of(r)).collect();
-    let valve = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        root_frame(heart, &tissue).map(|f| valve_heart(heart, &tissue, f, VALVE_PANEL_PX))
-    }))
-    .ok()
-    .flatten();
+    let valve = with_valve
+        .then(|| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                root_frame(heart, &tissue).map(|f| valve_heart(heart, &tissue, f, VALVE_PANEL_PX))
+            }))
+            .ok()
+            .flatten()
+        })
+        .flatten();
     Some(HeartPictures { roles, surface, valve })
 }
 

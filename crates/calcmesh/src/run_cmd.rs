@@ -403,7 +403,7 @@ fn algorithm(job: &Job, stages: &Stages, st: &mut State, report: &mut RunReport)
     // the pictures' heart part, drawn beside the meshing core (else after the run)
     let prepared = std::sync::OnceLock::new();
     let prepare = || {
-        let _ = prepared.set(crate::pictures::prepare(heart, job));
+        let _ = prepared.set(crate::pictures::prepare(heart, job, true));
     };
     let hooks = Hooks { segmenter: unet.as_deref(), beside_meshing: Some(&prepare) };
     stages.start("check_inputs");
@@ -432,7 +432,8 @@ fn algorithm(job: &Job, stages: &Stages, st: &mut State, report: &mut RunReport)
     report.result.timings.splice(0..0, prior_timings);
     report.result.warnings.splice(0..0, prior_warnings);
     print_stage_lines(stages, &report.result, job);
-    let prepared = prepared.into_inner().unwrap_or_else(|| crate::pictures::prepare(heart, job));
+    // (the hook did not run: a stage before the meshing core failed, so no valve figure)
+    let prepared = prepared.into_inner().unwrap_or_else(|| crate::pictures::prepare(heart, job, false));
     crate::pictures::keep(st, prepared);
     failed.map_or(Ok(()), Err)
 }
