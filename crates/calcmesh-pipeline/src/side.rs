@@ -64,18 +64,17 @@ pub fn beside<A: Send, B>(side: impl FnOnce() -> A + Send, main: impl FnOnce() -
             *value.lock().unwrap_or_else(|e| e.into_inner()) = Some(a);
         }
     };
+    let main_then_run = || {
+        let b = main();
+        run();
+        b
+    };
     let b = match helper() {
         Some(pool) => pool.in_place_scope(|s| {
             s.spawn(|_| run());
-            let b = main();
-            run();
-            b
+            main_then_run()
         }),
-        None => {
-            let b = main();
-            run();
-            b
-        }
+        None => main_then_run(),
     };
     let a = value.into_inner().unwrap_or_else(|e| e.into_inner());
     (a.expect("the side job ran"), b)
